@@ -1,0 +1,41 @@
+"""``afrjax simulate --out LOG.csv [key=value ...]``: an event log of a scenario."""
+from __future__ import annotations
+
+import numpy as np
+
+from ._common import add_force, add_overrides, setup
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("simulate", help="simulate a scenario into an event log (CSV)",
+                       description="Simulate cfg.scenario on cfg.plant and write an event log.")
+    p.add_argument("--out", required=True, help="event-log CSV to write")
+    add_force(p)
+    add_overrides(p)
+    p.set_defaults(run=run)
+
+
+def summary(log) -> str:
+    s = log.afr_sensor[~np.isnan(log.afr_sensor)]
+    lines = [f"{log.n_events} events ({log.n_events // log.n_cyl} cycles), "
+             f"{len(np.unique(log.set)) if log.set is not None else 0} steady sets, "
+             f"firing order {'-'.join(map(str, log.firing_order))}",
+             f"sensor A/F {s.min():.3f} .. {s.max():.3f} (mean {s.mean():.3f})"]
+    if log.afr_cylinder is not None:
+        means = [log.afr_cylinder[log.cylinder == c].mean() for c in range(1, log.n_cyl + 1)]
+        lines.append("mean cylinder A/F " + ", ".join(f"#{c}: {m:.3f}" for c, m in enumerate(means, 1)))
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    from ..data.eventlog import write_event_log
+    from ..data.scenarios import simulate_log
+    from ..io import check_writable
+
+    check_writable(args.out, args.force)  # fail before the work
+    cfg = setup(args.overrides)
+    log = simulate_log(cfg)
+    write_event_log(log, args.out, force=args.force)
+    print(f"wrote {args.out}: plant={cfg.plant} scenario={cfg.scenario} seed={cfg.seed}")
+    print(summary(log))
+    return 0

@@ -1,0 +1,1 @@
+"""Data: event logs and scenarios."""

@@ -1,0 +1,281 @@
+"""Event logs: one CSV row per exhaust event (design section 6).
+
+Format: ``# key: value`` metadata lines, then a header row, then one row per event.
+Required columns: ``event`` (consecutive from 0), ``cylinder`` (1..n_cyl, following one
+firing order), ``speed_rpm``, ``ivo_duration_deg``, ``fuel_mg``, ``afr_sensor``. Optional:
+``set`` (steady-state set id, contiguous), ``time_s``, ``afr_cylinder`` (true A/F of the
+exhausting cylinder, simulations only).
+
+:func:`read_event_log` validates everything and raises a one-line
+:class:`~afrjax.errors.AfrjaxError` naming the file, the line and the column. A missing
+sensor sample (empty or ``nan``) is carried as NaN; a reading outside the sensor's physical
+range (e.g. fuel cut-off) becomes a missing sample, with one warning that counts them.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+import warnings
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import AfrjaxError, AfrjaxWarning
+from ..io import atomic_write_text
+
+REQUIRED = ("event", "cylinder", "speed_rpm", "ivo_duration_deg", "fuel_mg", "afr_sensor")
+OPTIONAL = ("set", "time_s", "afr_cylinder")
+_INT_COLUMNS = ("event", "cylinder", "set")
+_NAN_ALLOWED = ("afr_sensor", "afr_cylinder")
+
+
+@dataclass(frozen=True)
+class EventLog:
+    """An event log in memory (numpy arrays, one entry per event).
+
+    ``cylinder`` holds cylinder numbers (1-based) as in the file; :meth:`inputs` gives the
+    model's 0-based :class:`~afrjax.plant.event_model.EventInputs`.
+    """
+
+    event: np.ndarray
+    cylinder: np.ndarray
+    speed_rpm: np.ndarray
+    ivo_duration_deg: np.ndarray
+    fuel_mg: np.ndarray
+    afr_sensor: np.ndarray
+    firing_order: tuple[int, ...]
+    set: np.ndarray | None = None
+    time_s: np.ndarray | None = None
+    afr_cylinder: np.ndarray | None = None
+    meta: dict[str, str] = field(default_factory=dict)
+    source: str = "<memory>"
+
+    @property
+    def n_events(self) -> int:
+        return int(self.event.shape[0])
+
+    @property
+    def n_cyl(self) -> int:
+        return len(self.firing_order)
+
+    def inputs(self, dtype=None):
+        """The model inputs as :class:`~afrjax.plant.event_model.EventInputs` (jax arrays)."""
+        import jax.numpy as jnp
+
+        from ..plant.event_model import EventInputs
+
+        f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
+        return EventInputs(jnp.asarray(self.cylinder - 1, dtype=jnp.int32), f(self.ivo_duration_deg),
+                           f(self.fuel_mg), f(self.speed_rpm))
+
+    def with_sensor(self, afr_sensor) -> "EventLog":
+        return replace(self, afr_sensor=np.asarray(afr_sensor, dtype=float))
+
+    def slice(self, start: int, stop: int) -> "EventLog":
+        """Events ``start..stop-1``, renumbered from 0 (``start`` must be a cycle boundary)."""
+        if start % self.n_cyl:
+            raise AfrjaxError(f"a slice must start on a cycle boundary, got event {start}")
+        cut = lambda x: None if x is None else np.asarray(x)[start:stop]
+        return replace(self, event=np.arange(len(self.event[start:stop])),
+                       cylinder=self.cylinder[start:stop], speed_rpm=cut(self.speed_rpm),
+                       ivo_duration_deg=cut(self.ivo_duration_deg), fuel_mg=cut(self.fuel_mg),
+                       afr_sensor=cut(self.afr_sensor), set=cut(self.set), time_s=cut(self.time_s),
+                       afr_cylinder=cut(self.afr_cylinder))
+
+
+def format_firing_order(firing_order) -> str:
+    return "-".join(str(int(c)) for c in firing_order)
+
+
+def parse_firing_order(text: str) -> tuple[int, ...]:
+    parts = [p for p in text.replace(",", "-").replace(" ", "-").split("-") if p]
+    try:
+        fo = tuple(int(p) for p in parts)
+    except ValueError:
+        raise AfrjaxError(f"firing order {text!r} is not a list of cylinder numbers") from None
+    if sorted(fo) != list(range(1, len(fo) + 1)):
+        raise AfrjaxError(f"firing order {text!r} is not a permutation of 1..{len(fo)}")
+    return fo
+
+
+def _fmt(x) -> str:
+    x = float(x)
+    if math.isnan(x):
+        return "nan"
+    return repr(x)
+
+
+def event_log_to_csv(log: EventLog, meta: dict[str, str] | None = None) -> str:
+    """The CSV text of an event log (metadata comments, header, rows)."""
+    meta = {**log.meta, **(meta or {}), "firing_order": format_firing_order(log.firing_order)}
+    cols: list[tuple[str, np.ndarray, bool]] = [
+        ("event", log.event, True), ("cylinder", log.cylinder, True)]
+    if log.set is not None:
+        cols.append(("set", log.set, True))
+    if log.time_s is not None:
+        cols.append(("time_s", log.time_s, False))
+    cols += [("speed_rpm", log.speed_rpm, False), ("ivo_duration_deg", log.ivo_duration_deg, False),
+             ("fuel_mg", log.fuel_mg, False), ("afr_sensor", log.afr_sensor, False)]
+    if log.afr_cylinder is not None:
+        cols.append(("afr_cylinder", log.afr_cylinder, False))
+    buf = io.StringIO()
+    for k, v in meta.items():
+        buf.write(f"# {k}: {str(v).replace(chr(10), ' ')}\n")
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow([c[0] for c in cols])
+    columns = [[str(int(v)) for v in arr] if is_int else [_fmt(v) for v in arr]
+               for _, arr, is_int in cols]
+    w.writerows(zip(*columns))
+    return buf.getvalue()
+
+
+def write_event_log(log: EventLog, path: str | os.PathLike, *, force: bool = False,
+                    meta: dict[str, str] | None = None) -> Path:
+    """Write ``log`` as CSV; refuses to overwrite an existing file unless ``force``."""
+    return atomic_write_text(path, event_log_to_csv(log, meta), force)
+
+
+def read_event_log(path: str | os.PathLike, *, firing_order=None,
+                   ivo_range_deg: tuple[float, float] = (120.0, 260.0),
+                   afr_range: tuple[float, float] = (5.0, 30.0)) -> EventLog:
+    """Read and validate an event-log CSV.
+
+    **Arguments:** ``firing_order``: expected order (e.g. ``(1, 3, 4, 2)``); default: the
+    file's ``# firing_order:`` metadata, else inferred from the first cycle;
+    ``ivo_range_deg``: the air-flow fit's valid durations; ``afr_range``: the sensor's
+    physical range, readings outside become NaN.
+
+    **Returns:** :class:`EventLog`. **Raises:** :class:`AfrjaxError` (one line).
+    """
+    p = Path(path)
+    name = str(path)
+    if not p.is_file():
+        raise AfrjaxError(f"{name}: no such file")
+    try:
+        text = p.read_text()
+    except UnicodeDecodeError:
+        raise AfrjaxError(f"{name}: not a text (CSV) file") from None
+    lines = text.splitlines()
+    meta: dict[str, str] = {}
+    i = 0
+    while i < len(lines) and (lines[i].lstrip().startswith("#") or not lines[i].strip()):
+        body = lines[i].lstrip()[1:].strip()
+        if ":" in body:
+            k, v = body.split(":", 1)
+            meta[k.strip()] = v.strip()
+        i += 1
+    if i >= len(lines):
+        raise AfrjaxError(f"{name}: empty file (no header row)")
+    header_line = i + 1
+    rows = list(csv.reader(lines[i:]))
+    header = [h.strip() for h in rows[0]]
+    if len(set(header)) != len(header):
+        dup = next(h for h in header if header.count(h) > 1)
+        raise AfrjaxError(f"{name}, line {header_line}: column {dup!r} appears twice")
+    missing = [c for c in REQUIRED if c not in header]
+    if missing:
+        raise AfrjaxError(f"{name}, line {header_line}: missing column {missing[0]!r} "
+                          f"(required: {', '.join(REQUIRED)})")
+    data_rows = [(header_line + 1 + j, r) for j, r in enumerate(rows[1:]) if any(x.strip() for x in r)]
+    if not data_rows:
+        raise AfrjaxError(f"{name}: no data rows after the header")
+    ncol = len(header)
+    for line_no, r in data_rows:
+        if len(r) != ncol:
+            raise AfrjaxError(f"{name}, line {line_no}: expected {ncol} cells, got {len(r)}")
+    line_nos = np.array([ln for ln, _ in data_rows])
+    present = [c for c in REQUIRED + OPTIONAL if c in header]
+    arrays: dict[str, np.ndarray] = {}
+    for col in present:
+        j = header.index(col)
+        vals = np.empty(len(data_rows))
+        for n, (line_no, r) in enumerate(data_rows):
+            cell = r[j].strip()
+            if cell == "" and col in _NAN_ALLOWED:
+                vals[n] = math.nan
+                continue
+            try:
+                v = float(cell)
+            except ValueError:
+                raise AfrjaxError(f"{name}, line {line_no}, column {col!r}: "
+                                  f"{cell!r} is not a number") from None
+            if math.isnan(v) and col not in _NAN_ALLOWED:
+                raise AfrjaxError(f"{name}, line {line_no}, column {col!r}: NaN in an input column")
+            if math.isinf(v):
+                raise AfrjaxError(f"{name}, line {line_no}, column {col!r}: infinite value")
+            if col in _INT_COLUMNS and v != int(v):
+                raise AfrjaxError(f"{name}, line {line_no}, column {col!r}: {cell!r} is not an integer")
+            vals[n] = v
+        arrays[col] = vals
+
+    def fail(row: int, col: str, msg: str):
+        raise AfrjaxError(f"{name}, line {line_nos[row]}, column {col!r}: {msg}")
+
+    event = arrays["event"].astype(int)
+    bad = np.nonzero(event != np.arange(len(event)))[0]
+    if bad.size:
+        r = int(bad[0])
+        fail(r, "event", f"events must be consecutive from 0: expected {r}, got {event[r]}")
+    cyl = arrays["cylinder"].astype(int)
+    if firing_order is None and "firing_order" in meta:
+        firing_order = parse_firing_order(meta["firing_order"])
+    if firing_order is None:
+        n_cyl = int(cyl.max())
+        firing_order = tuple(int(c) for c in cyl[:n_cyl])
+        if len(cyl) < n_cyl or sorted(firing_order) != list(range(1, n_cyl + 1)):
+            raise AfrjaxError(f"{name}: cannot infer the firing order from the first cycle "
+                              f"{list(cyl[:n_cyl])}; give it as '# firing_order: 1-3-4-2'")
+    firing_order = tuple(int(c) for c in firing_order)
+    n_cyl = len(firing_order)
+    out = np.nonzero((cyl < 1) | (cyl > n_cyl))[0]
+    if out.size:
+        fail(int(out[0]), "cylinder", f"cylinder {cyl[out[0]]} outside 1..{n_cyl}")
+    offset = firing_order.index(int(cyl[0]))
+    expected = np.asarray(firing_order)[(np.arange(len(cyl)) + offset) % n_cyl]
+    bad = np.nonzero(cyl != expected)[0]
+    if bad.size:
+        r = int(bad[0])
+        fail(r, "cylinder", f"cylinder {cyl[r]} breaks the firing order "
+             f"{format_firing_order(firing_order)} (expected {expected[r]})")
+    for col in ("speed_rpm", "fuel_mg"):
+        nonpos = np.nonzero(arrays[col] <= 0)[0]
+        if nonpos.size:
+            fail(int(nonpos[0]), col, f"must be positive, got {arrays[col][nonpos[0]]:g}")
+    lo, hi = ivo_range_deg
+    ivo = arrays["ivo_duration_deg"]
+    out = np.nonzero((ivo < lo) | (ivo > hi))[0]
+    if out.size:
+        fail(int(out[0]), "ivo_duration_deg",
+             f"{ivo[out[0]]:g} deg CA lies outside the air-flow fit's range [{lo:g}, {hi:g}]")
+    set_ids = None
+    if "set" in arrays:
+        set_ids = arrays["set"].astype(int)
+        change = np.nonzero(np.diff(set_ids))[0] + 1
+        starts = np.concatenate([[0], change])
+        seen: set[int] = set()
+        for s in starts:
+            if set_ids[s] in seen:
+                fail(int(s), "set", f"rows of set {set_ids[s]} are not contiguous")
+            seen.add(int(set_ids[s]))
+    sensor = arrays["afr_sensor"].copy()
+    amin, amax = afr_range
+    outside = np.nonzero(~np.isnan(sensor) & ((sensor < amin) | (sensor > amax)))[0]
+    if outside.size:
+        warnings.warn(f"{name}: {outside.size} afr_sensor reading(s) outside [{amin:g}, {amax:g}] "
+                      f"(first at line {line_nos[outside[0]]}) treated as missing samples",
+                      AfrjaxWarning, stacklevel=2)
+        sensor[outside] = math.nan
+    return EventLog(event=event, cylinder=cyl, speed_rpm=arrays["speed_rpm"],
+                    ivo_duration_deg=ivo, fuel_mg=arrays["fuel_mg"], afr_sensor=sensor,
+                    firing_order=firing_order, set=set_ids, time_s=arrays.get("time_s"),
+                    afr_cylinder=arrays.get("afr_cylinder"), meta=meta, source=name)
+
+
+def check_cylinders(log: EventLog, n_cyl: int) -> None:
+    """Check that a log fits an engine of ``n_cyl`` cylinders."""
+    if log.n_cyl != n_cyl:
+        raise AfrjaxError(f"{log.source}: the log has {log.n_cyl} cylinders, the config "
+                          f"engine.n_cyl={n_cyl}")

@@ -1,0 +1,149 @@
+"""Scenarios: the per-event inputs of the paper's experiments, and their simulation.
+
+- ``identification`` -- the paper's steady-state sets: per set, random per-cylinder
+  intake-valve durations held for ``set_cycles`` cycles, constant fuel (a ``set`` column).
+- ``ivct-steps`` -- the paper's Fig. 5: constant fuel and speed, per-cylinder steps in the
+  valve duration (valve closing), with sensor noise.
+- ``sensor-step`` -- equal cylinders and a fuel step (low, high, low) on all of them, for
+  the sensor's lag and delay.
+
+Events are numbered from 0; event ``k`` is exhausted by ``firing_order[k % n_cyl]``.
+Durations are rounded to 1e-6 deg CA so a written log reproduces from its own columns.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from omegaconf import DictConfig
+
+from ..plant import airflow
+from ..plant.event_model import EventInputs, EventModelParams, make_params, simulate
+from .eventlog import EventLog, format_firing_order
+
+
+class Scenario(NamedTuple):
+    """Per-event inputs of a scenario (numpy, each shape (n_events,)).
+
+    ``cylinder`` holds cylinder numbers (1-based); ``set`` the steady-set id or None.
+    """
+
+    name: str
+    cylinder: np.ndarray
+    ivo_duration_deg: np.ndarray
+    fuel_mg: np.ndarray
+    speed_rpm: np.ndarray
+    set: np.ndarray | None
+
+    def inputs(self, dtype=None) -> EventInputs:
+        f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
+        return EventInputs(jnp.asarray(self.cylinder - 1, jnp.int32), f(self.ivo_duration_deg),
+                           f(self.fuel_mg), f(self.speed_rpm))
+
+
+def _per_event(cfg: DictConfig, per_cycle_ivo: np.ndarray, per_cycle_fuel: np.ndarray):
+    """Expand per-cycle, per-cylinder (cylinder-number order) arrays to events."""
+    fo = np.asarray(cfg.engine.firing_order)
+    n_cycles, n_cyl = per_cycle_ivo.shape
+    cylinder = np.tile(fo, n_cycles)
+    cyc = np.repeat(np.arange(n_cycles), n_cyl)
+    ivo = per_cycle_ivo[cyc, cylinder - 1]
+    fuel = per_cycle_fuel[cyc, cylinder - 1]
+    return cylinder, np.round(ivo, 6), np.round(fuel, 9)
+
+
+def make_scenario(cfg: DictConfig, key: jax.Array) -> Scenario:
+    """The inputs of ``cfg.scenario`` for the engine of ``cfg`` (randomness from ``key``)."""
+    e = cfg.engine
+    n_cyl = e.n_cyl
+    sc = cfg.scenarios
+    set_ids = None
+    if cfg.scenario == "identification":
+        s = sc.identification
+        d = np.asarray(jax.random.uniform(key, (s.n_sets, n_cyl), minval=s.ivo_min_deg,
+                                          maxval=s.ivo_max_deg, dtype=jnp.float32), dtype=float)
+        ivo = np.repeat(d, s.set_cycles, axis=0)
+        fuel = np.full_like(ivo, e.fuel_mg)
+        set_ids = np.repeat(np.arange(s.n_sets), s.set_cycles * n_cyl)
+    elif cfg.scenario == "ivct-steps":
+        s = sc.ivct_steps
+        ivo = np.repeat(np.asarray(s.ivo_steps_deg, dtype=float), s.step_cycles, axis=0)
+        fuel = np.full_like(ivo, e.fuel_mg)
+    elif cfg.scenario == "sensor-step":
+        s = sc.sensor_step
+        levels = np.array([1.0, 1.0 + s.fuel_step, 1.0])
+        fuel = np.repeat(levels, s.segment_cycles)[:, None] * e.fuel_mg * np.ones((1, n_cyl))
+        ivo = np.full_like(fuel, s.ivo_duration_deg)
+    else:  # validated by the config
+        raise ValueError(cfg.scenario)
+    cylinder, ivo_e, fuel_e = _per_event(cfg, ivo, fuel)
+    if set_ids is not None:
+        set_ids = set_ids[: len(cylinder)]
+    return Scenario(cfg.scenario, cylinder, ivo_e, fuel_e, np.full(len(cylinder), float(e.speed_rpm)),
+                    set_ids)
+
+
+def true_params(cfg: DictConfig) -> EventModelParams:
+    """The event-model parameters of ``cfg`` (injector deviations folded into K)."""
+    e = cfg.engine
+    K = np.asarray(e.K, dtype=float)
+    dev = np.asarray(e.injector_deviation, dtype=float)
+    K_eff = np.where(dev == 0.0, K, (1.0 + K) / (1.0 + dev) - 1.0)
+    return make_params(K_eff, list(cfg.mixing.c), cfg.sensor.time_constant_s,
+                       cfg.sensor.delay_events, list(e.airflow_coeffs), e.airflow_speed_rpm)
+
+
+def event_times_s(speed_rpm: np.ndarray, n_cyl: int) -> np.ndarray:
+    """Time of each event from the event periods, starting at 0 [s]."""
+    ts = np.asarray(airflow.event_period_s(np.asarray(speed_rpm, dtype=float), n_cyl))
+    return np.concatenate([[0.0], np.cumsum(ts)[:-1]])
+
+
+def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array) -> tuple[np.ndarray, np.ndarray]:
+    """Run the event model on a scenario. **Returns:** ``(afr_cylinder, afr_sensor)``."""
+    params = true_params(cfg)
+    sim = jax.jit(simulate, static_argnames=("discretisation", "max_delay_events"))
+    trace = sim(params, scenario.inputs(), discretisation=cfg.sensor.discretisation,
+                max_delay_events=cfg.sensor.max_delay_events)
+    sensor = np.asarray(trace.afr_sensor, dtype=float)
+    if cfg.sensor.noise_std > 0:
+        sensor = sensor + cfg.sensor.noise_std * np.asarray(
+            jax.random.normal(key, sensor.shape, dtype=jnp.float32), dtype=float)
+    return np.asarray(trace.afr_cylinder, dtype=float), sensor
+
+
+def simulate_log(cfg: DictConfig) -> EventLog:
+    """Simulate ``cfg.scenario`` on ``cfg.plant`` into an :class:`EventLog` (seeded by ``cfg.seed``)."""
+    key_scenario, key_plant = jax.random.split(jax.random.PRNGKey(cfg.seed))
+    scenario = make_scenario(cfg, key_scenario)
+    if cfg.plant == "event":
+        afr_cyl, sensor = simulate_event_plant(cfg, scenario, key_plant)
+    else:
+        from ..plant.engine import simulate_engine_plant  # the reference engine
+
+        afr_cyl, sensor = simulate_engine_plant(cfg, scenario, key_plant)
+    meta = {
+        "afrjax": "event log",
+        "plant": cfg.plant,
+        "scenario": cfg.scenario,
+        "seed": str(cfg.seed),
+        "firing_order": format_firing_order(cfg.engine.firing_order),
+        "initial_state": "periodic steady state of the first cycle's inputs",
+    }
+    if cfg.plant == "event":
+        meta.update({
+            "discretisation": cfg.sensor.discretisation,
+            "time_constant_s": repr(float(cfg.sensor.time_constant_s)),
+            "delay_events": repr(float(cfg.sensor.delay_events)),
+            "c": " ".join(repr(float(v)) for v in cfg.mixing.c),
+            "K": " ".join(repr(float(v)) for v in true_params(cfg).K),
+            "noise_std": repr(float(cfg.sensor.noise_std)),
+        })
+    n = len(scenario.cylinder)
+    return EventLog(event=np.arange(n), cylinder=scenario.cylinder, speed_rpm=scenario.speed_rpm,
+                    ivo_duration_deg=scenario.ivo_duration_deg, fuel_mg=scenario.fuel_mg,
+                    afr_sensor=sensor, firing_order=tuple(cfg.engine.firing_order),
+                    set=scenario.set, time_s=event_times_s(scenario.speed_rpm, cfg.engine.n_cyl),
+                    afr_cylinder=afr_cyl, meta=meta)

@@ -1,0 +1,1 @@
+"""The plant: air charge, mixing, sensor and the event model."""

@@ -1,0 +1,83 @@
+"""Air charge from the intake-valve open duration (paper eqs. 4-9).
+
+The engine's air mass flow is a cubic in the intake-valve open duration ``d`` [deg CA],
+fitted at one speed (the paper's eq. 8 at 1600 rpm is the default). At another speed the
+flow is scaled by ``speed_rpm / airflow_speed_rpm`` (constant volumetric efficiency), so
+the air charge per cycle does not change with speed unless a fit for that speed is given.
+
+The air mass per cylinder and cycle is ``m_ac,i = Kbar (1 + K_i) m_dot(d_i)`` with
+``Kbar = 1e6/3600 * 120 / (n * n_cyl)`` mg per (kg/h). (The paper's eq. 6 prints
+``n_cyl / (30 n)``; the units give ``1 / (30 n n_cyl)`` kg per (kg/h), which is this Kbar.)
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+#: The paper's eq. 8: air mass flow [kg/h] at 1600 rpm, highest power first.
+PAPER_AIRFLOW_COEFFS = (-0.0000209, 0.00444, 0.31, 7.0848)
+#: The durations over which the paper's cubic was fitted [deg CA].
+PAPER_AIRFLOW_RANGE_DEG = (120.0, 260.0)
+
+
+def airflow_kg_h(ivo_duration_deg, coeffs, speed_rpm=1600.0, airflow_speed_rpm=1600.0):
+    """Engine air mass flow [kg/h] for an intake-valve open duration.
+
+    **Arguments:** ``ivo_duration_deg`` [deg CA], any shape; ``coeffs``: shape (4,), the
+    cubic's coefficients, highest power first; ``speed_rpm``: engine speed (broadcasts);
+    ``airflow_speed_rpm``: the speed the cubic was fitted at.
+
+    **Returns:** air mass flow [kg/h], the broadcast shape.
+    """
+    coeffs = jnp.asarray(coeffs)
+    d = jnp.asarray(ivo_duration_deg)
+    flow = ((coeffs[0] * d + coeffs[1]) * d + coeffs[2]) * d + coeffs[3]
+    return flow * (jnp.asarray(speed_rpm) / airflow_speed_rpm)
+
+
+def kbar_mg_per_kg_h(speed_rpm, n_cyl: int = 4):
+    """Unit factor from engine air flow [kg/h] to air per cylinder and cycle [mg]."""
+    return 1e6 / 3600.0 * 120.0 / (jnp.asarray(speed_rpm) * n_cyl)
+
+
+def event_period_s(speed_rpm, n_cyl: int = 4):
+    """Time between two exhaust events, ``Ts = 120 / (n * n_cyl)`` [s]."""
+    return 120.0 / (jnp.asarray(speed_rpm) * n_cyl)
+
+
+def air_charge_mg(ivo_duration_deg, K_cyl, coeffs, speed_rpm, airflow_speed_rpm=1600.0,
+                  n_cyl: int = 4):
+    """Air trapped per cylinder and cycle, ``Kbar (1 + K_i) m_dot(d_i)`` [mg] (eq. 9).
+
+    All arguments broadcast; ``K_cyl`` is the charge deviation of the cylinder concerned.
+    """
+    flow = airflow_kg_h(ivo_duration_deg, coeffs, speed_rpm, airflow_speed_rpm)
+    return kbar_mg_per_kg_h(speed_rpm, n_cyl) * (1.0 + jnp.asarray(K_cyl)) * flow
+
+
+def airflow_slope(ivo_duration_deg, coeffs, speed_rpm=1600.0, airflow_speed_rpm=1600.0):
+    """d(m_dot)/d(d) [kg/h per deg CA]: the local gain of air flow on valve duration."""
+    c = jnp.asarray(coeffs)
+    d = jnp.asarray(ivo_duration_deg)
+    return (3 * c[0] * d * d + 2 * c[1] * d + c[2]) * (jnp.asarray(speed_rpm) / airflow_speed_rpm)
+
+
+def airflow_peak_deg(coeffs) -> float:
+    """The duration [deg CA] where the cubic peaks (the local maximum), or NaN if none."""
+    a, b, c, _ = (float(x) for x in coeffs)
+    roots = np.roots([3 * a, 2 * b, c])
+    real = [r.real for r in roots if abs(r.imag) < 1e-12 and 6 * a * r.real + 2 * b < 0]
+    return float(real[0]) if real else float("nan")
+
+
+def fit_airflow_cubic(ivo_duration_deg, airflow_kg_h_measured):
+    """Least-squares cubic fit of air flow against duration (the paper's Fig. 4).
+
+    **Returns:** ``(coeffs, max_rel_error)``: coefficients highest power first, and the
+    maximum relative error of the fit over the given points.
+    """
+    d = np.asarray(ivo_duration_deg, dtype=float)
+    m = np.asarray(airflow_kg_h_measured, dtype=float)
+    coeffs = np.polyfit(d, m, 3)
+    rel = np.abs(np.polyval(coeffs, d) - m) / np.abs(m)
+    return coeffs, float(rel.max())

@@ -1,0 +1,189 @@
+"""The event model: per-cylinder valve timing and fuel -> sensor A/F (paper eqs. 1-12).
+
+One *event* is one exhaust BDC; the cylinder exhausting at event ``k`` is
+``firing_order[(k + offset) % n_cyl]``. Per event the log gives that cylinder's number, its
+intake-valve open duration, its fuel and the engine speed (:class:`EventInputs`); the model
+returns the exhausting cylinder's A/F, the junction mixture and the sensor reading
+(:class:`EventTrace`).
+
+:func:`simulate` is one ``lax.scan`` over events; it works under ``jit``, ``vmap`` (over
+parameters and over logs of one length) and ``grad`` (also in the delay, through the
+fractional delay). Before event 0 the engine is taken to have run for ever on the first
+cycle's inputs (``initial="periodic"``): the log starts in periodic steady state.
+:func:`periodic_steady_state` is the closed form of that steady state through the DFT at
+the cycle harmonics.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import airflow as _airflow
+from .mixing import taps_response
+from .sensor import check_discretisation, delay_response, lag_coefficients, lag_response, split_delay
+
+
+class EventModelParams(NamedTuple):
+    """Parameters of the event model (a pytree; every leaf may carry a batch axis).
+
+    **Fields:**
+    - ``K``: shape (n_cyl,), charge deviation of each cylinder, cylinder-number order.
+    - ``c``: shape (n_taps,), mixing taps, ``sum c = 1``.
+    - ``time_constant_s``: sensor lag time constant [s].
+    - ``delay_events``: sensor transport delay [events], may be fractional.
+    - ``airflow_coeffs``: shape (4,), air-flow cubic [kg/h], highest power first.
+    - ``airflow_speed_rpm``: the speed the cubic was fitted at [rpm].
+    """
+
+    K: jax.Array
+    c: jax.Array
+    time_constant_s: jax.Array
+    delay_events: jax.Array
+    airflow_coeffs: jax.Array
+    airflow_speed_rpm: jax.Array
+
+
+class EventInputs(NamedTuple):
+    """Per-event inputs, each shape (n_events,).
+
+    **Fields:** ``cylinder``: int, 0-based index of the exhausting cylinder (number - 1);
+    ``ivo_duration_deg``: its intake-valve open duration [deg CA]; ``fuel_mg``: its fuel
+    [mg]; ``speed_rpm``: engine speed [rpm].
+    """
+
+    cylinder: jax.Array
+    ivo_duration_deg: jax.Array
+    fuel_mg: jax.Array
+    speed_rpm: jax.Array
+
+
+class EventTrace(NamedTuple):
+    """Model outputs per event, each shape (n_events,) [A/F by mass]."""
+
+    afr_cylinder: jax.Array
+    afr_mix: jax.Array
+    afr_sensor: jax.Array
+
+
+def make_params(K, c, time_constant_s, delay_events,
+                airflow_coeffs=_airflow.PAPER_AIRFLOW_COEFFS, airflow_speed_rpm=1600.0,
+                dtype=None) -> EventModelParams:
+    """Build :class:`EventModelParams` from plain numbers or arrays."""
+    f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
+    return EventModelParams(f(K), f(c), f(time_constant_s), f(delay_events),
+                            f(airflow_coeffs), f(airflow_speed_rpm))
+
+
+def cylinder_afr(params: EventModelParams, inputs: EventInputs):
+    """A/F of the exhausting cylinder at each event, ``m_ac / m_f`` (eq. 11). Shape (n,)."""
+    n_cyl = params.K.shape[-1]
+    air = _airflow.air_charge_mg(inputs.ivo_duration_deg, params.K[inputs.cylinder],
+                                 params.airflow_coeffs, inputs.speed_rpm,
+                                 params.airflow_speed_rpm, n_cyl)
+    return air / inputs.fuel_mg
+
+
+def transfer_function(params: EventModelParams, z, period_s, discretisation: str):
+    """Event-level transfer function from ``L_ev`` to ``L_sen``: ``M(z) D(z) S(z)``."""
+    return (taps_response(params.c, z) * delay_response(params.delay_events, z)
+            * lag_response(params.time_constant_s, period_s, z, discretisation))
+
+
+def _cycle_harmonics(n_cyl: int, dtype):
+    cdtype = jnp.complex128 if dtype == jnp.float64 else jnp.complex64
+    m = jnp.arange(n_cyl)
+    return jnp.exp(2j * jnp.pi * m / n_cyl).astype(cdtype)
+
+
+def periodic_steady_state(params: EventModelParams, cycle_inputs: EventInputs, *,
+                          discretisation: str = "zoh") -> EventTrace:
+    """Closed-form periodic steady state for inputs repeated every cycle.
+
+    **Arguments:** ``cycle_inputs``: each field shape (n_cyl,), the inputs of the events of
+    phase ``p = k mod n_cyl`` for ``p = 0..n_cyl-1``; the speed is taken constant (its mean).
+
+    **Returns:** :class:`EventTrace`, each field shape (n_cyl,): the values at events of
+    phase ``p`` once the system is in periodic steady state. Computed by the DFT at the
+    cycle harmonics, ``Y_m = H(exp(2 pi i m / n_cyl)) V_m``; no simulation.
+    """
+    check_discretisation(discretisation)
+    n_cyl = cycle_inputs.cylinder.shape[-1]
+    afr = cylinder_afr(params, cycle_inputs)
+    period_s = _airflow.event_period_s(jnp.mean(cycle_inputs.speed_rpm), params.K.shape[-1])
+    z = _cycle_harmonics(n_cyl, afr.dtype)
+    V = jnp.fft.fft(afr)
+    mix = jnp.real(jnp.fft.ifft(V * taps_response(params.c, z))).astype(afr.dtype)
+    H = transfer_function(params, z, period_s, discretisation)
+    sensor = jnp.real(jnp.fft.ifft(V * H)).astype(afr.dtype)
+    return EventTrace(afr, mix, sensor)
+
+
+def _first_cycle(inputs: EventInputs, n_cyl: int) -> EventInputs:
+    return EventInputs(*(x[:n_cyl] for x in inputs))
+
+
+def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: str = "zoh",
+             max_delay_events: int = 12, initial: str | float = "periodic") -> EventTrace:
+    """Simulate the event model over a log's inputs.
+
+    **Arguments:**
+    - ``params``: :class:`EventModelParams`.
+    - ``inputs``: :class:`EventInputs`, each shape (n_events,), n_events >= n_cyl; events
+      are consecutive from 0 (phase ``k mod n_cyl``).
+    - ``discretisation``: ``"zoh"`` or ``"tustin"`` (static).
+    - ``max_delay_events``: static bound; the delay is clipped to ``[0, max_delay_events]``.
+    - ``initial``: ``"periodic"`` -- before event 0 the engine ran on the first cycle's
+      inputs for ever; or a number: every A/F before event 0 (cylinders, mixture and
+      sensor) equals it.
+
+    **Returns:** :class:`EventTrace`, each shape (n_events,).
+    """
+    check_discretisation(discretisation)
+    n_cyl = params.K.shape[-1]
+    n_taps = params.c.shape[-1]
+    n = inputs.cylinder.shape[-1]
+    if n < n_cyl:
+        raise ValueError(f"a log needs at least one cycle ({n_cyl} events), got {n}")
+    afr = cylinder_afr(params, inputs)
+    dtype = afr.dtype
+    # History before event 0: periodic repetition of the first cycle (or a constant).
+    n_pad = n_taps - 1 + max_delay_events + 2
+    n_pad += (-n_pad) % n_cyl
+    if isinstance(initial, str):
+        if initial != "periodic":
+            raise ValueError(f"initial must be 'periodic' or a number, got {initial!r}")
+        history = afr[jnp.mod(jnp.arange(-n_pad, 0), n_cyl)]
+    else:
+        history = jnp.full((n_pad,), initial, dtype)
+    ext = jnp.concatenate([history, afr])
+    # Mixture at events -(n_pad - n_taps + 1) .. n-1.
+    mix_ext = sum(params.c[j] * ext[n_taps - 1 - j: ext.shape[0] - j] for j in range(n_taps))
+    offset = n_pad - n_taps + 1  # index of event 0 in mix_ext
+    di, frac = split_delay(params.delay_events, max_delay_events)
+    k = jnp.arange(n)
+
+    def delayed(shift):  # u(k - di - shift), u at negative events from the history
+        return mix_ext[offset + k - di - shift]
+
+    u0 = (1.0 - frac) * delayed(0) + frac * delayed(1)  # u(k - d)
+    u1 = (1.0 - frac) * delayed(1) + frac * delayed(2)  # u(k - d - 1)
+    period_s = _airflow.event_period_s(inputs.speed_rpm, n_cyl)
+    pole, b0, b1 = lag_coefficients(params.time_constant_s, period_s, discretisation)
+    drive = b0 * u0 + b1 * u1
+
+    if isinstance(initial, str):
+        ss = periodic_steady_state(params, _first_cycle(inputs, n_cyl),
+                                   discretisation=discretisation)
+        y_init = ss.afr_sensor[n_cyl - 1]  # event -1 has phase n_cyl - 1
+    else:
+        y_init = jnp.asarray(initial, dtype)
+
+    def step(y_prev, xs):
+        p, d = xs
+        y = p * y_prev + d
+        return y, y
+
+    _, sensor = jax.lax.scan(step, y_init.astype(dtype), (jnp.broadcast_to(pole, (n,)), drive))
+    return EventTrace(afr, mix_ext[offset:], sensor)
