@@ -21,7 +21,7 @@ from .errors import AfrjaxError
 from .plant.airflow import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_RANGE_DEG
 
 PLANTS = ("event", "engine")
-SCENARIOS = ("identification", "ivct-steps", "sensor-step")
+SCENARIOS = ("identification", "ivct-steps", "sensor-step", "speed-sweep")
 PRECISIONS = ("float64", "float32")
 
 
@@ -111,10 +111,63 @@ class SensorStepScenario:
 
 
 @dataclass
+class SpeedSweepScenario:
+    """Several steady speeds, each held with fixed per-cylinder durations."""
+
+    speeds_rpm: list[float] = _list(1200.0, 1600.0, 2000.0, 2800.0)
+    cycles_per_speed: int = 40
+    #: durations of cylinders 1..n [deg CA], held at every speed
+    ivo_duration_deg: list[float] = _list(214.0, 226.0, 218.0, 222.0)
+
+
+@dataclass
 class ScenariosConfig:
     identification: IdentificationScenario = field(default_factory=IdentificationScenario)
     ivct_steps: IvctStepsScenario = field(default_factory=IvctStepsScenario)
     sensor_step: SensorStepScenario = field(default_factory=SensorStepScenario)
+    speed_sweep: SpeedSweepScenario = field(default_factory=SpeedSweepScenario)
+
+
+# --- Sections owned by later issues: each grows its own dataclass. --------------------
+
+@dataclass
+class ReferenceEngineConfig:
+    """The crank-angle reference engine (``plant=engine``)."""
+
+    #: crank-angle step of the simulation [deg CA]; must divide 180
+    crank_step_deg: float = 1.0
+
+
+def _validate_reference(cfg) -> None:
+    r = cfg.reference
+    if not _finite("reference.crank_step_deg", r.crank_step_deg) > 0:
+        raise _err("reference.crank_step_deg", f"must be positive, got {r.crank_step_deg}")
+
+
+@dataclass
+class ObserverConfig:
+    """The Kalman observer."""
+
+    #: "augmented" (default), "paper" or "periodic"
+    model: str = "augmented"
+
+
+def _validate_observer(cfg) -> None:
+    if cfg.observer.model not in ("augmented", "paper", "periodic"):
+        raise _err("observer.model", f"must be 'augmented', 'paper' or 'periodic', got {cfg.observer.model!r}")
+
+
+@dataclass
+class IdentifyConfig:
+    """Parameter identification."""
+
+    population_size: int = 64
+    generations: int = 300
+
+
+def _validate_identify(cfg) -> None:
+    if cfg.identify.population_size < 4:
+        raise _err("identify.population_size", f"must be at least 4 (DE), got {cfg.identify.population_size}")
 
 
 @dataclass
@@ -130,6 +183,9 @@ class Config:
     mixing: MixingConfig = field(default_factory=MixingConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
     scenarios: ScenariosConfig = field(default_factory=ScenariosConfig)
+    reference: ReferenceEngineConfig = field(default_factory=ReferenceEngineConfig)
+    observer: ObserverConfig = field(default_factory=ObserverConfig)
+    identify: IdentifyConfig = field(default_factory=IdentifyConfig)
 
 
 #: Named presets, merged over the schema defaults before the overrides.
@@ -266,6 +322,17 @@ def validate(cfg: DictConfig) -> None:
         _within(row, lo, hi, "scenarios.ivct_steps.ivo_steps_deg")
     if steps.step_cycles < 1:
         raise _err("scenarios.ivct_steps.step_cycles", f"must be at least 1, got {steps.step_cycles}")
+    sw = sc.speed_sweep
+    if not sw.speeds_rpm or any(not _finite("scenarios.speed_sweep.speeds_rpm", v) > 0 for v in sw.speeds_rpm):
+        raise _err("scenarios.speed_sweep.speeds_rpm", f"must be positive speeds, got {list(sw.speeds_rpm)}")
+    if len(sw.ivo_duration_deg) != n:
+        raise _err("scenarios.speed_sweep.ivo_duration_deg", f"must have {n} durations (engine.n_cyl), got {len(sw.ivo_duration_deg)}")
+    _within(sw.ivo_duration_deg, lo, hi, "scenarios.speed_sweep.ivo_duration_deg")
+    if sw.cycles_per_speed < 2:
+        raise _err("scenarios.speed_sweep.cycles_per_speed", f"must be at least 2, got {sw.cycles_per_speed}")
+    _validate_reference(cfg)
+    _validate_observer(cfg)
+    _validate_identify(cfg)
     ss = sc.sensor_step
     _within([ss.ivo_duration_deg], lo, hi, "scenarios.sensor_step.ivo_duration_deg")
     if not -0.5 < _finite("scenarios.sensor_step.fuel_step", ss.fuel_step) < 0.5 or ss.fuel_step == 0:

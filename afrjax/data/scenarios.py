@@ -6,6 +6,8 @@
   valve duration (valve closing), with sensor noise.
 - ``sensor-step`` -- equal cylinders and a fuel step (low, high, low) on all of them, for
   the sensor's lag and delay.
+- ``speed-sweep`` -- several steady speeds, fixed per-cylinder durations; one ``set`` per
+  speed, for operating-point work.
 
 Events are numbered from 0; event ``k`` is exhausted by ``firing_order[k % n_cyl]``.
 Durations are rounded to 1e-6 deg CA so a written log reproduces from its own columns.
@@ -76,13 +78,19 @@ def make_scenario(cfg: DictConfig, key: jax.Array) -> Scenario:
         levels = np.array([1.0, 1.0 + s.fuel_step, 1.0])
         fuel = np.repeat(levels, s.segment_cycles)[:, None] * e.fuel_mg * np.ones((1, n_cyl))
         ivo = np.full_like(fuel, s.ivo_duration_deg)
+    elif cfg.scenario == "speed-sweep":
+        s = sc.speed_sweep
+        n_cycles = s.cycles_per_speed * len(s.speeds_rpm)
+        ivo = np.tile(np.asarray(s.ivo_duration_deg, dtype=float), (n_cycles, 1))
+        fuel = np.full_like(ivo, e.fuel_mg)
+        speed = np.repeat(np.asarray(s.speeds_rpm, dtype=float), s.cycles_per_speed * n_cyl)
+        set_ids = np.repeat(np.arange(len(s.speeds_rpm)), s.cycles_per_speed * n_cyl)
     else:  # validated by the config
         raise ValueError(cfg.scenario)
     cylinder, ivo_e, fuel_e = _per_event(cfg, ivo, fuel)
-    if set_ids is not None:
-        set_ids = set_ids[: len(cylinder)]
-    return Scenario(cfg.scenario, cylinder, ivo_e, fuel_e, np.full(len(cylinder), float(e.speed_rpm)),
-                    set_ids)
+    if cfg.scenario != "speed-sweep":
+        speed = np.full(len(cylinder), float(e.speed_rpm))
+    return Scenario(cfg.scenario, cylinder, ivo_e, fuel_e, speed, set_ids)
 
 
 def true_params(cfg: DictConfig) -> EventModelParams:

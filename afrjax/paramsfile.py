@@ -1,0 +1,117 @@
+"""Identified-parameter files (design section 6): JSON with the event model's parameters.
+
+Required keys: ``c`` (list, sum 1), ``K`` (list, cylinder-number order),
+``time_constant_s``, ``delay_events``, ``discretisation``. Written by ``afrjax identify``
+with ``fitness``, ``std_errors``, ``warnings`` and more; read by ``afrjax estimate``, which
+ignores keys it does not know. ``c_phase`` (optional, one row of taps per exhaust phase) is
+used by the periodic observer.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import AfrjaxError
+from .io import read_json, write_json
+
+REQUIRED_KEYS = ("c", "K", "time_constant_s", "delay_events", "discretisation")
+
+
+@dataclass(frozen=True)
+class IdentifiedParams:
+    """The parameters an observer needs, plus whatever else the file carried (``extra``)."""
+
+    c: np.ndarray
+    K: np.ndarray
+    time_constant_s: float
+    delay_events: float
+    discretisation: str
+    c_phase: np.ndarray | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def event_model_params(self, airflow_coeffs=None, airflow_speed_rpm=None):
+        """As :class:`~afrjax.plant.event_model.EventModelParams` (air-flow cubic from the args)."""
+        from .plant import airflow
+        from .plant.event_model import make_params
+
+        return make_params(self.K, self.c, self.time_constant_s, self.delay_events,
+                           airflow.PAPER_AIRFLOW_COEFFS if airflow_coeffs is None else airflow_coeffs,
+                           1600.0 if airflow_speed_rpm is None else airflow_speed_rpm)
+
+
+def _num_list(obj, key: str, where: str) -> np.ndarray:
+    v = obj[key]
+    if not isinstance(v, list) or not v or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+        raise AfrjaxError(f"{where}: {key!r} must be a non-empty list of numbers")
+    arr = np.asarray(v, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise AfrjaxError(f"{where}: {key!r} has a non-finite entry")
+    return arr
+
+
+def _number(obj, key: str, where: str) -> float:
+    v = obj[key]
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+        raise AfrjaxError(f"{where}: {key!r} must be a finite number, got {v!r}")
+    return float(v)
+
+
+def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "params") -> IdentifiedParams:
+    """Validate a parameter mapping; one-line :class:`AfrjaxError` naming the key."""
+    missing = [k for k in REQUIRED_KEYS if k not in obj]
+    if missing:
+        raise AfrjaxError(f"{where}: missing key {missing[0]!r} (required: {', '.join(REQUIRED_KEYS)})")
+    c = _num_list(obj, "c", where)
+    K = _num_list(obj, "K", where)
+    if np.any(c < 0):
+        raise AfrjaxError(f"{where}: 'c' has a negative tap")
+    if abs(c.sum() - 1.0) > 1e-3:
+        raise AfrjaxError(f"{where}: 'c' must sum to 1 (mass conservation), got sum {c.sum():.6g}")
+    if n_cyl is not None and len(K) != n_cyl:
+        raise AfrjaxError(f"{where}: 'K' has {len(K)} entries, the engine has {n_cyl} cylinders")
+    if np.any(np.abs(K) >= 0.5):
+        raise AfrjaxError(f"{where}: 'K' entries must lie in (-0.5, 0.5)")
+    T = _number(obj, "time_constant_s", where)
+    if T <= 0:
+        raise AfrjaxError(f"{where}: 'time_constant_s' must be positive, got {T:g}")
+    d = _number(obj, "delay_events", where)
+    if d < 0:
+        raise AfrjaxError(f"{where}: 'delay_events' must be non-negative, got {d:g}")
+    disc = obj["discretisation"]
+    if disc not in ("zoh", "tustin"):
+        raise AfrjaxError(f"{where}: 'discretisation' must be 'zoh' or 'tustin', got {disc!r}")
+    c_phase = None
+    if obj.get("c_phase") is not None:
+        cp = obj["c_phase"]
+        try:
+            c_phase = np.asarray(cp, dtype=float)
+        except (TypeError, ValueError):
+            raise AfrjaxError(f"{where}: 'c_phase' must be a list of lists of numbers") from None
+        if c_phase.ndim != 2 or c_phase.shape[0] != len(K) or not np.all(np.isfinite(c_phase)):
+            raise AfrjaxError(f"{where}: 'c_phase' must have one row of finite taps per cylinder ({len(K)})")
+    extra = {k: v for k, v in obj.items() if k not in REQUIRED_KEYS and k != "c_phase"}
+    return IdentifiedParams(c, K, T, d, disc, c_phase, extra)
+
+
+def read_params(path: str | os.PathLike, *, n_cyl: int | None = None) -> IdentifiedParams:
+    """Read and validate a PARAMS.json file."""
+    return params_from_dict(read_json(path), n_cyl=n_cyl, where=str(path))
+
+
+def params_to_dict(p: IdentifiedParams) -> dict:
+    out = {"c": [float(x) for x in p.c], "K": [float(x) for x in p.K],
+           "time_constant_s": float(p.time_constant_s), "delay_events": float(p.delay_events),
+           "discretisation": p.discretisation}
+    if p.c_phase is not None:
+        out["c_phase"] = np.asarray(p.c_phase, dtype=float).tolist()
+    out.update(p.extra)
+    return out
+
+
+def write_params(path: str | os.PathLike, p: IdentifiedParams, *, force: bool = False):
+    """Write PARAMS.json (refuses to overwrite unless ``force``)."""
+    return write_json(path, params_to_dict(p), force)
