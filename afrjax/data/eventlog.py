@@ -223,11 +223,11 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
     if firing_order is None and "firing_order" in meta:
         firing_order = parse_firing_order(meta["firing_order"])
     if firing_order is None:
-        n_cyl = int(cyl.max())
+        n_cyl = max(int(cyl.max()), 2)
         firing_order = tuple(int(c) for c in cyl[:n_cyl])
         if len(cyl) < n_cyl or sorted(firing_order) != list(range(1, n_cyl + 1)):
             raise AfrjaxError(f"{name}: cannot infer the firing order from the first cycle "
-                              f"{list(cyl[:n_cyl])}; give it as '# firing_order: 1-3-4-2'")
+                              f"{[int(c) for c in cyl[:n_cyl]]}; give it as '# firing_order: 1-3-4-2'")
     firing_order = tuple(int(c) for c in firing_order)
     n_cyl = len(firing_order)
     out = np.nonzero((cyl < 1) | (cyl > n_cyl))[0]

@@ -121,7 +121,9 @@ def periodic_steady_state(params: EventModelParams, cycle_inputs: EventInputs, *
 
 
 def _first_cycle(inputs: EventInputs, n_cyl: int) -> EventInputs:
-    return EventInputs(*(x[:n_cyl] for x in inputs))
+    """The first cycle's inputs at the speed of event 0 (the history before the log)."""
+    first = EventInputs(*(x[:n_cyl] for x in inputs))
+    return first._replace(speed_rpm=jnp.full_like(first.speed_rpm, inputs.speed_rpm[0]))
 
 
 def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: str = "zoh",
@@ -135,7 +137,7 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
     - ``discretisation``: ``"zoh"`` or ``"tustin"`` (static).
     - ``max_delay_events``: static bound; the delay is clipped to ``[0, max_delay_events]``.
     - ``initial``: ``"periodic"`` -- before event 0 the engine ran on the first cycle's
-      inputs for ever; or a number: every A/F before event 0 (cylinders, mixture and
+      inputs (at the speed of event 0) for ever; or a number: every A/F before event 0 (cylinders, mixture and
       sensor) equals it.
 
     **Returns:** :class:`EventTrace`, each shape (n_events,).

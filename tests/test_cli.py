@@ -1,0 +1,102 @@
+"""The ``afrjax`` command line: simulate, refusal to overwrite, one-line user errors."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from afrjax.cli import main
+from afrjax.data.eventlog import read_event_log
+
+from _reference import np_simulate
+
+
+@pytest.fixture(scope="module")
+def zoh_log(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "x.csv"
+    rc = main(["simulate", "--out", str(out), "plant=event", "scenario=identification",
+               "sensor.discretisation=zoh", "sensor.noise_std=0", "scenarios.identification.n_sets=6"])
+    assert rc == 0
+    return out
+
+
+def test_simulated_log_reproduces_from_its_own_columns(zoh_log):
+    log = read_event_log(zoh_log)
+    meta = log.meta
+    K = [float(v) for v in meta["K"].split()]
+    c = [float(v) for v in meta["c"].split()]
+    _, _, y = np_simulate(K, c, float(meta["time_constant_s"]), float(meta["delay_events"]),
+                          (-0.0000209, 0.00444, 0.31, 7.0848), 1600.0, log.cylinder - 1,
+                          log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, meta["discretisation"])
+    np.testing.assert_allclose(log.afr_sensor, y, rtol=0, atol=1e-10)
+    assert log.set is not None and len(np.unique(log.set)) == 6
+    assert log.ivo_duration_deg.min() >= 205 and log.ivo_duration_deg.max() <= 235
+    # durations are constant within a set, per cylinder
+    for s in range(6):
+        sel = log.set == s
+        for cyl in range(1, 5):
+            assert np.ptp(log.ivo_duration_deg[sel & (log.cylinder == cyl)]) == 0
+
+
+def test_refuses_to_overwrite_and_force(zoh_log, capsys):
+    before = zoh_log.read_bytes()
+    assert main(["simulate", "--out", str(zoh_log), "sensor.noise_std=0"]) == 2
+    assert "exists; pass --force" in capsys.readouterr().err
+    assert zoh_log.read_bytes() == before
+    assert main(["simulate", "--out", str(zoh_log), "--force", "scenario=sensor-step"]) == 0
+    assert read_event_log(zoh_log).meta["scenario"] == "sensor-step"
+
+
+@pytest.mark.parametrize("scenario", ["ivct-steps", "sensor-step", "speed-sweep"])
+def test_every_scenario_simulates(tmp_path, scenario):
+    out = tmp_path / "s.csv"
+    assert main(["simulate", "--out", str(out), f"scenario={scenario}", "seed=3"]) == 0
+    log = read_event_log(out)
+    assert log.afr_cylinder is not None and np.isfinite(log.afr_sensor).all()
+    if scenario == "ivct-steps":
+        assert np.ptp(log.fuel_mg) == 0 and np.ptp(log.speed_rpm) == 0
+        assert len(np.unique(log.ivo_duration_deg)) > 4
+    if scenario == "sensor-step":
+        assert np.ptp(log.ivo_duration_deg) == 0 and len(np.unique(log.fuel_mg)) == 2
+    if scenario == "speed-sweep":
+        assert len(np.unique(log.speed_rpm)) == 4
+
+
+def test_seed_changes_the_sets_and_reproduces(tmp_path):
+    paths = []
+    for i, seed in enumerate([1, 1, 2]):
+        out = tmp_path / f"{i}.csv"
+        assert main(["simulate", "--out", str(out), f"seed={seed}", "scenarios.identification.n_sets=6"]) == 0
+        paths.append(out)
+    a, b, c = (read_event_log(p) for p in paths)
+    np.testing.assert_array_equal(a.afr_sensor, b.afr_sensor)
+    assert not np.array_equal(a.ivo_duration_deg, c.ivo_duration_deg)
+
+
+@pytest.mark.parametrize("args, pattern", [
+    (["simulate", "--out", "{tmp}/a.csv", "sensor.nope=1"], "Key 'nope' not in 'SensorConfig'"),
+    (["simulate", "--out", "{tmp}/a.csv", "sensor.time_constant_s=-1"], "must be positive"),
+    (["simulate", "--out", "{tmp}/missing/a.csv"], "does not exist"),
+])
+def test_user_errors_are_one_line(tmp_path, capsys, args, pattern):
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("afrjax: error:") and pattern in err and "\n" not in err
+    assert not (tmp_path / "a.csv").exists()
+
+
+def test_console_script_exit_code_and_no_traceback(tmp_path):
+    exe = Path(sys.executable).with_name("afrjax")
+    assert exe.exists()
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    ok = subprocess.run([str(exe), "--help"], capture_output=True, text=True, env=env)
+    assert ok.returncode == 0 and "simulate" in ok.stdout
+    bad = subprocess.run([str(exe), "simulate", "--out", str(tmp_path / "x.csv"), "engine.K=[1]"],
+                         capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert bad.stderr.strip().count("\n") == 0 and "engine.K" in bad.stderr
+    nocmd = subprocess.run([str(exe), "frobnicate"], capture_output=True, text=True, env=env)
+    assert nocmd.returncode == 2 and "Traceback" not in nocmd.stderr

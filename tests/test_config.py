@@ -1,0 +1,62 @@
+"""Configs: the paper preset, overrides, and one-line errors for bad ones."""
+import pytest
+
+from afrjax.config import load_config, to_yaml
+from afrjax.errors import AfrjaxError
+
+
+def test_paper_preset_defaults():
+    cfg = load_config(["preset=paper"])
+    assert cfg.engine.speed_rpm == 1600 and cfg.engine.n_cyl == 4
+    assert list(cfg.engine.firing_order) == [1, 3, 4, 2]
+    assert list(cfg.engine.airflow_coeffs) == [-0.0000209, 0.00444, 0.31, 7.0848]
+    assert (cfg.engine.displacement_l, cfg.engine.bore_mm, cfg.engine.stroke_mm) == (1.8, 80.0, 89.0)
+    assert sum(cfg.mixing.c) == pytest.approx(1.0)
+    for key in ("plant", "scenario", "seed", "engine.speed_rpm", "engine.firing_order", "engine.K",
+                "mixing.c", "sensor.time_constant_s", "sensor.delay_events", "sensor.discretisation",
+                "sensor.noise_std"):
+        node = cfg
+        for part in key.split("."):
+            node = node[part]
+
+
+def test_overrides_reach_the_config():
+    cfg = load_config(["plant=event", "scenario=ivct-steps", "seed=7", "engine.speed_rpm=2000",
+                       "engine.firing_order=[1,2,4,3]", "engine.K=[0.01,0,0,-0.01]",
+                       "mixing.c=[0.6,0.4]", "sensor.time_constant_s=0.08", "sensor.delay_events=1.5",
+                       "sensor.discretisation=tustin", "sensor.noise_std=0"])
+    assert cfg.scenario == "ivct-steps" and cfg.seed == 7 and cfg.engine.speed_rpm == 2000.0
+    assert list(cfg.engine.firing_order) == [1, 2, 4, 3] and list(cfg.mixing.c) == [0.6, 0.4]
+    assert cfg.sensor.discretisation == "tustin" and cfg.sensor.noise_std == 0.0
+    assert "time_constant_s: 0.08" in to_yaml(cfg)
+
+
+@pytest.mark.parametrize("override, pattern", [
+    ("sensor.foo=1", r"Key 'foo' not in 'SensorConfig'"),
+    ("nosuchsection.x=1", r"Key 'nosuchsection'"),
+    ("sensor.time_constant_s=fast", r"could not be converted to Float"),
+    ("seed=1.5", r"seed"),
+    ("engine.K=abc", r"engine.K|ListConfig"),
+    ("sensor.time_constant_s=-0.1", r"sensor.time_constant_s must be positive"),
+    ("sensor.delay_events=40", r"sensor.delay_events must lie in"),
+    ("sensor.discretisation=euler", r"sensor.discretisation must be"),
+    ("mixing.c=[0.5,0.6]", r"mixing.c must sum to 1"),
+    ("engine.K=[0.1,0.1]", r"engine.K must have 4 entries"),
+    ("engine.firing_order=[1,1,2,3]", r"engine.firing_order must be a permutation"),
+    ("plant=gtpower", r"plant must be one of"),
+    ("scenario=drive", r"scenario must be one of"),
+    ("engine.speed_rpm=0", r"engine.speed_rpm must be positive"),
+    ("scenarios.identification.ivo_max_deg=300", r"outside the air-flow fit's range"),
+    ("preset=nope", r"unknown preset"),
+    ("justakey", r"not of the form key=value"),
+])
+def test_bad_override_is_a_one_line_error(override, pattern):
+    with pytest.raises(AfrjaxError, match=pattern) as info:
+        load_config([override])
+    assert "\n" not in str(info.value)
+
+
+def test_config_is_read_only():
+    cfg = load_config([])
+    with pytest.raises(Exception):
+        cfg.seed = 3

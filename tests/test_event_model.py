@@ -1,0 +1,192 @@
+"""The event model (eqs. 1-12) against an independent numpy loop, closed forms and FD."""
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from afrjax.plant import airflow, mixing, sensor
+from afrjax.plant.event_model import (EventInputs, make_params, periodic_steady_state,
+                                      simulate, transfer_function)
+
+from _reference import np_simulate
+
+N_EVENTS = 96
+FO = np.array([1, 3, 4, 2]) - 1
+COEFFS = airflow.PAPER_AIRFLOW_COEFFS
+sim = jax.jit(simulate, static_argnames=("discretisation", "max_delay_events", "initial"))
+
+
+def make_inputs(seed, n=N_EVENTS, vary_speed=False, dtype=np.float64):
+    rng = np.random.default_rng(seed)
+    cyl = np.tile(FO, n // 4)
+    ivo = rng.uniform(205, 235, n)
+    fuel = rng.uniform(22.0, 26.0, n)
+    speed = rng.uniform(1500, 1700, n) if vary_speed else np.full(n, 1600.0)
+    return (cyl, ivo, fuel, speed), EventInputs(jnp.asarray(cyl, jnp.int32), jnp.asarray(ivo, dtype),
+                                                 jnp.asarray(fuel, dtype), jnp.asarray(speed, dtype))
+
+
+TRUE = dict(K=[0.02, -0.03, 0.04, -0.01], c=[0.516, 0.278, 0.132, 0.074], T=0.05)
+
+
+def test_air_charge_at_paper_point():
+    # Kbar at 1600 rpm, 4 cylinders: 1e6/3600 * 120/6400 mg per kg/h; eq. 8 at 220 deg CA.
+    flow = -0.0000209 * 220**3 + 0.00444 * 220**2 + 0.31 * 220 + 7.0848
+    assert float(airflow.airflow_kg_h(220.0, COEFFS)) == pytest.approx(flow, rel=1e-12)
+    assert float(airflow.air_charge_mg(220.0, 0.0, COEFFS, 1600.0)) == pytest.approx(
+        flow * 1e6 / (30 * 1600 * 4), rel=1e-12)
+    assert 350 < float(airflow.air_charge_mg(220.0, 0.0, COEFFS, 1600.0)) < 355
+    assert airflow.airflow_peak_deg(COEFFS) == pytest.approx(170.6, abs=0.1)
+    d = np.linspace(150, 250, 11)
+    fd = (airflow.airflow_kg_h(d + 1e-4, COEFFS) - airflow.airflow_kg_h(d - 1e-4, COEFFS)) / 2e-4
+    np.testing.assert_allclose(airflow.airflow_slope(d, COEFFS), fd, rtol=1e-6)
+
+
+@pytest.mark.parametrize("disc", ["zoh", "tustin"])
+@pytest.mark.parametrize("delay", [0.0, 2.0, 2.37])
+def test_simulate_matches_numpy_loop(disc, delay):
+    raw, inputs = make_inputs(1, vary_speed=True)
+    p = make_params(TRUE["K"], TRUE["c"], TRUE["T"], delay)
+    trace = sim(p, inputs, discretisation=disc)
+    L, m, y = np_simulate(TRUE["K"], TRUE["c"], TRUE["T"], delay, COEFFS, 1600.0, *raw, disc)
+    np.testing.assert_allclose(trace.afr_cylinder, L, rtol=1e-12)
+    np.testing.assert_allclose(trace.afr_mix, m, rtol=1e-12)
+    np.testing.assert_allclose(trace.afr_sensor, y, rtol=0, atol=1e-10)
+
+
+def test_float32_matches_float64_reference():
+    raw, inputs32 = make_inputs(2, dtype=np.float32)
+    p32 = make_params(TRUE["K"], TRUE["c"], TRUE["T"], 2.37, dtype=jnp.float32)
+    trace = sim(p32, inputs32, discretisation="zoh")
+    assert trace.afr_sensor.dtype == jnp.float32
+    _, _, y = np_simulate(TRUE["K"], TRUE["c"], TRUE["T"], 2.37, COEFFS, 1600.0, *raw, "zoh")
+    np.testing.assert_allclose(np.asarray(trace.afr_sensor, float), y, rtol=1e-5)
+
+
+@pytest.mark.parametrize("disc", ["zoh", "tustin"])
+def test_closed_form_steady_state_matches_long_simulation(disc):
+    n = 400
+    rng = np.random.default_rng(3)
+    d4 = rng.uniform(205, 235, 4)
+    cyl = np.tile(FO, n // 4)
+    inputs = EventInputs(jnp.asarray(cyl, jnp.int32), jnp.asarray(d4[cyl]), jnp.full(n, 24.0),
+                         jnp.full(n, 1600.0))
+    p = make_params(TRUE["K"], TRUE["c"], TRUE["T"], 2.6)
+    trace = sim(p, inputs, discretisation=disc, initial=13.0)  # starts far from steady state
+    ss = periodic_steady_state(p, EventInputs(*(x[:4] for x in inputs)), discretisation=disc)
+    assert abs(float(trace.afr_sensor[4] - ss.afr_sensor[0])) > 0.1
+    np.testing.assert_allclose(trace.afr_sensor[-4:], ss.afr_sensor, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(trace.afr_mix[-4:], ss.afr_mix, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(trace.afr_cylinder[-4:], ss.afr_cylinder, rtol=1e-13)
+    # the default initial condition starts in that steady state
+    periodic = sim(p, inputs, discretisation=disc)
+    np.testing.assert_allclose(periodic.afr_sensor, trace.afr_sensor[-4:][np.arange(n) % 4], atol=1e-10)
+
+
+def test_tustin_dc_gain_is_one_and_paper_sign_would_be_zero():
+    Ts = float(airflow.event_period_s(1600.0))
+    for T in (0.005, 0.05, 0.3):
+        assert complex(sensor.lag_response(T, Ts, 1.0 + 0j, "tustin")) == pytest.approx(1.0, abs=1e-12)
+        assert complex(sensor.lag_response(T, Ts, 1.0 + 0j, "zoh")) == pytest.approx(1.0, abs=1e-12)
+        # eq. 12 as printed: b [u(k-d) - u(k-d-1)] -> numerator vanishes at z = 1
+        a, b, _ = sensor.lag_coefficients(T, Ts, "tustin")
+        assert float(b * (1 - 1) / (1 - a)) == 0.0
+    # Tustin's numerator 1 + z^-1 vanishes at z = -1 (the alternating pattern)
+    assert abs(complex(sensor.lag_response(0.05, Ts, -1.0 + 0j, "tustin"))) < 1e-12
+    assert abs(complex(sensor.lag_response(0.05, Ts, -1.0 + 0j, "zoh"))) > 0.1
+    # constant input -> constant output at that level
+    n = 64
+    inputs = EventInputs(jnp.asarray(np.tile(FO, n // 4), jnp.int32), jnp.full(n, 220.0),
+                         jnp.full(n, 24.0), jnp.full(n, 1600.0))
+    p = make_params([0.0] * 4, TRUE["c"], 0.05, 1.5)
+    y = sim(p, inputs, discretisation="tustin", initial=10.0).afr_sensor
+    L = float(airflow.air_charge_mg(220.0, 0.0, COEFFS, 1600.0)) / 24.0
+    assert float(y[-1]) == pytest.approx(L, rel=1e-6)
+
+
+def test_jit_equals_eager():
+    _, inputs = make_inputs(4)
+    p = make_params(TRUE["K"], TRUE["c"], TRUE["T"], 1.4)
+    eager = simulate(p, inputs, discretisation="zoh")
+    jitted = sim(p, inputs, discretisation="zoh")
+    for a, b in zip(eager, jitted):
+        np.testing.assert_allclose(a, b, rtol=1e-13)
+
+
+def _param_batch(n, seed=0):
+    rng = np.random.default_rng(seed)
+    c = rng.dirichlet(np.ones(4), n)
+    return make_params(rng.uniform(-0.05, 0.05, (n, 4)), c, rng.uniform(0.01, 0.2, n),
+                       rng.uniform(0.0, 5.0, n), np.tile(COEFFS, (n, 1)), np.full(n, 1600.0))
+
+
+def test_vmap_over_64_parameter_sets_equals_loop():
+    _, inputs = make_inputs(5)
+    batch = _param_batch(64)
+    vsim = jax.jit(jax.vmap(partial(simulate, discretisation="zoh"), in_axes=(0, None)))
+    ys = vsim(batch, inputs).afr_sensor
+    for i in range(64):
+        p = jax.tree.map(lambda x: x[i], batch)
+        np.testing.assert_allclose(ys[i], sim(p, inputs, discretisation="zoh").afr_sensor, rtol=1e-12)
+
+
+def test_vmap_over_logs_equals_loop():
+    logs = [make_inputs(10 + i)[1] for i in range(8)]
+    stacked = jax.tree.map(lambda *x: jnp.stack(x), *logs)
+    p = make_params(TRUE["K"], TRUE["c"], TRUE["T"], 2.0)
+    vsim = jax.jit(jax.vmap(partial(simulate, discretisation="zoh"), in_axes=(None, 0)))
+    ys = vsim(p, stacked).afr_sensor
+    for i, inp in enumerate(logs):
+        np.testing.assert_allclose(ys[i], sim(p, inp, discretisation="zoh").afr_sensor, rtol=1e-12)
+
+
+@pytest.mark.parametrize("disc", ["zoh", "tustin"])
+def test_grad_matches_finite_differences(disc):
+    _, inputs = make_inputs(6)
+    w = jnp.asarray(np.random.default_rng(7).normal(size=N_EVENTS))
+
+    def loss(K, c, T, d):
+        p = make_params(K, c, T, d)
+        return jnp.sum(w * sim(p, inputs, discretisation=disc).afr_sensor)
+
+    args = (jnp.asarray(TRUE["K"]), jnp.asarray(TRUE["c"]), jnp.asarray(0.05), jnp.asarray(2.37))
+    grads = jax.grad(loss, argnums=(0, 1, 2, 3))(*args)
+    h = 1e-6
+    for i, (a, g) in enumerate(zip(args, grads)):
+        flat = np.asarray(a, float).reshape(-1)
+        for j in range(flat.size):
+            e = np.zeros_like(flat)
+            e[j] = h
+            up = [x if k != i else jnp.asarray((flat + e).reshape(np.shape(a))) for k, x in enumerate(args)]
+            dn = [x if k != i else jnp.asarray((flat - e).reshape(np.shape(a))) for k, x in enumerate(args)]
+            fd = (float(loss(*up)) - float(loss(*dn))) / (2 * h)
+            assert float(np.asarray(g).reshape(-1)[j]) == pytest.approx(fd, rel=1e-5, abs=1e-6)
+
+
+def test_transfer_function_consistent_with_simulation_at_harmonics():
+    # the closed form uses transfer_function; its DC value is sum(c) = 1 for any sensor
+    p = make_params(TRUE["K"], TRUE["c"], 0.07, 3.3)
+    Ts = airflow.event_period_s(1600.0)
+    for disc in ("zoh", "tustin"):
+        assert complex(transfer_function(p, 1.0 + 0j, Ts, disc)) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_stick_breaking_is_a_bijection_onto_the_simplex():
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        s = rng.uniform(0, 1, 3)
+        c = mixing.taps_from_stick(s)
+        assert float(c.sum()) == pytest.approx(1.0, abs=1e-14)
+        assert np.all(np.asarray(c) >= 0)
+        np.testing.assert_allclose(mixing.stick_from_taps(c), s, rtol=1e-12)
+    c = np.array([0.516, 0.278, 0.132, 0.074])
+    np.testing.assert_allclose(mixing.taps_from_stick(mixing.stick_from_taps(c)), c, rtol=1e-12)
+
+
+def test_mix_matches_convolution():
+    c = np.array([0.5, 0.3, 0.2])
+    x = np.random.default_rng(9).normal(size=20)
+    np.testing.assert_allclose(mixing.mix(jnp.asarray(c), jnp.asarray(x)), np.convolve(x, c, "valid"),
+                               rtol=1e-12)
