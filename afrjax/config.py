@@ -146,15 +146,56 @@ def _validate_reference(cfg) -> None:
 
 @dataclass
 class ObserverConfig:
-    """The Kalman observer."""
+    """The Kalman observer (``afrjax estimate``). Variances are in (A/F)^2."""
 
-    #: "augmented" (default), "paper" or "periodic"
+    #: "augmented" (default: sensor lag and delay in the model), "paper" (eqs. 13-16,
+    #: sensor ignored) or "periodic" (one row of taps per exhausting cylinder, c_phase)
     model: str = "augmented"
+    #: process-noise variance of each cylinder's A/F [(A/F)^2 per event]
+    q: float = 1e-6
+    #: extra variance of a cylinder's A/F at an event where its inputs (valve duration,
+    #: fuel, speed) differ from its previous cycle's [(A/F)^2]; 0 = off
+    q_step: float = 1.0
+    #: sensor-noise variance [(A/F)^2]; 4e-4 = (0.02 A/F)^2
+    r: float = 4e-4
+    #: process-noise variance of the sensor state [(A/F)^2 per event]
+    q_sensor: float = 0.0
+    #: initial variance of every state [(A/F)^2]
+    p0: float = 1.0
+    #: the initial cylinder A/F is the mean of this many first valid samples
+    init_samples: int = 4
+    #: chi-square (1 dof) innovation gate; 0 = off, 16 = reject beyond 4 sigma
+    gate_chi2: float = 0.0
+    #: after this many rejections in one burst (ended by a cycle of accepted samples) the
+    #: next failing sample counts as a real change: accepted, with an inflated covariance
+    gate_reset_events: int = 4
+    #: fixed steady-state gains (cheap, for long logs at one speed) instead of the full filter
+    steady_state: bool = False
+    #: relative error under which an estimate counts as settled (scores only)
+    settle_tol: float = 0.01
 
 
 def _validate_observer(cfg) -> None:
-    if cfg.observer.model not in ("augmented", "paper", "periodic"):
-        raise _err("observer.model", f"must be 'augmented', 'paper' or 'periodic', got {cfg.observer.model!r}")
+    o = cfg.observer
+    if o.model not in ("augmented", "paper", "periodic"):
+        raise _err("observer.model", f"must be 'augmented', 'paper' or 'periodic', got {o.model!r}")
+    if not _finite("observer.q", o.q) >= 0:
+        raise _err("observer.q", f"must be non-negative, got {o.q}")
+    if not _finite("observer.q_step", o.q_step) >= 0:
+        raise _err("observer.q_step", f"must be non-negative, got {o.q_step}")
+    if not _finite("observer.q_sensor", o.q_sensor) >= 0:
+        raise _err("observer.q_sensor", f"must be non-negative, got {o.q_sensor}")
+    for key in ("r", "p0"):
+        if not _finite(f"observer.{key}", o[key]) > 0:
+            raise _err(f"observer.{key}", f"must be positive, got {o[key]}")
+    if o.init_samples < 1:
+        raise _err("observer.init_samples", f"must be at least 1, got {o.init_samples}")
+    if not _finite("observer.gate_chi2", o.gate_chi2) >= 0:
+        raise _err("observer.gate_chi2", f"must be non-negative (0 = off), got {o.gate_chi2}")
+    if o.gate_reset_events < 1:
+        raise _err("observer.gate_reset_events", f"must be at least 1, got {o.gate_reset_events}")
+    if not 0 < _finite("observer.settle_tol", o.settle_tol) < 1:
+        raise _err("observer.settle_tol", f"must lie in (0, 1), got {o.settle_tol}")
 
 
 @dataclass

@@ -1,0 +1,104 @@
+"""``afrjax estimate LOG.csv --params PARAMS.json --out EST.csv [key=value ...]``.
+
+Runs the Kalman observer of ``cfg.observer`` over an event log with identified
+parameters and writes, per event, ``event``, ``cylinder``, ``afr_est_1..N`` (each
+cylinder's current estimate, by cylinder number), ``afr_cylinder_est`` (the exhausting
+cylinder's estimate) and, when the log has it, ``afr_cylinder``. With ``afr_cylinder`` it
+prints the steady-state and overall maximum relative errors
+(:func:`afrjax.observer.estimation_errors`).
+"""
+from __future__ import annotations
+
+import csv
+import io
+
+import numpy as np
+
+import argparse
+
+from ._common import add_force, add_overrides, setup
+
+
+class _IntermixedParser(argparse.ArgumentParser):
+    """Lets ``key=value`` overrides follow the options after the LOG.csv positional."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        if getattr(self, "_inside", False):
+            return super().parse_known_args(args, namespace)
+        self._inside = True
+        try:
+            return self.parse_known_intermixed_args(args, namespace)
+        finally:
+            self._inside = False
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("estimate", help="estimate every cylinder's A/F from an event log",
+                       description="Run the Kalman observer over LOG.csv with the identified "
+                                   "parameters of PARAMS.json and write EST.csv.")
+    p.__class__ = _IntermixedParser
+    p.add_argument("log", metavar="LOG.csv", help="event log (CSV)")
+    p.add_argument("--params", required=True, metavar="PARAMS.json",
+                   help="identified parameters (c, K, time_constant_s, delay_events, discretisation)")
+    p.add_argument("--out", required=True, metavar="EST.csv", help="estimates to write (CSV)")
+    add_force(p)
+    add_overrides(p)
+    p.set_defaults(run=run)
+
+
+def estimates_csv(log, est, meta: dict[str, str]) -> str:
+    """The text of EST.csv: ``# key: value`` lines, header, one row per event."""
+    buf = io.StringIO()
+    for k, v in meta.items():
+        buf.write(f"# {k}: {v}\n")
+    w = csv.writer(buf, lineterminator="\n")
+    n_cyl = log.n_cyl
+    header = ["event", "cylinder", *(f"afr_est_{i}" for i in range(1, n_cyl + 1)), "afr_cylinder_est"]
+    cols = [est.afr_est[:, i] for i in range(n_cyl)] + [est.afr_cylinder_est]
+    if log.afr_cylinder is not None:
+        header.append("afr_cylinder")
+        cols.append(log.afr_cylinder)
+    w.writerow(header)
+    values = np.stack(cols, axis=1)
+    for k in range(log.n_events):
+        w.writerow([str(int(log.event[k])), str(int(log.cylinder[k])),
+                    *(repr(float(x)) for x in values[k])])
+    return buf.getvalue()
+
+
+def _pct(x: float) -> str:
+    return "n/a" if not np.isfinite(x) else f"{100 * x:.3f} %"
+
+
+def run(args) -> int:
+    from ..data.eventlog import check_cylinders, read_event_log
+    from ..io import atomic_write_text, check_writable
+    from ..observer import estimate_log, estimation_errors
+    from ..paramsfile import read_params
+
+    check_writable(args.out, args.force)  # fail before the work
+    cfg = setup(args.overrides)
+    log = read_event_log(args.log, ivo_range_deg=tuple(cfg.engine.airflow_range_deg),
+                         afr_range=(cfg.sensor.afr_min, cfg.sensor.afr_max))
+    check_cylinders(log, cfg.engine.n_cyl)
+    params = read_params(args.params, n_cyl=log.n_cyl)
+    o = cfg.observer
+    est = estimate_log(log, params, o)
+    meta = {"afrjax": "cylinder A/F estimates", "log": str(args.log), "params": str(args.params),
+            "model": o.model, "discretisation": params.discretisation, "q": repr(float(o.q)),
+            "q_step": repr(float(o.q_step)), "r": repr(float(o.r)),
+            "gate_chi2": repr(float(o.gate_chi2)), "steady_state": str(bool(o.steady_state)),
+            "observability_rank": f"{est.observability.rank} of {est.observability.n_state}",
+            "firing_order": "-".join(map(str, log.firing_order))}
+    atomic_write_text(args.out, estimates_csv(log, est, meta), args.force)
+    n_missing = int(np.sum(~np.isfinite(log.afr_sensor)))
+    print(f"wrote {args.out}: {log.n_events} events, observer {o.model} ({params.discretisation}), "
+          f"{n_missing} missing and {int(est.result.n_rejected)} gated samples")
+    if log.afr_cylinder is not None:
+        e = estimation_errors(est.afr_est, est.afr_cylinder_est, log, settle_tol=o.settle_tol)
+        settle = ", ".join("never" if not np.isfinite(s) else f"{s:g}" for s in e.settling_cycles)
+        print(f"max relative error: steady state {_pct(e.steady_max)} (exhausting cylinder "
+              f"{_pct(e.steady_max_exhausting)}), overall {_pct(e.overall_max)}; "
+              f"{len(e.segments)} segments, settling to {100 * o.settle_tol:g} % after "
+              f"[{settle}] cycles")
+    return 0

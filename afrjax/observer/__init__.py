@@ -1,0 +1,28 @@
+"""Kalman observers of the cylinders' A/F (design section 3; paper eqs. 13-16 and beyond).
+
+- :mod:`.models` -- the state-space models ``"paper"``, ``"augmented"`` (default) and
+  ``"periodic"`` built from event-model parameters.
+- :mod:`.kalman` -- the filter over events (``lax.scan``, Joseph form, NaN skipping,
+  chi-square gating), its negative log-likelihood, and the steady-state-gain variant.
+- :mod:`.observability` -- rank of the observability matrix and the hidden patterns.
+- :mod:`.estimate` -- estimates in cylinder numbers, a log's estimate, and the scores.
+"""
+from .estimate import (ErrorSummary, Estimate, constant_segments, cylinder_estimates,
+                       estimate_log, estimation_errors, settling_cycles, steady_state_mask,
+                       true_cylinder_afr)
+from .kalman import (FilterInit, FilterResult, PredictionErrors, SteadyStateGains,
+                     initial_state, kalman_filter, negative_log_likelihood, prediction_errors,
+                     steady_state_filter, steady_state_gains, symmetrize)
+from .models import (MODELS, ObserverModel, cyclic_shift, fold_taps, make_observer_model,
+                     model_period_s, n_cyl_of, phase_index)
+from .observability import ObservabilityReport, check_observability, observability_matrix
+
+__all__ = [
+    "MODELS", "ErrorSummary", "Estimate", "FilterInit", "FilterResult", "ObservabilityReport",
+    "ObserverModel", "PredictionErrors", "SteadyStateGains", "check_observability",
+    "constant_segments", "cyclic_shift", "cylinder_estimates", "estimate_log",
+    "estimation_errors", "fold_taps", "initial_state", "kalman_filter", "make_observer_model",
+    "model_period_s", "n_cyl_of", "negative_log_likelihood", "observability_matrix",
+    "phase_index", "prediction_errors", "settling_cycles", "steady_state_filter",
+    "steady_state_gains", "steady_state_mask", "symmetrize", "true_cylinder_afr",
+]

@@ -1,0 +1,264 @@
+"""Cylinder A/F estimates from an event log: filter, map to cylinder numbers, score.
+
+- :func:`cylinder_estimates` maps the filter's cyclic state back to cylinder numbers via
+  the firing order.
+- :func:`estimate_log` runs the observer of ``cfg.observer`` on an
+  :class:`~afrjax.data.eventlog.EventLog` with identified parameters (what
+  ``afrjax estimate`` does).
+- :func:`constant_segments`, :func:`steady_state_mask`, :func:`true_cylinder_afr` and
+  :func:`estimation_errors` define the scores, so the README's numbers can be reproduced:
+
+  *steady-state error* = the largest relative error ``|est - true| / true`` of any
+  cylinder's estimate over the **last half of every constant-input segment**. A segment
+  starts where a cylinder's inputs (``ivo_duration_deg``, ``fuel_mg``, ``speed_rpm``)
+  differ from its previous cycle's (or where ``set`` changes); changes within one cycle
+  of a start belong to that start. ``true`` is the per-event true A/F of each cylinder:
+  ``afr_cylinder`` of its latest exhaust event (held between its events). The
+  *settling time* of a segment is the number of cycles from its start after which that
+  error stays below ``settle_tol`` until the segment ends.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import AfrjaxError
+from .kalman import (FilterResult, initial_state, kalman_filter, steady_state_filter,
+                     steady_state_gains)
+from .models import (ObserverModel, _positions, check_model, make_observer_model,
+                     n_cyl_of, phase_index)
+from .observability import ObservabilityReport, check_observability
+from ..plant.airflow import event_period_s
+
+
+def cylinder_estimates(mean, cylinder, firing_order):
+    """Each cylinder's current A/F estimate at every event, in cylinder-number order.
+
+    **Arguments:** ``mean``: shape (..., n_events, n_state), filtered means (the first
+    ``n_cyl`` states are ``L(k), L(k-1), ...``); ``cylinder``: shape (n_events,), int,
+    0-based exhausting cylinder; ``firing_order``: static cylinder numbers.
+
+    **Returns:** ``(afr_est, afr_exhausting)``: shapes (..., n_events, n_cyl) with column
+    ``i`` for cylinder ``i+1``, and (..., n_events), the exhausting cylinder's estimate.
+    """
+    pos = jnp.asarray(_positions(firing_order))
+    n_cyl = pos.shape[0]
+    cylinder = jnp.asarray(cylinder)
+    # state index of cylinder c at event k: (pos[cyl(k)] - pos[c]) mod n_cyl
+    j = (pos[cylinder][:, None] - pos[None, :]) % n_cyl  # (n_events, n_cyl)
+    mean = jnp.asarray(mean)
+    j = jnp.broadcast_to(j, mean.shape[:-1] + (n_cyl,))
+    est = jnp.take_along_axis(mean[..., :n_cyl], j, axis=-1)
+    return est, mean[..., 0]
+
+
+class Estimate(NamedTuple):
+    """Result of :func:`estimate_log` (numpy).
+
+    **Fields:** ``afr_est``: shape (n_events, n_cyl), cylinder-number order;
+    ``afr_cylinder_est``: shape (n_events,), the exhausting cylinder's estimate;
+    ``result``: the :class:`~afrjax.observer.kalman.FilterResult`; ``model``: the
+    :class:`~afrjax.observer.models.ObserverModel`; ``observability``:
+    :class:`~afrjax.observer.observability.ObservabilityReport`.
+    """
+
+    afr_est: np.ndarray
+    afr_cylinder_est: np.ndarray
+    result: FilterResult
+    model: ObserverModel
+    observability: ObservabilityReport
+
+
+def _constant(x) -> bool:
+    x = np.asarray(x, dtype=float)
+    return bool(np.all(np.abs(x - x[0]) <= 1e-9 * np.abs(x[0])))
+
+
+_filter_jit = jax.jit(kalman_filter, static_argnames=("cov", "unroll"))
+_steady_jit = jax.jit(lambda model, cycle_phase, y, phase, m0, gate, reset, window: steady_state_filter(
+    model, steady_state_gains(model, cycle_phase), y, phase, m0, gate_chi2=gate,
+    gate_reset_events=reset, gate_window=window))
+
+
+def estimate_log(log, params, ocfg, *, warn: bool = True) -> Estimate:
+    """Run the observer of ``ocfg`` over a log.
+
+    **Arguments:** ``log``: :class:`~afrjax.data.eventlog.EventLog`; ``params``:
+    :class:`~afrjax.paramsfile.IdentifiedParams` (``c``, ``time_constant_s``,
+    ``delay_events``, ``discretisation``, and ``c_phase`` for ``"periodic"``);
+    ``ocfg``: the ``observer`` config section (see :class:`afrjax.config.ObserverConfig`);
+    ``warn``: warn if the model is not observable.
+
+    The model is built for the log's speed; if the speed varies, one model per event (the
+    lag's coefficients follow the event period; the delay stays ``delay_events``).
+
+    **Returns:** :class:`Estimate`.
+    """
+    kind = check_model(ocfg.model)
+    fo = tuple(log.firing_order)
+    n_cyl = len(fo)
+    dtype = jnp.result_type(float)
+    ep = params.event_model_params()
+    c_phase = None
+    if kind == "periodic" and params.c_phase is not None:
+        c_phase = jnp.asarray(params.c_phase, dtype)
+    build = lambda period: make_observer_model(
+        ep, period, fo, kind=kind, discretisation=params.discretisation, q=ocfg.q, r=ocfg.r,
+        q_sensor=ocfg.q_sensor, c_phase=c_phase)
+    cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)
+    y = jnp.asarray(log.afr_sensor, dtype)
+    model = build(event_period_s(float(np.mean(log.speed_rpm)), n_cyl))
+    label = f"observer model {kind!r} ({params.discretisation})" if kind != "paper" else "observer model 'paper'"
+    report = check_observability(model, fo, n_cyl_of(model, kind),
+                                 first_cylinder=int(log.cylinder[0]), warn=warn, label=label)
+    if _constant(log.speed_rpm):
+        phase = phase_index(model, cylinder)
+        run_model = model
+    else:
+        if ocfg.steady_state:
+            raise AfrjaxError("observer.steady_state=true needs a log at one constant speed")
+        per_event = jax.vmap(build)(event_period_s(jnp.asarray(log.speed_rpm, dtype), n_cyl))
+        k = jnp.arange(log.n_events)
+        ph = phase_index(model, cylinder)
+        run_model = ObserverModel(per_event.F[k, ph], per_event.H[k, ph], model.Q, model.R)
+        phase = k.astype(jnp.int32)
+    init = initial_state(run_model, y, n_cyl_of(model, kind), n_samples=ocfg.init_samples,
+                         p0=ocfg.p0)
+    if ocfg.steady_state:
+        start = fo.index(int(log.cylinder[0]))
+        cycle_phase = phase_index(model, jnp.asarray(
+            [fo[(start + j) % n_cyl] - 1 for j in range(n_cyl)]))
+        cycle_phase = cycle_phase if model.F.shape[0] > 1 else cycle_phase[:1]
+        result = _steady_jit(run_model, cycle_phase, y, phase, init.mean,
+                             ocfg.gate_chi2, ocfg.gate_reset_events, n_cyl)
+    else:
+        q_event = ocfg.q_step * input_steps(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl)
+        result = _filter_jit(run_model, y, phase, init, q_event=jnp.asarray(q_event, dtype),
+                             gate_chi2=ocfg.gate_chi2,
+                             gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl,
+                             cov="diag")
+    est, exhausting = cylinder_estimates(result.mean, cylinder, fo)
+    return Estimate(np.asarray(est), np.asarray(exhausting), result, run_model, report)
+
+
+def input_steps(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl: int):
+    """Events whose exhausting cylinder's inputs differ from its previous cycle's.
+
+    **Arguments:** the log's input columns, each shape (n_events,). **Returns:** shape
+    (n_events,), bool (False in the first cycle).
+    """
+    changed = np.zeros(len(np.asarray(fuel_mg)), bool)
+    for x in (ivo_duration_deg, fuel_mg, speed_rpm):
+        x = np.asarray(x, dtype=float)
+        changed[n_cyl:] |= np.abs(x[n_cyl:] - x[:-n_cyl]) > 1e-9 * np.maximum(np.abs(x[:-n_cyl]), 1.0)
+    return changed
+
+
+# --- Scores ---------------------------------------------------------------------------
+
+def constant_segments(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl: int, set_ids=None):
+    """Segments of constant (cycle-periodic) inputs.
+
+    **Arguments:** the log's input columns, each shape (n_events,); ``set_ids``: optional
+    ``set`` column. **Returns:** list of ``(start, stop)`` event ranges covering the log.
+    """
+    changed = input_steps(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl)
+    n = len(changed)
+    if set_ids is not None:
+        s = np.asarray(set_ids)
+        changed[1:] |= s[1:] != s[:-1]
+    starts = [0]
+    for k in np.nonzero(changed)[0]:
+        if k - starts[-1] >= n_cyl:
+            starts.append(int(k))
+    return list(zip(starts, starts[1:] + [n]))
+
+
+def steady_state_mask(segments, n_events: int, fraction: float = 0.5):
+    """Events in the last ``fraction`` of each segment. **Returns:** shape (n_events,), bool."""
+    mask = np.zeros(n_events, bool)
+    for start, stop in segments:
+        mask[stop - int(math.floor((stop - start) * fraction)):stop] = True
+    return mask
+
+
+def true_cylinder_afr(afr_cylinder, cylinder, n_cyl: int):
+    """Per-event true A/F of every cylinder: its latest exhaust value (held between events).
+
+    **Arguments:** ``afr_cylinder``: shape (n_events,), true A/F of the exhausting cylinder;
+    ``cylinder``: shape (n_events,), cylinder numbers (1-based). Before a cylinder's first
+    exhaust event its first value is used. **Returns:** shape (n_events, n_cyl).
+    """
+    afr = np.asarray(afr_cylinder, dtype=float)
+    cyl = np.asarray(cylinder)
+    out = np.empty((len(afr), n_cyl))
+    for c in range(1, n_cyl + 1):
+        idx = np.nonzero(cyl == c)[0]
+        if idx.size == 0:
+            out[:, c - 1] = np.nan
+            continue
+        latest = np.searchsorted(idx, np.arange(len(afr)), side="right") - 1
+        out[:, c - 1] = afr[idx[np.maximum(latest, 0)]]
+    return out
+
+
+class ErrorSummary(NamedTuple):
+    """Relative estimation errors (fractions, not %).
+
+    **Fields:** ``steady_max``: all cylinders, steady-state events; ``steady_max_exhausting``:
+    the exhausting cylinder's estimate against ``afr_cylinder``, steady-state events;
+    ``overall_max`` / ``overall_max_exhausting``: the same over all events;
+    ``settling_cycles``: shape (n_segments,), NaN where a segment never settles;
+    ``segments``: the ``(start, stop)`` ranges; ``settle_tol``.
+    """
+
+    steady_max: float
+    steady_max_exhausting: float
+    overall_max: float
+    overall_max_exhausting: float
+    settling_cycles: np.ndarray
+    segments: list
+    settle_tol: float
+
+
+def settling_cycles(rel_err, segments, n_cyl: int, tol: float) -> np.ndarray:
+    """Cycles from each segment's start after which ``rel_err`` stays ``<= tol`` to its end.
+
+    **Arguments:** ``rel_err``: shape (n_events,), e.g. the largest relative error over the
+    cylinders. **Returns:** shape (n_segments,), whole cycles (NaN: never settles).
+    """
+    out = []
+    for start, stop in segments:
+        above = np.nonzero(~(np.asarray(rel_err[start:stop]) <= tol))[0]
+        if above.size == 0:
+            out.append(0.0)
+        elif above[-1] == stop - start - 1:
+            out.append(math.nan)
+        else:
+            out.append(float(math.ceil((above[-1] + 1) / n_cyl)))
+    return np.asarray(out)
+
+
+def estimation_errors(afr_est, afr_cylinder_est, log, *, fraction: float = 0.5,
+                      settle_tol: float = 0.01) -> ErrorSummary:
+    """Score estimates against a log's ``afr_cylinder`` (see the module docstring).
+
+    **Arguments:** ``afr_est``: shape (n_events, n_cyl); ``afr_cylinder_est``: shape
+    (n_events,); ``log``: an :class:`~afrjax.data.eventlog.EventLog` with ``afr_cylinder``.
+    """
+    if log.afr_cylinder is None:
+        raise AfrjaxError(f"{log.source}: no afr_cylinder column to score against")
+    n_cyl = log.n_cyl
+    segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl, log.set)
+    mask = steady_state_mask(segments, log.n_events, fraction)
+    true = true_cylinder_afr(log.afr_cylinder, log.cylinder, n_cyl)
+    rel = np.abs(np.asarray(afr_est) - true) / np.abs(true)
+    rel_exh = np.abs(np.asarray(afr_cylinder_est) - log.afr_cylinder) / np.abs(log.afr_cylinder)
+    worst = np.nanmax(rel, axis=1)
+    fmax = lambda x: float(np.nanmax(x)) if np.size(x) else math.nan
+    return ErrorSummary(fmax(rel[mask]), fmax(rel_exh[mask]), fmax(rel), fmax(rel_exh),
+                        settling_cycles(worst, segments, n_cyl, settle_tol), segments, settle_tol)

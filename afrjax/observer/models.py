@@ -1,0 +1,197 @@
+"""State-space models of the path cylinder A/F -> sensor, for the Kalman observer.
+
+All models share one state convention (the paper's eq. 14): the first ``n_cyl`` states at
+event ``k`` are ``X(k) = [L(k), L(k-1), ..., L(k-n_cyl+1)]``, the A/F of the cylinders
+that exhausted at events ``k, k-1, ...``. Under the cyclic assumption the cylinder
+exhausting at ``k+1`` is the one that exhausted at ``k-n_cyl+1``, so ``X(k+1) = A X(k)``
+with ``A`` the cyclic shift of eq. 16 (a permutation, ``A^-1 = A^T``, ``A^n_cyl = I``).
+Taps beyond the ``n_cyl``-th fall on the same cylinders again and are folded onto them.
+
+- ``"paper"`` (eqs. 13-16): state ``X``, ``Y(k) = C X(k)``: the sensor's lag and delay
+  are ignored (the sensor reading is taken for the junction mixture).
+- ``"augmented"`` (default): state ``[X(k), y(k)]`` with ``y`` the sensor reading. Under
+  the cyclic assumption the mixture ``m`` events back is ``u(k-m) = C A^-m X(k)``, so the
+  sensor's discrete lag and (fractional) delay fit in one extra state, for both
+  ``"zoh"`` (``y(k) = alpha y(k-1) + (1-alpha) u(k-d-1)``) and ``"tustin"``
+  (``y(k) = a y(k-1) + b [u(k-d) + u(k-d-1)]``): in periodic steady state the model
+  reproduces :func:`afrjax.plant.event_model.simulate` exactly.
+- ``"periodic"``: as ``"augmented"`` but with one row of taps per exhausting cylinder
+  (``c_phase[i]`` applies to the mixture at events where cylinder ``i+1`` exhausts, as the
+  paper's RLS found four C sets): a cyclo-stationary model.
+
+A model is an :class:`ObserverModel`: per-phase tables ``F`` and ``H`` (one row per
+*phase index*; the filter gets the phase index of every event), ``Q`` and ``R``. For the
+time-invariant models there is one phase; for ``"periodic"`` one per cylinder, indexed by
+the 0-based exhausting cylinder (:func:`phase_index`).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from ..plant.airflow import event_period_s
+from ..plant.event_model import EventModelParams
+from ..plant.sensor import check_discretisation, lag_coefficients
+
+MODELS = ("augmented", "paper", "periodic")
+
+
+class ObserverModel(NamedTuple):
+    """A linear Gaussian state-space model over events (a pytree).
+
+    ``z(k) = F[p(k)] z(k-1) + w``, ``w ~ N(0, Q)``; ``y(k) = H[p(k)] z(k) + v``,
+    ``v ~ N(0, R)``, with ``p(k)`` the phase index of event ``k``.
+
+    **Fields:**
+    - ``F``: shape (n_phase, n_state, n_state), transition into an event of each phase.
+    - ``H``: shape (n_phase, n_state), the (scalar) measurement row of each phase.
+    - ``Q``: shape (n_state, n_state), process-noise covariance [(A/F)^2 per event].
+    - ``R``: shape (), measurement-noise variance [(A/F)^2].
+    """
+
+    F: jax.Array
+    H: jax.Array
+    Q: jax.Array
+    R: jax.Array
+
+
+def check_model(kind: str) -> str:
+    if kind not in MODELS:
+        raise ValueError(f"unknown observer model {kind!r}; expected one of {MODELS}")
+    return kind
+
+
+def fold_taps(c, n_cyl: int):
+    """Fold taps onto ``n_cyl`` cyclic states: ``c_fold[j mod n_cyl] += c[j]``.
+
+    **Arguments:** ``c``: shape (..., n_taps). **Returns:** shape (..., n_cyl).
+    """
+    c = jnp.asarray(c)
+    n_taps = c.shape[-1]
+    pad = (-n_taps) % n_cyl
+    c = jnp.concatenate([c, jnp.zeros(c.shape[:-1] + (pad,), c.dtype)], axis=-1)
+    return c.reshape(c.shape[:-1] + (-1, n_cyl)).sum(axis=-2)
+
+
+def cyclic_shift(n_cyl: int, dtype=None):
+    """The paper's eq. 16: ``A[r, s] = 1`` iff ``s = r - 1 (mod n_cyl)``. Shape (n, n)."""
+    r = jnp.arange(n_cyl)
+    return (r[None, :] == (r[:, None] - 1) % n_cyl).astype(dtype or jnp.result_type(float))
+
+
+def _shift_row(row, power):
+    """``row @ A^power`` for the cyclic shift ``A``: ``out[s] = row[(s + power) mod n]``.
+
+    ``power`` may be a traced integer (the delay's integer part).
+    """
+    n = row.shape[-1]
+    return row[(jnp.arange(n) + power) % n]
+
+
+def _positions(firing_order) -> tuple[int, ...]:
+    """Position in the firing order of each 0-based cylinder index."""
+    fo = tuple(int(c) for c in firing_order)
+    return tuple(fo.index(i + 1) for i in range(len(fo)))
+
+
+def _sensor_row(taps, exhausting: int, firing_order, pole, b0, b1, delay_events):
+    """Row mapping ``X(k-1)`` to the sensor drive at event ``k``.
+
+    ``b0 u(k-d) + b1 u(k-d-1)``, ``u(k-m) = taps[cyl(k-m)] A^(1-m) X(k-1)``, with the
+    fractional delay ``d = i + f``: ``u(k-d) = (1-f) u(k-i) + f u(k-i-1)``.
+    ``taps``: shape (n_cyl, n_cyl), folded taps of the mixture at events where each
+    (0-based) cylinder exhausts; ``exhausting``: the cylinder exhausting at event ``k``.
+    """
+    fo = jnp.asarray([int(c) - 1 for c in firing_order])
+    n = fo.shape[0]
+    pos = _positions(firing_order)[exhausting]
+    d = jnp.maximum(delay_events, 0.0)
+    i = jnp.floor(d)
+    f = d - i
+    i = i.astype(jnp.int32)
+    weights = (b0 * (1.0 - f), b0 * f + b1 * (1.0 - f), b1 * f)  # for m = i, i+1, i+2
+    row = jnp.zeros(n, taps.dtype)
+    for step, w in enumerate(weights):
+        m = i + step
+        cyl = fo[(pos - m) % n]
+        row = row + w * _shift_row(taps[cyl], 1 - m)
+    return row
+
+
+def make_observer_model(params: EventModelParams, period_s, firing_order, *,
+                        kind: str = "augmented", discretisation: str = "zoh",
+                        q=1e-6, r=4e-4, q_sensor=0.0, c_phase=None) -> ObserverModel:
+    """Build an observer model from event-model parameters.
+
+    **Arguments:**
+    - ``params``: :class:`~afrjax.plant.event_model.EventModelParams`; the observer uses
+      ``c``, ``time_constant_s`` and ``delay_events`` (not ``K`` or the air flow: the
+      observer estimates the cylinders' A/F from the sensor alone).
+    - ``period_s``: event period ``Ts`` [s], a scalar (see :func:`model_period_s`).
+    - ``firing_order``: static tuple of cylinder numbers, e.g. ``(1, 3, 4, 2)``.
+    - ``kind``: ``"augmented"``, ``"paper"`` or ``"periodic"`` (static).
+    - ``discretisation``: ``"zoh"`` or ``"tustin"`` (static; ignored by ``"paper"``).
+    - ``q``: process-noise variance of each cylinder's A/F [(A/F)^2 per event]: how far a
+      cylinder's A/F may move from one event to the next.
+    - ``r``: sensor-noise variance [(A/F)^2] (``0.02**2`` for 0.02 A/F white noise).
+    - ``q_sensor``: process-noise variance of the sensor state [(A/F)^2 per event].
+    - ``c_phase``: ``"periodic"`` only: shape (n_cyl, n_taps), the taps of the mixture at
+      events where cylinder ``i+1`` exhausts; default: ``params.c`` for every cylinder.
+
+    **Returns:** :class:`ObserverModel`; ``n_state = n_cyl`` for ``"paper"``, ``n_cyl + 1``
+    otherwise; ``n_phase = 1``, or ``n_cyl`` for ``"periodic"``.
+    """
+    check_model(kind)
+    fo = tuple(int(c) for c in firing_order)
+    n_cyl = len(fo)
+    c = jnp.asarray(params.c)
+    dtype = jnp.result_type(c.dtype, jnp.asarray(params.time_constant_s).dtype)
+    A = cyclic_shift(n_cyl, dtype)
+    q = jnp.asarray(q, dtype)
+    R = jnp.asarray(r, dtype)
+    if kind == "paper":
+        H = fold_taps(c, n_cyl).astype(dtype)[None, :]
+        return ObserverModel(A[None], H, q * jnp.eye(n_cyl, dtype=dtype), R)
+    check_discretisation(discretisation)
+    if kind == "periodic" and c_phase is not None:
+        taps = fold_taps(jnp.asarray(c_phase, dtype), n_cyl)
+        if taps.shape[0] != n_cyl:
+            raise ValueError(f"c_phase needs one row per cylinder ({n_cyl}), got {taps.shape[0]}")
+    else:
+        taps = jnp.broadcast_to(fold_taps(c, n_cyl).astype(dtype), (n_cyl, n_cyl))
+    pole, b0, b1 = lag_coefficients(params.time_constant_s, period_s, discretisation)
+    phases = range(n_cyl) if kind == "periodic" else (fo[0] - 1,)
+    n = n_cyl + 1
+    Fs, Hs = [], []
+    for exhausting in phases:
+        row = _sensor_row(taps, exhausting, fo, pole, b0, b1, params.delay_events)
+        F = jnp.zeros((n, n), dtype)
+        F = F.at[:n_cyl, :n_cyl].set(A).at[n_cyl, :n_cyl].set(row).at[n_cyl, n_cyl].set(pole)
+        Fs.append(F)
+        Hs.append(jnp.zeros(n, dtype).at[n_cyl].set(1.0))
+    Q = jnp.zeros((n, n), dtype).at[:n_cyl, :n_cyl].set(q * jnp.eye(n_cyl, dtype=dtype))
+    Q = Q.at[n_cyl, n_cyl].set(jnp.asarray(q_sensor, dtype))
+    return ObserverModel(jnp.stack(Fs), jnp.stack(Hs), Q, R)
+
+
+def model_period_s(speed_rpm, n_cyl: int):
+    """The event period [s] a model is built for: that of the mean speed of a log."""
+    return event_period_s(jnp.mean(jnp.asarray(speed_rpm)), n_cyl)
+
+
+def phase_index(model: ObserverModel, cylinder):
+    """Phase index of each event for a model: ``cylinder mod n_phase`` (0-based cylinders).
+
+    **Arguments:** ``cylinder``: shape (n_events,), int, 0-based exhausting cylinder.
+    **Returns:** shape (n_events,), int32: 0 for the time-invariant models, the cylinder
+    for ``"periodic"``.
+    """
+    return (jnp.asarray(cylinder) % model.F.shape[-3]).astype(jnp.int32)
+
+
+def n_cyl_of(model: ObserverModel, kind: str) -> int:
+    """Number of cylinder states of a model of ``kind``."""
+    n = model.F.shape[-1]
+    return n if kind == "paper" else n - 1

@@ -1,0 +1,127 @@
+"""Observability of an observer model, and which cylinder pattern a deficient one hides.
+
+For the (periodic) model ``z(k) = F[p(k)] z(k-1)``, ``y(k) = H[p(k)] z(k)`` the
+observability matrix stacks ``H[p(k)] F[p(k)] ... F[p(1)]`` for events ``k = 0 ..
+n_state * n_per - 1`` (``n_state`` cycles of the phase sequence; for a periodic system
+that many cycles reach the full rank if any number does). Its null space holds the initial
+states that leave no trace in the readings. Example: with ``"tustin"`` the numerator
+``1 + z^-1`` vanishes at ``z = -1``, so the pattern that alternates in firing order
+(``+, -, +, -``) is never seen.
+"""
+from __future__ import annotations
+
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import AfrjaxWarning
+from .models import ObserverModel, _positions
+
+
+def observability_matrix(model: ObserverModel, cycle_phase, n_cycles: int | None = None):
+    """Stack ``H[p(k)] Phi(k)``, ``Phi(k) = F[p(k)] ... F[p(1)]`` (``Phi(0) = I``).
+
+    **Arguments:** ``cycle_phase``: shape (n_per,), the phase indices of one cycle starting
+    at event 0; ``n_cycles``: static number of cycles (default ``n_state``).
+
+    **Returns:** shape (n_cycles * n_per, n_state): maps the state at event 0 to the
+    noise-free readings.
+    """
+    cycle_phase = jnp.asarray(cycle_phase, jnp.int32)
+    n = model.F.shape[-1]
+    n_cycles = n if n_cycles is None else n_cycles
+    phases = jnp.tile(cycle_phase, n_cycles)
+    eye = jnp.eye(n, dtype=model.F.dtype)
+
+    def step(Phi, p):
+        Phi = model.F[p] @ Phi
+        return Phi, model.H[p] @ Phi
+
+    _, rows = jax.lax.scan(step, eye, phases[1:])
+    return jnp.concatenate([model.H[phases[0]][None], rows])
+
+
+class ObservabilityReport(NamedTuple):
+    """Result of :func:`check_observability` (numpy).
+
+    **Fields:** ``rank``, ``n_state``; ``singular_values`` of the observability matrix
+    (scaled to the largest); ``patterns``: shape (n_hidden, n_cyl), unit-max patterns over
+    cylinders 1..n_cyl (cylinder-number order) that the readings cannot see (one row per
+    null-space direction, cylinder part only); ``message``: the warning text or ``""``.
+    """
+
+    rank: int
+    n_state: int
+    singular_values: np.ndarray
+    patterns: np.ndarray
+    message: str
+
+
+def _describe(pattern: np.ndarray, firing_order) -> str:
+    signs = " ".join(f"{v:+.2f}" for v in pattern)
+    up = [str(i + 1) for i, v in enumerate(pattern) if v > 1e-6]
+    down = [str(i + 1) for i, v in enumerate(pattern) if v < -1e-6]
+    fo = [int(c) for c in firing_order]
+    in_order = np.array([pattern[c - 1] for c in fo])
+    alt = np.array([(-1.0) ** j for j in range(len(fo))])
+    tag = ""
+    if len(fo) % 2 == 0 and (np.allclose(in_order, alt, atol=1e-6) or np.allclose(in_order, -alt, atol=1e-6)):
+        tag = f", alternating in firing order {'-'.join(map(str, fo))}"
+    return f"[{signs}] over cylinders 1..{len(fo)} (cylinders {','.join(up) or '-'} against {','.join(down) or '-'}{tag})"
+
+
+def check_observability(model: ObserverModel, firing_order, n_cyl: int, *, first_cylinder=None,
+                        rtol: float = 1e-8, warn: bool = True, label: str = "observer model"
+                        ) -> ObservabilityReport:
+    """Rank of the observability matrix over full cycles; warn if it is deficient.
+
+    **Arguments:** ``model``: one model (no batch axes); ``firing_order``: cylinder
+    numbers; ``n_cyl``: number of cylinder states (the first ``n_cyl`` of the state);
+    ``first_cylinder``: cylinder number exhausting at event 0 (default
+    ``firing_order[0]``); ``rtol``: singular values below ``rtol`` times the largest count
+    as zero; ``warn``: issue an :class:`~afrjax.errors.AfrjaxWarning` if rank-deficient.
+
+    **Returns:** :class:`ObservabilityReport`.
+    """
+    fo = tuple(int(c) for c in firing_order)
+    first = fo[0] if first_cylinder is None else int(first_cylinder)
+    start = fo.index(first)
+    cycle_cyl = np.array([fo[(start + j) % len(fo)] - 1 for j in range(len(fo))])
+    n_phase = model.F.shape[-3]
+    cycle_phase = cycle_cyl % n_phase if n_phase > 1 else np.zeros(1, int)
+    O = np.asarray(observability_matrix(model, cycle_phase), dtype=float)
+    n = O.shape[1]
+    _, s, vt = np.linalg.svd(O)
+    s_full = np.zeros(n)
+    s_full[: len(s)] = s
+    scale = s_full[0] if s_full[0] > 0 else 1.0
+    s_rel = s_full / scale
+    rank = int(np.sum(s_rel > rtol))
+    null = vt[rank:]  # O has at least n rows, so vt is (n, n)
+    # state index j at event 0 is the cylinder exhausting at event -j
+    pos = _positions(fo)
+    patterns = []
+    for v in null:
+        cyl_part = np.zeros(n_cyl)
+        for c in range(n_cyl):
+            j = (start - pos[c]) % n_cyl
+            cyl_part[c] = v[j]
+        m = np.max(np.abs(cyl_part))
+        if m < 1e-9:
+            continue
+        cyl_part = cyl_part / m
+        first_nz = cyl_part[np.nonzero(np.abs(cyl_part) > 1e-6)[0][0]]
+        patterns.append(cyl_part * np.sign(first_nz))
+    patterns = np.array(patterns).reshape(-1, n_cyl)
+    message = ""
+    if rank < n:
+        hidden = "; ".join(_describe(p, fo) for p in patterns) or "a sensor-state direction"
+        message = (f"{label} is not observable (observability rank {rank} of {n}): the "
+                   f"readings cannot see the A/F pattern {hidden}; that part of the estimate "
+                   f"stays at its initial value")
+        if warn:
+            warnings.warn(message, AfrjaxWarning, stacklevel=2)
+    return ObservabilityReport(rank, n, s_rel, patterns, message)
