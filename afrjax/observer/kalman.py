@@ -16,7 +16,8 @@ The initial mean and covariance are those of the state *before* event 0 (as in f
 valid samples.
 
 Everything is jit-, vmap- and grad-compatible: vmap over logs (``afr_sensor``), over
-models (parameters, noise settings) or both. :func:`negative_log_likelihood` and
+models (parameters, noise settings) or both; :func:`kalman_filter_batch` runs many logs
+with one model several times faster than vmap on a CPU (logs in the vector axis). :func:`negative_log_likelihood` and
 :func:`prediction_errors` are differentiable losses for identification.
 :func:`steady_state_gains` and :func:`steady_state_filter` are the cheap path for long
 logs: the periodic steady-state gains once, then a mean-only recursion.
@@ -96,40 +97,152 @@ def initial_state(model: ObserverModel, afr_sensor, n_cyl: int, *, n_samples: in
     return FilterInit(mean, jnp.asarray(p0, dtype) * jnp.eye(n_state, dtype=dtype))
 
 
-def _innovate(F, H, Q, R, mean, cov, y, q_k):
-    """Predict and compute the innovation. Returns ``(m-, P-, v, S, valid, PHt)``."""
-    m_pred = F @ mean
-    P_pred = symmetrize(F @ cov @ F.T + Q)
-    P_pred = P_pred.at[0, 0].add(q_k)
-    valid = jnp.isfinite(y)
-    v = jnp.where(valid, y, 0.0) - H @ m_pred
-    PHt = P_pred @ H
-    S = H @ PHt + R
-    return m_pred, P_pred, v, S, valid, PHt
+# --- The core over trailing batch axes ---------------------------------------------------
+# States are laid out event-free with the logs *last*: mean (n, *b), cov (n, n, *b), a
+# reading (*b); a single log has no trailing axes (and vmap adds leading ones as usual).
+# The products pick their implementation by which operand carries the log axes: a shared
+# matrix times per-log ones is one matrix product over all logs (``einsum``); for a single
+# log (or two per-log operands) the sums over the small, static state dimension are
+# unrolled, which XLA:CPU fuses into a few loops -- a ``dot`` per 5x5 product inside a
+# scan costs microseconds per event.
+
+def _ex(a, k: int):
+    """Append ``k`` singleton axes."""
+    return a.reshape(a.shape + (1,) * k) if k > 0 else a
+
+
+def _mv(A, x):
+    """``A @ x`` for ``A`` (n, m[, *b]) and ``x`` (m[, *b]) -> (n[, *b])."""
+    ka, kx = A.ndim - 2, x.ndim - 1
+    if ka == 0 and kx > 0:
+        return jnp.einsum("ij,j...->i...", A, x)
+    if kx == 0 and ka > 0:
+        return jnp.einsum("ij...,j->i...", A, x)
+    return sum(A[:, j] * x[j][None] for j in range(A.shape[1]))
+
+
+def _mm(A, B):
+    """``A @ B`` for matrices with or without trailing log axes."""
+    ka, kb = A.ndim - 2, B.ndim - 2
+    if ka == 0 and kb > 0:
+        return jnp.einsum("ij,jk...->ik...", A, B)
+    if kb == 0 and ka > 0:
+        return jnp.einsum("ij...,jk->ik...", A, B)
+    return sum(A[:, j][:, None] * B[j][None] for j in range(A.shape[1]))
+
+
+def _vdot(h, x):
+    """``h . x`` for ``h`` (n[, *b]) and ``x`` (n[, *b])."""
+    if h.ndim == 1 and x.ndim > 1:
+        return jnp.einsum("j,j...->...", h, x)
+    return sum(h[j] * x[j] for j in range(h.shape[0]))
+
+
+def _outer(a, b):
+    return a[:, None] * b[None, :]
+
+
+def _sym(P):
+    return 0.5 * (P + jnp.swapaxes(P, 0, 1))
+
+
+def _predict(F, Q, mean, P):
+    """``m- = F m``, ``P- = F P F^T + Q``."""
+    k = P.ndim - 2
+    return _mv(F, mean), _mm(_mm(F, P), jnp.swapaxes(F, 0, 1)) + _ex(Q, k - (Q.ndim - 2))
+
+
+def _innovation(H, R, m_pred, P_pred, y):
+    """``(v, S, P- H^T)`` for the readings ``y`` (already free of NaN)."""
+    PHt = _mv(P_pred, H)
+    return y - _vdot(H, m_pred), _vdot(H, PHt) + R, PHt
+
+
+def _joseph(P_pred, PHt, H, R, gain):
+    """Joseph form ``(I - K H) P- (I - K H)^T + R K K^T``, symmetrised, for any gain ``K``.
+
+    The products use the rank one of ``K H``: ``M = (I - K H) P- = P- - K (P- H^T)^T``,
+    ``M (I - K H)^T = M - (M H^T) K^T``, and with ``R K K^T``:
+    ``P = M - (M H^T - R K) K^T``. ``K = 0`` leaves ``P-`` unchanged.
+    """
+    M = P_pred - _outer(gain, PHt)
+    return _sym(M - _outer(_mv(M, H) - R * gain, gain))
 
 
 def _gate(valid, v, S, gate_chi2, burst, gate_reset_events, gate_window):
     """Chi-square gate with burst counting.
 
-    ``burst = [rejections in the current burst, accepted samples since the last
-    rejection]``; a burst ends after ``gate_window`` accepted samples in a row.
+    ``burst = (rejections in the current burst, accepted samples since the last
+    rejection)``; a burst ends after ``gate_window`` accepted samples in a row.
     **Returns:** ``(accepted, rejected, reset, burst)``; ``reset``: a failing sample accepted
     because its burst already holds ``gate_reset_events`` rejections (a real change).
     """
-    n_burst, n_clean = burst[0], burst[1]
-    on = gate_chi2 > 0
-    passes = ~on | (v * v <= gate_chi2 * S)
+    n_burst, n_clean = burst
+    passes = (gate_chi2 <= 0) | (v * v <= gate_chi2 * S)
     reset = valid & ~passes & (n_burst >= gate_reset_events)
     accepted = valid & (passes | reset)
     rejected = valid & ~accepted
     n_clean = jnp.where(rejected, 0, n_clean + accepted.astype(jnp.int32))
     n_burst = jnp.where(rejected, n_burst + 1, jnp.where(n_clean >= gate_window, 0, n_burst))
-    return accepted, rejected, reset, jnp.stack([n_burst, n_clean])
+    return accepted, rejected, reset, (n_burst, n_clean)
+
+
+def _check_cov(cov):
+    if cov not in COVARIANCE_OUTPUTS:
+        raise ValueError(f"cov must be one of {COVARIANCE_OUTPUTS}, got {cov!r}")
+
+
+def _filter_core(model, y, phase, mean0, P0, q_event, gate_chi2, gate_reset_events,
+                 gate_window, cov, unroll, mask=None):
+    """The scan; ``y`` shape (n_events, *b), states as in the layout note above.
+
+    With ``mask`` (shape (n_events,), shared by all logs) the covariance recursion has no
+    log axes (``P0``, ``q_event`` shared) and the gate is off.
+    """
+    shared = mask is not None
+    n = model.F.shape[-1]
+    valid = mask if shared else jnp.isfinite(y)
+    y_safe = jnp.where(_ex(valid, y.ndim - valid.ndim), y, 0.0)
+    first = _ex(jnp.zeros((n, n), y.dtype).at[0, 0].set(1.0), P0.ndim - 2)  # q_event's entry
+    R = model.R
+
+    def step(carry, xs):
+        mean, P, burst, n_rej = carry
+        y_k, ok, p, q_k = xs
+        F, H = model.F[p], model.H[p]
+        m_pred, P_pred = _predict(F, model.Q, mean, P)
+        P_pred = P_pred + q_k * first
+        v, S, PHt = _innovation(H, R, m_pred, P_pred, y_k)
+        if shared:
+            accepted, rejected = ok, jnp.zeros(v.shape, bool)
+        else:
+            accepted, rejected, reset, burst = _gate(ok, v, S, gate_chi2, burst,
+                                                     gate_reset_events, gate_window)
+            # a reset (a real change, not an outlier): inflate P- until v^2 / S = gate_chi2
+            scale = jnp.where(reset, jnp.maximum(1.0, (v * v - gate_chi2 * R)
+                                                 / jnp.maximum(gate_chi2 * (S - R), 1e-30)), 1.0)
+            P_pred, PHt, S = scale * P_pred, scale * PHt, scale * (S - R) + R
+        gain = jnp.where(accepted, PHt / S, 0.0)
+        mean = m_pred + _ex(gain, v.ndim - (gain.ndim - 1)) * v
+        P = _joseph(P_pred, PHt, H, R, gain)
+        out_cov = {"full": P, "diag": jnp.stack([P[i, i] for i in range(n)]), "none": None}[cov]
+        out = (mean, out_cov, jnp.where(ok, v, jnp.nan), S, accepted)
+        return (mean, P, burst, n_rej + rejected.astype(jnp.int32)), out
+
+    zeros = jnp.zeros(y.shape[1:], jnp.int32)
+    carry0 = (mean0, P0, (zeros, zeros), zeros)
+    (mean, P, _, n_rej), outs = jax.lax.scan(
+        step, carry0, (y_safe, valid, phase, q_event), unroll=unroll)
+    return outs, n_rej, mean, P
+
+
+def _as_dtype(x, dtype):
+    return jnp.asarray(x, dtype)
 
 
 def kalman_filter(model: ObserverModel, afr_sensor, phase, init: FilterInit, *,
-                  q_event=None, gate_chi2=0.0, gate_reset_events=4, gate_window=4, cov: str = "diag",
-                  unroll: int = 1) -> FilterResult:
+                  q_event=None, gate_chi2=0.0, gate_reset_events=4, gate_window=4,
+                  cov: str = "diag", unroll: int = 1) -> FilterResult:
     """Filter one log.
 
     **Arguments:**
@@ -148,40 +261,76 @@ def kalman_filter(model: ObserverModel, afr_sensor, phase, init: FilterInit, *,
     - ``cov``: ``"full"``, ``"diag"`` or ``"none"``: which covariances to return (static).
     - ``unroll``: scan unrolling (static; speed only).
 
-    **Returns:** :class:`FilterResult`.
+    **Returns:** :class:`FilterResult`. For many logs, :func:`kalman_filter_batch` is the
+    fast path (``vmap`` of this function works too).
     """
-    if cov not in COVARIANCE_OUTPUTS:
-        raise ValueError(f"cov must be one of {COVARIANCE_OUTPUTS}, got {cov!r}")
-    y = jnp.asarray(afr_sensor, model.F.dtype)
-    phase = jnp.asarray(phase, jnp.int32)
-    eye = jnp.eye(model.F.shape[-1], dtype=model.F.dtype)
-
-    q_event = jnp.zeros_like(y) if q_event is None else jnp.asarray(q_event, y.dtype)
-
-    def step(carry, xs):
-        mean, P, burst, n_rej = carry
-        y_k, p, q_k = xs
-        F, H = model.F[p], model.H[p]
-        m_pred, P_pred, v, S, valid, PHt = _innovate(F, H, model.Q, model.R, mean, P, y_k, q_k)
-        accepted, rejected, reset, burst = _gate(valid, v, S, gate_chi2, burst,
-                                                 gate_reset_events, gate_window)
-        # a reset (a real change, not an outlier): inflate P- until v^2 / S = gate_chi2
-        scale = jnp.where(reset, jnp.maximum(1.0, (v * v - gate_chi2 * model.R)
-                                             / jnp.maximum(gate_chi2 * (S - model.R), 1e-30)), 1.0)
-        P_pred, PHt, S = scale * P_pred, scale * PHt, scale * (S - model.R) + model.R
-        gain = jnp.where(accepted, PHt / S, 0.0)
-        mean = m_pred + gain * v
-        IKH = eye - jnp.outer(gain, H)
-        P = symmetrize(IKH @ P_pred @ IKH.T + model.R * jnp.outer(gain, gain))
-        out_cov = {"full": P, "diag": jnp.diagonal(P), "none": None}[cov]
-        out = (mean, out_cov, jnp.where(valid, v, jnp.nan), S, accepted)
-        return (mean, P, burst, n_rej + rejected.astype(jnp.int32)), out
-
-    carry0 = (jnp.asarray(init.mean, model.F.dtype), jnp.asarray(init.cov, model.F.dtype),
-              jnp.zeros(2, jnp.int32), jnp.zeros((), jnp.int32))
-    (mean, P, _, n_rej), (means, covs, v, S, accepted) = jax.lax.scan(
-        step, carry0, (y, phase, q_event), unroll=unroll)
+    _check_cov(cov)
+    dtype = model.F.dtype
+    y = _as_dtype(afr_sensor, dtype)
+    q = jnp.zeros_like(y) if q_event is None else _as_dtype(q_event, dtype)
+    (means, covs, v, S, accepted), n_rej, mean, P = _filter_core(
+        model, y, jnp.asarray(phase, jnp.int32), _as_dtype(init.mean, dtype),
+        _as_dtype(init.cov, dtype), q, gate_chi2, gate_reset_events, gate_window, cov, unroll)
     return FilterResult(means, covs, v, S, accepted, n_rej, FilterInit(mean, P))
+
+
+def _logs_last(x, k_state: int):
+    """(n_logs, ...) -> (..., n_logs) for an init field with ``k_state`` state axes."""
+    return jnp.moveaxis(x, 0, -1) if x.ndim > k_state else x
+
+
+def kalman_filter_batch(model: ObserverModel, afr_sensor, phase, init: FilterInit, *,
+                        q_event=None, mask=None, gate_chi2=0.0, gate_reset_events=4,
+                        gate_window=4, cov: str = "none", unroll: int = 1) -> FilterResult:
+    """Filter many logs of one length with one model: the same filter, vectorised over logs.
+
+    Equal to ``vmap(kalman_filter)`` over the logs, but runs the logs in the last (vector)
+    axis of every product, which is several times faster on a CPU.
+
+    **Arguments:**
+    - ``afr_sensor``: shape (n_logs, n_events); ``phase``: shape (n_events,), shared.
+    - ``init``: :class:`FilterInit` with fields (n_logs, n_state) and
+      (n_logs, n_state, n_state), or unbatched ones (shared by the logs).
+    - ``q_event``: None, (n_events,) (shared) or (n_logs, n_events).
+    - ``mask``: optional, shape (n_events,), bool: the samples to use, the same for every
+      log (they must be finite there). The covariance recursion then depends on no log and
+      runs once for the batch -- the exact filter of each log at the cost of its mean
+      recursion. Needs a shared ``init.cov`` and ``q_event``; the gate is off.
+    - the rest as :func:`kalman_filter` (default ``cov="none"``: per-event covariances of
+      many logs are large).
+
+    **Returns:** :class:`FilterResult` with a leading n_logs axis on every field.
+    """
+    _check_cov(cov)
+    dtype = model.F.dtype
+    y = _as_dtype(afr_sensor, dtype).T  # (n_events, n_logs)
+    n_events, n_logs = y.shape
+    n = model.F.shape[-1]
+    mean0 = jnp.broadcast_to(_logs_last(_as_dtype(init.mean, dtype), 1), (n, n_logs))
+    P0 = _logs_last(_as_dtype(init.cov, dtype), 2)
+    q = jnp.zeros(n_events, dtype) if q_event is None else _as_dtype(q_event, dtype)
+    if mask is not None:
+        if P0.ndim != 2 or q.ndim != 1:
+            raise ValueError("mask= needs a shared init.cov (n_state, n_state) and q_event (n_events,)")
+        mask = jnp.asarray(mask, bool)
+    else:
+        P0 = jnp.broadcast_to(P0, (n, n, n_logs))
+        q = jnp.broadcast_to(q[:, None] if q.ndim == 1 else q.T, y.shape)
+    (means, covs, v, S, accepted), n_rej, mean, P = _filter_core(
+        model, y, jnp.asarray(phase, jnp.int32), mean0, P0, q, gate_chi2, gate_reset_events,
+        gate_window, cov, unroll, mask)
+
+    def first(x, state_axes):  # (n_events, *state, [n_logs]) -> (n_logs, n_events, *state)
+        if x is None:
+            return None
+        if mask is not None and x.ndim == 1 + state_axes:  # shared by the logs
+            return jnp.broadcast_to(x, (n_logs,) + x.shape)
+        return jnp.moveaxis(x, -1, 0)
+
+    P_final = jnp.broadcast_to(P, (n_logs, n, n)) if mask is not None else jnp.moveaxis(P, -1, 0)
+    return FilterResult(first(means, 1), first(covs, 2 if cov == "full" else 1), first(v, 0),
+                        first(S, 0), first(accepted, 0), n_rej,
+                        FilterInit(jnp.moveaxis(mean, -1, 0), P_final))
 
 
 class PredictionErrors(NamedTuple):
@@ -249,22 +398,20 @@ def steady_state_gains(model: ObserverModel, cycle_phase, *, n_cycles: int = 100
     """
     cycle_phase = jnp.asarray(cycle_phase, jnp.int32)
     n_phase, n = model.F.shape[0], model.F.shape[-1]
-    eye = jnp.eye(n, dtype=model.F.dtype)
 
     def one_step(P, p):
         F, H = model.F[p], model.H[p]
-        P_pred = symmetrize(F @ P @ F.T + model.Q)
-        PHt = P_pred @ H
-        S = H @ PHt + model.R
+        zero = jnp.zeros(n, P.dtype)
+        _, P_pred = _predict(F, model.Q, zero, P)
+        _, S, PHt = _innovation(H, model.R, zero, P_pred, 0.0)
         gain = PHt / S
-        IKH = eye - jnp.outer(gain, H)
-        P = symmetrize(IKH @ P_pred @ IKH.T + model.R * jnp.outer(gain, gain))
+        P = _joseph(P_pred, PHt, H, model.R, gain)
         return P, (gain, S, P)
 
     def one_cycle(P, _):
         return jax.lax.scan(one_step, P, cycle_phase)
 
-    P0 = jnp.asarray(p0, model.F.dtype) * eye
+    P0 = jnp.asarray(p0, model.F.dtype) * jnp.eye(n, dtype=model.F.dtype)
     P, (gain, S, Ps) = jax.lax.scan(one_cycle, P0, None, length=n_cycles)
     last, prev = gain[-1], gain[-2]
     change = jnp.max(jnp.abs(last - prev)) / jnp.maximum(jnp.max(jnp.abs(last)), 1e-30)
@@ -281,33 +428,48 @@ def steady_state_filter(model: ObserverModel, gains: SteadyStateGains, afr_senso
                         unroll: int = 1) -> FilterResult:
     """Filter with fixed (steady-state) gains: a mean-only recursion for long logs.
 
-    ``m = F m; v = y - H m; m += K[p] v`` with the gate on ``v^2 / S[p]``. Same result
-    type as :func:`kalman_filter`; ``cov`` is the steady covariance of each event's phase
-    as diagonals, shape (n_events, n_state).
+    ``m = F m; v = y - H m; m += K[p] v`` with the gate on ``v^2 / S[p]`` (no covariance
+    inflation on a reset: the gains are fixed). Same result type as :func:`kalman_filter`;
+    ``cov`` holds the steady covariance's diagonal of each event's phase, shape
+    (n_events, n_state).
 
-    **Arguments:** ``gains``: :func:`steady_state_gains` of ``model``; ``init_mean``: shape
-    (n_state,); the rest as :func:`kalman_filter`.
+    **Arguments:** ``gains``: :func:`steady_state_gains` of ``model``; ``afr_sensor``: shape
+    (n_events,) for one log or (n_logs, n_events) for many (then vectorised over the logs,
+    and every result field has a leading n_logs axis); ``init_mean``: shape (n_state,) or
+    (n_logs, n_state); the rest as :func:`kalman_filter`.
     """
-    y = jnp.asarray(afr_sensor, model.F.dtype)
+    dtype = model.F.dtype
+    y = _as_dtype(afr_sensor, dtype)
+    batched = y.ndim == 2
+    y = y.T if batched else y  # (n_events, *b)
+    batch = y.shape[1:]
+    n = model.F.shape[-1]
+    mean0 = jnp.broadcast_to(_logs_last(_as_dtype(init_mean, dtype), 1), (n,) + batch)
     phase = jnp.asarray(phase, jnp.int32)
+    valid = jnp.isfinite(y)
 
     def step(carry, xs):
         mean, burst, n_rej = carry
-        y_k, p = xs
-        m_pred = model.F[p] @ mean
-        valid = jnp.isfinite(y_k)
-        v = jnp.where(valid, y_k, 0.0) - model.H[p] @ m_pred
-        S = gains.innovation_var[p]
-        accepted, rejected, _, burst = _gate(valid, v, S, gate_chi2, burst,
+        y_k, ok, p = xs
+        m_pred = _mv(model.F[p], mean)
+        v = y_k - _vdot(model.H[p], m_pred)
+        accepted, rejected, _, burst = _gate(ok, v, gains.innovation_var[p], gate_chi2, burst,
                                              gate_reset_events, gate_window)
-        mean = m_pred + jnp.where(accepted, v, 0.0) * gains.gain[p]
+        mean = m_pred + jnp.where(accepted, v, 0.0) * _ex(gains.gain[p], len(batch))
         return (mean, burst, n_rej + rejected.astype(jnp.int32)), (
-            mean, jnp.where(valid, v, jnp.nan), accepted)
+            mean, jnp.where(ok, v, jnp.nan), accepted)
 
-    carry0 = (jnp.asarray(init_mean, model.F.dtype), jnp.zeros(2, jnp.int32),
-              jnp.zeros((), jnp.int32))
-    (mean, _, n_rej), (means, v, accepted) = jax.lax.scan(step, carry0, (y, phase),
-                                                          unroll=unroll)
-    cov_diag = jnp.diagonal(gains.cov, axis1=-2, axis2=-1)[phase]
-    return FilterResult(means, cov_diag, v, gains.innovation_var[phase], accepted, n_rej,
-                        FilterInit(mean, gains.cov[phase[-1]]))
+    zeros = jnp.zeros(batch, jnp.int32)
+    (mean, _, n_rej), (means, v, accepted) = jax.lax.scan(
+        step, (mean0, (zeros, zeros), zeros), (jnp.where(valid, y, 0.0), valid, phase),
+        unroll=unroll)
+    S = jnp.broadcast_to(_ex(gains.innovation_var[phase], len(batch)), y.shape)
+    cov_diag = jnp.diagonal(gains.cov, axis1=-2, axis2=-1)[phase]  # (n_events, n)
+    final_cov = gains.cov[phase[-1]]
+    if batched:
+        first = lambda x: jnp.moveaxis(x, -1, 0)
+        n_logs = y.shape[1]
+        return FilterResult(first(means), jnp.broadcast_to(cov_diag, (n_logs,) + cov_diag.shape),
+                            first(v), first(S), first(accepted), n_rej,
+                            FilterInit(first(mean), jnp.broadcast_to(final_cov, (n_logs, n, n))))
+    return FilterResult(means, cov_diag, v, S, accepted, n_rej, FilterInit(mean, final_cov))
