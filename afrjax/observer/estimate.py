@@ -10,9 +10,9 @@
 
   *steady-state error* = the largest relative error ``|est - true| / true`` of any
   cylinder's estimate over the **last half of every constant-input segment**. A segment
-  starts where a cylinder's inputs (``ivo_duration_deg``, ``fuel_mg``, ``speed_rpm``)
-  differ from its previous cycle's (or where ``set`` changes); changes within one cycle
-  of a start belong to that start. ``true`` is the per-event true A/F of each cylinder:
+  starts with the cycle (``n_cyl`` events, counted from event 0) in which a cylinder's
+  inputs (``ivo_duration_deg``, ``fuel_mg``, ``speed_rpm``) first differ from its previous
+  cycle's, or where ``set`` changes. ``true`` is the per-event true A/F of each cylinder:
   ``afr_cylinder`` of its latest exhaust event (held between its events). The
   *settling time* of a segment is the number of cycles from its start after which that
   error stays below ``settle_tol`` until the segment ends.
@@ -161,7 +161,7 @@ def input_steps(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl: int):
 # --- Scores ---------------------------------------------------------------------------
 
 def constant_segments(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl: int, set_ids=None):
-    """Segments of constant (cycle-periodic) inputs.
+    """Segments of constant (cycle-periodic) inputs, starting on cycle boundaries.
 
     **Arguments:** the log's input columns, each shape (n_events,); ``set_ids``: optional
     ``set`` column. **Returns:** list of ``(start, stop)`` event ranges covering the log.
@@ -173,8 +173,9 @@ def constant_segments(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl: int, set_ids=
         changed[1:] |= s[1:] != s[:-1]
     starts = [0]
     for k in np.nonzero(changed)[0]:
+        k = int(k) - int(k) % n_cyl  # the cycle the change happens in
         if k - starts[-1] >= n_cyl:
-            starts.append(int(k))
+            starts.append(k)
     return list(zip(starts, starts[1:] + [n]))
 
 

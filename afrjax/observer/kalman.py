@@ -306,15 +306,16 @@ def kalman_filter_batch(model: ObserverModel, afr_sensor, phase, init: FilterIni
     y = _as_dtype(afr_sensor, dtype).T  # (n_events, n_logs)
     n_events, n_logs = y.shape
     n = model.F.shape[-1]
-    mean0 = jnp.broadcast_to(_logs_last(_as_dtype(init.mean, dtype), 1), (n, n_logs))
+    mean0 = _logs_last(_as_dtype(init.mean, dtype), 1)
     P0 = _logs_last(_as_dtype(init.cov, dtype), 2)
     q = jnp.zeros(n_events, dtype) if q_event is None else _as_dtype(q_event, dtype)
+    mean0 = jnp.broadcast_to(_ex(mean0, 2 - mean0.ndim), (n, n_logs))
     if mask is not None:
         if P0.ndim != 2 or q.ndim != 1:
             raise ValueError("mask= needs a shared init.cov (n_state, n_state) and q_event (n_events,)")
         mask = jnp.asarray(mask, bool)
     else:
-        P0 = jnp.broadcast_to(P0, (n, n, n_logs))
+        P0 = jnp.broadcast_to(_ex(P0, 3 - P0.ndim), (n, n, n_logs))
         q = jnp.broadcast_to(q[:, None] if q.ndim == 1 else q.T, y.shape)
     (means, covs, v, S, accepted), n_rej, mean, P = _filter_core(
         model, y, jnp.asarray(phase, jnp.int32), mean0, P0, q, gate_chi2, gate_reset_events,
@@ -444,7 +445,8 @@ def steady_state_filter(model: ObserverModel, gains: SteadyStateGains, afr_senso
     y = y.T if batched else y  # (n_events, *b)
     batch = y.shape[1:]
     n = model.F.shape[-1]
-    mean0 = jnp.broadcast_to(_logs_last(_as_dtype(init_mean, dtype), 1), (n,) + batch)
+    mean0 = _logs_last(_as_dtype(init_mean, dtype), 1)
+    mean0 = jnp.broadcast_to(_ex(mean0, 1 + len(batch) - mean0.ndim), (n,) + batch)
     phase = jnp.asarray(phase, jnp.int32)
     valid = jnp.isfinite(y)
 
