@@ -37,7 +37,7 @@ STEP_CYCLES = 40  # every scenario log below has 640 events: one compiled shape
 _kf = jax.jit(kalman_filter, static_argnames=("cov", "unroll"))
 _kfb = jax.jit(kalman_filter_batch, static_argnames=("cov", "unroll"))
 _ssf = jax.jit(steady_state_filter, static_argnames=("unroll",))
-_ssg = jax.jit(steady_state_gains, static_argnames=("n_cycles",))
+_ssg = jax.jit(steady_state_gains, static_argnames=("n_events",))
 _sim = jax.jit(simulate, static_argnames=("discretisation", "max_delay_events"))
 
 
@@ -362,7 +362,7 @@ def test_vmap_over_1000_logs_equals_a_loop():
     np.testing.assert_allclose(a.mean, b.mean, rtol=0, atol=1e-11)
     np.testing.assert_allclose(a.cov, b.cov, rtol=0, atol=1e-11)
     # the steady-state filter, batched and one by one
-    gains = _ssg(m, jnp.zeros(1, jnp.int32), n_cycles=200)
+    gains = _ssg(m, jnp.zeros(1, jnp.int32), n_events=2000)
     ssb = _ssf(m, gains, Yj, ph, inits.mean)
     for b in range(0, n_logs, 97):
         one = _ssf(m, gains, Y[b], ph, m0[b])
@@ -428,10 +428,22 @@ def test_million_events_float32_stay_positive_definite():
     truth = afr_phase[np.argsort(cyl)]
     assert np.max(np.abs(np.asarray(est) - truth) / truth) < 5e-3
     # the steady-state filter on the same data ends at the same estimate
-    gains = _ssg(m, jnp.zeros(1, jnp.int32), n_cycles=2000)
-    assert float(gains.change) < 1e-4
+    gains = _ssg(m, jnp.zeros(1, jnp.int32))
+    assert float(gains.change) < 1e-5  # float32
     ss_res = _ssf(m, gains, y, ph, init.mean)
     np.testing.assert_allclose(ss_res.mean[-1], res.mean[-1], rtol=1e-4)
+
+
+@pytest.mark.parametrize("q", [1e-6, 1e-4])
+def test_doubling_gains_match_the_iterated_recursion(q):
+    m = model_for(delay=2.3, q=q)
+    # the same model as "periodic" with equal rows goes through the event-by-event recursion
+    mp = model_for(delay=2.3, q=q, kind="periodic", c_phase=jnp.tile(jnp.asarray(C_PAPER), (4, 1)))
+    g = _ssg(m, jnp.zeros(1, jnp.int32))
+    gp = _ssg(mp, jnp.asarray(np.asarray(FO) - 1), n_events=40000)
+    assert float(g.change) < 1e-12 and float(gp.change) < 1e-9
+    np.testing.assert_allclose(jnp.broadcast_to(g.gain, gp.gain.shape), gp.gain, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(jnp.broadcast_to(g.cov, gp.cov.shape), gp.cov, rtol=0, atol=1e-12)
 
 
 def test_steady_state_path_matches_the_full_filter_on_a_stationary_log():

@@ -375,8 +375,8 @@ class SteadyStateGains(NamedTuple):
 
     **Fields:** ``gain``: shape (n_phase, n_state); ``innovation_var``: shape (n_phase,);
     ``cov``: shape (n_phase, n_state, n_state), the filtered covariance;
-    ``change``: shape (), the largest relative change of ``gain`` over the last cycle
-    (a convergence check).
+    ``change``: shape (), the largest relative change of ``gain`` over the second half of
+    the iterations (a convergence check).
     """
 
     gain: jax.Array
@@ -385,43 +385,79 @@ class SteadyStateGains(NamedTuple):
     change: jax.Array
 
 
-def steady_state_gains(model: ObserverModel, cycle_phase, *, n_cycles: int = 1000,
+def steady_state_gains(model: ObserverModel, cycle_phase, *, n_events: int = 16384,
                        p0=1.0) -> SteadyStateGains:
     """Iterate the covariance recursion (no data needed) to its periodic steady state.
 
     **Arguments:** ``cycle_phase``: shape (n_per,), the phase indices of one cycle in the
     order they occur (``[0]`` for a time-invariant model; the 0-based cylinders in firing
     order for ``"periodic"``); every phase index of the model must occur exactly once;
-    ``n_cycles``: static number of cycles iterated from ``P = p0 I``.
+    ``n_events``: static number of events the recursion runs. A time-invariant model
+    (one phase) uses doubling: ``ceil(log2(n_events))`` steps, each doubling the events
+    covered (from ``P- = Q``; ``p0`` is not used). A periodic model iterates the recursion
+    event by event from ``P = p0 I`` (rounded up to whole cycles); this converges
+    geometrically and slowly for small ``q``: with ``q = 1e-6``, ``r = 4e-4`` 4,000 events
+    leave the gain 1e-5 away, 16,000 converge.
 
-    **Returns:** :class:`SteadyStateGains`. An unobservable mode driven by process noise has
-    no steady covariance (it grows), but its gain stays finite.
+    **Returns:** :class:`SteadyStateGains`; ``change`` compares the gain with the one after
+    half the events (an upper estimate of the remaining error). An unobservable mode
+    driven by process noise has no steady covariance (it grows), but its gain stays finite.
     """
     cycle_phase = jnp.asarray(cycle_phase, jnp.int32)
     n_phase, n = model.F.shape[0], model.F.shape[-1]
+    zero = jnp.zeros(n, model.F.dtype)
 
-    def one_step(P, p):
-        F, H = model.F[p], model.H[p]
-        zero = jnp.zeros(n, P.dtype)
-        _, P_pred = _predict(F, model.Q, zero, P)
+    def filtered(P_pred, p):  # gain, innovation variance, filtered covariance
+        H = model.H[p]
         _, S, PHt = _innovation(H, model.R, zero, P_pred, 0.0)
         gain = PHt / S
-        P = _joseph(P_pred, PHt, H, model.R, gain)
-        return P, (gain, S, P)
+        return gain, S, _joseph(P_pred, PHt, H, model.R, gain)
 
-    def one_cycle(P, _):
-        return jax.lax.scan(one_step, P, cycle_phase)
+    if cycle_phase.shape[0] == 1:
+        P_pred, P_half = _doubling(model, cycle_phase[0], max(1, math.ceil(math.log2(max(n_events, 2)))))
+        gain, S, P = filtered(P_pred, cycle_phase[0])
+        prev = filtered(P_half, cycle_phase[0])[0]
+        gain, S, P, prev = gain[None], S[None], P[None], prev[None]
+    else:
+        def one_step(P, p):
+            _, P_pred = _predict(model.F[p], model.Q, zero, P)
+            gain, S, P = filtered(P_pred, p)
+            return P, (gain, S, P)
 
-    P0 = jnp.asarray(p0, model.F.dtype) * jnp.eye(n, dtype=model.F.dtype)
-    P, (gain, S, Ps) = jax.lax.scan(one_cycle, P0, None, length=n_cycles)
-    last, prev = gain[-1], gain[-2]
-    change = jnp.max(jnp.abs(last - prev)) / jnp.maximum(jnp.max(jnp.abs(last)), 1e-30)
-    zeros = jnp.zeros((n_phase,), model.F.dtype)
+        def one_cycle(P, _):
+            return jax.lax.scan(one_step, P, cycle_phase)
+
+        n_cycles = max(2, -(-n_events // cycle_phase.shape[0]))
+        P0 = jnp.asarray(p0, model.F.dtype) * jnp.eye(n, dtype=model.F.dtype)
+        _, (gains, Ss, Ps) = jax.lax.scan(one_cycle, P0, None, length=n_cycles)
+        gain, S, P, prev = gains[-1], Ss[-1], Ps[-1], gains[n_cycles // 2]
+    change = jnp.max(jnp.abs(gain - prev)) / jnp.maximum(jnp.max(jnp.abs(gain)), 1e-30)
     return SteadyStateGains(
-        jnp.zeros((n_phase, n), model.F.dtype).at[cycle_phase].set(last),
-        zeros.at[cycle_phase].set(S[-1]),
-        jnp.zeros((n_phase, n, n), model.F.dtype).at[cycle_phase].set(Ps[-1]),
+        jnp.zeros((n_phase, n), model.F.dtype).at[cycle_phase].set(gain),
+        jnp.zeros((n_phase,), model.F.dtype).at[cycle_phase].set(S),
+        jnp.zeros((n_phase, n, n), model.F.dtype).at[cycle_phase].set(P),
         change)
+
+
+def _doubling(model: ObserverModel, p, n_doublings: int):
+    """Steady prediction covariance of a time-invariant model by the structure-preserving
+    doubling algorithm (Chu, Fan & Lin 2005): after ``j`` doublings ``X`` equals ``2^j``
+    steps of the Riccati recursion from ``P- = Q``. Returns ``(X, X one doubling earlier)``.
+    """
+    F, H = model.F[p], model.H[p]
+    n = F.shape[0]
+    eye = jnp.eye(n, dtype=F.dtype)
+
+    def step(carry, _):
+        A, G, X = carry
+        W = eye + G @ X
+        WA, WG = jnp.linalg.solve(W, A), jnp.linalg.solve(W, G)
+        A, G, X = A @ WA, symmetrize(G + A @ WG @ A.T), symmetrize(X + A.T @ X @ WA)
+        return (A, G, X), X
+
+    init = (F.T, jnp.outer(H, H) / model.R, model.Q)
+    _, Xs = jax.lax.scan(step, init, None, length=n_doublings + 1)
+    return Xs[-1], Xs[-2]
 
 
 def steady_state_filter(model: ObserverModel, gains: SteadyStateGains, afr_sensor, phase,

@@ -1,0 +1,257 @@
+"""Speed of the Kalman observer against filterpy's loop and a plain numpy loop.
+
+The augmented ``zoh`` observer (5 states) of the paper's engine, float64 everywhere, sensor
+readings of the event model in periodic steady state plus 0.02 A/F noise, no gating.
+
+Jobs (``--quick``: smaller):
+- one log of 10,000 events: the full filter (:func:`afrjax.observer.kalman_filter`,
+  means, variances, innovations) and the steady-state-gain filter;
+- 1024 logs x 10,000 events: :func:`afrjax.observer.kalman_filter_batch` with a
+  covariance per log (the general case: NaN patterns and gates of their own), the same
+  with one shared sampling mask (exact; the covariance recursion runs once), and the
+  steady-state-gain filter; the batch jobs return the filtered means.
+
+Peers, in the same process on the same data, run on a subset of the events (filterpy would
+take far too long on 10 million): ``filterpy.kalman.KalmanFilter`` (``predict``/``update``
+per event, one log), and a plain numpy loop over events (one log; for the batch jobs the
+loop is vectorised over the logs). ``peer_s`` is the filterpy time per event times the
+job's events (extrapolated, ``peer_events`` says how many were timed), ``ratio`` =
+``peer_s / afrjax_s``; ``numpy_s`` and ``ratio_numpy`` likewise. ``afrjax_s`` is the best of
+``repeats`` after compilation; ``first_call_s`` includes compilation. The floor:
+``flops_per_event`` (counted for the algorithm as written) over this machine's measured
+matrix-multiply rate, and output bytes per event over its measured copy bandwidth;
+``floor_events_per_s`` is the lower of the two bounds.
+
+    python -m benchmarks.observer          # full sizes
+    python -m benchmarks.observer --quick
+"""
+from __future__ import annotations
+
+import math
+import os
+import resource
+import sys
+import time
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from filterpy.kalman import KalmanFilter  # noqa: E402
+
+from afrjax.observer import (FilterInit, initial_state, kalman_filter, kalman_filter_batch,  # noqa: E402
+                             make_observer_model, steady_state_filter, steady_state_gains)
+from afrjax.plant.airflow import event_period_s  # noqa: E402
+from afrjax.plant.event_model import EventInputs, make_params, periodic_steady_state  # noqa: E402
+
+FO = (1, 3, 4, 2)
+N_STATE = 5
+#: flops per event as written (n = 5): predict m 2n^2, P 4n^3 + n^2; innovation 2n^2 + 4n;
+#: gain and mean 3n; Joseph 2n^2 + 2n^2 + 2n^2 + n; symmetrise 2n^2
+FLOPS_FULL = 2 * 25 + 4 * 125 + 25 + 2 * 25 + 20 + 15 + 6 * 25 + 5 + 2 * 25
+#: steady-state gains: F m 2n^2, H m 2n, K v 2n
+FLOPS_STEADY = 2 * 25 + 2 * 5 + 2 * 5
+
+
+def _model():
+    params = make_params([0.02, -0.03, 0.04, -0.01], [0.516, 0.278, 0.132, 0.074], 0.05, 2.0)
+    return make_observer_model(params, event_period_s(1600.0, 4), FO, q=1e-6, r=4e-4)
+
+
+def _readings(n_logs: int, n_events: int, seed: int = 0) -> np.ndarray:
+    cyl = np.asarray(FO) - 1
+    ivo = np.asarray([210.0, 232.0, 228.0, 214.0])[cyl]
+    ss = periodic_steady_state(make_params([0.02, -0.03, 0.04, -0.01], [0.516, 0.278, 0.132, 0.074],
+                                           0.05, 2.0),
+                               EventInputs(jnp.asarray(cyl), jnp.asarray(ivo), jnp.full(4, 23.96),
+                                           jnp.full(4, 1600.0)))
+    rng = np.random.default_rng(seed)
+    return np.tile(np.asarray(ss.afr_sensor), (n_logs, n_events // 4)) + 0.02 * rng.standard_normal((n_logs, n_events))
+
+
+# --- Peers ---------------------------------------------------------------------------------
+
+def filterpy_loop(model, y, m0, P0):
+    kf = KalmanFilter(dim_x=N_STATE, dim_z=1)
+    kf.F, kf.H = np.asarray(model.F[0]), np.asarray(model.H[0])[None, :]
+    kf.Q, kf.R = np.asarray(model.Q), np.array([[float(model.R)]])
+    kf.x, kf.P = np.asarray(m0)[:, None].copy(), np.asarray(P0).copy()
+    out = np.empty((len(y), N_STATE))
+    for k, yk in enumerate(y):
+        kf.predict()
+        kf.update(yk)
+        out[k] = kf.x[:, 0]
+    return out
+
+
+def numpy_loop(model, Y, m0, P0):
+    """Kalman loop over events in numpy, vectorised over the logs: Y (n_logs, n_events)."""
+    F, H, Q, R = np.asarray(model.F[0]), np.asarray(model.H[0]), np.asarray(model.Q), float(model.R)
+    m = np.array(np.broadcast_to(m0, (Y.shape[0], N_STATE)))
+    P = np.array(np.broadcast_to(P0, (Y.shape[0], N_STATE, N_STATE)))
+    I = np.eye(N_STATE)
+    out = np.empty(Y.shape + (N_STATE,))
+    for k in range(Y.shape[1]):
+        m = m @ F.T
+        P = F @ P @ F.T + Q
+        PHt = P @ H
+        S = PHt @ H + R
+        K = PHt / S[:, None]
+        m = m + K * (Y[:, k] - m @ H)[:, None]
+        IKH = I - K[:, :, None] * H[None, None, :]
+        P = IKH @ P @ np.swapaxes(IKH, 1, 2) + R * K[:, :, None] * K[:, None, :]
+        P = 0.5 * (P + np.swapaxes(P, 1, 2))
+        out[:, k] = m
+    return out
+
+
+# --- Machine ------------------------------------------------------------------------------
+
+def machine_rates():
+    """Measured float64 matrix-multiply rate [flop/s] and copy bandwidth [byte/s]."""
+    a = np.random.default_rng(0).standard_normal((768, 768))
+    a @ a
+    best = math.inf
+    for _ in range(5):
+        t0 = time.perf_counter()
+        a @ a
+        best = min(best, time.perf_counter() - t0)
+    flops = 2 * 768 ** 3 / best
+    x = np.ones(2 ** 25)  # 256 MiB
+    y = np.empty_like(x)
+    np.copyto(y, x)
+    best = math.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        np.copyto(y, x)
+        best = min(best, time.perf_counter() - t0)
+    return flops, 2 * x.nbytes / best  # read + write
+
+
+# --- Jobs ---------------------------------------------------------------------------------
+
+def _time(fn, args, repeats):
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    out = jax.block_until_ready(compiled(*args))
+    first = time.perf_counter() - t0
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+    mem = compiled.memory_analysis()
+    mb = ((mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / 2 ** 20
+          if mem is not None else math.nan)
+    return out, best, first, mb
+
+
+def _peer_rates(model, Y, m0, P0, n_peer: int, batched: bool):
+    """Seconds per event of filterpy (one log) and numpy (one log, or vectorised over Y's
+    logs), on the first ``n_peer`` events; plus their agreement with the reference."""
+    y1 = Y[0, :n_peer]
+    t0 = time.perf_counter()
+    fp = filterpy_loop(model, y1, m0[0], P0[0])
+    fp_s = (time.perf_counter() - t0) / n_peer
+    Yn = Y[:, :n_peer] if batched else Y[:1, :n_peer]
+    t0 = time.perf_counter()
+    npo = numpy_loop(model, Yn, m0[: Yn.shape[0]], P0[0])
+    np_s = (time.perf_counter() - t0) / Yn.size
+    return fp_s, np_s, fp, npo
+
+
+def _record(job, n_events_total, afrjax_s, first, mb, fp_s, np_s, n_peer, flops, out_bytes,
+            rates, agree):
+    flop_rate, bandwidth = rates
+    floor = min(flop_rate / flops, bandwidth / out_bytes)
+    peer_s, numpy_s = fp_s * n_events_total, np_s * n_events_total
+    return {"job": job, "afrjax_s": afrjax_s, "peer_s": peer_s, "ratio": peer_s / afrjax_s,
+            "numpy_s": numpy_s, "ratio_numpy": numpy_s / afrjax_s, "first_call_s": first,
+            "peak_mem_mb": mb, "events": n_events_total,
+            "events_per_s": n_events_total / afrjax_s, "filterpy_events_per_s": 1 / fp_s,
+            "numpy_events_per_s": 1 / np_s, "peer_events": n_peer, "peer_extrapolated": True,
+            "flops_per_event": flops, "output_bytes_per_event": out_bytes,
+            "machine_gflops": flop_rate / 1e9, "machine_gb_s": bandwidth / 1e9,
+            "floor_events_per_s": floor, "fraction_of_floor": n_events_total / afrjax_s / floor,
+            "max_abs_diff_vs_peers": agree}
+
+
+def run(quick: bool = False) -> list[dict]:
+    n_single, n_logs, n_batch, n_peer = (2000, 64, 1000, 500) if quick else (10_000, 1024, 10_000, 2000)
+    repeats = 3
+    model = _model()
+    rates = machine_rates()
+    Y = _readings(n_logs, max(n_single, n_batch))
+    Yj = jnp.asarray(Y)
+    inits = jax.vmap(lambda y: initial_state(model, y, 4))(Yj)
+    m0, P0 = np.asarray(inits.mean), np.asarray(inits.cov)
+    records = []
+
+    # one log
+    y1 = Yj[0, :n_single]
+    ph1 = jnp.zeros(n_single, jnp.int32)
+    init1 = FilterInit(inits.mean[0], inits.cov[0])
+    fp_s, np_s, fp, npo = _peer_rates(model, Y, m0, P0, n_peer, batched=False)
+    (res, t, first, mb) = _time(lambda y, i: kalman_filter(model, y, ph1, i, cov="diag"), (y1, init1), repeats)
+    agree = float(max(np.abs(np.asarray(res.mean[:n_peer]) - fp).max(),
+                      np.abs(np.asarray(res.mean[:n_peer]) - npo[0]).max()))
+    records.append(_record(f"1 log x {n_single} events, full filter", n_single, t, first, mb,
+                           fp_s, np_s, n_peer, FLOPS_FULL, 8 * (2 * N_STATE + 2) + 1, rates, agree))
+    cycle = jnp.zeros(1, jnp.int32)
+    (res_ss, t, first, mb) = _time(lambda y, m: steady_state_filter(
+        model, steady_state_gains(model, cycle), y, ph1, m), (y1, init1.mean), repeats)
+    agree = float(np.abs(np.asarray(res_ss.mean[-1]) - np.asarray(res.mean[-1])).max())
+    records.append(_record(f"1 log x {n_single} events, steady-state gains", n_single, t, first, mb,
+                           fp_s, np_s, n_peer, FLOPS_STEADY, 8 * (N_STATE + 2) + 1, rates, agree))
+
+    # a batch of logs
+    Yb = Yj[:, :n_batch]
+    phb = jnp.zeros(n_batch, jnp.int32)
+    total = n_logs * n_batch
+    fp_s, np_s, _, npo = _peer_rates(model, Y, m0, P0, n_peer, batched=True)
+    (mean_b, t, first, mb) = _time(lambda y, i: kalman_filter_batch(model, y, phb, i).mean, (Yb, inits), repeats)
+    agree = float(np.abs(np.asarray(mean_b[:, :n_peer]) - npo).max())
+    records.append(_record(f"{n_logs} logs x {n_batch} events, full filter (covariance per log)",
+                           total, t, first, mb, fp_s, np_s, n_peer, FLOPS_FULL, 8 * N_STATE, rates, agree))
+    shared = FilterInit(inits.mean, inits.cov[0])
+    mask = jnp.ones(n_batch, bool)
+    (mean_s, t, first, mb) = _time(lambda y, i: kalman_filter_batch(model, y, phb, i, mask=mask).mean,
+                                   (Yb, shared), repeats)
+    agree = float(np.abs(np.asarray(mean_s) - np.asarray(mean_b)).max())
+    records.append(_record(f"{n_logs} logs x {n_batch} events, full filter (shared sampling mask)",
+                           total, t, first, mb, fp_s, np_s, n_peer,
+                           FLOPS_STEADY + FLOPS_FULL / n_logs, 8 * N_STATE, rates, agree))
+    (mean_ss, t, first, mb) = _time(lambda y, m: steady_state_filter(
+        model, steady_state_gains(model, cycle), y, phb, m).mean, (Yb, inits.mean), repeats)
+    agree = float(np.abs(np.asarray(mean_ss[:, -1]) - np.asarray(mean_b[:, -1])).max())
+    records.append(_record(f"{n_logs} logs x {n_batch} events, steady-state gains", total, t, first,
+                           mb, fp_s, np_s, n_peer, FLOPS_STEADY, 8 * N_STATE, rates, agree))
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    for r in records:
+        r["process_peak_rss_mb"] = peak
+    return records
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    records = run(quick="--quick" in argv)
+    print(f"{'job':<66} {'afrjax_s':>9} {'ev/s':>9} {'fp ratio':>9} {'np ratio':>9} {'floor ev/s':>10} "
+          f"{'of floor':>8} {'first_s':>7}")
+    for r in records:
+        print(f"{r['job']:<66} {r['afrjax_s']:9.4f} {r['events_per_s']:9.3g} {r['ratio']:9.0f} "
+              f"{r['ratio_numpy']:9.1f} {r['floor_events_per_s']:10.3g} {r['fraction_of_floor']:8.3f} "
+              f"{r['first_call_s']:7.2f}")
+    r0 = records[0]
+    print(f"peers per event: filterpy {1e6 / r0['filterpy_events_per_s']:.1f} us (timed on "
+          f"{r0['peer_events']} events, one log), numpy {1e6 / r0['numpy_events_per_s']:.1f} us (one log), "
+          f"numpy vectorised over the batch {1e9 / records[2]['numpy_events_per_s']:.0f} ns; machine "
+          f"{r0['machine_gflops']:.1f} GFLOP/s (768^2 matmul), {r0['machine_gb_s']:.1f} GB/s (copy)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
