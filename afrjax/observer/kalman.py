@@ -385,7 +385,7 @@ class SteadyStateGains(NamedTuple):
     change: jax.Array
 
 
-def steady_state_gains(model: ObserverModel, cycle_phase, *, n_events: int = 16384,
+def steady_state_gains(model: ObserverModel, cycle_phase, *, n_events: int | None = None,
                        p0=1.0) -> SteadyStateGains:
     """Iterate the covariance recursion (no data needed) to its periodic steady state.
 
@@ -394,10 +394,10 @@ def steady_state_gains(model: ObserverModel, cycle_phase, *, n_events: int = 163
     order for ``"periodic"``); every phase index of the model must occur exactly once;
     ``n_events``: static number of events the recursion runs. A time-invariant model
     (one phase) uses doubling: ``ceil(log2(n_events))`` steps, each doubling the events
-    covered (from ``P- = Q``; ``p0`` is not used). A periodic model iterates the recursion
-    event by event from ``P = p0 I`` (rounded up to whole cycles); this converges
-    geometrically and slowly for small ``q``: with ``q = 1e-6``, ``r = 4e-4`` 4,000 events
-    leave the gain 1e-5 away, 16,000 converge.
+    covered (from ``P- = Q``; ``p0`` is not used; default ``2^24`` events). A periodic
+    model iterates the recursion event by event from ``P = p0 I`` (rounded up to whole
+    cycles; default 16,384 events); this converges geometrically and slowly for small
+    ``q``: with ``q = 1e-6``, ``r = 4e-4`` 4,000 events leave the gain about 1e-5 away.
 
     **Returns:** :class:`SteadyStateGains`; ``change`` compares the gain with the one after
     half the events (an upper estimate of the remaining error). An unobservable mode
@@ -414,6 +414,7 @@ def steady_state_gains(model: ObserverModel, cycle_phase, *, n_events: int = 163
         return gain, S, _joseph(P_pred, PHt, H, model.R, gain)
 
     if cycle_phase.shape[0] == 1:
+        n_events = 2 ** 24 if n_events is None else n_events
         P_pred, P_half = _doubling(model, cycle_phase[0], max(1, math.ceil(math.log2(max(n_events, 2)))))
         gain, S, P = filtered(P_pred, cycle_phase[0])
         prev = filtered(P_half, cycle_phase[0])[0]
@@ -427,6 +428,7 @@ def steady_state_gains(model: ObserverModel, cycle_phase, *, n_events: int = 163
         def one_cycle(P, _):
             return jax.lax.scan(one_step, P, cycle_phase)
 
+        n_events = 16384 if n_events is None else n_events
         n_cycles = max(2, -(-n_events // cycle_phase.shape[0]))
         P0 = jnp.asarray(p0, model.F.dtype) * jnp.eye(n, dtype=model.F.dtype)
         _, (gains, Ss, Ps) = jax.lax.scan(one_cycle, P0, None, length=n_cycles)
