@@ -169,7 +169,8 @@ class ObserverConfig:
     #: after this many rejections in one burst (ended by a cycle of accepted samples) the
     #: next failing sample counts as a real change: accepted, with an inflated covariance
     gate_reset_events: int = 4
-    #: fixed steady-state gains (cheap, for long logs at one speed) instead of the full filter
+    #: fixed steady-state gains (cheap, for long steady logs at one speed) instead of the
+    #: full filter; ignores q_step and the gate's covariance inflation
     steady_state: bool = False
     #: relative error under which an estimate counts as settled (scores only)
     settle_tol: float = 0.01

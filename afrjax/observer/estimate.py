@@ -20,19 +20,20 @@
 from __future__ import annotations
 
 import math
+import warnings
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import AfrjaxError
+from ..errors import AfrjaxError, AfrjaxWarning
+from ..plant.airflow import event_period_s
 from .kalman import (FilterResult, initial_state, kalman_filter, steady_state_filter,
                      steady_state_gains)
 from .models import (ObserverModel, _positions, check_model, make_observer_model,
                      n_cyl_of, phase_index)
 from .observability import ObservabilityReport, check_observability
-from ..plant.airflow import event_period_s
 
 
 def cylinder_estimates(mean, cylinder, firing_order):
@@ -94,7 +95,12 @@ def estimate_log(log, params, ocfg, *, warn: bool = True) -> Estimate:
     ``warn``: warn if the model is not observable.
 
     The model is built for the log's speed; if the speed varies, one model per event (the
-    lag's coefficients follow the event period; the delay stays ``delay_events``).
+    lag's coefficients follow the event period; the delay stays ``delay_events``). Where a
+    cylinder's inputs differ from its previous cycle's, its state gets the extra variance
+    ``ocfg.q_step`` (the log says *when* its A/F may jump, not by how much). With
+    ``ocfg.steady_state`` the fixed gains of :func:`~afrjax.observer.kalman.steady_state_gains`
+    are used: no ``q_step`` and no covariance inflation at gate resets (for long logs at
+    steady conditions).
 
     **Returns:** :class:`Estimate`.
     """
@@ -106,6 +112,9 @@ def estimate_log(log, params, ocfg, *, warn: bool = True) -> Estimate:
     c_phase = None
     if kind == "periodic" and params.c_phase is not None:
         c_phase = jnp.asarray(params.c_phase, dtype)
+    elif kind == "periodic" and warn:
+        warnings.warn("observer.model=periodic, but the parameters have no c_phase: every "
+                      "exhaust phase uses c (the augmented model)", AfrjaxWarning, stacklevel=2)
     build = lambda period: make_observer_model(
         ep, period, fo, kind=kind, discretisation=params.discretisation, q=ocfg.q, r=ocfg.r,
         q_sensor=ocfg.q_sensor, c_phase=c_phase)
