@@ -158,6 +158,63 @@ def _validate_observer(cfg) -> None:
 
 
 @dataclass
+class ChannelMapConfig:
+    """Which channels of a time-based measurement (MDF4/MDF3 or CSV) mean what."""
+
+    #: time column of a time-based CSV [s]
+    time: str = "time_s"
+    #: engine speed [rpm]
+    speed: str = "speed_rpm"
+    #: crank angle [deg CA], 0..720 wrapping; gives the event instants when set
+    crank_angle: str = ""
+    #: crank angle of the exhaust BDC of cylinder engine.firing_order[0] [deg CA]
+    exhaust_bdc_deg: float = 180.0
+    #: trigger channel with a rising edge at every exhaust BDC (used when no crank angle)
+    trigger: str = ""
+    trigger_threshold: float = 0.5
+    #: with a trigger or speed only: events after the first are exhausted by
+    #: firing_order[(phase_offset + i) % n_cyl]
+    phase_offset: int = 0
+    #: speed only: time of an exhaust BDC of firing_order[phase_offset] [s]
+    reference_time_s: float = 0.0
+    #: the sensor: an A/F channel, or a lambda channel (converted with engine.stoich_afr)
+    afr_sensor: str = ""
+    lambda_sensor: str = "lambda"
+    #: fuel per injection [mg], or a pulse width [ms] with the injector's flow
+    fuel_mg: str = "fuel_mg"
+    pulse_width_ms: str = ""
+    injector_flow_mg_per_ms: float = 0.0
+    injector_dead_time_ms: float = 0.0
+    #: intake-valve open duration: one channel per cylinder (cylinder-number order) ...
+    ivo_duration: list[str] = _list("ivo_duration_1", "ivo_duration_2", "ivo_duration_3", "ivo_duration_4")
+    #: ... or one channel holding the current cylinder's value (used when set)
+    ivo_duration_current: str = ""
+    #: optional true A/F per cylinder (simulations, per-runner sensors), cylinder order
+    afr_cylinder: list[str] = _list()
+    #: commanded inputs (fuel, valve duration) are read this far before the event [deg CA];
+    #: 450 = the middle of the cylinder's intake stroke (intake TDC is 540 before exhaust BDC)
+    input_lead_deg: float = 450.0
+    #: a sensor sample farther than this from its neighbours is missing [s]; 0 = 3x the
+    #: channel's median sample interval
+    max_gap_s: float = 0.0
+
+
+def _validate_channels(cfg) -> None:
+    ch = cfg.channels
+    if not (ch.afr_sensor or ch.lambda_sensor):
+        raise _err("channels.afr_sensor/lambda_sensor", "one sensor channel must be named")
+    if ch.pulse_width_ms and not ch.injector_flow_mg_per_ms > 0:
+        raise _err("channels.injector_flow_mg_per_ms", "must be positive when channels.pulse_width_ms is used")
+    if not ch.ivo_duration_current and len(ch.ivo_duration) != cfg.engine.n_cyl:
+        raise _err("channels.ivo_duration", f"must name {cfg.engine.n_cyl} channels (engine.n_cyl), got {len(ch.ivo_duration)}")
+    if ch.afr_cylinder and len(ch.afr_cylinder) != cfg.engine.n_cyl:
+        raise _err("channels.afr_cylinder", f"must name {cfg.engine.n_cyl} channels or none, got {len(ch.afr_cylinder)}")
+    for key in ("input_lead_deg", "max_gap_s", "injector_dead_time_ms"):
+        if not _finite(f"channels.{key}", ch[key]) >= 0:
+            raise _err(f"channels.{key}", f"must be non-negative, got {ch[key]}")
+
+
+@dataclass
 class IdentifyConfig:
     """Parameter identification."""
 
@@ -186,6 +243,7 @@ class Config:
     reference: ReferenceEngineConfig = field(default_factory=ReferenceEngineConfig)
     observer: ObserverConfig = field(default_factory=ObserverConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+    channels: ChannelMapConfig = field(default_factory=ChannelMapConfig)
 
 
 #: Named presets, merged over the schema defaults before the overrides.
@@ -333,6 +391,7 @@ def validate(cfg: DictConfig) -> None:
     _validate_reference(cfg)
     _validate_observer(cfg)
     _validate_identify(cfg)
+    _validate_channels(cfg)
     ss = sc.sensor_step
     _within([ss.ivo_duration_deg], lo, hi, "scenarios.sensor_step.ivo_duration_deg")
     if not -0.5 < _finite("scenarios.sensor_step.fuel_step", ss.fuel_step) < 0.5 or ss.fuel_step == 0:

@@ -7,12 +7,14 @@ no traceback; warnings print as one line each.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import warnings
 
 from ..errors import AfrjaxError, AfrjaxWarning
 
-COMMANDS = ("simulate", "demo")
+#: command name -> module in this package
+COMMANDS = {"simulate": "simulate", "import": "import_cmd", "demo": "demo"}
 
 
 def _showwarning(message, category, filename, lineno, file=None, line=None):
@@ -27,8 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="afrjax",
         description="Individual-cylinder A/F estimation from one wide-band lambda sensor.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMANDS:
-        importlib.import_module(f".{name}", __name__).add_parser(sub)
+    for module in COMMANDS.values():
+        importlib.import_module(f".{module}", __name__).add_parser(sub)
     return parser
 
 
@@ -37,10 +39,26 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"afrjax: error: {message}\n")
 
 
+_OVERRIDE = re.compile(r"^[A-Za-z_][\w.\-]*=")
+
+
+def split_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
+    """``key=value`` items (anywhere on the line) apart from the options and positionals."""
+    rest, overrides = [], []
+    for a in argv:
+        (overrides if _OVERRIDE.match(a) else rest).append(a)
+    return rest, overrides
+
+
 def main(argv: list[str] | None = None) -> int:
     argparse.ArgumentParser.error = _Parser.error  # one-line usage errors everywhere
     parser = build_parser()
-    args = parser.parse_args(argv)
+    rest, overrides = split_overrides(list(sys.argv[1:] if argv is None else argv))
+    try:
+        args = parser.parse_args(rest)
+    except SystemExit as exc:  # --help, usage errors
+        return int(exc.code or 0)
+    args.overrides = overrides
     warnings.showwarning = _showwarning
     warnings.simplefilter("always", AfrjaxWarning)
     try:

@@ -8,7 +8,8 @@ from omegaconf import DictConfig
 
 def add_overrides(p: argparse.ArgumentParser) -> None:
     p.add_argument("overrides", nargs="*", metavar="key=value",
-                   help="config overrides, e.g. sensor.noise_std=0 engine.speed_rpm=2000")
+                   help="config overrides, anywhere on the line, e.g. sensor.noise_std=0 "
+                        "engine.speed_rpm=2000")
 
 
 def add_force(p: argparse.ArgumentParser) -> None:

@@ -211,8 +211,28 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
             vals[n] = v
         arrays[col] = vals
 
+    labels = [f"line {ln}" for ln in line_nos]
+    return validate_event_arrays(arrays, name, labels, firing_order=firing_order, meta=meta,
+                                 ivo_range_deg=ivo_range_deg, afr_range=afr_range)
+
+
+def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list[str], *,
+                          firing_order=None, meta: dict[str, str] | None = None,
+                          ivo_range_deg: tuple[float, float] = (120.0, 260.0),
+                          afr_range: tuple[float, float] = (5.0, 30.0)) -> EventLog:
+    """Check event-log columns (numpy arrays by column name) and build the :class:`EventLog`.
+
+    ``labels[i]`` says where row ``i`` came from (``"line 12"``, ``"event at t = 1.2 s"``);
+    errors read ``"{name}, {label}, column 'x': ..."``.
+    """
+    meta = dict(meta or {})
+    for col in REQUIRED[:-1] + ("set", "time_s"):
+        if col in arrays and np.isnan(arrays[col]).any():
+            r = int(np.argmax(np.isnan(arrays[col])))
+            raise AfrjaxError(f"{name}, {labels[r]}, column {col!r}: NaN in an input column")
+
     def fail(row: int, col: str, msg: str):
-        raise AfrjaxError(f"{name}, line {line_nos[row]}, column {col!r}: {msg}")
+        raise AfrjaxError(f"{name}, {labels[row]}, column {col!r}: {msg}")
 
     event = arrays["event"].astype(int)
     bad = np.nonzero(event != np.arange(len(event)))[0]
@@ -265,7 +285,7 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
     outside = np.nonzero(~np.isnan(sensor) & ((sensor < amin) | (sensor > amax)))[0]
     if outside.size:
         warnings.warn(f"{name}: {outside.size} afr_sensor reading(s) outside [{amin:g}, {amax:g}] "
-                      f"(first at line {line_nos[outside[0]]}) treated as missing samples",
+                      f"(first at {labels[outside[0]]}) treated as missing samples",
                       AfrjaxWarning, stacklevel=2)
         sensor[outside] = math.nan
     return EventLog(event=event, cylinder=cyl, speed_rpm=arrays["speed_rpm"],

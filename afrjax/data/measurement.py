@@ -1,0 +1,349 @@
+"""Time-based measurements (ASAM MDF4/MDF3, time-based CSV) resampled to exhaust events.
+
+A test bench or vehicle logger records channels against time, each at its own rate. This
+module reads such a file into a :class:`Measurement` (named channels, each with its own time
+stamps) and resamples it crank-synchronously into an :class:`~afrjax.data.eventlog.EventLog`:
+
+1. **Event instants**: from a crank-angle channel (0..720 deg CA, wrapping; an exhaust BDC
+   every 180 deg from ``channels.exhaust_bdc_deg``), else from a trigger channel (a rising
+   edge at every exhaust BDC), else by integrating engine speed from
+   ``channels.reference_time_s`` (with a warning: the instants drift with any speed error).
+2. **Exhausting cylinder**: from the crank angle, or from ``channels.phase_offset`` and the
+   firing order.
+3. **Channels at the events**: the sensor and speed interpolated linearly; commanded inputs
+   (fuel or pulse width, valve durations) held, read ``channels.input_lead_deg`` before the
+   event (the cylinder's intake). A sensor sample in a gap (farther than ``max_gap_s`` from
+   a neighbour) or NaN becomes NaN in ``afr_sensor``: nothing is invented.
+
+The channel map is the ``channels`` config section. MDF needs the optional ``asammdf``
+package (``pip install afrjax[mdf]``).
+"""
+from __future__ import annotations
+
+import csv
+import gc
+import math
+import os
+import sys
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig
+
+from ..errors import AfrjaxError, AfrjaxWarning
+from .eventlog import EventLog, format_firing_order, validate_event_arrays
+
+MDF_SUFFIXES = (".mf4", ".mdf", ".dat", ".mf3")
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One channel: ``samples`` at ``time_s`` (both shape (n,)), with its unit."""
+
+    name: str
+    time_s: np.ndarray
+    samples: np.ndarray
+    unit: str = ""
+
+
+@dataclass(frozen=True)
+class Measurement:
+    channels: dict[str, Channel]
+    source: str = "<memory>"
+    meta: dict[str, str] = field(default_factory=dict)
+
+    def get(self, name: str, what: str) -> Channel:
+        if name not in self.channels:
+            known = ", ".join(sorted(self.channels)[:12])
+            raise AfrjaxError(f"{self.source}: channel {name!r} ({what}) not in the file "
+                              f"(channels: {known}{', ...' if len(self.channels) > 12 else ''})")
+        return self.channels[name]
+
+
+def is_mdf(path: str | os.PathLike) -> bool:
+    p = Path(path)
+    if p.suffix.lower() in MDF_SUFFIXES:
+        return True
+    try:
+        with open(p, "rb") as fh:
+            return fh.read(3) == b"MDF"
+    except OSError:
+        return False
+
+
+def _quiet_unraisable():
+    """asammdf's destructor complains about half-opened files; keep the user's screen clean."""
+    old = sys.unraisablehook
+    sys.unraisablehook = lambda *_: None
+    return old
+
+
+def read_mdf(path: str | os.PathLike) -> Measurement:
+    """Read every numeric channel of an MDF4/MDF3 file (through ``asammdf``)."""
+    name = str(path)
+    if not Path(path).is_file():
+        raise AfrjaxError(f"{name}: no such file")
+    try:
+        from asammdf import MDF
+    except ImportError:
+        raise AfrjaxError(f"{name}: reading MDF needs asammdf: pip install 'afrjax[mdf]'") from None
+    old = _quiet_unraisable()
+    problem = None
+    channels: dict[str, Channel] = {}
+    try:
+        try:
+            mdf = MDF(name)
+        except Exception as exc:  # asammdf raises many kinds for bad files
+            msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            problem = ("not an MDF file" if "magic" in msg or "not a valid" in msg
+                       else f"unreadable or truncated MDF file ({msg})")
+            mdf = None
+        if mdf is not None:
+            try:
+                for ch_name in mdf.channels_db:
+                    if ch_name in ("time", "t") or ch_name.startswith("$"):
+                        continue
+                    try:
+                        sig = mdf.get(ch_name)
+                    except Exception as exc:
+                        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                        problem = f"channel {ch_name!r} cannot be read, the file may be truncated ({msg})"
+                        break
+                    if sig.samples.dtype.kind in "fiub":
+                        channels[ch_name] = Channel(ch_name, np.asarray(sig.timestamps, float),
+                                                    np.asarray(sig.samples, float), str(sig.unit or ""))
+            finally:
+                mdf.close()
+        mdf = None
+        gc.collect()  # the half-opened reader's destructor runs here, quietly
+    finally:
+        sys.unraisablehook = old
+    if problem:
+        raise AfrjaxError(f"{name}: {problem}")
+    if not channels:
+        raise AfrjaxError(f"{name}: no numeric channels in the MDF file")
+    return Measurement(channels, name, {"format": "MDF"})
+
+
+def read_timed_csv(path: str | os.PathLike, time_column: str = "time_s") -> Measurement:
+    """Read a time-based CSV: a time column and one column per channel.
+
+    Channels at lower rates leave cells empty on the rows where they have no sample.
+    """
+    name = str(path)
+    p = Path(path)
+    if not p.is_file():
+        raise AfrjaxError(f"{name}: no such file")
+    try:
+        lines = [l for l in p.read_text().splitlines() if l.strip() and not l.lstrip().startswith("#")]
+    except UnicodeDecodeError:
+        raise AfrjaxError(f"{name}: not a text (CSV) file") from None
+    if not lines:
+        raise AfrjaxError(f"{name}: empty file")
+    rows = list(csv.reader(lines))
+    header = [h.strip() for h in rows[0]]
+    if time_column not in header:
+        raise AfrjaxError(f"{name}: no time column {time_column!r} (set channels.time)")
+    data = rows[1:]
+    if not data:
+        raise AfrjaxError(f"{name}: no data rows after the header")
+    table = np.full((len(data), len(header)), np.nan)
+    for i, r in enumerate(data):
+        if len(r) != len(header):
+            raise AfrjaxError(f"{name}, line {i + 2}: expected {len(header)} cells, got {len(r)}")
+        for j, cell in enumerate(r):
+            cell = cell.strip()
+            if cell:
+                try:
+                    table[i, j] = float(cell)
+                except ValueError:
+                    raise AfrjaxError(f"{name}, line {i + 2}, column {header[j]!r}: "
+                                      f"{cell!r} is not a number") from None
+    t = table[:, header.index(time_column)]
+    if np.isnan(t).any():
+        raise AfrjaxError(f"{name}, line {int(np.argmax(np.isnan(t))) + 2}: empty time cell")
+    if np.any(np.diff(t) < 0):
+        raise AfrjaxError(f"{name}, line {int(np.argmax(np.diff(t) < 0)) + 3}: time runs backwards")
+    channels = {}
+    for j, col in enumerate(header):
+        if col == time_column:
+            continue
+        have = ~np.isnan(table[:, j])
+        channels[col] = Channel(col, t[have], table[have, j])
+    return Measurement(channels, name, {"format": "CSV (time-based)"})
+
+
+def read_measurement(path: str | os.PathLike, cfg: DictConfig) -> Measurement:
+    """MDF (by suffix or magic bytes) or time-based CSV."""
+    return read_mdf(path) if is_mdf(path) else read_timed_csv(path, cfg.channels.time)
+
+
+# --- resampling ---------------------------------------------------------------------------
+
+def _sorted_channel(ch: Channel, source: str) -> Channel:
+    if ch.time_s.size < 2:
+        raise AfrjaxError(f"{source}: channel {ch.name!r} has fewer than 2 samples")
+    if np.any(np.diff(ch.time_s) < 0):
+        raise AfrjaxError(f"{source}: channel {ch.name!r} has time stamps that run backwards")
+    return ch
+
+
+def _unwrap_crank(ch: Channel, source: str) -> np.ndarray:
+    """Unwrapped crank angle; a step back that is not a 720 deg wrap is an error."""
+    a = ch.samples
+    if np.isnan(a).any():
+        raise AfrjaxError(f"{source}: channel {ch.name!r} (crank angle) has missing samples")
+    d = np.diff(a)
+    wraps = d < -360.0
+    back = (d < 0) & ~wraps
+    if back.any():
+        i = int(np.argmax(back))
+        raise AfrjaxError(f"{source}: channel {ch.name!r} (crank angle) runs backwards at "
+                          f"t = {ch.time_s[i + 1]:.6g} s ({a[i]:.1f} -> {a[i + 1]:.1f} deg)")
+    return a + 720.0 * np.concatenate([[0], np.cumsum(wraps)])
+
+
+def _events_from_crank(ch: Channel, bdc_deg: float, n_cyl: int, source: str):
+    theta = _unwrap_crank(ch, source)
+    first = math.ceil((theta[0] - bdc_deg) / 180.0)
+    last = math.floor((theta[-1] - bdc_deg) / 180.0)
+    m = np.arange(first, last + 1)
+    times = np.interp(bdc_deg + 180.0 * m, theta, ch.time_s)
+    return times, np.mod(m, n_cyl)
+
+
+def _events_from_trigger(ch: Channel, threshold: float, offset: int, n_cyl: int):
+    x = ch.samples
+    up = np.nonzero((x[:-1] < threshold) & (x[1:] >= threshold))[0]
+    frac = (threshold - x[up]) / (x[up + 1] - x[up])
+    times = ch.time_s[up] + frac * (ch.time_s[up + 1] - ch.time_s[up])
+    return times, np.mod(offset + np.arange(len(times)), n_cyl)
+
+
+def _events_from_speed(ch: Channel, t_ref: float, offset: int, n_cyl: int, source: str):
+    t, n = ch.time_s, ch.samples
+    if np.isnan(n).any() or np.any(n <= 0):
+        raise AfrjaxError(f"{source}: channel {ch.name!r} (speed) has missing or non-positive samples")
+    if not t[0] <= t_ref <= t[-1]:
+        raise AfrjaxError(f"{source}: channels.reference_time_s={t_ref:g} lies outside the speed "
+                          f"channel's time span [{t[0]:g}, {t[-1]:g}] s")
+    deg = np.concatenate([[0.0], np.cumsum(0.5 * (n[1:] + n[:-1]) * np.diff(t))]) * 6.0  # rpm*s -> deg
+    deg_ref = np.interp(t_ref, t, deg)
+    m = np.arange(math.ceil((deg[0] - deg_ref) / 180.0), math.floor((deg[-1] - deg_ref) / 180.0) + 1)
+    times = np.interp(deg_ref + 180.0 * m, deg, t)
+    warnings.warn(f"{source}: event instants integrated from engine speed alone; they drift "
+                  f"with any speed error ({len(times)} events over {t[-1] - t[0]:.3g} s); "
+                  f"log a crank-angle or trigger channel if you can", AfrjaxWarning, stacklevel=3)
+    return times, np.mod(offset + m, n_cyl)
+
+
+def _interp_with_gaps(ch: Channel, times: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """Linear interpolation; NaN where a neighbour is NaN, in a gap, or outside the channel."""
+    t, x = ch.time_s, ch.samples
+    gap = max_gap_s if max_gap_s > 0 else 3.0 * float(np.median(np.diff(t)))
+    j = np.searchsorted(t, times, side="right")
+    inside = (j > 0) & (j < len(t)) | (times == t[-1])
+    j = np.clip(j, 1, len(t) - 1)
+    t0, t1, x0, x1 = t[j - 1], t[j], x[j - 1], x[j]
+    w = np.where(t1 > t0, (times - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0)
+    out = x0 + w * (x1 - x0)
+    bad = ~inside | np.isnan(x0) | np.isnan(x1) | (t1 - t0 > gap)
+    return np.where(bad, np.nan, out)
+
+
+def _hold(ch: Channel, times: np.ndarray) -> np.ndarray:
+    """The last valid sample at or before each time (NaN before the first)."""
+    ok = ~np.isnan(ch.samples)
+    t, x = ch.time_s[ok], ch.samples[ok]
+    j = np.searchsorted(t, times, side="right") - 1
+    return np.where(j >= 0, x[np.clip(j, 0, None)], np.nan)
+
+
+def resample_to_events(meas: Measurement, cfg: DictConfig) -> EventLog:
+    """Resample a time-based measurement into an event log (see the module docstring)."""
+    ch, e = cfg.channels, cfg.engine
+    src = meas.source
+    n_cyl = e.n_cyl
+    fo = np.asarray(e.firing_order)
+    speed = _sorted_channel(meas.get(ch.speed, "engine speed, channels.speed"), src)
+    if ch.crank_angle:
+        crank = _sorted_channel(meas.get(ch.crank_angle, "crank angle, channels.crank_angle"), src)
+        times, phase = _events_from_crank(crank, ch.exhaust_bdc_deg, n_cyl, src)
+        method = f"crank angle {ch.crank_angle!r}"
+    elif ch.trigger:
+        trig = _sorted_channel(meas.get(ch.trigger, "BDC trigger, channels.trigger"), src)
+        times, phase = _events_from_trigger(trig, ch.trigger_threshold, ch.phase_offset, n_cyl)
+        method = f"trigger {ch.trigger!r}"
+    else:
+        times, phase = _events_from_speed(speed, ch.reference_time_s, ch.phase_offset, n_cyl, src)
+        method = f"speed {ch.speed!r} integrated from t = {ch.reference_time_s:g} s"
+    if len(times) < n_cyl:
+        raise AfrjaxError(f"{src}: fewer than one cycle of exhaust events found ({len(times)}, from {method})")
+    cylinder = fo[phase]
+    speed_ev = np.interp(times, speed.time_s, speed.samples)
+    # commanded inputs are read input_lead_deg before each event (the cylinder's intake)
+    lead_s = ch.input_lead_deg / (6.0 * np.maximum(speed_ev, 1.0))
+    t_in = times - lead_s
+    if ch.pulse_width_ms:
+        pw = _sorted_channel(meas.get(ch.pulse_width_ms, "injection pulse width, channels.pulse_width_ms"), src)
+        fuel = ch.injector_flow_mg_per_ms * (_hold(pw, t_in) - ch.injector_dead_time_ms)
+    else:
+        fuel = _hold(_sorted_channel(meas.get(ch.fuel_mg, "fuel mass, channels.fuel_mg"), src), t_in)
+    if ch.ivo_duration_current:
+        cur = _sorted_channel(meas.get(ch.ivo_duration_current, "current cylinder's valve duration, "
+                                       "channels.ivo_duration_current"), src)
+        ivo = _hold(cur, t_in)
+    else:
+        per_cyl = np.stack([_hold(_sorted_channel(meas.get(name, f"valve duration of cylinder {i + 1}, "
+                                                            f"channels.ivo_duration"), src), t_in)
+                            for i, name in enumerate(ch.ivo_duration)])
+        ivo = per_cyl[cylinder - 1, np.arange(len(times))]
+    afr_cyl = None
+    if ch.afr_cylinder:
+        per_cyl = np.stack([_interp_with_gaps(_sorted_channel(meas.get(name, f"true A/F of cylinder {i + 1}"), src),
+                                              times, ch.max_gap_s) for i, name in enumerate(ch.afr_cylinder)])
+        afr_cyl = per_cyl[cylinder - 1, np.arange(len(times))]
+    if ch.afr_sensor:
+        sens = _sorted_channel(meas.get(ch.afr_sensor, "A/F sensor, channels.afr_sensor"), src)
+        med = float(np.nanmedian(sens.samples))
+        if not 5.0 <= med <= 30.0:
+            raise AfrjaxError(f"{src}: channel {ch.afr_sensor!r} (A/F) has median {med:.4g}, not an A/F "
+                              f"(5..30); a lambda channel goes in channels.lambda_sensor")
+        afr = _interp_with_gaps(sens, times, ch.max_gap_s)
+    else:
+        sens = _sorted_channel(meas.get(ch.lambda_sensor, "lambda sensor, channels.lambda_sensor"), src)
+        med = float(np.nanmedian(sens.samples))
+        if not 0.3 <= med <= 3.0:
+            hint = " (looks like percent)" if 30 <= med <= 300 else (" (looks like A/F; use channels.afr_sensor)"
+                                                                     if 5 <= med <= 30 else "")
+            raise AfrjaxError(f"{src}: channel {ch.lambda_sensor!r} (lambda) has median {med:.4g}, not a "
+                              f"lambda ratio (0.3..3){hint}")
+        afr = _interp_with_gaps(sens, times, ch.max_gap_s) * e.stoich_afr
+    # keep the span where every input is known (commanded inputs start at their first sample)
+    ok = ~(np.isnan(fuel) | np.isnan(ivo) | np.isnan(speed_ev))
+    if not ok.any():
+        raise AfrjaxError(f"{src}: no exhaust event has speed, fuel and valve duration all known")
+    first, last = int(np.argmax(ok)), len(ok) - int(np.argmax(ok[::-1]))
+    if not ok[first:last].all():
+        k = first + int(np.argmax(~ok[first:last]))
+        raise AfrjaxError(f"{src}: an input is missing at the event at t = {times[k]:.6g} s")
+    sl = slice(first, last)
+    n = last - first
+    meta = {"afrjax": "event log", "source": str(src), "imported_from": meas.meta.get("format", ""),
+            "event_instants": method, "firing_order": format_firing_order(fo)}
+    arrays = {"event": np.arange(n, dtype=float), "cylinder": cylinder[sl].astype(float),
+              "speed_rpm": speed_ev[sl], "ivo_duration_deg": ivo[sl], "fuel_mg": fuel[sl],
+              "afr_sensor": afr[sl], "time_s": times[sl]}
+    if afr_cyl is not None:
+        arrays["afr_cylinder"] = afr_cyl[sl]
+    labels = [f"event at t = {t:.6g} s" for t in times[sl]]
+    return validate_event_arrays(arrays, str(src), labels, firing_order=tuple(int(c) for c in fo),
+                                 meta=meta, ivo_range_deg=tuple(e.airflow_range_deg),
+                                 afr_range=(cfg.sensor.afr_min, cfg.sensor.afr_max))
+
+
+def import_measurement(path: str | os.PathLike, cfg: DictConfig) -> EventLog:
+    """Read a measurement file and resample it to exhaust events."""
+    return resample_to_events(read_measurement(path, cfg), cfg)
