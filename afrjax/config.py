@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Optional
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -132,16 +132,103 @@ class ScenariosConfig:
 
 @dataclass
 class ReferenceEngineConfig:
-    """The crank-angle reference engine (``plant=engine``)."""
+    """The crank-angle reference engine (``plant=engine``), see docs/reference_engine.md.
 
-    #: crank-angle step of the simulation [deg CA]; must divide 180
+    Angles are deg CA after the exhausting cylinder's exhaust BDC, at the junction.
+    """
+
+    #: crank-angle step of the simulation [deg CA]; must divide 720 / engine.n_cyl (180)
     crank_step_deg: float = 1.0
+    #: residence time of the well-stirred junction volume [s] (outflow = contents / tau)
+    junction_time_constant_s: float = 0.023
+    #: blowdown pulse: from exhaust-valve opening to its end [deg CA after BDC]
+    blowdown_start_deg: float = -40.0
+    blowdown_end_deg: float = 10.0
+    #: displacement phase (piston pushing the rest out) [deg CA after BDC]
+    displacement_start_deg: float = 0.0
+    displacement_end_deg: float = 180.0
+    #: fraction of each cycle's exhaust mass that leaves in the blowdown pulse
+    blowdown_fraction: float = 0.8
+    #: runner transport delay to the junction per cylinder (cylinder order) [deg CA];
+    #: equal entries = symmetric manifold, unequal = asymmetric
+    runner_delay_deg: list[float] = _list(30.0, 30.0, 30.0, 30.0)
+    #: sample instant after each exhaust BDC [deg CA], within (-720/n_cyl, 720/n_cyl)
+    sample_phase_deg: float = 0.0
+    #: relative cycle-to-cycle scatter of the trapped air (standard deviation)
+    charge_scatter_std: float = 0.005
+    #: sensor lag [s]; null: sensor.time_constant_s
+    sensor_time_constant_s: Optional[float] = None
+    #: transport delay junction -> sensor [s]; null: sensor.delay_events * Ts at engine.speed_rpm
+    sensor_delay_s: Optional[float] = None
+    #: constant offset of the reading [A/F]
+    sensor_offset_afr: float = 0.0
+    #: linear drift of the reading from the first sample [A/F per s]
+    sensor_drift_afr_per_s: float = 0.0
+    #: unlogged cycles on the first cycle's inputs before the log (periodic steady start)
+    warmup_cycles: int = 10
+    #: unrolling of the crank-angle step scan (speed only)
+    unroll: int = 4
 
 
 def _validate_reference(cfg) -> None:
     r = cfg.reference
-    if not _finite("reference.crank_step_deg", r.crank_step_deg) > 0:
-        raise _err("reference.crank_step_deg", f"must be positive, got {r.crank_step_deg}")
+    n = cfg.engine.n_cyl
+    ev = 720.0 / n
+    step = _finite("reference.crank_step_deg", r.crank_step_deg)
+    if not step > 0:
+        raise _err("reference.crank_step_deg", f"must be positive, got {step}")
+    if abs(ev / step - round(ev / step)) > 1e-9:
+        raise _err("reference.crank_step_deg", f"must divide {ev:g} deg CA (720 / engine.n_cyl), got {step}")
+    if not _finite("reference.junction_time_constant_s", r.junction_time_constant_s) > 0:
+        raise _err("reference.junction_time_constant_s", f"must be positive, got {r.junction_time_constant_s}")
+    T = r.sensor_time_constant_s
+    if T is not None and not _finite("reference.sensor_time_constant_s", T) > 0:
+        raise _err("reference.sensor_time_constant_s", f"must be positive (or null), got {T}")
+    D = r.sensor_delay_s
+    if D is not None and not _finite("reference.sensor_delay_s", D) >= 0:
+        raise _err("reference.sensor_delay_s", f"must be non-negative (or null), got {D}")
+    for start, end in (("blowdown_start_deg", "blowdown_end_deg"),
+                       ("displacement_start_deg", "displacement_end_deg")):
+        lo, hi = _finite(f"reference.{start}", r[start]), _finite(f"reference.{end}", r[end])
+        if not -180.0 <= lo < hi <= 360.0:
+            raise _err(f"reference.{start}/{end}", f"must satisfy -180 <= start < end <= 360 deg CA, got [{lo}, {hi}]")
+    if not 0.0 <= _finite("reference.blowdown_fraction", r.blowdown_fraction) <= 1.0:
+        raise _err("reference.blowdown_fraction", f"must lie in [0, 1], got {r.blowdown_fraction}")
+    delays = list(r.runner_delay_deg)
+    if len(delays) != n:
+        raise _err("reference.runner_delay_deg", f"must have {n} entries (engine.n_cyl), got {len(delays)}")
+    if any(not 0.0 <= _finite("reference.runner_delay_deg", v) <= 180.0 for v in delays):
+        raise _err("reference.runner_delay_deg", f"entries must lie in [0, 180] deg CA, got {delays}")
+    if not -ev < _finite("reference.sample_phase_deg", r.sample_phase_deg) < ev:
+        raise _err("reference.sample_phase_deg", f"must lie in ({-ev:g}, {ev:g}) deg CA, got {r.sample_phase_deg}")
+    if not 0.0 <= _finite("reference.charge_scatter_std", r.charge_scatter_std) < 0.2:
+        raise _err("reference.charge_scatter_std", f"must lie in [0, 0.2), got {r.charge_scatter_std}")
+    _finite("reference.sensor_offset_afr", r.sensor_offset_afr)
+    _finite("reference.sensor_drift_afr_per_s", r.sensor_drift_afr_per_s)
+    if r.warmup_cycles < 1:
+        raise _err("reference.warmup_cycles", f"must be at least 1, got {r.warmup_cycles}")
+    if r.unroll < 1:
+        raise _err("reference.unroll", f"must be at least 1, got {r.unroll}")
+    if cfg.plant == "engine":
+        delay_s = r.sensor_delay_s if r.sensor_delay_s is not None else (
+            cfg.sensor.delay_events * 120.0 / (cfg.engine.speed_rpm * n))
+        log_s = _scenario_duration_s(cfg)
+        if delay_s >= log_s:
+            raise _err("reference.sensor_delay_s",
+                       f"(the sensor delay, {delay_s:.4g} s) must be shorter than the log ({log_s:.4g} s)")
+
+
+def _scenario_duration_s(cfg) -> float:
+    """Duration of ``cfg.scenario``'s log [s] (the engine's speed, per set for the sweep)."""
+    sc, cycle_s = cfg.scenarios, 120.0 / cfg.engine.speed_rpm
+    if cfg.scenario == "identification":
+        return sc.identification.n_sets * sc.identification.set_cycles * cycle_s
+    if cfg.scenario == "ivct-steps":
+        return len(sc.ivct_steps.ivo_steps_deg) * sc.ivct_steps.step_cycles * cycle_s
+    if cfg.scenario == "sensor-step":
+        return 3 * sc.sensor_step.segment_cycles * cycle_s
+    sw = sc.speed_sweep
+    return sum(sw.cycles_per_speed * 120.0 / v for v in sw.speeds_rpm)
 
 
 @dataclass

@@ -1,0 +1,114 @@
+"""Effective event-level mixing taps of a plant, by least squares on its sensor output.
+
+The event model with ``discretisation=zoh`` says
+``y(k) = alpha y(k-1) + (1 - alpha) sum_j c_j L_ev(k - d - j)``, ``j = 1..n_taps``,
+``alpha = exp(-Ts / T)``, with the fractional delay ``d`` interpolated as in
+:mod:`afrjax.plant.sensor`. Given a plant's noise-free sensor output ``y`` and the true
+event A/F ``L_ev``, ``r(k) = (y(k) - alpha y(k-1)) / (1 - alpha)`` is linear in ``c``: the
+least-squares ``c`` is what the event model with these sensor settings sees of the plant.
+:func:`effective_taps` runs the reference engine under random per-cycle valve durations
+and fits them; ``per_phase=True`` fits one set per exhaust phase (the paper's RLS, Table 2).
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from .airflow import event_period_s
+
+
+class TapFit(NamedTuple):
+    """Least-squares taps.
+
+    **Fields:** ``c``: shape (n_taps,), or (n_cyl, n_taps) per exhaust phase of the newest
+    event ``k - d - 1`` (phase ``p`` is cylinder ``firing_order[p]``); ``rms_residual``:
+    RMS of ``r(k) - sum_j c_j L_ev(k-d-j)`` [A/F]; ``time_constant_s``, ``delay_events``,
+    ``period_s``: the sensor settings of the fit.
+    """
+
+    c: np.ndarray
+    rms_residual: float
+    time_constant_s: float
+    delay_events: float
+    period_s: float
+
+
+def fit_event_taps(afr_events, afr_sensor, *, time_constant_s: float, period_s: float,
+                   delay_events: float, n_taps: int = 6, per_phase: bool = False,
+                   n_cyl: int = 4, skip_events: int = 0) -> TapFit:
+    """Fit the zoh event model's taps to a noise-free sensor trace at constant speed.
+
+    **Arguments:** ``afr_events``: shape (n,), true A/F of each event's cylinder;
+    ``afr_sensor``: shape (n,), the sensor at each event; ``time_constant_s``,
+    ``period_s`` (Ts), ``delay_events``: the event model's sensor settings; ``per_phase``:
+    one tap set per exhaust phase; ``skip_events``: leading events left out.
+
+    **Returns:** :class:`TapFit`.
+    """
+    L = np.asarray(afr_events, dtype=float)
+    y = np.asarray(afr_sensor, dtype=float)
+    alpha = math.exp(-period_s / time_constant_s)
+    i_d = int(math.floor(delay_events))
+    f = delay_events - i_d
+    first = max(skip_events, i_d + n_taps + 2)
+    k = np.arange(first, len(y))
+    if len(k) < n_taps * (n_cyl if per_phase else 1) + 1:
+        raise ValueError(f"too few events ({len(y)}) to fit {n_taps} taps")
+    r = (y[k] - alpha * y[k - 1]) / (1.0 - alpha)
+    X = np.stack([(1.0 - f) * L[k - i_d - j] + f * L[k - i_d - j - 1] for j in range(1, n_taps + 1)], axis=1)
+    if not per_phase:
+        c, *_ = np.linalg.lstsq(X, r, rcond=None)
+        res = r - X @ c
+    else:
+        phase = (k - i_d - 1) % n_cyl
+        c = np.zeros((n_cyl, n_taps))
+        res = np.zeros_like(r)
+        for p in range(n_cyl):
+            sel = phase == p
+            c[p], *_ = np.linalg.lstsq(X[sel], r[sel], rcond=None)
+            res[sel] = r[sel] - X[sel] @ c[p]
+    return TapFit(c, float(np.sqrt(np.mean(res ** 2))), float(time_constant_s), float(delay_events),
+                  float(period_s))
+
+
+def effective_taps(cfg: DictConfig, *, n_taps: int = 6, n_cycles: int = 300,
+                   speed_rpm: float | None = None, per_phase: bool = False,
+                   key: jax.Array | None = None) -> TapFit:
+    """Effective taps of the reference engine of ``cfg`` at one speed.
+
+    Runs the engine noise-free (no sensor noise, offset or drift; the charge scatter kept)
+    on ``n_cycles`` cycles whose per-cylinder durations are drawn uniformly, every cycle,
+    from ``scenarios.identification.ivo_min_deg..ivo_max_deg`` (fuel ``engine.fuel_mg``),
+    and fits :func:`fit_event_taps` with the sensor settings the event model would use:
+    the engine's sensor time constant, ``delay_events = sensor_delay_s / Ts``.
+
+    **Arguments:** ``speed_rpm``: default ``engine.speed_rpm`` (the delay in seconds stays
+    the config's); ``key``: PRNG key of the durations and the scatter (default key 0).
+
+    **Returns:** :class:`TapFit`.
+    """
+    from .engine import _simulate_plant, engine_grid, engine_params
+
+    speed = float(speed_rpm if speed_rpm is not None else cfg.engine.speed_rpm)
+    quiet = OmegaConf.merge(cfg, {"sensor": {"noise_std": 0.0},
+                                  "reference": {"sensor_offset_afr": 0.0, "sensor_drift_afr_per_s": 0.0}})
+    params = engine_params(quiet)
+    grid = engine_grid(quiet, max_speed_rpm=speed)
+    key = key if key is not None else jax.random.PRNGKey(0)
+    key_ivo, key_sim = jax.random.split(key)
+    ident = cfg.scenarios.identification
+    n_cyl = grid.n_cyl
+    dtype = jnp.result_type(float)
+    ivo = jax.random.uniform(key_ivo, (n_cycles, n_cyl), dtype, ident.ivo_min_deg, ident.ivo_max_deg)
+    fuel = jnp.full((n_cycles, n_cyl), cfg.engine.fuel_mg, dtype)
+    trace = _simulate_plant(params, ivo, fuel, jnp.full((n_cycles,), speed, dtype), key_sim, grid=grid)
+    Ts = float(event_period_s(speed, n_cyl))
+    return fit_event_taps(np.asarray(trace.afr_cylinder), np.asarray(trace.afr_sensor_clean),
+                          time_constant_s=float(params.sensor_time_constant_s), period_s=Ts,
+                          delay_events=float(params.sensor_delay_s) / Ts, n_taps=n_taps,
+                          per_phase=per_phase, n_cyl=n_cyl)

@@ -1,0 +1,331 @@
+"""The crank-angle reference engine: exhaust pulses, junction, delay and sensor, in JAX.
+
+A stand-in for the paper's GT-Power model, with physics the event model only approximates.
+Per cylinder and cycle the trapped air comes from the intake-valve open duration (eq. 8
+cubic at the speed, ``Kbar``, ``K_i``) with cycle-to-cycle scatter, the fuel from the
+injector (with optional deviations) -- :func:`make_cycle_inputs`. Then, in crank-angle steps
+of ``crank_step_deg`` (:func:`simulate_engine`):
+
+1. each cylinder's exhaust mass (air + fuel of its cycle) flows out over its exhaust-valve
+   opening as a blowdown pulse and a displacement phase (:mod:`afrjax.plant.pulses`),
+   shifted by the cylinder's runner transport delay ``runner_delay_deg``;
+2. a well-stirred junction volume with linear outflow ``mass / tau`` mixes the gas by mass:
+   it integrates the total mass ``M`` and the fuel-derived mass ``F`` exactly over each
+   step (inflow constant within a step), and its outflow has the fuel fraction ``F / M``,
+   i.e. the A/F ``(M - F) / F`` -- mixing in fuel fraction, not in A/F;
+3. the gas reaches the sensor after a transport delay ``sensor_delay_s`` (in seconds, also
+   across speed changes: linear interpolation on the step grid's times);
+4. the sensor is a continuous first-order lag on the A/F, integrated exactly over each step
+   for an input linear within the step;
+5. it is sampled once per exhaust event, ``sample_phase_deg`` after each exhaust BDC; noise,
+   an offset and a linear drift are added to the reading.
+
+Structure: one ``lax.scan`` over engine cycles (720 deg CA windows that start at the first
+sample instant of the cycle), and inside it one ``lax.scan`` over the crank-angle steps of
+the junction. The pulse tables, the delay's interpolation indices and the sensor's
+per-event kernel are computed per cycle, vectorised; the step scan only carries the two
+junction masses. The simulation starts with ``warmup_cycles`` unlogged cycles on the first
+cycle's inputs, so the log starts (approximately) in periodic steady state.
+
+Exhaust phase ``p`` (0..n_cyl-1) is cylinder ``firing_order[p]``; event ``k`` is phase
+``k % n_cyl`` of cycle ``k // n_cyl``; its exhaust BDC lies ``k * 720 / n_cyl`` deg CA after
+event 0's.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import airflow as _airflow
+from .pulses import PulseShape, pulse_cdf
+
+#: Cycle offsets whose pulses can reach a cycle's window (pulse angles within
+#: [-180, 360] deg CA of BDC, runner delays within [0, 180], |sample phase| < 720 / n_cyl).
+_OFFSETS = (-1, 0, 1)
+
+
+class EngineParams(NamedTuple):
+    """Physical parameters of the reference engine (a pytree; leaves may carry batch axes).
+
+    **Fields:**
+    - ``K``: shape (n_cyl,), charge deviation of each cylinder, cylinder-number order.
+    - ``injector_deviation``: shape (n_cyl,), relative fuel deviation, cylinder order.
+    - ``airflow_coeffs``: shape (4,), the eq. 8 cubic [kg/h], highest power first.
+    - ``airflow_speed_rpm``: the speed the cubic was fitted at [rpm].
+    - ``charge_scatter_std``: relative cycle-to-cycle scatter of the trapped air (std).
+    - ``runner_delay_deg``: shape (n_cyl,), runner transport delay to the junction
+      [deg CA], cylinder order.
+    - ``pulse``: :class:`~afrjax.plant.pulses.PulseShape`.
+    - ``junction_time_constant_s``: residence time of the stirred junction volume [s].
+    - ``sensor_time_constant_s``: the sensor's first-order lag [s].
+    - ``sensor_delay_s``: transport delay from the junction to the sensor [s].
+    - ``sample_phase_deg``: sample instant after each exhaust BDC [deg CA].
+    - ``noise_std``: white noise on the reading [A/F]; ``offset_afr``: constant offset
+      [A/F]; ``drift_afr_per_s``: linear drift from the first sample [A/F per s].
+    """
+
+    K: jax.Array
+    injector_deviation: jax.Array
+    airflow_coeffs: jax.Array
+    airflow_speed_rpm: jax.Array
+    charge_scatter_std: jax.Array
+    runner_delay_deg: jax.Array
+    pulse: PulseShape
+    junction_time_constant_s: jax.Array
+    sensor_time_constant_s: jax.Array
+    sensor_delay_s: jax.Array
+    sample_phase_deg: jax.Array
+    noise_std: jax.Array
+    offset_afr: jax.Array
+    drift_afr_per_s: jax.Array
+
+
+@dataclass(frozen=True)
+class EngineGrid:
+    """Static (shape-defining) settings of a simulation; hashable, for ``jit``.
+
+    **Fields:** ``firing_order`` (cylinder numbers); ``crank_step_deg`` (must divide
+    720 / n_cyl); ``history_cycles``: cycles of junction history kept for the sensor delay
+    (see :func:`history_cycles_for`); ``warmup_cycles``: unlogged cycles on the first
+    cycle's inputs; ``unroll``: unrolling of the crank-angle step scan.
+    """
+
+    firing_order: tuple[int, ...] = (1, 3, 4, 2)
+    crank_step_deg: float = 1.0
+    history_cycles: int = 2
+    warmup_cycles: int = 10
+    unroll: int = 4
+
+    @property
+    def n_cyl(self) -> int:
+        return len(self.firing_order)
+
+    @property
+    def steps_per_event(self) -> int:
+        steps = 720.0 / self.n_cyl / self.crank_step_deg
+        if abs(steps - round(steps)) > 1e-9 or round(steps) < 1:
+            raise ValueError(f"crank_step_deg={self.crank_step_deg} does not divide {720.0 / self.n_cyl:g}")
+        return int(round(steps))
+
+    @property
+    def steps_per_cycle(self) -> int:
+        return self.n_cyl * self.steps_per_event
+
+
+def history_cycles_for(sensor_delay_s: float, max_speed_rpm: float) -> int:
+    """Cycles of junction history the sensor delay needs at the highest speed."""
+    return int(math.ceil(float(sensor_delay_s) * float(max_speed_rpm) / 120.0 + 1e-9)) + 1
+
+
+class CycleInputs(NamedTuple):
+    """Per-cycle inputs of the engine, in exhaust-phase order.
+
+    **Fields:** ``air_mg``: shape (n_cycles, n_cyl), air trapped in the cylinder of each
+    phase [mg]; ``fuel_mg``: shape (n_cycles, n_cyl), fuel delivered [mg]; ``speed_rpm``:
+    shape (n_cycles,), engine speed, held over each cycle [rpm].
+    """
+
+    air_mg: jax.Array
+    fuel_mg: jax.Array
+    speed_rpm: jax.Array
+
+
+class StepTrace(NamedTuple):
+    """Per-step junction quantities (from ``record_steps=True``), each (n_cycles, steps).
+
+    Step ``n`` of cycle ``c`` ends at the boundary ``n + 1`` of the cycle's window.
+    **Fields:** ``inflow_mg`` (total mass entering during the step), ``inflow_fuel_mg``
+    (its fuel-derived part), ``mass_mg`` and ``fuel_mass_mg`` (junction contents at the end
+    of the step), ``afr_junction`` (outflow A/F at the end of the step), ``afr_at_sensor``
+    (the junction A/F delayed to the sensor, at the end of the step), ``dt_s`` (shape
+    (n_cycles,), the step duration).
+    """
+
+    inflow_mg: jax.Array
+    inflow_fuel_mg: jax.Array
+    mass_mg: jax.Array
+    fuel_mass_mg: jax.Array
+    afr_junction: jax.Array
+    afr_at_sensor: jax.Array
+    dt_s: jax.Array
+
+
+class EngineTrace(NamedTuple):
+    """Outputs per exhaust event, each shape (n_events,) (n_events = n_cycles * n_cyl).
+
+    **Fields:** ``afr_cylinder``: true A/F of the exhausting cylinder's cycle;
+    ``afr_junction``: junction outflow A/F at the sample instant; ``afr_sensor_clean``: the
+    sensor's noise-free lag output; ``afr_sensor``: the reading (with noise, offset and
+    drift); ``time_s``: sample times from the first sample [s]; ``steps``:
+    :class:`StepTrace` or None.
+    """
+
+    afr_cylinder: jax.Array
+    afr_junction: jax.Array
+    afr_sensor_clean: jax.Array
+    afr_sensor: jax.Array
+    time_s: jax.Array
+    steps: StepTrace | None
+
+
+def make_cycle_inputs(params: EngineParams, ivo_duration_deg, fuel_mg, speed_rpm, *,
+                      key: jax.Array, firing_order) -> CycleInputs:
+    """Trapped air and delivered fuel per cycle and phase.
+
+    Air: ``Kbar (1 + K_i) m_dot(d) (1 + s eps)`` (eqs. 8-9) with ``eps ~ N(0, 1)`` drawn
+    from ``key`` per cycle and cylinder and ``s = charge_scatter_std``; fuel:
+    ``fuel_mg (1 + injector_deviation_i)``.
+
+    **Arguments:** ``ivo_duration_deg``, ``fuel_mg`` (commanded): shape (n_cycles, n_cyl),
+    phase order; ``speed_rpm``: shape (n_cycles,); ``firing_order``: static cylinder numbers.
+
+    **Returns:** :class:`CycleInputs`.
+    """
+    cyl = np.asarray(firing_order) - 1
+    n_cyl = len(cyl)
+    ivo = jnp.asarray(ivo_duration_deg)
+    speed = jnp.asarray(speed_rpm)[:, None]
+    air = _airflow.air_charge_mg(ivo, params.K[cyl], params.airflow_coeffs, speed,
+                                 params.airflow_speed_rpm, n_cyl)
+    eps = jax.random.normal(key, ivo.shape, dtype=air.dtype)
+    air = air * (1.0 + params.charge_scatter_std * eps)
+    fuel = jnp.asarray(fuel_mg, air.dtype) * (1.0 + params.injector_deviation[cyl])
+    return CycleInputs(air, fuel, jnp.asarray(speed_rpm, air.dtype))
+
+
+def pulse_tables(params: EngineParams, grid: EngineGrid, dtype):
+    """Fraction of each phase's pulse entering the junction in each step of a window.
+
+    **Returns:** shape (steps_per_cycle, len(_OFFSETS) * n_cyl): column ``o * n_cyl + p``
+    is the pulse of phase ``p`` of the cycle ``_OFFSETS[o]`` away from the window's cycle.
+    """
+    n_cyl = grid.n_cyl
+    ev_deg = 720.0 / n_cyl
+    runner = params.runner_delay_deg[np.asarray(grid.firing_order) - 1]  # phase order
+    edges = grid.crank_step_deg * jnp.arange(grid.steps_per_cycle + 1, dtype=dtype)
+    bdc = (720.0 * jnp.asarray(_OFFSETS, dtype)[:, None] + ev_deg * jnp.arange(n_cyl, dtype=dtype)
+           - params.sample_phase_deg)  # (n_off, n_cyl), window-relative
+    pos = (bdc + runner).reshape(-1)
+    cdf = pulse_cdf(edges[:, None] - pos[None, :], params.pulse)
+    return (cdf[1:] - cdf[:-1]).astype(dtype)
+
+
+def _extend(x, before: int, after: int):
+    """Repeat the first entry ``before`` times and the last ``after`` times (axis 0)."""
+    return jnp.concatenate([jnp.repeat(x[:1], before, axis=0), x, jnp.repeat(x[-1:], after, axis=0)])
+
+
+def _foh_coefficients(x):
+    """Exact first-order-lag step for an input linear within the step, ``x = dt / T``.
+
+    ``y1 = alpha y0 + b0 u0 + b1 u1``; ``b1 = 1 - (1 - alpha) / x`` by its series for
+    small ``x`` (no cancellation), ``b0 = 1 - alpha - b1``.
+    """
+    alpha = jnp.exp(-x)
+    one_minus = -jnp.expm1(-x)
+    xs = jnp.minimum(x, 0.1)
+    series = xs * (0.5 - xs * (1.0 / 6.0 - xs * (1.0 / 24.0 - xs * (1.0 / 120.0 - xs / 720.0))))
+    b1 = jnp.where(x < 0.1, series, 1.0 - one_minus / jnp.maximum(x, 0.1))
+    return alpha, one_minus - b1, b1
+
+
+def simulate_engine(params: EngineParams, inputs: CycleInputs, *, key: jax.Array,
+                    grid: EngineGrid = EngineGrid(), record_steps: bool = False) -> EngineTrace:
+    """Simulate the reference engine over per-cycle inputs.
+
+    **Arguments:**
+    - ``params``: :class:`EngineParams` (its angles and delays within the bounds that
+      :func:`afrjax.config.validate` checks).
+    - ``inputs``: :class:`CycleInputs` (n_cycles >= 1).
+    - ``key``: PRNG key of the sensor noise (keyword-only).
+    - ``grid``: :class:`EngineGrid` (static); ``record_steps``: also return the per-step
+      junction trace (static; memory grows with n_cycles * steps_per_cycle).
+
+    **Returns:** :class:`EngineTrace`. Works under ``jit`` (with ``grid`` and
+    ``record_steps`` static) and ``vmap`` over params, inputs and keys.
+    """
+    n_cyl, S, N = grid.n_cyl, grid.steps_per_event, grid.steps_per_cycle
+    H, W = grid.history_cycles, grid.warmup_cycles
+    air, fuel, speed = inputs
+    dtype = air.dtype
+    total = air + fuel
+    # Windows: W warm-up cycles, then the log; each sees the pulses of cycles c-1, c, c+1.
+    tot_x = _extend(total, W + 1, 1)
+    fuel_x = _extend(fuel, W + 1, 1)
+    n_win = tot_x.shape[0] - 2
+    per_window = lambda x: jnp.concatenate([x[o + 1: o + 1 + n_win] for o in _OFFSETS], axis=1)
+    speed_x = _extend(speed, W, 0)
+    dt_x = grid.crank_step_deg / (6.0 * speed_x)
+    table = pulse_tables(params, grid, dtype)  # (N, 3 n_cyl)
+
+    tau = params.junction_time_constant_s
+    T = params.sensor_time_constant_s
+    D = params.sensor_delay_s
+    # Initial state: the junction filled with the first cycle's mean flow and composition.
+    cycle_s = 120.0 / speed[0]
+    M0 = tau * jnp.sum(total[0]) / cycle_s
+    F0 = tau * jnp.sum(fuel[0]) / cycle_s
+    L0 = (M0 - F0) / F0
+    steps_n = jnp.arange(1, N + 1, dtype=dtype)
+    k_seg = jnp.arange(S - 1, -1, -1, dtype=dtype)  # powers S - i, i = 1..S
+
+    def window(carry, xs):
+        M, F, y, u_prev, hist, dt_hist = carry
+        tot_c, fuel_c, dt = xs
+        # 1. inflow per step, 2. the junction, exactly over each step.
+        inflow = table @ jnp.stack([tot_c, fuel_c], axis=1)  # (N, 2)
+        a = jnp.exp(-dt / tau)
+        g = -jnp.expm1(-dt / tau) * tau / dt
+
+        def step(mf, m):
+            mf = a * mf + g * m
+            return mf, mf
+
+        mf_end, mf = jax.lax.scan(step, jnp.stack([M, F]), inflow, unroll=grid.unroll)
+        L = (mf[:, 0] - mf[:, 1]) / mf[:, 1]
+        # 3. transport delay: read the junction history at t - D (window-relative times).
+        hist_all = jnp.concatenate([hist, L])  # (H + 1) N boundaries, oldest first
+        dts = jnp.concatenate([dt_hist, dt[None]])  # (H + 1,), oldest first
+        starts = -jnp.flip(jnp.cumsum(jnp.flip(N * dts)))  + N * dt  # window starts; current = 0
+        target = steps_n * dt - D
+        w = jnp.clip(jnp.sum(starts[None, :] < target[:, None], axis=1) - 1, 0, H)
+        idx = w * N - 1 + (target - starts[w]) / dts[w]
+        idx = jnp.clip(idx, 0.0, (H + 1) * N - 1.0)
+        i0 = jnp.clip(jnp.floor(idx).astype(jnp.int32), 0, (H + 1) * N - 2)
+        frac = idx - i0
+        u = hist_all[i0] * (1.0 - frac) + hist_all[i0 + 1] * frac
+        # 4. the sensor lag, exact per step, composed over each event's S steps.
+        alpha, b0, b1 = _foh_coefficients(dt / T)
+        v = b0 * jnp.concatenate([u_prev[None], u[:-1]]) + b1 * u
+        seg = v.reshape(n_cyl, S) @ jnp.exp(-k_seg * (dt / T))
+        alpha_S = jnp.exp(-S * dt / T)
+        ys = [y]
+        for q in range(n_cyl):
+            ys.append(alpha_S * ys[-1] + seg[q])
+        # 5. samples at the boundaries q S of the window.
+        L_at = jnp.concatenate([hist[-1:], L[S - 1: N - 1: S]])
+        out = (jnp.stack(ys[:-1]), L_at)
+        if record_steps:
+            out = out + ((inflow[:, 0], inflow[:, 1], mf[:, 0], mf[:, 1], L, u),)
+        carry = (mf_end[0], mf_end[1], ys[-1], u[-1], hist_all[N:], dts[1:])
+        return carry, out
+
+    hist0 = jnp.full((H * N,), L0, dtype)
+    dt_hist0 = jnp.full((H,), dt_x[0], dtype)
+    carry0 = (M0, F0, L0, L0, hist0, dt_hist0)
+    _, outs = jax.lax.scan(window, carry0, (per_window(tot_x), per_window(fuel_x), dt_x))
+    sensor, junction = outs[0][W:], outs[1][W:]
+    afr_cyl = (air / fuel).reshape(-1)
+    dt = dt_x[W:]
+    starts = jnp.concatenate([jnp.zeros(1, dtype), jnp.cumsum(N * dt)[:-1]])
+    time_s = (starts[:, None] + S * dt[:, None] * jnp.arange(n_cyl, dtype=dtype)).reshape(-1)
+    clean = sensor.reshape(-1)
+    noise = jax.random.normal(key, clean.shape, dtype=dtype)
+    reading = clean + params.offset_afr + params.drift_afr_per_s * time_s + params.noise_std * noise
+    steps = StepTrace(*(x[W:] for x in outs[2]), dt) if record_steps else None
+    return EngineTrace(afr_cyl, junction.reshape(-1), clean, reading, time_s, steps)
