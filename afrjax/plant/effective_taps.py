@@ -20,6 +20,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from .airflow import event_period_s
+from .engine import _simulate_plant, engine_grid, engine_params
 
 
 class TapFit(NamedTuple):
@@ -92,8 +93,6 @@ def effective_taps(cfg: DictConfig, *, n_taps: int = 6, n_cycles: int = 300,
 
     **Returns:** :class:`TapFit`.
     """
-    from .engine import _simulate_plant, engine_grid, engine_params
-
     speed = float(speed_rpm if speed_rpm is not None else cfg.engine.speed_rpm)
     quiet = OmegaConf.merge(cfg, {"sensor": {"noise_std": 0.0},
                                   "reference": {"sensor_offset_afr": 0.0, "sensor_drift_afr_per_s": 0.0}})

@@ -135,12 +135,12 @@ def simulate_engine_plant(cfg: DictConfig, scenario, key: jax.Array) -> tuple[np
                                            scenario.ivo_duration_deg, scenario.fuel_mg,
                                            scenario.speed_rpm)
     n = len(np.asarray(scenario.cylinder))
+    if not np.all(np.isfinite(speed)) or np.any(speed <= 0):
+        raise AfrjaxError("the reference engine needs finite, positive speeds")
     delay = sensor_delay_s(cfg)
     log_s = float(np.sum(120.0 / speed))
     if delay >= log_s:
         raise AfrjaxError(f"bad config: the sensor delay ({delay:.4g} s) must be shorter than the log ({log_s:.4g} s)")
-    if not np.all(np.isfinite(speed)) or np.any(speed <= 0):
-        raise AfrjaxError("the reference engine needs finite, positive speeds")
     grid = engine_grid(cfg, max_speed_rpm=float(speed.max()))
     if fo != grid.firing_order:
         grid = EngineGrid(fo, grid.crank_step_deg, grid.history_cycles, grid.warmup_cycles, grid.unroll)

@@ -91,7 +91,8 @@ class EngineGrid:
 
     **Fields:** ``firing_order`` (cylinder numbers); ``crank_step_deg`` (must divide
     720 / n_cyl); ``history_cycles``: cycles of junction history kept for the sensor delay
-    (see :func:`history_cycles_for`); ``warmup_cycles``: unlogged cycles on the first
+    (see :func:`history_cycles_for`; a delay reaching further back reads the oldest
+    value kept); ``warmup_cycles``: unlogged cycles on the first
     cycle's inputs; ``unroll``: unrolling of the crank-angle step scan.
     """
 
@@ -178,7 +179,8 @@ def make_cycle_inputs(params: EngineParams, ivo_duration_deg, fuel_mg, speed_rpm
     """Trapped air and delivered fuel per cycle and phase.
 
     Air: ``Kbar (1 + K_i) m_dot(d) (1 + s eps)`` (eqs. 8-9) with ``eps ~ N(0, 1)`` drawn
-    from ``key`` per cycle and cylinder and ``s = charge_scatter_std``; fuel:
+    from ``key`` per cycle and cylinder (drawn in float32, so float32 and float64 runs see
+    the same draws) and ``s = charge_scatter_std``; fuel:
     ``fuel_mg (1 + injector_deviation_i)``.
 
     **Arguments:** ``ivo_duration_deg``, ``fuel_mg`` (commanded): shape (n_cycles, n_cyl),
@@ -192,7 +194,7 @@ def make_cycle_inputs(params: EngineParams, ivo_duration_deg, fuel_mg, speed_rpm
     speed = jnp.asarray(speed_rpm)[:, None]
     air = _airflow.air_charge_mg(ivo, params.K[cyl], params.airflow_coeffs, speed,
                                  params.airflow_speed_rpm, n_cyl)
-    eps = jax.random.normal(key, ivo.shape, dtype=air.dtype)
+    eps = jax.random.normal(key, ivo.shape, dtype=jnp.float32).astype(air.dtype)  # same draws in any precision
     air = air * (1.0 + params.charge_scatter_std * eps)
     fuel = jnp.asarray(fuel_mg, air.dtype) * (1.0 + params.injector_deviation[cyl])
     return CycleInputs(air, fuel, jnp.asarray(speed_rpm, air.dtype))
@@ -291,7 +293,7 @@ def simulate_engine(params: EngineParams, inputs: CycleInputs, *, key: jax.Array
         # 3. transport delay: read the junction history at t - D (window-relative times).
         hist_all = jnp.concatenate([hist, L])  # (H + 1) N boundaries, oldest first
         dts = jnp.concatenate([dt_hist, dt[None]])  # (H + 1,), oldest first
-        starts = -jnp.flip(jnp.cumsum(jnp.flip(N * dts)))  + N * dt  # window starts; current = 0
+        starts = N * dt - jnp.flip(jnp.cumsum(jnp.flip(N * dts)))  # window starts; current at 0
         target = steps_n * dt - D
         w = jnp.clip(jnp.sum(starts[None, :] < target[:, None], axis=1) - 1, 0, H)
         idx = w * N - 1 + (target - starts[w]) / dts[w]
@@ -325,7 +327,7 @@ def simulate_engine(params: EngineParams, inputs: CycleInputs, *, key: jax.Array
     starts = jnp.concatenate([jnp.zeros(1, dtype), jnp.cumsum(N * dt)[:-1]])
     time_s = (starts[:, None] + S * dt[:, None] * jnp.arange(n_cyl, dtype=dtype)).reshape(-1)
     clean = sensor.reshape(-1)
-    noise = jax.random.normal(key, clean.shape, dtype=dtype)
+    noise = jax.random.normal(key, clean.shape, dtype=jnp.float32).astype(dtype)
     reading = clean + params.offset_afr + params.drift_afr_per_s * time_s + params.noise_std * noise
     steps = StepTrace(*(x[W:] for x in outs[2]), dt) if record_steps else None
     return EngineTrace(afr_cyl, junction.reshape(-1), clean, reading, time_s, steps)

@@ -64,8 +64,3 @@ def pulse_cdf(phi_deg, shape: PulseShape):
                             / (shape.displacement_end_deg - shape.displacement_start_deg))
     return shape.blowdown_fraction * bd + (1.0 - shape.blowdown_fraction) * disp
 
-
-def pulse_extent_deg(shape: PulseShape) -> tuple[float, float]:
-    """First and last crank angle after BDC at which the pulse flows (concrete values)."""
-    return (float(min(shape.blowdown_start_deg, shape.displacement_start_deg)),
-            float(max(shape.blowdown_end_deg, shape.displacement_end_deg)))
