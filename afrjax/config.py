@@ -14,6 +14,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
+import yaml
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -382,7 +383,7 @@ def load_config(overrides: Sequence[str] = (), base: Mapping | DictConfig | None
     for item in dotlist:
         try:
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
-        except OmegaConfBaseException as exc:
+        except (OmegaConfBaseException, yaml.YAMLError) as exc:
             raise AfrjaxError(f"bad override {item!r}: {_one_line(exc)}") from None
     validate(cfg)
     OmegaConf.set_readonly(cfg, True)

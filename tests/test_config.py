@@ -49,6 +49,7 @@ def test_overrides_reach_the_config():
     ("scenarios.identification.ivo_max_deg=300", r"outside the air-flow fit's range"),
     ("preset=nope", r"unknown preset"),
     ("justakey", r"not of the form key=value"),
+    ("engine.K=[0.1,0.2", r"bad override 'engine.K=\[0.1,0.2'"),
 ])
 def test_bad_override_is_a_one_line_error(override, pattern):
     with pytest.raises(AfrjaxError, match=pattern) as info:

@@ -149,6 +149,18 @@ def simulate_log(cfg: DictConfig) -> EventLog:
             "K": " ".join(repr(float(v)) for v in true_params(cfg).K),
             "noise_std": repr(float(cfg.sensor.noise_std)),
         })
+    else:
+        from ..plant.engine import sensor_delay_s
+
+        r = cfg.reference
+        meta.update({
+            "sensor_time_constant_s": repr(float(r.sensor_time_constant_s if r.sensor_time_constant_s is not None
+                                                 else cfg.sensor.time_constant_s)),
+            "sensor_delay_s": repr(float(sensor_delay_s(cfg))),
+            "junction_time_constant_s": repr(float(r.junction_time_constant_s)),
+            "charge_scatter_std": repr(float(r.charge_scatter_std)),
+            "noise_std": repr(float(cfg.sensor.noise_std)),
+        })
     n = len(scenario.cylinder)
     return EventLog(event=np.arange(n), cylinder=scenario.cylinder, speed_rpm=scenario.speed_rpm,
                     ivo_duration_deg=scenario.ivo_duration_deg, fuel_mg=scenario.fuel_mg,
