@@ -75,3 +75,45 @@ def write_timed_csv(meas: Measurement, path):
         rows.append(repr(t) + "," + ",".join(repr(lookup[n][t]) if t in lookup[n] else "" for n in cols))
     path.write_text("\n".join(rows) + "\n")
     return path
+
+
+def engine_sensor_trace(cfg):
+    """The reference engine's event log for ``cfg`` and its sensor at every crank-angle step.
+
+    Re-derives the continuous sensor signal from the engine's per-step junction trace
+    (``afr_at_sensor``, linear between step boundaries) by the exact first-order-hold lag,
+    independently of the engine's own per-event composition. **Returns:**
+    ``(log, t_fine, y_fine)`` with the fine trace from the second logged cycle on.
+    """
+    import jax
+
+    from afrjax.data.scenarios import make_scenario, simulate_log
+    from afrjax.plant.engine import engine_grid, engine_params, scenario_cycles
+    from afrjax.plant.engine_model import make_cycle_inputs, simulate_engine
+
+    log = simulate_log(cfg)
+    key_scenario, key_plant = jax.random.split(jax.random.PRNGKey(cfg.seed))
+    sc = make_scenario(cfg, key_scenario)
+    fo, ivo, fuel, speed = scenario_cycles(cfg.engine.firing_order, sc.cylinder, sc.ivo_duration_deg,
+                                           sc.fuel_mg, sc.speed_rpm)
+    params = engine_params(cfg)
+    key_scatter, key_noise = jax.random.split(key_plant)
+    inputs = make_cycle_inputs(params, ivo, fuel, speed, key=key_scatter, firing_order=fo)
+    tr = simulate_engine(params, inputs, key=key_noise, grid=engine_grid(cfg), record_steps=True)
+    u = np.asarray(tr.steps.afr_at_sensor)  # (n_cycles, N), at step boundaries 1..N
+    dt = np.asarray(tr.steps.dt_s)
+    T = float(cfg.reference.sensor_time_constant_s or cfg.sensor.time_constant_s)
+    n_cycles, N = u.shape
+    y = float(np.asarray(tr.afr_sensor_clean)[len(fo)])  # sample at the start of cycle 1
+    ts, ys = [float(np.asarray(tr.time_s)[len(fo)])], [y]
+    for c in range(1, n_cycles):
+        h = dt[c]
+        a = np.exp(-h / T)
+        b = (T / h) * (1 - a)
+        u_prev = u[c - 1, -1]
+        for n in range(N):
+            y = a * y + u_prev * (b - a) + u[c, n] * (1 - b)
+            u_prev = u[c, n]
+            ts.append(ts[-1] + h)
+            ys.append(y)
+    return log, np.asarray(ts), np.asarray(ys)

@@ -173,3 +173,34 @@ def test_bad_measurements_give_one_line_errors(tmp_path, capsys, meas, case, pat
     assert rc == 2 and err.count("\n") == 0 and "Traceback" not in err
     assert __import__("re").search(pattern, err), err
     assert not (tmp_path / "o.csv").exists()
+
+
+def test_reference_engine_output_retimed_to_bench_rates(tmp_path):
+    """Reference-engine output as a bench logger records it: lambda at 1 kHz (from the
+    engine's sensor at every crank-angle step), speed at 100 Hz, crank angle at 2 kHz."""
+    from _measurement import engine_sensor_trace
+
+    cfg = load_config(["plant=engine", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=5",
+                       "sensor.noise_std=0", *CRANK])
+    log, t_fine, y_fine = engine_sensor_trace(cfg)
+    # the fine trace passes through the engine's own samples (consistency of the re-derivation)
+    on = np.searchsorted(t_fine, log.time_s[4:] - 1e-9)
+    np.testing.assert_allclose(y_fine[on], log.afr_sensor[4:], atol=1e-9)
+    m, t_ev = retime(log, sensor=lambda t: np.interp(t - t_ev_offset(log, t), t_fine, y_fine))
+    path = write_mdf(m, tmp_path / "engine.mf4")
+    imported = import_measurement(path, cfg)
+    k0 = int(np.argmin(np.abs(t_ev - imported.time_s[0])))
+    n = min(imported.n_events, log.n_events - k0)
+    ref = log.afr_sensor[k0:k0 + n]
+    covered = log.time_s[k0:k0 + n] > t_fine[0] + 1e-3  # the fine trace starts at cycle 1
+    assert covered.sum() > n - 8
+    err = np.abs(imported.afr_sensor[:n] - ref)[covered]
+    # within the interpolation error of a 1 kHz channel: far below the event-to-event swing
+    assert err.max() < 0.02 * np.abs(np.diff(ref)).max() + 1e-6
+    np.testing.assert_array_equal(imported.cylinder[:n], log.cylinder[k0:k0 + n])
+    np.testing.assert_array_equal(imported.ivo_duration_deg[:n], log.ivo_duration_deg[k0:k0 + n])
+
+
+def t_ev_offset(log, t):
+    """retime() puts event 0 of the log 50 ms after its first sample: the shift back."""
+    return 0.0123 + 0.05 - log.time_s[0]
