@@ -12,8 +12,9 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Optional
 
+import yaml
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
@@ -132,16 +133,103 @@ class ScenariosConfig:
 
 @dataclass
 class ReferenceEngineConfig:
-    """The crank-angle reference engine (``plant=engine``)."""
+    """The crank-angle reference engine (``plant=engine``), see docs/reference_engine.md.
 
-    #: crank-angle step of the simulation [deg CA]; must divide 180
+    Angles are deg CA after the exhausting cylinder's exhaust BDC, at the junction.
+    """
+
+    #: crank-angle step of the simulation [deg CA]; must divide 720 / engine.n_cyl (180)
     crank_step_deg: float = 1.0
+    #: residence time of the well-stirred junction volume [s] (outflow = contents / tau)
+    junction_time_constant_s: float = 0.023
+    #: blowdown pulse: from exhaust-valve opening to its end [deg CA after BDC]
+    blowdown_start_deg: float = -40.0
+    blowdown_end_deg: float = 10.0
+    #: displacement phase (piston pushing the rest out) [deg CA after BDC]
+    displacement_start_deg: float = 0.0
+    displacement_end_deg: float = 180.0
+    #: fraction of each cycle's exhaust mass that leaves in the blowdown pulse
+    blowdown_fraction: float = 0.8
+    #: runner transport delay to the junction per cylinder (cylinder order) [deg CA];
+    #: equal entries = symmetric manifold, unequal = asymmetric
+    runner_delay_deg: list[float] = _list(30.0, 30.0, 30.0, 30.0)
+    #: sample instant after each exhaust BDC [deg CA], within (-720/n_cyl, 720/n_cyl)
+    sample_phase_deg: float = 0.0
+    #: relative cycle-to-cycle scatter of the trapped air (standard deviation)
+    charge_scatter_std: float = 0.005
+    #: sensor lag [s]; null: sensor.time_constant_s
+    sensor_time_constant_s: Optional[float] = None
+    #: transport delay junction -> sensor [s]; null: sensor.delay_events * Ts at engine.speed_rpm
+    sensor_delay_s: Optional[float] = None
+    #: constant offset of the reading [A/F]
+    sensor_offset_afr: float = 0.0
+    #: linear drift of the reading from the first sample [A/F per s]
+    sensor_drift_afr_per_s: float = 0.0
+    #: unlogged cycles on the first cycle's inputs before the log (periodic steady start)
+    warmup_cycles: int = 10
+    #: unrolling of the crank-angle step scan (speed only)
+    unroll: int = 4
 
 
 def _validate_reference(cfg) -> None:
     r = cfg.reference
-    if not _finite("reference.crank_step_deg", r.crank_step_deg) > 0:
-        raise _err("reference.crank_step_deg", f"must be positive, got {r.crank_step_deg}")
+    n = cfg.engine.n_cyl
+    ev = 720.0 / n
+    step = _finite("reference.crank_step_deg", r.crank_step_deg)
+    if not step > 0:
+        raise _err("reference.crank_step_deg", f"must be positive, got {step}")
+    if abs(ev / step - round(ev / step)) > 1e-9:
+        raise _err("reference.crank_step_deg", f"must divide {ev:g} deg CA (720 / engine.n_cyl), got {step}")
+    if not _finite("reference.junction_time_constant_s", r.junction_time_constant_s) > 0:
+        raise _err("reference.junction_time_constant_s", f"must be positive, got {r.junction_time_constant_s}")
+    T = r.sensor_time_constant_s
+    if T is not None and not _finite("reference.sensor_time_constant_s", T) > 0:
+        raise _err("reference.sensor_time_constant_s", f"must be positive (or null), got {T}")
+    D = r.sensor_delay_s
+    if D is not None and not _finite("reference.sensor_delay_s", D) >= 0:
+        raise _err("reference.sensor_delay_s", f"must be non-negative (or null), got {D}")
+    for start, end in (("blowdown_start_deg", "blowdown_end_deg"),
+                       ("displacement_start_deg", "displacement_end_deg")):
+        lo, hi = _finite(f"reference.{start}", r[start]), _finite(f"reference.{end}", r[end])
+        if not -180.0 <= lo < hi <= 360.0:
+            raise _err(f"reference.{start}/{end}", f"must satisfy -180 <= start < end <= 360 deg CA, got [{lo}, {hi}]")
+    if not 0.0 <= _finite("reference.blowdown_fraction", r.blowdown_fraction) <= 1.0:
+        raise _err("reference.blowdown_fraction", f"must lie in [0, 1], got {r.blowdown_fraction}")
+    delays = list(r.runner_delay_deg)
+    if len(delays) != n:
+        raise _err("reference.runner_delay_deg", f"must have {n} entries (engine.n_cyl), got {len(delays)}")
+    if any(not 0.0 <= _finite("reference.runner_delay_deg", v) <= 180.0 for v in delays):
+        raise _err("reference.runner_delay_deg", f"entries must lie in [0, 180] deg CA, got {delays}")
+    if not -ev < _finite("reference.sample_phase_deg", r.sample_phase_deg) < ev:
+        raise _err("reference.sample_phase_deg", f"must lie in ({-ev:g}, {ev:g}) deg CA, got {r.sample_phase_deg}")
+    if not 0.0 <= _finite("reference.charge_scatter_std", r.charge_scatter_std) < 0.2:
+        raise _err("reference.charge_scatter_std", f"must lie in [0, 0.2), got {r.charge_scatter_std}")
+    _finite("reference.sensor_offset_afr", r.sensor_offset_afr)
+    _finite("reference.sensor_drift_afr_per_s", r.sensor_drift_afr_per_s)
+    if r.warmup_cycles < 1:
+        raise _err("reference.warmup_cycles", f"must be at least 1, got {r.warmup_cycles}")
+    if r.unroll < 1:
+        raise _err("reference.unroll", f"must be at least 1, got {r.unroll}")
+    if cfg.plant == "engine":
+        delay_s = r.sensor_delay_s if r.sensor_delay_s is not None else (
+            cfg.sensor.delay_events * 120.0 / (cfg.engine.speed_rpm * n))
+        log_s = _scenario_duration_s(cfg)
+        if delay_s >= log_s:
+            raise _err("reference.sensor_delay_s",
+                       f"(the sensor delay, {delay_s:.4g} s) must be shorter than the log ({log_s:.4g} s)")
+
+
+def _scenario_duration_s(cfg) -> float:
+    """Duration of ``cfg.scenario``'s log [s] (the engine's speed, per set for the sweep)."""
+    sc, cycle_s = cfg.scenarios, 120.0 / cfg.engine.speed_rpm
+    if cfg.scenario == "identification":
+        return sc.identification.n_sets * sc.identification.set_cycles * cycle_s
+    if cfg.scenario == "ivct-steps":
+        return len(sc.ivct_steps.ivo_steps_deg) * sc.ivct_steps.step_cycles * cycle_s
+    if cfg.scenario == "sensor-step":
+        return 3 * sc.sensor_step.segment_cycles * cycle_s
+    sw = sc.speed_sweep
+    return sum(sw.cycles_per_speed * 120.0 / v for v in sw.speeds_rpm)
 
 
 @dataclass
@@ -200,6 +288,63 @@ def _validate_observer(cfg) -> None:
 
 
 @dataclass
+class ChannelMapConfig:
+    """Which channels of a time-based measurement (MDF4/MDF3 or CSV) mean what."""
+
+    #: time column of a time-based CSV [s]
+    time: str = "time_s"
+    #: engine speed [rpm]
+    speed: str = "speed_rpm"
+    #: crank angle [deg CA], 0..720 wrapping; gives the event instants when set
+    crank_angle: str = ""
+    #: crank angle of the exhaust BDC of cylinder engine.firing_order[0] [deg CA]
+    exhaust_bdc_deg: float = 180.0
+    #: trigger channel with a rising edge at every exhaust BDC (used when no crank angle)
+    trigger: str = ""
+    trigger_threshold: float = 0.5
+    #: with a trigger or speed only: events after the first are exhausted by
+    #: firing_order[(phase_offset + i) % n_cyl]
+    phase_offset: int = 0
+    #: speed only: time of an exhaust BDC of firing_order[phase_offset] [s]
+    reference_time_s: float = 0.0
+    #: the sensor: an A/F channel, or a lambda channel (converted with engine.stoich_afr)
+    afr_sensor: str = ""
+    lambda_sensor: str = "lambda"
+    #: fuel per injection [mg], or a pulse width [ms] with the injector's flow
+    fuel_mg: str = "fuel_mg"
+    pulse_width_ms: str = ""
+    injector_flow_mg_per_ms: float = 0.0
+    injector_dead_time_ms: float = 0.0
+    #: intake-valve open duration: one channel per cylinder (cylinder-number order) ...
+    ivo_duration: list[str] = _list("ivo_duration_1", "ivo_duration_2", "ivo_duration_3", "ivo_duration_4")
+    #: ... or one channel holding the current cylinder's value (used when set)
+    ivo_duration_current: str = ""
+    #: optional true A/F per cylinder (simulations, per-runner sensors), cylinder order
+    afr_cylinder: list[str] = _list()
+    #: commanded inputs (fuel, valve duration) are read this far before the event [deg CA];
+    #: 450 = the middle of the cylinder's intake stroke (intake TDC is 540 before exhaust BDC)
+    input_lead_deg: float = 450.0
+    #: a sensor sample farther than this from its neighbours is missing [s]; 0 = 3x the
+    #: channel's median sample interval
+    max_gap_s: float = 0.0
+
+
+def _validate_channels(cfg) -> None:
+    ch = cfg.channels
+    if not (ch.afr_sensor or ch.lambda_sensor):
+        raise _err("channels.afr_sensor/lambda_sensor", "one sensor channel must be named")
+    if ch.pulse_width_ms and not ch.injector_flow_mg_per_ms > 0:
+        raise _err("channels.injector_flow_mg_per_ms", "must be positive when channels.pulse_width_ms is used")
+    if not ch.ivo_duration_current and len(ch.ivo_duration) != cfg.engine.n_cyl:
+        raise _err("channels.ivo_duration", f"must name {cfg.engine.n_cyl} channels (engine.n_cyl), got {len(ch.ivo_duration)}")
+    if ch.afr_cylinder and len(ch.afr_cylinder) != cfg.engine.n_cyl:
+        raise _err("channels.afr_cylinder", f"must name {cfg.engine.n_cyl} channels or none, got {len(ch.afr_cylinder)}")
+    for key in ("input_lead_deg", "max_gap_s", "injector_dead_time_ms"):
+        if not _finite(f"channels.{key}", ch[key]) >= 0:
+            raise _err(f"channels.{key}", f"must be non-negative, got {ch[key]}")
+
+
+@dataclass
 class IdentifyConfig:
     """Parameter identification."""
 
@@ -228,6 +373,7 @@ class Config:
     reference: ReferenceEngineConfig = field(default_factory=ReferenceEngineConfig)
     observer: ObserverConfig = field(default_factory=ObserverConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
+    channels: ChannelMapConfig = field(default_factory=ChannelMapConfig)
 
 
 #: Named presets, merged over the schema defaults before the overrides.
@@ -279,7 +425,7 @@ def load_config(overrides: Sequence[str] = (), base: Mapping | DictConfig | None
     for item in dotlist:
         try:
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
-        except OmegaConfBaseException as exc:
+        except (OmegaConfBaseException, yaml.YAMLError) as exc:
             raise AfrjaxError(f"bad override {item!r}: {_one_line(exc)}") from None
     validate(cfg)
     OmegaConf.set_readonly(cfg, True)
@@ -375,6 +521,7 @@ def validate(cfg: DictConfig) -> None:
     _validate_reference(cfg)
     _validate_observer(cfg)
     _validate_identify(cfg)
+    _validate_channels(cfg)
     ss = sc.sensor_step
     _within([ss.ivo_duration_deg], lo, hi, "scenarios.sensor_step.ivo_duration_deg")
     if not -0.5 < _finite("scenarios.sensor_step.fuel_step", ss.fuel_step) < 0.5 or ss.fuel_step == 0:
