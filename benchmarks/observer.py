@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import math
 import os
-import resource
 import sys
 import time
 
@@ -47,6 +46,8 @@ from afrjax.observer import (FilterInit, initial_state, kalman_filter, kalman_fi
                              make_observer_model, steady_state_filter, steady_state_gains)
 from afrjax.plant.airflow import event_period_s  # noqa: E402
 from afrjax.plant.event_model import EventInputs, make_params, periodic_steady_state  # noqa: E402
+
+from ._util import peak_rss_mb, record  # noqa: E402
 
 FO = (1, 3, 4, 2)
 N_STATE = 5
@@ -169,15 +170,14 @@ def _record(job, n_events_total, afrjax_s, first, mb, fp_s, np_s, n_peer, flops,
     flop_rate, bandwidth = rates
     floor = min(flop_rate / flops, bandwidth / out_bytes)
     peer_s, numpy_s = fp_s * n_events_total, np_s * n_events_total
-    return {"job": job, "afrjax_s": afrjax_s, "peer_s": peer_s, "ratio": peer_s / afrjax_s,
-            "numpy_s": numpy_s, "ratio_numpy": numpy_s / afrjax_s, "first_call_s": first,
-            "peak_mem_mb": mb, "events": n_events_total,
-            "events_per_s": n_events_total / afrjax_s, "filterpy_events_per_s": 1 / fp_s,
-            "numpy_events_per_s": 1 / np_s, "peer_events": n_peer, "peer_extrapolated": True,
-            "flops_per_event": flops, "output_bytes_per_event": out_bytes,
-            "machine_gflops": flop_rate / 1e9, "machine_gb_s": bandwidth / 1e9,
-            "floor_events_per_s": floor, "fraction_of_floor": n_events_total / afrjax_s / floor,
-            "max_abs_diff_vs_peers": agree}
+    return record(job, afrjax_s, peer_s, numpy_s=numpy_s, ratio_numpy=numpy_s / afrjax_s,
+                  first_call_s=first, peak_mem_mb=mb, events=n_events_total,
+                  events_per_s=n_events_total / afrjax_s, filterpy_events_per_s=1 / fp_s,
+                  numpy_events_per_s=1 / np_s, peer_events=n_peer, peer_extrapolated=True,
+                  flops_per_event=flops, output_bytes_per_event=out_bytes,
+                  machine_gflops=flop_rate / 1e9, machine_gb_s=bandwidth / 1e9,
+                  floor_events_per_s=floor, fraction_of_floor=n_events_total / afrjax_s / floor,
+                  max_abs_diff_vs_peers=agree)
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -230,7 +230,7 @@ def run(quick: bool = False) -> list[dict]:
     agree = float(np.abs(np.asarray(mean_ss[:, -1]) - np.asarray(mean_b[:, -1])).max())
     records.append(_record(f"{n_logs} logs x {n_batch} events, steady-state gains", total, t, first,
                            mb, fp_s, np_s, n_peer, FLOPS_STEADY, 8 * N_STATE, rates, agree))
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    peak = peak_rss_mb()
     for r in records:
         r["process_peak_rss_mb"] = peak
     return records

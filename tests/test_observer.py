@@ -507,7 +507,10 @@ def test_segments_masks_truth_and_settling():
     assert list(settling_cycles(err, [(0, 20), (20, 40)], 4, 0.01)) == [3.0, 3.0]
     assert math.isnan(settling_cycles(np.full(8, 0.5), [(0, 8)], 4, 0.01)[0])
     perfect = estimation_errors(true, log.afr_cylinder, log)
-    assert perfect.steady_max == 0 and perfect.overall_max == 0
+    assert perfect.steady_max == perfect.overall_max == 0 and perfect.steady_max_vs_mean < 1e-14
+    off = estimation_errors(true * 1.002, log.afr_cylinder, log)  # 0.2 % everywhere
+    np.testing.assert_allclose([off.steady_max, off.steady_max_vs_mean, off.overall_max], 0.002)
+    assert off.steady_max_exhausting == 0
 
 
 # --- Config and command line -----------------------------------------------------------------

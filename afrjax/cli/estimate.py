@@ -98,7 +98,8 @@ def run(args) -> int:
         e = estimation_errors(est.afr_est, est.afr_cylinder_est, log, settle_tol=o.settle_tol)
         settle = ", ".join("never" if not np.isfinite(s) else f"{s:g}" for s in e.settling_cycles)
         print(f"max relative error: steady state {_pct(e.steady_max)} (exhausting cylinder "
-              f"{_pct(e.steady_max_exhausting)}), overall {_pct(e.overall_max)}; "
+              f"{_pct(e.steady_max_exhausting)}; against the steady windows' mean true A/F "
+              f"{_pct(e.steady_max_vs_mean)}), overall {_pct(e.overall_max)}; "
               f"{len(e.segments)} segments, settling to {100 * o.settle_tol:g} % after "
               f"[{settle}] cycles")
     return 0

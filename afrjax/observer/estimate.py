@@ -16,6 +16,10 @@
   ``afr_cylinder`` of its latest exhaust event (held between its events). The
   *settling time* of a segment is the number of cycles from its start after which that
   error stays below ``settle_tol`` until the segment ends.
+
+  Where the true A/F scatters from cycle to cycle (the reference engine), no observer can
+  follow the per-event truth; ``steady_max_vs_mean`` scores the estimates against each
+  cylinder's mean true A/F over each steady-state window instead.
 """
 from __future__ import annotations
 
@@ -221,6 +225,8 @@ class ErrorSummary(NamedTuple):
 
     **Fields:** ``steady_max``: all cylinders, steady-state events; ``steady_max_exhausting``:
     the exhausting cylinder's estimate against ``afr_cylinder``, steady-state events;
+    ``steady_max_vs_mean``: all cylinders, steady-state events, against each cylinder's mean
+    true A/F over the window;
     ``overall_max`` / ``overall_max_exhausting``: the same over all events;
     ``settling_cycles``: shape (n_segments,), NaN where a segment never settles;
     ``segments``: the ``(start, stop)`` ranges; ``settle_tol``.
@@ -228,6 +234,7 @@ class ErrorSummary(NamedTuple):
 
     steady_max: float
     steady_max_exhausting: float
+    steady_max_vs_mean: float
     overall_max: float
     overall_max_exhausting: float
     settling_cycles: np.ndarray
@@ -270,5 +277,13 @@ def estimation_errors(afr_est, afr_cylinder_est, log, *, fraction: float = 0.5,
     rel_exh = np.abs(np.asarray(afr_cylinder_est) - log.afr_cylinder) / np.abs(log.afr_cylinder)
     worst = np.nanmax(rel, axis=1)
     fmax = lambda x: float(np.nanmax(x)) if np.size(x) else math.nan
-    return ErrorSummary(fmax(rel[mask]), fmax(rel_exh[mask]), fmax(rel), fmax(rel_exh),
-                        settling_cycles(worst, segments, n_cyl, settle_tol), segments, settle_tol)
+    vs_mean = []
+    for start, stop in segments:
+        window = np.nonzero(mask[start:stop])[0] + start
+        if window.size:
+            mean = np.nanmean(true[window], axis=0)
+            vs_mean.append(np.abs(np.asarray(afr_est)[window] - mean) / np.abs(mean))
+    return ErrorSummary(fmax(rel[mask]), fmax(rel_exh[mask]),
+                        fmax(np.concatenate(vs_mean)) if vs_mean else math.nan, fmax(rel),
+                        fmax(rel_exh), settling_cycles(worst, segments, n_cyl, settle_tol),
+                        segments, settle_tol)
