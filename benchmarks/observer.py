@@ -9,7 +9,9 @@ Jobs (``--quick``: smaller):
 - 1024 logs x 10,000 events: :func:`afrjax.observer.kalman_filter_batch` with a
   covariance per log (the general case: NaN patterns and gates of their own), the same
   with one shared sampling mask (exact; the covariance recursion runs once), and the
-  steady-state-gain filter; the batch jobs return the filtered means.
+  steady-state-gain filter; the batch jobs return the filtered means, shape
+  (n_logs, n_events, n_state), and the last two once more in the filter's own layout
+  (n_events, n_state, n_logs), which saves the final transpose (a third of the time).
 
 Peers, in the same process on the same data, run on a subset of the events (filterpy would
 take far too long on 10 million): ``filterpy.kalman.KalmanFilter`` (``predict``/``update``
@@ -225,11 +227,23 @@ def run(quick: bool = False) -> list[dict]:
     records.append(_record(f"{n_logs} logs x {n_batch} events, full filter (shared sampling mask)",
                            total, t, first, mb, fp_s, np_s, n_peer,
                            FLOPS_STEADY + FLOPS_FULL / n_logs, 8 * N_STATE, rates, agree))
-    (mean_ss, t, first, mb) = _time(lambda y, m: steady_state_filter(
-        model, steady_state_gains(model, cycle), y, phb, m).mean, (Yb, inits.mean), repeats)
+    steady = lambda y, m: steady_state_filter(model, steady_state_gains(model, cycle), y, phb, m).mean
+    (mean_ss, t, first, mb) = _time(steady, (Yb, inits.mean), repeats)
     agree = float(np.abs(np.asarray(mean_ss[:, -1]) - np.asarray(mean_b[:, -1])).max())
     records.append(_record(f"{n_logs} logs x {n_batch} events, steady-state gains", total, t, first,
                            mb, fp_s, np_s, n_peer, FLOPS_STEADY, 8 * N_STATE, rates, agree))
+    # the same two with the means kept in the filter's own layout (n_events, n_state, n_logs):
+    # moving the log axis back cancels the transpose to (n_logs, n_events, n_state)
+    events_major = lambda f: (lambda y, i: jnp.moveaxis(f(y, i), 0, -1))
+    for name, fn, arg, ref, flops in [
+            ("full filter (shared sampling mask)",
+             lambda y, i: kalman_filter_batch(model, y, phb, i, mask=mask).mean, shared, mean_s,
+             FLOPS_STEADY + FLOPS_FULL / n_logs),
+            ("steady-state gains", steady, inits.mean, mean_ss, FLOPS_STEADY)]:
+        (out, t, first, mb) = _time(events_major(fn), (Yb, arg), repeats)
+        agree = float(np.abs(np.moveaxis(np.asarray(out), -1, 0) - np.asarray(ref)).max())
+        records.append(_record(f"{n_logs} logs x {n_batch} events, {name}, means (events, state, logs)",
+                               total, t, first, mb, fp_s, np_s, n_peer, flops, 8 * N_STATE, rates, agree))
     peak = peak_rss_mb()
     for r in records:
         r["process_peak_rss_mb"] = peak
@@ -239,10 +253,10 @@ def run(quick: bool = False) -> list[dict]:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     records = run(quick="--quick" in argv)
-    print(f"{'job':<66} {'afrjax_s':>9} {'ev/s':>9} {'fp ratio':>9} {'np ratio':>9} {'floor ev/s':>10} "
+    print(f"{'job':<90} {'afrjax_s':>9} {'ev/s':>9} {'fp ratio':>9} {'np ratio':>9} {'floor ev/s':>10} "
           f"{'of floor':>8} {'first_s':>7}")
     for r in records:
-        print(f"{r['job']:<66} {r['afrjax_s']:9.4f} {r['events_per_s']:9.3g} {r['ratio']:9.0f} "
+        print(f"{r['job']:<90} {r['afrjax_s']:9.4f} {r['events_per_s']:9.3g} {r['ratio']:9.0f} "
               f"{r['ratio_numpy']:9.1f} {r['floor_events_per_s']:10.3g} {r['fraction_of_floor']:8.3f} "
               f"{r['first_call_s']:7.2f}")
     r0 = records[0]
