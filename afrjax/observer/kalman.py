@@ -49,7 +49,7 @@ class FilterResult(NamedTuple):
     - ``mean``: shape (n_events, n_state), filtered means ``E[z(k) | y(0..k)]``.
     - ``cov``: shape (n_events, n_state, n_state) (``cov="full"``), (n_events, n_state)
       (``"diag"``: the variances) or None (``"none"``).
-    - ``innovation``: shape (n_events,), ``y(k) - H m-(k)`` [A/F]; NaN where the sample is.
+    - ``innovation``: shape (n_events,), ``y(k) - H m-(k)`` [A/F]; NaN where the sample is missing.
     - ``innovation_var``: shape (n_events,), ``S(k)`` [(A/F)^2].
     - ``accepted``: shape (n_events,), bool: the sample updated the state.
     - ``n_rejected``: shape (), int32: valid samples rejected by the gate.
