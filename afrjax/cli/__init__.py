@@ -7,6 +7,7 @@ no traceback; warnings print as one line each.
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 import warnings
@@ -69,3 +70,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("afrjax: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. ``afrjax simulate ... | head``
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return 0
