@@ -345,6 +345,43 @@ def _validate_channels(cfg) -> None:
 
 
 @dataclass
+class ExperimentConfig:
+    """Settings of the experiment scripts (experiments/*.py) beyond the model's own."""
+
+    #: noise_sweep: sensor noise levels [A/F] and sensor time constants [s], crossed
+    noise_stds: list[float] = _list(0.0, 0.01, 0.02, 0.05, 0.1)
+    time_constants_s: list[float] = _list(0.01, 0.03, 0.05, 0.1, 0.2)
+    #: fig4_airflow_fit: valve durations of the bench points [deg CA], cycles per point,
+    #: relative noise of the bench's air-mass measurement (std)
+    airflow_points_deg: list[float] = _list(*[120.0 + 10.0 * i for i in range(15)])
+    airflow_cycles: int = 40
+    airflow_meter_noise: float = 0.01
+    #: number of identification data sets / engines where an experiment repeats a run
+    n_repeats: int = 4
+
+
+def _validate_experiment(cfg) -> None:
+    x = cfg.experiment
+    for key in ("noise_stds", "time_constants_s", "airflow_points_deg"):
+        if not x[key]:
+            raise _err(f"experiment.{key}", "must not be empty")
+    if any(not _finite("experiment.noise_stds", v) >= 0 for v in x.noise_stds):
+        raise _err("experiment.noise_stds", f"must be non-negative, got {list(x.noise_stds)}")
+    if any(not _finite("experiment.time_constants_s", v) > 0 for v in x.time_constants_s):
+        raise _err("experiment.time_constants_s", f"must be positive, got {list(x.time_constants_s)}")
+    lo, hi = _range(cfg.engine.airflow_range_deg, "engine.airflow_range_deg")
+    _within(x.airflow_points_deg, lo, hi, "experiment.airflow_points_deg")
+    if len(set(x.airflow_points_deg)) < 4:
+        raise _err("experiment.airflow_points_deg", "needs at least 4 distinct durations for a cubic")
+    if x.airflow_cycles < 4:
+        raise _err("experiment.airflow_cycles", f"must be at least 4, got {x.airflow_cycles}")
+    if not _finite("experiment.airflow_meter_noise", x.airflow_meter_noise) >= 0:
+        raise _err("experiment.airflow_meter_noise", f"must be non-negative, got {x.airflow_meter_noise}")
+    if x.n_repeats < 1:
+        raise _err("experiment.n_repeats", f"must be at least 1, got {x.n_repeats}")
+
+
+@dataclass
 class IdentifyConfig:
     """Parameter identification."""
 
@@ -374,6 +411,7 @@ class Config:
     observer: ObserverConfig = field(default_factory=ObserverConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
     channels: ChannelMapConfig = field(default_factory=ChannelMapConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
 
 
 #: Named presets, merged over the schema defaults before the overrides.
@@ -522,6 +560,7 @@ def validate(cfg: DictConfig) -> None:
     _validate_observer(cfg)
     _validate_identify(cfg)
     _validate_channels(cfg)
+    _validate_experiment(cfg)
     ss = sc.sensor_step
     _within([ss.ivo_duration_deg], lo, hi, "scenarios.sensor_step.ivo_duration_deg")
     if not -0.5 < _finite("scenarios.sensor_step.fuel_step", ss.fuel_step) < 0.5 or ss.fuel_step == 0:

@@ -1,0 +1,70 @@
+"""Figures (matplotlib, Agg): each readable on its own, with title, units and legend."""
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def airflow_fit_figure(d, measured, coeffs, *, true=None, label="bench points", title=None):
+    """Air mass flow against valve duration with the fitted cubic (the paper's Fig. 4)."""
+    fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(6.5, 6), sharex=True,
+                                     gridspec_kw={"height_ratios": [3, 1.2]})
+    grid = np.linspace(min(d), max(d), 300)
+    ax.plot(d, measured, "o", label=label)
+    ax.plot(grid, np.polyval(coeffs, grid), "-", label="least-squares cubic")
+    if true is not None:
+        ax.plot(d, true, "k:", lw=1, label="engine's true curve")
+    ax.set_ylabel("air mass flow [kg/h]")
+    ax.set_title(title or "Air mass flow against intake-valve open duration")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    rel = 100 * (np.polyval(coeffs, d) - measured) / measured
+    ax_err.bar(d, rel, width=(max(d) - min(d)) / len(d) * 0.6)
+    ax_err.axhline(0, color="k", lw=0.5)
+    ax_err.set_xlabel("intake-valve open duration [deg CA]")
+    ax_err.set_ylabel("fit error [%]")
+    ax_err.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def estimation_figure(time_s, afr_true, estimates: dict, firing_order, *, ivo=None, title=None):
+    """Per cylinder: true and estimated A/F over time (the paper's Fig. 5).
+
+    ``afr_true``: (n_events, n_cyl) true A/F of each cylinder (latest cycle), cylinder order;
+    ``estimates``: label -> (n_events, n_cyl); ``ivo``: optional (n_events, n_cyl) durations.
+    """
+    n_cyl = afr_true.shape[1]
+    rows = n_cyl + (1 if ivo is not None else 0)
+    fig, axes = plt.subplots(rows, 1, figsize=(8, 1.9 * rows + 0.6), sharex=True)
+    axes = np.atleast_1d(axes)
+    i0 = 0
+    if ivo is not None:
+        for c in range(n_cyl):
+            axes[0].plot(time_s, ivo[:, c], label=f"#{c + 1}")
+        axes[0].set_ylabel("IVO duration\n[deg CA]")
+        axes[0].legend(ncol=n_cyl, fontsize=8, loc="upper right")
+        axes[0].set_title(title or "Individual-cylinder A/F: true and estimated")
+        i0 = 1
+    styles = ["-", "--", "-.", ":"]
+    for c in range(n_cyl):
+        ax = axes[i0 + c]
+        ax.plot(time_s, afr_true[:, c], "k-", lw=1.2, label="true")
+        for j, (label, est) in enumerate(estimates.items()):
+            ax.plot(time_s, est[:, c], styles[j % 4], lw=1, label=label)
+        ax.set_ylabel(f"cyl. #{c + 1}\nA/F [-]")
+        ax.grid(alpha=0.3)
+        if c == 0:
+            ax.legend(ncol=1 + len(estimates), fontsize=8, loc="upper right")
+    if ivo is None:
+        axes[0].set_title(title or "Individual-cylinder A/F: true and estimated")
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    return fig
+
+
+def close(fig) -> None:
+    plt.close(fig)
