@@ -157,17 +157,96 @@ def _validate_observer(cfg) -> None:
         raise _err("observer.model", f"must be 'augmented', 'paper' or 'periodic', got {cfg.observer.model!r}")
 
 
+IDENTIFY_OBJECTIVES = ("auto", "steady", "simulate", "observer")
+IDENTIFY_STRATEGIES = ("rand1", "best1")
+IDENTIFY_VARIANTS = ("auto", "model", "sensor-step")
+IDENTIFY_SAMPLERS = ("fast", "evosax")
+
+
 @dataclass
 class IdentifyConfig:
-    """Parameter identification."""
+    """Parameter identification (paper section 3.2): DE through evosax, then a polish."""
 
+    #: "auto" (sensor-step if the log's metadata says so, else model), "model" (K and c,
+    #: with fit_sensor also the sensor) or "sensor-step" (the sensor's lag and delay)
+    variant: str = "auto"
+    #: also fit the sensor's time constant and delay (all 10 parameters jointly)
+    fit_sensor: bool = False
+    #: "auto" (steady if the log has sets and the sensor is known, else simulate),
+    #: "steady" (closed-form periodic steady state of the settled sets), "simulate" (the
+    #: whole log through the event model) or "observer" (the filter's prediction error)
+    objective: str = "auto"
+    #: fraction of each steady set skipped at its start while the sensor settles
+    settle_fraction: float = 0.5
+    #: DE population size (at least 4)
     population_size: int = 64
+    #: DE generations
     generations: int = 300
+    #: generations per compiled chunk (the progress bar moves once per chunk)
+    chunk_generations: int = 50
+    #: "rand1" (DE/rand/1, the paper's eq. 18) or "best1" (DE/best/1)
+    strategy: str = "rand1"
+    #: DE differential weight F
+    differential_weight: float = 0.7
+    #: DE crossover rate CR
+    crossover_rate: float = 0.9
+    #: "fast" (evosax's DE with an O(P) ask) or "evosax" (evosax's own ask, O(P^2))
+    de_sampler: str = "fast"
+    #: independent DE runs (seeds); the spread across them is reported
+    n_seeds: int = 4
+    #: Levenberg-Marquardt polish from the DE best
+    polish: bool = True
+    polish_steps: int = 30
+    #: search bounds
+    K_bounds: list[float] = _list(-0.2, 0.2)
+    time_constant_bounds_s: list[float] = _list(0.005, 0.3)
+    delay_bounds_events: list[float] = _list(0.0, 6.0)
+    #: per-phase RLS taps (c_phase) when the log has afr_cylinder
+    rls: bool = True
+    #: relative singular value below which a direction counts as not determined
+    rank_rtol: float = 1e-7
+    #: condition number above which the problem counts as badly conditioned
+    condition_warn: float = 1e6
+    #: show a progress bar
+    progress: bool = True
 
 
 def _validate_identify(cfg) -> None:
-    if cfg.identify.population_size < 4:
-        raise _err("identify.population_size", f"must be at least 4 (DE), got {cfg.identify.population_size}")
+    i = cfg.identify
+    for key, value, allowed in (("objective", i.objective, IDENTIFY_OBJECTIVES),
+                                ("strategy", i.strategy, IDENTIFY_STRATEGIES),
+                                ("variant", i.variant, IDENTIFY_VARIANTS),
+                                ("de_sampler", i.de_sampler, IDENTIFY_SAMPLERS)):
+        if value not in allowed:
+            raise _err(f"identify.{key}", f"must be one of {', '.join(allowed)}, got {value!r}")
+    if i.population_size < 4:
+        raise _err("identify.population_size", f"must be at least 4 (DE), got {i.population_size}")
+    for key in ("generations", "chunk_generations", "n_seeds"):
+        if i[key] < 1:
+            raise _err(f"identify.{key}", f"must be at least 1, got {i[key]}")
+    if i.polish_steps < 0:
+        raise _err("identify.polish_steps", f"must be non-negative, got {i.polish_steps}")
+    if not 0.0 <= _finite("identify.settle_fraction", i.settle_fraction) < 1.0:
+        raise _err("identify.settle_fraction", f"must lie in [0, 1), got {i.settle_fraction}")
+    if not 0.0 < _finite("identify.differential_weight", i.differential_weight) <= 2.0:
+        raise _err("identify.differential_weight", f"must lie in (0, 2], got {i.differential_weight}")
+    if not 0.0 <= _finite("identify.crossover_rate", i.crossover_rate) <= 1.0:
+        raise _err("identify.crossover_rate", f"must lie in [0, 1], got {i.crossover_rate}")
+    lo, _ = _range(i.K_bounds, "identify.K_bounds")
+    if lo <= -1.0:
+        raise _err("identify.K_bounds", f"must lie above -1 (no air), got {list(i.K_bounds)}")
+    lo, _ = _range(i.time_constant_bounds_s, "identify.time_constant_bounds_s")
+    if lo <= 0:
+        raise _err("identify.time_constant_bounds_s", f"must be positive, got {list(i.time_constant_bounds_s)}")
+    lo, hi = _range(i.delay_bounds_events, "identify.delay_bounds_events")
+    if lo < 0 or hi > cfg.sensor.max_delay_events:
+        raise _err("identify.delay_bounds_events",
+                   f"must lie in [0, sensor.max_delay_events={cfg.sensor.max_delay_events}], "
+                   f"got {list(i.delay_bounds_events)}")
+    if not 0 < _finite("identify.rank_rtol", i.rank_rtol) < 1:
+        raise _err("identify.rank_rtol", f"must lie in (0, 1), got {i.rank_rtol}")
+    if not _finite("identify.condition_warn", i.condition_warn) > 1:
+        raise _err("identify.condition_warn", f"must be above 1, got {i.condition_warn}")
 
 
 @dataclass

@@ -12,7 +12,7 @@ import warnings
 
 from ..errors import AfrjaxError, AfrjaxWarning
 
-COMMANDS = ("simulate", "demo")
+COMMANDS = ("simulate", "identify", "demo")
 
 
 def _showwarning(message, category, filename, lineno, file=None, line=None):

@@ -1,0 +1,212 @@
+"""Identification data from event logs: steady-state sets and transient logs, as pytrees.
+
+:class:`SteadyData` keeps, per steady set and exhaust phase, the mean and the count of the
+settled sensor samples and the phase's inputs, plus the within-phase scatter. Because the
+model is periodic in a settled set, the sum of squared errors over the set's samples is
+``sum_p n_p (mean_p - yhat_p)^2 + sum_p sum_k (y_k - mean_p)^2``: the objective is exact
+from these few numbers, and costs one closed-form steady state per set.
+
+:class:`TransientData` keeps the whole log for the simulation objective (a missing sample
+has weight 0).
+
+Several data sets of different sizes are padded to one shape by :func:`stack_data` (padding
+carries zero weight), so they can be searched in one vmapped call.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..data.eventlog import EventLog
+from ..errors import AfrjaxError
+from ..plant.event_model import EventInputs
+
+
+class SteadyData(NamedTuple):
+    """Settled steady-state sets (a pytree; leaves may carry a batch axis).
+
+    **Fields:**
+    - ``cycle_inputs``: :class:`EventInputs`, each shape (n_sets, n_cyl): the inputs of the
+      events of phase ``p = event mod n_cyl`` of each set (their per-phase means).
+    - ``afr_mean``: shape (n_sets, n_cyl), mean settled sensor reading per phase [A/F].
+    - ``count``: shape (n_sets, n_cyl), number of settled, non-missing samples per phase.
+    - ``scatter``: shape (), sum of squared deviations of the samples from their phase mean.
+    - ``n_samples``: shape (), total number of samples used.
+    """
+
+    cycle_inputs: EventInputs
+    afr_mean: jax.Array
+    count: jax.Array
+    scatter: jax.Array
+    n_samples: jax.Array
+
+
+class TransientData(NamedTuple):
+    """A whole log for the simulation objective (a pytree).
+
+    **Fields:** ``inputs``: :class:`EventInputs`, each shape (n_events,);
+    ``afr_sensor``: shape (n_events,), missing samples set to 0; ``weight``: shape
+    (n_events,), 1 for a used sample, 0 for a missing or padded one; ``n_samples``: shape ().
+    """
+
+    inputs: EventInputs
+    afr_sensor: jax.Array
+    weight: jax.Array
+    n_samples: jax.Array
+
+
+@dataclass(frozen=True)
+class DataInfo:
+    """What :func:`steady_data` / :func:`transient_data` found (plain Python, not traced)."""
+
+    kind: str
+    n_events: int
+    n_samples: int
+    n_sets: int = 0
+    set_ids: tuple[int, ...] = ()
+    settle_events: tuple[int, ...] = ()
+    min_set_events: int = 0
+    warnings: list[str] = field(default_factory=list)
+
+
+def _check_log(log: EventLog, min_events: int) -> None:
+    if log.n_events < min_events:
+        raise AfrjaxError(f"{log.source}: too few events for identification ({log.n_events}; "
+                          f"need at least {min_events})")
+
+
+def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
+                ) -> tuple[SteadyData, DataInfo]:
+    """Per-set, per-phase statistics of the settled part of each steady set.
+
+    **Arguments:** ``log``: an :class:`EventLog` with a ``set`` column; ``settle_fraction``:
+    the fraction of each set's events (from its start) skipped while the sensor settles.
+
+    **Returns:** ``(SteadyData, DataInfo)``. A set with less than one settled cycle with a
+    sample in every phase is left out; none left gives a one-line :class:`AfrjaxError`.
+    """
+    n_cyl = log.n_cyl
+    _check_log(log, 2 * n_cyl)
+    if not 0.0 <= settle_fraction < 1.0:
+        raise AfrjaxError(f"settle_fraction must lie in [0, 1), got {settle_fraction}")
+    if log.set is None:
+        raise AfrjaxError(f"{log.source}: no steady sets (no 'set' column); use "
+                          f"identify.objective=simulate for a transient log")
+    set_col = np.asarray(log.set)
+    starts = np.concatenate([[0], np.nonzero(np.diff(set_col))[0] + 1])
+    stops = np.concatenate([starts[1:], [log.n_events]])
+    phase = np.asarray(log.event) % n_cyl
+    y = np.asarray(log.afr_sensor, dtype=float)
+    cols = (log.ivo_duration_deg, log.fuel_mg, log.speed_rpm)
+    cyl0 = np.asarray(log.cylinder) - 1
+    inputs, means, counts, ids, skips, lengths = [], [], [], [], [], []
+    scatter = 0.0
+    warn: list[str] = []
+    unsteady = []
+    for a, b in zip(starts, stops):
+        n_skip = int(np.ceil(settle_fraction * (b - a)))
+        sl = slice(a + n_skip, b)
+        ph, ys = phase[sl], y[sl]
+        ok = ~np.isnan(ys)
+        cnt = np.bincount(ph[ok], minlength=n_cyl).astype(float)
+        if (b - a - n_skip) < n_cyl or np.any(cnt == 0):
+            continue
+        mean = np.bincount(ph[ok], weights=ys[ok], minlength=n_cyl) / cnt
+        scatter += float(np.sum((ys[ok] - mean[ph[ok]]) ** 2))
+        ph_all = phase[a:b]
+        row, spread = [], 0.0
+        for col in cols:
+            v = np.asarray(col[a:b], dtype=float)
+            m = np.bincount(ph_all, weights=v, minlength=n_cyl) / np.bincount(ph_all, minlength=n_cyl)
+            spread = max(spread, float(np.max(np.abs(v - m[ph_all]) / np.abs(m[ph_all]))))
+            row.append(m)
+        if spread > 1e-6:
+            unsteady.append((int(set_col[a]), spread))
+        cyl = np.zeros(n_cyl, dtype=np.int32)
+        cyl[ph_all] = cyl0[a:b]
+        inputs.append((cyl, *row))
+        means.append(mean)
+        counts.append(cnt)
+        ids.append(int(set_col[a]))
+        skips.append(n_skip)
+        lengths.append(int(b - a))
+    if not ids:
+        raise AfrjaxError(f"{log.source}: no steady sets with a settled cycle (settle_fraction="
+                          f"{settle_fraction:g} of each set is skipped; sets need at least "
+                          f"{n_cyl} settled events with a sample in every phase)")
+    if unsteady:
+        sid, spread = max(unsteady, key=lambda t: t[1])
+        warn.append(f"{len(unsteady)} set(s) are not steady: their inputs vary within a phase "
+                    f"(worst: set {sid}, {spread:.2g} relative); their per-phase means are used")
+    f = lambda x: jnp.asarray(np.asarray(x), dtype=dtype if dtype is not None else jnp.result_type(float))
+    cyl, ivo, fuel, speed = (np.stack([r[i] for r in inputs]) for i in range(4))
+    n_samples = int(np.sum(counts))
+    data = SteadyData(EventInputs(jnp.asarray(cyl, jnp.int32), f(ivo), f(fuel), f(speed)),
+                      f(means), f(counts), f(scatter), f(n_samples))
+    info = DataInfo("steady", log.n_events, n_samples, len(ids), tuple(ids), tuple(skips),
+                    min(lengths), warn)
+    return data, info
+
+
+def transient_data(log: EventLog, *, dtype=None) -> tuple[TransientData, DataInfo]:
+    """The whole log for the simulation objective. **Returns:** ``(TransientData, DataInfo)``."""
+    n_cyl = log.n_cyl
+    _check_log(log, 2 * n_cyl)
+    y = np.asarray(log.afr_sensor, dtype=float)
+    ok = ~np.isnan(y)
+    if ok.sum() < n_cyl:
+        raise AfrjaxError(f"{log.source}: too few sensor samples ({int(ok.sum())}) for identification")
+    f = lambda x: jnp.asarray(np.asarray(x), dtype=dtype if dtype is not None else jnp.result_type(float))
+    inputs = log.inputs(dtype)
+    data = TransientData(inputs, f(np.where(ok, y, 0.0)), f(ok.astype(float)), f(int(ok.sum())))
+    n_sets = 0 if log.set is None else len(np.unique(log.set))
+    return data, DataInfo("transient", log.n_events, int(ok.sum()), n_sets)
+
+
+def _pad_axis(x, n: int, axis: int, mode: str):
+    x = np.asarray(x)
+    extra = n - x.shape[axis]
+    if extra == 0:
+        return x
+    if mode == "zero":
+        pad = np.zeros(x.shape[:axis] + (extra,) + x.shape[axis + 1:], x.dtype)
+    elif mode == "last":  # the last entry again (valid inputs; their weight is 0)
+        pad = np.take(x, np.full(extra, x.shape[axis] - 1), axis=axis)
+    else:  # "repeat": the first entries again
+        pad = np.take(x, np.arange(extra) % x.shape[axis], axis=axis)
+    return np.concatenate([x, pad], axis=axis)
+
+
+def stack_data(datas: list) -> SteadyData | TransientData:
+    """Stack data sets of one kind along a new leading axis, padding to the largest.
+
+    Steady sets are padded with copies of the first sets with count 0; transient logs at
+    the end with their last event repeated, weight 0 (the model is causal, so the padding
+    does not change the predictions at the used samples).
+    """
+    if not datas:
+        raise AfrjaxError("no data sets to stack")
+    kinds = {type(d) for d in datas}
+    if len(kinds) != 1:
+        raise AfrjaxError("cannot stack steady and transient data sets together")
+    d0 = datas[0]
+    if isinstance(d0, SteadyData):
+        n = max(d.afr_mean.shape[0] for d in datas)
+        def pad(d):
+            ci = EventInputs(*(_pad_axis(x, n, 0, "repeat") for x in d.cycle_inputs))
+            return SteadyData(ci, _pad_axis(d.afr_mean, n, 0, "repeat"),
+                              _pad_axis(d.count, n, 0, "zero"), np.asarray(d.scatter),
+                              np.asarray(d.n_samples))
+    else:
+        n = max(d.afr_sensor.shape[0] for d in datas)
+        def pad(d):
+            ins = EventInputs(*(_pad_axis(x, n, 0, "last") for x in d.inputs))
+            return TransientData(ins, _pad_axis(d.afr_sensor, n, 0, "zero"),
+                                 _pad_axis(d.weight, n, 0, "zero"), np.asarray(d.n_samples))
+    padded = [pad(d) for d in datas]
+    return jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *padded)
+

@@ -1,0 +1,223 @@
+"""Identifiability at the optimum: Fisher information ``J^T J``, rank, conditioning, errors.
+
+The residuals are differentiated (``jax.jacfwd``) in the natural parameters
+``(K, c[, time_constant_s, delay_events])``, with ``c`` moved only within ``sum c = 1``
+(an orthonormal basis of the sum-zero directions). After scaling each column to unit norm,
+the singular values of ``J`` give
+
+- the **rank**: directions with ``s_i / s_max <= rank_rtol`` are *not determined* by the
+  data -- moving the parameters along them leaves the fit unchanged;
+- the **condition number** ``s_max / s_min``: above ``condition_warn`` the weakest
+  directions are *poorly determined*;
+- **standard errors** from ``sigma^2 (J^T J)^+`` with ``sigma^2 = SSE / (N - rank)``; a
+  parameter that moves along an undetermined direction gets none (``None``).
+
+Each undetermined or poorly determined direction is named in words as a parameter
+combination (e.g. ``c_1 - c_2 + c_3 - c_4``), with the known structural reasons:
+
+- ``tustin``: ``S(-1) = 0``, the alternating pattern in firing order never reaches the
+  sensor; in steady state ``c_1 - c_2 + c_3 - c_4`` is then not determined.
+- steady-state sets only determine the mean level and ``H(z) = M(z) D(z) S(z)`` at
+  ``z = i`` and ``z = -1`` (three real numbers), so the three free taps and the sensor's
+  time constant and delay cannot all be fitted from them.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..plant.event_model import EventModelParams
+from .objective import ObjectiveSpec, get_objective, residuals
+from .space import SpaceLayout
+
+
+@dataclass
+class Identifiability:
+    """What the data determine at the optimum (plain Python / numpy).
+
+    **Fields:** ``names``: natural parameter names; ``std_errors``: name -> standard error
+    or ``None`` (not determined); ``rank`` of the ``n_free`` free directions (``c`` has
+    ``n_taps - 1``); ``condition_number`` (column-scaled); ``singular_values`` (scaled,
+    relative to the largest); ``sigma``: residual standard deviation [A/F];
+    ``undetermined`` / ``poorly_determined``: the combinations in words; ``warnings``.
+    """
+
+    names: tuple[str, ...]
+    std_errors: dict[str, float | None]
+    rank: int
+    n_free: int
+    condition_number: float
+    singular_values: list[float]
+    sigma: float
+    undetermined: list[str] = field(default_factory=list)
+    poorly_determined: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {"rank": self.rank, "n_free": self.n_free,
+                "condition_number": _json_float(self.condition_number),
+                "singular_values": [_json_float(s) for s in self.singular_values],
+                "sigma_afr": _json_float(self.sigma), "undetermined": list(self.undetermined),
+                "poorly_determined": list(self.poorly_determined)}
+
+
+def _json_float(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def sum_zero_basis(m: int) -> np.ndarray:
+    """Orthonormal basis of ``{x in R^m : sum x = 0}``, shape (m, m - 1)."""
+    q, _ = np.linalg.qr(np.eye(m) - 1.0 / m)
+    return q[:, : m - 1] * np.sign(np.diag(q)[: m - 1])
+
+
+def _reduced_to_params(theta, base: EventModelParams, B, layout: SpaceLayout) -> EventModelParams:
+    n, m = layout.n_cyl, layout.n_taps
+    K = base.K + theta[:n]
+    c = base.c + B @ theta[n:n + m - 1]
+    T, d = base.time_constant_s, base.delay_events
+    if layout.fit_sensor:
+        T, d = T + theta[n + m - 1], d + theta[n + m]
+    return base._replace(K=K, c=c, time_constant_s=T, delay_events=d)
+
+
+@partial(jax.jit, static_argnames=("layout", "spec"))
+def jacobian_batch(base: EventModelParams, data, *, layout: SpaceLayout, spec: ObjectiveSpec):
+    """Residuals and their Jacobian in the reduced natural parameters, vmapped over a batch.
+
+    **Returns:** ``(r, J)``, shapes (B, M) and (B, M, n_free).
+    """
+    B = jnp.asarray(sum_zero_basis(layout.n_taps), base.c.dtype)
+    n_free = layout.dim
+
+    def one(p, d):
+        f = lambda th: residuals(_reduced_to_params(th, p, B, layout), d, spec)
+        th0 = jnp.zeros(n_free, p.c.dtype)
+        return f(th0), jax.jacfwd(f)(th0)
+
+    return jax.vmap(one)(base, data)
+
+
+def describe_combination(names, vec, *, tol: float = 0.05) -> str:
+    """A direction in parameter space as a combination in words, e.g. ``c_1 - c_2 + c_3``.
+
+    The vector is scaled so that its largest entry is 1 and its first significant entry is
+    positive; entries below ``tol`` (relative) are left out.
+    """
+    v = np.asarray(vec, dtype=float)
+    v = v / np.max(np.abs(v))
+    sig = np.nonzero(np.abs(v) >= tol)[0]
+    if v[sig[0]] < 0:
+        v = -v
+    terms = []
+    for i in sig:
+        a = v[i]
+        mag = "" if abs(abs(a) - 1.0) < 0.02 else f"{abs(a):.2f} "
+        sign = "-" if a < 0 else "+"
+        terms.append((sign, f"{mag}{names[i]}"))
+    text = terms[0][1] if terms[0][0] == "+" else f"-{terms[0][1]}"
+    for sign, t in terms[1:]:
+        text += f" {sign} {t}"
+    return text
+
+
+def _alternating(m: int) -> np.ndarray:
+    return np.array([(-1.0) ** j for j in range(m)])
+
+
+def fisher_analysis(r, J, names, to_natural, sse: float, n_samples: float, *,
+                    rank_rtol: float = 1e-7, condition_warn: float = 1e6,
+                    explain=None) -> Identifiability:
+    """Rank, conditioning, standard errors and warnings from a residual Jacobian.
+
+    **Arguments:** ``r``: shape (M,); ``J``: shape (M, n_free), in free coordinates;
+    ``names``: the natural parameters; ``to_natural``: shape (len(names), n_free), maps a
+    free-coordinate displacement to the natural parameters; ``sse``: the full sum of
+    squares; ``n_samples``; ``explain(v) -> str``: an optional cause for a direction ``v``
+    (natural coordinates), appended to its warning.
+    """
+    J = np.asarray(J, dtype=float)
+    Tm = np.asarray(to_natural, dtype=float)
+    col = np.linalg.norm(J, axis=0)
+    col_safe = np.where(col > 0, col, 1.0)
+    _, S, Vt = np.linalg.svd(J / col_safe, full_matrices=False)
+    S = np.where(np.isfinite(S), S, 0.0)
+    s_max = S[0] if S.size and S[0] > 0 else 1.0
+    rel = S / s_max
+    keep = rel > rank_rtol
+    rank = int(keep.sum())
+    cond = float(S[0] / S[-1]) if S[-1] > 0 else math.inf
+    sigma = math.sqrt(max(sse, 0.0) / max(n_samples - rank, 1.0))
+    V = Vt.T / col_safe[:, None]  # scaled -> free natural coordinates
+    cov = Tm @ ((V[:, keep] / S[keep] ** 2) @ V[:, keep].T * sigma ** 2) @ Tm.T
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    null_dirs = [Tm @ V[:, i] for i in np.nonzero(~keep)[0]]
+    involved = np.zeros(len(names), bool)
+    for v in null_dirs:
+        involved |= np.abs(v) > 1e-3 * np.max(np.abs(v))
+    std_errors = {nm: (None if involved[i] else float(se[i])) for i, nm in enumerate(names)}
+    weak = [i for i in np.nonzero(keep)[0] if S[0] / S[i] > condition_warn]
+    undetermined = [describe_combination(names, v) for v in null_dirs]
+    poorly = [describe_combination(names, Tm @ V[:, i]) for i in weak]
+    cause = (lambda v, steady: "") if explain is None else explain
+    warns: list[str] = []
+    for text, v in zip(undetermined, null_dirs):
+        warns.append(f"not identifiable: the data do not determine {text} (moving the parameters "
+                     f"along this direction leaves the fit unchanged); the identified values "
+                     f"along it are arbitrary{cause(v, True)}")
+    for text, i in zip(poorly, weak):
+        v = Tm @ V[:, i]
+        warns.append(f"badly conditioned (condition number {S[0] / S[i]:.3g}): {text} is poorly "
+                     f"determined by the data (one standard error moves the parameters by up "
+                     f"to {sigma / S[i] * np.max(np.abs(v)):.3g} along it){cause(v, False)}")
+    return Identifiability(tuple(names), std_errors, rank, J.shape[1], cond,
+                           [float(x) for x in rel], sigma, undetermined, poorly, warns)
+
+
+def analyse(r, J, data, *, layout: SpaceLayout, spec: ObjectiveSpec, rank_rtol: float = 1e-7,
+            condition_warn: float = 1e6, delay_events: float | None = None) -> Identifiability:
+    """:func:`fisher_analysis` of the event model's residuals ``r`` (M,) and Jacobian ``J``
+    (M, n_free) from :func:`jacobian_batch` (one batch entry), with the structural causes
+    (``delay_events``: the delay at the optimum, for the fractional-delay zero at z = -1)."""
+    r = np.asarray(r, dtype=float)
+    n, m = layout.n_cyl, layout.n_taps
+    names = layout.natural_names
+    Tm = np.zeros((len(names), layout.dim))
+    Tm[:n, :n] = np.eye(n)
+    Tm[n:n + m, n:n + m - 1] = sum_zero_basis(m)
+    if layout.fit_sensor:
+        Tm[n + m:, n + m - 1:] = np.eye(2)
+    obj = get_objective(spec.kind)
+    sse = float(np.sum(r * r) + np.asarray(obj.offset(data)))
+    n_samples = float(np.asarray(obj.n_samples(data)))
+    alt = _alternating(m)
+
+    def explain(v, undetermined: bool) -> str:
+        vc = v[n:n + m]
+        alternating = (np.linalg.norm(vc) > 0.5 * np.linalg.norm(v)
+                       and abs(vc @ alt) / (np.linalg.norm(vc) * np.linalg.norm(alt)) > 0.95)
+        half = delay_events is not None and abs(delay_events % 1.0 - 0.5) < 0.02
+        if not alternating or (spec.discretisation != "tustin" and not half):
+            return ""
+        why = ("with the tustin discretisation S(-1) = 0" if spec.discretisation == "tustin" else
+               f"with a delay of {delay_events:.3g} events (fractional part 0.5) D(-1) = 0")
+        if undetermined:
+            return (f"; cause: {why}, so the alternating pattern in firing order never reaches "
+                    f"the sensor in steady state")
+        return f"; cause: {why}, only the transients carry the alternating pattern in firing order"
+
+    out = fisher_analysis(r, J, names, Tm, sse, n_samples, rank_rtol=rank_rtol,
+                          condition_warn=condition_warn, explain=explain)
+    if spec.kind == "steady" and layout.fit_sensor:
+        out.warnings.insert(0, "steady-state sets determine only the mean level and "
+                               "H(z) = M(z) D(z) S(z) at z = i and z = -1 (three real numbers), "
+                               "so the taps c, time_constant_s and delay_events cannot all be "
+                               "fitted from them; use identify.objective=simulate (the "
+                               "transitions between sets) or a sensor-step log for the sensor")
+    return out

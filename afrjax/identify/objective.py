@@ -1,0 +1,117 @@
+"""The identification objective (paper eq. 17): ``f = 100 * RMSE`` of the sensor trace.
+
+An objective is a residual function ``residuals(params, data, spec) -> r`` (shape (M,))
+with ``sum r^2 + offset(data) = `` the sum of squared sensor errors over the ``n_samples``
+used samples, so that
+
+    f(theta) = 100 * sqrt((sum r^2 + offset) / n_samples).
+
+The residual form serves DE (through ``f``), Gauss-Newton / Levenberg-Marquardt polish
+(through ``r``) and the Fisher information ``J^T J`` (identifiability).
+
+Built in:
+
+- ``steady`` -- steady-state sets through the closed-form periodic steady state
+  (:func:`~afrjax.plant.event_model.periodic_steady_state`, no simulation):
+  ``r_sp = sqrt(n_sp) (mean_sp - yhat_sp)``, ``offset`` the within-phase scatter.
+- ``simulate`` -- any log through :func:`~afrjax.plant.event_model.simulate`:
+  ``r_k = w_k (y_k - yhat_k)``, missing samples ``w_k = 0``.
+
+Further objectives (the observer's one-step prediction error) plug in through
+:func:`register_objective`. A non-finite value of ``f`` becomes ``+inf``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from ..errors import AfrjaxError
+from ..plant.event_model import EventModelParams, periodic_steady_state, simulate
+from .datasets import SteadyData, TransientData
+from .space import Space, SpaceLayout, to_params
+
+
+@dataclass(frozen=True)
+class ObjectiveSpec:
+    """Static choices of an objective (hashable: it selects compiled code)."""
+
+    kind: str = "steady"
+    discretisation: str = "zoh"
+    max_delay_events: int = 12
+
+
+@dataclass(frozen=True)
+class Objective:
+    """A registered objective.
+
+    **Fields:** ``residuals(params, data, spec) -> r`` (shape (M,)); ``offset(data)``: the
+    part of the sum of squares that no parameter changes; ``n_samples(data)``.
+    """
+
+    name: str
+    residuals: Callable
+    offset: Callable
+    n_samples: Callable
+
+
+def _steady_residuals(params: EventModelParams, data: SteadyData, spec: ObjectiveSpec):
+    ss = jax.vmap(lambda ci: periodic_steady_state(params, ci, discretisation=spec.discretisation)
+                  )(data.cycle_inputs)
+    used = data.count > 0
+    r = jnp.where(used, jnp.sqrt(data.count) * (data.afr_mean - jnp.where(used, ss.afr_sensor, 0.0)), 0.0)
+    return r.reshape(-1)
+
+
+def _simulate_residuals(params: EventModelParams, data: TransientData, spec: ObjectiveSpec):
+    trace = simulate(params, data.inputs, discretisation=spec.discretisation,
+                     max_delay_events=spec.max_delay_events)
+    used = data.weight > 0
+    return jnp.where(used, data.weight * (data.afr_sensor - jnp.where(used, trace.afr_sensor, 0.0)), 0.0)
+
+
+OBJECTIVES: dict[str, Objective] = {
+    "steady": Objective("steady", _steady_residuals, lambda d: d.scatter, lambda d: d.n_samples),
+    "simulate": Objective("simulate", _simulate_residuals, lambda d: 0.0 * d.n_samples,
+                          lambda d: d.n_samples),
+}
+
+
+def register_objective(objective: Objective) -> None:
+    """Add an objective (e.g. the observer's one-step prediction error) by its name."""
+    OBJECTIVES[objective.name] = objective
+
+
+def get_objective(name: str) -> Objective:
+    if name not in OBJECTIVES:
+        raise AfrjaxError(f"objective {name!r} is not available here; known: {', '.join(OBJECTIVES)}")
+    return OBJECTIVES[name]
+
+
+def residuals(params: EventModelParams, data, spec: ObjectiveSpec):
+    """Residual vector of ``params`` on ``data`` (shape (M,)); see the module docstring."""
+    return get_objective(spec.kind).residuals(params, data, spec)
+
+
+def fitness_from_residuals(r, data, spec: ObjectiveSpec):
+    """``100 * RMSE`` from residuals; non-finite -> ``+inf``. Shape ()."""
+    obj = get_objective(spec.kind)
+    f = 100.0 * jnp.sqrt((jnp.sum(r * r) + obj.offset(data)) / obj.n_samples(data))
+    return jnp.where(jnp.isfinite(f), f, jnp.inf)
+
+
+def fitness(params: EventModelParams, data, spec: ObjectiveSpec):
+    """Eq. 17, ``f = 100 * RMSE(L_sen, L_sen_hat(params))``; non-finite -> ``+inf``."""
+    return fitness_from_residuals(residuals(params, data, spec), data, spec)
+
+
+def unit_residuals(u, space: Space, data, *, layout: SpaceLayout, spec: ObjectiveSpec):
+    """Residuals of the search vector ``u`` (shape (D,), unit cube)."""
+    return residuals(to_params(layout, space, u), data, spec)
+
+
+def unit_fitness(u, space: Space, data, *, layout: SpaceLayout, spec: ObjectiveSpec):
+    """Fitness of the search vector ``u`` (shape (D,), unit cube); non-finite -> ``+inf``."""
+    return fitness(to_params(layout, space, u), data, spec)

@@ -1,0 +1,55 @@
+"""Spread a batch axis (seeds x data sets) over all devices with ``jax.sharding``.
+
+The batch is padded to a multiple of the device count, every leaf is placed with a
+:class:`~jax.sharding.NamedSharding` that splits its leading axis over a one-dimensional
+mesh, and ``jit`` partitions the vmapped computation accordingly. The mesh axis is of
+type ``Auto`` (the default ``Explicit`` axes do not combine with the vmapped evosax code).
+"""
+from __future__ import annotations
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+BATCH_AXIS = "batch"
+
+
+def batch_mesh(devices=None) -> jax.sharding.Mesh:
+    """A one-dimensional mesh named ``"batch"`` over ``devices`` (default: all)."""
+    devices = list(jax.devices() if devices is None else devices)
+    return jax.sharding.Mesh(np.asarray(devices), (BATCH_AXIS,),
+                             axis_types=(jax.sharding.AxisType.Auto,))
+
+
+def pad_batch(tree, multiple: int):
+    """Pad every leaf's leading axis to a multiple of ``multiple`` by repeating entry 0
+    (numpy, so no device code is compiled for it).
+
+    **Returns:** ``(padded_tree, n)``, ``n`` the original batch size.
+    """
+    leaves = jax.tree.leaves(tree)
+    n = int(np.shape(leaves[0])[0])
+    extra = (-n) % multiple
+    if extra == 0:
+        return tree, n
+
+    def pad(x):
+        x = np.asarray(x)
+        return np.concatenate([x, np.repeat(x[:1], extra, axis=0)], axis=0)
+
+    return jax.tree.map(pad, tree), n
+
+
+def shard_batch(tree, mesh: jax.sharding.Mesh):
+    """Place every leaf with its leading axis split over ``mesh`` (size must divide it)."""
+    sharding = NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
+    return jax.tree.map(lambda x: jax.device_put(x, sharding), tree)
+
+
+def sharded_call(fn, args, mesh=None):
+    """Call a batched function ``fn(*args)`` with the batch padded and sharded over ``mesh``
+    (default: all devices); the outputs are cut back to the original batch size."""
+    mesh = batch_mesh() if mesh is None else mesh
+    padded, n = pad_batch(args, mesh.devices.size)
+    out = fn(*shard_batch(padded, mesh))
+    return jax.tree.map(lambda x: np.asarray(x)[:n], out)
