@@ -20,7 +20,25 @@ def add_parser(sub) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_force(p)
     add_overrides(p)
+    _accept_trailing_overrides(p)
     p.set_defaults(run=run)
+
+
+def _accept_trailing_overrides(p) -> None:
+    """Let ``key=value`` overrides follow the options (``LOG.csv --out P.json k=v``).
+
+    argparse stops filling a positional once an option has come between its words; the
+    words left over are collected here instead of being rejected.
+    """
+    base = p.parse_known_args
+
+    def parse_known_args(args=None, namespace=None):
+        ns, extra = base(args, namespace)
+        kv = [e for e in extra if "=" in e and not e.startswith("-")]
+        ns.overrides = list(getattr(ns, "overrides", None) or []) + kv
+        return ns, [e for e in extra if not ("=" in e and not e.startswith("-"))]
+
+    p.parse_known_args = parse_known_args
 
 
 def run(args) -> int:

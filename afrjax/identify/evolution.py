@@ -82,12 +82,15 @@ class DEResult(NamedTuple):
 
     **Fields:** ``best_u``: shape (B, D), best point of each run (unit cube);
     ``best_fitness``: shape (B,); ``history``: shape (B, generations), the best fitness
-    after each generation.
+    after each generation; ``population``: shape (B, P, D) and ``fitness``: shape (B, P),
+    the final population.
     """
 
-    best_u: jax.Array
-    best_fitness: jax.Array
-    history: jax.Array
+    best_u: np.ndarray
+    best_fitness: np.ndarray
+    history: np.ndarray
+    population: np.ndarray
+    fitness: np.ndarray
 
 
 def distinct_indices(key, population_size: int, member, base=None):
@@ -153,19 +156,26 @@ def _make_fast_de():
 
 
 @lru_cache(maxsize=None)
-def _algorithm(dim: int, settings: DESettings, dtype):
-    if settings.sampler == "evosax":
+def _algorithm(dim: int, population_size: int, sampler: str, dtype):
+    if sampler == "evosax":
         from evosax.algorithms import DifferentialEvolution as cls
     else:
         cls = _make_fast_de()
-    return cls(settings.population_size, solution=jnp.zeros(dim, dtype))
+    return cls(population_size, solution=jnp.zeros(dim, dtype))
 
 
-def _algo_params(algo, settings: DESettings):
-    F = settings.differential_weight
+def _hyper(settings: DESettings, dtype) -> np.ndarray:
+    """The traced DE settings ``[elitism, F, CR, generations]`` (changing them does not
+    recompile)."""
+    return np.asarray([settings.strategy == "best1", settings.differential_weight,
+                       settings.crossover_rate, settings.generations], dtype)
+
+
+def _algo_params(algo, hyper):
+    F = hyper[1]
     return algo.default_params.replace(
-        elitism=settings.strategy == "best1", crossover_rate=settings.crossover_rate,
-        differential_weight=F, differential_weight_min=F, differential_weight_max=F)
+        elitism=hyper[0] > 0.5, crossover_rate=hyper[2], differential_weight=F,
+        differential_weight_min=F, differential_weight_max=F)
 
 
 def finite_or_inf(f):
@@ -178,37 +188,44 @@ def clip_unit(population):
     return jnp.clip(population, 0.0, 1.0)
 
 
-@partial(jax.jit, static_argnames=("dim", "settings", "dtype"))
-def _de_init(keys, *, dim, settings, dtype):
-    """Random initial populations in the unit cube, not yet evaluated (fitness +inf)."""
-    algo = _algorithm(dim, settings, dtype)
-    params = _algo_params(algo, settings)
-
-    def one(key):
-        k_pop, k_init = jax.random.split(key)
-        pop = jax.random.uniform(k_pop, (settings.population_size, dim), dtype)
-        return algo.init(k_init, pop, jnp.full(settings.population_size, jnp.inf, dtype), params)
-
-    return jax.vmap(one)(keys)
+def _initial_state(algo, key, params, population_size: int, dim: int, dtype):
+    """A random initial population in the unit cube, not yet evaluated (fitness +inf)."""
+    k_pop, k_init = jax.random.split(key)
+    pop = jax.random.uniform(k_pop, (population_size, dim), dtype)
+    return algo.init(k_init, pop, jnp.full(population_size, jnp.inf, dtype), params)
 
 
-@partial(jax.jit, static_argnames=("fitness_fn", "dim", "settings", "dtype"))
-def _de_chunk(states, keys, data, start, *, fitness_fn, dim, settings, dtype):
-    """``settings.chunk`` generations from ``start``. Generation 0 evaluates the initial
-    population (``tell`` of the population itself, which replaces every +inf member), so
-    the fitness appears once in the compiled program."""
-    algo = _algorithm(dim, settings, dtype)
-    params = _algo_params(algo, settings)
-    gens = start + jnp.arange(settings.chunk)
+@lru_cache(maxsize=None)
+def _state_shapes(batch: int, *, dim, population_size, sampler, dtype):
+    """Shapes of the batched DE state (traced once per batch size; nothing is compiled)."""
+    algo = _algorithm(dim, population_size, sampler, dtype)
+    keys = jax.ShapeDtypeStruct((batch, 2), jnp.uint32)
+    hyper = jax.ShapeDtypeStruct((4,), dtype)
+    return jax.eval_shape(jax.vmap(lambda k, h: _initial_state(
+        algo, k, _algo_params(algo, h), population_size, dim, dtype), (0, None)), keys, hyper)
+
+
+@partial(jax.jit, static_argnames=("fitness_fn", "dim", "population_size", "sampler", "chunk", "dtype"))
+def _de_chunk(states, keys, data, start, hyper, *, fitness_fn, dim, population_size, sampler,
+              chunk, dtype):
+    """``chunk`` generations from ``start``. At ``start == 0`` the state is the random initial
+    population, and generation 0 evaluates it (``tell`` of the population itself replaces
+    every +inf member): the initialisation and the fitness appear once in one program."""
+    algo = _algorithm(dim, population_size, sampler, dtype)
+    params = _algo_params(algo, hyper)
+    gens = start + jnp.arange(chunk)
 
     def one(state, key, d):
+        init = _initial_state(algo, key, params, population_size, dim, dtype)
+        state = jax.tree.map(lambda a, b: jnp.where(start == 0, a, b), init, state)
+
         def generation(state, g):
             k_ask, k_tell = jax.random.split(jax.random.fold_in(key, g))
             pop, new = algo.ask(k_ask, state, params)
             pop = jnp.where(g == 0, state.population, clip_unit(pop))
             f = finite_or_inf(jax.vmap(fitness_fn, (0, None))(pop, d))
             new, _ = algo.tell(k_tell, pop, f, new, params)
-            active = g < settings.generations  # the last chunk may run past the end
+            active = g < hyper[3]  # the last chunk may run past the end
             state = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
             return state, state.best_fitness
 
@@ -249,18 +266,22 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     keys = np.asarray(keys)
     if keys.ndim != 2:
         raise AfrjaxError(f"run_de needs one key per run, shape (B, 2); got {keys.shape}")
-    mesh = batch_mesh() if mesh is None else mesh
+    mesh = batch_mesh(batch_size=keys.shape[0]) if mesh is None else mesh
     (keys_p, data_p), n = pad_batch((keys, data), mesh.devices.size)
-    keys_p, data_p = shard_batch((keys_p, data_p), mesh)
-    static = dict(fitness_fn=fitness_fn, dim=dim, settings=settings, dtype=dtype)
-    states = _de_init(keys_p, dim=dim, settings=settings, dtype=dtype)
     chunk = settings.chunk
+    hyper = _hyper(settings, dtype)
+    static = dict(dim=dim, population_size=settings.population_size, sampler=settings.sampler,
+                  dtype=dtype)
+    shapes = _state_shapes(int(np.shape(keys_p)[0]), **static)
+    zeros = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+    keys_p, data_p, states = shard_batch((keys_p, data_p, zeros), mesh)
+    static.update(fitness_fn=fitness_fn, chunk=chunk)
     n_chunks = -(-settings.generations // chunk)
     bar = _progress(settings.generations, desc, progress)
     history = []
     try:
         for i in range(n_chunks):
-            states, hist = _de_chunk(states, keys_p, data_p, np.int32(i * chunk), **static)
+            states, hist = _de_chunk(states, keys_p, data_p, np.int32(i * chunk), hyper, **static)
             history.append(hist)
             if bar is not None:
                 bar.update(min(chunk, settings.generations - i * chunk))
@@ -269,7 +290,9 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
         if bar is not None:
             bar.close()
     hist = np.concatenate([np.asarray(h) for h in history], axis=1)[:n, :settings.generations]
-    return DEResult(np.asarray(states.best_solution)[:n], np.asarray(states.best_fitness)[:n], hist)
+    out = [np.asarray(x)[:n] for x in (states.best_solution, states.best_fitness,
+                                        states.population, states.fitness)]
+    return DEResult(out[0], out[1], hist, out[2], out[3])
 
 
 @partial(jax.jit, static_argnames=("n_data", "n_seeds"))

@@ -48,13 +48,21 @@ class Objective:
     """A registered objective.
 
     **Fields:** ``residuals(params, data, spec) -> r`` (shape (M,)); ``offset(data)``: the
-    part of the sum of squares that no parameter changes; ``n_samples(data)``.
+    part of the sum of squares that no parameter changes; ``n_samples(data)``;
+    ``prepare(log, settings, dtype=None) -> (data, DataInfo)``: the data pytree of a log
+    (``None`` for the built-in ones, which :func:`afrjax.identify.pipeline.prepare` knows).
+
+    The hook for the observer's one-step prediction error: ``register_objective(Objective(
+    "observer", residuals=<innovations of the filter run with params>, offset=lambda d:
+    0.0 * d.n_samples, n_samples=lambda d: d.n_samples, prepare=<log -> data>))``; then
+    ``identify.objective=observer`` uses it.
     """
 
     name: str
     residuals: Callable
     offset: Callable
     n_samples: Callable
+    prepare: Callable | None = None
 
 
 def _steady_residuals(params: EventModelParams, data: SteadyData, spec: ObjectiveSpec):

@@ -81,7 +81,7 @@ def prepare(log: EventLog, settings: IdentifySettings, *, dtype=None):
     if settings.spec.kind == "simulate":
         return transient_data(log, dtype=dtype)
     obj = get_objective(settings.spec.kind)
-    prep = getattr(obj, "prepare", None)
+    prep = obj.prepare
     if prep is None:
         raise AfrjaxError(f"objective {settings.spec.kind!r} has no data preparation")
     return prep(log, settings, dtype=dtype)
@@ -167,7 +167,7 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
     n_data, n_seeds = len(datas), settings.n_seeds
     if n_seeds < 1:
         raise AfrjaxError(f"n_seeds must be at least 1, got {n_seeds}")
-    mesh = batch_mesh() if mesh is None else mesh
+    mesh = batch_mesh(batch_size=n_data * n_seeds) if mesh is None else mesh
     dtype = np.asarray(spaces[0].lower).dtype
     stacked = _np_tree((jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *spaces),
                         stack_data(datas)))

@@ -7,6 +7,8 @@ type ``Auto`` (the default ``Explicit`` axes do not combine with the vmapped evo
 """
 from __future__ import annotations
 
+from functools import lru_cache
+
 import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
@@ -14,9 +16,20 @@ from jax.sharding import NamedSharding, PartitionSpec
 BATCH_AXIS = "batch"
 
 
-def batch_mesh(devices=None) -> jax.sharding.Mesh:
-    """A one-dimensional mesh named ``"batch"`` over ``devices`` (default: all)."""
+def batch_mesh(devices=None, batch_size: int | None = None) -> jax.sharding.Mesh:
+    """A one-dimensional mesh named ``"batch"`` over ``devices`` (default: all).
+
+    With ``batch_size`` below the device count, one device only: padding a batch of one
+    to two devices would double the work for nothing.
+    """
     devices = list(jax.devices() if devices is None else devices)
+    if batch_size is not None and batch_size < len(devices):
+        devices = devices[:1]
+    return _mesh(tuple(devices))
+
+
+@lru_cache(maxsize=None)
+def _mesh(devices: tuple) -> jax.sharding.Mesh:
     return jax.sharding.Mesh(np.asarray(devices), (BATCH_AXIS,),
                              axis_types=(jax.sharding.AxisType.Auto,))
 
@@ -42,14 +55,14 @@ def pad_batch(tree, multiple: int):
 
 def shard_batch(tree, mesh: jax.sharding.Mesh):
     """Place every leaf with its leading axis split over ``mesh`` (size must divide it)."""
-    sharding = NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
-    return jax.tree.map(lambda x: jax.device_put(x, sharding), tree)
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec(BATCH_AXIS)))  # one batched put
 
 
 def sharded_call(fn, args, mesh=None):
     """Call a batched function ``fn(*args)`` with the batch padded and sharded over ``mesh``
-    (default: all devices); the outputs are cut back to the original batch size."""
-    mesh = batch_mesh() if mesh is None else mesh
+    (default: all devices, one for a batch smaller than the device count); the outputs are
+    cut back to the original batch size (numpy)."""
+    mesh = batch_mesh(batch_size=int(np.shape(jax.tree.leaves(args)[0])[0])) if mesh is None else mesh
     padded, n = pad_batch(args, mesh.devices.size)
     out = fn(*shard_batch(padded, mesh))
     return jax.tree.map(lambda x: np.asarray(x)[:n], out)

@@ -1,0 +1,322 @@
+"""Speed of identification: afrjax DE (+ polish) against scipy's differential evolution.
+
+Jobs (one run, same process, same data):
+
+- ``de only (40 sets)`` / ``de+polish (40 sets)`` -- the paper's 40 steady sets (default
+  scenario, sensor noise 0.02 A/F, sensor known), the 8 parameters K, c; time to accuracy
+  ``max |delta c| <= 0.005`` after compilation (``first_call_s`` includes compilation).
+  afrjax: the search itself, :func:`afrjax.identify.run_de` (+ :func:`polish_batch`, 20
+  Levenberg-Marquardt steps) on prepared data, one seed, population 64, DE/rand/1/bin,
+  F 0.7, CR 0.9. The peer: :func:`scipy.optimize.differential_evolution` on the same
+  unit-cube parametrisation and data reduction (per-set, per-phase means) with a vectorised
+  numpy objective (``vectorized=True``, closed-form steady state through numpy FFTs), the
+  same population (64 uniform random members), ``rand1bin``, F 0.7, CR 0.9.
+  *DE only*: scipy stopped by a callback the moment the accuracy is reached; afrjax run for
+  the fewest generations (steps of 5) that reach it; medians over ``repeats`` seeds.
+  *DE + polish*: both run the fewest DE generations (steps of 5) after which their polish
+  (afrjax: LM; scipy: its own ``polish=True``, L-BFGS-B) reaches the accuracy.
+  ``identify_data_s`` is the whole :func:`afrjax.identify.identify_data` (with the
+  identifiability analysis) at the same settings.
+- ``1000 data sets`` -- 1000 independent 40-set data sets (different random durations and
+  noise) identified in one vmapped call, sharded over all devices (de+polish settings). The
+  peer is sequential afrjax calls, one data set each: a subset is timed and extrapolated
+  (``peer_extrapolated_from`` says from how many).
+
+    python -m benchmarks.identify          # full
+    python -m benchmarks.identify --quick  # 100 data sets instead of 1000, fewer repeats
+
+``XLA_FLAGS=--xla_force_host_platform_device_count=N`` sets the number of CPU devices for
+the sharded batch (default here: 2, the cores of the project machine).
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import replace
+
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+
+from afrjax.config import load_config  # noqa: E402
+from afrjax.data.eventlog import EventLog  # noqa: E402
+from afrjax.data.scenarios import event_times_s, make_scenario, simulate_log, true_params  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from afrjax.identify import (DESettings, batch_keys, batch_mesh, identify_data, polish_batch, run_de,  # noqa: E402
+                             settings_from_config, sharded_call, space_from_config, stack_data,
+                             steady_data, to_params)
+from afrjax.identify.pipeline import _fitness_fn, _residual_fn  # noqa: E402
+from afrjax.plant.event_model import simulate  # noqa: E402
+
+ACCURACY = 0.005
+DE = ["identify.population_size=64", "identify.strategy=rand1", "identify.differential_weight=0.7",
+      "identify.crossover_rate=0.9", "identify.n_seeds=1", "identify.progress=false",
+      "identify.chunk_generations=10"]
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _record(job, afrjax_s, peer_s, **extra) -> dict:
+    return {"job": job, "afrjax_s": afrjax_s, "peer_s": peer_s,
+            "ratio": peer_s / afrjax_s if afrjax_s and peer_s else None, **extra}
+
+
+# --- the scipy peer: the same objective in vectorised numpy --------------------------
+
+class NumpySteadyObjective:
+    """Eq. 17 on steady sets for a population at once (numpy; ``u`` of shape (D, S))."""
+
+    def __init__(self, data, space, discretisation: str = "zoh"):
+        ci = data.cycle_inputs
+        self.cyl = np.asarray(ci.cylinder)
+        speed = np.asarray(ci.speed_rpm).mean(axis=1, keepdims=True)
+        coeffs = np.asarray(space.airflow_coeffs)
+        flow = np.polyval(coeffs, np.asarray(ci.ivo_duration_deg)) * speed / float(space.airflow_speed_rpm)
+        self.base = 1e6 / 3600 * 120 / (speed * 4) * flow / np.asarray(ci.fuel_mg)  # (n_sets, 4)
+        self.mean = np.asarray(data.afr_mean)
+        self.count = np.asarray(data.count)
+        self.scatter = float(data.scatter)
+        self.n = float(data.n_samples)
+        self.lower = np.asarray(space.lower)
+        self.upper = np.asarray(space.upper)
+        T, d = float(space.time_constant_s), float(space.delay_events)
+        ts = 120.0 / (float(speed.mean()) * 4)
+        z = np.exp(2j * np.pi * np.arange(4) / 4)
+        i, f = np.floor(d), d - np.floor(d)
+        D = ((1 - f) + f / z) * z ** (-i)
+        if discretisation == "zoh":
+            a = np.exp(-ts / T)
+            S = (1 - a) / z / (1 - a / z)
+        else:
+            a, b = (2 * T - ts) / (2 * T + ts), ts / (2 * T + ts)
+            S = b * (1 + 1 / z) / (1 - a / z)
+        self.DS = D * S
+        self.zpow = z[None, :] ** (-np.arange(4)[:, None])  # (tap j, harmonic m)
+
+    def params(self, u):
+        x = self.lower[:, None] + u * (self.upper - self.lower)[:, None]
+        K, s = x[:4].T, x[4:].T  # (S, 4), (S, 3)
+        rem = np.concatenate([np.ones((s.shape[0], 1)), np.cumprod(1 - s, axis=1)], axis=1)
+        c = np.concatenate([s, np.ones((s.shape[0], 1))], axis=1) * rem
+        return K, c
+
+    def __call__(self, u):
+        u = np.atleast_2d(u.T).T if u.ndim == 1 else u
+        K, c = self.params(u)
+        afr = self.base[None] * (1 + K[:, self.cyl])  # (S, n_sets, 4)
+        H = (c @ self.zpow) * self.DS[None]  # (S, 4)
+        yhat = np.real(np.fft.ifft(np.fft.fft(afr, axis=-1) * H[:, None, :], axis=-1))
+        sse = np.sum(self.count * (self.mean - yhat) ** 2, axis=(1, 2)) + self.scatter
+        return 100 * np.sqrt(sse / self.n)
+
+
+def scipy_de(obj: NumpySteadyObjective, seed: int, *, c_true=None, maxiter: int = 5000,
+             polish: bool = False, popsize: int = 64):
+    """scipy's DE on ``obj``; with ``c_true`` stopped by a callback at the accuracy.
+
+    **Returns:** ``(seconds, generations, max |delta c|)``.
+    """
+    from scipy.optimize import differential_evolution
+
+    rng = np.random.default_rng(seed)
+    init = rng.uniform(0, 1, (popsize, len(obj.lower)))
+
+    def callback(intermediate_result):
+        _, c = obj.params(intermediate_result.x[:, None])
+        return bool(np.max(np.abs(c[0] - c_true)) <= ACCURACY)
+
+    t0 = time.perf_counter()
+    res = differential_evolution(obj, [(0.0, 1.0)] * len(obj.lower), strategy="rand1bin",
+                                 mutation=0.7, recombination=0.9, init=init, polish=polish,
+                                 tol=0.0, atol=0.0, maxiter=maxiter, updating="deferred",
+                                 vectorized=True, rng=seed,
+                                 callback=callback if (c_true is not None and not polish) else None)
+    dt = time.perf_counter() - t0
+    _, c = obj.params(res.x[:, None])
+    return dt, int(res.nit), float(np.max(np.abs(c[0] - c_true))) if c_true is not None else None
+
+
+# --- data ---------------------------------------------------------------------------
+
+def many_logs(cfg, n: int, seed0: int = 1000) -> list[EventLog]:
+    """``n`` independent identification logs (random durations and noise per seed),
+    simulated in one vmapped call."""
+    scen = [make_scenario(cfg, jax.random.PRNGKey(seed0 + i)) for i in range(n)]
+    params = true_params(cfg)
+    inputs = jax.tree.map(lambda *xs: np.stack(xs), *[s.inputs() for s in scen])
+    sim = jax.jit(jax.vmap(lambda i: simulate(params, i, discretisation=cfg.sensor.discretisation)))
+    trace = sim(inputs)
+    y = np.asarray(trace.afr_sensor)
+    y = y + cfg.sensor.noise_std * np.random.default_rng(seed0).standard_normal(y.shape)
+    logs = []
+    for i, s in enumerate(scen):
+        logs.append(EventLog(event=np.arange(len(s.cylinder)), cylinder=s.cylinder,
+                             speed_rpm=s.speed_rpm, ivo_duration_deg=s.ivo_duration_deg,
+                             fuel_mg=s.fuel_mg, afr_sensor=y[i], firing_order=(1, 3, 4, 2),
+                             set=s.set, time_s=event_times_s(s.speed_rpm, 4),
+                             afr_cylinder=np.asarray(trace.afr_cylinder[i])))
+    return logs
+
+
+def _timed(fn, repeats: int):
+    t0 = time.perf_counter()
+    out = fn()
+    first = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return first, best, out
+
+
+class AfrjaxSearch:
+    """The search itself -- :func:`afrjax.identify.run_de` and, optionally,
+    :func:`afrjax.identify.polish_batch` -- on prepared data sets (one seed each)."""
+
+    def __init__(self, cfg, logs, key):
+        self.settings = settings_from_config(cfg, logs[0])
+        lay, spec = self.settings.layout, self.settings.spec
+        space = space_from_config(cfg, lay)
+        datas = [steady_data(lg, settle_fraction=self.settings.settle_fraction)[0] for lg in logs]
+        self.spaces, self.datas = [space] * len(logs), datas
+        self.batch = jax.tree.map(np.asarray, (jax.tree.map(lambda *x: np.stack(x), *self.spaces),
+                                               stack_data(datas)))
+        self.keys = np.asarray(batch_keys(key, len(logs), 1))
+        self.fit, self.res = _fitness_fn(lay, spec), _residual_fn(lay, spec)
+        self.space = space
+
+    def __call__(self, generations: int, polish_steps: int, keys=None, mesh=None):
+        s = self.settings.de
+        de_settings = DESettings(s.population_size, generations, s.chunk_generations, s.strategy,
+                                 s.differential_weight, s.crossover_rate, s.sampler)
+        keys = self.keys if keys is None else keys
+        de = run_de(self.fit, keys, self.batch, self.settings.layout.dim, de_settings, mesh=mesh)
+        u = de.best_u
+        if polish_steps:
+            u = sharded_call(lambda uu, dd: polish_batch(self.res, uu, dd, steps=polish_steps),
+                             (u, self.batch), mesh).u
+        lay = self.settings.layout
+        return np.stack([np.asarray(to_params(lay, self.space, jnp.asarray(v)).c) for v in u])
+
+
+def _first_accurate(search, c_true, polish_steps: int, keys=None, steps=range(5, 2001, 5)):
+    for g in steps:
+        if np.max(np.abs(search(g, polish_steps, keys)[0] - c_true)) <= ACCURACY:
+            return g
+    raise RuntimeError("afrjax DE did not reach the accuracy")
+
+
+def _scipy_first_accurate(obj, c_true, seed, steps=range(5, 2001, 5)):
+    for g in steps:
+        dt, nit, err = scipy_de(obj, seed, c_true=c_true, maxiter=g, polish=True)
+        if err <= ACCURACY:
+            return g, dt
+    raise RuntimeError("scipy DE + polish did not reach the accuracy")
+
+
+def run(quick: bool = False) -> list[dict]:
+    repeats = 2 if quick else 3
+    n_many = 100 if quick else 1000
+    cfg0 = load_config([])
+    log = simulate_log(cfg0)
+    c_true = np.asarray(true_params(cfg0).c)
+    key = jax.random.PRNGKey(0)
+    cfg = load_config(DE)
+    search = AfrjaxSearch(cfg, [log], key)
+    records = []
+    obj = NumpySteadyObjective(search.datas[0], search.space)
+    common = {"data": "40 steady sets x 30 cycles, sensor noise 0.02 A/F, sensor known (8 parameters)",
+              "accuracy": f"max |delta c| <= {ACCURACY}", "devices": len(jax.devices()),
+              "population": 64, "strategy": "DE/rand/1/bin, F 0.7, CR 0.9"}
+
+    # DE alone: afrjax for the fewest generations (in steps of 5) that reach the accuracy;
+    # scipy stopped by its callback at the accuracy (median over seeds)
+    t0 = time.perf_counter()
+    search(5, 0)
+    first_de = time.perf_counter() - t0
+    seed_keys = [np.asarray(batch_keys(jax.random.PRNGKey(seed), 1, 1)) for seed in range(repeats)]
+    g_seeds = [_first_accurate(search, c_true, 0, k) for k in seed_keys]
+    runs = [_timed(lambda g=g, k=k: search(g, 0, k), repeats)[1:] for g, k in zip(g_seeds, seed_keys)]
+    best_de = float(np.median([r[0] for r in runs]))  # median over seeds, as for scipy
+    dc_de = max(float(np.max(np.abs(r[1][0] - c_true))) for r in runs)
+    sc = [scipy_de(obj, seed, c_true=c_true) for seed in range(repeats)]
+    sc_de = float(np.median([x[0] for x in sc]))
+    records.append(_record(
+        "de only (40 sets)", best_de, sc_de, first_call_s=first_de, generations_per_seed=g_seeds,
+        max_dc=dc_de,
+        peer="scipy differential_evolution(vectorized=True, polish=False), callback stop at the accuracy",
+        peer_generations=int(np.median([x[1] for x in sc])),
+        peer_max_dc=float(np.median([x[2] for x in sc])), peak_mem_mb=_peak_rss_mb(), **common))
+
+    # DE + polish: both for the fewest DE generations (steps of 5) whose polish reaches it
+    polish_steps = 20
+    t0 = time.perf_counter()
+    search(5, polish_steps)
+    first_p = time.perf_counter() - t0
+    g_p = _first_accurate(search, c_true, polish_steps)
+    _, best_p, c_p = _timed(lambda: search(g_p, polish_steps), repeats)
+    g_sp, _ = _scipy_first_accurate(obj, c_true, 0)
+    sc_p = float(np.median([scipy_de(obj, seed, c_true=c_true, maxiter=g_sp, polish=True)[0]
+                            for seed in range(repeats)]))
+    st = search.settings
+    st = replace(st, de=replace(st.de, generations=g_p), polish_steps=polish_steps)
+    whole = _timed(lambda: identify_data(search.spaces, search.datas, st, key), 1)[1]
+    records.append(_record(
+        "de+polish (40 sets)", best_p, sc_p, first_call_s=first_p, generations=g_p,
+        polish_steps=polish_steps, max_dc=float(np.max(np.abs(c_p[0] - c_true))),
+        identify_data_s=whole,
+        peer="scipy differential_evolution(vectorized=True, polish=True: L-BFGS-B), fewest "
+             "generations (steps of 5) that reach the accuracy", peer_generations=g_sp,
+        peak_mem_mb=_peak_rss_mb(), **common))
+
+    # many data sets in one call vs sequential afrjax calls (one data set each)
+    logs = many_logs(cfg0, n_many)
+    many = AfrjaxSearch(cfg, logs, key)
+    first_m, best_m, c_m = _timed(lambda: many(g_p, polish_steps), 1)
+    errs = np.max(np.abs(c_m - c_true), axis=1)
+    one_dev = batch_mesh(jax.devices()[:1])
+    one_device_s = _timed(lambda: many(g_p, polish_steps, mesh=one_dev), 1)[1]
+    n_seq = 10 if quick else 20
+    singles = [AfrjaxSearch(cfg, [lg], key) for lg in logs[:n_seq]]
+    singles[0](g_p, polish_steps)
+    t0 = time.perf_counter()
+    for one in singles:
+        one(g_p, polish_steps)
+    seq_s = (time.perf_counter() - t0) / n_seq * n_many
+    records.append(_record(
+        f"{n_many} data sets, one call", best_m, seq_s, first_call_s=first_m,
+        per_data_set_s=best_m / n_many, generations=g_p, polish_steps=polish_steps,
+        fraction_within_accuracy=float(np.mean(errs <= ACCURACY)), max_dc_worst=float(errs.max()),
+        peer="sequential afrjax calls, one data set each", peer_extrapolated_from=n_seq,
+        scipy_extrapolated_s=sc_p * n_many, scipy_ratio=sc_p * n_many / best_m,
+        devices=len(jax.devices()), one_device_s=one_device_s, peak_mem_mb=_peak_rss_mb()))
+    return records
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    records = run(quick="--quick" in argv)
+    cols = ("job", "afrjax_s", "peer_s", "ratio", "first_call_s", "peak_mem_mb")
+    print(" | ".join(f"{c:>22}" for c in cols))
+    for r in records:
+        print(" | ".join(f"{r[c]:>22.4g}" if isinstance(r.get(c), float) else f"{str(r.get(c)):>22}"
+                         for c in cols))
+    for r in records:
+        extra = {k: v for k, v in r.items() if k not in cols}
+        print(f"{r['job']}: {extra}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

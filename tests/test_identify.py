@@ -1,0 +1,542 @@
+"""Identification: objective, DE through evosax, batching and sharding, polish, RLS, sensor
+step, identifiability and ``afrjax identify``.
+
+References are independent: a plain numpy loop of the event model, numpy least squares,
+finite differences, and the closed-form structure of the model (the Tustin zero at z = -1,
+the rank of steady-state data). Compiled functions are shared: the DE settings below are
+used by every test that runs the steady objective, so it compiles once per batch shape.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from afrjax.config import load_config
+from afrjax.data.scenarios import simulate_log, true_params
+from afrjax.errors import AfrjaxError
+from afrjax.identify import (DESettings, ObjectiveSpec, SpaceLayout, analyse, batch_keys,
+                             batch_mesh, describe_combination, fitness, from_params,
+                             identify, identify_c_phase, identify_many, identify_sensor_step,
+                             jacobian_batch, make_space, phase_regressors, rls, run_de,
+                             sensor_filter, space_from_config, stack_data, steady_data, to_params,
+                             transient_data, unit_fitness)
+from afrjax.identify.evolution import distinct_indices
+from afrjax.plant.event_model import make_params, simulate
+
+FAST = ["identify.population_size=24", "identify.generations=40", "identify.chunk_generations=20",
+        "identify.n_seeds=2", "identify.progress=false", "identify.polish_steps=25"]
+
+
+def cfg_of(*overrides):
+    return load_config([*FAST, *overrides])
+
+
+@pytest.fixture(scope="module")
+def logs():
+    out = {}
+    out["zoh"] = simulate_log(cfg_of("sensor.noise_std=0"))
+    out["zoh_noise"] = simulate_log(cfg_of("sensor.noise_std=0.01", "seed=3"))
+    out["tustin"] = simulate_log(cfg_of("sensor.noise_std=0", "sensor.discretisation=tustin"))
+    small = ["sensor.noise_std=0", "scenarios.identification.n_sets=12",
+             "scenarios.identification.set_cycles=10"]
+    out["small"] = simulate_log(cfg_of(*small, "sensor.delay_events=2.3"))
+    out["small_zoh"] = simulate_log(cfg_of(*small))
+    out["ref"] = simulate_log(cfg_of("sensor.noise_std=0.05", "scenarios.identification.n_sets=6",
+                                     "sensor.delay_events=2.3"))
+    return out
+
+
+# --- a plain numpy event model (the reference) ---------------------------------------
+
+def np_sensor(K, c, T, d, log, discretisation, n_pre_cycles=200):
+    """Sensor reading at every event, from a numpy loop over events with a long periodic
+    run-in on the first cycle's inputs."""
+    coeffs = np.array([-0.0000209, 0.00444, 0.31, 7.0848])
+    n_cyl = 4
+    cyl = np.asarray(log.cylinder) - 1
+    speed = np.asarray(log.speed_rpm, float)
+    ivo = np.asarray(log.ivo_duration_deg, float)
+    flow = np.polyval(coeffs, ivo) * speed / 1600.0
+    kbar = 1e6 / 3600.0 * 120.0 / (speed * n_cyl)
+    L = kbar * (1.0 + np.asarray(K)[cyl]) * flow / np.asarray(log.fuel_mg, float)
+    n_pre = n_pre_cycles * n_cyl
+    Lx = np.concatenate([np.tile(L[:n_cyl], n_pre_cycles), L])
+    n = len(Lx)
+    mix = np.array([sum(c[j] * Lx[max(k - j, 0)] for j in range(len(c))) for k in range(n)])
+    i, f = int(np.floor(d)), d - np.floor(d)
+    u = lambda k: (1 - f) * mix[max(k - i, 0)] + f * mix[max(k - i - 1, 0)]  # u(k - d)
+    ts = 120.0 / (speed[0] * n_cyl)
+    y = np.empty(n)
+    prev = mix[0]
+    for k in range(n):
+        if discretisation == "zoh":
+            a = math.exp(-ts / T)
+            prev = a * prev + (1 - a) * u(k - 1)
+        else:
+            a, b = (2 * T - ts) / (2 * T + ts), ts / (2 * T + ts)
+            prev = a * prev + b * (u(k) + u(k - 1))
+        y[k] = prev
+    return y[n_pre:]
+
+
+def np_settled_mask(log, settle_fraction):
+    mask = np.zeros(log.n_events, bool)
+    sets = np.asarray(log.set)
+    for s in np.unique(sets):
+        idx = np.nonzero(sets == s)[0]
+        skip = int(np.ceil(settle_fraction * len(idx)))
+        mask[idx[skip:]] = True
+    return mask & ~np.isnan(log.afr_sensor)
+
+
+PERTURBED = dict(K=[0.03, -0.02, 0.035, -0.015], c=[0.45, 0.3, 0.15, 0.1], T=0.06, d=2.4)
+
+
+def _with_nan(log):
+    y = log.afr_sensor.copy()
+    y[[7, 100, 101, 250]] = np.nan
+    return log.with_sensor(y)
+
+
+@pytest.mark.parametrize("discretisation", ["zoh", "tustin"])
+def test_steady_objective_matches_numpy_reference(logs, discretisation):
+    log = _with_nan(logs["ref"])  # sets of 30 cycles: settled after the first half
+    p = PERTURBED
+    params = make_params(p["K"], p["c"], p["T"], p["d"])
+    data, info = steady_data(log, settle_fraction=0.5)
+    y_ref = np_sensor(p["K"], p["c"], p["T"], p["d"], log, discretisation)
+    mask = np_settled_mask(log, 0.5)
+    f_ref = 100 * np.sqrt(np.mean((log.afr_sensor[mask] - y_ref[mask]) ** 2))
+    f = float(fitness(params, data, ObjectiveSpec("steady", discretisation)))
+    assert info.n_samples == mask.sum()
+    assert f == pytest.approx(f_ref, rel=1e-8)
+
+
+def test_simulate_objective_matches_numpy_reference(logs):
+    log = _with_nan(logs["ref"])
+    p = PERTURBED
+    params = make_params(p["K"], p["c"], p["T"], p["d"])
+    data, info = transient_data(log)
+    y_ref = np_sensor(p["K"], p["c"], p["T"], p["d"], log, "zoh")
+    ok = ~np.isnan(log.afr_sensor)
+    f_ref = 100 * np.sqrt(np.mean((log.afr_sensor[ok] - y_ref[ok]) ** 2))
+    assert float(fitness(params, data, ObjectiveSpec("simulate", "zoh"))) == pytest.approx(f_ref, rel=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["steady", "simulate"])
+def test_objective_gradient_matches_finite_differences(logs, kind):
+    log = logs["small"]
+    layout = SpaceLayout(fit_sensor=True)
+    space = make_space(layout)
+    data = steady_data(log)[0] if kind == "steady" else transient_data(log)[0]
+    spec = ObjectiveSpec(kind, "zoh")
+    f = jax.jit(lambda u: unit_fitness(u, space, data, layout=layout, spec=spec))
+    u = jnp.asarray(np.random.default_rng(1).uniform(0.2, 0.8, layout.dim))
+    u = u.at[-1].set(0.41)  # delay 2.46 events: inside one interpolation interval
+    g = np.asarray(jax.grad(lambda v: f(v))(u))
+    h = 1e-6
+    fd = np.array([(f(u.at[i].add(h)) - f(u.at[i].add(-h))) / (2 * h) for i in range(layout.dim)])
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-7)
+
+
+def test_objective_float32_close_to_float64(logs):
+    log = logs["small"]
+    p = PERTURBED
+    spec = ObjectiveSpec("steady", "zoh")
+    f64 = float(fitness(make_params(p["K"], p["c"], p["T"], p["d"]), steady_data(log)[0], spec))
+    d32, _ = steady_data(log, dtype=jnp.float32)
+    p32 = make_params(p["K"], p["c"], p["T"], p["d"], dtype=jnp.float32)
+    f32 = fitness(p32, d32, spec)
+    assert f32.dtype == jnp.float32
+    assert float(f32) == pytest.approx(f64, rel=1e-4)
+
+
+def test_space_maps_onto_the_simplex_and_back():
+    layout = SpaceLayout(fit_sensor=True)
+    space = make_space(layout, K_bounds=(-0.1, 0.15), time_constant_bounds_s=(0.01, 0.2),
+                       delay_bounds_events=(0.5, 4.0))
+    u = jnp.asarray(np.random.default_rng(0).uniform(0, 1, (200, layout.dim)))
+    to = jax.jit(jax.vmap(lambda v: to_params(layout, space, v)))
+    back = jax.jit(jax.vmap(lambda p: from_params(layout, space, p)))
+    p = to(u)
+    np.testing.assert_allclose(np.sum(p.c, axis=1), 1.0, atol=1e-12)
+    assert np.all(np.asarray(p.c) >= 0)
+    assert np.all((p.K >= -0.1) & (p.K <= 0.15))
+    assert np.all((p.time_constant_s >= 0.01) & (p.time_constant_s <= 0.2))
+    assert np.all((p.delay_events >= 0.5) & (p.delay_events <= 4.0))
+    np.testing.assert_allclose(back(p), u, atol=1e-10)
+
+
+def test_padding_does_not_change_the_fitness(logs):
+    big, small = logs["zoh"], logs["small"]
+    p = make_params(*PERTURBED.values())
+    for prep, kind in ((steady_data, "steady"), (transient_data, "simulate")):
+        d_big, d_small = prep(big)[0], prep(small)[0]
+        stacked = stack_data([d_small, d_big])
+        spec = ObjectiveSpec(kind, "zoh")
+        f = jax.jit(jax.vmap(lambda d: fitness(p, d, spec)))(stacked)
+        np.testing.assert_allclose(f, [fitness(p, d_small, spec), fitness(p, d_big, spec)], rtol=1e-12)
+
+
+# --- DE mechanics on a toy fitness (one compiled DE for all of them) ------------------
+
+def toy_fitness(u, d):
+    """Squared distance to ``d[0]``; NaN where ``u[0] < d[1]`` (a failing region)."""
+    target, nan_below = d
+    f = jnp.sum((u - target) ** 2)
+    return jnp.where(u[0] < nan_below, jnp.nan, f)
+
+
+TOY = DESettings(population_size=8, generations=7, chunk_generations=3, strategy="best1",
+                 differential_weight=1.2, crossover_rate=0.9)
+TOY_DIM = 3
+
+
+def toy_data(targets, nan_below, n_seeds):
+    t = np.repeat(np.asarray(targets, float), n_seeds, axis=0)
+    return (t, np.repeat(np.asarray(nan_below, float), n_seeds))
+
+
+@pytest.fixture(scope="module")
+def toy_batch():
+    targets = [[0.2, 0.7, 0.5], [0.9, 0.1, 0.3], [2.0, -1.0, 0.5], [0.3, 0.3, 0.3]]
+    nan_below = [-1.0, -1.0, -1.0, 0.6]
+    data = toy_data(targets, nan_below, 8)
+    keys = np.asarray(batch_keys(jax.random.PRNGKey(7), 4, 8))
+    return keys, data, run_de(toy_fitness, keys, data, TOY_DIM, TOY)
+
+
+def test_clipping_keeps_every_candidate_in_the_box(toy_batch):
+    _, _, res = toy_batch
+    assert np.all((res.population >= 0) & (res.population <= 1))
+    # data set 2 has its optimum outside the box: the best sits on the clipped corner
+    best = res.best_u[16:24]
+    assert np.all(res.best_fitness[16:24] <= np.sum((np.array([1.0, 0.0, 0.5]) - [2, -1, 0.5]) ** 2) + 0.5)
+    assert np.max(best[:, 0]) == 1.0 and np.min(best[:, 1]) == 0.0
+
+
+def test_nan_region_never_becomes_the_elite(toy_batch):
+    _, _, res = toy_batch
+    # data set 3: the unconstrained optimum u0 = 0.3 lies in the NaN region u0 < 0.6
+    best, fit = res.best_u[24:32], res.best_fitness[24:32]
+    assert np.all(np.isfinite(fit)) and np.all(best[:, 0] >= 0.6)
+    assert np.all(np.isfinite(res.fitness[24:32]) | (res.population[24:32, :, 0] < 0.6))
+    assert np.all(np.isfinite(res.history[24:32, -1]))
+
+
+def test_batched_runs_equal_separate_runs(toy_batch):
+    """Each data set alone (its 8 seeds repeated to the same batch size, so the compiled
+    program is shared) gives exactly what it got in the batch of 4 data sets x 8 seeds."""
+    keys, data, res = toy_batch
+    for i in range(4):
+        sl = slice(8 * i, 8 * (i + 1))
+        alone = run_de(toy_fitness, np.tile(keys[sl], (4, 1)),
+                       (np.tile(data[0][sl], (4, 1)), np.tile(data[1][sl], 4)), TOY_DIM, TOY)
+        for j in range(4):
+            np.testing.assert_array_equal(alone.best_u[8 * j: 8 * (j + 1)], res.best_u[sl])
+            np.testing.assert_array_equal(alone.history[8 * j: 8 * (j + 1)], res.history[sl])
+
+
+def test_two_device_sharding_equals_one_device(toy_batch):
+    assert len(jax.devices()) == 2
+    keys, data, res = toy_batch
+    one = run_de(toy_fitness, keys, data, TOY_DIM, TOY, mesh=batch_mesh(jax.devices()[:1]))
+    np.testing.assert_array_equal(one.best_u, res.best_u)
+    np.testing.assert_array_equal(one.best_fitness, res.best_fitness)
+
+
+def test_distinct_indices_are_distinct_and_uniform():
+    P, n = 6, 60000
+    members = jnp.asarray(np.tile(np.arange(P), n // P))
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    free = jax.jit(jax.vmap(lambda k, m: jnp.stack(distinct_indices(k, P, m))))
+    based = jax.jit(jax.vmap(lambda k, m: jnp.stack(distinct_indices(k, P, m, base=jnp.int32(2)))))
+    for draw in (free, based):
+        r = np.asarray(draw(keys, members))
+        full = np.column_stack([np.asarray(members), r])
+        distinct = np.array([len(set(row)) for row in full])
+        assert np.all(distinct == np.where(full[:, 1] == full[:, 0], 3, 4))
+        for col in (1, 2):  # r2, r3: uniform over the allowed indices
+            counts = np.array([np.mean(r[np.asarray(members) == 0, col] == j) for j in range(P)])
+            allowed = counts > 0
+            q = 1 / allowed.sum()
+            np.testing.assert_allclose(counts[allowed], q, atol=5 * np.sqrt(q * (1 - q) / (n / P)))
+
+
+# --- identification on event-model data ---------------------------------------------
+
+@pytest.fixture(scope="module")
+def steady_results(logs):
+    cfg = cfg_of()
+    return identify_many([logs["zoh"], logs["zoh_noise"], logs["small_zoh"]], cfg)
+
+
+def _truth(cfg=None):
+    return true_params(cfg or cfg_of())
+
+
+def test_identify_noise_free_recovers_k_and_c(steady_results):
+    p = _truth()
+    for res in (steady_results[0], steady_results[2]):  # 40 sets; 12 sets (padded batch)
+        assert np.max(np.abs(res.c - np.asarray(p.c))) < 1e-4
+        assert np.max(np.abs(res.K - np.asarray(p.K))) < 1e-4
+        assert res.fitness < res.fitness_de
+        assert res.identifiability.rank == res.identifiability.n_free == 7
+        assert not [w for w in res.warnings if "identifiable" in w or "conditioned" in w]
+        assert abs(np.sum(res.c) - 1) < 1e-12
+
+
+def test_identify_with_sensor_noise_within_tolerance(steady_results):
+    p = _truth()
+    res = steady_results[1]
+    dc = np.abs(res.c - np.asarray(p.c))
+    dK = np.abs(res.K - np.asarray(p.K))
+    assert dc.max() <= 0.005 and dK.max() <= 0.003
+    se = res.identifiability.std_errors
+    se_c = np.array([se[f"c_{j + 1}"] for j in range(4)])
+    se_K = np.array([se[f"K_{j + 1}"] for j in range(4)])
+    assert np.all(dc <= 5 * se_c) and np.all(dK <= 5 * se_K)
+    assert res.identifiability.sigma == pytest.approx(0.01, rel=0.1)
+    assert set(res.seed_spread) == set(res.names)
+
+
+def _jacobian_analysis(log, layout, spec, params):
+    data = steady_data(log)[0] if spec.kind == "steady" else transient_data(log)[0]
+    batched = lambda t: jax.tree.map(lambda x: jnp.asarray(x)[None], t)
+    r, J = jacobian_batch(batched(params), batched(data), layout=layout, spec=spec)
+    return analyse(r[0], J[0], data, layout=layout, spec=spec,
+                   delay_events=float(params.delay_events))
+
+
+def test_tustin_warning_names_the_alternating_pattern(logs):
+    p = _truth()
+    out = _jacobian_analysis(logs["tustin"], SpaceLayout(), ObjectiveSpec("steady", "tustin"), p)
+    assert out.rank == 6 and out.undetermined == ["c_1 - c_2 + c_3 - c_4"]
+    (warn,) = [w for w in out.warnings if "not identifiable" in w]
+    assert "c_1 - c_2 + c_3 - c_4" in warn and "arbitrary" in warn and "S(-1) = 0" in warn
+    assert all(out.std_errors[f"c_{j}"] is None for j in range(1, 5))
+    assert all(out.std_errors[f"K_{j}"] is not None for j in range(1, 5))
+    zoh = _jacobian_analysis(logs["zoh"], SpaceLayout(), ObjectiveSpec("steady", "zoh"), p)
+    assert zoh.rank == 7 and not zoh.warnings
+
+
+def test_sensor_needs_transients_steady_sets_are_rank_deficient(logs):
+    p = _truth()
+    lay = SpaceLayout(fit_sensor=True)
+    steady = _jacobian_analysis(logs["small_zoh"], lay, ObjectiveSpec("steady", "zoh"), p)
+    assert steady.rank == steady.n_free - 2 == 7  # H at z = i, -1: 3 numbers for c, T, d
+    assert "H(z) = M(z) D(z) S(z)" in steady.warnings[0] and "simulate" in steady.warnings[0]
+    assert len(steady.undetermined) == 2
+    assert steady.std_errors["time_constant_s"] is None and steady.std_errors["K_1"] is not None
+    trans = _jacobian_analysis(logs["small_zoh"], lay, ObjectiveSpec("simulate", "zoh"), p)
+    assert trans.rank == 9 and not trans.warnings
+
+
+ALL_TEN = ["identify.fit_sensor=true", "identify.population_size=32", "identify.generations=60",
+           "identify.n_seeds=4", "identify.strategy=best1", "identify.chunk_generations=30"]
+
+
+def test_all_ten_jointly_from_the_transitions(logs):
+    res = identify(logs["small"], cfg_of(*ALL_TEN))
+    assert res.objective == "simulate"
+    truth = np.concatenate([_truth().K, _truth().c, [0.05, 2.3]])
+    best = np.concatenate([res.K, res.c, [res.params.time_constant_s, res.params.delay_events]])
+    np.testing.assert_allclose(best, truth, atol=1e-4)
+    assert res.identifiability.rank == 9
+    assert max(res.seed_spread.values()) >= 0.0  # reported for every parameter
+    assert len(res.seed_fitness) == 4
+
+
+def test_sensor_step_recovers_lag_and_delay_and_reports_the_tradeoff():
+    cfg = cfg_of("scenario=sensor-step", "sensor.noise_std=0", "identify.generations=30")
+    log = simulate_log(cfg)
+    res = identify_sensor_step(log, cfg)
+    assert res.time_constant_s == pytest.approx(0.05, abs=1e-4)
+    assert res.delay_events == pytest.approx(2.0, abs=1e-4)
+    np.testing.assert_allclose(res.K, _truth().K, atol=1e-4)
+    # assuming no mixing moves the delay and the lag (the trade-off), and the warning says by how much
+    alt = res.no_mixing
+    assert abs(alt["delay_events"] - 2.0) > 0.2 and alt["fitness"] > 100 * res.fitness
+    warn = res.warnings[0]
+    assert "assumed c" in warn and f"{alt['delay_events']:.4g}" in warn
+    assert res.identifiability.rank == 2
+
+
+# --- RLS -------------------------------------------------------------------------
+
+def np_rls_regressors(log, T, d, disc):
+    """Per-phase regressors through the sensor, built with the numpy event-model loop."""
+    L = np.asarray(log.afr_cylinder)
+    n, n_cyl = len(L), 4
+    X = np.zeros((n, 16))
+    for p in range(n_cyl):
+        for j in range(4):
+            # the junction signal 1{k mod 4 = p} L_ev(k - j), periodic before event 0
+            k = np.arange(n)
+            idx = np.where(k - j >= 0, k - j, (k - j) % n_cyl)
+            z = np.where(k % n_cyl == p, L[idx], 0.0)
+            X[:, 4 * p + j] = np_filter(z, T, d, disc, 120.0 / (log.speed_rpm[0] * n_cyl))
+    return X
+
+
+def np_filter(z, T, d, disc, ts, n_pre_cycles=100):
+    zx = np.concatenate([np.tile(z[:4], n_pre_cycles), z])
+    i, f = int(np.floor(d)), d - np.floor(d)
+    u = lambda k: (1 - f) * zx[max(k - i, 0)] + f * zx[max(k - i - 1, 0)]
+    y, prev = np.empty(len(zx)), 0.0
+    for k in range(len(zx)):
+        if disc == "zoh":
+            a = math.exp(-ts / T)
+            prev = a * prev + (1 - a) * u(k - 1)
+        else:
+            a, b = (2 * T - ts) / (2 * T + ts), ts / (2 * T + ts)
+            prev = a * prev + b * (u(k) + u(k - 1))
+        y[k] = prev
+    return y[4 * n_pre_cycles:]
+
+
+@pytest.mark.parametrize("disc, d", [("zoh", 2.0), ("tustin", 1.6)])
+def test_rls_matches_numpy_least_squares(disc, d):
+    cfg = cfg_of("sensor.noise_std=0.01", f"sensor.discretisation={disc}", f"sensor.delay_events={d}",
+                 "scenarios.identification.n_sets=8", "scenarios.identification.set_cycles=8")
+    log = simulate_log(cfg)
+    X = np_rls_regressors(log, 0.05, d, disc)
+    y = log.afr_sensor
+    theta, *_ = np.linalg.lstsq(X, y, rcond=None)
+    ridge = np.linalg.solve(X.T @ X + np.eye(16) / 1e6, X.T @ y)  # RLS from P0 = 1e6 I
+    res = identify_c_phase(log, 0.05, d, discretisation=disc)
+    np.testing.assert_allclose(res.c_by_phase.ravel(), ridge, atol=1e-9)
+    np.testing.assert_allclose(res.c_by_phase.ravel(), theta, atol=1e-5)  # ridge bias 1/P0
+    # rows in cylinder order: row of cylinder log.cylinder[p] is phase p
+    for p in range(4):
+        np.testing.assert_array_equal(res.c_phase[log.cylinder[p] - 1], res.c_by_phase[p])
+    assert res.rmse_afr == pytest.approx(0.01, rel=0.15)
+
+
+def test_rls_noise_free_recovers_taps_per_phase(logs):
+    res = identify_c_phase(logs["small_zoh"], 0.05, 2.0)
+    np.testing.assert_allclose(res.c_phase, np.tile(_truth().c, (4, 1)), atol=1e-6)
+    np.testing.assert_allclose(res.sums, 1.0, atol=1e-6)
+
+
+def test_sensor_filter_equals_the_event_model(logs):
+    log = logs["small"]
+    p = make_params(_truth().K, [1.0, 0.0, 0.0, 0.0], 0.05, 2.3)
+    y_sim = simulate(p, log.inputs()).afr_sensor
+    L = np.asarray(simulate(p, log.inputs()).afr_cylinder)
+    y = sensor_filter(L[:, None], 120.0 / (log.speed_rpm * 4), 0.05, 2.3)[:, 0]
+    np.testing.assert_allclose(y, y_sim, rtol=1e-12)
+    Z = np.asarray(phase_regressors(jnp.asarray(L), 4, 4))
+    np.testing.assert_allclose(Z.reshape(-1, 4, 4).sum(axis=1)[:, 0], L)
+
+
+def test_rls_equals_batch_least_squares_on_random_data():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(300, 5))
+    y = X @ rng.normal(size=5) + 0.1 * rng.normal(size=300)
+    w = np.ones(300)
+    w[[3, 50]] = 0.0
+    theta = rls(jnp.asarray(X), jnp.asarray(y), jnp.asarray(w)).theta
+    ref, *_ = np.linalg.lstsq(X[w > 0], y[w > 0], rcond=None)
+    np.testing.assert_allclose(theta, ref, atol=1e-6)
+
+
+# --- words, errors, CLI ------------------------------------------------------------
+
+def test_describe_combination():
+    names = ["K_1", "c_1", "c_2", "c_3", "c_4"]
+    assert describe_combination(names, [0, -0.5, 0.5, -0.5, 0.5]) == "c_1 - c_2 + c_3 - c_4"
+    assert describe_combination(names, [0.001, 1.0, -0.25, 0, 0]) == "c_1 - 0.25 c_2"
+
+
+def _one_line_error(fn, match):
+    with pytest.raises(AfrjaxError, match=match) as exc:
+        fn()
+    assert "\n" not in str(exc.value)
+
+
+def test_bad_inputs_give_one_line_errors(logs):
+    log = logs["small"]
+    no_sets = simulate_log(cfg_of("scenario=ivct-steps", "sensor.noise_std=0"))
+    _one_line_error(lambda: identify(no_sets, cfg_of("identify.objective=steady")), "no steady sets")
+    _one_line_error(lambda: identify(log.slice(0, 4), cfg_of()), "too few events")
+    _one_line_error(lambda: steady_data(log, settle_fraction=0.999), "no steady sets with a settled cycle")
+    _one_line_error(lambda: cfg_of("identify.K_bounds=[0.2,-0.2]"), "identify.K_bounds")
+    _one_line_error(lambda: cfg_of("identify.time_constant_bounds_s=[0.3,0.01]"), "time_constant_bounds_s")
+    _one_line_error(lambda: make_space(SpaceLayout(), K_bounds=(0.1, -0.1)), "K_bounds")
+    _one_line_error(lambda: cfg_of("identify.population_size=3"), "population_size")
+    _one_line_error(lambda: DESettings(population_size=3).check(), "population of at least 4")
+    _one_line_error(lambda: cfg_of("identify.strategy=best2"), "identify.strategy")
+    _one_line_error(lambda: identify(log, cfg_of("identify.objective=observer")), "observer")
+    _one_line_error(lambda: identify_sensor_step(log.slice(0, 8), cfg_of()), "too few events")
+
+
+def test_cli_identify_writes_params_and_refuses_to_overwrite(logs, tmp_path, capsys):
+    """``afrjax identify LOG --out P.json k=v``: all ten parameters from a transient log
+    (the settings of test_all_ten_jointly, so the compiled code is shared), RLS c_phase."""
+    from afrjax.cli import main
+    from afrjax.data.eventlog import write_event_log
+    from afrjax.paramsfile import read_params
+
+    path = tmp_path / "log.csv"
+    write_event_log(logs["small"], path)
+    out = tmp_path / "params.json"
+    args = ["identify", str(path), "--out", str(out), *FAST, *ALL_TEN]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    obj = json.loads(out.read_text())
+    for key in ("c", "K", "time_constant_s", "delay_events", "discretisation", "fitness",
+                "std_errors", "warnings", "seed_spread", "timings", "c_phase", "identified"):
+        assert key in obj
+    assert isinstance(obj["warnings"], list) and len(obj["identified"]) == 10
+    assert obj["delay_events"] == pytest.approx(2.3, abs=1e-4)
+    assert obj["time_constant_s"] == pytest.approx(0.05, abs=1e-5)
+    assert len(obj["std_errors"]["c"]) == 4 and obj["std_errors"]["delay_events"] is not None
+    assert len(obj["seed_spread"]["K"]) == 4 and "fitness" in printed
+    np.testing.assert_allclose(obj["c_phase"], np.tile(_truth().c, (4, 1)), atol=1e-4)
+    read_params(out, n_cyl=4)
+    before = out.read_text()
+    assert main(args) == 2  # exists: refused before any work
+    assert "exists" in capsys.readouterr().err and out.read_text() == before
+
+
+def test_cli_sensor_step_then_model_with_that_sensor(logs, tmp_path, capsys):
+    """A sensor-step log gives SENSOR.json; ``--sensor SENSOR.json`` then fixes the sensor
+    of the model identification (settings shared with the tests above: no new compile)."""
+    from afrjax.cli import main
+    from afrjax.data.eventlog import write_event_log
+
+    step_log = simulate_log(cfg_of("scenario=sensor-step", "sensor.noise_std=0", "identify.generations=30"))
+    step_csv, sensor_json = tmp_path / "step.csv", tmp_path / "sensor.json"
+    write_event_log(step_log, step_csv)
+    assert main(["identify", str(step_csv), "--out", str(sensor_json), *FAST, "identify.generations=30"]) == 0
+    sensor = json.loads(sensor_json.read_text())
+    assert sensor["variant"] == "sensor-step"
+    assert sensor["identified"] == ["time_constant_s", "delay_events"]
+    assert sensor["delay_events"] == pytest.approx(2.0, abs=1e-4)
+    assert any("assumed c" in w for w in sensor["warnings"])
+    log_csv, out = tmp_path / "sets.csv", tmp_path / "params.json"
+    write_event_log(logs["zoh"], log_csv)
+    assert main(["identify", str(log_csv), "--out", str(out), "--sensor", str(sensor_json),
+                 *FAST, "identify.n_seeds=6"]) == 0
+    obj = json.loads(out.read_text())
+    assert obj["sensor_source"] == str(sensor_json)
+    assert obj["time_constant_s"] == sensor["time_constant_s"]
+    assert obj["delay_events"] == sensor["delay_events"]
+    np.testing.assert_allclose(obj["c"], _truth().c, atol=1e-4)
+    assert obj["std_errors"]["time_constant_s"] is None  # not fitted here
+    capsys.readouterr()
+
+
+def test_settle_warning_when_sets_are_too_short(logs):
+    from afrjax.identify.pipeline import settle_warning
+
+    _, info = steady_data(logs["small"])  # sets of 40 events, the first 20 skipped
+    assert "identify.settle_fraction" in settle_warning(info, 0.05, 2.0, 4, 1600.0, 4)
+    _, info = steady_data(logs["zoh"])  # sets of 120 events, 60 skipped
+    assert settle_warning(info, 0.05, 2.0, 4, 1600.0, 4) is None
