@@ -175,12 +175,19 @@ def test_space_maps_onto_the_simplex_and_back():
 def test_padding_does_not_change_the_fitness(logs):
     big, small = logs["zoh"], logs["small"]
     p = make_params(*PERTURBED.values())
-    for prep, kind in ((steady_data, "steady"), (transient_data, "simulate")):
-        d_big, d_small = prep(big)[0], prep(small)[0]
-        stacked = stack_data([d_small, d_big])
-        spec = ObjectiveSpec(kind, "zoh")
-        f = jax.jit(jax.vmap(lambda d: fitness(p, d, spec)))(stacked)
-        np.testing.assert_allclose(f, [fitness(p, d_small, spec), fitness(p, d_big, spec)], rtol=1e-12)
+    spec = ObjectiveSpec("steady", "zoh")
+    d_big, d_small = steady_data(big)[0], steady_data(small)[0]
+    f = jax.jit(jax.vmap(lambda d: fitness(p, d, spec)))(stack_data([d_small, d_big]))
+    np.testing.assert_allclose(f, [fitness(p, d_small, spec), fitness(p, d_big, spec)], rtol=1e-12)
+    # transient logs: padded at the end with weight 0 (the model is causal)
+    t_big, t_small = transient_data(big)[0], transient_data(small)[0]
+    st = stack_data([t_small, t_big])
+    n = small.n_events
+    assert st.afr_sensor.shape == (2, big.n_events)
+    np.testing.assert_array_equal(st.weight[0, n:], 0.0)
+    np.testing.assert_array_equal(st.weight[0, :n], t_small.weight)
+    np.testing.assert_array_equal(st.inputs.fuel_mg[0, n:], small.fuel_mg[-1])
+    assert float(st.n_samples[0]) == float(t_small.n_samples)
 
 
 # --- DE mechanics on a toy fitness (one compiled DE for all of them) ------------------
