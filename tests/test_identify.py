@@ -23,7 +23,7 @@ from afrjax.identify import (DESettings, ObjectiveSpec, SpaceLayout, analyse, ba
                              batch_mesh, describe_combination, fitness, from_params,
                              identify, identify_c_phase, identify_many, identify_sensor_step,
                              jacobian_batch, make_space, phase_regressors, rls, run_de,
-                             sensor_filter, space_from_config, stack_data, steady_data, to_params,
+                             sensor_filter, stack_data, steady_data, to_params,
                              transient_data, unit_fitness)
 from afrjax.identify.evolution import distinct_indices
 from afrjax.plant.event_model import make_params, simulate
@@ -454,6 +454,20 @@ def test_rls_equals_batch_least_squares_on_random_data():
 
 
 # --- words, errors, CLI ------------------------------------------------------------
+
+def test_seed_disagreement_warns_only_for_equally_good_distinct_optima():
+    from afrjax.identify import seed_disagreement
+
+    names = ("c_1", "delay_events")
+    se = {"c_1": 0.002, "delay_events": 0.004}
+    n, sigma = 4800, 0.0204
+    f_best = 100 * sigma * np.sqrt((n - 2) / n)
+    same_fit = [f_best, f_best * (1 + 1e-5), f_best * 1.5]
+    w = seed_disagreement(names, same_fit, [[0.516, 2.0], [0.79, 2.35], [0.3, 1.0]], se, sigma, n, 2)
+    assert w.startswith("2 of 3 seeds") and "c_1 0.516 .. 0.79" in w and "delay_events 2 .. 2.35" in w
+    assert seed_disagreement(names, same_fit, [[0.516, 2.0], [0.5161, 2.001], [0.3, 1.0]], se, sigma, n, 2) is None
+    assert seed_disagreement(names, [f_best, 2 * f_best], [[0.516, 2.0], [0.79, 2.35]], se, sigma, n, 2) is None
+
 
 def test_describe_combination():
     names = ["K_1", "c_1", "c_2", "c_3", "c_4"]

@@ -16,7 +16,7 @@
 from .datasets import DataInfo, SteadyData, TransientData, stack_data, steady_data, transient_data
 from .evolution import DEResult, DESettings, batch_keys, clip_unit, finite_or_inf, repeat_data, run_de
 from .identifiability import (Identifiability, analyse, describe_combination, fisher_analysis,
-                              jacobian_batch, sum_zero_basis)
+                              jacobian_batch, seed_disagreement, sum_zero_basis)
 from .objective import (OBJECTIVES, Objective, ObjectiveSpec, fitness, fitness_from_residuals,
                         get_objective, register_objective, residuals, unit_fitness, unit_residuals)
 from .pipeline import (IdentifyResult, IdentifySettings, choose_objective, identify, identify_data,
@@ -32,7 +32,7 @@ __all__ = [
     "DataInfo", "SteadyData", "TransientData", "stack_data", "steady_data", "transient_data",
     "DEResult", "DESettings", "batch_keys", "clip_unit", "finite_or_inf", "repeat_data", "run_de",
     "Identifiability", "analyse", "describe_combination", "fisher_analysis", "jacobian_batch",
-    "sum_zero_basis",
+    "seed_disagreement", "sum_zero_basis",
     "OBJECTIVES", "Objective", "ObjectiveSpec", "fitness", "fitness_from_residuals",
     "get_objective", "register_objective", "residuals", "unit_fitness", "unit_residuals",
     "IdentifyResult", "IdentifySettings", "choose_objective", "identify", "identify_data",

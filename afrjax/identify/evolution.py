@@ -122,6 +122,7 @@ def distinct_indices(key, population_size: int, member, base=None):
     return r1, r2, r3
 
 
+@lru_cache(maxsize=None)
 def _make_fast_de():
     from evosax.algorithms import DifferentialEvolution
 

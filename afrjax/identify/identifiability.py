@@ -221,3 +221,38 @@ def analyse(r, J, data, *, layout: SpaceLayout, spec: ObjectiveSpec, rank_rtol: 
                                "fitted from them; use identify.objective=simulate (the "
                                "transitions between sets) or a sensor-step log for the sensor")
     return out
+
+
+def seed_disagreement(names, seed_fitness, seed_params, std_errors: dict, sigma: float,
+                      n_samples: float, n_free: int) -> str | None:
+    """A warning when seeds end at different optima that the data cannot tell apart.
+
+    ``J^T J`` is local: it cannot see a second optimum. Seeds whose sum of squares lies
+    within ``n_free * sigma^2`` of the best one's fit equally well (a chi-square margin);
+    if their parameters differ by more than 5 standard errors, the data do not decide
+    between them.
+
+    **Arguments:** ``seed_fitness``: shape (n_seeds,), eq. 17 per seed; ``seed_params``:
+    shape (n_seeds, len(names)); ``std_errors``: name -> standard error or ``None``.
+    """
+    f = np.asarray(seed_fitness, dtype=float)
+    x = np.asarray(seed_params, dtype=float)
+    if f.size < 2 or not np.isfinite(f).any():
+        return None
+    sse = n_samples * (f / 100.0) ** 2
+    best = int(np.nanargmin(sse))
+    same = np.isfinite(sse) & (sse - sse[best] <= n_free * sigma ** 2)
+    if same.sum() < 2:
+        return None
+    lo, hi = x[same].min(axis=0), x[same].max(axis=0)
+    differ = []
+    for j, nm in enumerate(names):
+        se = std_errors.get(nm)
+        tol = max(5.0 * (se if se is not None else 0.0), 1e-6)
+        if hi[j] - lo[j] > tol:
+            differ.append(f"{nm} {lo[j]:.4g} .. {hi[j]:.4g}")
+    if not differ:
+        return None
+    return (f"{int(same.sum())} of {f.size} seeds end at different optima that fit equally well "
+            f"(fitness {f[same].min():.6g} .. {f[same].max():.6g}, within the noise): the data do "
+            f"not decide between them; parameters that differ: {'; '.join(differ)}")

@@ -21,14 +21,13 @@ from dataclasses import dataclass, field
 from functools import lru_cache, partial
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
 from .datasets import DataInfo, stack_data, steady_data, transient_data
 from .evolution import DESettings, batch_keys, repeat_data, run_de
-from .identifiability import Identifiability, analyse, jacobian_batch
+from .identifiability import Identifiability, analyse, jacobian_batch, seed_disagreement
 from .objective import ObjectiveSpec, get_objective, unit_fitness, unit_residuals
 from .polish import polish_batch
 from .sharding import batch_mesh, sharded_call
@@ -214,6 +213,10 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
         info = infos[i] if infos is not None else None
         warns = list(info.warnings) if info is not None else []
         warns += ident.warnings
+        w = seed_disagreement(names, fit_pol[i], nat[i], ident.std_errors, ident.sigma,
+                              float(n_samples[i * n_seeds]), layout.dim)
+        if w:
+            warns.append(w)
         if not np.isfinite(fit_pol[i, best_seed[i]]):
             warns.append("no finite fitness was found: the result is meaningless")
         results.append(IdentifyResult(
