@@ -1,0 +1,515 @@
+"""The Kalman filter over events (paper eq. 13), as one ``lax.scan``.
+
+Per event ``k`` (phase index ``p``): predict ``m- = F[p] m``, ``P- = F[p] P F[p]^T + Q``;
+innovation ``v = y - H[p] m-`` with variance ``S = H[p] P- H[p]^T + R``; gain
+``K = P- H[p]^T / S``; update ``m = m- + K v`` and the Joseph form
+``P = (I - K H) P- (I - K H)^T + R K K^T``, symmetrised. A NaN sample skips the update
+(``K = 0``). Optional chi-square gating: a sample whose ``v^2 / S`` exceeds ``gate_chi2``
+(1 degree of freedom, e.g. 16 = 4 sigma) is rejected and counted; after
+``gate_reset_events`` rejections in one burst (a burst ends after ``gate_window``
+accepted samples in a row) the next failing sample is taken for a real change, not an
+outlier: ``P-`` is inflated until ``v^2 / S = gate_chi2`` and the sample is accepted, so a
+step in the A/F cannot lock the filter out.
+
+The initial mean and covariance are those of the state *before* event 0 (as in filterpy:
+``predict`` then ``update`` per sample); :func:`initial_state` builds them from the first
+valid samples.
+
+Everything is jit-, vmap- and grad-compatible: vmap over logs (``afr_sensor``), over
+models (parameters, noise settings) or both; :func:`kalman_filter_batch` runs many logs
+with one model several times faster than vmap on a CPU (logs in the vector axis). :func:`negative_log_likelihood` and
+:func:`prediction_errors` are differentiable losses for identification.
+:func:`steady_state_gains` and :func:`steady_state_filter` are the cheap path for long
+logs: the periodic steady-state gains once, then a mean-only recursion.
+"""
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .models import ObserverModel
+
+COVARIANCE_OUTPUTS = ("full", "diag", "none")
+
+
+class FilterInit(NamedTuple):
+    """The state before event 0: ``mean`` shape (n_state,), ``cov`` shape (n_state, n_state)."""
+
+    mean: jax.Array
+    cov: jax.Array
+
+
+class FilterResult(NamedTuple):
+    """Output of :func:`kalman_filter` (leading axes: any vmap axes, then events).
+
+    **Fields:**
+    - ``mean``: shape (n_events, n_state), filtered means ``E[z(k) | y(0..k)]``.
+    - ``cov``: shape (n_events, n_state, n_state) (``cov="full"``), (n_events, n_state)
+      (``"diag"``: the variances) or None (``"none"``).
+    - ``innovation``: shape (n_events,), ``y(k) - H m-(k)`` [A/F]; NaN where the sample is missing.
+    - ``innovation_var``: shape (n_events,), ``S(k)`` [(A/F)^2].
+    - ``accepted``: shape (n_events,), bool: the sample updated the state.
+    - ``n_rejected``: shape (), int32: valid samples rejected by the gate.
+    - ``final``: :class:`FilterInit` after the last event (to continue a log in chunks).
+    """
+
+    mean: jax.Array
+    cov: jax.Array | None
+    innovation: jax.Array
+    innovation_var: jax.Array
+    accepted: jax.Array
+    n_rejected: jax.Array
+    final: FilterInit
+
+
+def symmetrize(P):
+    return 0.5 * (P + jnp.swapaxes(P, -1, -2))
+
+
+def initial_state(model: ObserverModel, afr_sensor, n_cyl: int, *, n_samples: int = 4,
+                  p0=1.0, afr_default=14.7) -> FilterInit:
+    """The state before event 0 from the first valid samples.
+
+    Every cylinder state starts at the mean of the first ``n_samples`` valid samples (the
+    log's mean A/F, no imbalance assumed); a sensor state (``n_state > n_cyl``) at the first
+    valid sample. Covariance ``p0 * I`` [(A/F)^2]. With no valid sample: ``afr_default``.
+
+    **Arguments:** ``afr_sensor``: shape (n_events,), NaN for missing samples.
+    **Returns:** :class:`FilterInit`.
+    """
+    y = jnp.asarray(afr_sensor)
+    n_state = model.F.shape[-1]
+    dtype = model.F.dtype
+    valid = jnp.isfinite(y)
+    rank = jnp.cumsum(valid)
+    take = valid & (rank <= n_samples)
+    y_safe = jnp.where(valid, y, 0.0)
+    count = jnp.sum(take)
+    level = jnp.where(count > 0, jnp.sum(jnp.where(take, y_safe, 0.0)) / jnp.maximum(count, 1),
+                      afr_default)
+    first = jnp.where(count > 0, jnp.sum(jnp.where(valid & (rank == 1), y_safe, 0.0)), afr_default)
+    mean = jnp.full((n_state,), level, dtype)
+    if n_state > n_cyl:
+        mean = mean.at[n_cyl:].set(first.astype(dtype))
+    return FilterInit(mean, jnp.asarray(p0, dtype) * jnp.eye(n_state, dtype=dtype))
+
+
+# --- The core over trailing batch axes ---------------------------------------------------
+# States are laid out event-free with the logs *last*: mean (n, *b), cov (n, n, *b), a
+# reading (*b); a single log has no trailing axes (and vmap adds leading ones as usual).
+# The products pick their implementation by which operand carries the log axes: a shared
+# matrix times per-log ones is one matrix product over all logs (``einsum``); for a single
+# log (or two per-log operands) the sums over the small, static state dimension are
+# unrolled, which XLA:CPU fuses into a few loops -- a ``dot`` per 5x5 product inside a
+# scan costs microseconds per event.
+
+def _ex(a, k: int):
+    """Append ``k`` singleton axes."""
+    return a.reshape(a.shape + (1,) * k) if k > 0 else a
+
+
+def _mv(A, x):
+    """``A @ x`` for ``A`` (n, m[, *b]) and ``x`` (m[, *b]) -> (n[, *b])."""
+    ka, kx = A.ndim - 2, x.ndim - 1
+    if ka == 0 and kx > 0:
+        return jnp.einsum("ij,j...->i...", A, x)
+    if kx == 0 and ka > 0:
+        return jnp.einsum("ij...,j->i...", A, x)
+    return sum(A[:, j] * x[j][None] for j in range(A.shape[1]))
+
+
+def _mm(A, B):
+    """``A @ B`` for matrices with or without trailing log axes."""
+    ka, kb = A.ndim - 2, B.ndim - 2
+    if ka == 0 and kb > 0:
+        return jnp.einsum("ij,jk...->ik...", A, B)
+    if kb == 0 and ka > 0:
+        return jnp.einsum("ij...,jk->ik...", A, B)
+    return sum(A[:, j][:, None] * B[j][None] for j in range(A.shape[1]))
+
+
+def _vdot(h, x):
+    """``h . x`` for ``h`` (n[, *b]) and ``x`` (n[, *b])."""
+    if h.ndim == 1 and x.ndim > 1:
+        return jnp.einsum("j,j...->...", h, x)
+    return sum(h[j] * x[j] for j in range(h.shape[0]))
+
+
+def _outer(a, b):
+    return a[:, None] * b[None, :]
+
+
+def _sym(P):
+    return 0.5 * (P + jnp.swapaxes(P, 0, 1))
+
+
+def _predict(F, Q, mean, P):
+    """``m- = F m``, ``P- = F P F^T + Q``."""
+    k = P.ndim - 2
+    return _mv(F, mean), _mm(_mm(F, P), jnp.swapaxes(F, 0, 1)) + _ex(Q, k - (Q.ndim - 2))
+
+
+def _innovation(H, R, m_pred, P_pred, y):
+    """``(v, S, P- H^T)`` for the readings ``y`` (already free of NaN)."""
+    PHt = _mv(P_pred, H)
+    return y - _vdot(H, m_pred), _vdot(H, PHt) + R, PHt
+
+
+def _joseph(P_pred, PHt, H, R, gain):
+    """Joseph form ``(I - K H) P- (I - K H)^T + R K K^T``, symmetrised, for any gain ``K``.
+
+    The products use the rank one of ``K H``: ``M = (I - K H) P- = P- - K (P- H^T)^T``,
+    ``M (I - K H)^T = M - (M H^T) K^T``, and with ``R K K^T``:
+    ``P = M - (M H^T - R K) K^T``. ``K = 0`` leaves ``P-`` unchanged.
+    """
+    M = P_pred - _outer(gain, PHt)
+    return _sym(M - _outer(_mv(M, H) - R * gain, gain))
+
+
+def _gate(valid, v, S, gate_chi2, burst, gate_reset_events, gate_window):
+    """Chi-square gate with burst counting.
+
+    ``burst = (rejections in the current burst, accepted samples since the last
+    rejection)``; a burst ends after ``gate_window`` accepted samples in a row.
+    **Returns:** ``(accepted, rejected, reset, burst)``; ``reset``: a failing sample accepted
+    because its burst already holds ``gate_reset_events`` rejections (a real change).
+    """
+    n_burst, n_clean = burst
+    passes = (gate_chi2 <= 0) | (v * v <= gate_chi2 * S)
+    reset = valid & ~passes & (n_burst >= gate_reset_events)
+    accepted = valid & (passes | reset)
+    rejected = valid & ~accepted
+    n_clean = jnp.where(rejected, 0, n_clean + accepted.astype(jnp.int32))
+    n_burst = jnp.where(rejected, n_burst + 1, jnp.where(n_clean >= gate_window, 0, n_burst))
+    return accepted, rejected, reset, (n_burst, n_clean)
+
+
+def _check_cov(cov):
+    if cov not in COVARIANCE_OUTPUTS:
+        raise ValueError(f"cov must be one of {COVARIANCE_OUTPUTS}, got {cov!r}")
+
+
+def _filter_core(model, y, phase, mean0, P0, q_event, gate_chi2, gate_reset_events,
+                 gate_window, cov, unroll, mask=None):
+    """The scan; ``y`` shape (n_events, *b), states as in the layout note above.
+
+    With ``mask`` (shape (n_events,), shared by all logs) the covariance recursion has no
+    log axes (``P0``, ``q_event`` shared) and the gate is off.
+    """
+    shared = mask is not None
+    n = model.F.shape[-1]
+    valid = mask if shared else jnp.isfinite(y)
+    y_safe = jnp.where(_ex(valid, y.ndim - valid.ndim), y, 0.0)
+    first = _ex(jnp.zeros((n, n), y.dtype).at[0, 0].set(1.0), P0.ndim - 2)  # q_event's entry
+    R = model.R
+
+    def step(carry, xs):
+        mean, P, burst, n_rej = carry
+        y_k, ok, p, q_k = xs
+        F, H = model.F[p], model.H[p]
+        m_pred, P_pred = _predict(F, model.Q, mean, P)
+        P_pred = P_pred + q_k * first
+        v, S, PHt = _innovation(H, R, m_pred, P_pred, y_k)
+        if shared:
+            accepted, rejected = ok, jnp.zeros(v.shape, bool)
+        else:
+            accepted, rejected, reset, burst = _gate(ok, v, S, gate_chi2, burst,
+                                                     gate_reset_events, gate_window)
+            # a reset (a real change, not an outlier): inflate P- until v^2 / S = gate_chi2
+            scale = jnp.where(reset, jnp.maximum(1.0, (v * v - gate_chi2 * R)
+                                                 / jnp.maximum(gate_chi2 * (S - R), 1e-30)), 1.0)
+            P_pred, PHt, S = scale * P_pred, scale * PHt, scale * (S - R) + R
+        gain = jnp.where(accepted, PHt / S, 0.0)
+        mean = m_pred + _ex(gain, v.ndim - (gain.ndim - 1)) * v
+        P = _joseph(P_pred, PHt, H, R, gain)
+        out_cov = {"full": P, "diag": jnp.stack([P[i, i] for i in range(n)]), "none": None}[cov]
+        out = (mean, out_cov, jnp.where(ok, v, jnp.nan), S, accepted)
+        return (mean, P, burst, n_rej + rejected.astype(jnp.int32)), out
+
+    zeros = jnp.zeros(y.shape[1:], jnp.int32)
+    carry0 = (mean0, P0, (zeros, zeros), zeros)
+    (mean, P, _, n_rej), outs = jax.lax.scan(
+        step, carry0, (y_safe, valid, phase, q_event), unroll=unroll)
+    return outs, n_rej, mean, P
+
+
+def _as_dtype(x, dtype):
+    return jnp.asarray(x, dtype)
+
+
+def kalman_filter(model: ObserverModel, afr_sensor, phase, init: FilterInit, *,
+                  q_event=None, gate_chi2=0.0, gate_reset_events=4, gate_window=4,
+                  cov: str = "diag", unroll: int = 1) -> FilterResult:
+    """Filter one log.
+
+    **Arguments:**
+    - ``model``: :class:`~afrjax.observer.models.ObserverModel`.
+    - ``afr_sensor``: shape (n_events,), the sensor readings [A/F], NaN = missing.
+    - ``phase``: shape (n_events,), int, each event's phase index into ``model.F``/``H``
+      (:func:`~afrjax.observer.models.phase_index`).
+    - ``init``: :class:`FilterInit`, the state before event 0.
+    - ``q_event``: optional, shape (n_events,): extra process-noise variance of the
+      exhausting cylinder's state (state 0) at each event [(A/F)^2], e.g. where that
+      cylinder's inputs changed (:func:`~afrjax.observer.estimate.input_steps`).
+    - ``gate_chi2``: chi-square threshold (1 dof) of the innovation gate; ``<= 0`` is off.
+    - ``gate_reset_events``, ``gate_window``: a burst of rejections ends after
+      ``gate_window`` accepted samples in a row; once a burst holds ``gate_reset_events``
+      rejections, the next failing sample is accepted with an inflated covariance.
+    - ``cov``: ``"full"``, ``"diag"`` or ``"none"``: which covariances to return (static).
+    - ``unroll``: scan unrolling (static; speed only).
+
+    **Returns:** :class:`FilterResult`. For many logs, :func:`kalman_filter_batch` is the
+    fast path (``vmap`` of this function works too).
+    """
+    _check_cov(cov)
+    dtype = model.F.dtype
+    y = _as_dtype(afr_sensor, dtype)
+    q = jnp.zeros_like(y) if q_event is None else _as_dtype(q_event, dtype)
+    (means, covs, v, S, accepted), n_rej, mean, P = _filter_core(
+        model, y, jnp.asarray(phase, jnp.int32), _as_dtype(init.mean, dtype),
+        _as_dtype(init.cov, dtype), q, gate_chi2, gate_reset_events, gate_window, cov, unroll)
+    return FilterResult(means, covs, v, S, accepted, n_rej, FilterInit(mean, P))
+
+
+def _logs_last(x, k_state: int):
+    """(n_logs, ...) -> (..., n_logs) for an init field with ``k_state`` state axes."""
+    return jnp.moveaxis(x, 0, -1) if x.ndim > k_state else x
+
+
+def kalman_filter_batch(model: ObserverModel, afr_sensor, phase, init: FilterInit, *,
+                        q_event=None, mask=None, gate_chi2=0.0, gate_reset_events=4,
+                        gate_window=4, cov: str = "none", unroll: int = 1) -> FilterResult:
+    """Filter many logs of one length with one model: the same filter, vectorised over logs.
+
+    Equal to ``vmap(kalman_filter)`` over the logs, but runs the logs in the last (vector)
+    axis of every product, which is several times faster on a CPU.
+
+    **Arguments:**
+    - ``afr_sensor``: shape (n_logs, n_events); ``phase``: shape (n_events,), shared.
+    - ``init``: :class:`FilterInit` with fields (n_logs, n_state) and
+      (n_logs, n_state, n_state), or unbatched ones (shared by the logs).
+    - ``q_event``: None, (n_events,) (shared) or (n_logs, n_events).
+    - ``mask``: optional, shape (n_events,), bool: the samples to use, the same for every
+      log (they must be finite there). The covariance recursion then depends on no log and
+      runs once for the batch -- the exact filter of each log at the cost of its mean
+      recursion. Needs a shared ``init.cov`` and ``q_event``; the gate is off.
+    - the rest as :func:`kalman_filter` (default ``cov="none"``: per-event covariances of
+      many logs are large).
+
+    **Returns:** :class:`FilterResult` with a leading n_logs axis on every field.
+    """
+    _check_cov(cov)
+    dtype = model.F.dtype
+    y = _as_dtype(afr_sensor, dtype).T  # (n_events, n_logs)
+    n_events, n_logs = y.shape
+    n = model.F.shape[-1]
+    mean0 = _logs_last(_as_dtype(init.mean, dtype), 1)
+    P0 = _logs_last(_as_dtype(init.cov, dtype), 2)
+    q = jnp.zeros(n_events, dtype) if q_event is None else _as_dtype(q_event, dtype)
+    mean0 = jnp.broadcast_to(_ex(mean0, 2 - mean0.ndim), (n, n_logs))
+    if mask is not None:
+        if P0.ndim != 2 or q.ndim != 1:
+            raise ValueError("mask= needs a shared init.cov (n_state, n_state) and q_event (n_events,)")
+        mask = jnp.asarray(mask, bool)
+    else:
+        P0 = jnp.broadcast_to(_ex(P0, 3 - P0.ndim), (n, n, n_logs))
+        q = jnp.broadcast_to(q[:, None] if q.ndim == 1 else q.T, y.shape)
+    (means, covs, v, S, accepted), n_rej, mean, P = _filter_core(
+        model, y, jnp.asarray(phase, jnp.int32), mean0, P0, q, gate_chi2, gate_reset_events,
+        gate_window, cov, unroll, mask)
+
+    def first(x, state_axes):  # (n_events, *state, [n_logs]) -> (n_logs, n_events, *state)
+        if x is None:
+            return None
+        if mask is not None and x.ndim == 1 + state_axes:  # shared by the logs
+            return jnp.broadcast_to(x, (n_logs,) + x.shape)
+        return jnp.moveaxis(x, -1, 0)
+
+    P_final = jnp.broadcast_to(P, (n_logs, n, n)) if mask is not None else jnp.moveaxis(P, -1, 0)
+    return FilterResult(first(means, 1), first(covs, 2 if cov == "full" else 1), first(v, 0),
+                        first(S, 0), first(accepted, 0), n_rej,
+                        FilterInit(jnp.moveaxis(mean, -1, 0), P_final))
+
+
+class PredictionErrors(NamedTuple):
+    """One-step prediction errors: ``innovation`` (0 where not accepted), ``innovation_var``
+    and ``accepted``, each shape (n_events,)."""
+
+    innovation: jax.Array
+    innovation_var: jax.Array
+    accepted: jax.Array
+
+
+def prediction_errors(model: ObserverModel, afr_sensor, phase, init: FilterInit, *,
+                      q_event=None, gate_chi2=0.0, gate_reset_events=4, gate_window=4) -> PredictionErrors:
+    """The filter's one-step prediction errors, safe to differentiate (no NaN).
+
+    ``innovation / sqrt(innovation_var)`` are the standardised residuals of a
+    prediction-error (Gauss-Newton) fit of the model's parameters.
+    """
+    res = kalman_filter(model, afr_sensor, phase, init, q_event=q_event, gate_chi2=gate_chi2,
+                        gate_reset_events=gate_reset_events, gate_window=gate_window, cov="none")
+    v = jnp.where(res.accepted, res.innovation, 0.0)
+    return PredictionErrors(v, res.innovation_var, res.accepted)
+
+
+def negative_log_likelihood(model: ObserverModel, afr_sensor, phase, init: FilterInit, *,
+                            q_event=None, gate_chi2=0.0, gate_reset_events=4, gate_window=4):
+    """Gaussian negative log-likelihood of the accepted samples (prediction-error form).
+
+    ``0.5 * sum_k [log(2 pi S(k)) + v(k)^2 / S(k)]`` over accepted samples. Shape ();
+    differentiable in the model (hence in the parameters it was built from).
+    """
+    e = prediction_errors(model, afr_sensor, phase, init, q_event=q_event, gate_chi2=gate_chi2,
+                          gate_reset_events=gate_reset_events, gate_window=gate_window)
+    S = jnp.where(e.accepted, e.innovation_var, 1.0)
+    terms = jnp.log(2.0 * math.pi * S) + e.innovation ** 2 / S
+    return 0.5 * jnp.sum(jnp.where(e.accepted, terms, 0.0))
+
+
+class SteadyStateGains(NamedTuple):
+    """Periodic steady state of the filter's covariance recursion, one row per phase index.
+
+    **Fields:** ``gain``: shape (n_phase, n_state); ``innovation_var``: shape (n_phase,);
+    ``cov``: shape (n_phase, n_state, n_state), the filtered covariance;
+    ``change``: shape (), the largest relative change of ``gain`` over the second half of
+    the iterations (a convergence check).
+    """
+
+    gain: jax.Array
+    innovation_var: jax.Array
+    cov: jax.Array
+    change: jax.Array
+
+
+def steady_state_gains(model: ObserverModel, cycle_phase, *, n_events: int | None = None,
+                       p0=1.0) -> SteadyStateGains:
+    """Iterate the covariance recursion (no data needed) to its periodic steady state.
+
+    **Arguments:** ``cycle_phase``: shape (n_per,), the phase indices of one cycle in the
+    order they occur (``[0]`` for a time-invariant model; the 0-based cylinders in firing
+    order for ``"periodic"``); every phase index of the model must occur exactly once;
+    ``n_events``: static number of events the recursion runs. A time-invariant model
+    (one phase) uses doubling: ``ceil(log2(n_events))`` steps, each doubling the events
+    covered (from ``P- = Q``; ``p0`` is not used; default ``2^24`` events). A periodic
+    model iterates the recursion event by event from ``P = p0 I`` (rounded up to whole
+    cycles; default 16,384 events); this converges geometrically and slowly for small
+    ``q``: with ``q = 1e-6``, ``r = 4e-4`` 4,000 events leave the gain about 1e-5 away.
+
+    **Returns:** :class:`SteadyStateGains`; ``change`` compares the gain with the one after
+    half the events (an upper estimate of the remaining error). An unobservable mode
+    driven by process noise has no steady covariance (it grows), but its gain stays finite.
+    """
+    cycle_phase = jnp.asarray(cycle_phase, jnp.int32)
+    n_phase, n = model.F.shape[0], model.F.shape[-1]
+    zero = jnp.zeros(n, model.F.dtype)
+
+    def filtered(P_pred, p):  # gain, innovation variance, filtered covariance
+        H = model.H[p]
+        _, S, PHt = _innovation(H, model.R, zero, P_pred, 0.0)
+        gain = PHt / S
+        return gain, S, _joseph(P_pred, PHt, H, model.R, gain)
+
+    if cycle_phase.shape[0] == 1:
+        n_events = 2 ** 24 if n_events is None else n_events
+        P_pred, P_half = _doubling(model, cycle_phase[0], max(1, math.ceil(math.log2(max(n_events, 2)))))
+        gain, S, P = filtered(P_pred, cycle_phase[0])
+        prev = filtered(P_half, cycle_phase[0])[0]
+        gain, S, P, prev = gain[None], S[None], P[None], prev[None]
+    else:
+        def one_step(P, p):
+            _, P_pred = _predict(model.F[p], model.Q, zero, P)
+            gain, S, P = filtered(P_pred, p)
+            return P, (gain, S, P)
+
+        def one_cycle(P, _):
+            return jax.lax.scan(one_step, P, cycle_phase)
+
+        n_events = 16384 if n_events is None else n_events
+        n_cycles = max(2, -(-n_events // cycle_phase.shape[0]))
+        P0 = jnp.asarray(p0, model.F.dtype) * jnp.eye(n, dtype=model.F.dtype)
+        _, (gains, Ss, Ps) = jax.lax.scan(one_cycle, P0, None, length=n_cycles)
+        gain, S, P, prev = gains[-1], Ss[-1], Ps[-1], gains[n_cycles // 2]
+    change = jnp.max(jnp.abs(gain - prev)) / jnp.maximum(jnp.max(jnp.abs(gain)), 1e-30)
+    return SteadyStateGains(
+        jnp.zeros((n_phase, n), model.F.dtype).at[cycle_phase].set(gain),
+        jnp.zeros((n_phase,), model.F.dtype).at[cycle_phase].set(S),
+        jnp.zeros((n_phase, n, n), model.F.dtype).at[cycle_phase].set(P),
+        change)
+
+
+def _doubling(model: ObserverModel, p, n_doublings: int):
+    """Steady prediction covariance of a time-invariant model by the structure-preserving
+    doubling algorithm (Chu, Fan & Lin 2005): after ``j`` doublings ``X`` equals ``2^j``
+    steps of the Riccati recursion from ``P- = Q``. Returns ``(X, X one doubling earlier)``.
+    """
+    F, H = model.F[p], model.H[p]
+    n = F.shape[0]
+    eye = jnp.eye(n, dtype=F.dtype)
+
+    def step(carry, _):
+        A, G, X = carry
+        W = eye + G @ X
+        WA, WG = jnp.linalg.solve(W, A), jnp.linalg.solve(W, G)
+        A, G, X = A @ WA, symmetrize(G + A @ WG @ A.T), symmetrize(X + A.T @ X @ WA)
+        return (A, G, X), X
+
+    init = (F.T, jnp.outer(H, H) / model.R, model.Q)
+    _, Xs = jax.lax.scan(step, init, None, length=n_doublings + 1)
+    return Xs[-1], Xs[-2]
+
+
+def steady_state_filter(model: ObserverModel, gains: SteadyStateGains, afr_sensor, phase,
+                        init_mean, *, gate_chi2=0.0, gate_reset_events=4, gate_window=4,
+                        unroll: int = 1) -> FilterResult:
+    """Filter with fixed (steady-state) gains: a mean-only recursion for long logs.
+
+    ``m = F m; v = y - H m; m += K[p] v`` with the gate on ``v^2 / S[p]`` (no covariance
+    inflation on a reset: the gains are fixed). Same result type as :func:`kalman_filter`;
+    ``cov`` holds the steady covariance's diagonal of each event's phase, shape
+    (n_events, n_state).
+
+    **Arguments:** ``gains``: :func:`steady_state_gains` of ``model``; ``afr_sensor``: shape
+    (n_events,) for one log or (n_logs, n_events) for many (then vectorised over the logs,
+    and every result field has a leading n_logs axis); ``init_mean``: shape (n_state,) or
+    (n_logs, n_state); the rest as :func:`kalman_filter`.
+    """
+    dtype = model.F.dtype
+    y = _as_dtype(afr_sensor, dtype)
+    batched = y.ndim == 2
+    y = y.T if batched else y  # (n_events, *b)
+    batch = y.shape[1:]
+    n = model.F.shape[-1]
+    mean0 = _logs_last(_as_dtype(init_mean, dtype), 1)
+    mean0 = jnp.broadcast_to(_ex(mean0, 1 + len(batch) - mean0.ndim), (n,) + batch)
+    phase = jnp.asarray(phase, jnp.int32)
+    valid = jnp.isfinite(y)
+
+    def step(carry, xs):
+        mean, burst, n_rej = carry
+        y_k, ok, p = xs
+        m_pred = _mv(model.F[p], mean)
+        v = y_k - _vdot(model.H[p], m_pred)
+        accepted, rejected, _, burst = _gate(ok, v, gains.innovation_var[p], gate_chi2, burst,
+                                             gate_reset_events, gate_window)
+        mean = m_pred + jnp.where(accepted, v, 0.0) * _ex(gains.gain[p], len(batch))
+        return (mean, burst, n_rej + rejected.astype(jnp.int32)), (
+            mean, jnp.where(ok, v, jnp.nan), accepted)
+
+    zeros = jnp.zeros(batch, jnp.int32)
+    (mean, _, n_rej), (means, v, accepted) = jax.lax.scan(
+        step, (mean0, (zeros, zeros), zeros), (jnp.where(valid, y, 0.0), valid, phase),
+        unroll=unroll)
+    S = jnp.broadcast_to(_ex(gains.innovation_var[phase], len(batch)), y.shape)
+    cov_diag = jnp.diagonal(gains.cov, axis1=-2, axis2=-1)[phase]  # (n_events, n)
+    final_cov = gains.cov[phase[-1]]
+    if batched:
+        first = lambda x: jnp.moveaxis(x, -1, 0)
+        n_logs = y.shape[1]
+        return FilterResult(first(means), jnp.broadcast_to(cov_diag, (n_logs,) + cov_diag.shape),
+                            first(v), first(S), first(accepted), n_rej,
+                            FilterInit(first(mean), jnp.broadcast_to(final_cov, (n_logs, n, n))))
+    return FilterResult(means, cov_diag, v, S, accepted, n_rej, FilterInit(mean, final_cov))
