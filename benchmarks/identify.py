@@ -41,34 +41,24 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from afrjax.config import load_config  # noqa: E402
 from afrjax.data.eventlog import EventLog  # noqa: E402
 from afrjax.data.scenarios import event_times_s, make_scenario, simulate_log, true_params  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-
 from afrjax.identify import (DESettings, batch_keys, batch_mesh, identify_data, polish_batch, run_de,  # noqa: E402
                              settings_from_config, sharded_call, space_from_config, stack_data,
                              steady_data, to_params)
 from afrjax.identify.pipeline import _fitness_fn, _residual_fn  # noqa: E402
+
+from ._util import peak_rss_mb, record, time_call  # noqa: E402
 from afrjax.plant.event_model import simulate  # noqa: E402
 
 ACCURACY = 0.005
 DE = ["identify.population_size=64", "identify.strategy=rand1", "identify.differential_weight=0.7",
       "identify.crossover_rate=0.9", "identify.n_seeds=1", "identify.progress=false",
       "identify.chunk_generations=10"]
-
-
-def _peak_rss_mb() -> float:
-    import resource
-
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def _record(job, afrjax_s, peer_s, **extra) -> dict:
-    return {"job": job, "afrjax_s": afrjax_s, "peer_s": peer_s,
-            "ratio": peer_s / afrjax_s if afrjax_s and peer_s else None, **extra}
 
 
 # --- the scipy peer: the same objective in vectorised numpy --------------------------
@@ -168,18 +158,6 @@ def many_logs(cfg, n: int, seed0: int = 1000) -> list[EventLog]:
     return logs
 
 
-def _timed(fn, repeats: int):
-    t0 = time.perf_counter()
-    out = fn()
-    first = time.perf_counter() - t0
-    best = np.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return first, best, out
-
-
 class AfrjaxSearch:
     """The search itself -- :func:`afrjax.identify.run_de` and, optionally,
     :func:`afrjax.identify.polish_batch` -- on prepared data sets (one seed each)."""
@@ -206,13 +184,19 @@ class AfrjaxSearch:
         if polish_steps:
             u = sharded_call(lambda uu, dd: polish_batch(self.res, uu, dd, steps=polish_steps),
                              (u, self.batch), mesh).u
-        lay = self.settings.layout
-        return np.stack([np.asarray(to_params(lay, self.space, jnp.asarray(v)).c) for v in u])
+        return np.asarray(u)  # best points (B, D), unit cube; taps by np_taps
+
+
+def np_taps(u):
+    """Mixing taps of unit-cube points ``u`` (B, D) (stick-breaking; the stick's bounds are [0, 1])."""
+    s = np.asarray(u)[:, 4:7]
+    rem = np.concatenate([np.ones((len(s), 1)), np.cumprod(1 - s, axis=1)], axis=1)
+    return np.concatenate([s, np.ones((len(s), 1))], axis=1) * rem
 
 
 def _first_accurate(search, c_true, polish_steps: int, keys=None, steps=range(5, 2001, 5)):
     for g in steps:
-        if np.max(np.abs(search(g, polish_steps, keys)[0] - c_true)) <= ACCURACY:
+        if np.max(np.abs(np_taps(search(g, polish_steps, keys))[0] - c_true)) <= ACCURACY:
             return g
     raise RuntimeError("afrjax DE did not reach the accuracy")
 
@@ -243,21 +227,23 @@ def run(quick: bool = False) -> list[dict]:
     # DE alone: afrjax for the fewest generations (in steps of 5) that reach the accuracy;
     # scipy stopped by its callback at the accuracy (median over seeds)
     t0 = time.perf_counter()
-    search(5, 0)
+    u0 = search(5, 0)
     first_de = time.perf_counter() - t0
+    ref = np.asarray(to_params(search.settings.layout, search.space, jnp.asarray(u0[0])).c)
+    assert np.allclose(np_taps(u0)[0], ref, atol=1e-12), "np_taps disagrees with to_params"
     seed_keys = [np.asarray(batch_keys(jax.random.PRNGKey(seed), 1, 1)) for seed in range(repeats)]
     g_seeds = [_first_accurate(search, c_true, 0, k) for k in seed_keys]
-    runs = [_timed(lambda g=g, k=k: search(g, 0, k), repeats)[1:] for g, k in zip(g_seeds, seed_keys)]
+    runs = [time_call(lambda g=g, k=k: search(g, 0, k), repeat=repeats)[1:] for g, k in zip(g_seeds, seed_keys)]
     best_de = float(np.median([r[0] for r in runs]))  # median over seeds, as for scipy
-    dc_de = max(float(np.max(np.abs(r[1][0] - c_true))) for r in runs)
+    dc_de = max(float(np.max(np.abs(np_taps(r[1])[0] - c_true))) for r in runs)
     sc = [scipy_de(obj, seed, c_true=c_true) for seed in range(repeats)]
     sc_de = float(np.median([x[0] for x in sc]))
-    records.append(_record(
+    records.append(record(
         "de only (40 sets)", best_de, sc_de, first_call_s=first_de, generations_per_seed=g_seeds,
         max_dc=dc_de,
         peer="scipy differential_evolution(vectorized=True, polish=False), callback stop at the accuracy",
         peer_generations=int(np.median([x[1] for x in sc])),
-        peer_max_dc=float(np.median([x[2] for x in sc])), peak_mem_mb=_peak_rss_mb(), **common))
+        peer_max_dc=float(np.median([x[2] for x in sc])), peak_mem_mb=peak_rss_mb(), **common))
 
     # DE + polish: both for the fewest DE generations (steps of 5) whose polish reaches it
     polish_steps = 20
@@ -265,28 +251,28 @@ def run(quick: bool = False) -> list[dict]:
     search(5, polish_steps)
     first_p = time.perf_counter() - t0
     g_p = _first_accurate(search, c_true, polish_steps)
-    _, best_p, c_p = _timed(lambda: search(g_p, polish_steps), repeats)
+    _, best_p, c_p = time_call(lambda: search(g_p, polish_steps), repeat=repeats)
     g_sp, _ = _scipy_first_accurate(obj, c_true, 0)
     sc_p = float(np.median([scipy_de(obj, seed, c_true=c_true, maxiter=g_sp, polish=True)[0]
                             for seed in range(repeats)]))
     st = search.settings
     st = replace(st, de=replace(st.de, generations=g_p), polish_steps=polish_steps)
-    whole = _timed(lambda: identify_data(search.spaces, search.datas, st, key), 1)[1]
-    records.append(_record(
+    whole = time_call(lambda: identify_data(search.spaces, search.datas, st, key), repeat=1)[1]
+    records.append(record(
         "de+polish (40 sets)", best_p, sc_p, first_call_s=first_p, generations=g_p,
-        polish_steps=polish_steps, max_dc=float(np.max(np.abs(c_p[0] - c_true))),
+        polish_steps=polish_steps, max_dc=float(np.max(np.abs(np_taps(c_p)[0] - c_true))),
         identify_data_s=whole,
         peer="scipy differential_evolution(vectorized=True, polish=True: L-BFGS-B), fewest "
              "generations (steps of 5) that reach the accuracy", peer_generations=g_sp,
-        peak_mem_mb=_peak_rss_mb(), **common))
+        peak_mem_mb=peak_rss_mb(), **common))
 
     # many data sets in one call vs sequential afrjax calls (one data set each)
     logs = many_logs(cfg0, n_many)
     many = AfrjaxSearch(cfg, logs, key)
-    first_m, best_m, c_m = _timed(lambda: many(g_p, polish_steps), 1)
-    errs = np.max(np.abs(c_m - c_true), axis=1)
+    first_m, best_m, c_m = time_call(lambda: many(g_p, polish_steps), repeat=1)
+    errs = np.max(np.abs(np_taps(c_m) - c_true), axis=1)
     one_dev = batch_mesh(jax.devices()[:1])
-    one_device_s = _timed(lambda: many(g_p, polish_steps, mesh=one_dev), 1)[1]
+    one_device_s = time_call(lambda: many(g_p, polish_steps, mesh=one_dev), repeat=1)[1]
     n_seq = 10 if quick else 20
     singles = [AfrjaxSearch(cfg, [lg], key) for lg in logs[:n_seq]]
     singles[0](g_p, polish_steps)
@@ -294,13 +280,13 @@ def run(quick: bool = False) -> list[dict]:
     for one in singles:
         one(g_p, polish_steps)
     seq_s = (time.perf_counter() - t0) / n_seq * n_many
-    records.append(_record(
+    records.append(record(
         f"{n_many} data sets, one call", best_m, seq_s, first_call_s=first_m,
         per_data_set_s=best_m / n_many, generations=g_p, polish_steps=polish_steps,
         fraction_within_accuracy=float(np.mean(errs <= ACCURACY)), max_dc_worst=float(errs.max()),
         peer="sequential afrjax calls, one data set each", peer_extrapolated_from=n_seq,
         scipy_extrapolated_s=sc_p * n_many, scipy_ratio=sc_p * n_many / best_m,
-        devices=len(jax.devices()), one_device_s=one_device_s, peak_mem_mb=_peak_rss_mb()))
+        devices=len(jax.devices()), one_device_s=one_device_s, peak_mem_mb=peak_rss_mb()))
     return records
 
 
