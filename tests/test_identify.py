@@ -561,3 +561,23 @@ def test_settle_warning_when_sets_are_too_short(logs):
     assert "identify.settle_fraction" in settle_warning(info, 0.05, 2.0, 4, 1600.0, 4)
     _, info = steady_data(logs["zoh"])  # sets of 120 events, 60 skipped
     assert settle_warning(info, 0.05, 2.0, 4, 1600.0, 4) is None
+
+
+def test_cli_tustin_log_warns_and_marks_c_arbitrary(logs, tmp_path, capsys):
+    """End to end: Tustin data -> the warning (printed and in PARAMS.json) names
+    c_1 - c_2 + c_3 - c_4, c has no standard errors, K is still recovered."""
+    from afrjax.cli import main
+    from afrjax.data.eventlog import write_event_log
+
+    path, out = tmp_path / "tustin.csv", tmp_path / "params.json"
+    write_event_log(logs["tustin"], path)
+    assert main(["identify", str(path), "--out", str(out), *FAST, "sensor.discretisation=tustin"]) == 0
+    err = capsys.readouterr().err
+    obj = json.loads(out.read_text())
+    (warn,) = [w for w in obj["warnings"] if "not identifiable" in w]
+    assert "c_1 - c_2 + c_3 - c_4" in warn and "arbitrary" in warn and "tustin" in warn
+    assert "afrjax: warning: not identifiable" in err
+    assert obj["std_errors"]["c"] == [None] * 4 and None not in obj["std_errors"]["K"]
+    assert obj["identifiability"]["undetermined"] == ["c_1 - c_2 + c_3 - c_4"]
+    np.testing.assert_allclose(obj["K"], _truth().K, atol=1e-6)
+    np.testing.assert_allclose(sum(obj["c"]), 1.0, atol=1e-12)
