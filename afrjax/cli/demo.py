@@ -1,22 +1,89 @@
-"""``afrjax demo``: the main job (for now: simulate the identification sets and summarise)."""
+"""``afrjax demo [--out DIR] [key=value ...]``: the paper reproduced end to end.
+
+On the reference engine: simulate the identification sets, a sensor-step test and the
+Fig. 5 valve-closing steps; identify the sensor, then K and c with DE and polish; run the
+paper's and the augmented observer; print a short table and write a run folder (config,
+metrics.json, identified parameters, figures). See :mod:`afrjax.report.reproduce`.
+"""
 from __future__ import annotations
 
-from ._common import add_overrides, setup
+from ._common import add_overrides
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("demo", help="run the end-to-end demo",
-                       description="Simulate the paper's identification data and summarise it.")
+    p = sub.add_parser("demo", help="reproduce the paper end to end on the reference engine",
+                       description="Simulate, identify and estimate on the reference engine; "
+                                   "write a run folder under runs/ (or --out).")
+    p.add_argument("--out", help="run folder to create (default: a new runs/demo-<timestamp>)")
     add_overrides(p)
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
-    from ..data.scenarios import simulate_log
-    from .simulate import summary
+    import sys
+    import time
 
-    cfg = setup(["scenario=identification", *args.overrides])
-    log = simulate_log(cfg)
+    from ._common import setup
+    from ..report.rundir import machine_info, new_run_dir
+
+    t0 = time.perf_counter()
+    overrides = ["plant=engine", *args.overrides]
+    cfg = setup(overrides)
+    run_dir = new_run_dir("demo", out=args.out)
+    run_dir.write_config(cfg, overrides)
+    from ..paramsfile import params_to_dict
+    from ..report.reproduce import metrics, reproduce, table
+
+    def progress(name):  # one line per step; DE shows its own bar
+        print(f"[{time.perf_counter() - t0:6.1f} s] {name}", file=sys.stderr, flush=True)
+
+    rep = reproduce(cfg, progress=progress)
+    m = metrics(rep, cfg)
+    run_dir.write_json("params.json", params_to_dict(rep.model))
+    run_dir.write_json("sensor_params.json", params_to_dict(rep.sensor))
+    figures = write_figures(rep, cfg, run_dir)
+    m["figures"] = figures
+    m["timings_s"]["total_s"] = time.perf_counter() - t0
+    m["machine"] = machine_info()
+    run_dir.write_json("metrics.json", m)
     print(f"afrjax demo: {cfg.engine.name}, {cfg.engine.speed_rpm:g} rpm, plant={cfg.plant}")
-    print(summary(log))
+    print(table(m))
+    for w in m["identified"]["warnings"]:
+        print(f"note: {w}")
+    print(f"wrote {run_dir.path} ({m['timings_s']['total_s']:.0f} s)")
     return 0
+
+
+def write_figures(rep, cfg, run_dir) -> list[str]:
+    import jax
+    import numpy as np
+
+    from ..observer.estimate import true_cylinder_afr
+    from ..plant.event_model import simulate
+    from ..report.figures import close, estimation_figure, model_fit_figure
+
+    names = []
+    ivct = rep.logs["ivct-steps"]
+    ivo = true_cylinder_afr(ivct.ivo_duration_deg, ivct.cylinder, ivct.n_cyl)  # latest duration per cylinder
+    fig = estimation_figure(ivct.time_s, true_cylinder_afr(ivct.afr_cylinder, ivct.cylinder, ivct.n_cyl),
+                            {"paper observer": rep.estimates["paper"].afr_est,
+                             "augmented observer": rep.estimates["augmented"].afr_est},
+                            ivct.firing_order, ivo=ivo,
+                            title=f"Fig. 5 analogue on the {cfg.plant} plant: valve-closing steps, "
+                                  f"identified parameters")
+    names.append(run_dir.savefig(fig, "fig5_estimation.png").name)
+    close(fig)
+    sim = jax.jit(simulate, static_argnames=("discretisation", "max_delay_events"))
+    for key, params, title, fname, tmax in (
+            ("identification", rep.model, "Identification sets: sensor against the identified model",
+             "identification_fit.png", 6.0),
+            ("sensor-step", rep.sensor, "Sensor-step test: sensor against the identified sensor model",
+             "sensor_step_fit.png", None)):
+        log = rep.logs[key]
+        pred = np.asarray(sim(params.event_model_params(list(cfg.engine.airflow_coeffs), cfg.engine.airflow_speed_rpm),
+                              log.inputs(), discretisation=params.discretisation,
+                              max_delay_events=cfg.sensor.max_delay_events).afr_sensor)
+        fig = model_fit_figure(log.time_s, log.afr_sensor, pred, title=title, sets=log.set, max_time_s=tmax)
+        names.append(run_dir.savefig(fig, fname).name)
+        close(fig)
+    return names

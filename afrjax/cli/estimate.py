@@ -14,30 +14,16 @@ import io
 
 import numpy as np
 
-import argparse
 
 from ._common import add_force, add_overrides, setup
-
-
-class _IntermixedParser(argparse.ArgumentParser):
-    """Lets ``key=value`` overrides follow the options after the LOG.csv positional."""
-
-    def parse_known_args(self, args=None, namespace=None):
-        if getattr(self, "_inside", False):
-            return super().parse_known_args(args, namespace)
-        self._inside = True
-        try:
-            return self.parse_known_intermixed_args(args, namespace)
-        finally:
-            self._inside = False
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("estimate", help="estimate every cylinder's A/F from an event log",
                        description="Run the Kalman observer over LOG.csv with the identified "
                                    "parameters of PARAMS.json and write EST.csv.")
-    p.__class__ = _IntermixedParser
-    p.add_argument("log", metavar="LOG.csv", help="event log (CSV)")
+    p.add_argument("log", metavar="LOG.csv", help="event log (CSV), or an MDF4/MDF3 or time-based CSV "
+                                                "measurement (imported with the channels.* map)")
     p.add_argument("--params", required=True, metavar="PARAMS.json",
                    help="identified parameters (c, K, time_constant_s, delay_events, discretisation)")
     p.add_argument("--out", required=True, metavar="EST.csv", help="estimates to write (CSV)")
@@ -71,16 +57,14 @@ def _pct(x: float) -> str:
 
 
 def run(args) -> int:
-    from ..data.eventlog import check_cylinders, read_event_log
+    from ..data.load import load_log
     from ..io import atomic_write_text, check_writable
     from ..observer import estimate_log, estimation_errors
     from ..paramsfile import read_params
 
     check_writable(args.out, args.force)  # fail before the work
     cfg = setup(args.overrides)
-    log = read_event_log(args.log, ivo_range_deg=tuple(cfg.engine.airflow_range_deg),
-                         afr_range=(cfg.sensor.afr_min, cfg.sensor.afr_max))
-    check_cylinders(log, cfg.engine.n_cyl)
+    log = load_log(args.log, cfg)
     params = read_params(args.params, n_cyl=log.n_cyl)
     o = cfg.observer
     est = estimate_log(log, params, o)

@@ -12,7 +12,8 @@ def add_parser(sub) -> None:
         description="Identify K and c (with the sensor known), all ten parameters "
                     "(identify.fit_sensor=true) or, from a sensor-step log, the sensor's time "
                     "constant and delay; write PARAMS.json (design section 6).")
-    p.add_argument("log", metavar="LOG.csv", help="event log (CSV)")
+    p.add_argument("log", metavar="LOG.csv", help="event log (CSV), or an MDF4/MDF3 or time-based CSV "
+                                                "measurement (imported with the channels.* map)")
     p.add_argument("--out", required=True, help="PARAMS.json to write")
     p.add_argument("--sensor", metavar="SENSOR.json",
                    help="take the known sensor (time_constant_s, delay_events) from a PARAMS.json "
@@ -26,7 +27,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     import warnings
 
-    from ..data.eventlog import check_cylinders, read_event_log
+    from ..data.load import load_log
     from ..errors import AfrjaxWarning
     from ..io import check_writable
     from ..paramsfile import read_params, write_params
@@ -35,8 +36,7 @@ def run(args) -> int:
     check_writable(args.out, args.force)  # fail before the work
     overrides = list(args.overrides) + (["identify.progress=false"] if args.no_progress else [])
     cfg = setup(overrides)
-    log = read_event_log(args.log, firing_order=tuple(cfg.engine.firing_order))
-    check_cylinders(log, cfg.engine.n_cyl)
+    log = load_log(args.log, cfg)
     sensor = None
     sensor_src = "config sensor.*"
     if args.sensor:
@@ -51,32 +51,12 @@ def run(args) -> int:
         warnings.warn(f"{args.log} was simulated with discretisation {logged!r}, this run uses "
                       f"{cfg.sensor.discretisation!r} (set sensor.discretisation={logged})",
                       AfrjaxWarning)
-    variant = cfg.identify.variant
-    if variant == "auto":
-        variant = "sensor-step" if log.meta.get("scenario") == "sensor-step" else "model"
-    extra = {"config": {k: (list(v) if hasattr(v, "__len__") and not isinstance(v, str) else v)
-                        for k, v in cfg.identify.items()}}
-    if variant == "sensor-step":
-        from ..identify.report import sensor_step_params
-        from ..identify.sensor_step import identify_sensor_step
+    from ..identify.report import identify_log
 
-        res = identify_sensor_step(log, cfg)
-        params = sensor_step_params(res, source=str(args.log), extra=extra)
-    else:
-        from ..identify.pipeline import identify
-        from ..identify.report import model_params
-        from ..identify.rls import identify_c_phase
-
-        res = identify(log, cfg, sensor=sensor)
-        rls = None
-        if cfg.identify.rls and log.afr_cylinder is not None:
-            p = res.params
-            rls = identify_c_phase(log, float(p.time_constant_s), float(p.delay_events),
-                                   discretisation=cfg.sensor.discretisation,
-                                   n_taps=len(p.c), max_delay_events=cfg.sensor.max_delay_events,
-                                   condition_warn=cfg.identify.condition_warn)
-        extra["sensor_source"] = sensor_src if not cfg.identify.fit_sensor else "identified"
-        params = model_params(res, rls=rls, source=str(args.log), extra=extra)
+    extra = {"sensor_source": sensor_src if not cfg.identify.fit_sensor else "identified"}
+    params = identify_log(log, cfg, sensor=sensor, source=str(args.log), extra=extra)
+    if params.extra.get("variant") == "sensor-step":
+        params.extra.pop("sensor_source", None)
     params.extra["timings"]["command_s"] = time.perf_counter() - t0
     write_params(args.out, params, force=args.force)
     from ..identify.report import summary

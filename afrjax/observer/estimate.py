@@ -229,6 +229,8 @@ class ErrorSummary(NamedTuple):
     true A/F over the window;
     ``overall_max`` / ``overall_max_exhausting``: the same over all events;
     ``settling_cycles``: shape (n_segments,), NaN where a segment never settles;
+    ``settling_cycles_vs_mean``: the same against each cylinder's mean true A/F over the
+    segment's steady-state window (for plants whose true A/F scatters from cycle to cycle);
     ``segments``: the ``(start, stop)`` ranges; ``settle_tol``.
     """
 
@@ -240,6 +242,7 @@ class ErrorSummary(NamedTuple):
     settling_cycles: np.ndarray
     segments: list
     settle_tol: float
+    settling_cycles_vs_mean: np.ndarray | None = None
 
 
 def settling_cycles(rel_err, segments, n_cyl: int, tol: float) -> np.ndarray:
@@ -278,12 +281,16 @@ def estimation_errors(afr_est, afr_cylinder_est, log, *, fraction: float = 0.5,
     worst = np.nanmax(rel, axis=1)
     fmax = lambda x: float(np.nanmax(x)) if np.size(x) else math.nan
     vs_mean = []
+    worst_vs_mean = np.full(log.n_events, np.nan)
     for start, stop in segments:
         window = np.nonzero(mask[start:stop])[0] + start
         if window.size:
             mean = np.nanmean(true[window], axis=0)
             vs_mean.append(np.abs(np.asarray(afr_est)[window] - mean) / np.abs(mean))
+            worst_vs_mean[start:stop] = np.nanmax(np.abs(np.asarray(afr_est)[start:stop] - mean) / np.abs(mean),
+                                                  axis=1)
     return ErrorSummary(fmax(rel[mask]), fmax(rel_exh[mask]),
                         fmax(np.concatenate(vs_mean)) if vs_mean else math.nan, fmax(rel),
                         fmax(rel_exh), settling_cycles(worst, segments, n_cyl, settle_tol),
-                        segments, settle_tol)
+                        segments, settle_tol,
+                        settling_cycles(worst_vs_mean, segments, n_cyl, settle_tol))

@@ -68,3 +68,27 @@ def estimation_figure(time_s, afr_true, estimates: dict, firing_order, *, ivo=No
 
 def close(fig) -> None:
     plt.close(fig)
+
+
+def model_fit_figure(time_s, measured, predicted, *, title, sets=None, max_time_s=None):
+    """A sensor trace against the identified model's prediction, with the residual."""
+    sel = slice(None) if max_time_s is None else np.asarray(time_s) <= max_time_s
+    t, y, yh = np.asarray(time_s)[sel], np.asarray(measured)[sel], np.asarray(predicted)[sel]
+    fig, (ax, ax_r) = plt.subplots(2, 1, figsize=(8, 5), sharex=True, gridspec_kw={"height_ratios": [3, 1.2]})
+    ax.plot(t, y, ".", ms=2.5, label="sensor (measured)")
+    ax.plot(t, yh, "-", lw=1, label="identified event model")
+    if sets is not None:
+        s = np.asarray(sets)[sel]
+        for k in np.nonzero(np.diff(s))[0]:
+            ax.axvline(t[k + 1], color="0.8", lw=0.6, zorder=0)
+    ax.set_ylabel("A/F [-]")
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    ax_r.plot(t, y - yh, ".", ms=2)
+    ax_r.axhline(0, color="k", lw=0.5)
+    ax_r.set_ylabel("residual [A/F]")
+    ax_r.set_xlabel("time [s]")
+    ax_r.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
