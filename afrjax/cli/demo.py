@@ -32,7 +32,7 @@ def run(args) -> int:
     run_dir = new_run_dir("demo", out=args.out)
     run_dir.write_config(cfg, overrides)
     from ..paramsfile import params_to_dict
-    from ..report.reproduce import metrics, reproduce, table
+    from ..report.reproduce import metrics, reproduce, table, write_figures
 
     def progress(name):  # one line per step; DE shows its own bar
         print(f"[{time.perf_counter() - t0:6.1f} s] {name}", file=sys.stderr, flush=True)
@@ -52,38 +52,3 @@ def run(args) -> int:
         print(f"note: {w}")
     print(f"wrote {run_dir.path} ({m['timings_s']['total_s']:.0f} s)")
     return 0
-
-
-def write_figures(rep, cfg, run_dir) -> list[str]:
-    import jax
-    import numpy as np
-
-    from ..observer.estimate import true_cylinder_afr
-    from ..plant.event_model import simulate
-    from ..report.figures import close, estimation_figure, model_fit_figure
-
-    names = []
-    ivct = rep.logs["ivct-steps"]
-    ivo = true_cylinder_afr(ivct.ivo_duration_deg, ivct.cylinder, ivct.n_cyl)  # latest duration per cylinder
-    fig = estimation_figure(ivct.time_s, true_cylinder_afr(ivct.afr_cylinder, ivct.cylinder, ivct.n_cyl),
-                            {"paper observer": rep.estimates["paper"].afr_est,
-                             "augmented observer": rep.estimates["augmented"].afr_est},
-                            ivct.firing_order, ivo=ivo,
-                            title=f"Fig. 5 analogue on the {cfg.plant} plant: valve-closing steps, "
-                                  f"identified parameters")
-    names.append(run_dir.savefig(fig, "fig5_estimation.png").name)
-    close(fig)
-    sim = jax.jit(simulate, static_argnames=("discretisation", "max_delay_events"))
-    for key, params, title, fname, tmax in (
-            ("identification", rep.model, "Identification sets: sensor against the identified model",
-             "identification_fit.png", 6.0),
-            ("sensor-step", rep.sensor, "Sensor-step test: sensor against the identified sensor model",
-             "sensor_step_fit.png", None)):
-        log = rep.logs[key]
-        pred = np.asarray(sim(params.event_model_params(list(cfg.engine.airflow_coeffs), cfg.engine.airflow_speed_rpm),
-                              log.inputs(), discretisation=params.discretisation,
-                              max_delay_events=cfg.sensor.max_delay_events).afr_sensor)
-        fig = model_fit_figure(log.time_s, log.afr_sensor, pred, title=title, sets=log.set, max_time_s=tmax)
-        names.append(run_dir.savefig(fig, fname).name)
-        close(fig)
-    return names

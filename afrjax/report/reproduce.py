@@ -146,3 +146,39 @@ def table(m: dict) -> str:
     rows.append("  (* per step, to within 1 % of each cylinder's steady level; '-': never. The per-event")
     rows.append("   truth scatters from cycle to cycle on the reference engine, hence the two error columns.)")
     return "\n".join(rows)
+
+
+def write_figures(rep, cfg, run_dir) -> list[str]:
+    """Fig. 5 analogue, identification fit and sensor-step fit into ``run_dir``; their names."""
+    import jax
+    import numpy as np
+
+    from ..observer.estimate import true_cylinder_afr
+    from ..plant.event_model import simulate
+    from .figures import close, estimation_figure, model_fit_figure
+
+    names = []
+    ivct = rep.logs["ivct-steps"]
+    ivo = true_cylinder_afr(ivct.ivo_duration_deg, ivct.cylinder, ivct.n_cyl)  # latest duration per cylinder
+    fig = estimation_figure(ivct.time_s, true_cylinder_afr(ivct.afr_cylinder, ivct.cylinder, ivct.n_cyl),
+                            {"paper observer": rep.estimates["paper"].afr_est,
+                             "augmented observer": rep.estimates["augmented"].afr_est},
+                            ivct.firing_order, ivo=ivo,
+                            title=f"Fig. 5 analogue on the {cfg.plant} plant: valve-closing steps, "
+                                  f"identified parameters")
+    names.append(run_dir.savefig(fig, "fig5_estimation.png").name)
+    close(fig)
+    sim = jax.jit(simulate, static_argnames=("discretisation", "max_delay_events"))
+    for key, params, title, fname, tmax in (
+            ("identification", rep.model, "Identification sets: sensor against the identified model",
+             "identification_fit.png", 6.0),
+            ("sensor-step", rep.sensor, "Sensor-step test: sensor against the identified sensor model",
+             "sensor_step_fit.png", None)):
+        log = rep.logs[key]
+        pred = np.asarray(sim(params.event_model_params(list(cfg.engine.airflow_coeffs), cfg.engine.airflow_speed_rpm),
+                              log.inputs(), discretisation=params.discretisation,
+                              max_delay_events=cfg.sensor.max_delay_events).afr_sensor)
+        fig = model_fit_figure(log.time_s, log.afr_sensor, pred, title=title, sets=log.set, max_time_s=tmax)
+        names.append(run_dir.savefig(fig, fname).name)
+        close(fig)
+    return names
