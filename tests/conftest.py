@@ -13,7 +13,8 @@ jax.config.update("jax_enable_x64", True)
 
 from afrjax._jax import enable_compilation_cache  # noqa: E402
 
-enable_compilation_cache(os.environ.get("AFRJAX_CACHE_DIR", Path(__file__).resolve().parents[1] / ".jax_cache"))
+os.environ.setdefault("AFRJAX_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".jax_cache"))  # notebook kernels too
+enable_compilation_cache(os.environ["AFRJAX_CACHE_DIR"])
 
 import warnings  # noqa: E402
 
