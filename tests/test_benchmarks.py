@@ -1,0 +1,38 @@
+"""The benchmark harness runs in --quick mode and writes complete JSON (no timing assertions)."""
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_quick_harness_writes_complete_json(tmp_path):
+    out = tmp_path / "bench.json"
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, "-m", "benchmarks", "--quick", "--out", str(out)], cwd=ROOT,
+                          capture_output=True, text=True, env=env, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    records = json.loads(out.read_text())
+    for r in records:
+        assert {"job", "afrjax_s", "peer_s", "ratio"} <= set(r), r
+    jobs = [r["job"] for r in records]
+    suites = {r.get("suite") for r in records}
+    assert {"engine", "observer", "identify", "scaling"} <= suites
+    assert any(j.startswith("engine 64 x") for j in jobs)            # simulate a batch of scenarios
+    assert any("logs x" in j and "full filter" in j for j in jobs)    # filter a batch of logs
+    assert any(j.startswith("de+polish") for j in jobs)              # identify the 40-set data set
+    assert any("data sets, one call" in j for j in jobs)             # many data sets in one call
+    for r in records:
+        if r.get("suite") in ("engine", "observer", "identify"):
+            assert r["afrjax_s"] > 0 and r["peer_s"] > 0 and r["ratio"] > 0 and r["first_call_s"] > 0
+    assert {"scaling: population size", "scaling: events per log", "scaling: data sets per call",
+            "scaling: devices"} <= set(jobs)
+    assert (tmp_path / "scaling.png").stat().st_size > 10_000
+    machine = next(r for r in records if r["job"] == "machine")
+    assert machine["quick"] is True and len(machine["devices"]) == 2
+    # refuses to overwrite
+    again = subprocess.run([sys.executable, "-m", "benchmarks", "--quick", "--out", str(out)], cwd=ROOT,
+                           capture_output=True, text=True, env=env, timeout=120)
+    assert again.returncode == 2 and "exists" in again.stderr
