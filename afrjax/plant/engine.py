@@ -22,14 +22,18 @@ from omegaconf import DictConfig
 
 from ..errors import AfrjaxError
 from .airflow import event_period_s
-from .engine_model import (CycleInputs, EngineGrid, EngineParams, EngineTrace, StepTrace,
-                           history_cycles_for, make_cycle_inputs, pulse_tables, simulate_engine)
+from .engine_model import (CycleInputs, EngineGrid, EngineParams, EngineState, EngineTrace,
+                           StepTrace, WindowOutput, cycle_air_fuel, engine_window,
+                           history_cycles_for, initial_engine_state, make_cycle_inputs,
+                           pulse_tables, sensor_reading, simulate_engine, window_rows)
 from .pulses import PulseShape
 
 __all__ = [
-    "CycleInputs", "EngineGrid", "EngineParams", "EngineTrace", "StepTrace", "engine_grid",
-    "engine_params", "history_cycles_for", "make_cycle_inputs", "pulse_tables",
-    "scenario_cycles", "sensor_delay_s", "simulate_engine", "simulate_engine_plant",
+    "CycleInputs", "EngineGrid", "EngineParams", "EngineState", "EngineTrace", "StepTrace",
+    "WindowOutput", "cycle_air_fuel", "engine_grid", "engine_params", "engine_window",
+    "history_cycles_for", "initial_engine_state", "make_cycle_inputs", "pulse_tables",
+    "scenario_cycles", "sensor_delay_s", "sensor_reading", "simulate_engine",
+    "simulate_engine_plant", "window_rows",
 ]
 
 

@@ -22,7 +22,9 @@ of ``crank_step_deg`` (:func:`simulate_engine`):
 
 Structure: one ``lax.scan`` over engine cycles (720 deg CA windows that start at the first
 sample instant of the cycle), and inside it one ``lax.scan`` over the crank-angle steps of
-the junction. The pulse tables, the delay's interpolation indices and the sensor's
+the junction. One window is the reusable step :func:`engine_window` (state
+:class:`EngineState` in, the inputs of cycles ``c-1, c, c+1`` in, the window's samples out),
+so a closed loop (:mod:`afrjax.control`) can decide the inputs window by window. The pulse tables, the delay's interpolation indices and the sensor's
 per-event kernel are computed per cycle, vectorised; the step scan only carries the two
 junction masses. The simulation starts with ``warmup_cycles`` unlogged cycles on the first
 cycle's inputs, so the log starts (approximately) in periodic steady state.
@@ -188,13 +190,29 @@ def make_cycle_inputs(params: EngineParams, ivo_duration_deg, fuel_mg, speed_rpm
 
     **Returns:** :class:`CycleInputs`.
     """
+    ivo = jnp.asarray(ivo_duration_deg)
+    eps = jax.random.normal(key, ivo.shape, dtype=jnp.float32)  # same draws in any precision
+    return cycle_air_fuel(params, ivo, fuel_mg, speed_rpm, eps, firing_order=firing_order)
+
+
+def cycle_air_fuel(params: EngineParams, ivo_duration_deg, fuel_mg, speed_rpm, scatter, *,
+                   firing_order) -> CycleInputs:
+    """:func:`make_cycle_inputs` with the scatter draws given: ``scatter`` = ``eps``.
+
+    **Arguments:** ``ivo_duration_deg``, ``fuel_mg``, ``scatter``: shape (..., n_cyl), phase
+    order (``scatter`` standard normal, cast to the air's dtype); ``speed_rpm``: shape
+    (...,); ``firing_order``: static cylinder numbers. Also for one cycle (shape (n_cyl,)
+    and a scalar speed), as the closed loop uses it.
+
+    **Returns:** :class:`CycleInputs` of the same leading shape.
+    """
     cyl = np.asarray(firing_order) - 1
     n_cyl = len(cyl)
     ivo = jnp.asarray(ivo_duration_deg)
-    speed = jnp.asarray(speed_rpm)[:, None]
+    speed = jnp.asarray(speed_rpm)[..., None]
     air = _airflow.air_charge_mg(ivo, params.K[cyl], params.airflow_coeffs, speed,
                                  params.airflow_speed_rpm, n_cyl)
-    eps = jax.random.normal(key, ivo.shape, dtype=jnp.float32).astype(air.dtype)  # same draws in any precision
+    eps = jnp.asarray(scatter).astype(air.dtype)
     air = air * (1.0 + params.charge_scatter_std * eps)
     fuel = jnp.asarray(fuel_mg, air.dtype) * (1.0 + params.injector_deviation[cyl])
     return CycleInputs(air, fuel, jnp.asarray(speed_rpm, air.dtype))
@@ -236,9 +254,152 @@ def _foh_coefficients(x):
     return alpha, one_minus - b1, b1
 
 
+class EngineState(NamedTuple):
+    """The engine's state between two cycle windows (a pytree; the carry of the cycle scan).
+
+    **Fields:** ``mass_mg``, ``fuel_mass_mg``: the junction's total and fuel-derived
+    contents [mg]; ``afr_sensor_clean``: the sensor's lag output at the window start (the
+    next window's first sample) [A/F]; ``afr_at_sensor``: the delayed junction A/F at the
+    window start [A/F]; ``history_afr``: shape (history_cycles * steps_per_cycle,), the
+    junction A/F at the step boundaries of the last windows, oldest first; ``history_dt_s``:
+    shape (history_cycles,), those windows' step durations [s].
+    """
+
+    mass_mg: jax.Array
+    fuel_mass_mg: jax.Array
+    afr_sensor_clean: jax.Array
+    afr_at_sensor: jax.Array
+    history_afr: jax.Array
+    history_dt_s: jax.Array
+
+
+class WindowOutput(NamedTuple):
+    """Samples of one cycle window, at its ``n_cyl`` event instants (phase order).
+
+    **Fields:** ``afr_sensor_clean``, ``afr_junction``: shape (n_cyl,); ``steps``: with
+    ``record_steps``, the tuple ``(inflow_mg, inflow_fuel_mg, mass_mg, fuel_mass_mg,
+    afr_junction, afr_at_sensor)`` of shape-(steps_per_cycle,) arrays (see
+    :class:`StepTrace`), else None.
+    """
+
+    afr_sensor_clean: jax.Array
+    afr_junction: jax.Array
+    steps: tuple | None
+
+
+def initial_engine_state(params: EngineParams, total_mg, fuel_mg, speed_rpm, *,
+                         grid: EngineGrid) -> EngineState:
+    """The junction filled with one cycle's mean flow and composition, history flat.
+
+    **Arguments:** ``total_mg``, ``fuel_mg``: shape (n_cyl,), exhaust mass (air + fuel) and
+    fuel of each phase of that cycle [mg]; ``speed_rpm``: scalar; ``grid``: static.
+
+    **Returns:** :class:`EngineState`.
+    """
+    H, N = grid.history_cycles, grid.steps_per_cycle
+    tau = params.junction_time_constant_s
+    cycle_s = 120.0 / speed_rpm
+    M0 = tau * jnp.sum(total_mg) / cycle_s
+    F0 = tau * jnp.sum(fuel_mg) / cycle_s
+    L0 = (M0 - F0) / F0
+    dtype = jnp.result_type(total_mg)
+    dt0 = grid.crank_step_deg / (6.0 * speed_rpm)
+    return EngineState(M0, F0, L0, L0, jnp.full((H * N,), L0, dtype), jnp.full((H,), dt0, dtype))
+
+
+def engine_window(params: EngineParams, table, state: EngineState, total_mg, fuel_mg, dt_s, *,
+                  grid: EngineGrid, record_steps: bool = False) -> tuple[EngineState, WindowOutput]:
+    """One 720 deg CA cycle window of the engine: junction, delay, sensor, samples.
+
+    The window of cycle ``c`` starts at the first sample instant of the cycle; the pulses
+    of cycles ``c-1, c, c+1`` reach into it, so it needs their inputs.
+
+    **Arguments:**
+    - ``table``: :func:`pulse_tables` of ``params`` and ``grid``.
+    - ``state``: :class:`EngineState` at the window start.
+    - ``total_mg``, ``fuel_mg``: shape (len(_OFFSETS) * n_cyl,), exhaust mass and fuel of
+      the phases of cycles ``c-1, c, c+1`` (in that order, each in phase order) [mg].
+    - ``dt_s``: scalar, the duration of one crank-angle step in this window [s].
+    - ``grid``, ``record_steps``: static, as :func:`simulate_engine`.
+
+    **Returns:** ``(state at the window end, WindowOutput)``.
+    """
+    n_cyl, S, N = grid.n_cyl, grid.steps_per_event, grid.steps_per_cycle
+    H = grid.history_cycles
+    dtype = table.dtype
+    tau = params.junction_time_constant_s
+    T = params.sensor_time_constant_s
+    D = params.sensor_delay_s
+    steps_n = jnp.arange(1, N + 1, dtype=dtype)
+    k_seg = jnp.arange(S - 1, -1, -1, dtype=dtype)  # powers S - i, i = 1..S
+    M, F, y, u_prev, hist, dt_hist = state
+    dt = dt_s
+    # 1. inflow per step, 2. the junction, exactly over each step.
+    inflow = table @ jnp.stack([total_mg, fuel_mg], axis=1)  # (N, 2)
+    a = jnp.exp(-dt / tau)
+    g = -jnp.expm1(-dt / tau) * tau / dt
+
+    def step(mf, m):
+        mf = a * mf + g * m
+        return mf, mf
+
+    mf_end, mf = jax.lax.scan(step, jnp.stack([M, F]), inflow, unroll=grid.unroll)
+    L = (mf[:, 0] - mf[:, 1]) / mf[:, 1]
+    # 3. transport delay: read the junction history at t - D (window-relative times).
+    hist_all = jnp.concatenate([hist, L])  # (H + 1) N boundaries, oldest first
+    dts = jnp.concatenate([dt_hist, dt[None]])  # (H + 1,), oldest first
+    starts = N * dt - jnp.flip(jnp.cumsum(jnp.flip(N * dts)))  # window starts; current at 0
+    target = steps_n * dt - D
+    w = jnp.clip(jnp.sum(starts[None, :] < target[:, None], axis=1) - 1, 0, H)
+    idx = w * N - 1 + (target - starts[w]) / dts[w]
+    idx = jnp.clip(idx, 0.0, (H + 1) * N - 1.0)
+    i0 = jnp.clip(jnp.floor(idx).astype(jnp.int32), 0, (H + 1) * N - 2)
+    frac = idx - i0
+    u = hist_all[i0] * (1.0 - frac) + hist_all[i0 + 1] * frac
+    # 4. the sensor lag, exact per step, composed over each event's S steps.
+    alpha, b0, b1 = _foh_coefficients(dt / T)
+    v = b0 * jnp.concatenate([u_prev[None], u[:-1]]) + b1 * u
+    seg = v.reshape(n_cyl, S) @ jnp.exp(-k_seg * (dt / T))
+    alpha_S = jnp.exp(-S * dt / T)
+    ys = [y]
+    for q in range(n_cyl):
+        ys.append(alpha_S * ys[-1] + seg[q])
+    # 5. samples at the boundaries q S of the window.
+    L_at = jnp.concatenate([hist[-1:], L[S - 1: N - 1: S]])
+    steps = (inflow[:, 0], inflow[:, 1], mf[:, 0], mf[:, 1], L, u) if record_steps else None
+    new_state = EngineState(mf_end[0], mf_end[1], ys[-1], u[-1], hist_all[N:], dts[1:])
+    return new_state, WindowOutput(jnp.stack(ys[:-1]), L_at, steps)
+
+
+def sensor_reading(params: EngineParams, afr_sensor_clean, time_s, noise):
+    """The reading: lag output + offset + drift * time + ``noise_std`` * noise.
+
+    **Arguments:** ``afr_sensor_clean``, ``time_s`` (from the first sample), ``noise``
+    (standard normal, cast to the output's dtype): one shape. **Returns:** that shape.
+    """
+    noise = jnp.asarray(noise).astype(jnp.result_type(afr_sensor_clean))
+    return (afr_sensor_clean + params.offset_afr + params.drift_afr_per_s * time_s
+            + params.noise_std * noise)
+
+
+def window_rows(x, before: int = 0):
+    """Per-cycle phase rows -> per-window rows of cycles ``c-1, c, c+1``.
+
+    **Arguments:** ``x``: shape (n_cycles, n_cyl); ``before``: extra leading windows on the
+    first cycle (warm-up). The first cycle is repeated before the start and the last after
+    the end. **Returns:** shape (before + n_cycles, len(_OFFSETS) * n_cyl).
+    """
+    x_ext = _extend(x, before + 1, 1)
+    n_win = x_ext.shape[0] - 2
+    return jnp.concatenate([x_ext[o + 1: o + 1 + n_win] for o in _OFFSETS], axis=1)
+
+
 def simulate_engine(params: EngineParams, inputs: CycleInputs, *, key: jax.Array,
                     grid: EngineGrid = EngineGrid(), record_steps: bool = False) -> EngineTrace:
     """Simulate the reference engine over per-cycle inputs.
+
+    A ``lax.scan`` of :func:`engine_window` over the cycles (after ``grid.warmup_cycles``
+    windows on the first cycle's inputs).
 
     **Arguments:**
     - ``params``: :class:`EngineParams` (its angles and delays within the bounds that
@@ -252,82 +413,30 @@ def simulate_engine(params: EngineParams, inputs: CycleInputs, *, key: jax.Array
     ``record_steps`` static) and ``vmap`` over params, inputs and keys.
     """
     n_cyl, S, N = grid.n_cyl, grid.steps_per_event, grid.steps_per_cycle
-    H, W = grid.history_cycles, grid.warmup_cycles
+    W = grid.warmup_cycles
     air, fuel, speed = inputs
     dtype = air.dtype
     total = air + fuel
     # Windows: W warm-up cycles, then the log; each sees the pulses of cycles c-1, c, c+1.
-    tot_x = _extend(total, W + 1, 1)
-    fuel_x = _extend(fuel, W + 1, 1)
-    n_win = tot_x.shape[0] - 2
-    per_window = lambda x: jnp.concatenate([x[o + 1: o + 1 + n_win] for o in _OFFSETS], axis=1)
     speed_x = _extend(speed, W, 0)
     dt_x = grid.crank_step_deg / (6.0 * speed_x)
     table = pulse_tables(params, grid, dtype)  # (N, 3 n_cyl)
+    state0 = initial_engine_state(params, total[0], fuel[0], speed[0], grid=grid)
 
-    tau = params.junction_time_constant_s
-    T = params.sensor_time_constant_s
-    D = params.sensor_delay_s
-    # Initial state: the junction filled with the first cycle's mean flow and composition.
-    cycle_s = 120.0 / speed[0]
-    M0 = tau * jnp.sum(total[0]) / cycle_s
-    F0 = tau * jnp.sum(fuel[0]) / cycle_s
-    L0 = (M0 - F0) / F0
-    steps_n = jnp.arange(1, N + 1, dtype=dtype)
-    k_seg = jnp.arange(S - 1, -1, -1, dtype=dtype)  # powers S - i, i = 1..S
-
-    def window(carry, xs):
-        M, F, y, u_prev, hist, dt_hist = carry
+    def window(state, xs):
         tot_c, fuel_c, dt = xs
-        # 1. inflow per step, 2. the junction, exactly over each step.
-        inflow = table @ jnp.stack([tot_c, fuel_c], axis=1)  # (N, 2)
-        a = jnp.exp(-dt / tau)
-        g = -jnp.expm1(-dt / tau) * tau / dt
+        state, out = engine_window(params, table, state, tot_c, fuel_c, dt, grid=grid,
+                                   record_steps=record_steps)
+        return state, out
 
-        def step(mf, m):
-            mf = a * mf + g * m
-            return mf, mf
-
-        mf_end, mf = jax.lax.scan(step, jnp.stack([M, F]), inflow, unroll=grid.unroll)
-        L = (mf[:, 0] - mf[:, 1]) / mf[:, 1]
-        # 3. transport delay: read the junction history at t - D (window-relative times).
-        hist_all = jnp.concatenate([hist, L])  # (H + 1) N boundaries, oldest first
-        dts = jnp.concatenate([dt_hist, dt[None]])  # (H + 1,), oldest first
-        starts = N * dt - jnp.flip(jnp.cumsum(jnp.flip(N * dts)))  # window starts; current at 0
-        target = steps_n * dt - D
-        w = jnp.clip(jnp.sum(starts[None, :] < target[:, None], axis=1) - 1, 0, H)
-        idx = w * N - 1 + (target - starts[w]) / dts[w]
-        idx = jnp.clip(idx, 0.0, (H + 1) * N - 1.0)
-        i0 = jnp.clip(jnp.floor(idx).astype(jnp.int32), 0, (H + 1) * N - 2)
-        frac = idx - i0
-        u = hist_all[i0] * (1.0 - frac) + hist_all[i0 + 1] * frac
-        # 4. the sensor lag, exact per step, composed over each event's S steps.
-        alpha, b0, b1 = _foh_coefficients(dt / T)
-        v = b0 * jnp.concatenate([u_prev[None], u[:-1]]) + b1 * u
-        seg = v.reshape(n_cyl, S) @ jnp.exp(-k_seg * (dt / T))
-        alpha_S = jnp.exp(-S * dt / T)
-        ys = [y]
-        for q in range(n_cyl):
-            ys.append(alpha_S * ys[-1] + seg[q])
-        # 5. samples at the boundaries q S of the window.
-        L_at = jnp.concatenate([hist[-1:], L[S - 1: N - 1: S]])
-        out = (jnp.stack(ys[:-1]), L_at)
-        if record_steps:
-            out = out + ((inflow[:, 0], inflow[:, 1], mf[:, 0], mf[:, 1], L, u),)
-        carry = (mf_end[0], mf_end[1], ys[-1], u[-1], hist_all[N:], dts[1:])
-        return carry, out
-
-    hist0 = jnp.full((H * N,), L0, dtype)
-    dt_hist0 = jnp.full((H,), dt_x[0], dtype)
-    carry0 = (M0, F0, L0, L0, hist0, dt_hist0)
-    _, outs = jax.lax.scan(window, carry0, (per_window(tot_x), per_window(fuel_x), dt_x))
-    sensor, junction = outs[0][W:], outs[1][W:]
+    _, outs = jax.lax.scan(window, state0, (window_rows(total, W), window_rows(fuel, W), dt_x))
+    sensor, junction = outs.afr_sensor_clean[W:], outs.afr_junction[W:]
     afr_cyl = (air / fuel).reshape(-1)
     dt = dt_x[W:]
     starts = jnp.concatenate([jnp.zeros(1, dtype), jnp.cumsum(N * dt)[:-1]])
     time_s = (starts[:, None] + S * dt[:, None] * jnp.arange(n_cyl, dtype=dtype)).reshape(-1)
     clean = sensor.reshape(-1)
-    noise = jax.random.normal(key, clean.shape, dtype=jnp.float32).astype(dtype)
-    reading = clean + params.offset_afr + params.drift_afr_per_s * time_s + params.noise_std * noise
-    steps = StepTrace(*(x[W:] for x in outs[2]), dt) if record_steps else None
+    noise = jax.random.normal(key, clean.shape, dtype=jnp.float32)
+    reading = sensor_reading(params, clean, time_s, noise)
+    steps = StepTrace(*(x[W:] for x in outs.steps), dt) if record_steps else None
     return EngineTrace(afr_cyl, junction.reshape(-1), clean, reading, time_s, steps)
