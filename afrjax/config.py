@@ -395,6 +395,124 @@ def _validate_identify(cfg) -> None:
 
 
 @dataclass
+class DiagnosisConfig:
+    """The cylinder-imbalance monitor study (``afrjax.control.diagnosis``)."""
+
+    #: engines per group: healthy, and one group per fault size
+    n_engines: int = 200
+    #: healthy engines' spread: standard deviation of K_i and of the injector deviations
+    k_spread: float = 0.02
+    injector_spread: float = 0.01
+    #: single-injector faults: relative fuel offset of one random cylinder, random sign
+    fault_sizes: list[float] = _list(0.2, 0.3)
+    #: cycles per engine; the index averages the estimates of the last window_cycles
+    n_cycles: int = 40
+    window_cycles: int = 20
+    #: share of each group's engines (by seed) that chooses the threshold; the rest is held back
+    train_fraction: float = 0.5
+    #: fixed threshold on the engine index (fraction, e.g. 0.1 = 10 %); null: chosen on the
+    #: training engines
+    threshold: Optional[float] = None
+    #: run the monitor with the balancing on (the index reads the base-command estimates)
+    balancing: bool = False
+
+
+@dataclass
+class ControlConfig:
+    """Closed-loop cylinder balancing (``afrjax balance``), see ``afrjax.control``."""
+
+    #: "fuel" (per-cylinder fuel trims) or "valve" (intake-valve open durations)
+    actuator: str = "fuel"
+    #: target A/F of every cylinder; null: engine.stoich_afr
+    target_afr: Optional[float] = None
+    #: base intake-valve open durations, cylinder order [deg CA]
+    ivo_duration_deg: list[float] = _list(220.0, 220.0, 220.0, 220.0)
+    #: base fuel per injection [mg]; null: the fuel that makes each base duration's nominal
+    #: air (K = 0) the target A/F
+    fuel_mg: Optional[float] = None
+    #: balancing integral gain [per cycle], proportional gain, global lambda loop gain
+    ki: float = 0.3
+    kp: float = 0.0
+    k_lambda: float = 0.05
+    #: bound of each cylinder's correction (relative air or fuel) and of the global one
+    limit: float = 0.25
+    lambda_limit: float = 0.25
+    #: the valve controller keeps every duration this far from the air-flow peak [deg CA]
+    peak_margin_deg: float = 5.0
+    #: Newton steps of the valve's inversion of the air-flow cubic
+    newton_steps: int = 4
+    n_cycles: int = 150
+    #: the first cycle whose readings update the controller (the observer converges first)
+    start_cycle: int = 6
+    #: relative deviation from the target under which a cylinder counts as settled
+    settle_tol: float = 0.005
+    #: the known-input observer: process noise of each cylinder's base A/F and of the
+    #: sensor state [(A/F)^2 per event] (r and p0 from observer.*)
+    observer_q: float = 1e-8
+    observer_q_sensor: float = 1e-4
+    #: reference engine without PARAMS.json: effective taps from this many cycles
+    tap_cycles: int = 150
+    #: gradient tuning of the gains (optax Adam on their logarithms)
+    tune_steps: int = 20
+    tune_learning_rate: float = 0.1
+    tune_cycles: int = 60
+    tune_engines: int = 4
+    diagnosis: DiagnosisConfig = field(default_factory=DiagnosisConfig)
+
+
+def _validate_control(cfg) -> None:
+    k = cfg.control
+    n = cfg.engine.n_cyl
+    if k.actuator not in ("fuel", "valve"):
+        raise _err("control.actuator", f"must be 'fuel' or 'valve', got {k.actuator!r}")
+    if k.target_afr is not None and not _finite("control.target_afr", k.target_afr) > 0:
+        raise _err("control.target_afr", f"must be positive (or null), got {k.target_afr}")
+    if len(k.ivo_duration_deg) != n:
+        raise _err("control.ivo_duration_deg", f"must have {n} durations (engine.n_cyl), got {len(k.ivo_duration_deg)}")
+    lo, hi = _range(cfg.engine.airflow_range_deg, "engine.airflow_range_deg")
+    _within(k.ivo_duration_deg, lo, hi, "control.ivo_duration_deg")
+    if k.fuel_mg is not None and not _finite("control.fuel_mg", k.fuel_mg) > 0:
+        raise _err("control.fuel_mg", f"must be positive (or null), got {k.fuel_mg}")
+    for key in ("ki", "kp", "k_lambda", "observer_q", "observer_q_sensor"):
+        if not _finite(f"control.{key}", k[key]) >= 0:
+            raise _err(f"control.{key}", f"must be non-negative, got {k[key]}")
+    for key in ("limit", "lambda_limit"):
+        if not 0 < _finite(f"control.{key}", k[key]) < 1:
+            raise _err(f"control.{key}", f"must lie in (0, 1), got {k[key]}")
+    if not _finite("control.peak_margin_deg", k.peak_margin_deg) > 0:
+        raise _err("control.peak_margin_deg", f"must be positive, got {k.peak_margin_deg}")
+    for key in ("newton_steps", "n_cycles", "tune_cycles", "tune_engines"):
+        if k[key] < 1:
+            raise _err(f"control.{key}", f"must be at least 1, got {k[key]}")
+    if k.tap_cycles < 20:
+        raise _err("control.tap_cycles", f"must be at least 20, got {k.tap_cycles}")
+    if not 0 <= k.start_cycle < k.n_cycles:
+        raise _err("control.start_cycle", f"must lie in [0, control.n_cycles={k.n_cycles}), got {k.start_cycle}")
+    if not 0 < _finite("control.settle_tol", k.settle_tol) < 1:
+        raise _err("control.settle_tol", f"must lie in (0, 1), got {k.settle_tol}")
+    if k.tune_steps < 0:
+        raise _err("control.tune_steps", f"must be non-negative, got {k.tune_steps}")
+    if not _finite("control.tune_learning_rate", k.tune_learning_rate) > 0:
+        raise _err("control.tune_learning_rate", f"must be positive, got {k.tune_learning_rate}")
+    d = k.diagnosis
+    if d.n_engines < 2:
+        raise _err("control.diagnosis.n_engines", f"must be at least 2 (training and held-back), got {d.n_engines}")
+    for key in ("k_spread", "injector_spread"):
+        if not 0 <= _finite(f"control.diagnosis.{key}", d[key]) < 0.15:
+            raise _err(f"control.diagnosis.{key}", f"must lie in [0, 0.15), got {d[key]}")
+    if not d.fault_sizes or any(not 0 < _finite("control.diagnosis.fault_sizes", v) < 0.45 for v in d.fault_sizes):
+        raise _err("control.diagnosis.fault_sizes", f"must be sizes in (0, 0.45), got {list(d.fault_sizes)}")
+    if d.n_cycles < 2:
+        raise _err("control.diagnosis.n_cycles", f"must be at least 2, got {d.n_cycles}")
+    if not 1 <= d.window_cycles <= d.n_cycles:
+        raise _err("control.diagnosis.window_cycles", f"must lie in [1, control.diagnosis.n_cycles={d.n_cycles}], got {d.window_cycles}")
+    if not 0 < _finite("control.diagnosis.train_fraction", d.train_fraction) < 1:
+        raise _err("control.diagnosis.train_fraction", f"must lie in (0, 1), got {d.train_fraction}")
+    if d.threshold is not None and not 0 < _finite("control.diagnosis.threshold", d.threshold) < 1:
+        raise _err("control.diagnosis.threshold", f"must lie in (0, 1) (or null), got {d.threshold}")
+
+
+@dataclass
 class Config:
     #: "event" (the event model) or "engine" (the crank-angle reference engine)
     plant: str = "event"
@@ -411,6 +529,7 @@ class Config:
     observer: ObserverConfig = field(default_factory=ObserverConfig)
     identify: IdentifyConfig = field(default_factory=IdentifyConfig)
     channels: ChannelMapConfig = field(default_factory=ChannelMapConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
 
 
@@ -560,6 +679,7 @@ def validate(cfg: DictConfig) -> None:
     _validate_observer(cfg)
     _validate_identify(cfg)
     _validate_channels(cfg)
+    _validate_control(cfg)
     _validate_experiment(cfg)
     ss = sc.sensor_step
     _within([ss.ivo_duration_deg], lo, hi, "scenarios.sensor_step.ivo_duration_deg")

@@ -15,7 +15,8 @@ import warnings
 from ..errors import AfrjaxError, AfrjaxWarning
 
 #: command name -> module in this package
-COMMANDS = {"simulate": "simulate", "import": "import_cmd", "estimate": "estimate", "demo": "demo"}
+COMMANDS = {"simulate": "simulate", "import": "import_cmd", "estimate": "estimate", "balance": "balance",
+            "demo": "demo"}
 
 
 def _showwarning(message, category, filename, lineno, file=None, line=None):

@@ -10,8 +10,8 @@
 from .estimate import (ErrorSummary, Estimate, constant_segments, cylinder_estimates,
                        estimate_log, estimation_errors, settling_cycles, steady_state_mask,
                        true_cylinder_afr)
-from .kalman import (FilterInit, FilterResult, PredictionErrors, SteadyStateGains,
-                     initial_state, kalman_filter, kalman_filter_batch, negative_log_likelihood,
+from .kalman import (FilterInit, FilterResult, PredictionErrors, StepResult, SteadyStateGains,
+                     filter_step, initial_state, kalman_filter, kalman_filter_batch, negative_log_likelihood,
                      prediction_errors,
                      steady_state_filter, steady_state_gains, symmetrize)
 from .models import (MODELS, ObserverModel, cyclic_shift, fold_taps, make_observer_model,
@@ -20,9 +20,9 @@ from .observability import ObservabilityReport, check_observability, observabili
 
 __all__ = [
     "MODELS", "ErrorSummary", "Estimate", "FilterInit", "FilterResult", "ObservabilityReport",
-    "ObserverModel", "PredictionErrors", "SteadyStateGains", "check_observability",
+    "ObserverModel", "PredictionErrors", "StepResult", "SteadyStateGains", "check_observability",
     "constant_segments", "cyclic_shift", "cylinder_estimates", "estimate_log",
-    "estimation_errors", "fold_taps", "initial_state", "kalman_filter", "kalman_filter_batch", "make_observer_model",
+    "estimation_errors", "filter_step", "fold_taps", "initial_state", "kalman_filter", "kalman_filter_batch", "make_observer_model",
     "model_period_s", "n_cyl_of", "negative_log_likelihood", "observability_matrix",
     "phase_index", "prediction_errors", "settling_cycles", "steady_state_filter",
     "steady_state_gains", "steady_state_mask", "symmetrize", "true_cylinder_afr",

@@ -20,7 +20,8 @@ models (parameters, noise settings) or both; :func:`kalman_filter_batch` runs ma
 with one model several times faster than vmap on a CPU (logs in the vector axis). :func:`negative_log_likelihood` and
 :func:`prediction_errors` are differentiable losses for identification.
 :func:`steady_state_gains` and :func:`steady_state_filter` are the cheap path for long
-logs: the periodic steady-state gains once, then a mean-only recursion.
+logs: the periodic steady-state gains once, then a mean-only recursion. :func:`filter_step`
+is one event of the filter, for loops that decide between events (:mod:`afrjax.control`).
 """
 from __future__ import annotations
 
@@ -272,6 +273,47 @@ def kalman_filter(model: ObserverModel, afr_sensor, phase, init: FilterInit, *,
         model, y, jnp.asarray(phase, jnp.int32), _as_dtype(init.mean, dtype),
         _as_dtype(init.cov, dtype), q, gate_chi2, gate_reset_events, gate_window, cov, unroll)
     return FilterResult(means, covs, v, S, accepted, n_rej, FilterInit(mean, P))
+
+
+class StepResult(NamedTuple):
+    """One event of :func:`filter_step`: ``state`` (:class:`FilterInit` after the event),
+    ``innovation`` (NaN where the sample is missing), ``innovation_var``, ``accepted``."""
+
+    state: FilterInit
+    innovation: jax.Array
+    innovation_var: jax.Array
+    accepted: jax.Array
+
+
+def filter_step(model: ObserverModel, state: FilterInit, afr_sensor, phase, *,
+                q_event=0.0) -> StepResult:
+    """One event of the filter (predict, then update), for loops that decide as they go.
+
+    The same predict / Joseph update as :func:`kalman_filter` (no gate): scanned over a log
+    it gives :func:`kalman_filter`'s means and covariances. A model of one phase built
+    anew at every event (``F`` shape (1, n, n)) makes it a time-varying filter
+    (:mod:`afrjax.observer.known_inputs`).
+
+    **Arguments:**
+    - ``model``: :class:`~afrjax.observer.models.ObserverModel`; ``state``: the state
+      before the event, ``mean`` (n_state,) and ``cov`` (n_state, n_state).
+    - ``afr_sensor``: scalar reading [A/F] (NaN = missing: no update); ``phase``: int, the
+      event's phase index into ``model.F``/``H``.
+    - ``q_event``: extra process-noise variance of state 0 [(A/F)^2].
+
+    **Returns:** :class:`StepResult`.
+    """
+    dtype = model.F.dtype
+    F, H = model.F[phase], model.H[phase]
+    m_pred, P_pred = _predict(F, model.Q, state.mean, state.cov)
+    P_pred = P_pred.at[0, 0].add(q_event)
+    y = jnp.asarray(afr_sensor, dtype)
+    valid = jnp.isfinite(y)
+    v, S, PHt = _innovation(H, model.R, m_pred, P_pred, jnp.where(valid, y, 0.0))
+    gain = jnp.where(valid, PHt / S, 0.0)
+    mean = m_pred + gain * v
+    P = _joseph(P_pred, PHt, H, model.R, gain)
+    return StepResult(FilterInit(mean, P), jnp.where(valid, v, jnp.nan), S, valid)
 
 
 def _logs_last(x, k_state: int):

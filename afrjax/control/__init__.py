@@ -1,0 +1,24 @@
+"""Closed-loop cylinder balancing and imbalance diagnosis (beyond the paper).
+
+- :mod:`.balance` -- the controller: per-cylinder integral action with anti-windup and
+  limits, corrections that sum to zero, a global lambda loop; fuel trims or valve durations
+  (on either side of the air-flow peak, never across it).
+- :mod:`.closed_loop` -- plant (reference engine or event model), observer and controller
+  in one ``lax.scan`` over cycles; ``jit``/``vmap``/``grad``.
+- :mod:`.problem` -- from the config to a closed loop, and its scores.
+"""
+from .balance import (ACTUATORS, BalanceGains, BalanceLimits, BalanceState, ValveSides,
+                      balance_update, commands, fuel_limits, initial_balance_state, make_gains,
+                      project_sum_zero, relative_imbalance, solve_ivo, valve_limits, valve_sides)
+from .closed_loop import EventPlant, LoopInputs, LoopSettings, LoopTrace, closed_loop
+from .problem import (BalanceProblem, BalanceSummary, balance_problem, base_fuel_mg, deviations,
+                      format_summary, run_balance, run_batch, summarise, target_afr)
+
+__all__ = [
+    "ACTUATORS", "BalanceGains", "BalanceLimits", "BalanceProblem", "BalanceState",
+    "BalanceSummary", "EventPlant", "LoopInputs", "LoopSettings", "LoopTrace", "ValveSides",
+    "balance_problem", "balance_update", "base_fuel_mg", "closed_loop", "commands",
+    "deviations", "format_summary", "fuel_limits", "initial_balance_state", "make_gains",
+    "project_sum_zero", "relative_imbalance", "run_balance", "run_batch", "solve_ivo",
+    "summarise", "target_afr", "valve_limits", "valve_sides",
+]

@@ -1,0 +1,274 @@
+"""From the config to a closed loop: plant, observer, gains, limits and inputs; and its scores.
+
+:func:`balance_problem` reads ``plant``, ``engine``, ``sensor``, ``reference``, ``observer``
+and ``control``; the observer's taps, lag and delay come from identified parameters
+(``PARAMS.json``) when given, else from the plant itself: the event model's true
+parameters, or the reference engine's effective taps
+(:func:`afrjax.plant.effective_taps.effective_taps`). :func:`run_balance` runs it
+(compiled once per :class:`~afrjax.control.closed_loop.LoopSettings`), :func:`run_batch`
+runs many engines in one call, :func:`summarise` scores a trace.
+
+Scores (fractions, not %): ``max_dev`` = the largest ``|L_i / L_target - 1|`` over the
+cylinders of the scatter-free A/F (``afr_expected``: what the commands and the engine's
+deviations give; the cycle-to-cycle charge scatter is no controller's to remove);
+``imbalance`` = the largest ``|L_i / mean(L) - 1|``. *Before* is cycle 0 (base commands),
+*after* the worst of the last ``final_cycles`` cycles. The *settling time* is the number of
+cycles after which ``max_dev`` stays within ``control.settle_tol``.
+"""
+from __future__ import annotations
+
+import functools
+import math
+import warnings
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from omegaconf import DictConfig
+
+from ..errors import AfrjaxError, AfrjaxWarning
+from ..observer.estimate import settling_cycles
+from ..observer.known_inputs import KnownInputObserver
+from ..plant.airflow import air_charge_mg
+from ..plant.event_model import make_params
+from .balance import (BalanceGains, BalanceLimits, ValveSides, fuel_limits, make_gains,
+                      valve_limits, valve_sides)
+from ..plant.engine_model import EngineGrid
+from .closed_loop import EventPlant, LoopInputs, LoopSettings, LoopTrace, closed_loop
+
+
+class BalanceProblem(NamedTuple):
+    """Everything a closed loop needs (see :func:`~afrjax.control.closed_loop.closed_loop`).
+
+    **Fields:** ``plant_params``, ``observer``, ``gains``, ``limits``, ``inputs``,
+    ``settings`` (static); ``sides``: :class:`~afrjax.control.balance.ValveSides` (valve
+    actuator) or None; ``observer_source``: where the observer's parameters came from.
+    """
+
+    plant_params: object
+    observer: KnownInputObserver
+    gains: BalanceGains
+    limits: BalanceLimits
+    inputs: LoopInputs
+    settings: LoopSettings
+    sides: ValveSides | None
+    observer_source: str
+
+
+def target_afr(cfg: DictConfig) -> float:
+    k = cfg.control
+    return float(k.target_afr if k.target_afr is not None else cfg.engine.stoich_afr)
+
+
+def base_fuel_mg(cfg: DictConfig) -> np.ndarray:
+    """``control.fuel_mg``, or per cylinder the fuel that makes its nominal air the target."""
+    e, k = cfg.engine, cfg.control
+    if k.fuel_mg is not None:
+        return np.full(e.n_cyl, float(k.fuel_mg))
+    air = np.asarray(air_charge_mg(np.asarray(k.ivo_duration_deg, float), 0.0, np.asarray(e.airflow_coeffs, float),
+                                   e.speed_rpm, e.airflow_speed_rpm, e.n_cyl))
+    return air / target_afr(cfg)
+
+
+def _observer_params(cfg: DictConfig, params):
+    """``(EventModelParams, discretisation, source)`` of the observer."""
+    e = cfg.engine
+    if params is not None:
+        c = np.asarray(params.c, float)
+        return (make_params(np.zeros(e.n_cyl), c, params.time_constant_s, params.delay_events,
+                            list(e.airflow_coeffs), e.airflow_speed_rpm),
+                params.discretisation, "identified parameters")
+    if cfg.plant == "event":
+        return (make_params(np.zeros(e.n_cyl), list(cfg.mixing.c), cfg.sensor.time_constant_s,
+                            cfg.sensor.delay_events, list(e.airflow_coeffs), e.airflow_speed_rpm),
+                cfg.sensor.discretisation, "the event model's true parameters")
+    from ..plant.effective_taps import effective_taps
+
+    fit = effective_taps(cfg, n_cycles=int(cfg.control.tap_cycles))
+    c = np.clip(fit.c, 0.0, None)
+    c = c / c.sum()
+    return (make_params(np.zeros(e.n_cyl), c, fit.time_constant_s, fit.delay_events,
+                        list(e.airflow_coeffs), e.airflow_speed_rpm),
+            "zoh", f"the reference engine's effective taps ({cfg.control.tap_cycles} cycles)")
+
+
+def balance_problem(cfg: DictConfig, params=None, *, n_cycles: int | None = None) -> BalanceProblem:
+    """Build the closed loop of ``cfg``.
+
+    **Arguments:** ``cfg``: validated config; ``params``: optional
+    :class:`~afrjax.paramsfile.IdentifiedParams` for the observer; ``n_cycles``: default
+    ``control.n_cycles``.
+
+    **Returns:** :class:`BalanceProblem`. **Raises:** :class:`~afrjax.errors.AfrjaxError`
+    for a valve base duration at the air-flow peak, or a speed the engine cannot hold.
+    """
+    e, k = cfg.engine, cfg.control
+    n_cyl = e.n_cyl
+    if params is not None and len(params.K) != n_cyl:
+        raise AfrjaxError(f"the parameters have {len(params.K)} cylinders, the engine {n_cyl}")
+    dtype = jnp.result_type(float)
+    f = lambda x: jnp.asarray(x, dtype)
+    base_ivo = np.asarray(k.ivo_duration_deg, float)
+    sides = None
+    if k.actuator == "valve":
+        sides = valve_sides(base_ivo, e.airflow_coeffs, e.airflow_range_deg, k.peak_margin_deg)
+        limits = valve_limits(base_ivo, sides, e.airflow_coeffs, k.limit, k.lambda_limit, dtype)
+        min_deg, max_deg = sides.min_deg, sides.max_deg
+    else:
+        limits = fuel_limits(n_cyl, k.limit, k.lambda_limit, dtype)
+        min_deg, max_deg = np.full(n_cyl, e.airflow_range_deg[0]), np.full(n_cyl, e.airflow_range_deg[1])
+    ep, disc, source = _observer_params(cfg, params)
+    _check_observable(ep, disc, e)
+    o = cfg.observer
+    observer = KnownInputObserver(ep, f(k.observer_q), f(o.r), f(k.observer_q_sensor), f(o.p0))
+    inputs = LoopInputs(f(base_ivo), f(base_fuel_mg(cfg)), f(e.speed_rpm), f(target_afr(cfg)),
+                        f(min_deg), f(max_deg), f(list(e.airflow_coeffs)))
+    fo = tuple(int(c) for c in e.firing_order)
+    if cfg.plant == "engine":
+        from ..plant.engine import engine_grid, engine_params
+
+        plant = engine_params(cfg, dtype)
+        grid = engine_grid(cfg)
+    else:
+        from ..data.scenarios import true_params
+
+        plant = EventPlant(true_params(cfg), f(cfg.sensor.noise_std))
+        grid = None
+    settings = LoopSettings(plant=cfg.plant, actuator=k.actuator, firing_order=fo,
+                            n_cycles=int(n_cycles or k.n_cycles), start_cycle=int(k.start_cycle),
+                            grid=grid if grid is not None else EngineGrid(fo),
+                            discretisation=cfg.sensor.discretisation, observer_discretisation=disc,
+                            max_delay_events=int(cfg.sensor.max_delay_events),
+                            newton_steps=int(k.newton_steps))
+    gains = make_gains(k.ki, k.kp, k.k_lambda, dtype)
+    return BalanceProblem(plant, observer, gains, limits, inputs, settings, sides, source)
+
+
+def _check_observable(ep, discretisation: str, e) -> None:
+    """Warn when the readings cannot see a pattern (Tustin: the alternating one)."""
+    from ..observer.models import make_observer_model
+    from ..observer.observability import check_observability
+    from ..plant.airflow import event_period_s
+
+    fo = tuple(int(c) for c in e.firing_order)
+    model = make_observer_model(ep, event_period_s(e.speed_rpm, e.n_cyl), fo,
+                                discretisation=discretisation)
+    report = check_observability(model, fo, e.n_cyl, warn=False,
+                                 label=f"the balancing observer ({discretisation})")
+    if report.message:
+        warnings.warn(report.message + "; the balancing cannot correct that pattern", AfrjaxWarning,
+                      stacklevel=3)
+
+
+_loop = jax.jit(closed_loop, static_argnames=("settings",))
+
+
+@functools.partial(jax.jit, static_argnames=("settings", "axes"))
+def _loop_batch(plant_params, observer, gains, limits, inputs, keys, *, settings, axes):
+    run = lambda p, o, g, l, i, k: closed_loop(p, o, g, l, i, k, settings=settings)
+    return jax.vmap(run, in_axes=axes)(plant_params, observer, gains, limits, inputs, keys)
+
+
+def run_balance(problem: BalanceProblem, key: jax.Array, *, gains: BalanceGains | None = None) -> LoopTrace:
+    """Run one closed loop (jit-compiled, shared per settings). **Returns:** :class:`LoopTrace`."""
+    return _loop(problem.plant_params, problem.observer, problem.gains if gains is None else gains,
+                 problem.limits, problem.inputs, key, settings=problem.settings)
+
+
+def run_batch(problem: BalanceProblem, keys: jax.Array, *, plant_params=None, plant_axes=None,
+              gains: BalanceGains | None = None) -> LoopTrace:
+    """Run many engines in one call: one key each, optionally batched plant parameters.
+
+    **Arguments:** ``keys``: shape (n_engines, 2); ``plant_params``: default the problem's
+    (shared); ``plant_axes``: its ``vmap`` axes (a pytree prefix, e.g. ``0`` on ``K`` and
+    ``injector_deviation``, None elsewhere). **Returns:** :class:`LoopTrace` with a leading
+    n_engines axis.
+    """
+    plant = problem.plant_params if plant_params is None else plant_params
+    axes = (plant_axes, None, None, None, None, 0)
+    return _loop_batch(plant, problem.observer, problem.gains if gains is None else gains,
+                       problem.limits, problem.inputs, keys, settings=problem.settings,
+                       axes=axes)
+
+
+class BalanceSummary(NamedTuple):
+    """Scores of a closed-loop trace (fractions; see the module docstring).
+
+    **Fields:** ``max_dev_before``, ``imbalance_before``, ``max_dev_after``,
+    ``imbalance_after``, ``settling_cycles`` (NaN: never within ``settle_tol``),
+    ``settle_tol``, ``final_cycles``, ``max_abs_correction``, ``max_abs_correction_sum``
+    (how far the corrections are from summing to zero), ``lambda_correction_final``.
+    """
+
+    max_dev_before: float
+    imbalance_before: float
+    max_dev_after: float
+    imbalance_after: float
+    settling_cycles: float
+    settle_tol: float
+    final_cycles: int
+    max_abs_correction: float
+    max_abs_correction_sum: float
+    lambda_correction_final: float
+
+
+def deviations(trace: LoopTrace, target_afr: float):
+    """``(max_dev, imbalance)`` per cycle, each shape (..., n_cycles) (numpy)."""
+    L = np.asarray(trace.afr_expected, dtype=float)
+    return (np.max(np.abs(L / target_afr - 1.0), axis=-1),
+            np.max(np.abs(L / L.mean(axis=-1, keepdims=True) - 1.0), axis=-1))
+
+
+def summarise(trace: LoopTrace, target_afr: float, *, settle_tol: float = 0.005,
+              final_cycles: int = 10) -> BalanceSummary:
+    """Score one (unbatched) trace. **Returns:** :class:`BalanceSummary`."""
+    dev, imb = deviations(trace, target_afr)
+    n = dev.shape[0]
+    final = min(final_cycles, n)
+    settle = settling_cycles(dev, [(0, n)], 1, settle_tol)[0]
+    corr = np.asarray(trace.correction, dtype=float)
+    return BalanceSummary(float(dev[0]), float(imb[0]), float(dev[-final:].max()), float(imb[-final:].max()),
+                          float(settle), settle_tol, final, float(np.abs(corr).max()),
+                          float(np.abs(corr.sum(axis=-1)).max()),
+                          float(np.asarray(trace.lambda_correction)[-1]))
+
+
+def format_summary(s: BalanceSummary) -> str:
+    pct = lambda x: f"{100 * x:.3f} %"
+    settle = "never" if math.isnan(s.settling_cycles) else f"{s.settling_cycles:.0f} cycles"
+    return (f"max deviation from the target: before {pct(s.max_dev_before)}, after {pct(s.max_dev_after)} "
+            f"(worst of the last {s.final_cycles} cycles)\n"
+            f"imbalance (deviation from the cylinders' mean): before {pct(s.imbalance_before)}, "
+            f"after {pct(s.imbalance_after)}\n"
+            f"settling time (every cylinder within {pct(s.settle_tol)} of the target): {settle}\n"
+            f"largest correction {pct(s.max_abs_correction)}, global lambda correction at the end "
+            f"{pct(s.lambda_correction_final)}")
+
+
+def trace_csv(trace: LoopTrace, firing_order) -> str:
+    """The text of a per-cycle CSV of an unbatched trace (cylinder-number columns).
+
+    Columns: ``cycle``; per cylinder ``afr_expected_i``, ``afr_cylinder_i``, ``afr_est_i``,
+    ``afr_est_base_i``, ``correction_i``, ``ivo_duration_deg_i``, ``fuel_mg_i``; then
+    ``lambda_correction`` and ``afr_sensor_p`` for the readings of each exhaust phase ``p``.
+    """
+    import csv
+    import io
+
+    n_cycles, n_cyl = np.asarray(trace.afr_expected).shape
+    fields = ("afr_expected", "afr_cylinder", "afr_est", "afr_est_base", "correction",
+              "ivo_duration_deg", "fuel_mg")
+    header = ["cycle"] + [f"{f}_{i + 1}" for f in fields for i in range(n_cyl)] + ["lambda_correction"]
+    header += [f"afr_sensor_phase{p}_cyl{int(c)}" for p, c in enumerate(firing_order)]
+    cols = [np.asarray(getattr(trace, f), dtype=float) for f in fields]
+    lam = np.asarray(trace.lambda_correction, dtype=float)
+    sensor = np.asarray(trace.afr_sensor, dtype=float)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    buf.write("# afrjax: closed-loop balancing trace (one row per engine cycle)\n")
+    w.writerow(header)
+    for c in range(n_cycles):
+        w.writerow([str(c)] + [repr(float(x[c, i])) for x in cols for i in range(n_cyl)]
+                   + [repr(float(lam[c]))] + [repr(float(v)) for v in sensor[c]])
+    return buf.getvalue()

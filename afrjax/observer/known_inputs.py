@@ -1,0 +1,122 @@
+"""An observer that knows what the commands did: cylinder A/F at base commands as the state.
+
+The cyclic models of :mod:`afrjax.observer.models` hold the last ``n_cyl`` exhaust A/F
+values and fold older taps (and, with a sensor delay, older mixtures) onto the same
+cylinders' newer values. That is exact in periodic steady state; when the commands change
+every cycle (a balancing controller), the folded taps see the new value where the sensor
+still sees the old one. The error is small, but it lands in the weakly observable patterns
+(the alternating one has a gain of about 0.05 on the default engine) where it is amplified
+about twentyfold, and a slowly forgetting filter keeps it: measured on the reference engine
+in closed loop, the cyclic observer left 0.3-0.9 % of imbalance that it did not see.
+
+Here the state is ``z = [x_1, ..., x_n, y]``: ``x_i`` the A/F cylinder ``i`` would have at
+the **base commands** (constant but for drift: the engine's own imbalance), cylinder order,
+and the sensor state ``y``. The A/F of the cylinder exhausting at event ``e`` is
+``L(e) = x_cyl(e) s(e)`` with ``s(e)`` the known relative effect of that cycle's commands,
+``s = (m_dot(d) / m_f) / (m_dot(d_base) / m_f,base)`` (``K_i`` and injector deviations
+cancel in it). The event model (:mod:`afrjax.plant.event_model`) is then linear in ``x``
+with a sensor row that changes from event to event:
+
+``y(k) = pole y(k-1) + sum_m w_m sum_j c_j x_cyl(k-m-j) s(k-m-j)``, ``m = i, i+1, i+2``
+(the fractional delay ``d = i + f``: ``w = (b0 (1-f), b0 f + b1 (1-f), b1 f)``),
+
+computed from a history of the last events' ``s`` -- no folding, every tap on its own
+event. In periodic steady state at the base commands it is the augmented model.
+:func:`known_input_step` runs one event through :func:`afrjax.observer.kalman.filter_step`.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..plant.event_model import EventModelParams
+from ..plant.event_step import history_events
+from ..plant.sensor import lag_coefficients, split_delay
+from .kalman import FilterInit, StepResult, filter_step
+from .models import ObserverModel
+
+
+class KnownInputObserver(NamedTuple):
+    """Settings of the known-input observer (a pytree).
+
+    **Fields:** ``params``: :class:`~afrjax.plant.event_model.EventModelParams` (its ``c``,
+    ``time_constant_s`` and ``delay_events``; identified or effective taps); ``q``:
+    process-noise variance of each cylinder's base A/F [(A/F)^2 per event]; ``r``: sensor
+    noise variance [(A/F)^2]; ``q_sensor``: of the sensor state; ``p0``: initial variance.
+    """
+
+    params: EventModelParams
+    q: jax.Array
+    r: jax.Array
+    q_sensor: jax.Array
+    p0: jax.Array
+
+
+class KnownInputState(NamedTuple):
+    """``filter``: :class:`~afrjax.observer.kalman.FilterInit` of ``[x_1..x_n, y]``;
+    ``effect_history``: shape (n_history,), ``s`` of the last events, oldest first."""
+
+    filter: FilterInit
+    effect_history: jax.Array
+
+
+def initial_known_input_state(obs: KnownInputObserver, afr_level, afr_sensor, n_cyl: int, *,
+                              max_delay_events: int = 12) -> KnownInputState:
+    """Every cylinder at ``afr_level``, the sensor state at ``afr_sensor``, ``s = 1`` before.
+
+    **Returns:** :class:`KnownInputState` (covariance ``p0 I``).
+    """
+    dtype = jnp.result_type(obs.params.c)
+    mean = jnp.concatenate([jnp.full((n_cyl,), afr_level, dtype), jnp.asarray(afr_sensor, dtype)[None]])
+    n_hist = history_events(obs.params.c.shape[-1], max_delay_events)
+    return KnownInputState(FilterInit(mean, obs.p0 * jnp.eye(n_cyl + 1, dtype=dtype)),
+                           jnp.ones((n_hist,), dtype))
+
+
+def sensor_row(c, effect_history, phase: int, delay_events, pole, b0, b1, firing_order,
+               max_delay_events: int):
+    """The row ``h`` with ``y(k) = pole y(k-1) + h . x`` at an event of phase ``phase``.
+
+    **Arguments:** ``c``: shape (n_taps,); ``effect_history``: shape (n_history,), ``s`` of
+    the events up to and including this one (newest last); ``phase``: static position in
+    the firing order of the cylinder exhausting now. **Returns:** shape (n_cyl,).
+    """
+    fo = np.asarray(firing_order) - 1
+    n_cyl = len(fo)
+    n_taps = c.shape[-1]
+    i, f = split_delay(delay_events, max_delay_events)
+    w = jnp.stack([b0 * (1.0 - f), b0 * f + b1 * (1.0 - f), b1 * f])  # m = i, i+1, i+2
+    back = (i + jnp.arange(3))[:, None] + jnp.arange(n_taps)[None, :]  # events back from k
+    s = effect_history[effect_history.shape[0] - 1 - back]
+    cyl = jnp.asarray(fo)[jnp.mod(phase - back, n_cyl)]
+    return jnp.zeros((n_cyl,), s.dtype).at[cyl].add(w[:, None] * c[None, :] * s)
+
+
+def known_input_step(obs: KnownInputObserver, state: KnownInputState, afr_sensor, effect,
+                     phase: int, period_s, *, firing_order, discretisation: str = "zoh",
+                     max_delay_events: int = 12) -> tuple[KnownInputState, StepResult]:
+    """One exhaust event: push ``s``, build this event's model, one Kalman step.
+
+    **Arguments:** ``afr_sensor``: the reading (NaN = missing); ``effect``: ``s`` of the
+    exhausting cylinder's cycle; ``phase``: static position in the firing order of the
+    exhausting cylinder; ``period_s``: the event period; the rest static.
+
+    **Returns:** ``(state, StepResult)``; ``state.filter.mean[:n_cyl]`` are the cylinders'
+    A/F at base commands, cylinder order.
+    """
+    p = obs.params
+    n_cyl = len(firing_order)
+    hist = jnp.concatenate([state.effect_history[1:], jnp.asarray(effect, state.effect_history.dtype)[None]])
+    pole, b0, b1 = lag_coefficients(p.time_constant_s, period_s, discretisation)
+    h = sensor_row(p.c, hist, phase, p.delay_events, pole, b0, b1, firing_order, max_delay_events)
+    n = n_cyl + 1
+    dtype = h.dtype
+    F = jnp.eye(n, dtype=dtype).at[n_cyl, :n_cyl].set(h).at[n_cyl, n_cyl].set(pole)
+    H = jnp.zeros((n,), dtype).at[n_cyl].set(1.0)
+    Q = jnp.diag(jnp.concatenate([jnp.full((n_cyl,), obs.q, dtype), jnp.asarray(obs.q_sensor, dtype)[None]]))
+    model = ObserverModel(F[None], H[None], Q, jnp.asarray(obs.r, dtype))
+    res = filter_step(model, state.filter, afr_sensor, 0)
+    return KnownInputState(res.state, hist), res

@@ -1,0 +1,111 @@
+"""The event model one event at a time, for loops that decide their inputs as they go.
+
+:func:`afrjax.plant.event_model.simulate` needs the whole log's inputs up front. A closed
+loop (:mod:`afrjax.control`) decides each cycle's inputs from the readings before it, so it
+needs the model as a step: the state :class:`EventState` holds the last cylinder A/F values
+and the sensor's output, :func:`event_step` advances it by one exhaust event. The maths is
+that of :func:`~afrjax.plant.event_model.simulate` (eqs. 1-12, sign-corrected Tustin or zoh,
+the fractional delay interpolated between whole events):
+
+``u(k) = sum_j c_j L(k - j + 1)``; ``y(k) = pole y(k-1) + b0 u(k-d) + b1 u(k-d-1)`` with
+``u(k-d) = (1-f) u(k-i) + f u(k-i-1)``, ``d = i + f``.
+
+:func:`initial_event_state` starts it in the periodic steady state of one cycle's A/F, as
+``simulate(initial="periodic")`` does, so stepping through a log gives ``simulate``'s trace.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .airflow import event_period_s
+from .event_model import EventInputs, EventModelParams, periodic_steady_state
+from .sensor import check_discretisation, lag_coefficients, split_delay
+
+
+class EventState(NamedTuple):
+    """State of the event model between events (a pytree).
+
+    **Fields:** ``afr_history``: shape (n_history,), the A/F of the cylinders that exhausted
+    at the last events, oldest first (the newest last); ``afr_sensor``: the sensor's output
+    at the last event [A/F].
+    """
+
+    afr_history: jax.Array
+    afr_sensor: jax.Array
+
+
+def history_events(n_taps: int, max_delay_events: int) -> int:
+    """Events of A/F history :func:`event_step` needs: ``n_taps + max_delay_events + 2``."""
+    return n_taps + max_delay_events + 2
+
+
+def initial_event_state(params: EventModelParams, cycle_inputs: EventInputs, *,
+                        discretisation: str = "zoh", max_delay_events: int = 12) -> EventState:
+    """The periodic steady state of one cycle's inputs, as the state before its first event.
+
+    **Arguments:** ``cycle_inputs``: :class:`~afrjax.plant.event_model.EventInputs`, each
+    field shape (n_cyl,), the events of phases 0..n_cyl-1 (the next event is phase 0).
+
+    **Returns:** :class:`EventState`: history ``L(-n), ..., L(-1)`` repeating the cycle's A/F,
+    the sensor at event -1 of the steady state.
+    """
+    n_cyl = cycle_inputs.cylinder.shape[-1]
+    n_hist = history_events(params.c.shape[-1], max_delay_events)
+    ss = periodic_steady_state(params, cycle_inputs, discretisation=discretisation)
+    history = ss.afr_cylinder[jnp.mod(jnp.arange(-n_hist, 0), n_cyl)]
+    return EventState(history, ss.afr_sensor[n_cyl - 1])
+
+
+def event_step(params: EventModelParams, state: EventState, afr_cylinder, speed_rpm, *,
+               discretisation: str = "zoh", max_delay_events: int = 12):
+    """Advance the event model by one exhaust event.
+
+    **Arguments:** ``state``: :class:`EventState` (from :func:`initial_event_state` or a
+    previous step, with the same ``max_delay_events``); ``afr_cylinder``: scalar, the A/F
+    of the cylinder exhausting at this event (``m_ac / m_f``); ``speed_rpm``: the event's
+    speed (sets the period of the lag); ``discretisation``, ``max_delay_events``: static.
+
+    **Returns:** ``(state, (afr_mix, afr_sensor))``: the junction mixture and the
+    noise-free sensor output at this event.
+    """
+    check_discretisation(discretisation)
+    c = params.c
+    n_taps = c.shape[-1]
+    n_cyl = params.K.shape[-1]
+    hist = jnp.concatenate([state.afr_history[1:], jnp.asarray(afr_cylinder)[None]])
+    n_hist = hist.shape[0]
+    j = jnp.arange(n_taps)
+
+    def mix(m):  # u(k - m) = sum_j c_j L(k - m - j); hist[-1] = L(k)
+        return jnp.sum(c * hist[n_hist - 1 - m - j])
+
+    i, f = split_delay(params.delay_events, max_delay_events)
+    u_i, u_i1, u_i2 = mix(i), mix(i + 1), mix(i + 2)
+    pole, b0, b1 = lag_coefficients(params.time_constant_s, event_period_s(speed_rpm, n_cyl),
+                                    discretisation)
+    y = pole * state.afr_sensor + b0 * ((1.0 - f) * u_i + f * u_i1) + b1 * ((1.0 - f) * u_i1 + f * u_i2)
+    return EventState(hist, y), (mix(0), y)
+
+
+def simulate_steps(params: EventModelParams, inputs: EventInputs, *, discretisation: str = "zoh",
+                   max_delay_events: int = 12):
+    """:func:`event_step` scanned over a log (from the first cycle's periodic steady state).
+
+    **Returns:** ``(afr_mix, afr_sensor)``, each shape (n_events,); equal to
+    :func:`~afrjax.plant.event_model.simulate`'s.
+    """
+    from .event_model import _first_cycle, cylinder_afr
+
+    n_cyl = params.K.shape[-1]
+    state = initial_event_state(params, _first_cycle(inputs, n_cyl), discretisation=discretisation,
+                                max_delay_events=max_delay_events)
+
+    def step(s, xs):
+        return event_step(params, s, *xs, discretisation=discretisation,
+                          max_delay_events=max_delay_events)
+
+    _, (mix, y) = jax.lax.scan(step, state, (cylinder_afr(params, inputs), inputs.speed_rpm))
+    return mix, y
