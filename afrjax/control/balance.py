@@ -177,31 +177,26 @@ def valve_limits(base_ivo_deg, sides: ValveSides, airflow_coeffs, limit: float,
                          jnp.asarray(lambda_limit, dtype))
 
 
-def project_sum_zero(v, lower, upper, *, n_bisect: int = 60):
+def project_sum_zero(v, lower, upper):
     """Euclidean projection of ``v`` onto ``{x : sum x = 0, lower <= x <= upper}``.
 
-    ``x_i = clip(v_i - mu, lower_i, upper_i)``; ``mu`` by bisection for the active set, then
-    in closed form on it, so the result is differentiable (the gradient of the exact
-    projection). Needs ``sum lower <= 0 <= sum upper``.
+    ``x_i = clip(v_i - mu, lower_i, upper_i)`` with ``mu`` the root of the piecewise-linear,
+    non-increasing ``s(mu) = sum_i clip(v_i - mu, lower_i, upper_i)``: found exactly between
+    its ``2 n`` breakpoints (no iteration), then recomputed in closed form on the active
+    set, so the result is differentiable (the gradient of the exact projection). Needs
+    ``sum lower <= 0 <= sum upper``.
 
     **Arguments:** ``v``, ``lower``, ``upper``: shape (n,). **Returns:** shape (n,).
     """
-    v_sg = jax.lax.stop_gradient(v)
-    s = lambda mu: jnp.sum(jnp.clip(v_sg - mu, lower, upper))
-    a = jnp.min(v_sg - upper)  # s(a) >= 0
-    b = jnp.max(v_sg - lower)  # s(b) <= 0
-
-    def bisect(_, ab):
-        a, b = ab
-        m = 0.5 * (a + b)
-        pos = s(m) > 0
-        return jnp.where(pos, m, a), jnp.where(pos, b, m)
-
-    a, b = jax.lax.fori_loop(0, n_bisect, bisect, (a, b))
-    mu0 = 0.5 * (a + b)
-    free = (v - mu0 > lower) & (v - mu0 < upper)
+    v_sg, lo, hi = (jax.lax.stop_gradient(x) for x in (v, lower, upper))
+    bp = jnp.sort(jnp.concatenate([v_sg - hi, v_sg - lo]))  # breakpoints of s, increasing
+    s_bp = jnp.sum(jnp.clip(v_sg[None, :] - bp[:, None], lo, hi), axis=1)  # non-increasing
+    j = jnp.clip(jnp.sum(s_bp > 0) - 1, 0, bp.shape[0] - 2)  # s(bp_j) > 0 >= s(bp_j+1)
+    drop = s_bp[j] - s_bp[j + 1]
+    mu0 = jnp.where(drop > 0, bp[j] + s_bp[j] * (bp[j + 1] - bp[j]) / jnp.where(drop > 0, drop, 1.0), bp[j])
+    free = (v_sg - mu0 > lo) & (v_sg - mu0 < hi)
     n_free = jnp.sum(free)
-    clipped = jnp.where(v - mu0 >= upper, upper, jnp.where(v - mu0 <= lower, lower, 0.0))
+    clipped = jnp.where(v_sg - mu0 >= hi, upper, jnp.where(v_sg - mu0 <= lo, lower, 0.0))
     mu = (jnp.sum(jnp.where(free, v, 0.0)) + jnp.sum(clipped)) / jnp.maximum(n_free, 1)
     mu = jnp.where(n_free > 0, mu, mu0)
     return jnp.clip(jnp.where(free, v - mu, v - mu0), lower, upper)

@@ -237,23 +237,26 @@ def closed_loop(plant_params, observer: KnownInputObserver, gains: BalanceGains,
             t = t + N * dt
         else:
             L = air3[1] / fuel3[1]
-            clean = []
-            for q in range(n_cyl):
-                plant_state, (_, y_q) = event_step(plant_params.params, plant_state, L[q], speed,
-                                                   discretisation=settings.discretisation,
-                                                   max_delay_events=settings.max_delay_events)
-                clean.append(y_q)
-            y = jnp.stack(clean) + plant_params.noise_std * noise_c.astype(dtype)
+            step = lambda st, L_q: event_step(plant_params.params, st, L_q, speed,
+                                              discretisation=settings.discretisation,
+                                              max_delay_events=settings.max_delay_events)
+            plant_state, (_, clean) = jax.lax.scan(step, plant_state, L)
+            y = clean + plant_params.noise_std * noise_c.astype(dtype)
         # 2. the observer, one event at a time, told what the commands did
         _, now, nxt = (jax.tree_util.tree_map(lambda x: x[i], cmds) for i in range(3))
         effect = lambda cmd: nominal(cmd) / nominal(base)  # cylinder order
         level = jnp.mean(y)
         obs = jax.tree_util.tree_map(lambda a, b: jnp.where(c == 0, a, b), obs_init(level, y[0]), obs)
         effect_now = effect(now)[to_phase]
-        for q in range(n_cyl):
-            obs, _ = known_input_step(observer, obs, y[q], effect_now[q], q, Ts, firing_order=fo,
-                                      discretisation=settings.observer_discretisation,
-                                      max_delay_events=settings.max_delay_events)
+
+        def observe(o, xs):  # one event
+            y_q, s_q, q = xs
+            o, _ = known_input_step(observer, o, y_q, s_q, q, Ts, firing_order=fo,
+                                    discretisation=settings.observer_discretisation,
+                                    max_delay_events=settings.max_delay_events)
+            return o, None
+
+        obs, _ = jax.lax.scan(observe, obs, (y, effect_now, jnp.arange(n_cyl)))
         x_base = obs.filter.mean[:n_cyl]  # each cylinder's A/F at the base commands
         est = x_base * effect(now)
         # 3. the controller, on the prediction for the cycle already decided

@@ -71,8 +71,13 @@ def base_fuel_mg(cfg: DictConfig) -> np.ndarray:
     return air / target_afr(cfg)
 
 
-def _observer_params(cfg: DictConfig, params):
-    """``(EventModelParams, discretisation, source)`` of the observer."""
+def observer_params(cfg: DictConfig, params=None):
+    """The observer's model: ``(EventModelParams, discretisation, source)``.
+
+    From ``params`` (:class:`~afrjax.paramsfile.IdentifiedParams`) when given, else the
+    event model's true parameters (``plant=event``) or the reference engine's effective
+    taps (``plant=engine``; ``control.tap_cycles`` cycles, a few seconds).
+    """
     e = cfg.engine
     if params is not None:
         c = np.asarray(params.c, float)
@@ -93,12 +98,14 @@ def _observer_params(cfg: DictConfig, params):
             "zoh", f"the reference engine's effective taps ({cfg.control.tap_cycles} cycles)")
 
 
-def balance_problem(cfg: DictConfig, params=None, *, n_cycles: int | None = None) -> BalanceProblem:
+def balance_problem(cfg: DictConfig, params=None, *, n_cycles: int | None = None,
+                    observer=None) -> BalanceProblem:
     """Build the closed loop of ``cfg``.
 
     **Arguments:** ``cfg``: validated config; ``params``: optional
     :class:`~afrjax.paramsfile.IdentifiedParams` for the observer; ``n_cycles``: default
-    ``control.n_cycles``.
+    ``control.n_cycles``; ``observer``: a result of :func:`observer_params` to reuse
+    (instead of ``params``).
 
     **Returns:** :class:`BalanceProblem`. **Raises:** :class:`~afrjax.errors.AfrjaxError`
     for a valve base duration at the air-flow peak, or a speed the engine cannot hold.
@@ -118,7 +125,7 @@ def balance_problem(cfg: DictConfig, params=None, *, n_cycles: int | None = None
     else:
         limits = fuel_limits(n_cyl, k.limit, k.lambda_limit, dtype)
         min_deg, max_deg = np.full(n_cyl, e.airflow_range_deg[0]), np.full(n_cyl, e.airflow_range_deg[1])
-    ep, disc, source = _observer_params(cfg, params)
+    ep, disc, source = observer if observer is not None else observer_params(cfg, params)
     _check_observable(ep, disc, e)
     o = cfg.observer
     observer = KnownInputObserver(ep, f(k.observer_q), f(o.r), f(k.observer_q_sensor), f(o.p0))

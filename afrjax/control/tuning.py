@@ -37,48 +37,62 @@ class TuneResult(NamedTuple):
     history: BalanceGains
 
 
-def cost_function(problem: BalanceProblem, keys: jax.Array, plant_params=None, plant_axes=None):
-    """``cost(gains)`` of the problem over ``keys`` (one engine each), jit-compiled."""
+class Cost(NamedTuple):
+    """A scenario's cost: ``value(gains)`` and ``value_and_grad(gains)``, both jit-compiled."""
+
+    value: object
+    value_and_grad: object
+
+
+def cost_function(problem: BalanceProblem, keys: jax.Array, plant_params=None, plant_axes=None) -> Cost:
+    """The cost of the problem over ``keys`` (one engine each) as a function of the gains.
+
+    **Arguments:** ``keys``: shape (n_engines, 2); ``plant_params``, ``plant_axes``: batched
+    plant parameters and their ``vmap`` axes (default: the problem's, shared).
+    **Returns:** :class:`Cost`.
+    """
     plant = problem.plant_params if plant_params is None else plant_params
     settings = problem.settings
     run = lambda p, g, k: closed_loop(p, problem.observer, g, problem.limits, problem.inputs, k,
                                       settings=settings)
 
-    @jax.jit
     def cost(gains):
         trace = jax.vmap(run, in_axes=(plant_axes, None, 0))(plant, gains, keys)
         return imbalance_cost(trace, problem.inputs.target_afr)
 
-    return cost
+    return Cost(jax.jit(cost), jax.jit(jax.value_and_grad(cost)))
 
 
 def tune_gains(problem: BalanceProblem, keys: jax.Array, *, steps: int = 20,
-               learning_rate: float = 0.1, gains: BalanceGains | None = None) -> TuneResult:
+               learning_rate: float = 0.1, gains: BalanceGains | None = None,
+               cost: Cost | None = None) -> TuneResult:
     """Adam on the log-gains, minimising :func:`imbalance_cost` over ``keys``.
 
     **Arguments:** ``keys``: shape (n_engines, 2), the scenario's seeds; ``steps``;
-    ``learning_rate`` (of the log-gains); ``gains``: the start (default the problem's).
+    ``learning_rate`` (of the log-gains); ``gains``: the start (default the problem's);
+    ``cost``: a :func:`cost_function` of the same problem and keys to reuse (compiled).
 
     **Returns:** :class:`TuneResult` (the gains with the lowest cost seen).
     """
     start = problem.gains if gains is None else gains
-    active = jax.tree_util.tree_map(lambda g: jnp.asarray(g) > 0, start)
-    log0 = jax.tree_util.tree_map(lambda g, a: jnp.where(a, jnp.log(jnp.where(a, g, 1.0)), 0.0), start, active)
-    to_gains = lambda log: jax.tree_util.tree_map(lambda x, a, g: jnp.where(a, jnp.exp(x), g), log, active, start)
-    cost = cost_function(problem, keys)
-    value_and_grad = jax.jit(jax.value_and_grad(lambda log: cost(to_gains(log))))
+    cost = cost if cost is not None else cost_function(problem, keys)
+    tmap = jax.tree_util.tree_map
+    active = tmap(lambda g: jnp.asarray(g) > 0, start)
+    to_gains = lambda log: tmap(lambda x, a, g: jnp.where(a, jnp.exp(x), g), log, active, start)
+    log = tmap(lambda g, a: jnp.where(a, jnp.log(jnp.where(a, g, 1.0)), 0.0), start, active)
     opt = optax.adam(learning_rate)
-    state = opt.init(log0)
-    log = log0
+    state = opt.init(log)
     costs, history = [], []
     for _ in range(steps):
-        value, grad = value_and_grad(log)
+        g = to_gains(log)
+        value, grad = cost.value_and_grad(g)
+        grad_log = tmap(lambda d, x, a: jnp.where(a, d * x, 0.0), grad, g, active)  # chain rule
         costs.append(float(value))
-        history.append(to_gains(log))
-        updates, state = opt.update(grad, state, log)
+        history.append(g)
+        updates, state = opt.update(grad_log, state, log)
         log = optax.apply_updates(log, updates)
-    costs.append(float(cost(to_gains(log))))
+    costs.append(float(cost.value(to_gains(log))))
     history.append(to_gains(log))
     best = int(np.argmin(costs))
-    hist = jax.tree_util.tree_map(lambda *x: np.asarray(jnp.stack(x)), *history)
+    hist = tmap(lambda *x: np.asarray(jnp.stack(x)), *history)
     return TuneResult(history[best], np.asarray(costs), hist)

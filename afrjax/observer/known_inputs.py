@@ -76,13 +76,13 @@ def initial_known_input_state(obs: KnownInputObserver, afr_level, afr_sensor, n_
                            jnp.ones((n_hist,), dtype))
 
 
-def sensor_row(c, effect_history, phase: int, delay_events, pole, b0, b1, firing_order,
+def sensor_row(c, effect_history, phase, delay_events, pole, b0, b1, firing_order,
                max_delay_events: int):
     """The row ``h`` with ``y(k) = pole y(k-1) + h . x`` at an event of phase ``phase``.
 
     **Arguments:** ``c``: shape (n_taps,); ``effect_history``: shape (n_history,), ``s`` of
-    the events up to and including this one (newest last); ``phase``: static position in
-    the firing order of the cylinder exhausting now. **Returns:** shape (n_cyl,).
+    the events up to and including this one (newest last); ``phase``: position in the
+    firing order of the cylinder exhausting now (may be traced). **Returns:** shape (n_cyl,).
     """
     fo = np.asarray(firing_order) - 1
     n_cyl = len(fo)
@@ -96,13 +96,13 @@ def sensor_row(c, effect_history, phase: int, delay_events, pole, b0, b1, firing
 
 
 def known_input_step(obs: KnownInputObserver, state: KnownInputState, afr_sensor, effect,
-                     phase: int, period_s, *, firing_order, discretisation: str = "zoh",
+                     phase, period_s, *, firing_order, discretisation: str = "zoh",
                      max_delay_events: int = 12) -> tuple[KnownInputState, StepResult]:
     """One exhaust event: push ``s``, build this event's model, one Kalman step.
 
     **Arguments:** ``afr_sensor``: the reading (NaN = missing); ``effect``: ``s`` of the
-    exhausting cylinder's cycle; ``phase``: static position in the firing order of the
-    exhausting cylinder; ``period_s``: the event period; the rest static.
+    exhausting cylinder's cycle; ``phase``: position in the firing order of the exhausting
+    cylinder (int, may be traced); ``period_s``: the event period; the rest static.
 
     **Returns:** ``(state, StepResult)``; ``state.filter.mean[:n_cyl]`` are the cylinders'
     A/F at base commands, cylinder order.
