@@ -98,8 +98,8 @@ def body(cfg, run):
     held_cost = cost_function(fuel, seeds)
     out["tuning"] = {"cost_per_step": tuned.cost, "gains_default": fuel.gains._asdict(),
                      "gains_tuned": tuned.gains._asdict(),
-                     "held_back_cost_default": float(held_cost(fuel.gains)),
-                     "held_back_cost_tuned": float(held_cost(tuned.gains))}
+                     "held_back_cost_default": float(held_cost.value(fuel.gains)),
+                     "held_back_cost_tuned": float(held_cost.value(tuned.gains))}
     out["seeds_tuned_gains"] = _stats(settle_t, dev_t, imb_t)
     fig = settling_figure({"default gains": settle, "tuned gains": settle_t},
                           title=f"Settling time to {100 * tol:g} % over {N_SEEDS} seeds (fuel trims)")
@@ -111,7 +111,8 @@ def body(cfg, run):
     diag_pb = balance_problem(cfg, observer=observer, n_cycles=d.n_cycles)
     diag = diagnosis_study(diag_pb, d, k_diag)
     out["diagnosis"] = diag.report
-    fig = diagnosis_figure(diag.engine_index, diag.report["threshold"],
+    labels = {k: ("healthy" if k == "healthy" else f"injector fault {k[6:-3]} %") for k in diag.engine_index}
+    fig = diagnosis_figure({labels[k]: v for k, v in diag.engine_index.items()}, diag.report["threshold"],
                            title=f"Imbalance monitor: {d.n_engines} engines per group, {d.n_cycles} cycles each")
     run.savefig(fig, "diagnosis.png")
     close(fig)

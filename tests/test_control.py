@@ -339,3 +339,16 @@ def test_bad_control_config_is_one_line(override, key):
     with pytest.raises(AfrjaxError, match=key.replace(".", r"\.")) as exc:
         load_config([override])
     assert "\n" not in str(exc.value)
+
+
+def test_float32_loop_follows_the_float64_one():
+    pb = event_problem()
+    f32 = lambda tree: jax.tree_util.tree_map(
+        lambda x: jnp.asarray(x, jnp.float32) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, tree)
+    key = jax.random.PRNGKey(9)
+    t64 = run_balance(pb, key)
+    t32 = run_balance(pb._replace(plant_params=f32(pb.plant_params), observer=f32(pb.observer),
+                                  gains=f32(pb.gains), limits=f32(pb.limits), inputs=f32(pb.inputs)), key)
+    assert t32.afr_expected.dtype == jnp.float32 and np.all(np.isfinite(t32.afr_est))
+    np.testing.assert_allclose(t32.afr_expected, t64.afr_expected, rtol=2e-4)
+    np.testing.assert_allclose(t32.correction, t64.correction, atol=2e-4)

@@ -64,14 +64,14 @@ def balance_figure(trace, target_afr: float, *, settle_tol: float = 0.005, actua
 
 
 def settling_figure(settle_cycles: dict, *, title: str | None = None):
-    """Histogram of settling times over seeds, one series per label (NaN = never: at the right)."""
+    """Histogram of settling times over seeds, one series per label (NaN: not settled, counted in the legend)."""
     fig, ax = plt.subplots(figsize=(6.5, 3.6))
     finite = [np.asarray(v, float)[np.isfinite(v)] for v in settle_cycles.values()]
     top = max([x.max() for x in finite if x.size] + [1.0])
     bins = np.linspace(0, top + 1, 25)
     for (label, v), x in zip(settle_cycles.items(), finite):
         never = int(np.sum(~np.isfinite(np.asarray(v, float))))
-        ax.hist(x, bins=bins, alpha=0.6, label=f"{label} ({never} never)")
+        ax.hist(x, bins=bins, alpha=0.6, label=f"{label} ({never} not settled within the run)")
     ax.set_xlabel("settling time [cycles]")
     ax.set_ylabel("seeds [-]")
     ax.set_title(title or "Settling time over seeds")
