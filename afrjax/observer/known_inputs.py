@@ -2,12 +2,13 @@
 
 The cyclic models of :mod:`afrjax.observer.models` hold the last ``n_cyl`` exhaust A/F
 values and fold older taps (and, with a sensor delay, older mixtures) onto the same
-cylinders' newer values. That is exact in periodic steady state; when the commands change
+cylinders' newer values. That is exact in periodic steady state. When the commands change
 every cycle (a balancing controller), the folded taps see the new value where the sensor
-still sees the old one. The error is small, but it lands in the weakly observable patterns
-(the alternating one has a gain of about 0.05 on the default engine) where it is amplified
-about twentyfold, and a slowly forgetting filter keeps it: measured on the reference engine
-in closed loop, the cyclic observer left 0.3-0.9 % of imbalance that it did not see.
+still sees the old one, and the filter does not know by how much a cylinder's A/F moved:
+:func:`~afrjax.observer.estimate.estimate_log` only inflates the covariance where inputs
+change (``q_step``), which, with inputs changing every cycle, keeps the estimate from
+settling (in the tests, durations drawn anew every cycle on the noise-free event model:
+the cyclic filter ends 17 % off, this observer within 1e-6).
 
 Here the state is ``z = [x_1, ..., x_n, y]``: ``x_i`` the A/F cylinder ``i`` would have at
 the **base commands** (constant but for drift: the engine's own imbalance), cylinder order,
