@@ -58,7 +58,7 @@ def main(argv: list[str]) -> int:
     ensure_env("dev")
     if job == "setup":
         return 0
-    return _run([PY, "-m", "pytest", *rest])
+    return _run([PY, "-m", "pytest", "-n", "2", *rest])
 
 
 if __name__ == "__main__":

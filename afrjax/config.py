@@ -536,10 +536,14 @@ class ControlConfig:
     tune_learning_rate: float = 0.1
     tune_cycles: int = 60
     tune_engines: int = 4
+    #: experiments/balancing.py: seeds of the settling-time statistics
+    n_seeds: int = 32
     diagnosis: DiagnosisConfig = field(default_factory=DiagnosisConfig)
 
 
 def _validate_control(cfg) -> None:
+    if cfg.control.n_seeds < 1:
+        raise _err("control.n_seeds", f"must be at least 1, got {cfg.control.n_seeds}")
     k = cfg.control
     n = cfg.engine.n_cyl
     if k.actuator not in ("fuel", "valve"):

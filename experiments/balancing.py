@@ -10,7 +10,7 @@ faulty engines (thresholds on training seeds, rates on held-back seeds).
     python experiments/balancing.py [key=value ...] [--root DIR]
 
 Experiment settings: ``control.*`` (gains, cycles, tuning, ``control.diagnosis.*``); the
-seeds of the settling statistics are ``N_SEEDS`` keys from ``seed``.
+settling statistics use ``control.n_seeds`` keys from ``seed``.
 """
 import jax
 import numpy as np
@@ -27,7 +27,6 @@ from afrjax.report.balance_figures import (balance_figure, diagnosis_figure, set
 from afrjax.report.experiment import run_experiment
 from afrjax.report.figures import close
 
-N_SEEDS = 32
 CASES = {
     "fuel": [],
     "valve_falling_side": ["control.actuator=valve"],
@@ -83,7 +82,7 @@ def body(cfg, run):
         out["cases"][name] = entry
     # settling over seeds, default gains and gradient-tuned ones
     fuel = problems["fuel"]
-    seeds = jax.random.split(k_seeds, N_SEEDS)
+    seeds = jax.random.split(k_seeds, cfg.control.n_seeds)
     settle, dev, imb = _settling(run_batch(fuel, seeds), target, tol)
     out["seeds_default_gains"] = _stats(settle, dev, imb)
     k = cfg.control
@@ -102,10 +101,10 @@ def body(cfg, run):
                      "held_back_cost_tuned": float(held_cost.value(tuned.gains))}
     out["seeds_tuned_gains"] = _stats(settle_t, dev_t, imb_t)
     fig = settling_figure({"default gains": settle, "tuned gains": settle_t},
-                          title=f"Settling time to {100 * tol:g} % over {N_SEEDS} seeds (fuel trims)")
+                          title=f"Settling time to {100 * tol:g} % over {cfg.control.n_seeds} seeds (fuel trims)")
     run.savefig(fig, "settling.png")
     close(fig)
-    print(f"settling over {N_SEEDS} seeds: default {out['seeds_default_gains']}, tuned {out['seeds_tuned_gains']}")
+    print(f"settling over {cfg.control.n_seeds} seeds: default {out['seeds_default_gains']}, tuned {out['seeds_tuned_gains']}")
     # the imbalance monitor
     d = k.diagnosis
     diag_pb = balance_problem(cfg, observer=observer, n_cycles=d.n_cycles)
