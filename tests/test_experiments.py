@@ -18,7 +18,7 @@ EXPERIMENTS = {
     "table2_identification": [],
     "fig5_estimation": [],
     "discretisation_identifiability": [],
-    "noise_sweep": ["experiment.noise_stds=[0,0.02]", "experiment.time_constants_s=[0.03,0.08]"],
+    "noise_sweep": ["plant=engine", "experiment.noise_stds=[0,0.02]", "experiment.time_constants_s=[0.03,0.08]"],
     "balancing": ["control.n_cycles=40", "control.n_seeds=2", "control.tune_steps=2", "control.tune_cycles=20",
                   "control.tune_engines=2", "control.tap_cycles=40", "control.diagnosis.n_engines=8",
                   "control.diagnosis.n_cycles=20", "control.diagnosis.window_cycles=10"],

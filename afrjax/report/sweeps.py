@@ -4,7 +4,10 @@ For every pair ``(noise_std, time_constant_s)`` of ``experiment.noise_stds`` x
 ``experiment.time_constants_s`` the plant (``cfg.plant``) runs the ``ivct-steps`` scenario
 with that sensor, and the augmented and the paper's observer, built with that sensor's true
 time constant and delay and ``r = max(noise_std, 0.005)^2``, estimate every cylinder's A/F.
-Plant and observers run for the whole grid in one compiled, vmapped call; the scores
+The observers' taps: on the event model its true ``mixing.c``; on the reference engine
+(which has no true taps) the taps identified, for every grid point, from the 40
+identification sets simulated with that sensor -- all grid points in one vmapped DE call.
+Plants, identification and observers run for the whole grid in vmapped calls; the scores
 (:func:`afrjax.observer.estimate.estimation_errors`) follow per grid point.
 """
 from __future__ import annotations
@@ -39,6 +42,25 @@ def _axes_only(tree, field: str):
     return type(tree)(**{f: (0 if f == field else None) for f in tree._fields})
 
 
+def _identified_taps(cfg, T, N, engine_runs, key):
+    """Taps identified (K and c, sensor known) for every grid point, in one DE call."""
+    from ..identify import identify_data, prepare, settings_from_config, space_from_config
+
+    cfg_id = load_config(base={**to_container(cfg), "scenario": "identification"})
+    sc = make_scenario(cfg_id, jax.random.fold_in(key, 1))
+    y, afr_cyl = engine_runs(sc, jax.random.fold_in(key, 2))
+    fo = tuple(int(v) for v in cfg.engine.firing_order)
+    logs = [EventLog(event=np.arange(len(sc.cylinder)), cylinder=sc.cylinder, speed_rpm=sc.speed_rpm,
+                     ivo_duration_deg=sc.ivo_duration_deg, fuel_mg=sc.fuel_mg, afr_sensor=np.asarray(y[g]),
+                     firing_order=fo, set=sc.set, afr_cylinder=np.asarray(afr_cyl[g])) for g in range(len(T))]
+    settings = settings_from_config(cfg_id, logs[0])
+    spaces = [space_from_config(cfg_id, settings.layout, time_constant_s=float(t),
+                                delay_events=float(cfg.sensor.delay_events)) for t in T]
+    datas = [prepare(log, settings)[0] for log in logs]
+    res = identify_data(spaces, datas, settings, jax.random.fold_in(key, 3), progress=False)
+    return jnp.asarray(np.stack([r.c for r in res]))
+
+
 def noise_sweep(cfg: DictConfig, *, key: jax.Array, taps=None) -> dict:
     """Run the sweep. ``taps``: the observer's c (default: ``mixing.c`` for the event plant,
     the engine's effective taps for the reference engine).
@@ -68,33 +90,39 @@ def noise_sweep(cfg: DictConfig, *, key: jax.Array, taps=None) -> dict:
         trace = sim(batch, inputs)
         clean, afr_cyl = trace.afr_sensor, trace.afr_cylinder[0]
         y = clean + jnp.asarray(N, dtype)[:, None] * jax.random.normal(k_plant, clean.shape, jnp.float32).astype(dtype)
-        c = jnp.asarray(cfg.mixing.c if taps is None else taps, dtype)
+        c = jnp.broadcast_to(jnp.asarray(cfg.mixing.c if taps is None else taps, dtype),
+                             (G, len(cfg.mixing.c if taps is None else taps)))
     else:
-        from ..plant.effective_taps import effective_taps
         from ..plant.engine import _simulate_plant, engine_grid, engine_params, scenario_cycles
 
-        fo_r, ivo, fuel, speed = scenario_cycles(fo, sc.cylinder, sc.ivo_duration_deg, sc.fuel_mg, sc.speed_rpm)
         ep = engine_params(cfg, dtype)
         ep = jax.tree.map(lambda a: jnp.broadcast_to(a, (G,) + jnp.shape(a)), ep)
         ep = ep._replace(sensor_time_constant_s=jnp.asarray(T, dtype), noise_std=jnp.asarray(N, dtype))
         grid = engine_grid(cfg)
-        keys = jax.random.split(k_plant, G)
         run = jax.jit(jax.vmap(functools.partial(_simulate_plant, grid=grid), in_axes=(0, None, None, None, 0)))
-        tr = run(ep, jnp.asarray(ivo, dtype), jnp.asarray(fuel, dtype), jnp.asarray(speed, dtype), keys)
-        n = len(sc.cylinder)
-        y, afr_cyl = tr.afr_sensor[:, :n], None
-        afr_cyl_all = tr.afr_cylinder[:, :n]
-        c = jnp.asarray(effective_taps(cfg, n_taps=4).c if taps is None else taps, dtype)
+
+        def engine_runs(scenario, key):
+            fo_r, ivo, fuel, speed = scenario_cycles(fo, scenario.cylinder, scenario.ivo_duration_deg,
+                                                     scenario.fuel_mg, scenario.speed_rpm)
+            tr = run(ep, jnp.asarray(ivo, dtype), jnp.asarray(fuel, dtype), jnp.asarray(speed, dtype),
+                     jax.random.split(key, G))
+            n = len(scenario.cylinder)
+            return tr.afr_sensor[:, :n], tr.afr_cylinder[:, :n]
+
+        y, afr_cyl_all = engine_runs(sc, k_plant)
+        afr_cyl = None
+        c = _identified_taps(cfg, T, N, engine_runs, key) if taps is None else \
+            jnp.broadcast_to(jnp.asarray(taps, dtype), (G, len(taps)))
     cylinder = inputs.cylinder
     q_event = jnp.asarray(cfg.observer.q_step * input_steps(sc.ivo_duration_deg, sc.fuel_mg, sc.speed_rpm, n_cyl),
                           dtype)
     period = event_period_s(float(cfg.engine.speed_rpm), n_cyl)
     r = jnp.maximum(jnp.asarray(N, dtype), 0.005) ** 2
     out = {"noise_stds": noise.tolist(), "time_constants_s": tcs.tolist(), "plant": cfg.plant,
-           "taps": np.asarray(c).tolist()}
+           "taps": np.asarray(c).reshape(len(noise), len(tcs), -1).tolist()}
     for kind in ("augmented", "paper"):
         params = base._replace(c=c, time_constant_s=jnp.asarray(T, dtype))
-        axes = _axes_only(base, "time_constant_s")
+        axes = type(base)(**{f: (0 if f in ("c", "time_constant_s") else None) for f in base._fields})
         fn = jax.jit(jax.vmap(functools.partial(
             _observer_means, fo=fo, kind=kind, disc=cfg.sensor.discretisation, q=cfg.observer.q,
             init_samples=cfg.observer.init_samples, p0=cfg.observer.p0),
