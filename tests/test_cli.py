@@ -100,3 +100,10 @@ def test_console_script_exit_code_and_no_traceback(tmp_path):
     assert bad.stderr.strip().count("\n") == 0 and "engine.K" in bad.stderr
     nocmd = subprocess.run([str(exe), "frobnicate"], capture_output=True, text=True, env=env)
     assert nocmd.returncode == 2 and "Traceback" not in nocmd.stderr
+
+
+def test_public_api_resolves_every_name():
+    import afrjax
+
+    for name in afrjax.__all__:
+        assert getattr(afrjax, name) is not None, name
