@@ -68,20 +68,25 @@ def np_sensor(K, c, T, d, log, discretisation, n_pre_cycles=200):
     Lx = np.concatenate([np.tile(L[:n_cyl], n_pre_cycles), L])
     n = len(Lx)
     mix = np.array([sum(c[j] * Lx[max(k - j, 0)] for j in range(len(c))) for k in range(n)])
-    i, f = int(np.floor(d)), d - np.floor(d)
-    u = lambda k: (1 - f) * mix[max(k - i, 0)] + f * mix[max(k - i - 1, 0)]  # u(k - d)
     ts = 120.0 / (speed[0] * n_cyl)
-    y = np.empty(n)
-    prev = mix[0]
-    for k in range(n):
-        if discretisation == "zoh":
+    return np_delayed_lag(mix, T, d, discretisation, ts, mix[0])[n_pre:]
+
+
+def np_delayed_lag(x, T, d, disc, ts, y0):
+    """The discrete sensor (delay ``d`` interpolated, then the lag) over the sequence ``x``
+    as a plain loop; before ``x[0]`` the input is held at ``x[0]``, the output starts at ``y0``."""
+    i, f = int(np.floor(d)), d - np.floor(d)
+    u = lambda k: (1 - f) * x[max(k - i, 0)] + f * x[max(k - i - 1, 0)]  # u(k - d)
+    y, prev = np.empty(len(x)), y0
+    for k in range(len(x)):
+        if disc == "zoh":
             a = math.exp(-ts / T)
             prev = a * prev + (1 - a) * u(k - 1)
         else:
             a, b = (2 * T - ts) / (2 * T + ts), ts / (2 * T + ts)
             prev = a * prev + b * (u(k) + u(k - 1))
         y[k] = prev
-    return y[n_pre:]
+    return y
 
 
 def np_settled_mask(log, settle_fraction):
@@ -393,18 +398,7 @@ def np_rls_regressors(log, T, d, disc):
 
 def np_filter(z, T, d, disc, ts, n_pre_cycles=100):
     zx = np.concatenate([np.tile(z[:4], n_pre_cycles), z])
-    i, f = int(np.floor(d)), d - np.floor(d)
-    u = lambda k: (1 - f) * zx[max(k - i, 0)] + f * zx[max(k - i - 1, 0)]
-    y, prev = np.empty(len(zx)), 0.0
-    for k in range(len(zx)):
-        if disc == "zoh":
-            a = math.exp(-ts / T)
-            prev = a * prev + (1 - a) * u(k - 1)
-        else:
-            a, b = (2 * T - ts) / (2 * T + ts), ts / (2 * T + ts)
-            prev = a * prev + b * (u(k) + u(k - 1))
-        y[k] = prev
-    return y[4 * n_pre_cycles:]
+    return np_delayed_lag(zx, T, d, disc, ts, 0.0)[4 * n_pre_cycles:]
 
 
 @pytest.mark.parametrize("disc, d", [("zoh", 2.0), ("tustin", 1.6)])

@@ -13,7 +13,6 @@ Plants, identification and observers run for the whole grid in vmapped calls; th
 from __future__ import annotations
 
 import functools
-from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
@@ -37,9 +36,9 @@ def _observer_means(params, y, cylinder, q_event, period_s, r, *, fo, kind, disc
     return cylinder_estimates(res.mean, cylinder, fo)
 
 
-def _axes_only(tree, field: str):
-    """vmap in_axes for a NamedTuple batched along ``field`` only."""
-    return type(tree)(**{f: (0 if f == field else None) for f in tree._fields})
+def _axes_only(tree, *fields: str):
+    """vmap in_axes for a NamedTuple batched along ``fields`` only."""
+    return type(tree)(**{f: (0 if f in fields else None) for f in tree._fields})
 
 
 def _identified_taps(cfg, T, N, engine_runs, key):
@@ -102,7 +101,7 @@ def noise_sweep(cfg: DictConfig, *, key: jax.Array, taps=None) -> dict:
         run = jax.jit(jax.vmap(functools.partial(_simulate_plant, grid=grid), in_axes=(0, None, None, None, 0)))
 
         def engine_runs(scenario, key):
-            fo_r, ivo, fuel, speed = scenario_cycles(fo, scenario.cylinder, scenario.ivo_duration_deg,
+            _, ivo, fuel, speed = scenario_cycles(fo, scenario.cylinder, scenario.ivo_duration_deg,
                                                      scenario.fuel_mg, scenario.speed_rpm)
             tr = run(ep, jnp.asarray(ivo, dtype), jnp.asarray(fuel, dtype), jnp.asarray(speed, dtype),
                      jax.random.split(key, G))
@@ -122,7 +121,7 @@ def noise_sweep(cfg: DictConfig, *, key: jax.Array, taps=None) -> dict:
            "taps": np.asarray(c).reshape(len(noise), len(tcs), -1).tolist()}
     for kind in ("augmented", "paper"):
         params = base._replace(c=c, time_constant_s=jnp.asarray(T, dtype))
-        axes = type(base)(**{f: (0 if f in ("c", "time_constant_s") else None) for f in base._fields})
+        axes = _axes_only(base, "c", "time_constant_s")
         fn = jax.jit(jax.vmap(functools.partial(
             _observer_means, fo=fo, kind=kind, disc=cfg.sensor.discretisation, q=cfg.observer.q,
             init_samples=cfg.observer.init_samples, p0=cfg.observer.p0),
