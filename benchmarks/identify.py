@@ -47,8 +47,8 @@ import numpy as np  # noqa: E402
 from afrjax.config import load_config  # noqa: E402
 from afrjax.data.eventlog import EventLog  # noqa: E402
 from afrjax.data.scenarios import event_times_s, make_scenario, simulate_log, true_params  # noqa: E402
-from afrjax.identify import (DESettings, batch_keys, batch_mesh, identify_data, polish_batch, run_de,  # noqa: E402
-                             settings_from_config, sharded_call, space_from_config, stack_data,
+from afrjax.identify import (DESettings, batch_keys, batch_mesh, identify_data, pad_batch, polish_batch,  # noqa: E402
+                             run_de, settings_from_config, shard_batch, sharded_call, space_from_config, stack_data,
                              steady_data, to_params)
 from afrjax.identify.pipeline import _fitness_fn, _residual_fn  # noqa: E402
 
@@ -168,23 +168,42 @@ class AfrjaxSearch:
         space = space_from_config(cfg, lay)
         datas = [steady_data(lg, settle_fraction=self.settings.settle_fraction)[0] for lg in logs]
         self.spaces, self.datas = [space] * len(logs), datas
-        self.batch = jax.tree.map(np.asarray, (jax.tree.map(lambda *x: np.stack(x), *self.spaces),
-                                               stack_data(datas)))
-        self.keys = np.asarray(batch_keys(key, len(logs), 1))
+        batch = jax.tree.map(np.asarray, (jax.tree.map(lambda *x: np.stack(x), *self.spaces),
+                                          stack_data(datas)))
+        keys = np.asarray(batch_keys(key, len(logs), 1))
+        # prepared data: padded to the device count and placed on the devices once
+        self.mesh = batch_mesh(batch_size=len(logs))
+        (keys, self.batch), self.n = pad_batch((keys, batch), self.mesh.devices.size)
+        self.keys = shard_batch(keys, self.mesh)
+        self._placed = {}
+        self.batch = self.placed(self.mesh)
         self.fit, self.res = _fitness_fn(lay, spec), _residual_fn(lay, spec)
         self.space = space
+
+    def placed(self, mesh):
+        """The prepared batch on ``mesh`` (placed once per mesh)."""
+        if mesh not in self._placed:
+            self._placed[mesh] = shard_batch(jax.tree.map(np.asarray, self.batch), mesh)
+        return self._placed[mesh]
 
     def __call__(self, generations: int, polish_steps: int, keys=None, mesh=None):
         s = self.settings.de
         de_settings = DESettings(s.population_size, generations, s.chunk_generations, s.strategy,
                                  s.differential_weight, s.crossover_rate, s.sampler)
-        keys = self.keys if keys is None else keys
-        de = run_de(self.fit, keys, self.batch, self.settings.layout.dim, de_settings, mesh=mesh)
+        mesh = self.mesh if mesh is None else mesh
+        if keys is None and mesh is self.mesh:
+            keys = self.keys
+        else:
+            keys = shard_batch(pad_batch(np.asarray(self.keys if keys is None else keys),
+                                         mesh.devices.size)[0], mesh)
+        batch = self.placed(mesh)
+        de = run_de(self.fit, keys, batch, self.settings.layout.dim, de_settings, mesh=mesh,
+                    to_host=False)
         u = de.best_u
         if polish_steps:
             u = sharded_call(lambda uu, dd: polish_batch(self.res, uu, dd, steps=polish_steps),
-                             (u, self.batch), mesh).u
-        return np.asarray(u)  # best points (B, D), unit cube; taps by np_taps
+                             (u, batch), mesh).u
+        return np.asarray(u)[:self.n]  # best points (B, D), unit cube; taps by np_taps
 
 
 def np_taps(u):

@@ -190,3 +190,29 @@ def test_mix_matches_convolution():
     x = np.random.default_rng(9).normal(size=20)
     np.testing.assert_allclose(mixing.mix(jnp.asarray(c), jnp.asarray(x)), np.convolve(x, c, "valid"),
                                rtol=1e-12)
+
+
+@pytest.mark.parametrize("disc", ["zoh", "tustin"])
+def test_closed_form_in_real_arithmetic_equals_the_dft_at_the_harmonics(disc):
+    """The circular convolutions of periodic_steady_state against the definition
+    ``Y_m = H(z_m) V_m`` (numpy FFT, transfer_function at the 4 harmonics), for delays
+    beyond a cycle, fractional delays, more and fewer taps than cylinders, and 5 sets with
+    their own speeds along a trailing axis."""
+    rng = np.random.default_rng(11)
+    z = np.exp(2j * np.pi * np.arange(4) / 4)
+    for c, d, T in (([0.516, 0.278, 0.132, 0.074], 2.37, 0.05), ([0.4, 0.25, 0.15, 0.1, 0.06, 0.04], 5.8, 0.02),
+                    ([0.7, 0.3], 9.0, 0.3), ([1.0], 0.0, 0.004)):
+        p = make_params(TRUE["K"], np.asarray(c) / np.sum(c), T, d)
+        ivo, fuel = rng.uniform(205, 235, (4, 5)), rng.uniform(22, 26, (4, 5))
+        speed = np.repeat(rng.uniform(1200, 2400, (1, 5)), 4, axis=0)
+        ci = EventInputs(jnp.asarray(np.repeat(FO[:, None], 5, axis=1)), jnp.asarray(ivo),
+                         jnp.asarray(fuel), jnp.asarray(speed))
+        ss = jax.jit(periodic_steady_state, static_argnames="discretisation")(p, ci, discretisation=disc)
+        for s in range(5):
+            afr = np.asarray(ss.afr_cylinder)[:, s]
+            H = np.asarray(transfer_function(p, z, airflow.event_period_s(speed[0, s]), disc))
+            M = np.asarray(mixing.taps_response(p.c, z))
+            np.testing.assert_allclose(np.asarray(ss.afr_sensor)[:, s],
+                                       np.real(np.fft.ifft(np.fft.fft(afr) * H)), rtol=0, atol=1e-11)
+            np.testing.assert_allclose(np.asarray(ss.afr_mix)[:, s],
+                                       np.real(np.fft.ifft(np.fft.fft(afr) * M)), rtol=0, atol=1e-11)

@@ -575,3 +575,55 @@ def test_cli_tustin_log_warns_and_marks_c_arbitrary(logs, tmp_path, capsys):
     assert obj["identifiability"]["undetermined"] == ["c_1 - c_2 + c_3 - c_4"]
     np.testing.assert_allclose(obj["K"], _truth().K, atol=1e-6)
     np.testing.assert_allclose(sum(obj["c"]), 1.0, atol=1e-12)
+
+
+def test_levenberg_marquardt_stops_at_the_least_squares_solution():
+    """A residual bilinear in u (so LM iterates), with its exact zero inside the cube, and a
+    noisy linear one against numpy's lstsq: the stopping rule ends well before the maximum,
+    the cost never rises and stays constant after the stop."""
+    from afrjax.identify import levenberg_marquardt, polish_batch
+
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(30, 3))
+    u_true = np.array([0.3, 0.6, 0.45])
+    b = A @ u_true + 0.01 * rng.normal(size=30)
+    lin = lambda u, d: d[0] @ u - d[1]
+    res = jax.jit(lambda u0: levenberg_marquardt(lin, u0, (A, b), steps=40))(jnp.full(3, 0.5))
+    np.testing.assert_allclose(res.u, np.linalg.lstsq(A, b, rcond=None)[0], atol=1e-10)
+    assert 1 <= int(res.n_steps) < 40
+    assert np.all(np.diff(np.asarray(res.cost)) <= 0)
+    assert np.all(np.asarray(res.cost)[int(res.n_steps):] == res.cost[-1])
+    bilinear = lambda u, d: jnp.concatenate([u[:2] * u[2] - d, u[2:] - 0.5])  # zero at (2 d, 0.5)
+    target = jnp.asarray([[0.2, 0.3], [0.1, 0.4]])
+    u0 = jnp.asarray([[0.9, 0.9, 0.9], [0.1, 0.1, 0.1]])
+    out = polish_batch(bilinear, u0, target, steps=50)
+    np.testing.assert_allclose(out.u[:, :2], 2 * np.asarray(target), atol=1e-10)
+    assert np.all(np.asarray(out.n_steps) < 50)
+
+
+def test_de_results_do_not_depend_on_the_chunk_size(toy_batch):
+    """The chunks are only for the progress bar: the random words of a generation come
+    from its own key, so any chunking gives the same runs."""
+    keys, data, res = toy_batch
+    for chunk in (1, 7):
+        other = run_de(toy_fitness, keys, data, TOY_DIM, TOY.__class__(**{**TOY.__dict__, "chunk_generations": chunk}))
+        np.testing.assert_array_equal(other.best_u, res.best_u)
+        np.testing.assert_array_equal(other.history, res.history)
+
+
+@pytest.mark.parametrize("strategy", ["rand1", "best1"])
+def test_fast_ask_searches_as_well_as_evosax_ask(strategy):
+    """The O(P) ask with one block of random words against evosax's own ask on the
+    Rosenbrock function (D = 5, 32 seeds): the same distribution of results, within the
+    spread across seeds."""
+    def rosen(u, d):
+        x = 4.0 * u - 2.0
+        return jnp.sum(100.0 * (x[1:] - x[:-1] ** 2) ** 2 + (1.0 - x[:-1]) ** 2)
+
+    keys = np.asarray(batch_keys(jax.random.PRNGKey(3), 1, 32))
+    data = np.zeros((32, 1))
+    best = {}
+    for sampler in ("fast", "evosax"):
+        st = DESettings(24, 120, 120, strategy, 0.7, 0.9, sampler)
+        best[sampler] = np.log10(run_de(rosen, keys, data, 5, st).best_fitness + 1e-12)
+    assert abs(np.median(best["fast"]) - np.median(best["evosax"])) < 1.0

@@ -93,33 +93,49 @@ class DEResult(NamedTuple):
     fitness: np.ndarray
 
 
-def distinct_indices(key, population_size: int, member, base=None):
+def _sort3(a, b, c):
+    """Three integers in ascending order (a sorting network: no ``sort`` kernel)."""
+    lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
+    mid, hi = jnp.minimum(hi, c), jnp.maximum(hi, c)
+    return jnp.minimum(lo, mid), jnp.maximum(lo, mid), hi
+
+
+def indices_from_uniform(v, population_size: int, member, base=None):
     """Three indices ``(r1, r2, r3)`` in ``0 .. P-1``, distinct and all different from
-    ``member``, drawn uniformly in O(1) (``r1 = base`` when ``base`` is given).
+    ``member``, from three uniforms ``v`` (shape (3,), in [0, 1)); ``r1 = base`` when
+    ``base`` is given.
 
     Each index is drawn from the remaining count and shifted past the excluded ones in
     ascending order, so no sorting of the population and no rejection is needed.
     """
     P = population_size
-    k1, k2, k3 = jax.random.split(key, 3)
 
-    def insert(x, excluded):  # the x-th element of 0..P-1 without `excluded` (sorted)
+    def draw(x, k):  # uniform integer in 0 .. k-1
+        return jnp.minimum(jnp.floor(x * k).astype(jnp.int32), k - 1)
+
+    def insert(x, excluded):  # the x-th element of 0..P-1 without `excluded` (ascending)
         for e in excluded:
             x = x + (x >= e)
         return x
 
-    r1 = insert(jax.random.randint(k1, (), 0, P - 1), [member])
-    if base is not None:
-        r1 = base
+    member = jnp.asarray(member, jnp.int32)
+    r1 = insert(draw(v[0], P - 1), [member]) if base is None else jnp.asarray(base, jnp.int32)
     lo, hi = jnp.minimum(member, r1), jnp.maximum(member, r1)
-    hi = jnp.where(hi == lo, P, hi)  # base == member: only one exclusion
-    r2 = insert(jax.random.randint(k2, (), 0, P - 2 + (hi == P)), [lo, hi])
-    e = jnp.sort(jnp.stack([member, r1, r2]))
-    e = jnp.where(jnp.concatenate([jnp.zeros(1, bool), e[1:] == e[:-1]]), P, e)
-    e = jnp.sort(e)
-    n_excl = jnp.sum(e < P)
-    r3 = insert(jax.random.randint(k3, (), 0, P - n_excl), [e[0], e[1], e[2]])
+    same = hi == lo  # base == member: only one exclusion
+    hi = jnp.where(same, P, hi)
+    r2 = insert(draw(v[1], P - 2 + same.astype(jnp.int32)), [lo, hi])
+    e0, e1, e2 = _sort3(member, r1, r2)
+    # a repeat (member == r1) is pushed past the end, so the exclusions stay ascending
+    e1, e2 = jnp.where(e1 == e0, P, e1), jnp.where(e2 == e1, P, e2)
+    e0, e1, e2 = _sort3(e0, e1, e2)
+    n_excl = (e0 < P).astype(jnp.int32) + (e1 < P).astype(jnp.int32) + (e2 < P).astype(jnp.int32)
+    r3 = insert(draw(v[2], P - n_excl), [e0, e1, e2])
     return r1, r2, r3
+
+
+def distinct_indices(key, population_size: int, member, base=None):
+    """:func:`indices_from_uniform` with the three uniforms drawn from ``key``."""
+    return indices_from_uniform(jax.random.uniform(key, (3,)), population_size, member, base)
 
 
 @lru_cache(maxsize=None)
@@ -127,31 +143,50 @@ def _make_fast_de():
     from evosax.algorithms import DifferentialEvolution
 
     class FastDifferentialEvolution(DifferentialEvolution):
-        """evosax's DE with an O(P) ``ask``: the same DE/rand/1/bin (or DE/best/1/bin with
-        ``elitism``), state, ``init`` and ``tell``; only the three distinct indices per
-        member are drawn by :func:`distinct_indices` instead of ``jax.random.choice`` with
-        a probability vector (O(P^2) per generation; measured 0.95 vs 0.10 ms per
-        generation at P = 64 on this project's 2-core CPU)."""
+        """evosax's DE with a cheap ``ask``: the same DE/rand/1/bin (or DE/best/1/bin with
+        ``elitism``), state, ``init`` and ``tell``; only the randomness differs. evosax
+        draws the three distinct members with ``jax.random.choice`` over a probability
+        vector (O(P^2) per generation) from a key per member. Here each member takes
+        :attr:`ask_words` random 32-bit words: three for :func:`indices_from_uniform`, one
+        for the crossover index and one per two coordinates for the crossover mask (16
+        bits each, so ``CR`` is resolved to 1/65536). Random bits are the expensive part on
+        CPU (every threefry call is a rolled loop of its own), so :func:`run_de` draws the
+        words for a whole chunk of generations at once (measured on this project's 2-core
+        CPU, P = 64, D = 7: 0.95 ms per generation with evosax's ``ask``, 0.15 ms with a key
+        per member, about 0.02 ms with one block per chunk)."""
 
-        def _ask(self, key, state, params):
+        @property
+        def ask_words(self) -> int:
+            return 4 + -(-self.num_dims // 2)
+
+        def ask_from_bits(self, bits, state, params):
+            """The trial population from random words ``bits`` (uint32, shape (P, ask_words))."""
             P, D = self.population_size, self.num_dims
             F = params.differential_weight
             best = jnp.argmin(state.fitness)
             pop = state.population
+            dtype = pop.dtype
+            u = bits[:, :4].astype(dtype) * (2.0 ** -32)  # uniforms in [0, 1)
+            half = [(bits[:, 4 + j // 2] >> (16 * (j % 2))) & 0xFFFF for j in range(D)]
+            cross = jnp.stack(half, axis=1).astype(dtype) < params.crossover_rate * 65536.0
 
-            def member(k, i):
-                k_idx, k_R, k_r = jax.random.split(k, 3)
-                r1, r2, r3 = distinct_indices(k_idx, P, i)
-                b1, b2, b3 = distinct_indices(k_idx, P, i, base=best)
-                a = jnp.where(params.elitism, b1, r1)
-                b = jnp.where(params.elitism, b2, r2)
-                c = jnp.where(params.elitism, b3, r3)
-                v = pop[a] + F * (pop[b] - pop[c])
-                j_rand = jax.random.randint(k_R, (), 0, D)
-                mask = (jax.random.uniform(k_r, (D,)) < params.crossover_rate) | (jnp.arange(D) == j_rand)
-                return jnp.where(mask, v, pop[i])
+            def member(ui, i):
+                r = indices_from_uniform(ui[:3], P, i)
+                b = indices_from_uniform(ui[:3], P, i, base=best)
+                a, bb, c = (jnp.where(params.elitism, y, x) for x, y in zip(r, b))
+                j_rand = jnp.minimum(jnp.floor(ui[3] * D).astype(jnp.int32), D - 1)
+                return a, bb, c, j_rand
 
-            return jax.vmap(member)(jax.random.split(key, P), jnp.arange(P)), state
+            # the indices once per member, not once per coordinate (XLA would otherwise
+            # fuse the index arithmetic into the (P, D) update and repeat it D times)
+            a, bb, c, j_rand = jax.lax.optimization_barrier(jax.vmap(member)(u, jnp.arange(P)))
+            w = pop[a] + F * (pop[bb] - pop[c])
+            mask = cross | (jnp.arange(D)[None, :] == j_rand[:, None])
+            return jnp.where(mask, w, pop)
+
+        def _ask(self, key, state, params):
+            bits = jax.random.bits(key, (self.population_size, self.ask_words), jnp.uint32)
+            return self.ask_from_bits(bits, state, params), state
 
     return FastDifferentialEvolution
 
@@ -189,21 +224,39 @@ def clip_unit(population):
     return jnp.clip(population, 0.0, 1.0)
 
 
-def _initial_state(algo, key, params, population_size: int, dim: int, dtype):
-    """A random initial population in the unit cube, not yet evaluated (fitness +inf)."""
-    k_pop, k_init = jax.random.split(key)
-    pop = jax.random.uniform(k_pop, (population_size, dim), dtype)
-    return algo.init(k_init, pop, jnp.full(population_size, jnp.inf, dtype), params)
+_INIT_TAG = 2**31 - 1  # fold_in tag of the initial population (no generation reaches it)
+
+
+def _initial_state(algo, words, params, dtype):
+    """The initial state from a random population, not yet evaluated (fitness +inf).
+
+    ``words``: uint32, shape (P, >= D); the population is ``words[:, :D] / 2^32``.
+    """
+    P, D = algo.population_size, algo.num_dims
+    pop = words[:, :D].astype(dtype) * (2.0 ** -32)
+    return algo.init(jax.random.PRNGKey(0), pop, jnp.full(P, jnp.inf, dtype), params)
+
+
+def _words_per_member(algo) -> int:
+    return max(getattr(algo, "ask_words", 0), algo.num_dims)
 
 
 @lru_cache(maxsize=None)
 def _state_shapes(batch: int, *, dim, population_size, sampler, dtype):
     """Shapes of the batched DE state (traced once per batch size; nothing is compiled)."""
     algo = _algorithm(dim, population_size, sampler, dtype)
-    keys = jax.ShapeDtypeStruct((batch, 2), jnp.uint32)
+    words = jax.ShapeDtypeStruct((batch, population_size, _words_per_member(algo)), jnp.uint32)
     hyper = jax.ShapeDtypeStruct((4,), dtype)
-    return jax.eval_shape(jax.vmap(lambda k, h: _initial_state(
-        algo, k, _algo_params(algo, h), population_size, dim, dtype), (0, None)), keys, hyper)
+    return jax.eval_shape(jax.vmap(lambda w, h: _initial_state(
+        algo, w, _algo_params(algo, h), dtype), (0, None)), words, hyper)
+
+
+@lru_cache(maxsize=8)
+def _zero_states(batch: int, mesh, **static):
+    """A placeholder batched state on ``mesh`` (the first chunk replaces it by the initial
+    population); cached, since no call donates or changes it."""
+    shapes = _state_shapes(batch, **static)
+    return shard_batch(jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes), mesh)
 
 
 @partial(jax.jit, static_argnames=("fitness_fn", "dim", "population_size", "sampler", "chunk", "dtype"))
@@ -216,21 +269,40 @@ def _de_chunk(states, keys, data, start, hyper, *, fitness_fn, dim, population_s
     params = _algo_params(algo, hyper)
     gens = start + jnp.arange(chunk)
 
-    def one(state, key, d):
-        init = _initial_state(algo, key, params, population_size, dim, dtype)
-        state = jax.tree.map(lambda a, b: jnp.where(start == 0, a, b), init, state)
+    fast = hasattr(algo, "ask_from_bits")
+    W = _words_per_member(algo)
 
-        def generation(state, g):
-            k_ask, k_tell = jax.random.split(jax.random.fold_in(key, g))
-            pop, new = algo.ask(k_ask, state, params)
+    def one(state, key, d):
+        # Random bits are the expensive part on CPU (each threefry call is a rolled loop):
+        # one key per generation and one for the initial population by one fold_in, then
+        # every generation's words (and the population's) by one bits call.
+        keys = jax.vmap(lambda g: jax.random.fold_in(key, g))(
+            jnp.concatenate([gens, jnp.full((1,), _INIT_TAG, gens.dtype)]))
+        words = jax.vmap(lambda k: jax.random.bits(k, (population_size, W), jnp.uint32))(keys)
+        init = _initial_state(algo, words[-1], params, dtype)
+        state = jax.tree.map(lambda a, b: jnp.where(start == 0, a, b), init, state)
+        gen_keys = keys[:-1]
+        draws = words[:-1, :, :algo.ask_words] if fast else gen_keys
+
+        def step(state, g, k_gen, draw):
+            if fast:
+                pop = algo.ask_from_bits(draw, state, params)
+            else:
+                pop, state = algo.ask(draw, state, params)
             pop = jnp.where(g == 0, state.population, clip_unit(pop))
             f = finite_or_inf(jax.vmap(fitness_fn, (0, None))(pop, d))
-            new, _ = algo.tell(k_tell, pop, f, new, params)
-            active = g < hyper[3]  # the last chunk may run past the end
+            return algo.tell(k_gen, pop, f, state, params)[0]
+
+        def generation(state, xs):
+            g, k_gen, draw = xs
+            new = step(state, g, k_gen, draw)
+            # the last chunk may run past the end (a select: on CPU a lax.cond per
+            # generation costs more than the generation)
+            active = g < hyper[3]
             state = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
             return state, state.best_fitness
 
-        return jax.lax.scan(generation, state, gens)
+        return jax.lax.scan(generation, state, (gens, gen_keys, draws))
 
     return jax.vmap(one)(states, keys, data)
 
@@ -244,7 +316,8 @@ def _progress(total: int, desc: str, enabled: bool):
 
 
 def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
-           dtype=None, progress: bool = False, desc: str = "DE", mesh=None) -> DEResult:
+           dtype=None, progress: bool = False, desc: str = "DE", mesh=None,
+           to_host: bool = True) -> DEResult:
     """A batch of independent DE runs in one compiled call, sharded over devices.
 
     Generation 1 is the evaluation of the random initial population; each later one is a
@@ -259,23 +332,24 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     - ``dim``: D; ``settings``: :class:`DESettings`.
     - ``progress``: show a tqdm bar (generation, best fitness over the batch).
     - ``mesh``: a one-dimensional device mesh (default: all devices).
+    - ``to_host``: ``False`` leaves the results on the devices (jax arrays, sharded like
+      the batch), so a polish can start from them without a round trip through the host.
 
-    **Returns:** :class:`DEResult` with leading axis B (numpy arrays).
+    **Returns:** :class:`DEResult` with leading axis B (numpy arrays unless ``to_host`` is
+    ``False``).
     """
     settings.check()
     dtype = jnp.dtype(dtype if dtype is not None else jnp.result_type(float))
-    keys = np.asarray(keys)
-    if keys.ndim != 2:
-        raise AfrjaxError(f"run_de needs one key per run, shape (B, 2); got {keys.shape}")
-    mesh = batch_mesh(batch_size=keys.shape[0]) if mesh is None else mesh
+    if np.ndim(keys) != 2:
+        raise AfrjaxError(f"run_de needs one key per run, shape (B, 2); got {np.shape(keys)}")
+    mesh = batch_mesh(batch_size=np.shape(keys)[0]) if mesh is None else mesh
     (keys_p, data_p), n = pad_batch((keys, data), mesh.devices.size)
     chunk = settings.chunk
     hyper = _hyper(settings, dtype)
     static = dict(dim=dim, population_size=settings.population_size, sampler=settings.sampler,
                   dtype=dtype)
-    shapes = _state_shapes(int(np.shape(keys_p)[0]), **static)
-    zeros = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
-    keys_p, data_p, states = shard_batch((keys_p, data_p, zeros), mesh)
+    states = _zero_states(int(np.shape(keys_p)[0]), mesh, **static)
+    keys_p, data_p = shard_batch((keys_p, data_p), mesh)
     static.update(fitness_fn=fitness_fn, chunk=chunk)
     n_chunks = -(-settings.generations // chunk)
     bar = _progress(settings.generations, desc, progress)
@@ -290,9 +364,15 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     finally:
         if bar is not None:
             bar.close()
-    hist = np.concatenate([np.asarray(h) for h in history], axis=1)[:n, :settings.generations]
-    out = [np.asarray(x)[:n] for x in (states.best_solution, states.best_fitness,
-                                        states.population, states.fitness)]
+    out = (states.best_solution, states.best_fitness, states.population, states.fitness)
+    if not to_host:
+        hist = history[0] if len(history) == 1 else jnp.concatenate(history, axis=1)
+        cut = (lambda x: x) if n == np.shape(keys_p)[0] else (lambda x: x[:n])
+        out = [cut(x) for x in out]
+        return DEResult(out[0], out[1], cut(hist)[:, :settings.generations], out[2], out[3])
+    out, history = jax.device_get((out, history))  # one transfer
+    hist = np.concatenate(history, axis=1)[:n, :settings.generations]
+    out = [np.asarray(x)[:n] for x in out]
     return DEResult(out[0], out[1], hist, out[2], out[3])
 
 

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from ..errors import AfrjaxError
-from ..plant.event_model import EventModelParams, periodic_steady_state, simulate
+from ..plant.event_model import EventInputs, EventModelParams, periodic_steady_state, simulate
 from .datasets import SteadyData, TransientData
 from .space import Space, SpaceLayout, to_params
 
@@ -66,10 +66,13 @@ class Objective:
 
 
 def _steady_residuals(params: EventModelParams, data: SteadyData, spec: ObjectiveSpec):
-    ss = jax.vmap(lambda ci: periodic_steady_state(params, ci, discretisation=spec.discretisation)
-                  )(data.cycle_inputs)
-    used = data.count > 0
-    r = jnp.where(used, jnp.sqrt(data.count) * (data.afr_mean - jnp.where(used, ss.afr_sensor, 0.0)), 0.0)
+    # phase-major (n_cyl, n_sets) throughout: the closed form vectorises along the sets, and
+    # the residuals come out in that order (phase 0 of every set first)
+    ci = EventInputs(*(x.T for x in data.cycle_inputs))
+    y = periodic_steady_state(params, ci, discretisation=spec.discretisation).afr_sensor
+    count, mean = data.count.T, data.afr_mean.T
+    used = count > 0
+    r = jnp.where(used, jnp.sqrt(count) * (mean - jnp.where(used, y, 0.0)), 0.0)
     return r.reshape(-1)
 
 

@@ -5,8 +5,10 @@ Gauss-Newton method (Levenberg-Marquardt, Marquardt's diagonal scaling) converge
 quadratically from there. The Jacobian comes from ``jax.jacfwd`` through the
 differentiable model (a few parameters, many residuals: forward mode is the cheap one).
 Each step is projected onto the unit cube; a step that does not lower the sum of squares
-(or is not finite) is rejected and the damping raised. A fixed number of steps runs in
-``lax.scan``, so the polish is one compiled call, vmapped over a batch of runs.
+(or is not finite) is rejected and the damping raised. The steps run in a
+``lax.while_loop`` up to a maximum, stopped by MINPACK-style tolerances on the cost
+reduction and the step length, so the polish is one compiled call, vmapped over a batch of
+runs (the batch stops when its last entry has).
 """
 from __future__ import annotations
 
@@ -19,10 +21,12 @@ import jax.numpy as jnp
 
 class PolishResult(NamedTuple):
     """**Fields:** ``u``: shape (..., D), the polished point; ``cost``: shape (..., steps + 1),
-    the sum of squared residuals before and after each step."""
+    the sum of squared residuals before and after each step (constant after the stop);
+    ``n_steps``: shape (...), the steps taken before the stopping rule ended the polish."""
 
     u: jax.Array
     cost: jax.Array
+    n_steps: jax.Array
 
 
 def _sumsq(r):
@@ -30,21 +34,30 @@ def _sumsq(r):
     return jnp.where(jnp.isfinite(c), c, jnp.inf)
 
 
+def default_tol(dtype) -> float:
+    """The default stopping tolerance: ``1e-2 sqrt(eps)`` (1.5e-10 in float64, 3.5e-6 in float32)."""
+    return 1e-2 * float(jnp.finfo(dtype).eps) ** 0.5
+
+
 def levenberg_marquardt(residual_fn: Callable, u0, data, *, steps: int = 30,
-                        damping: float = 1e-3) -> PolishResult:
+                        damping: float = 1e-3, tol: float | None = None) -> PolishResult:
     """Minimise ``sum residual_fn(u, data)**2`` over the unit cube from ``u0``.
 
     **Arguments:** ``residual_fn(u, data) -> r`` (shape (M,)); ``u0``: shape (D,);
-    ``steps``: static number of steps; ``damping``: initial damping factor.
+    ``steps``: static maximum number of steps; ``damping``: initial damping factor;
+    ``tol``: the stopping rule (MINPACK's ``ftol``/``xtol`` in one number, default
+    :func:`default_tol`): stop once an accepted step lowers the cost by at most
+    ``tol * cost``, or a step is shorter than ``tol * (|u| + tol)``, or the cost is 0.
 
     **Returns:** :class:`PolishResult` (``u`` shape (D,), ``cost`` shape (steps + 1,)).
     """
     res = lambda u: residual_fn(u, data)
     jac = jax.jacfwd(res)
     u0 = jnp.clip(u0, 0.0, 1.0)
+    tol = default_tol(u0.dtype) if tol is None else float(tol)
 
-    def step(carry, _):
-        u, cost, lam = carry
+    def step(carry):
+        i, u, cost, lam, _, costs = carry
         r = res(u)
         J = jac(u)
         A = J.T @ J
@@ -55,18 +68,24 @@ def levenberg_marquardt(residual_fn: Callable, u0, data, *, steps: int = 30,
         u_new = jnp.clip(u + delta, 0.0, 1.0)
         cost_new = _sumsq(res(u_new))
         ok = cost_new < cost
+        small = jnp.linalg.norm(u_new - u) <= tol * (jnp.linalg.norm(u) + tol)
+        done = (ok & (cost - cost_new <= tol * cost)) | small | (cost_new == 0) | ~jnp.isfinite(cost)
         u = jnp.where(ok, u_new, u)
         cost = jnp.where(ok, cost_new, cost)
         lam = jnp.clip(jnp.where(ok, lam / 3.0, lam * 4.0), 1e-12, 1e12)
-        return (u, cost, lam), cost
+        return i + 1, u, cost, lam, done, costs.at[i + 1].set(cost)
 
     cost0 = _sumsq(res(u0))
-    init = (u0, cost0, jnp.asarray(damping, u0.dtype))
-    (u, _, _), costs = jax.lax.scan(step, init, None, length=steps)
-    return PolishResult(u, jnp.concatenate([cost0[None], costs]))
+    costs = jnp.full((steps + 1,), cost0)
+    init = (jnp.int32(0), u0, cost0, jnp.asarray(damping, u0.dtype), jnp.asarray(False), costs)
+    # a while loop: under vmap it runs until every batch entry has stopped
+    n, u, cost, _, _, costs = jax.lax.while_loop(lambda c: (c[0] < steps) & ~c[4], step, init)
+    costs = jnp.where(jnp.arange(steps + 1) > n, cost, costs)  # constant after the stop
+    return PolishResult(u, costs, n)
 
 
-@partial(jax.jit, static_argnames=("residual_fn", "steps"))
-def polish_batch(residual_fn: Callable, u0, data, *, steps: int = 30) -> PolishResult:
+@partial(jax.jit, static_argnames=("residual_fn", "steps", "tol"))
+def polish_batch(residual_fn: Callable, u0, data, *, steps: int = 30, tol: float | None = None
+                 ) -> PolishResult:
     """:func:`levenberg_marquardt` vmapped over a batch (leading axis of ``u0`` and ``data``)."""
-    return jax.vmap(lambda u, d: levenberg_marquardt(residual_fn, u, d, steps=steps))(u0, data)
+    return jax.vmap(lambda u, d: levenberg_marquardt(residual_fn, u, d, steps=steps, tol=tol))(u0, data)

@@ -53,9 +53,31 @@ def pad_batch(tree, multiple: int):
     return jax.tree.map(pad, tree), n
 
 
+@lru_cache(maxsize=None)
+def batch_sharding(mesh: jax.sharding.Mesh) -> NamedSharding:
+    """The sharding that splits a leading batch axis over ``mesh``."""
+    return NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
+
+
+def _placed(x, sharding: NamedSharding) -> bool:
+    if not isinstance(x, jax.Array):
+        return False
+    return x.sharding == sharding or x.sharding.is_equivalent_to(sharding, x.ndim)
+
+
 def shard_batch(tree, mesh: jax.sharding.Mesh):
-    """Place every leaf with its leading axis split over ``mesh`` (size must divide it)."""
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec(BATCH_AXIS)))  # one batched put
+    """Place every leaf with its leading axis split over ``mesh`` (size must divide it).
+
+    Leaves already placed that way are passed through (no copy, no transfer), so a batch
+    placed once can be handed to several calls.
+    """
+    sharding = batch_sharding(mesh)
+    leaves, treedef = jax.tree.flatten(tree)
+    todo = [i for i, x in enumerate(leaves) if not _placed(x, sharding)]
+    if todo:
+        for i, x in zip(todo, jax.device_put([leaves[i] for i in todo], sharding)):  # one batched put
+            leaves[i] = x
+    return jax.tree.unflatten(treedef, leaves)
 
 
 def sharded_call(fn, args, mesh=None):
@@ -64,5 +86,5 @@ def sharded_call(fn, args, mesh=None):
     cut back to the original batch size (numpy)."""
     mesh = batch_mesh(batch_size=int(np.shape(jax.tree.leaves(args)[0])[0])) if mesh is None else mesh
     padded, n = pad_batch(args, mesh.devices.size)
-    out = fn(*shard_batch(padded, mesh))
+    out = jax.device_get(fn(*shard_batch(padded, mesh)))  # one transfer
     return jax.tree.map(lambda x: np.asarray(x)[:n], out)

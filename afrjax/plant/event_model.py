@@ -10,8 +10,8 @@ returns the exhausting cylinder's A/F, the junction mixture and the sensor readi
 parameters and over logs of one length) and ``grad`` (also in the delay, through the
 fractional delay). Before event 0 the engine is taken to have run for ever on the first
 cycle's inputs (``initial="periodic"``): the log starts in periodic steady state.
-:func:`periodic_steady_state` is the closed form of that steady state through the DFT at
-the cycle harmonics.
+:func:`periodic_steady_state` is the closed form of that steady state (the DFT at the cycle
+harmonics, done in real arithmetic as circular convolutions over one cycle).
 """
 from __future__ import annotations
 
@@ -76,13 +76,25 @@ def make_params(K, c, time_constant_s, delay_events,
                             f(airflow_coeffs), f(airflow_speed_rpm))
 
 
+def take_cylinder(values, cylinder):
+    """``values[cylinder]`` for ``values`` of shape (n_cyl,) and integer ``cylinder`` of any
+    shape, as a sum of one-hot products: under ``vmap`` over ``values`` a gather is several
+    times slower on CPU than these ``n_cyl`` fused multiply-adds (an index outside
+    ``0 .. n_cyl-1`` gives 0)."""
+    n_cyl = values.shape[-1]
+    return sum(values[i] * (cylinder == i) for i in range(n_cyl))
+
+
 def cylinder_afr(params: EventModelParams, inputs: EventInputs):
-    """A/F of the exhausting cylinder at each event, ``m_ac / m_f`` (eq. 11). Shape (n,)."""
+    """A/F of the exhausting cylinder at each event, ``m_ac / m_f`` (eq. 11). Shape of the
+    inputs' fields."""
     n_cyl = params.K.shape[-1]
-    air = _airflow.air_charge_mg(inputs.ivo_duration_deg, params.K[inputs.cylinder],
-                                 params.airflow_coeffs, inputs.speed_rpm,
-                                 params.airflow_speed_rpm, n_cyl)
-    return air / inputs.fuel_mg
+    # air charge (eq. 9) over fuel, with the factor (1 + K_i) last: when only K varies
+    # (a vmapped population), everything before it is computed once
+    base = (_airflow.kbar_mg_per_kg_h(inputs.speed_rpm, n_cyl)
+            * _airflow.airflow_kg_h(inputs.ivo_duration_deg, params.airflow_coeffs,
+                                    inputs.speed_rpm, params.airflow_speed_rpm) / inputs.fuel_mg)
+    return base * (1.0 + take_cylinder(params.K, inputs.cylinder))
 
 
 def transfer_function(params: EventModelParams, z, period_s, discretisation: str):
@@ -91,33 +103,77 @@ def transfer_function(params: EventModelParams, z, period_s, discretisation: str
             * lag_response(params.time_constant_s, period_s, z, discretisation))
 
 
-def _cycle_harmonics(n_cyl: int, dtype):
-    cdtype = jnp.complex128 if dtype == jnp.float64 else jnp.complex64
-    m = jnp.arange(n_cyl)
-    return jnp.exp(2j * jnp.pi * m / n_cyl).astype(cdtype)
+# --- the periodic steady state in real arithmetic ------------------------------------
+# A signal repeated every cycle is n_cyl numbers, one per exhaust phase; a linear
+# time-invariant filter acts on it as a circular convolution with its impulse response
+# folded over one period (the inverse DFT of its transfer function at the cycle harmonics).
+# Every array below has the phase on axis 0; further axes (independent sets) broadcast.
+
+def circular_convolve(g, x):
+    """``y[p] = sum_j g[j] x[(p - j) mod n]`` along axis 0 (shapes (n, ...), broadcast)."""
+    n = g.shape[0]
+    return jnp.stack([sum(g[j] * x[(p - j) % n] for j in range(n)) for p in range(n)])
+
+
+def periodic_taps(c, n_cyl: int):
+    """The mixing taps folded over one period: ``g[j] = sum_{k = j mod n_cyl} c_k``. Shape (n_cyl,)."""
+    m = c.shape[-1]
+    zero = jnp.zeros((), c.dtype)
+    return jnp.stack([sum((c[k] for k in range(j, m, n_cyl)), zero) for j in range(n_cyl)])
+
+
+def periodic_delay(delay_events, n_cyl: int, dtype):
+    """The fractional delay ``(1-f) z^-i + f z^-(i+1)`` folded over one period. Shape (n_cyl,)."""
+    d = jnp.maximum(jnp.asarray(delay_events, dtype), 0.0)
+    i = jnp.floor(d)
+    f = d - i
+    i = i.astype(jnp.int32)
+    phase = jnp.arange(n_cyl)
+    return (1.0 - f) * (phase == i % n_cyl) + f * (phase == (i + 1) % n_cyl)
+
+
+def periodic_lag(time_constant_s, period_s, n_cyl: int, discretisation: str):
+    """The discrete lag ``(b0 + b1 z^-1) / (1 - pole z^-1)`` folded over one period:
+    ``h_j = pole^j / (1 - pole^n_cyl)``, ``g_j = b0 h_j + b1 h_(j-1)``.
+    Shape (n_cyl, *period_s.shape)."""
+    pole, b0, b1 = lag_coefficients(time_constant_s, period_s, discretisation)
+    powers = [jnp.ones_like(pole)]
+    for _ in range(n_cyl - 1):
+        powers.append(powers[-1] * pole)
+    h = [pw / (1.0 - pole * powers[-1]) for pw in powers]
+    return jnp.stack([b0 * h[j] + b1 * h[(j - 1) % n_cyl] for j in range(n_cyl)])
+
+
+def periodic_sensor(params: EventModelParams, period_s, n_cyl: int, discretisation: str):
+    """Delay and lag folded over one period, ``D(z) S(z)``. Shape (n_cyl, *period_s.shape)."""
+    lag = periodic_lag(params.time_constant_s, period_s, n_cyl, discretisation)
+    delay = periodic_delay(params.delay_events, n_cyl, lag.dtype)
+    return circular_convolve(delay.reshape((n_cyl,) + (1,) * (lag.ndim - 1)), lag)
 
 
 def periodic_steady_state(params: EventModelParams, cycle_inputs: EventInputs, *,
                           discretisation: str = "zoh") -> EventTrace:
     """Closed-form periodic steady state for inputs repeated every cycle.
 
-    **Arguments:** ``cycle_inputs``: each field shape (n_cyl,), the inputs of the events of
-    phase ``p = k mod n_cyl`` for ``p = 0..n_cyl-1``; the speed is taken constant (its mean).
+    **Arguments:** ``cycle_inputs``: each field shape (n_cyl, *sets): the inputs of the
+    events of phase ``p = k mod n_cyl`` for ``p = 0..n_cyl-1``, phase first; trailing axes
+    are independent steady states (vectorised along them, the fast layout on CPU). Each
+    set's speed is taken constant (its mean over the phases).
 
-    **Returns:** :class:`EventTrace`, each field shape (n_cyl,): the values at events of
-    phase ``p`` once the system is in periodic steady state. Computed by the DFT at the
-    cycle harmonics, ``Y_m = H(exp(2 pi i m / n_cyl)) V_m``; no simulation.
+    **Returns:** :class:`EventTrace`, each field shape (n_cyl, *sets): the values at events
+    of phase ``p`` once the system is in periodic steady state, ``Y_m = H(exp(2 pi i m /
+    n_cyl)) V_m`` at the cycle harmonics, computed in real arithmetic as circular
+    convolutions with the folded impulse responses (:func:`periodic_taps`,
+    :func:`periodic_sensor`); no simulation, no FFT.
     """
     check_discretisation(discretisation)
-    n_cyl = cycle_inputs.cylinder.shape[-1]
+    n_cyl = cycle_inputs.cylinder.shape[0]
     afr = cylinder_afr(params, cycle_inputs)
-    period_s = _airflow.event_period_s(jnp.mean(cycle_inputs.speed_rpm), params.K.shape[-1])
-    z = _cycle_harmonics(n_cyl, afr.dtype)
-    V = jnp.fft.fft(afr)
-    mix = jnp.real(jnp.fft.ifft(V * taps_response(params.c, z))).astype(afr.dtype)
-    H = transfer_function(params, z, period_s, discretisation)
-    sensor = jnp.real(jnp.fft.ifft(V * H)).astype(afr.dtype)
-    return EventTrace(afr, mix, sensor)
+    period_s = _airflow.event_period_s(jnp.mean(cycle_inputs.speed_rpm, axis=0), params.K.shape[-1])
+    taps = periodic_taps(params.c, n_cyl).reshape((n_cyl,) + (1,) * (afr.ndim - 1))
+    mix = circular_convolve(taps, afr)
+    sensor = circular_convolve(periodic_sensor(params, period_s, n_cyl, discretisation), mix)
+    return EventTrace(afr, mix.astype(afr.dtype), sensor.astype(afr.dtype))
 
 
 def _first_cycle(inputs: EventInputs, n_cyl: int) -> EventInputs:

@@ -34,8 +34,11 @@ def taps_from_stick(s):
     ``c_1 = s_1``, ``c_j = s_j prod_{i<j} (1 - s_i)``, ``c_n = prod (1 - s_i)``.
     """
     s = jnp.asarray(s)
-    remaining = jnp.concatenate([jnp.ones(1, s.dtype), jnp.cumprod(1.0 - s)])
-    return jnp.concatenate([s, jnp.ones(1, s.dtype)]) * remaining
+    taps, remaining = [], jnp.ones((), s.dtype)
+    for j in range(s.shape[-1]):  # a few taps: unrolled products, no scan or window kernel
+        taps.append(s[j] * remaining)
+        remaining = remaining * (1.0 - s[j])
+    return jnp.stack(taps + [remaining])
 
 
 def stick_from_taps(c):
