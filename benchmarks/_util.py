@@ -13,16 +13,21 @@ def block(x):
     return jax.tree.map(lambda a: a.block_until_ready() if hasattr(a, "block_until_ready") else a, x)
 
 
-def time_call(fn: Callable, *args, repeat: int = 3, **kwargs) -> tuple[float, float, object]:
-    """``(first_call_s, best_s, result)``: the first call includes compilation."""
+def time_call(fn: Callable, *args, repeat: int = 3, min_total_s: float = 0.0,
+              **kwargs) -> tuple[float, float, object]:
+    """``(first_call_s, best_s, result)``: the first call includes compilation; ``best_s``
+    is the fastest of at least ``repeat`` calls, repeated until they took ``min_total_s``
+    in all (as ``timeit``'s autorange: short calls are timed often enough for the minimum
+    to mean something)."""
     t0 = time.perf_counter()
     out = block(fn(*args, **kwargs))
     first = time.perf_counter() - t0
-    best = float("inf")
-    for _ in range(repeat):
+    best, total, n = float("inf"), 0.0, 0
+    while n < repeat or total < min_total_s:
         t0 = time.perf_counter()
         out = block(fn(*args, **kwargs))
-        best = min(best, time.perf_counter() - t0)
+        dt = time.perf_counter() - t0
+        best, total, n = min(best, dt), total + dt, n + 1
     return first, best, out
 
 

@@ -12,9 +12,15 @@ Jobs (one run, same process, same data):
   numpy objective (``vectorized=True``, closed-form steady state through numpy FFTs), the
   same population (64 uniform random members), ``rand1bin``, F 0.7, CR 0.9.
   *DE only*: scipy stopped by a callback the moment the accuracy is reached; afrjax run for
-  the fewest generations (steps of 5) that reach it; medians over ``repeats`` seeds.
-  *DE + polish*: both run the fewest DE generations (steps of 5) after which their polish
-  (afrjax: LM; scipy: its own ``polish=True``, L-BFGS-B) reaches the accuracy.
+  the fewest generations (steps of 5) that reach it.
+  *DE + polish*: both run the fewest DE generations (steps of 5, found on seed 0) after
+  which their polish (afrjax: LM, at most 20 steps with its stopping rule; scipy: its own
+  ``polish=True``, L-BFGS-B) reaches the accuracy.
+  Times: per seed the best of repeated runs (afrjax: repeated until 0.2 s in all; scipy:
+  best of 2), then the median over ``repeats`` seeds, for both. afrjax's fitness is the
+  same objective in its normal form (:class:`afrjax.identify.objective.SteadyNormalForm`:
+  the sets reduced once to a 16 x 16 quadratic form); the scipy peer evaluates the closed
+  form per set, as the issue specifies.
   ``identify_data_s`` is the whole :func:`afrjax.identify.identify_data` (with the
   identifiability analysis) at the same settings.
 - ``1000 data sets`` -- 1000 independent 40-set data sets (different random durations and
@@ -201,8 +207,8 @@ class AfrjaxSearch:
                     to_host=False)
         u = de.best_u
         if polish_steps:
-            u = sharded_call(lambda uu, dd: polish_batch(self.res, uu, dd, steps=polish_steps),
-                             (u, batch), mesh).u
+            u = sharded_call(lambda uu, dd, mesh: polish_batch(self.res, uu, dd, steps=polish_steps, mesh=mesh),
+                             (u, batch), mesh, pass_mesh=True).u
         return np.asarray(u)[:self.n]  # best points (B, D), unit cube; taps by np_taps
 
 
@@ -211,6 +217,15 @@ def np_taps(u):
     s = np.asarray(u)[:, 4:7]
     rem = np.concatenate([np.ones((len(s), 1)), np.cumprod(1 - s, axis=1)], axis=1)
     return np.concatenate([s, np.ones((len(s), 1))], axis=1) * rem
+
+
+MIN_TOTAL_S = 0.2  # afrjax's timed calls repeat until they took this long (timeit-style)
+PEER_REPEAT = 2  # scipy's runs take 40-150 ms: the best of two
+
+
+def _scipy_best(run, repeat: int = PEER_REPEAT):
+    """The fastest of ``repeat`` scipy runs (``(seconds, generations, max |delta c|)``)."""
+    return min((run() for _ in range(repeat)), key=lambda x: x[0])
 
 
 def _first_accurate(search, c_true, polish_steps: int, keys=None, steps=range(5, 2001, 5)):
@@ -252,11 +267,12 @@ def run(quick: bool = False) -> list[dict]:
     assert np.allclose(np_taps(u0)[0], ref, atol=1e-12), "np_taps disagrees with to_params"
     seed_keys = [np.asarray(batch_keys(jax.random.PRNGKey(seed), 1, 1)) for seed in range(repeats)]
     g_seeds = [_first_accurate(search, c_true, 0, k) for k in seed_keys]
-    runs = [time_call(lambda g=g, k=k: search(g, 0, k), repeat=repeats)[1:] for g, k in zip(g_seeds, seed_keys)]
-    best_de = float(np.median([r[0] for r in runs]))  # median over seeds, as for scipy
+    runs = [time_call(lambda g=g, k=k: search(g, 0, k), repeat=repeats, min_total_s=MIN_TOTAL_S)[1:]
+            for g, k in zip(g_seeds, seed_keys)]
+    best_de = float(np.median([r[0] for r in runs]))  # median over seeds of the best time
     dc_de = max(float(np.max(np.abs(np_taps(r[1])[0] - c_true))) for r in runs)
-    sc = [scipy_de(obj, seed, c_true=c_true) for seed in range(repeats)]
-    sc_de = float(np.median([x[0] for x in sc]))
+    sc = [_scipy_best(lambda seed=seed: scipy_de(obj, seed, c_true=c_true)) for seed in range(repeats)]
+    sc_de = float(np.median([x[0] for x in sc]))  # the same for scipy
     records.append(record(
         "de only (40 sets)", best_de, sc_de, first_call_s=first_de, generations_per_seed=g_seeds,
         max_dc=dc_de,
@@ -270,16 +286,21 @@ def run(quick: bool = False) -> list[dict]:
     search(5, polish_steps)
     first_p = time.perf_counter() - t0
     g_p = _first_accurate(search, c_true, polish_steps)
-    _, best_p, c_p = time_call(lambda: search(g_p, polish_steps), repeat=repeats)
+    runs_p = [time_call(lambda k=k: search(g_p, polish_steps, k), repeat=repeats,
+                        min_total_s=MIN_TOTAL_S)[1:] for k in seed_keys]
+    best_p = float(np.median([r[0] for r in runs_p]))  # median over seeds of the best time
+    c_p = np.concatenate([r[1] for r in runs_p])
     g_sp, _ = _scipy_first_accurate(obj, c_true, 0)
-    sc_p = float(np.median([scipy_de(obj, seed, c_true=c_true, maxiter=g_sp, polish=True)[0]
-                            for seed in range(repeats)]))
+    sc_runs = [_scipy_best(lambda seed=seed: scipy_de(obj, seed, c_true=c_true, maxiter=g_sp, polish=True))
+               for seed in range(repeats)]
+    sc_p = float(np.median([x[0] for x in sc_runs]))
     st = search.settings
     st = replace(st, de=replace(st.de, generations=g_p), polish_steps=polish_steps)
     whole = time_call(lambda: identify_data(search.spaces, search.datas, st, key), repeat=1)[1]
     records.append(record(
         "de+polish (40 sets)", best_p, sc_p, first_call_s=first_p, generations=g_p,
-        polish_steps=polish_steps, max_dc=float(np.max(np.abs(np_taps(c_p)[0] - c_true))),
+        polish_steps=polish_steps, max_dc=float(np.max(np.abs(np_taps(c_p) - c_true))),
+        peer_max_dc=max(x[2] for x in sc_runs),
         identify_data_s=whole,
         peer="scipy differential_evolution(vectorized=True, polish=True: L-BFGS-B), fewest "
              "generations (steps of 5) that reach the accuracy", peer_generations=g_sp,

@@ -354,11 +354,22 @@ ALL_TEN = ["identify.fit_sensor=true", "identify.population_size=32", "identify.
 
 
 def test_all_ten_jointly_from_the_transitions(logs):
+    """All ten from transients: K and T exactly; c and the delay up to the exact
+    alternative that moves a root of M(z) D(z) between them, which the result names."""
+    from afrjax.identify.identifiability import equivalent_taps_and_delay
+
     res = identify(logs["small"], cfg_of(*ALL_TEN))
     assert res.objective == "simulate"
-    truth = np.concatenate([_truth().K, _truth().c, [0.05, 2.3]])
-    best = np.concatenate([res.K, res.c, [res.params.time_constant_s, res.params.delay_events]])
-    np.testing.assert_allclose(best, truth, atol=1e-4)
+    truth = _truth()
+    np.testing.assert_allclose(res.K, truth.K, atol=1e-4)
+    assert float(res.params.time_constant_s) == pytest.approx(0.05, abs=1e-4)
+    found = (np.asarray(res.c), float(res.params.delay_events))
+    candidates = [(np.asarray(truth.c), 2.3)] + equivalent_taps_and_delay(truth.c, 2.3)
+    assert len(candidates) == 2  # the truth and one exact alternative
+    assert any(np.max(np.abs(found[0] - cc)) < 1e-4 and abs(found[1] - dd) < 1e-4 for cc, dd in candidates)
+    (warn,) = [w for w in res.warnings if "not unique" in w]
+    other = [cc for cc, dd in candidates if abs(found[1] - dd) > 1e-3][0]
+    assert f"{other[0]:.4f}" in warn
     assert res.identifiability.rank == 9
     assert max(res.seed_spread.values()) >= 0.0  # reported for every parameter
     assert len(res.seed_fitness) == 4
@@ -627,3 +638,51 @@ def test_fast_ask_searches_as_well_as_evosax_ask(strategy):
         st = DESettings(24, 120, 120, strategy, 0.7, 0.9, sampler)
         best[sampler] = np.log10(run_de(rosen, keys, data, 5, st).best_fitness + 1e-12)
     assert abs(np.median(best["fast"]) - np.median(best["evosax"])) < 1.0
+
+
+@pytest.mark.parametrize("discretisation", ["zoh", "tustin"])
+def test_normal_form_fitness_equals_the_per_set_objective(logs, discretisation):
+    """The DE fitness through the 16 x 16 quadratic form against the numpy reference of the
+    steady objective (NaN samples, padded sets), in float64 and float32, near and far from
+    the optimum."""
+    from afrjax.identify.objective import steady_fitness_normal_form, steady_normal_form
+
+    log = _with_nan(logs["ref"])
+    p = PERTURBED
+    spec = ObjectiveSpec("steady", discretisation)
+    y_ref = np_sensor(p["K"], p["c"], p["T"], p["d"], log, discretisation)
+    mask = np_settled_mask(log, 0.5)
+    f_ref = 100 * np.sqrt(np.mean((log.afr_sensor[mask] - y_ref[mask]) ** 2))
+    data = steady_data(log, settle_fraction=0.5)[0]
+    padded = jax.tree.map(lambda x: x[1], stack_data([steady_data(logs["zoh"])[0], data]))
+    nf = jax.jit(lambda prm, d: steady_fitness_normal_form(prm, steady_normal_form(prm, d, spec), d))
+    truth = _truth()
+    far = make_params(p["K"], p["c"], p["T"], p["d"])
+    near = make_params(truth.K, truth.c, p["T"], p["d"])
+    for d in (data, padded):
+        assert float(nf(far, d)) == pytest.approx(f_ref, rel=1e-8)  # as the per-set form
+        for prm in (far, near):
+            assert float(nf(prm, d)) == pytest.approx(float(fitness(prm, d, spec)), rel=1e-10)
+    d32 = steady_data(log, settle_fraction=0.5, dtype=jnp.float32)[0]
+    f32 = nf(make_params(p["K"], p["c"], p["T"], p["d"], dtype=jnp.float32), d32)
+    assert f32.dtype == jnp.float32 and float(f32) == pytest.approx(f_ref, rel=1e-4)
+
+
+def test_equivalent_taps_and_delay_give_the_same_response():
+    """Each alternative of equivalent_taps_and_delay has the same M(z) D(z) at every z, and
+    the ten-parameter objective on a transient log cannot tell it from the truth."""
+    from afrjax.identify.identifiability import equivalent_taps_and_delay
+    from afrjax.plant.mixing import taps_response
+    from afrjax.plant.sensor import delay_response
+
+    z = np.exp(1j * np.linspace(0.1, 3.0, 7))
+    n_alt = 0
+    for c, d in (([0.516, 0.278, 0.132, 0.074], 2.3), ([0.6, 0.3, 0.1], 1.45), ([0.5, 0.5], 3.0)):
+        for cp, dp in equivalent_taps_and_delay(c, d):
+            n_alt += 1
+            assert np.min(cp) >= 0 and np.sum(cp) == pytest.approx(1.0)
+            np.testing.assert_allclose(np.asarray(taps_response(jnp.asarray(cp), z) * delay_response(dp, z)),
+                                       np.asarray(taps_response(jnp.asarray(c), z) * delay_response(d, z)),
+                                       atol=1e-10)
+    assert n_alt >= 2
+    assert equivalent_taps_and_delay([1.0, 0.0, 0.0, 0.0], 2.0) == []  # no mixing: unique

@@ -24,9 +24,10 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec
 
 from ..errors import AfrjaxError
-from .sharding import batch_mesh, pad_batch, shard_batch
+from .sharding import BATCH_AXIS, batch_mesh, pad_batch, shard_batch
 
 STRATEGIES = ("rand1", "best1")
 SAMPLERS = ("fast", "evosax")
@@ -259,9 +260,10 @@ def _zero_states(batch: int, mesh, **static):
     return shard_batch(jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes), mesh)
 
 
-@partial(jax.jit, static_argnames=("fitness_fn", "dim", "population_size", "sampler", "chunk", "dtype"))
+@partial(jax.jit, static_argnames=("fitness_fn", "dim", "population_size", "sampler", "chunk", "dtype",
+                                   "mesh"))
 def _de_chunk(states, keys, data, start, hyper, *, fitness_fn, dim, population_size, sampler,
-              chunk, dtype):
+              chunk, dtype, mesh=None):
     """``chunk`` generations from ``start``. At ``start == 0`` the state is the random initial
     population, and generation 0 evaluates it (``tell`` of the population itself replaces
     every +inf member): the initialisation and the fitness appear once in one program."""
@@ -272,7 +274,11 @@ def _de_chunk(states, keys, data, start, hyper, *, fitness_fn, dim, population_s
     fast = hasattr(algo, "ask_from_bits")
     W = _words_per_member(algo)
 
+    prepare = getattr(fitness_fn, "prepare", None)
+
     def one(state, key, d):
+        if prepare is not None:  # per-run precomputation, once per chunk (not per generation)
+            d = prepare(d)
         # Random bits are the expensive part on CPU (each threefry call is a rolled loop):
         # one key per generation and one for the initial population by one fold_in, then
         # every generation's words (and the population's) by one bits call.
@@ -304,7 +310,15 @@ def _de_chunk(states, keys, data, start, hyper, *, fitness_fn, dim, population_s
 
         return jax.lax.scan(generation, state, (gens, gen_keys, draws))
 
-    return jax.vmap(one)(states, keys, data)
+    runs = jax.vmap(one)
+    if mesh is None or mesh.devices.size == 1:
+        return runs(states, keys, data)
+    # every device runs its own shard of the batch: the runs are independent, so no
+    # collective is needed (left to the partitioner, the two CPU devices deadlocked on the
+    # batched QR of the normal form)
+    spec = PartitionSpec(BATCH_AXIS)
+    return jax.shard_map(runs, mesh=mesh, in_specs=(spec, spec, spec), out_specs=spec,
+                         check_vma=False)(states, keys, data)
 
 
 def _progress(total: int, desc: str, enabled: bool):
@@ -326,7 +340,9 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     **Arguments:**
     - ``fitness_fn(u, d) -> f``: fitness of one candidate ``u`` (shape (D,), unit cube) on
       one batch entry's data ``d``; lower is better. Must be hashable and stable (a
-      module-level function or a cached closure) so that compiled code is reused.
+      module-level function or a cached closure) so that compiled code is reused. If it
+      has an attribute ``prepare(d) -> d2``, that runs once per run and chunk, before the
+      generations, and the fitness sees ``d2`` (for work that does not depend on ``u``).
     - ``keys``: shape (B, 2), one PRNG key per run.
     - ``data``: a pytree whose leaves have leading axis B (one entry per run).
     - ``dim``: D; ``settings``: :class:`DESettings`.
@@ -356,7 +372,8 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     history = []
     try:
         for i in range(n_chunks):
-            states, hist = _de_chunk(states, keys_p, data_p, np.int32(i * chunk), hyper, **static)
+            states, hist = _de_chunk(states, keys_p, data_p, np.int32(i * chunk), hyper, mesh=mesh,
+                                     **static)
             history.append(hist)
             if bar is not None:
                 bar.update(min(chunk, settings.generations - i * chunk))

@@ -256,3 +256,49 @@ def seed_disagreement(names, seed_fitness, seed_params, std_errors: dict, sigma:
     return (f"{int(same.sum())} of {f.size} seeds end at different optima that fit equally well "
             f"(fitness {f[same].min():.6g} .. {f[same].max():.6g}, within the noise): the data do "
             f"not decide between them; parameters that differ: {'; '.join(differ)}")
+
+
+def equivalent_taps_and_delay(c, delay_events, *, tol: float = 1e-9) -> list[tuple[np.ndarray, float]]:
+    """Other ``(c, delay_events)`` with exactly the same mixing-and-delay response.
+
+    With the delay fitted, the model sees only the product ``M(z) D(z)``: in ``x = z^-1``,
+    ``x^i c(x) ((1 - f) + f x)`` for ``delay_events = i + f``. Every real negative root
+    ``r`` of ``c(x) ((1 - f) + f x)`` can be taken as the delay's root instead:
+    ``f' = 1 / (1 - r)``, ``c'(x) = c(x) ((1-f) + f x) / ((1-f') + f' x)``. Where ``c' >= 0``
+    that is another exact minimum: the data cannot choose between them (a discrete
+    ambiguity, invisible to ``J^T J`` at either point).
+
+    **Returns:** the alternatives, each ``(c', i + f')`` (an empty list if there are none).
+    """
+    c = np.asarray(c, float)
+    d = float(delay_events)
+    i, f = math.floor(d), d - math.floor(d)
+    Q = np.convolve(c, [1.0 - f, f])  # ascending powers of x
+    out: list[tuple[np.ndarray, float]] = []
+    for r in np.roots(Q[::-1]):
+        if abs(r.imag) > 1e-9 * max(1.0, abs(r)) or r.real >= 0:
+            continue
+        fp = 1.0 / (1.0 - r.real)
+        cp, rem = np.polydiv(Q[::-1], [fp, 1.0 - fp])
+        cp = cp[::-1]
+        if len(cp) != len(c) or np.max(np.abs(rem), initial=0.0) > tol or np.min(cp) < -tol:
+            continue
+        if abs(fp - f) < 1e-6:
+            continue  # the delay's own root: the point itself
+        cp = np.clip(cp, 0.0, None)
+        if not any(abs(dd - (i + fp)) < 1e-6 for _, dd in out):
+            out.append((cp / cp.sum(), i + fp))
+    return out
+
+
+def ambiguity_warning(c, delay_events) -> str | None:
+    """A warning naming the alternatives of :func:`equivalent_taps_and_delay`, or ``None``."""
+    alts = equivalent_taps_and_delay(c, delay_events)
+    if not alts:
+        return None
+    listed = "; ".join(f"c = [{', '.join(f'{x:.4f}' for x in cp)}], delay_events = {dd:.4f}"
+                       for cp, dd in alts)
+    return (f"c and delay_events are not unique: the mixing taps and the fractional delay can "
+            f"exchange a root of M(z) D(z), and {listed} fit exactly as well as the result "
+            f"(the data cannot choose; prefer the one that matches the exhaust geometry, or fix "
+            f"the delay from a sensor-step log)")

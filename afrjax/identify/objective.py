@@ -14,6 +14,9 @@ Built in:
 - ``steady`` -- steady-state sets through the closed-form periodic steady state
   (:func:`~afrjax.plant.event_model.periodic_steady_state`, no simulation):
   ``r_sp = sqrt(n_sp) (mean_sp - yhat_sp)``, ``offset`` the within-phase scatter.
+  With the sensor known, DE evaluates it through :class:`SteadyNormalForm`: the sets
+  reduced once to an ``n_cyl^2``-square quadratic form, so a candidate costs a small
+  matrix-vector product whatever the number of sets.
 - ``simulate`` -- any log through :func:`~afrjax.plant.event_model.simulate`:
   ``r_k = w_k (y_k - yhat_k)``, missing samples ``w_k = 0``.
 
@@ -23,13 +26,15 @@ Further objectives (the observer's one-step prediction error) plug in through
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from ..errors import AfrjaxError
-from ..plant.event_model import EventInputs, EventModelParams, periodic_steady_state, simulate
+from ..plant.airflow import event_period_s
+from ..plant.event_model import (EventInputs, EventModelParams, circular_convolve, cylinder_afr,
+                                  periodic_sensor, periodic_steady_state, periodic_taps, simulate)
 from .datasets import SteadyData, TransientData
 from .space import Space, SpaceLayout, to_params
 
@@ -74,6 +79,63 @@ def _steady_residuals(params: EventModelParams, data: SteadyData, spec: Objectiv
     used = count > 0
     r = jnp.where(used, jnp.sqrt(count) * (mean - jnp.where(used, y, 0.0)), 0.0)
     return r.reshape(-1)
+
+
+class SteadyNormalForm(NamedTuple):
+    """The steady objective with the sensor known, reduced to ``n_cyl^2`` numbers per
+    unknown (a pytree; leaves may carry a batch axis).
+
+    With ``T``, ``delay`` and the air-flow cubic fixed, every set's sensor prediction is
+    bilinear in the folded taps ``g = periodic_taps(c)`` and ``w = 1 + K``:
+    ``yhat = A z`` with ``z = vec(g w^T)`` (shape (n_cyl^2,)) and ``A`` from the data. The
+    count-weighted sum of squares is then the quadratic
+    ``|r0|^2 - 2 h^T dz + dz^T G dz`` in ``dz = z - z0`` (``G = A^T A``, ``h = A^T r0``,
+    ``r0 = y - A z0``): per candidate an ``n_cyl^2``-square product, whatever the number of
+    sets. The reference ``z0`` (equal taps, ``K = 0``) keeps the terms near the size of the
+    residual instead of the size of the readings (a factor of about 200 here), so the
+    cancellation costs about 1e-13 of the sum in float64 and 3e-5 in float32.
+
+    **Fields:** ``G``: shape (n_cyl^2, n_cyl^2); ``h``, ``z0``: shape (n_cyl^2,);
+    ``r0_sq``: shape (), ``|r0|^2`` plus the within-phase scatter.
+    """
+
+    G: jax.Array
+    h: jax.Array
+    z0: jax.Array
+    r0_sq: jax.Array
+
+
+def steady_normal_form(params: EventModelParams, data: SteadyData, spec: ObjectiveSpec
+                       ) -> SteadyNormalForm:
+    """:class:`SteadyNormalForm` of ``data`` for the sensor and air flow of ``params``
+    (its ``K`` and ``c`` are not used)."""
+    ci = EventInputs(*(x.T for x in data.cycle_inputs))  # phase-major (n_cyl, n_sets)
+    n = ci.cylinder.shape[0]
+    base = cylinder_afr(params._replace(K=jnp.zeros_like(params.K)), ci)  # A/F at K = 0
+    period_s = event_period_s(jnp.mean(ci.speed_rpm, axis=0), params.K.shape[-1])
+    sensor = periodic_sensor(params, period_s, n, spec.discretisation)  # (n, n_sets)
+    weight = jnp.sqrt(jnp.where(data.count.T > 0, data.count.T, 0.0))
+    columns = []
+    for j in range(n):  # folded tap j
+        for i in range(n):  # cylinder i
+            u = base * (ci.cylinder == i)
+            shifted = jnp.stack([u[(q - j) % n] for q in range(n)])
+            columns.append((weight * circular_convolve(sensor, shifted)).reshape(-1))
+    A = jnp.stack(columns, axis=1)  # (M, n^2), z index j * n + i
+    y = (weight * jnp.where(data.count.T > 0, data.afr_mean.T, 0.0)).reshape(-1)
+    z0 = jnp.full((n * n,), 1.0 / n, A.dtype)  # equal taps, K = 0
+    r0 = y - A @ z0
+    return SteadyNormalForm(A.T @ A, A.T @ r0, z0, jnp.sum(r0 * r0) + data.scatter)
+
+
+def steady_fitness_normal_form(params: EventModelParams, form: SteadyNormalForm, data: SteadyData):
+    """Eq. 17 from :class:`SteadyNormalForm` (equal to :func:`fitness` of the steady
+    objective for the same sensor, to rounding); non-finite -> ``+inf``. Shape ()."""
+    n = params.K.shape[-1]
+    dz = (periodic_taps(params.c, n)[:, None] * (1.0 + params.K)[None, :]).reshape(-1) - form.z0
+    sse = form.r0_sq - 2.0 * form.h @ dz + dz @ (form.G @ dz)
+    f = 100.0 * jnp.sqrt(jnp.maximum(sse, 0.0) / data.n_samples)
+    return jnp.where(jnp.isfinite(f), f, jnp.inf)
 
 
 def _simulate_residuals(params: EventModelParams, data: TransientData, spec: ObjectiveSpec):

@@ -21,14 +21,17 @@ from dataclasses import dataclass, field
 from functools import lru_cache, partial
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
 from .datasets import DataInfo, stack_data, steady_data, transient_data
 from .evolution import DESettings, batch_keys, repeat_data, run_de
-from .identifiability import Identifiability, analyse, jacobian_batch, seed_disagreement
-from .objective import ObjectiveSpec, get_objective, unit_fitness, unit_residuals
+from .identifiability import (Identifiability, ambiguity_warning, analyse, jacobian_batch,
+                              seed_disagreement)
+from .objective import (ObjectiveSpec, get_objective, steady_fitness_normal_form, steady_normal_form,
+                        unit_fitness, unit_residuals)
 from .polish import polish_batch
 from .sharding import batch_mesh, sharded_call
 from .space import Space, SpaceLayout, natural_vector, space_from_config, to_params
@@ -88,6 +91,26 @@ def prepare(log: EventLog, settings: IdentifySettings, *, dtype=None):
 
 @lru_cache(maxsize=None)
 def _fitness_fn(layout: SpaceLayout, spec: ObjectiveSpec):
+    """The DE fitness of one candidate on one batch entry ``(space, data)``.
+
+    Steady sets with the sensor known go through the normal form
+    (:func:`~afrjax.identify.objective.steady_normal_form`), built once per run by the
+    ``prepare`` hook that :func:`~afrjax.identify.evolution.run_de` calls before the
+    generations.
+    """
+    if spec.kind == "steady" and not layout.fit_sensor:
+        def f(u, d):
+            space, data, form = d
+            return steady_fitness_normal_form(to_params(layout, space, u), form, data)
+
+        def prepare(d):
+            space, data = d
+            fixed = to_params(layout, space, jnp.zeros(layout.dim, space.lower.dtype))
+            return space, data, steady_normal_form(fixed, data, spec)
+
+        f.prepare = prepare
+        return f
+
     def f(u, d):
         space, data = d
         return unit_fitness(u, space, data, layout=layout, spec=spec)
@@ -180,8 +203,8 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
     n_samples = np.asarray(obj.n_samples(batch[1]))
     if settings.polish and settings.polish_steps > 0:
         rfn = _residual_fn(layout, spec)
-        pol = sharded_call(lambda u, d: polish_batch(rfn, u, d, steps=settings.polish_steps),
-                           (de.best_u, batch), mesh)
+        pol = sharded_call(lambda u, d, mesh: polish_batch(rfn, u, d, steps=settings.polish_steps, mesh=mesh),
+                           (de.best_u, batch), mesh, pass_mesh=True)
         u_best = pol.u
         fit_pol = 100.0 * np.sqrt((pol.cost[:, -1] + offset) / n_samples)
     else:
@@ -217,6 +240,10 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
                               float(n_samples[i * n_seeds]), layout.dim)
         if w:
             warns.append(w)
+        if layout.fit_sensor:
+            w = ambiguity_warning(np.asarray(p_i.c), float(p_i.delay_events))
+            if w:
+                warns.append(w)
         if not np.isfinite(fit_pol[i, best_seed[i]]):
             warns.append("no finite fitness was found: the result is meaningless")
         results.append(IdentifyResult(

@@ -84,8 +84,25 @@ def levenberg_marquardt(residual_fn: Callable, u0, data, *, steps: int = 30,
     return PolishResult(u, costs, n)
 
 
-@partial(jax.jit, static_argnames=("residual_fn", "steps", "tol"))
-def polish_batch(residual_fn: Callable, u0, data, *, steps: int = 30, tol: float | None = None
-                 ) -> PolishResult:
-    """:func:`levenberg_marquardt` vmapped over a batch (leading axis of ``u0`` and ``data``)."""
-    return jax.vmap(lambda u, d: levenberg_marquardt(residual_fn, u, d, steps=steps, tol=tol))(u0, data)
+@partial(jax.jit, static_argnames=("residual_fn", "steps", "tol", "mesh"))
+def polish_batch(residual_fn: Callable, u0, data, *, steps: int = 30, tol: float | None = None,
+                 mesh=None) -> PolishResult:
+    """:func:`levenberg_marquardt` vmapped over a batch (leading axis of ``u0`` and ``data``).
+
+    ``mesh``: the device mesh the batch is split over (``"batch"`` axis, as placed by
+    :func:`~afrjax.identify.sharding.shard_batch`). With more than one device each runs its
+    own shard under ``shard_map``, so every device's while loop stops on its own entries
+    (a while loop over the whole sharded batch would need a cross-device reduction of the
+    stopping test at every step).
+    """
+    batched = jax.vmap(lambda u, d: levenberg_marquardt(residual_fn, u, d, steps=steps, tol=tol))
+    if mesh is None or mesh.devices.size == 1:
+        return batched(u0, data)
+    from jax.sharding import PartitionSpec
+
+    from .sharding import BATCH_AXIS
+
+    spec = PartitionSpec(BATCH_AXIS)
+    # check_vma off: the loop carry starts from constants; nothing crosses shards
+    return jax.shard_map(batched, mesh=mesh, in_specs=(spec, spec), out_specs=spec,
+                         check_vma=False)(u0, data)

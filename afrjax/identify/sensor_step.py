@@ -191,8 +191,8 @@ def identify_sensor_step(log: EventLog, cfg, *, c_assumed=None, key=None,
     t1 = time.perf_counter()
     u = de.best_u
     if idc.polish and idc.polish_steps > 0:
-        pol = sharded_call(lambda uu, dd: polish_batch(res_fn, uu, dd, steps=int(idc.polish_steps)),
-                           (u, batch))
+        pol = sharded_call(lambda uu, dd, mesh: polish_batch(res_fn, uu, dd, steps=int(idc.polish_steps),
+                                                             mesh=mesh), (u, batch), pass_mesh=True)
         u = pol.u
         fit_pol = 100.0 * np.sqrt(pol.cost[:, -1] / float(data.n_samples))
     else:

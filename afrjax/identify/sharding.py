@@ -80,11 +80,13 @@ def shard_batch(tree, mesh: jax.sharding.Mesh):
     return jax.tree.unflatten(treedef, leaves)
 
 
-def sharded_call(fn, args, mesh=None):
+def sharded_call(fn, args, mesh=None, *, pass_mesh: bool = False):
     """Call a batched function ``fn(*args)`` with the batch padded and sharded over ``mesh``
     (default: all devices, one for a batch smaller than the device count); the outputs are
-    cut back to the original batch size (numpy)."""
+    cut back to the original batch size (numpy). With ``pass_mesh`` it is called as
+    ``fn(*args, mesh=mesh)`` (for functions that map over the shards themselves)."""
     mesh = batch_mesh(batch_size=int(np.shape(jax.tree.leaves(args)[0])[0])) if mesh is None else mesh
     padded, n = pad_batch(args, mesh.devices.size)
-    out = jax.device_get(fn(*shard_batch(padded, mesh)))  # one transfer
+    placed = shard_batch(padded, mesh)
+    out = jax.device_get(fn(*placed, mesh=mesh) if pass_mesh else fn(*placed))  # one transfer
     return jax.tree.map(lambda x: np.asarray(x)[:n], out)
