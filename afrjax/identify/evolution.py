@@ -154,7 +154,8 @@ def _make_fast_de():
         CPU (every threefry call is a rolled loop of its own), so :func:`run_de` draws the
         words for a whole chunk of generations at once (measured on this project's 2-core
         CPU, P = 64, D = 7: 0.95 ms per generation with evosax's ``ask``, 0.15 ms with a key
-        per member, about 0.02 ms with one block per chunk)."""
+        per member; with one block per chunk a whole generation, the fitness included, takes
+        about 0.04 ms)."""
 
         @property
         def ask_words(self) -> int:
