@@ -24,10 +24,9 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import PartitionSpec
 
 from ..errors import AfrjaxError
-from .sharding import BATCH_AXIS, batch_mesh, pad_batch, shard_batch
+from .sharding import batch_mesh, pad_batch, per_device, shard_batch
 
 STRATEGIES = ("rand1", "best1")
 SAMPLERS = ("fast", "evosax")
@@ -311,15 +310,9 @@ def _de_chunk(states, keys, data, start, hyper, *, fitness_fn, dim, population_s
 
         return jax.lax.scan(generation, state, (gens, gen_keys, draws))
 
-    runs = jax.vmap(one)
-    if mesh is None or mesh.devices.size == 1:
-        return runs(states, keys, data)
-    # every device runs its own shard of the batch: the runs are independent, so no
-    # collective is needed (left to the partitioner, the two CPU devices deadlocked on the
-    # batched QR of the normal form)
-    spec = PartitionSpec(BATCH_AXIS)
-    return jax.shard_map(runs, mesh=mesh, in_specs=(spec, spec, spec), out_specs=spec,
-                         check_vma=False)(states, keys, data)
+    # each device runs its own shard of the independent runs (left to the partitioner,
+    # two CPU devices were slower than one)
+    return per_device(jax.vmap(one), mesh)(states, keys, data)
 
 
 def _progress(total: int, desc: str, enabled: bool):

@@ -118,8 +118,7 @@ def steady_normal_form(params: EventModelParams, data: SteadyData, spec: Objecti
     columns = []
     for j in range(n):  # folded tap j
         for i in range(n):  # cylinder i
-            u = base * (ci.cylinder == i)
-            shifted = jnp.stack([u[(q - j) % n] for q in range(n)])
+            shifted = jnp.roll(base * (ci.cylinder == i), j, axis=0)  # [q] = u[(q - j) mod n]
             columns.append((weight * circular_convolve(sensor, shifted)).reshape(-1))
     A = jnp.stack(columns, axis=1)  # (M, n^2), z index j * n + i
     y = (weight * jnp.where(data.count.T > 0, data.afr_mean.T, 0.0)).reshape(-1)

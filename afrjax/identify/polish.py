@@ -18,6 +18,8 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .sharding import per_device
+
 
 class PolishResult(NamedTuple):
     """**Fields:** ``u``: shape (..., D), the polished point; ``cost``: shape (..., steps + 1),
@@ -96,13 +98,4 @@ def polish_batch(residual_fn: Callable, u0, data, *, steps: int = 30, tol: float
     stopping test at every step).
     """
     batched = jax.vmap(lambda u, d: levenberg_marquardt(residual_fn, u, d, steps=steps, tol=tol))
-    if mesh is None or mesh.devices.size == 1:
-        return batched(u0, data)
-    from jax.sharding import PartitionSpec
-
-    from .sharding import BATCH_AXIS
-
-    spec = PartitionSpec(BATCH_AXIS)
-    # check_vma off: the loop carry starts from constants; nothing crosses shards
-    return jax.shard_map(batched, mesh=mesh, in_specs=(spec, spec), out_specs=spec,
-                         check_vma=False)(u0, data)
+    return per_device(batched, mesh)(u0, data)

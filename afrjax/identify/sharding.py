@@ -80,6 +80,18 @@ def shard_batch(tree, mesh: jax.sharding.Mesh):
     return jax.tree.unflatten(treedef, leaves)
 
 
+def per_device(fn, mesh=None):
+    """``fn`` (batched over the leading axis of every argument and output) run by each
+    device of ``mesh`` on its own shard, under ``shard_map``; ``fn`` itself for no mesh or
+    one device. For independent runs: nothing crosses shards, so no collective is needed,
+    and a data-dependent loop in ``fn`` stops on each device's own entries."""
+    if mesh is None or mesh.devices.size == 1:
+        return fn
+    spec = PartitionSpec(BATCH_AXIS)
+    # check_vma off: loop carries start from constants; nothing crosses shards
+    return jax.shard_map(fn, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+
+
 def sharded_call(fn, args, mesh=None, *, pass_mesh: bool = False):
     """Call a batched function ``fn(*args)`` with the batch padded and sharded over ``mesh``
     (default: all devices, one for a batch smaller than the device count); the outputs are

@@ -91,9 +91,8 @@ def cylinder_afr(params: EventModelParams, inputs: EventInputs):
     n_cyl = params.K.shape[-1]
     # air charge (eq. 9) over fuel, with the factor (1 + K_i) last: when only K varies
     # (a vmapped population), everything before it is computed once
-    base = (_airflow.kbar_mg_per_kg_h(inputs.speed_rpm, n_cyl)
-            * _airflow.airflow_kg_h(inputs.ivo_duration_deg, params.airflow_coeffs,
-                                    inputs.speed_rpm, params.airflow_speed_rpm) / inputs.fuel_mg)
+    base = _airflow.air_charge_mg(inputs.ivo_duration_deg, 0.0, params.airflow_coeffs, inputs.speed_rpm,
+                                  params.airflow_speed_rpm, n_cyl) / inputs.fuel_mg
     return base * (1.0 + take_cylinder(params.K, inputs.cylinder))
 
 
