@@ -1,41 +1,124 @@
-"""Safe file writing: never overwrite without ``force``, never leave a half-written file."""
+"""Safe file writing: never overwrite an input or, without ``force``, any file; never leave
+a half-written file.
+
+Every file is written through a temporary file in the same folder and renamed into place,
+with the mode the umask gives (like any other tool). What a command has started but not
+finished (temporary files, a new run folder) is registered as *partial* and removed by
+:func:`remove_partial` when the command fails or is interrupted, so that output appears
+complete or not at all.
+"""
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
+import threading
 from pathlib import Path
 
 from .errors import AfrjaxError
 
+_PARTIAL: dict[Path, bool] = {}  # path -> remove the folder itself (else only its contents)
+_LOCK = threading.Lock()
 
-def check_writable(path: str | os.PathLike, force: bool = False) -> Path:
-    """Refuse an existing target unless ``force``; refuse a missing or non-folder parent."""
+
+def register_partial(path: str | os.PathLike, *, keep_folder: bool = False) -> None:
+    """Mark ``path`` (a file or a run folder) as not finished yet."""
+    with _LOCK:
+        _PARTIAL[Path(path)] = not keep_folder
+
+
+def discard_partial(path: str | os.PathLike) -> None:
+    with _LOCK:
+        _PARTIAL.pop(Path(path), None)
+
+
+def commit_partial() -> None:
+    """The command finished: what it wrote stays."""
+    with _LOCK:
+        _PARTIAL.clear()
+
+
+def remove_partial() -> None:
+    """Remove every unfinished output (on an error or an interrupt); never raises."""
+    with _LOCK:
+        items = list(_PARTIAL.items())
+        _PARTIAL.clear()
+    for p, remove_self in items:
+        try:
+            if p.is_dir() and not p.is_symlink():
+                if remove_self:
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    for child in p.iterdir():
+                        if child.is_dir() and not child.is_symlink():
+                            shutil.rmtree(child, ignore_errors=True)
+                        else:
+                            child.unlink(missing_ok=True)
+            else:
+                p.unlink(missing_ok=True)
+        except OSError:
+            pass
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)  # also hard links
+    except OSError:
+        pass
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_writable(path: str | os.PathLike, force: bool = False, inputs=()) -> Path:
+    """Refuse an output that is one of the command's ``inputs`` (also through links or
+    ``..``, with or without ``force``), an existing target unless ``force``, and a
+    missing, non-folder or unwritable parent."""
     p = Path(path)
-    if p.exists() and not force:
-        raise AfrjaxError(f"{p}: exists; pass --force to overwrite it")
+    for src in inputs:
+        if src is not None and _same(p, Path(src)):
+            raise AfrjaxError(f"{p}: is the input {src}; choose another output (an input is never overwritten)")
     if p.exists() and p.is_dir():
         raise AfrjaxError(f"{p}: is a folder, not a file")
+    if p.exists() and not force:
+        raise AfrjaxError(f"{p}: exists; pass --force to overwrite it")
     parent = p.parent if str(p.parent) else Path(".")
     if not parent.is_dir():
         raise AfrjaxError(f"{p}: folder {parent} does not exist")
+    try:  # a real probe: permissions, read-only file systems, root's special folders
+        tempfile.TemporaryFile(dir=parent).close()
+    except OSError as exc:
+        raise AfrjaxError(f"{p}: cannot write in folder {parent} ({exc.strerror})") from None
     return p
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def atomic_write_text(path: str | os.PathLike, text: str, force: bool = False) -> Path:
     """Write ``text`` to ``path`` through a temporary file in the same folder."""
     p = check_writable(path, force)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent if str(p.parent) else ".")
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent if str(p.parent) else ".")
+    except OSError as exc:
+        raise AfrjaxError(f"{p}: cannot write ({exc.strerror})") from None
+    register_partial(tmp)
+    try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "w", newline="") as fh:
             fh.write(text)
         if not force and p.exists():  # appeared meanwhile
             raise AfrjaxError(f"{p}: exists; pass --force to overwrite it")
         os.replace(tmp, p)
-    except BaseException:
+    except OSError as exc:
+        raise AfrjaxError(f"{p}: cannot write ({exc.strerror})") from None
+    finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-        raise
+        discard_partial(tmp)
     return p
 
 
@@ -48,7 +131,9 @@ def read_json(path: str | os.PathLike) -> dict:
     if not p.is_file():
         raise AfrjaxError(f"{p}: no such file")
     try:
-        obj = json.loads(p.read_text())
+        obj = json.loads(p.read_text(encoding="utf-8-sig"))
+    except OSError as exc:
+        raise AfrjaxError(f"{p}: cannot read ({exc.strerror})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise AfrjaxError(f"{p}: not valid JSON ({exc.__class__.__name__}: {str(exc).splitlines()[0]})") from None
     if not isinstance(obj, dict):

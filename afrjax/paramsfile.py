@@ -35,11 +35,11 @@ class IdentifiedParams:
 
     def event_model_params(self, airflow_coeffs=None, airflow_speed_rpm=None):
         """As :class:`~afrjax.plant.event_model.EventModelParams` (air-flow cubic from the args)."""
-        from .plant import airflow
+        from .paper import PAPER_AIRFLOW_COEFFS
         from .plant.event_model import make_params
 
         return make_params(self.K, self.c, self.time_constant_s, self.delay_events,
-                           airflow.PAPER_AIRFLOW_COEFFS if airflow_coeffs is None else airflow_coeffs,
+                           PAPER_AIRFLOW_COEFFS if airflow_coeffs is None else airflow_coeffs,
                            1600.0 if airflow_speed_rpm is None else airflow_speed_rpm)
 
 
@@ -60,30 +60,36 @@ def _number(obj, key: str, where: str) -> float:
     return float(v)
 
 
-def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "params") -> IdentifiedParams:
-    """Validate a parameter mapping; one-line :class:`AfrjaxError` naming the key."""
+#: the config key whose range (:mod:`afrjax.config`'s table) each parameter must satisfy
+CONFIG_KEYS = {"c": "mixing.c", "K": "engine.K", "time_constant_s": "sensor.time_constant_s",
+               "delay_events": "sensor.delay_events", "discretisation": "sensor.discretisation"}
+
+
+def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "params",
+                     cfg=None) -> IdentifiedParams:
+    """Validate a parameter mapping with the config's own ranges (bounds that name another
+    key, e.g. ``sensor.max_delay_events``, from ``cfg``, default the schema's); one-line
+    :class:`AfrjaxError` naming the key."""
+    from .config import check_value
+
     missing = [k for k in REQUIRED_KEYS if k not in obj]
     if missing:
         raise AfrjaxError(f"{where}: missing key {missing[0]!r} (required: {', '.join(REQUIRED_KEYS)})")
     c = _num_list(obj, "c", where)
     K = _num_list(obj, "K", where)
-    if np.any(c < 0):
-        raise AfrjaxError(f"{where}: 'c' has a negative tap")
+    T = _number(obj, "time_constant_s", where)
+    d = _number(obj, "delay_events", where)
+    disc = obj["discretisation"]
+    for key, value in (("c", c.tolist()), ("K", K.tolist()), ("time_constant_s", T), ("delay_events", d),
+                       ("discretisation", disc)):
+        # a list's length is the log's (n_cyl below), not the config's
+        msg = check_value(CONFIG_KEYS[key], value, cfg, check_length=False)
+        if msg:
+            raise AfrjaxError(f"{where}: {key!r} {msg}")
     if abs(c.sum() - 1.0) > 1e-3:
         raise AfrjaxError(f"{where}: 'c' must sum to 1 (mass conservation), got sum {c.sum():.6g}")
     if n_cyl is not None and len(K) != n_cyl:
         raise AfrjaxError(f"{where}: 'K' has {len(K)} entries, the engine has {n_cyl} cylinders")
-    if np.any(np.abs(K) >= 0.5):
-        raise AfrjaxError(f"{where}: 'K' entries must lie in (-0.5, 0.5)")
-    T = _number(obj, "time_constant_s", where)
-    if T <= 0:
-        raise AfrjaxError(f"{where}: 'time_constant_s' must be positive, got {T:g}")
-    d = _number(obj, "delay_events", where)
-    if d < 0:
-        raise AfrjaxError(f"{where}: 'delay_events' must be non-negative, got {d:g}")
-    disc = obj["discretisation"]
-    if disc not in ("zoh", "tustin"):
-        raise AfrjaxError(f"{where}: 'discretisation' must be 'zoh' or 'tustin', got {disc!r}")
     c_phase = None
     if obj.get("c_phase") is not None:
         cp = obj["c_phase"]
@@ -97,9 +103,9 @@ def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "param
     return IdentifiedParams(c, K, T, d, disc, c_phase, extra)
 
 
-def read_params(path: str | os.PathLike, *, n_cyl: int | None = None) -> IdentifiedParams:
-    """Read and validate a PARAMS.json file."""
-    return params_from_dict(read_json(path), n_cyl=n_cyl, where=str(path))
+def read_params(path: str | os.PathLike, *, n_cyl: int | None = None, cfg=None) -> IdentifiedParams:
+    """Read and validate a PARAMS.json file (ranges as :func:`params_from_dict`)."""
+    return params_from_dict(read_json(path), n_cyl=n_cyl, where=str(path), cfg=cfg)
 
 
 def params_to_dict(p: IdentifiedParams) -> dict:

@@ -496,9 +496,9 @@ def test_bad_inputs_give_one_line_errors(logs):
     _one_line_error(lambda: cfg_of("identify.time_constant_bounds_s=[0.3,0.01]"), "time_constant_bounds_s")
     _one_line_error(lambda: make_space(SpaceLayout(), K_bounds=(0.1, -0.1)), "K_bounds")
     _one_line_error(lambda: cfg_of("identify.population_size=3"), "population_size")
-    _one_line_error(lambda: DESettings(population_size=3).check(), "population of at least 4")
+    _one_line_error(lambda: DESettings(population_size=3).check(), "population_size.*at least 4")
     _one_line_error(lambda: cfg_of("identify.strategy=best2"), "identify.strategy")
-    _one_line_error(lambda: identify(log, cfg_of("identify.objective=observer")), "observer")
+    _one_line_error(lambda: cfg_of("identify.objective=observer"), "identify.objective must be one of")
     _one_line_error(lambda: identify_sensor_step(log.slice(0, 8), cfg_of()), "too few events")
 
 
@@ -517,8 +517,9 @@ def test_cli_identify_writes_params_and_refuses_to_overwrite(logs, tmp_path, cap
     printed = capsys.readouterr().out
     obj = json.loads(out.read_text())
     for key in ("c", "K", "time_constant_s", "delay_events", "discretisation", "fitness",
-                "std_errors", "warnings", "seed_spread", "timings", "c_phase", "identified"):
+                "std_errors", "warnings", "seed_spread", "c_phase", "identified"):
         assert key in obj
+    assert "timings" not in obj and "timings:" in printed  # printed, not written
     assert isinstance(obj["warnings"], list) and len(obj["identified"]) == 10
     assert obj["delay_events"] == pytest.approx(2.3, abs=1e-4)
     assert obj["time_constant_s"] == pytest.approx(0.05, abs=1e-5)
@@ -528,6 +529,8 @@ def test_cli_identify_writes_params_and_refuses_to_overwrite(logs, tmp_path, cap
     read_params(out, n_cyl=4)
     before = out.read_text()
     assert main(args) == 2  # exists: refused before any work
+    assert main([*args, "--force"]) == 0  # the same log and seed: a byte-identical file
+    assert out.read_text() == before
     assert "exists" in capsys.readouterr().err and out.read_text() == before
 
 

@@ -53,6 +53,13 @@ def split_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ._signals import interrupts_end_the_process
+
+    with interrupts_end_the_process():  # Ctrl-C: one line, exit 130, no partial output
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     argparse.ArgumentParser.error = _Parser.error  # one-line usage errors everywhere
     parser = build_parser()
     rest, overrides = split_overrides(list(sys.argv[1:] if argv is None else argv))
@@ -60,20 +67,45 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(rest)
     except SystemExit as exc:  # --help, usage errors
         return int(exc.code or 0)
+    bad = getattr(args, "overrides", None)  # positionals that are neither an input nor key=value
+    if bad:
+        print(f"afrjax: error: argument {bad[0]!r} is neither an option nor a key=value override",
+              file=sys.stderr)
+        return 2
     args.overrides = overrides
     warnings.showwarning = _showwarning
     warnings.simplefilter("always", AfrjaxWarning)
+    from ..io import commit_partial, remove_partial
+
     try:
-        return int(args.run(args) or 0)
-    except AfrjaxError as exc:
+        rc = int(args.run(args) or 0)
+    except BaseException as exc:
+        remove_partial()  # output appears complete or not at all
+        return _failure(exc)
+    commit_partial()
+    return rc
+
+
+def _failure(exc: BaseException) -> int:
+    """One line and the exit status for a failed command (re-raises what is not ours)."""
+    if isinstance(exc, AfrjaxError):
         print(f"afrjax: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    if isinstance(exc, KeyboardInterrupt):  # in a worker thread, where the signal is Python's
         print("afrjax: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # e.g. ``afrjax simulate ... | head``
+    if isinstance(exc, BrokenPipeError):  # e.g. ``afrjax simulate ... | head``
         try:
             sys.stdout = open(os.devnull, "w")
         except OSError:
             pass
         return 0
+    if isinstance(exc, MemoryError) or "RESOURCE_EXHAUSTED" in str(exc)[:200]:
+        print("afrjax: error: out of memory; reduce the sizes of the job (log length, "
+              "identify.population_size, identify.n_seeds)", file=sys.stderr)
+        return 2
+    if isinstance(exc, OSError):
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"afrjax: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    raise exc

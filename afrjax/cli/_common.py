@@ -16,6 +16,19 @@ def add_force(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
 
 
+#: the arguments of any command that name an input file
+INPUT_ARGS = ("log", "measurement", "params", "sensor")
+
+
+def check_out(args):
+    """Check ``args.out`` before the work: never an input of the command (also through
+    links or ``..``), not existing unless ``--force``, in a writable folder."""
+    from ..io import check_writable
+
+    return check_writable(args.out, getattr(args, "force", False),
+                          inputs=[getattr(args, a, None) for a in INPUT_ARGS])
+
+
 def setup(overrides) -> DictConfig:
     """Load the config and set up JAX (precision, persistent compilation cache)."""
     from .._jax import enable_compilation_cache, set_precision

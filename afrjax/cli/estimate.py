@@ -15,7 +15,7 @@ import io
 import numpy as np
 
 
-from ._common import add_force, add_overrides, setup
+from ._common import add_force, add_overrides, check_out, setup
 
 
 def add_parser(sub) -> None:
@@ -52,20 +52,30 @@ def estimates_csv(log, est, meta: dict[str, str]) -> str:
     return buf.getvalue()
 
 
+def _settling_text(cycles, most: int = 8) -> str:
+    """Settling times for the summary line; a long list as its range, median and count."""
+    c = np.asarray(cycles, dtype=float)
+    if len(c) <= most:
+        return ", ".join("never" if not np.isfinite(s) else f"{s:g}" for s in c)
+    ok = c[np.isfinite(c)]
+    spread = f"{ok.min():g} .. {ok.max():g}, median {np.median(ok):g}" if ok.size else "none settle"
+    return f"{spread}; {len(c) - ok.size} of {len(c)} never"
+
+
 def _pct(x: float) -> str:
     return "n/a" if not np.isfinite(x) else f"{100 * x:.3f} %"
 
 
 def run(args) -> int:
     from ..data.load import load_log
-    from ..io import atomic_write_text, check_writable
+    from ..io import atomic_write_text
     from ..observer import estimate_log, estimation_errors
     from ..paramsfile import read_params
 
-    check_writable(args.out, args.force)  # fail before the work
+    check_out(args)  # fail before the work
     cfg = setup(args.overrides)
     log = load_log(args.log, cfg)
-    params = read_params(args.params, n_cyl=log.n_cyl)
+    params = read_params(args.params, n_cyl=log.n_cyl, cfg=cfg)
     o = cfg.observer
     est = estimate_log(log, params, o)
     meta = {"afrjax": "cylinder A/F estimates", "log": str(args.log), "params": str(args.params),
@@ -80,7 +90,7 @@ def run(args) -> int:
           f"{n_missing} missing and {int(est.result.n_rejected)} gated samples")
     if log.afr_cylinder is not None:
         e = estimation_errors(est.afr_est, est.afr_cylinder_est, log, settle_tol=o.settle_tol)
-        settle = ", ".join("never" if not np.isfinite(s) else f"{s:g}" for s in e.settling_cycles)
+        settle = _settling_text(e.settling_cycles)
         print(f"max relative error: steady state {_pct(e.steady_max)} (exhausting cylinder "
               f"{_pct(e.steady_max_exhausting)}; against the steady windows' mean true A/F "
               f"{_pct(e.steady_max_vs_mean)}), overall {_pct(e.overall_max)}; "

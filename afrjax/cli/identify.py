@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import time
 
-from ._common import add_force, add_overrides, setup
+from ._common import add_force, add_overrides, check_out, setup
 
 
 def add_parser(sub) -> None:
@@ -29,18 +29,17 @@ def run(args) -> int:
 
     from ..data.load import load_log
     from ..errors import AfrjaxWarning
-    from ..io import check_writable
     from ..paramsfile import read_params, write_params
 
     t0 = time.perf_counter()
-    check_writable(args.out, args.force)  # fail before the work
+    check_out(args)  # fail before the work
     overrides = list(args.overrides) + (["identify.progress=false"] if args.no_progress else [])
     cfg = setup(overrides)
     log = load_log(args.log, cfg)
     sensor = None
     sensor_src = "config sensor.*"
     if args.sensor:
-        sp = read_params(args.sensor, n_cyl=cfg.engine.n_cyl)
+        sp = read_params(args.sensor, n_cyl=cfg.engine.n_cyl, cfg=cfg)
         sensor = (sp.time_constant_s, sp.delay_events)
         sensor_src = str(args.sensor)
         if sp.discretisation != cfg.sensor.discretisation:
@@ -57,12 +56,14 @@ def run(args) -> int:
     params = identify_log(log, cfg, sensor=sensor, source=str(args.log), extra=extra)
     if params.extra.get("variant") == "sensor-step":
         params.extra.pop("sensor_source", None)
-    params.extra["timings"]["command_s"] = time.perf_counter() - t0
+    timings = params.extra.pop("timings", {})  # kept out: the same log and seed give the same file
     write_params(args.out, params, force=args.force)
     from ..identify.report import summary
 
+    timings["command_s"] = time.perf_counter() - t0
     print(f"wrote {args.out}")
     print(summary(params))
+    print("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items() if isinstance(v, (int, float))))
     for w in params.extra.get("warnings", []):
         warnings.warn(w, AfrjaxWarning)
     return 0

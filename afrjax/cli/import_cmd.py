@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import add_force, add_overrides
+from ._common import add_force, add_overrides, check_out
 
 
 def add_parser(sub) -> None:
@@ -33,9 +33,8 @@ def run(args) -> int:
     from ..config import load_config
     from ..data.eventlog import write_event_log
     from ..data.measurement import import_measurement
-    from ..io import check_writable
 
-    check_writable(args.out, args.force)
+    check_out(args)
     cfg = load_config(args.overrides)
     log = import_measurement(args.measurement, cfg)
     write_event_log(log, args.out, force=args.force)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import add_force, add_overrides, setup
+from ._common import add_force, add_overrides, check_out, setup
 
 
 def add_parser(sub) -> None:
@@ -30,9 +30,8 @@ def summary(log) -> str:
 def run(args) -> int:
     from ..data.eventlog import write_event_log
     from ..data.scenarios import simulate_log
-    from ..io import check_writable
 
-    check_writable(args.out, args.force)  # fail before the work
+    check_out(args)  # fail before the work
     cfg = setup(args.overrides)
     log = simulate_log(cfg)
     write_event_log(log, args.out, force=args.force)

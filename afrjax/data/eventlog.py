@@ -155,7 +155,7 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
     if not p.is_file():
         raise AfrjaxError(f"{name}: no such file")
     try:
-        text = p.read_text()
+        text = p.read_text(encoding="utf-8-sig")  # Excel writes a BOM
     except UnicodeDecodeError:
         raise AfrjaxError(f"{name}: not a text (CSV) file") from None
     lines = text.splitlines()

@@ -14,7 +14,7 @@ from .measurement import import_measurement, is_mdf
 
 def _csv_header(path: Path) -> list[str]:
     try:
-        with open(path, newline="") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             for line in fh:
                 if line.strip() and not line.lstrip().startswith("#"):
                     return [h.strip() for h in next(csv.reader([line]))]

@@ -137,7 +137,7 @@ def read_timed_csv(path: str | os.PathLike, time_column: str = "time_s") -> Meas
     if not p.is_file():
         raise AfrjaxError(f"{name}: no such file")
     try:
-        lines = [l for l in p.read_text().splitlines() if l.strip() and not l.lstrip().startswith("#")]
+        lines = [l for l in p.read_text(encoding="utf-8-sig").splitlines() if l.strip() and not l.lstrip().startswith("#")]
     except UnicodeDecodeError:
         raise AfrjaxError(f"{name}: not a text (CSV) file") from None
     if not lines:

@@ -25,16 +25,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import config as _config
 from ..errors import AfrjaxError
 from .sharding import batch_mesh, pad_batch, per_device, shard_batch
 
-STRATEGIES = ("rand1", "best1")
-SAMPLERS = ("fast", "evosax")
+STRATEGIES = _config.IDENTIFY_STRATEGIES
+SAMPLERS = _config.IDENTIFY_SAMPLERS
+
+
+_IDC = _config.defaults(_config.IdentifyConfig)  # one source: the config's identify.* fields
+#: DESettings field -> identify.* key (their defaults and ranges)
+_DE_KEYS = {"population_size": "population_size", "generations": "generations",
+            "chunk_generations": "chunk_generations", "strategy": "strategy",
+            "differential_weight": "differential_weight", "crossover_rate": "crossover_rate",
+            "sampler": "de_sampler"}
 
 
 @dataclass(frozen=True)
 class DESettings:
-    """DE settings (static, hashable).
+    """DE settings (static, hashable); defaults and ranges are those of ``identify.*``
+    (:class:`afrjax.config.IdentifyConfig`).
 
     **Fields:** ``population_size`` (>= 4), ``generations``, ``chunk_generations``
     (generations per compiled scan), ``strategy`` (``"rand1"`` or ``"best1"``),
@@ -42,28 +52,19 @@ class DESettings:
     DE with an O(P) ``ask``; ``"evosax"``: evosax's own ``ask``).
     """
 
-    population_size: int = 64
-    generations: int = 300
-    chunk_generations: int = 50
-    strategy: str = "rand1"
-    differential_weight: float = 0.7
-    crossover_rate: float = 0.9
-    sampler: str = "fast"
+    population_size: int = _IDC["population_size"]
+    generations: int = _IDC["generations"]
+    chunk_generations: int = _IDC["chunk_generations"]
+    strategy: str = _IDC["strategy"]
+    differential_weight: float = _IDC["differential_weight"]
+    crossover_rate: float = _IDC["crossover_rate"]
+    sampler: str = _IDC["de_sampler"]
 
     def check(self) -> "DESettings":
-        if self.population_size < 4:
-            raise AfrjaxError(f"DE needs a population of at least 4, got {self.population_size}")
-        if self.generations < 1 or self.chunk_generations < 1:
-            raise AfrjaxError(f"DE needs at least one generation per chunk and in all, got "
-                              f"generations={self.generations}, chunk={self.chunk_generations}")
-        if self.strategy not in STRATEGIES:
-            raise AfrjaxError(f"unknown DE strategy {self.strategy!r}; known: {', '.join(STRATEGIES)}")
-        if not 0.0 < self.differential_weight <= 2.0:
-            raise AfrjaxError(f"DE differential weight F must lie in (0, 2], got {self.differential_weight}")
-        if self.sampler not in SAMPLERS:
-            raise AfrjaxError(f"unknown DE sampler {self.sampler!r}; known: {', '.join(SAMPLERS)}")
-        if not 0.0 <= self.crossover_rate <= 1.0:
-            raise AfrjaxError(f"DE crossover rate CR must lie in [0, 1], got {self.crossover_rate}")
+        for name, key in _DE_KEYS.items():
+            msg = _config.check_value(f"identify.{key}", getattr(self, name))
+            if msg:
+                raise AfrjaxError(f"DE settings: {name} (identify.{key}) {msg}")
         return self
 
     @property

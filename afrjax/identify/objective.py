@@ -59,8 +59,8 @@ class Objective:
 
     The hook for the observer's one-step prediction error: ``register_objective(Objective(
     "observer", residuals=<innovations of the filter run with params>, offset=lambda d:
-    0.0 * d.n_samples, n_samples=lambda d: d.n_samples, prepare=<log -> data>))``; then
-    ``identify.objective=observer`` uses it.
+    0.0 * d.n_samples, n_samples=lambda d: d.n_samples, prepare=<log -> data>))``; the
+    config's ``identify.objective`` offers it once it is added to its choices.
     """
 
     name: str

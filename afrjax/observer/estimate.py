@@ -111,6 +111,7 @@ def estimate_log(log, params, ocfg, *, warn: bool = True) -> Estimate:
     kind = check_model(ocfg.model)
     fo = tuple(log.firing_order)
     n_cyl = len(fo)
+    check_sensor_samples(log, n_cyl, ocfg.init_samples, warn=warn)
     dtype = jnp.result_type(float)
     ep = params.event_model_params()
     c_phase = None
@@ -155,7 +156,65 @@ def estimate_log(log, params, ocfg, *, warn: bool = True) -> Estimate:
                              gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl,
                              cov="diag")
     est, exhausting = cylinder_estimates(result.mean, cylinder, fo)
+    if warn:
+        warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
+        warn_mean_afr(log, ep)
     return Estimate(np.asarray(est), np.asarray(exhausting), result, run_model, report)
+
+
+#: the model's stated accuracy of the mean A/F (air-flow fit and K): a logged mean farther
+#: than this from the model's is warned about (a sensor offset, a wrong fuel or air path)
+MEAN_AFR_TOLERANCE = 0.01
+
+
+def check_sensor_samples(log, n_cyl: int, init_samples: int, *, warn: bool = True) -> None:
+    """Refuse a log with too few valid sensor samples for the observer to converge
+    (``init_samples`` plus four cycles); warn where a gap of more than two cycles leaves
+    the estimates to the model's prediction alone."""
+    valid = np.isfinite(np.asarray(log.afr_sensor, dtype=float))
+    need = init_samples + 4 * n_cyl
+    if valid.sum() < need:
+        raise AfrjaxError(f"{log.source}: {int(valid.sum())} valid sensor samples in {log.n_events} events; "
+                          f"the observer needs at least {need} (observer.init_samples + 4 cycles)")
+    edges = np.flatnonzero(np.diff(np.r_[1, valid.astype(np.int8), 1]))  # starts and ends of gaps
+    gaps = [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2]) if b - a > 2 * n_cyl]
+    if warn and gaps:
+        a, b = max(gaps, key=lambda g: g[1] - g[0])
+        warnings.warn(f"{log.source}: {len(gaps)} gap(s) of missing sensor samples longer than two cycles, "
+                      f"the longest events {a}..{b - 1}: the estimates there are the model's prediction, "
+                      f"not measured", AfrjaxWarning, stacklevel=3)
+
+
+def warn_outliers(result, log, n_cyl: int, gate_chi2: float) -> None:
+    """With the gate off, warn when innovations beyond 4 sigma (away from input steps and
+    the first cycles) show outliers such as sensor spikes."""
+    if gate_chi2 > 0:
+        return
+    chi2 = np.asarray(result.innovation) ** 2 / np.asarray(result.innovation_var)
+    steps = input_steps(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl).astype(int)
+    quiet = np.convolve(steps, np.ones(3 * n_cyl, int))[:log.n_events] == 0  # 3 cycles after a step
+    quiet[:3 * n_cyl] = False
+    n_out = int(np.sum((chi2 > 16.0) & quiet))
+    if n_out > max(3, 1e-3 * quiet.sum()):
+        warnings.warn(f"{log.source}: {n_out} sensor samples lie beyond 4 sigma of the observer's prediction "
+                      f"(spikes or dropouts?); set observer.gate_chi2=16 to reject them", AfrjaxWarning,
+                      stacklevel=3)
+
+
+def warn_mean_afr(log, ep) -> None:
+    """Warn when the logged mean A/F and the model's (air path and fuel of the log, K of the
+    parameters) disagree by more than :data:`MEAN_AFR_TOLERANCE`: an offset of the sensor
+    passes into every estimate and no observer can see it from the sensor alone."""
+    from ..plant.event_model import EventInputs, cylinder_afr
+
+    valid = np.isfinite(log.afr_sensor)
+    model = np.asarray(cylinder_afr(ep, EventInputs(jnp.asarray(log.cylinder - 1), log.ivo_duration_deg,
+                                                    log.fuel_mg, log.speed_rpm)))
+    rel = float(np.mean(log.afr_sensor[valid]) / np.mean(model[valid]) - 1.0)
+    if abs(rel) > MEAN_AFR_TOLERANCE and np.isfinite(rel):
+        warnings.warn(f"{log.source}: the logged mean A/F is {100 * rel:+.2f} % off the model's (fuel and air "
+                      f"path of the log): a sensor offset or a wrong fuel or air path passes into every "
+                      f"estimate", AfrjaxWarning, stacklevel=3)
 
 
 def input_steps(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl: int):

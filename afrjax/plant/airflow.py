@@ -14,10 +14,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-#: The paper's eq. 8: air mass flow [kg/h] at 1600 rpm, highest power first.
-PAPER_AIRFLOW_COEFFS = (-0.0000209, 0.00444, 0.31, 7.0848)
-#: The durations over which the paper's cubic was fitted [deg CA].
-PAPER_AIRFLOW_RANGE_DEG = (120.0, 260.0)
+from ..paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_RANGE_DEG  # noqa: F401 (re-exported)
 
 
 def airflow_kg_h(ivo_duration_deg, coeffs, speed_rpm=1600.0, airflow_speed_rpm=1600.0):

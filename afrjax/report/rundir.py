@@ -12,7 +12,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from ..errors import AfrjaxError
-from ..io import atomic_write_text
+from ..io import atomic_write_text, register_partial
 
 
 def _jsonable(x):
@@ -67,20 +67,27 @@ def new_run_dir(name: str, root: str | os.PathLike = "runs", out: str | os.PathL
 
     With ``out`` given, that folder is used instead; it must not exist yet or be empty.
     """
-    if out is not None:
-        p = Path(out)
-        if p.exists() and (not p.is_dir() or any(p.iterdir())):
-            raise AfrjaxError(f"{p}: exists and is not an empty folder; choose a new --out")
-        p.mkdir(parents=True, exist_ok=True)
-        return RunDir(p)
-    root = Path(root)
-    root.mkdir(parents=True, exist_ok=True)
-    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    for i in range(1, 1000):
-        p = root / (f"{name}-{stamp}" + (f"-{i}" if i > 1 else ""))
-        try:
-            p.mkdir()
+    try:
+        if out is not None:
+            p = Path(out)
+            if p.exists() and (not p.is_dir() or any(p.iterdir())):
+                raise AfrjaxError(f"{p}: exists and is not an empty folder; choose a new --out")
+            existed = p.is_dir()
+            p.mkdir(parents=True, exist_ok=True)
+            register_partial(p, keep_folder=existed)  # removed if the command does not finish
             return RunDir(p)
-        except FileExistsError:
-            continue
+        root = Path(root)
+        root.mkdir(parents=True, exist_ok=True)
+        stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        for i in range(1, 1000):
+            p = root / (f"{name}-{stamp}" + (f"-{i}" if i > 1 else ""))
+            try:
+                p.mkdir()
+                register_partial(p)
+                return RunDir(p)
+            except FileExistsError:
+                continue
+    except OSError as exc:
+        raise AfrjaxError(f"{out if out is not None else root}: cannot create the run folder "
+                          f"({exc.strerror})") from None
     raise AfrjaxError(f"{root}: cannot create a new run folder for {name!r}")

@@ -1,0 +1,22 @@
+"""The console script's entry point (``afrjax = "afrjax.cli._entry:main"``).
+
+Importing it makes Ctrl-C during start-up (the imports before :func:`afrjax.cli.main`
+takes over) end at once with one line and status 130: nothing has been written yet. Only
+the console script imports this module; ``afrjax.cli`` itself leaves the signals alone.
+"""
+from __future__ import annotations
+
+import os
+import signal
+
+
+def _early(signum, frame):
+    os.write(2, b"afrjax: interrupted\n")
+    os._exit(130)
+
+
+signal.signal(signal.SIGINT, _early)
+
+from . import main  # noqa: E402  (after the handler)
+
+__all__ = ["main"]
