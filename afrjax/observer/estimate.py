@@ -186,11 +186,13 @@ def check_sensor_samples(log, n_cyl: int, init_samples: int, *, warn: bool = Tru
 
 
 def warn_outliers(result, log, n_cyl: int, gate_chi2: float) -> None:
-    """With the gate off, warn when innovations beyond 4 sigma (away from input steps and
-    the first cycles) show outliers such as sensor spikes."""
+    """With the gate off, warn when innovations beyond 4 sigma and 1 % of the reading (away
+    from input steps and the first cycles) show outliers such as sensor spikes."""
     if gate_chi2 > 0:
         return
-    chi2 = np.asarray(result.innovation) ** 2 / np.asarray(result.innovation_var)
+    nu = np.asarray(result.innovation)
+    chi2 = np.where(np.abs(nu) > 0.01 * np.abs(np.asarray(log.afr_sensor)), nu ** 2, 0.0) / np.asarray(
+        result.innovation_var)
     steps = input_steps(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl).astype(int)
     quiet = np.convolve(steps, np.ones(3 * n_cyl, int))[:log.n_events] == 0  # 3 cycles after a step
     quiet[:3 * n_cyl] = False
