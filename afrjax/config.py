@@ -480,20 +480,21 @@ def _scalar_type(tp) -> type:
     return tp
 
 
-_LEAVES = {key: (_scalar_type(tp), rule) for key, tp, rule in _rules(Config)}
+#: every leaf of the schema: key -> (scalar type, its Rule or None)
+RULES = {key: (_scalar_type(tp), rule) for key, tp, rule in _rules(Config)}
 
 
-def _get(cfg, key: str):
+def get_key(cfg, key: str):
     node = cfg
     for part in key.split("."):
         node = node[part]
     return node
 
 
-def _bound(b, cfg) -> tuple[float, str]:
+def bound_value(b, cfg) -> tuple[float, str]:
     """A bound's value and how the message names it."""
     if isinstance(b, str):
-        v = _get(cfg, b) if cfg is not None else _get_default(b)
+        v = get_key(cfg, b) if cfg is not None else _get_default(b)
         return v, f"{b}={_fmt(v)}"
     return b, _fmt(b)
 
@@ -509,8 +510,8 @@ def _get_default(key: str):
 def _range_text(rule: Rule, cfg) -> tuple[str, Any, Any]:
     lo = rule.gt if rule.gt is not None else rule.ge
     hi = rule.lt if rule.lt is not None else rule.le
-    lo_v, lo_s = _bound(lo, cfg) if lo is not None else (None, "")
-    hi_v, hi_s = _bound(hi, cfg) if hi is not None else (None, "")
+    lo_v, lo_s = bound_value(lo, cfg) if lo is not None else (None, "")
+    hi_v, hi_s = bound_value(hi, cfg) if hi is not None else (None, "")
     if lo is not None and hi is not None:
         text = (f"must lie in {'(' if rule.gt is not None else '['}{lo_s}, {hi_s}"
                 f"{')' if rule.lt is not None else ']'}")
@@ -529,7 +530,7 @@ def check_value(key: str, value, cfg=None, *, check_length: bool = True) -> str 
     fine). Bounds that name another key read it from ``cfg`` (default: the schema's
     defaults). Used by :func:`validate` and for values from elsewhere (parameter files,
     whose lists' length ``check_length=False`` leaves to the caller)."""
-    tp, rule = _LEAVES[key]
+    tp, rule = RULES[key]
     rule = rule or Rule()
     note = f" ({rule.note})" if rule.note else ""
     if value is None:
@@ -539,7 +540,7 @@ def check_value(key: str, value, cfg=None, *, check_length: bool = True) -> str 
         if rule.nonempty and not values:
             return f"must not be empty{note}"
         if rule.length is not None and check_length:
-            n, n_s = _bound(rule.length, cfg)
+            n, n_s = bound_value(rule.length, cfg)
             if len(values) != n:
                 what = f" ({rule.length})" if isinstance(rule.length, str) else f" ({rule.note})" if rule.note else ""
                 return f"must have {n} entries{what}, got {len(values)}"
@@ -577,8 +578,8 @@ def _check_scalar(tp, rule: Rule, v, cfg, note: str) -> str | None:
 
 
 def _check_table(cfg) -> None:
-    for key in _LEAVES:
-        msg = check_value(key, _get(cfg, key), cfg)
+    for key in RULES:
+        msg = check_value(key, get_key(cfg, key), cfg)
         if msg:
             raise _err(key, msg)
 
@@ -740,7 +741,7 @@ def check_memory(cfg, available_bytes: float | None = None) -> None:
     avail = physical_memory_bytes() if available_bytes is None else available_bytes
     key, need = max(memory_needs(cfg).items(), key=lambda kv: kv[1])
     if need > avail:
-        raise AfrjaxError(f"bad config: {key}={_get(cfg, key)} needs at least {_gb(need)} of memory; "
+        raise AfrjaxError(f"bad config: {key}={get_key(cfg, key)} needs at least {_gb(need)} of memory; "
                           f"this machine has {_gb(avail)}")
 
 

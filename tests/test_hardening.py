@@ -217,20 +217,20 @@ def test_memory_estimate_names_the_key_and_passes_every_default(files):
 def test_every_bound_of_the_table_is_enforced_with_a_one_line_error():
     """For every field with a numeric bound: the bound itself passes or fails as its
     open/closed side says, a value just across it fails naming the key."""
-    from afrjax.config import _LEAVES, _bound, _get
+    from afrjax.config import RULES, bound_value, get_key
 
     base = load_config([])
     checked = 0
-    for key, (tp, rule) in _LEAVES.items():
+    for key, (tp, rule) in RULES.items():
         if rule is None or tp not in (int, float):
             continue
-        value = _get(base, key)
+        value = get_key(base, key)
         is_list = not isinstance(value, (int, float)) and value is not None
         for side, op in (("gt", "open"), ("ge", "closed"), ("lt", "open"), ("le", "closed")):
             b = getattr(rule, side)
             if b is None:
                 continue
-            b = _bound(b, base)[0]
+            b = bound_value(b, base)[0]
             step = 1 if tp is int else max(abs(b) * 1e-6, 1e-9)
             outside = b - step if side in ("gt", "ge") else b + step
             if side == "gt" and tp is int:
@@ -361,10 +361,10 @@ def test_a_sensor_offset_is_warned_about(files):
 # --- 15: long lists ------------------------------------------------------------------------
 
 def test_long_settling_lists_are_summarised():
-    from afrjax.cli.estimate import _settling_text
+    from afrjax.cli.estimate import settling_text
 
-    short = _settling_text([1.0, 2.0, np.nan])
+    short = settling_text([1.0, 2.0, np.nan])
     assert short == "1, 2, never"
     cycles = np.r_[np.arange(2499) % 7 + 1.0, np.nan]
-    text = _settling_text(cycles)
+    text = settling_text(cycles)
     assert len(text) < 80 and "1 .. 7" in text and "median 4" in text and "1 of 2500 never" in text

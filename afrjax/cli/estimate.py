@@ -52,7 +52,7 @@ def estimates_csv(log, est, meta: dict[str, str]) -> str:
     return buf.getvalue()
 
 
-def _settling_text(cycles, most: int = 8) -> str:
+def settling_text(cycles, most: int = 8) -> str:
     """Settling times for the summary line; a long list as its range, median and count."""
     c = np.asarray(cycles, dtype=float)
     if len(c) <= most:
@@ -90,7 +90,7 @@ def run(args) -> int:
           f"{n_missing} missing and {int(est.result.n_rejected)} gated samples")
     if log.afr_cylinder is not None:
         e = estimation_errors(est.afr_est, est.afr_cylinder_est, log, settle_tol=o.settle_tol)
-        settle = _settling_text(e.settling_cycles)
+        settle = settling_text(e.settling_cycles)
         print(f"max relative error: steady state {_pct(e.steady_max)} (exhausting cylinder "
               f"{_pct(e.steady_max_exhausting)}; against the steady windows' mean true A/F "
               f"{_pct(e.steady_max_vs_mean)}), overall {_pct(e.overall_max)}; "
