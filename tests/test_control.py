@@ -28,7 +28,7 @@ from afrjax.observer import FilterInit, cylinder_estimates, filter_step, kalman_
 from afrjax.observer.known_inputs import (KnownInputObserver, initial_known_input_state,
                                           known_input_step)
 from afrjax.plant.airflow import airflow_kg_h, event_period_s
-from afrjax.plant.engine import _simulate_plant
+from afrjax.plant.engine import simulate_plant
 from afrjax.plant.event_model import EventInputs, make_params
 from afrjax.plant.event_step import simulate_steps
 
@@ -168,7 +168,7 @@ def test_zero_gains_give_the_open_loop_engine(engine_problem):
     trace = run_balance(pb, key, gains=make_gains(0.0, 0.0, 0.0))
     n = pb.settings.n_cycles
     phase = np.asarray(FO) - 1
-    ref = _simulate_plant(pb.plant_params, jnp.tile(pb.inputs.base_ivo_deg[phase], (n, 1)),
+    ref = simulate_plant(pb.plant_params, jnp.tile(pb.inputs.base_ivo_deg[phase], (n, 1)),
                           jnp.tile(pb.inputs.base_fuel_mg[phase], (n, 1)), jnp.full((n,), 1600.0), key,
                           grid=pb.settings.grid)
     np.testing.assert_allclose(np.asarray(trace.afr_sensor).reshape(-1), ref.afr_sensor, rtol=1e-13)

@@ -48,12 +48,12 @@ import numpy as np
 
 from ..observer.known_inputs import (KnownInputObserver, initial_known_input_state,
                                      known_input_step)
-from ..observer.models import _positions
 from ..plant.airflow import air_charge_mg, airflow_kg_h, event_period_s
 from ..plant.engine_model import (EngineGrid, EngineParams, cycle_air_fuel, engine_window,
                                   initial_engine_state, pulse_tables, sensor_reading)
 from ..plant.event_model import EventInputs, EventModelParams
 from ..plant.event_step import event_step, initial_event_state
+from ..plant.firing_order import FiringOrder
 from .balance import (BalanceGains, BalanceLimits, balance_update, check_actuator, commands,
                       initial_balance_state)
 
@@ -173,8 +173,8 @@ def closed_loop(plant_params, observer: KnownInputObserver, gains: BalanceGains,
     actuator = check_actuator(settings.actuator)
     fo = settings.firing_order
     n_cyl, n_cycles = settings.n_cyl, settings.n_cycles
-    to_phase = np.asarray(fo) - 1  # x_phase = x_cyl[to_phase]
-    to_cyl = np.asarray(_positions(fo))  # x_cyl = x_phase[to_cyl]
+    to_phase = FiringOrder(fo).cylinder_of_phase  # x_phase = x_cyl[to_phase]
+    to_cyl = FiringOrder(fo).phase_of_cylinder  # x_cyl = x_phase[to_cyl]
     dtype = inputs.base_fuel_mg.dtype
     coeffs = inputs.airflow_coeffs
     speed = inputs.speed_rpm

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
+from ..plant.airflow import event_period_s
 from .datasets import DataInfo, stack_data, steady_data, transient_data
 from .evolution import DESettings, batch_keys, repeat_data, run_de
 from .identifiability import (Identifiability, ambiguity_warning, analyse, jacobian_batch,
@@ -263,7 +264,7 @@ def settle_warning(info: DataInfo, time_constant_s: float, delay_events: float, 
     """A warning when the skipped part of the sets is too short for the sensor to settle."""
     if info.kind != "steady" or not info.settle_events:
         return None
-    ts = 120.0 / (float(speed_rpm) * n_cyl)  # event period [s]
+    ts = float(event_period_s(float(speed_rpm), n_cyl))
     need = delay_events + n_taps + math.log(1e4) * time_constant_s / ts
     have = min(info.settle_events)
     if have < need:

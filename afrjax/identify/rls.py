@@ -29,13 +29,13 @@ import numpy as np
 from ..data.eventlog import EventLog
 from ..errors import AfrjaxError
 from ..plant import airflow as _airflow
-from ..plant.sensor import check_discretisation, lag_coefficients, split_delay
+from ..plant.sensor import check_discretisation, delayed_lag, lag_coefficients, sensor_kernel
 
 
 def _settle_events(time_constant_s, period_s, discretisation, max_delay_events, n_cyl) -> int:
     """Events of periodic history after which the lag's start-up is below exp(-40)."""
     T, ts = float(time_constant_s), float(np.min(period_s))
-    pole = abs((2 * T - ts) / (2 * T + ts)) if discretisation == "tustin" else math.exp(-ts / T)
+    pole = abs(float(lag_coefficients(T, ts, discretisation)[0]))
     decay = 40.0 / max(-math.log(pole), 1e-3) if pole > 0 else 1.0
     n = int(math.ceil(decay)) + max_delay_events + 2
     return n + (-n) % n_cyl
@@ -44,22 +44,11 @@ def _settle_events(time_constant_s, period_s, discretisation, max_delay_events, 
 @partial(jax.jit, static_argnames=("discretisation", "max_delay_events"))
 def _filter(u, period_s, time_constant_s, delay_events, *, discretisation, max_delay_events):
     """``y(k) = pole y(k-1) + b0 u(k-d) + b1 u(k-d-1)`` from ``y(-1) = 0``, ``u`` before 0 = ``u[0]``."""
-    k = jnp.arange(u.shape[0])
-    di, frac = split_delay(delay_events, max_delay_events)
-    delayed = lambda shift: u[jnp.clip(k - di - shift, 0, None)]
-    u0 = (1.0 - frac) * delayed(0) + frac * delayed(1)
-    u1 = (1.0 - frac) * delayed(1) + frac * delayed(2)
-    pole, b0, b1 = lag_coefficients(time_constant_s, period_s, discretisation)
-    drive = b0[:, None] * u0 + b1[:, None] * u1
-
-    def step(y, xs):
-        p, dr = xs
-        y = p * y + dr
-        return y, y
-
-    _, y = jax.lax.scan(step, jnp.zeros_like(u[0]), (pole, drive))
-    return y
-
+    kernel = sensor_kernel(time_constant_s, delay_events, period_s[:, None],
+                           discretisation=discretisation, max_delay_events=max_delay_events)
+    pad = max_delay_events + 2  # u before event 0 = u[0]
+    u_ext = jnp.concatenate([jnp.broadcast_to(u[:1], (pad,) + u.shape[1:]), u])
+    return delayed_lag(kernel, u_ext, pad, jnp.zeros_like(u[0]))
 
 def sensor_filter(u, period_s, time_constant_s: float, delay_events: float, *,
                   discretisation: str = "zoh", max_delay_events: int = 12, n_cyl: int = 4):
@@ -190,7 +179,7 @@ def rls_regression(log: EventLog, time_constant_s: float, delay_events: float, *
     if np.isnan(L[:n_cyl]).any():
         raise AfrjaxError(f"{log.source}: RLS needs the cylinder A/F of the first cycle")
     L = np.where(np.isnan(L), np.nanmean(L), L)
-    period_s = 120.0 / (np.asarray(log.speed_rpm, float) * n_cyl)  # event periods [s]
+    period_s = np.asarray(_airflow.event_period_s(np.asarray(log.speed_rpm, float), n_cyl))
     n_pre = _settle_events(time_constant_s, period_s, discretisation, max_delay_events, n_cyl)
     X = _regression(f(L), f(log.speed_rpm), f(time_constant_s), f(delay_events),
                     discretisation=discretisation, max_delay_events=max_delay_events,

@@ -3,20 +3,24 @@
 - :mod:`.models` -- the state-space models ``"paper"``, ``"augmented"`` (default) and
   ``"periodic"`` built from event-model parameters.
 - :mod:`.kalman` -- the filter over events (``lax.scan``, Joseph form, NaN skipping,
-  chi-square gating), its negative log-likelihood, and the steady-state-gain variant.
+  chi-square gating): one step shared by the scan, the batch path and :func:`filter_step`;
+  its negative log-likelihood.
+- :mod:`.steady_state` -- steady-state gains (Riccati doubling) and the fixed-gain filter.
+- :mod:`.known_inputs` -- the observer told what the commands did (closed loops).
 - :mod:`.observability` -- rank of the observability matrix and the hidden patterns.
 - :mod:`.estimate` -- estimates in cylinder numbers, a log's estimate, and the scores.
 """
 from .estimate import (ErrorSummary, Estimate, constant_segments, cylinder_estimates,
                        estimate_log, estimation_errors, settling_cycles, steady_state_mask,
                        true_cylinder_afr)
-from .kalman import (FilterInit, FilterResult, PredictionErrors, StepResult, SteadyStateGains,
-                     filter_step, initial_state, kalman_filter, kalman_filter_batch, negative_log_likelihood,
-                     prediction_errors,
-                     steady_state_filter, steady_state_gains, symmetrize)
+from ._batched import symmetrize
+from .kalman import (FilterInit, FilterResult, PredictionErrors, StepResult, filter_step,
+                     initial_state, kalman_filter, kalman_filter_batch, negative_log_likelihood,
+                     prediction_errors)
 from .models import (MODELS, ObserverModel, cyclic_shift, fold_taps, make_observer_model,
                      model_period_s, n_cyl_of, phase_index)
 from .observability import ObservabilityReport, check_observability, observability_matrix
+from .steady_state import SteadyStateGains, steady_state_filter, steady_state_gains
 
 __all__ = [
     "MODELS", "ErrorSummary", "Estimate", "FilterInit", "FilterResult", "ObservabilityReport",

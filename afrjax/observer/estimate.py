@@ -33,11 +33,12 @@ import numpy as np
 
 from ..errors import AfrjaxError, AfrjaxWarning
 from ..plant.airflow import event_period_s
-from .kalman import (FilterResult, initial_state, kalman_filter, steady_state_filter,
-                     steady_state_gains)
-from .models import (ObserverModel, _positions, check_model, make_observer_model,
+from .kalman import FilterResult, initial_state, kalman_filter
+from ..plant.firing_order import FiringOrder
+from .models import (ObserverModel, check_model, make_observer_model,
                      n_cyl_of, phase_index)
 from .observability import ObservabilityReport, check_observability
+from .steady_state import steady_state_filter, steady_state_gains
 
 
 def cylinder_estimates(mean, cylinder, firing_order):
@@ -50,7 +51,7 @@ def cylinder_estimates(mean, cylinder, firing_order):
     **Returns:** ``(afr_est, afr_exhausting)``: shapes (..., n_events, n_cyl) with column
     ``i`` for cylinder ``i+1``, and (..., n_events), the exhausting cylinder's estimate.
     """
-    pos = jnp.asarray(_positions(firing_order))
+    pos = jnp.asarray(FiringOrder.of(firing_order).phase_of_cylinder)
     n_cyl = pos.shape[0]
     cylinder = jnp.asarray(cylinder)
     # state index of cylinder c at event k: (pos[cyl(k)] - pos[c]) mod n_cyl
@@ -102,7 +103,7 @@ def estimate_log(log, params, ocfg, *, warn: bool = True) -> Estimate:
     lag's coefficients follow the event period; the delay stays ``delay_events``). Where a
     cylinder's inputs differ from its previous cycle's, its state gets the extra variance
     ``ocfg.q_step`` (the log says *when* its A/F may jump, not by how much). With
-    ``ocfg.steady_state`` the fixed gains of :func:`~afrjax.observer.kalman.steady_state_gains`
+    ``ocfg.steady_state`` the fixed gains of :func:`~afrjax.observer.steady_state.steady_state_gains`
     are used: no ``q_step`` and no covariance inflation at gate resets (for long logs at
     steady conditions).
 
@@ -142,9 +143,8 @@ def estimate_log(log, params, ocfg, *, warn: bool = True) -> Estimate:
     init = initial_state(run_model, y, n_cyl_of(model, kind), n_samples=ocfg.init_samples,
                          p0=ocfg.p0)
     if ocfg.steady_state:
-        start = fo.index(int(log.cylinder[0]))
         cycle_phase = phase_index(model, jnp.asarray(
-            [fo[(start + j) % n_cyl] - 1 for j in range(n_cyl)]))
+            FiringOrder.of(fo).starting_at(int(log.cylinder[0])).cylinder_of_phase))
         cycle_phase = cycle_phase if model.F.shape[0] > 1 else cycle_phase[:1]
         result = _steady_jit(run_model, cycle_phase, y, phase, init.mean,
                              ocfg.gate_chi2, ocfg.gate_reset_events, n_cyl)

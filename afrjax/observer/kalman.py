@@ -19,9 +19,10 @@ Everything is jit-, vmap- and grad-compatible: vmap over logs (``afr_sensor``), 
 models (parameters, noise settings) or both; :func:`kalman_filter_batch` runs many logs
 with one model several times faster than vmap on a CPU (logs in the vector axis). :func:`negative_log_likelihood` and
 :func:`prediction_errors` are differentiable losses for identification.
-:func:`steady_state_gains` and :func:`steady_state_filter` are the cheap path for long
-logs: the periodic steady-state gains once, then a mean-only recursion. :func:`filter_step`
-is one event of the filter, for loops that decide between events (:mod:`afrjax.control`).
+:func:`filter_step` is one event of the filter, for loops that decide between events
+(:mod:`afrjax.control`). All three paths run the one step :func:`_step`; the products over
+trailing log axes are in :mod:`afrjax.observer._batched`, the fixed-gain path for long logs
+(steady-state gains by Riccati doubling) in :mod:`afrjax.observer.steady_state`.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._batched import ex, mm, mv, outer, symmetrize, vdot
 from .models import ObserverModel
 
 COVARIANCE_OUTPUTS = ("full", "diag", "none")
@@ -66,10 +68,6 @@ class FilterResult(NamedTuple):
     final: FilterInit
 
 
-def symmetrize(P):
-    return 0.5 * (P + jnp.swapaxes(P, -1, -2))
-
-
 def initial_state(model: ObserverModel, afr_sensor, n_cyl: int, *, n_samples: int = 4,
                   p0=1.0, afr_default=14.7) -> FilterInit:
     """The state before event 0 from the first valid samples.
@@ -98,65 +96,16 @@ def initial_state(model: ObserverModel, afr_sensor, n_cyl: int, *, n_samples: in
     return FilterInit(mean, jnp.asarray(p0, dtype) * jnp.eye(n_state, dtype=dtype))
 
 
-# --- The core over trailing batch axes ---------------------------------------------------
-# States are laid out event-free with the logs *last*: mean (n, *b), cov (n, n, *b), a
-# reading (*b); a single log has no trailing axes (and vmap adds leading ones as usual).
-# The products pick their implementation by which operand carries the log axes: a shared
-# matrix times per-log ones is one matrix product over all logs (``einsum``); for a single
-# log (or two per-log operands) the sums over the small, static state dimension are
-# unrolled, which XLA:CPU fuses into a few loops -- a ``dot`` per 5x5 product inside a
-# scan costs microseconds per event.
-
-def _ex(a, k: int):
-    """Append ``k`` singleton axes."""
-    return a.reshape(a.shape + (1,) * k) if k > 0 else a
-
-
-def _mv(A, x):
-    """``A @ x`` for ``A`` (n, m[, *b]) and ``x`` (m[, *b]) -> (n[, *b])."""
-    ka, kx = A.ndim - 2, x.ndim - 1
-    if ka == 0 and kx > 0:
-        return jnp.einsum("ij,j...->i...", A, x)
-    if kx == 0 and ka > 0:
-        return jnp.einsum("ij...,j->i...", A, x)
-    return sum(A[:, j] * x[j][None] for j in range(A.shape[1]))
-
-
-def _mm(A, B):
-    """``A @ B`` for matrices with or without trailing log axes."""
-    ka, kb = A.ndim - 2, B.ndim - 2
-    if ka == 0 and kb > 0:
-        return jnp.einsum("ij,jk...->ik...", A, B)
-    if kb == 0 and ka > 0:
-        return jnp.einsum("ij...,jk->ik...", A, B)
-    return sum(A[:, j][:, None] * B[j][None] for j in range(A.shape[1]))
-
-
-def _vdot(h, x):
-    """``h . x`` for ``h`` (n[, *b]) and ``x`` (n[, *b])."""
-    if h.ndim == 1 and x.ndim > 1:
-        return jnp.einsum("j,j...->...", h, x)
-    return sum(h[j] * x[j] for j in range(h.shape[0]))
-
-
-def _outer(a, b):
-    return a[:, None] * b[None, :]
-
-
-def _sym(P):
-    return 0.5 * (P + jnp.swapaxes(P, 0, 1))
-
-
 def _predict(F, Q, mean, P):
     """``m- = F m``, ``P- = F P F^T + Q``."""
     k = P.ndim - 2
-    return _mv(F, mean), _mm(_mm(F, P), jnp.swapaxes(F, 0, 1)) + _ex(Q, k - (Q.ndim - 2))
+    return mv(F, mean), mm(mm(F, P), jnp.swapaxes(F, 0, 1)) + ex(Q, k - (Q.ndim - 2))
 
 
 def _innovation(H, R, m_pred, P_pred, y):
     """``(v, S, P- H^T)`` for the readings ``y`` (already free of NaN)."""
-    PHt = _mv(P_pred, H)
-    return y - _vdot(H, m_pred), _vdot(H, PHt) + R, PHt
+    PHt = mv(P_pred, H)
+    return y - vdot(H, m_pred), vdot(H, PHt) + R, PHt
 
 
 def _joseph(P_pred, PHt, H, R, gain):
@@ -166,8 +115,8 @@ def _joseph(P_pred, PHt, H, R, gain):
     ``M (I - K H)^T = M - (M H^T) K^T``, and with ``R K K^T``:
     ``P = M - (M H^T - R K) K^T``. ``K = 0`` leaves ``P-`` unchanged.
     """
-    M = P_pred - _outer(gain, PHt)
-    return _sym(M - _outer(_mv(M, H) - R * gain, gain))
+    M = P_pred - outer(gain, PHt)
+    return symmetrize(M - outer(mv(M, H) - R * gain, gain))
 
 
 def _gate(valid, v, S, gate_chi2, burst, gate_reset_events, gate_window):
@@ -193,9 +142,47 @@ def _check_cov(cov):
         raise ValueError(f"cov must be one of {COVARIANCE_OUTPUTS}, got {cov!r}")
 
 
+def _step(model: ObserverModel, mean, P, y, valid, p, q_k, first, burst, gate):
+    """One event of the filter: predict, innovation, gate, Joseph update.
+
+    **Arguments:** ``mean``, ``P``: the state before the event (layout of
+    :mod:`afrjax.observer._batched`); ``y``: the reading, free of NaN; ``valid``: it may be
+    used; ``p``: the phase index; ``q_k``: extra variance of state 0, added as ``q_k *
+    first``; ``burst``: the gate's counters; ``gate``: ``(gate_chi2, gate_reset_events,
+    gate_window)``, or None for no gate (every valid sample accepted).
+
+    **Returns:** ``(mean, P, burst, v, S, accepted, rejected)``.
+    """
+    R = model.R
+    F, H = model.F[p], model.H[p]
+    m_pred, P_pred = _predict(F, model.Q, mean, P)
+    P_pred = P_pred + q_k * first
+    v, S, PHt = _innovation(H, R, m_pred, P_pred, y)
+    if gate is None:
+        accepted, rejected = valid, jnp.zeros(v.shape, bool)
+    else:
+        gate_chi2, gate_reset_events, gate_window = gate
+        accepted, rejected, reset, burst = _gate(valid, v, S, gate_chi2, burst,
+                                                 gate_reset_events, gate_window)
+        # a reset (a real change, not an outlier): inflate P- until v^2 / S = gate_chi2
+        scale = jnp.where(reset, jnp.maximum(1.0, (v * v - gate_chi2 * R)
+                                             / jnp.maximum(gate_chi2 * (S - R), 1e-30)), 1.0)
+        P_pred, PHt, S = scale * P_pred, scale * PHt, scale * (S - R) + R
+    gain = jnp.where(accepted, PHt / S, 0.0)
+    mean = m_pred + ex(gain, v.ndim - (gain.ndim - 1)) * v
+    P = _joseph(P_pred, PHt, H, R, gain)
+    return mean, P, burst, v, S, accepted, rejected
+
+
+def _first_entry(n: int, dtype, k: int = 0):
+    """The (n, n) one-hot of entry (0, 0) with ``k`` trailing axes: where ``q_event`` goes."""
+    return ex(jnp.zeros((n, n), dtype).at[0, 0].set(1.0), k)
+
+
 def _filter_core(model, y, phase, mean0, P0, q_event, gate_chi2, gate_reset_events,
                  gate_window, cov, unroll, mask=None):
-    """The scan; ``y`` shape (n_events, *b), states as in the layout note above.
+    """:func:`_step` scanned over events; ``y`` shape (n_events, *b), states as in
+    :mod:`afrjax.observer._batched`.
 
     With ``mask`` (shape (n_events,), shared by all logs) the covariance recursion has no
     log axes (``P0``, ``q_event`` shared) and the gate is off.
@@ -203,29 +190,15 @@ def _filter_core(model, y, phase, mean0, P0, q_event, gate_chi2, gate_reset_even
     shared = mask is not None
     n = model.F.shape[-1]
     valid = mask if shared else jnp.isfinite(y)
-    y_safe = jnp.where(_ex(valid, y.ndim - valid.ndim), y, 0.0)
-    first = _ex(jnp.zeros((n, n), y.dtype).at[0, 0].set(1.0), P0.ndim - 2)  # q_event's entry
-    R = model.R
+    y_safe = jnp.where(ex(valid, y.ndim - valid.ndim), y, 0.0)
+    first = _first_entry(n, y.dtype, P0.ndim - 2)
+    gate = None if shared else (gate_chi2, gate_reset_events, gate_window)
 
     def step(carry, xs):
         mean, P, burst, n_rej = carry
         y_k, ok, p, q_k = xs
-        F, H = model.F[p], model.H[p]
-        m_pred, P_pred = _predict(F, model.Q, mean, P)
-        P_pred = P_pred + q_k * first
-        v, S, PHt = _innovation(H, R, m_pred, P_pred, y_k)
-        if shared:
-            accepted, rejected = ok, jnp.zeros(v.shape, bool)
-        else:
-            accepted, rejected, reset, burst = _gate(ok, v, S, gate_chi2, burst,
-                                                     gate_reset_events, gate_window)
-            # a reset (a real change, not an outlier): inflate P- until v^2 / S = gate_chi2
-            scale = jnp.where(reset, jnp.maximum(1.0, (v * v - gate_chi2 * R)
-                                                 / jnp.maximum(gate_chi2 * (S - R), 1e-30)), 1.0)
-            P_pred, PHt, S = scale * P_pred, scale * PHt, scale * (S - R) + R
-        gain = jnp.where(accepted, PHt / S, 0.0)
-        mean = m_pred + _ex(gain, v.ndim - (gain.ndim - 1)) * v
-        P = _joseph(P_pred, PHt, H, R, gain)
+        mean, P, burst, v, S, accepted, rejected = _step(model, mean, P, y_k, ok, p, q_k, first,
+                                                         burst, gate)
         out_cov = {"full": P, "diag": jnp.stack([P[i, i] for i in range(n)]), "none": None}[cov]
         out = (mean, out_cov, jnp.where(ok, v, jnp.nan), S, accepted)
         return (mean, P, burst, n_rej + rejected.astype(jnp.int32)), out
@@ -304,15 +277,11 @@ def filter_step(model: ObserverModel, state: FilterInit, afr_sensor, phase, *,
     **Returns:** :class:`StepResult`.
     """
     dtype = model.F.dtype
-    F, H = model.F[phase], model.H[phase]
-    m_pred, P_pred = _predict(F, model.Q, state.mean, state.cov)
-    P_pred = P_pred.at[0, 0].add(q_event)
     y = jnp.asarray(afr_sensor, dtype)
     valid = jnp.isfinite(y)
-    v, S, PHt = _innovation(H, model.R, m_pred, P_pred, jnp.where(valid, y, 0.0))
-    gain = jnp.where(valid, PHt / S, 0.0)
-    mean = m_pred + gain * v
-    P = _joseph(P_pred, PHt, H, model.R, gain)
+    first = _first_entry(model.F.shape[-1], dtype)
+    mean, P, _, v, S, _, _ = _step(model, state.mean, state.cov, jnp.where(valid, y, 0.0), valid,
+                                   phase, q_event, first, None, None)
     return StepResult(FilterInit(mean, P), jnp.where(valid, v, jnp.nan), S, valid)
 
 
@@ -351,13 +320,13 @@ def kalman_filter_batch(model: ObserverModel, afr_sensor, phase, init: FilterIni
     mean0 = _logs_last(_as_dtype(init.mean, dtype), 1)
     P0 = _logs_last(_as_dtype(init.cov, dtype), 2)
     q = jnp.zeros(n_events, dtype) if q_event is None else _as_dtype(q_event, dtype)
-    mean0 = jnp.broadcast_to(_ex(mean0, 2 - mean0.ndim), (n, n_logs))
+    mean0 = jnp.broadcast_to(ex(mean0, 2 - mean0.ndim), (n, n_logs))
     if mask is not None:
         if P0.ndim != 2 or q.ndim != 1:
             raise ValueError("mask= needs a shared init.cov (n_state, n_state) and q_event (n_events,)")
         mask = jnp.asarray(mask, bool)
     else:
-        P0 = jnp.broadcast_to(_ex(P0, 3 - P0.ndim), (n, n, n_logs))
+        P0 = jnp.broadcast_to(ex(P0, 3 - P0.ndim), (n, n, n_logs))
         q = jnp.broadcast_to(q[:, None] if q.ndim == 1 else q.T, y.shape)
     (means, covs, v, S, accepted), n_rej, mean, P = _filter_core(
         model, y, jnp.asarray(phase, jnp.int32), mean0, P0, q, gate_chi2, gate_reset_events,
@@ -412,146 +381,3 @@ def negative_log_likelihood(model: ObserverModel, afr_sensor, phase, init: Filte
     return 0.5 * jnp.sum(jnp.where(e.accepted, terms, 0.0))
 
 
-class SteadyStateGains(NamedTuple):
-    """Periodic steady state of the filter's covariance recursion, one row per phase index.
-
-    **Fields:** ``gain``: shape (n_phase, n_state); ``innovation_var``: shape (n_phase,);
-    ``cov``: shape (n_phase, n_state, n_state), the filtered covariance;
-    ``change``: shape (), the largest relative change of ``gain`` over the second half of
-    the iterations (a convergence check).
-    """
-
-    gain: jax.Array
-    innovation_var: jax.Array
-    cov: jax.Array
-    change: jax.Array
-
-
-def steady_state_gains(model: ObserverModel, cycle_phase, *, n_events: int | None = None,
-                       p0=1.0) -> SteadyStateGains:
-    """Iterate the covariance recursion (no data needed) to its periodic steady state.
-
-    **Arguments:** ``cycle_phase``: shape (n_per,), the phase indices of one cycle in the
-    order they occur (``[0]`` for a time-invariant model; the 0-based cylinders in firing
-    order for ``"periodic"``); every phase index of the model must occur exactly once;
-    ``n_events``: static number of events the recursion runs. A time-invariant model
-    (one phase) uses doubling: ``ceil(log2(n_events))`` steps, each doubling the events
-    covered (from ``P- = Q``; ``p0`` is not used; default ``2^24`` events). A periodic
-    model iterates the recursion event by event from ``P = p0 I`` (rounded up to whole
-    cycles; default 16,384 events); this converges geometrically and slowly for small
-    ``q``: with ``q = 1e-6``, ``r = 4e-4`` 4,000 events leave the gain about 1e-5 away.
-
-    **Returns:** :class:`SteadyStateGains`; ``change`` compares the gain with the one after
-    half the events (an upper estimate of the remaining error). An unobservable mode
-    driven by process noise has no steady covariance (it grows), but its gain stays finite.
-    """
-    cycle_phase = jnp.asarray(cycle_phase, jnp.int32)
-    n_phase, n = model.F.shape[0], model.F.shape[-1]
-    zero = jnp.zeros(n, model.F.dtype)
-
-    def filtered(P_pred, p):  # gain, innovation variance, filtered covariance
-        H = model.H[p]
-        _, S, PHt = _innovation(H, model.R, zero, P_pred, 0.0)
-        gain = PHt / S
-        return gain, S, _joseph(P_pred, PHt, H, model.R, gain)
-
-    if cycle_phase.shape[0] == 1:
-        n_events = 2 ** 24 if n_events is None else n_events
-        P_pred, P_half = _doubling(model, cycle_phase[0], max(1, math.ceil(math.log2(max(n_events, 2)))))
-        gain, S, P = filtered(P_pred, cycle_phase[0])
-        prev = filtered(P_half, cycle_phase[0])[0]
-        gain, S, P, prev = gain[None], S[None], P[None], prev[None]
-    else:
-        def one_step(P, p):
-            _, P_pred = _predict(model.F[p], model.Q, zero, P)
-            gain, S, P = filtered(P_pred, p)
-            return P, (gain, S, P)
-
-        def one_cycle(P, _):
-            return jax.lax.scan(one_step, P, cycle_phase)
-
-        n_events = 16384 if n_events is None else n_events
-        n_cycles = max(2, -(-n_events // cycle_phase.shape[0]))
-        P0 = jnp.asarray(p0, model.F.dtype) * jnp.eye(n, dtype=model.F.dtype)
-        _, (gains, Ss, Ps) = jax.lax.scan(one_cycle, P0, None, length=n_cycles)
-        gain, S, P, prev = gains[-1], Ss[-1], Ps[-1], gains[n_cycles // 2]
-    change = jnp.max(jnp.abs(gain - prev)) / jnp.maximum(jnp.max(jnp.abs(gain)), 1e-30)
-    return SteadyStateGains(
-        jnp.zeros((n_phase, n), model.F.dtype).at[cycle_phase].set(gain),
-        jnp.zeros((n_phase,), model.F.dtype).at[cycle_phase].set(S),
-        jnp.zeros((n_phase, n, n), model.F.dtype).at[cycle_phase].set(P),
-        change)
-
-
-def _doubling(model: ObserverModel, p, n_doublings: int):
-    """Steady prediction covariance of a time-invariant model by the structure-preserving
-    doubling algorithm (Chu, Fan & Lin 2005): after ``j`` doublings ``X`` equals ``2^j``
-    steps of the Riccati recursion from ``P- = Q``. Returns ``(X, X one doubling earlier)``.
-    """
-    F, H = model.F[p], model.H[p]
-    n = F.shape[0]
-    eye = jnp.eye(n, dtype=F.dtype)
-
-    def step(carry, _):
-        A, G, X = carry
-        W = eye + G @ X
-        WA, WG = jnp.linalg.solve(W, A), jnp.linalg.solve(W, G)
-        A, G, X = A @ WA, symmetrize(G + A @ WG @ A.T), symmetrize(X + A.T @ X @ WA)
-        return (A, G, X), X
-
-    init = (F.T, jnp.outer(H, H) / model.R, model.Q)
-    _, Xs = jax.lax.scan(step, init, None, length=n_doublings + 1)
-    return Xs[-1], Xs[-2]
-
-
-def steady_state_filter(model: ObserverModel, gains: SteadyStateGains, afr_sensor, phase,
-                        init_mean, *, gate_chi2=0.0, gate_reset_events=4, gate_window=4,
-                        unroll: int = 1) -> FilterResult:
-    """Filter with fixed (steady-state) gains: a mean-only recursion for long logs.
-
-    ``m = F m; v = y - H m; m += K[p] v`` with the gate on ``v^2 / S[p]`` (no covariance
-    inflation on a reset: the gains are fixed). Same result type as :func:`kalman_filter`;
-    ``cov`` holds the steady covariance's diagonal of each event's phase, shape
-    (n_events, n_state).
-
-    **Arguments:** ``gains``: :func:`steady_state_gains` of ``model``; ``afr_sensor``: shape
-    (n_events,) for one log or (n_logs, n_events) for many (then vectorised over the logs,
-    and every result field has a leading n_logs axis); ``init_mean``: shape (n_state,) or
-    (n_logs, n_state); the rest as :func:`kalman_filter`.
-    """
-    dtype = model.F.dtype
-    y = _as_dtype(afr_sensor, dtype)
-    batched = y.ndim == 2
-    y = y.T if batched else y  # (n_events, *b)
-    batch = y.shape[1:]
-    n = model.F.shape[-1]
-    mean0 = _logs_last(_as_dtype(init_mean, dtype), 1)
-    mean0 = jnp.broadcast_to(_ex(mean0, 1 + len(batch) - mean0.ndim), (n,) + batch)
-    phase = jnp.asarray(phase, jnp.int32)
-    valid = jnp.isfinite(y)
-
-    def step(carry, xs):
-        mean, burst, n_rej = carry
-        y_k, ok, p = xs
-        m_pred = _mv(model.F[p], mean)
-        v = y_k - _vdot(model.H[p], m_pred)
-        accepted, rejected, _, burst = _gate(ok, v, gains.innovation_var[p], gate_chi2, burst,
-                                             gate_reset_events, gate_window)
-        mean = m_pred + jnp.where(accepted, v, 0.0) * _ex(gains.gain[p], len(batch))
-        return (mean, burst, n_rej + rejected.astype(jnp.int32)), (
-            mean, jnp.where(ok, v, jnp.nan), accepted)
-
-    zeros = jnp.zeros(batch, jnp.int32)
-    (mean, _, n_rej), (means, v, accepted) = jax.lax.scan(
-        step, (mean0, (zeros, zeros), zeros), (jnp.where(valid, y, 0.0), valid, phase),
-        unroll=unroll)
-    S = jnp.broadcast_to(_ex(gains.innovation_var[phase], len(batch)), y.shape)
-    cov_diag = jnp.diagonal(gains.cov, axis1=-2, axis2=-1)[phase]  # (n_events, n)
-    final_cov = gains.cov[phase[-1]]
-    if batched:
-        first = lambda x: jnp.moveaxis(x, -1, 0)
-        n_logs = y.shape[1]
-        return FilterResult(first(means), jnp.broadcast_to(cov_diag, (n_logs,) + cov_diag.shape),
-                            first(v), first(S), first(accepted), n_rej,
-                            FilterInit(first(mean), jnp.broadcast_to(final_cov, (n_logs, n, n))))
-    return FilterResult(means, cov_diag, v, S, accepted, n_rej, FilterInit(mean, final_cov))

@@ -31,11 +31,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ..plant.event_model import EventModelParams
 from ..plant.event_step import history_events
-from ..plant.sensor import lag_coefficients, split_delay
+from ..plant.firing_order import FiringOrder
+from ..plant.sensor import SensorKernel, sensor_kernel
+from ..plant.sensor import sensor_row
 from .kalman import FilterInit, StepResult, filter_step
 from .models import ObserverModel
 
@@ -77,23 +78,28 @@ def initial_known_input_state(obs: KnownInputObserver, afr_level, afr_sensor, n_
                            jnp.ones((n_hist,), dtype))
 
 
-def sensor_row(c, effect_history, phase, delay_events, pole, b0, b1, firing_order,
-               max_delay_events: int):
+def known_input_row(c, effect_history, phase, kernel: SensorKernel, firing_order):
     """The row ``h`` with ``y(k) = pole y(k-1) + h . x`` at an event of phase ``phase``.
+
+    :func:`afrjax.plant.sensor.sensor_row` with ``u(k-m) = sum_j c_j x_cyl(k-m-j) s(k-m-j)``.
 
     **Arguments:** ``c``: shape (n_taps,); ``effect_history``: shape (n_history,), ``s`` of
     the events up to and including this one (newest last); ``phase``: position in the
-    firing order of the cylinder exhausting now (may be traced). **Returns:** shape (n_cyl,).
+    firing order of the cylinder exhausting now (may be traced); ``kernel``: the sensor at
+    this event (scalar fields). **Returns:** shape (n_cyl,).
     """
-    fo = np.asarray(firing_order) - 1
-    n_cyl = len(fo)
-    n_taps = c.shape[-1]
-    i, f = split_delay(delay_events, max_delay_events)
-    w = jnp.stack([b0 * (1.0 - f), b0 * f + b1 * (1.0 - f), b1 * f])  # m = i, i+1, i+2
-    back = (i + jnp.arange(3))[:, None] + jnp.arange(n_taps)[None, :]  # events back from k
-    s = effect_history[effect_history.shape[0] - 1 - back]
-    cyl = jnp.asarray(fo)[jnp.mod(phase - back, n_cyl)]
-    return jnp.zeros((n_cyl,), s.dtype).at[cyl].add(w[:, None] * c[None, :] * s)
+    order = FiringOrder.of(firing_order)
+    cyl_of_phase = jnp.asarray(order.cylinder_of_phase)
+    n_cyl = order.n_cyl
+    j = jnp.arange(c.shape[-1])
+    newest = effect_history.shape[0] - 1
+
+    def row_back(m):  # u(k - m) as a row on x
+        back = m + j  # events back from k
+        cyl = cyl_of_phase[jnp.mod(phase - back, n_cyl)]
+        return jnp.zeros((n_cyl,), effect_history.dtype).at[cyl].add(c * effect_history[newest - back])
+
+    return sensor_row(kernel, row_back)
 
 
 def known_input_step(obs: KnownInputObserver, state: KnownInputState, afr_sensor, effect,
@@ -111,8 +117,10 @@ def known_input_step(obs: KnownInputObserver, state: KnownInputState, afr_sensor
     p = obs.params
     n_cyl = len(firing_order)
     hist = jnp.concatenate([state.effect_history[1:], jnp.asarray(effect, state.effect_history.dtype)[None]])
-    pole, b0, b1 = lag_coefficients(p.time_constant_s, period_s, discretisation)
-    h = sensor_row(p.c, hist, phase, p.delay_events, pole, b0, b1, firing_order, max_delay_events)
+    kernel = sensor_kernel(p.time_constant_s, p.delay_events, period_s,
+                           discretisation=discretisation, max_delay_events=max_delay_events)
+    pole = kernel.pole
+    h = known_input_row(p.c, hist, phase, kernel, firing_order)
     n = n_cyl + 1
     dtype = h.dtype
     F = jnp.eye(n, dtype=dtype).at[n_cyl, :n_cyl].set(h).at[n_cyl, n_cyl].set(pole)

@@ -33,7 +33,8 @@ import jax.numpy as jnp
 
 from ..plant.airflow import event_period_s
 from ..plant.event_model import EventModelParams
-from ..plant.sensor import check_discretisation, lag_coefficients
+from ..plant.firing_order import FiringOrder
+from ..plant.sensor import SensorKernel, check_discretisation, sensor_kernel, sensor_row
 
 MODELS = ("augmented", "paper", "periodic")
 
@@ -90,34 +91,17 @@ def _shift_row(row, power):
     return row[(jnp.arange(n) + power) % n]
 
 
-def _positions(firing_order) -> tuple[int, ...]:
-    """Position in the firing order of each 0-based cylinder index."""
-    fo = tuple(int(c) for c in firing_order)
-    return tuple(fo.index(i + 1) for i in range(len(fo)))
+def _sensor_row(taps, exhausting: int, firing_order: FiringOrder, kernel: SensorKernel):
+    """Row mapping ``X(k-1)`` to the sensor drive at event ``k`` (:func:`~afrjax.plant.sensor.sensor_row`).
 
-
-def _sensor_row(taps, exhausting: int, firing_order, pole, b0, b1, delay_events):
-    """Row mapping ``X(k-1)`` to the sensor drive at event ``k``.
-
-    ``b0 u(k-d) + b1 u(k-d-1)``, ``u(k-m) = taps[cyl(k-m)] A^(1-m) X(k-1)``, with the
-    fractional delay ``d = i + f``: ``u(k-d) = (1-f) u(k-i) + f u(k-i-1)``.
-    ``taps``: shape (n_cyl, n_cyl), folded taps of the mixture at events where each
-    (0-based) cylinder exhausts; ``exhausting``: the cylinder exhausting at event ``k``.
+    ``u(k-m) = taps[cyl(k-m)] A^(1-m) X(k-1)``; ``taps``: shape (n_cyl, n_cyl), folded taps
+    of the mixture at events where each (0-based) cylinder exhausts; ``exhausting``: the
+    cylinder exhausting at event ``k``.
     """
-    fo = jnp.asarray([int(c) - 1 for c in firing_order])
-    n = fo.shape[0]
-    pos = _positions(firing_order)[exhausting]
-    d = jnp.maximum(delay_events, 0.0)
-    i = jnp.floor(d)
-    f = d - i
-    i = i.astype(jnp.int32)
-    weights = (b0 * (1.0 - f), b0 * f + b1 * (1.0 - f), b1 * f)  # for m = i, i+1, i+2
-    row = jnp.zeros(n, taps.dtype)
-    for step, w in enumerate(weights):
-        m = i + step
-        cyl = fo[(pos - m) % n]
-        row = row + w * _shift_row(taps[cyl], 1 - m)
-    return row
+    fo = jnp.asarray(firing_order.cylinder_of_phase)
+    n = firing_order.n_cyl
+    pos = int(firing_order.phase_of_cylinder[exhausting])
+    return sensor_row(kernel, lambda m: _shift_row(taps[fo[(pos - m) % n]], 1 - m))
 
 
 def make_observer_model(params: EventModelParams, period_s, firing_order, *,
@@ -144,8 +128,8 @@ def make_observer_model(params: EventModelParams, period_s, firing_order, *,
     otherwise; ``n_phase = 1``, or ``n_cyl`` for ``"periodic"``.
     """
     check_model(kind)
-    fo = tuple(int(c) for c in firing_order)
-    n_cyl = len(fo)
+    order = FiringOrder.of(firing_order)
+    n_cyl = order.n_cyl
     c = jnp.asarray(params.c)
     dtype = jnp.result_type(c.dtype, jnp.asarray(params.time_constant_s).dtype)
     A = cyclic_shift(n_cyl, dtype)
@@ -161,12 +145,14 @@ def make_observer_model(params: EventModelParams, period_s, firing_order, *,
             raise ValueError(f"c_phase needs one row per cylinder ({n_cyl}), got {taps.shape[0]}")
     else:
         taps = jnp.broadcast_to(fold_taps(c, n_cyl).astype(dtype), (n_cyl, n_cyl))
-    pole, b0, b1 = lag_coefficients(params.time_constant_s, period_s, discretisation)
-    phases = range(n_cyl) if kind == "periodic" else (fo[0] - 1,)
+    kernel = sensor_kernel(params.time_constant_s, params.delay_events, period_s,
+                           discretisation=discretisation, max_delay_events=None)
+    pole = kernel.pole
+    phases = range(n_cyl) if kind == "periodic" else (int(order.cylinder_of_phase[0]),)
     n = n_cyl + 1
     Fs, Hs = [], []
     for exhausting in phases:
-        row = _sensor_row(taps, exhausting, fo, pole, b0, b1, params.delay_events)
+        row = _sensor_row(taps, exhausting, order, kernel)
         F = jnp.zeros((n, n), dtype)
         F = F.at[:n_cyl, :n_cyl].set(A).at[n_cyl, :n_cyl].set(row).at[n_cyl, n_cyl].set(pole)
         Fs.append(F)

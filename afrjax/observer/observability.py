@@ -18,7 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import AfrjaxWarning
-from .models import ObserverModel, _positions
+from ..plant.firing_order import FiringOrder
+from .models import ObserverModel
 
 
 def observability_matrix(model: ObserverModel, cycle_phase, n_cycles: int | None = None):
@@ -64,8 +65,8 @@ def _describe(pattern: np.ndarray, firing_order) -> str:
     signs = " ".join(f"{v:+.2f}" for v in pattern)
     up = [str(i + 1) for i, v in enumerate(pattern) if v > 1e-6]
     down = [str(i + 1) for i, v in enumerate(pattern) if v < -1e-6]
-    fo = [int(c) for c in firing_order]
-    in_order = np.array([pattern[c - 1] for c in fo])
+    fo = FiringOrder.of(firing_order).cylinders
+    in_order = np.asarray(pattern)[FiringOrder(fo).cylinder_of_phase]
     alt = np.array([(-1.0) ** j for j in range(len(fo))])
     tag = ""
     if len(fo) % 2 == 0 and (np.allclose(in_order, alt, atol=1e-6) or np.allclose(in_order, -alt, atol=1e-6)):
@@ -86,10 +87,11 @@ def check_observability(model: ObserverModel, firing_order, n_cyl: int, *, first
 
     **Returns:** :class:`ObservabilityReport`.
     """
-    fo = tuple(int(c) for c in firing_order)
+    order = FiringOrder.of(firing_order)
+    fo = order.cylinders
     first = fo[0] if first_cylinder is None else int(first_cylinder)
-    start = fo.index(first)
-    cycle_cyl = np.array([fo[(start + j) % len(fo)] - 1 for j in range(len(fo))])
+    start = order.phase_of(first)
+    cycle_cyl = order.starting_at(first).cylinder_of_phase
     n_phase = model.F.shape[-3]
     cycle_phase = cycle_cyl % n_phase if n_phase > 1 else np.zeros(1, int)
     O = np.asarray(observability_matrix(model, cycle_phase), dtype=float)
@@ -102,7 +104,7 @@ def check_observability(model: ObserverModel, firing_order, n_cyl: int, *, first
     rank = int(np.sum(s_rel > rtol))
     null = vt[rank:]  # O has at least n rows, so vt is (n, n)
     # state index j at event 0 is the cylinder exhausting at event -j
-    pos = _positions(fo)
+    pos = order.phase_of_cylinder
     patterns = []
     for v in null:
         cyl_part = np.zeros(n_cyl)

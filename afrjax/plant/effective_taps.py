@@ -11,7 +11,6 @@ and fits them; ``per_phase=True`` fits one set per exhaust phase (the paper's RL
 """
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import jax
@@ -20,7 +19,8 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from .airflow import event_period_s
-from .engine import _simulate_plant, engine_grid, engine_params
+from .sensor import delay_weights, sensor_kernel
+from .engine import simulate_plant, engine_grid, engine_params
 
 
 class TapFit(NamedTuple):
@@ -53,15 +53,18 @@ def fit_event_taps(afr_events, afr_sensor, *, time_constant_s: float, period_s: 
     """
     L = np.asarray(afr_events, dtype=float)
     y = np.asarray(afr_sensor, dtype=float)
-    alpha = math.exp(-period_s / time_constant_s)
-    i_d = int(math.floor(delay_events))
-    f = delay_events - i_d
+    kernel = sensor_kernel(time_constant_s, delay_events, period_s, discretisation="zoh",
+                           max_delay_events=None)
+    alpha, i_d = float(kernel.pole), int(kernel.shift)
+    weights = [float(w) / (1.0 - alpha) for w in delay_weights(kernel.frac, kernel.b0, kernel.b1)]
     first = max(skip_events, i_d + n_taps + 2)
     k = np.arange(first, len(y))
     if len(k) < n_taps * (n_cyl if per_phase else 1) + 1:
         raise ValueError(f"too few events ({len(y)}) to fit {n_taps} taps")
+    # r(k) = u(k-d-1) = sum_m w_m u(k-i-m) / (1 - alpha), u(k) = sum_j c_j L_ev(k-j+1)
     r = (y[k] - alpha * y[k - 1]) / (1.0 - alpha)
-    X = np.stack([(1.0 - f) * L[k - i_d - j] + f * L[k - i_d - j - 1] for j in range(1, n_taps + 1)], axis=1)
+    X = np.stack([sum(w * L[k - i_d - m - j + 1] for m, w in enumerate(weights))
+                  for j in range(1, n_taps + 1)], axis=1)
     if not per_phase:
         c, *_ = np.linalg.lstsq(X, r, rcond=None)
         res = r - X @ c
@@ -105,7 +108,7 @@ def effective_taps(cfg: DictConfig, *, n_taps: int = 6, n_cycles: int = 300,
     dtype = jnp.result_type(float)
     ivo = jax.random.uniform(key_ivo, (n_cycles, n_cyl), dtype, ident.ivo_min_deg, ident.ivo_max_deg)
     fuel = jnp.full((n_cycles, n_cyl), cfg.engine.fuel_mg, dtype)
-    trace = _simulate_plant(params, ivo, fuel, jnp.full((n_cycles,), speed, dtype), key_sim, grid=grid)
+    trace = simulate_plant(params, ivo, fuel, jnp.full((n_cycles,), speed, dtype), key_sim, grid=grid)
     Ts = float(event_period_s(speed, n_cyl))
     return fit_event_taps(np.asarray(trace.afr_cylinder), np.asarray(trace.afr_sensor_clean),
                           time_constant_s=float(params.sensor_time_constant_s), period_s=Ts,

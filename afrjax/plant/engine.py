@@ -26,6 +26,7 @@ from .engine_model import (CycleInputs, EngineGrid, EngineParams, EngineState, E
                            StepTrace, WindowOutput, cycle_air_fuel, engine_window,
                            history_cycles_for, initial_engine_state, make_cycle_inputs,
                            pulse_tables, sensor_reading, simulate_engine, window_rows)
+from .firing_order import FiringOrder
 from .pulses import PulseShape
 
 __all__ = [
@@ -33,7 +34,7 @@ __all__ = [
     "WindowOutput", "cycle_air_fuel", "engine_grid", "engine_params", "engine_window",
     "history_cycles_for", "initial_engine_state", "make_cycle_inputs", "pulse_tables",
     "scenario_cycles", "sensor_delay_s", "sensor_reading", "simulate_engine",
-    "simulate_engine_plant", "window_rows",
+    "simulate_engine_plant", "simulate_plant", "window_rows",
 ]
 
 
@@ -97,9 +98,8 @@ def scenario_cycles(firing_order, cylinder, ivo_duration_deg, fuel_mg, speed_rpm
         raise AfrjaxError("the reference engine needs at least one event")
     if int(cylinder[0]) not in fo:
         raise AfrjaxError(f"event 0: cylinder {cylinder[0]} is not in the firing order {fo}")
-    start = fo.index(int(cylinder[0]))
-    fo = fo[start:] + fo[:start]
-    expected = np.asarray(fo)[np.arange(n) % n_cyl]
+    fo = list(FiringOrder(fo).starting_at(int(cylinder[0])).cylinders)
+    expected = FiringOrder(fo).cylinder_at(np.arange(n))
     bad = np.flatnonzero(cylinder != expected)
     if bad.size:
         k = int(bad[0])
@@ -119,7 +119,13 @@ def scenario_cycles(firing_order, cylinder, ivo_duration_deg, fuel_mg, speed_rpm
 
 
 @functools.partial(jax.jit, static_argnames=("grid",))
-def _simulate_plant(params: EngineParams, ivo, fuel, speed, key, *, grid: EngineGrid) -> EngineTrace:
+def simulate_plant(params: EngineParams, ivo, fuel, speed, key, *, grid: EngineGrid) -> EngineTrace:
+    """The reference engine on per-cycle commands (jit-compiled, ``grid`` static).
+
+    **Arguments:** ``ivo``, ``fuel``: shape (n_cycles, n_cyl), phase order [deg CA], [mg];
+    ``speed``: shape (n_cycles,) [rpm]; ``key``: PRNG key, split into the charge scatter's
+    and the sensor noise's. **Returns:** :class:`~afrjax.plant.engine_model.EngineTrace`.
+    """
     key_scatter, key_noise = jax.random.split(key)
     inputs = make_cycle_inputs(params, ivo, fuel, speed, key=key_scatter, firing_order=grid.firing_order)
     return simulate_engine(params, inputs, key=key_noise, grid=grid)
@@ -149,6 +155,6 @@ def simulate_engine_plant(cfg: DictConfig, scenario, key: jax.Array) -> tuple[np
     if fo != grid.firing_order:
         grid = EngineGrid(fo, grid.crank_step_deg, grid.history_cycles, grid.warmup_cycles, grid.unroll)
     dtype = jnp.result_type(float)
-    trace = _simulate_plant(engine_params(cfg, dtype), jnp.asarray(ivo, dtype), jnp.asarray(fuel, dtype),
+    trace = simulate_plant(engine_params(cfg, dtype), jnp.asarray(ivo, dtype), jnp.asarray(fuel, dtype),
                             jnp.asarray(speed, dtype), key, grid=grid)
     return (np.asarray(trace.afr_cylinder, dtype=float)[:n], np.asarray(trace.afr_sensor, dtype=float)[:n])

@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import airflow as _airflow
+from .firing_order import FiringOrder
 from .pulses import PulseShape, pulse_cdf
 
 #: Cycle offsets whose pulses can reach a cycle's window (pulse angles within
@@ -206,7 +207,7 @@ def cycle_air_fuel(params: EngineParams, ivo_duration_deg, fuel_mg, speed_rpm, s
 
     **Returns:** :class:`CycleInputs` of the same leading shape.
     """
-    cyl = np.asarray(firing_order) - 1
+    cyl = FiringOrder.of(firing_order).cylinder_of_phase
     n_cyl = len(cyl)
     ivo = jnp.asarray(ivo_duration_deg)
     speed = jnp.asarray(speed_rpm)[..., None]
@@ -226,7 +227,7 @@ def pulse_tables(params: EngineParams, grid: EngineGrid, dtype):
     """
     n_cyl = grid.n_cyl
     ev_deg = 720.0 / n_cyl
-    runner = params.runner_delay_deg[np.asarray(grid.firing_order) - 1]  # phase order
+    runner = params.runner_delay_deg[FiringOrder(grid.firing_order).cylinder_of_phase]  # phase order
     edges = grid.crank_step_deg * jnp.arange(grid.steps_per_cycle + 1, dtype=dtype)
     bdc = (720.0 * jnp.asarray(_OFFSETS, dtype)[:, None] + ev_deg * jnp.arange(n_cyl, dtype=dtype)
            - params.sample_phase_deg)  # (n_off, n_cyl), window-relative

@@ -22,7 +22,8 @@ import jax.numpy as jnp
 
 from . import airflow as _airflow
 from .mixing import taps_response
-from .sensor import check_discretisation, delay_response, lag_coefficients, lag_response, split_delay
+from .sensor import (check_discretisation, delay_response, delayed_lag, lag_coefficients, lag_response,
+                     sensor_kernel, split_delay)
 
 
 class EventModelParams(NamedTuple):
@@ -123,10 +124,7 @@ def periodic_taps(c, n_cyl: int):
 
 def periodic_delay(delay_events, n_cyl: int, dtype):
     """The fractional delay ``(1-f) z^-i + f z^-(i+1)`` folded over one period. Shape (n_cyl,)."""
-    d = jnp.maximum(jnp.asarray(delay_events, dtype), 0.0)
-    i = jnp.floor(d)
-    f = d - i
-    i = i.astype(jnp.int32)
+    i, f = split_delay(jnp.asarray(delay_events, dtype), None)
     phase = jnp.arange(n_cyl)
     return (1.0 - f) * (phase == i % n_cyl) + f * (phase == (i + 1) % n_cyl)
 
@@ -218,29 +216,15 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
     # Mixture at events -(n_pad - n_taps + 1) .. n-1.
     mix_ext = sum(params.c[j] * ext[n_taps - 1 - j: ext.shape[0] - j] for j in range(n_taps))
     offset = n_pad - n_taps + 1  # index of event 0 in mix_ext
-    di, frac = split_delay(params.delay_events, max_delay_events)
-    k = jnp.arange(n)
-
-    def delayed(shift):  # u(k - di - shift), u at negative events from the history
-        return mix_ext[offset + k - di - shift]
-
-    u0 = (1.0 - frac) * delayed(0) + frac * delayed(1)  # u(k - d)
-    u1 = (1.0 - frac) * delayed(1) + frac * delayed(2)  # u(k - d - 1)
     period_s = _airflow.event_period_s(inputs.speed_rpm, n_cyl)
-    pole, b0, b1 = lag_coefficients(params.time_constant_s, period_s, discretisation)
-    drive = b0 * u0 + b1 * u1
-
+    kernel = sensor_kernel(params.time_constant_s, params.delay_events, period_s,
+                           discretisation=discretisation, max_delay_events=max_delay_events)
     if isinstance(initial, str):
         ss = periodic_steady_state(params, _first_cycle(inputs, n_cyl),
                                    discretisation=discretisation)
         y_init = ss.afr_sensor[n_cyl - 1]  # event -1 has phase n_cyl - 1
     else:
         y_init = jnp.asarray(initial, dtype)
-
-    def step(y_prev, xs):
-        p, d = xs
-        y = p * y_prev + d
-        return y, y
-
-    _, sensor = jax.lax.scan(step, y_init.astype(dtype), (jnp.broadcast_to(pole, (n,)), drive))
+    # u at negative events comes from the history
+    sensor = delayed_lag(kernel, mix_ext, offset, y_init.astype(dtype))
     return EventTrace(afr, mix_ext[offset:], sensor)

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from .airflow import event_period_s
 from .event_model import EventInputs, EventModelParams, periodic_steady_state
-from .sensor import check_discretisation, lag_coefficients, split_delay
+from .sensor import check_discretisation, delayed_drive, sensor_kernel
 
 
 class EventState(NamedTuple):
@@ -82,11 +82,9 @@ def event_step(params: EventModelParams, state: EventState, afr_cylinder, speed_
     def mix(m):  # u(k - m) = sum_j c_j L(k - m - j); hist[-1] = L(k)
         return jnp.sum(c * hist[n_hist - 1 - m - j])
 
-    i, f = split_delay(params.delay_events, max_delay_events)
-    u_i, u_i1, u_i2 = mix(i), mix(i + 1), mix(i + 2)
-    pole, b0, b1 = lag_coefficients(params.time_constant_s, event_period_s(speed_rpm, n_cyl),
-                                    discretisation)
-    y = pole * state.afr_sensor + b0 * ((1.0 - f) * u_i + f * u_i1) + b1 * ((1.0 - f) * u_i1 + f * u_i2)
+    kernel = sensor_kernel(params.time_constant_s, params.delay_events, event_period_s(speed_rpm, n_cyl),
+                           discretisation=discretisation, max_delay_events=max_delay_events)
+    y = kernel.pole * state.afr_sensor + delayed_drive(kernel, mix)
     return EventState(hist, y), (mix(0), y)
 
 

@@ -15,9 +15,21 @@ Discretisations over exhaust events with period ``Ts``:
 
 A non-integer delay ``d = i + f`` is linear interpolation between integer taps,
 ``u(k - d) = (1 - f) u(k - i) + f u(k - i - 1)``: continuous and differentiable in ``d``.
+
+This module is the one owner of taps -> fractional delay -> lag over events:
+:func:`sensor_kernel` turns the sensor's settings into the per-event quantities
+(:class:`SensorKernel`: pole, numerator, whole and fractional delay), :func:`delayed_drive`
+is the delayed, interpolated input of one event, :func:`delayed_lag` the recursion over a
+sequence, :func:`delay_weights` and :func:`sensor_row` the same drive as weights on the
+inputs ``u(k-i), u(k-i-1), u(k-i-2)`` (the sensor row of an observer model). Every field of
+a kernel broadcasts over events, so settings given per event (a delay in seconds divided by
+each event's period) change only what is passed to :func:`sensor_kernel`.
 """
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
+import jax
 import jax.numpy as jnp
 
 DISCRETISATIONS = ("tustin", "zoh")
@@ -47,18 +59,109 @@ def lag_coefficients(time_constant_s, period_s, discretisation: str):
     return alpha, jnp.zeros_like(alpha), 1.0 - alpha
 
 
-def split_delay(delay_events, max_delay_events: int):
-    """Integer part and fraction of a delay clipped to ``[0, max_delay_events]``."""
-    d = jnp.clip(jnp.asarray(delay_events), 0.0, float(max_delay_events))
+def split_delay(delay_events, max_delay_events: int | None):
+    """Integer part (int32) and fraction of a delay clipped to ``[0, max_delay_events]``
+    (``None``: no upper bound)."""
+    d = jnp.asarray(delay_events)
+    d = jnp.maximum(d, 0.0) if max_delay_events is None else jnp.clip(d, 0.0, float(max_delay_events))
     i = jnp.floor(d)
     return i.astype(jnp.int32), d - i
 
 
+class SensorKernel(NamedTuple):
+    """The sensor per event: ``y(k) = pole y(k-1) + b0 u(k-d) + b1 u(k-d-1)``, ``d = shift + frac``.
+
+    **Fields** (each scalar or shape (n_events,), broadcasting): ``pole``, ``b0``, ``b1``
+    (:func:`lag_coefficients` at the event's period); ``shift``: int32, the whole events of
+    the delay; ``frac``: its fraction in [0, 1).
+    """
+
+    pole: jax.Array
+    b0: jax.Array
+    b1: jax.Array
+    shift: jax.Array
+    frac: jax.Array
+
+
+def sensor_kernel(time_constant_s, delay_events, period_s, *, discretisation: str,
+                  max_delay_events: int | None) -> SensorKernel:
+    """The per-event sensor quantities from its settings.
+
+    **Arguments** (broadcasting over events): ``time_constant_s`` [s]; ``delay_events``
+    [events], clipped to ``[0, max_delay_events]``; ``period_s``: event period(s) ``Ts``
+    [s]; ``discretisation``: static.
+
+    **Returns:** :class:`SensorKernel`.
+    """
+    pole, b0, b1 = lag_coefficients(time_constant_s, period_s, discretisation)
+    shift, frac = split_delay(delay_events, max_delay_events)
+    return SensorKernel(pole, b0, b1, shift, frac)
+
+
+def delayed_drive(kernel: SensorKernel, u_back: Callable):
+    """The lag's input at an event, ``b0 u(k-d) + b1 u(k-d-1)``, the delay interpolated.
+
+    **Arguments:** ``u_back(m)``: ``u(k - m)`` for ``m = shift, shift + 1, shift + 2``.
+    """
+    f = kernel.frac
+    u_i, u_i1, u_i2 = u_back(kernel.shift), u_back(kernel.shift + 1), u_back(kernel.shift + 2)
+    return kernel.b0 * ((1.0 - f) * u_i + f * u_i1) + kernel.b1 * ((1.0 - f) * u_i1 + f * u_i2)
+
+
+def delay_weights(frac, b0, b1):
+    """:func:`delayed_drive` as weights on ``u(k-i), u(k-i-1), u(k-i-2)``:
+    ``(b0 (1-f), b0 f + b1 (1-f), b1 f)`` (plain arithmetic: numpy or JAX)."""
+    return (b0 * (1.0 - frac), b0 * frac + b1 * (1.0 - frac), b1 * frac)
+
+
+def sensor_row(kernel: SensorKernel, row_back: Callable):
+    """The sensor drive as a row on a state: ``sum_m w_m row_back(shift + m)``, ``m = 0, 1, 2``.
+
+    **Arguments:** ``row_back(m)``: the row that gives ``u(k - m)`` from the state (shape
+    (n,)); ``kernel``: scalar fields. **Returns:** shape (n,).
+    """
+    weights = delay_weights(kernel.frac, kernel.b0, kernel.b1)
+    return sum(w * row_back(kernel.shift + m) for m, w in enumerate(weights))
+
+
+def lag_recursion(pole, drive, y_init):
+    """``y(k) = pole(k) y(k-1) + drive(k)`` from ``y(-1) = y_init`` (one ``lax.scan``).
+
+    **Arguments:** ``pole``: scalar or shape (n,); ``drive``: shape (n, ...). **Returns:**
+    shape of ``drive``.
+    """
+    pole = jnp.broadcast_to(pole, drive.shape[:1] + jnp.shape(pole)[1:])
+
+    def step(y_prev, xs):
+        p, d = xs
+        y = p * y_prev + d
+        return y, y
+
+    _, y = jax.lax.scan(step, y_init, (pole, drive))
+    return y
+
+
+def delayed_lag(kernel: SensorKernel, u_ext, offset: int, y_init):
+    """The sensor over a sequence: delay and lag of ``u`` at events ``0 .. n-1``.
+
+    **Arguments:** ``u_ext``: shape (offset + n, ...), ``u`` at events ``-offset .. n-1``
+    (the history before event 0 first; ``offset >= max_delay_events + 2``); ``kernel``:
+    fields scalar or with a leading events axis that broadcasts against ``u_ext[offset:]``
+    (shape (n, 1) for ``u`` of shape (n + offset, n_cols)); ``y_init``: the sensor output
+    at event -1, shape ``u.shape[1:]``.
+
+    **Returns:** shape (n, ...), the sensor output at events ``0 .. n-1``.
+    """
+    n = u_ext.shape[0] - offset
+    k = jnp.arange(n)
+    drive = delayed_drive(kernel, lambda m: u_ext[offset + k - m])
+    return lag_recursion(kernel.pole, drive, y_init)
+
+
 def delay_response(delay_events, z):
     """Fractional-delay transfer function ``(1-f) z^-i + f z^-(i+1)`` at complex ``z``."""
-    d = jnp.maximum(jnp.asarray(delay_events), 0.0)
-    i = jnp.floor(d)
-    f = d - i
+    i, f = split_delay(delay_events, None)
+    i = i.astype(f.dtype)
     z = jnp.asarray(z)
     return ((1.0 - f) + f / z) * z ** (-i)
 
