@@ -25,7 +25,7 @@ from afrjax.control.problem import observer_params
 from afrjax.control.tuning import cost_function, tune_gains
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 from afrjax.observer import FilterInit, cylinder_estimates, filter_step, kalman_filter, make_observer_model
-from afrjax.observer.known_inputs import (KnownInputObserver, initial_known_input_state,
+from afrjax.observer.known_inputs import (KnownInputObserver, known_input_init,
                                           known_input_step)
 from afrjax.plant.airflow import airflow_kg_h, event_period_s
 from afrjax.plant.engine import simulate_plant
@@ -95,7 +95,7 @@ def _known_input_run(obs, y, effect, level):
             state, _ = known_input_step(obs, state, y_c[q], s_c[q], q, TS, firing_order=FO)
         return state, state.filter.mean[:4]
 
-    state = initial_known_input_state(obs, level, y[0], 4)
+    state = known_input_init(obs, level, y[0], 4)
     return jax.lax.scan(cycle, state, (y.reshape(-1, 4), effect.reshape(-1, 4)))[1]
 
 
@@ -106,7 +106,7 @@ def test_known_input_observer_at_base_commands_is_the_augmented_filter():
     obs = KnownInputObserver(ep, 1e-5, 4e-4, 1e-6, 0.7)
     rng = np.random.default_rng(3)
     y = 14.7 + 0.2 * rng.standard_normal(160)
-    state = initial_known_input_state(obs, 14.5, y[0], 4)
+    state = known_input_init(obs, 14.5, y[0], 4)
     ref = kalman_filter(model, y, jnp.zeros(160, jnp.int32), FilterInit(state.filter.mean, state.filter.cov))
     ref_est, _ = cylinder_estimates(ref.mean, jnp.asarray(np.tile(np.asarray(FO) - 1, 40)), FO)
     est = _known_input_run(obs, jnp.asarray(y), jnp.ones(160), 14.5)  # after each cycle
@@ -170,7 +170,7 @@ def test_zero_gains_give_the_open_loop_engine(engine_problem):
     phase = np.asarray(FO) - 1
     ref = simulate_plant(pb.plant_params, jnp.tile(pb.inputs.base_ivo_deg[phase], (n, 1)),
                           jnp.tile(pb.inputs.base_fuel_mg[phase], (n, 1)), jnp.full((n,), 1600.0), key,
-                          grid=pb.settings.grid)
+                          grid=pb.settings.plant.grid)
     np.testing.assert_allclose(np.asarray(trace.afr_sensor).reshape(-1), ref.afr_sensor, rtol=1e-13)
     np.testing.assert_allclose(np.asarray(trace.afr_cylinder)[:, phase].reshape(-1), ref.afr_cylinder, rtol=1e-14)
 

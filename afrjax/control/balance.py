@@ -99,7 +99,7 @@ def make_gains(ki, kp=0.0, k_lambda=0.3, dtype=None) -> BalanceGains:
     return BalanceGains(f(ki), f(kp), f(k_lambda))
 
 
-def initial_balance_state(n_cyl: int, dtype=None) -> BalanceState:
+def balance_init(n_cyl: int, dtype=None) -> BalanceState:
     """Zero corrections. **Returns:** :class:`BalanceState`."""
     dtype = dtype if dtype is not None else jnp.result_type(float)
     z = jnp.zeros((n_cyl,), dtype)
@@ -207,16 +207,18 @@ def relative_imbalance(afr):
     return afr / jnp.mean(afr, axis=-1, keepdims=True) - 1.0
 
 
-def balance_update(gains: BalanceGains, limits: BalanceLimits, state: BalanceState, afr_pred,
-                   afr_sensor_mean, target_afr, *, actuator: str, active=True) -> BalanceState:
-    """One controller update (once per cycle).
+def balance_step(gains: BalanceGains, limits: BalanceLimits, state: BalanceState, afr_pred,
+                 afr_sensor_mean, target_afr, *, actuator: str, active=True):
+    """One controller update (once per cycle); the step of the pair :func:`balance_init` /
+    :func:`balance_step`.
 
     **Arguments:** ``afr_pred``: shape (n_cyl,), cylinder order, each cylinder's predicted
     A/F for the next cycle [A/F]; ``afr_sensor_mean``: the mean reading of the cycle [A/F];
     ``target_afr``: the target; ``actuator``: ``"fuel"`` or ``"valve"`` (static);
     ``active``: bool, False keeps the state (control off).
 
-    **Returns:** :class:`BalanceState`.
+    **Returns:** ``(state, state)``: the new :class:`BalanceState` is also the step's
+    output (the corrections for :func:`commands`).
     """
     sign = 1.0 if check_actuator(actuator) == "fuel" else -1.0
     e = relative_imbalance(afr_pred)
@@ -225,7 +227,8 @@ def balance_update(gains: BalanceGains, limits: BalanceLimits, state: BalanceSta
     g = jnp.clip(state.lambda_correction + gains.k_lambda * (afr_sensor_mean / target_afr - 1.0),
                  -limits.lambda_limit, limits.lambda_limit)
     new = BalanceState(u, e, g)
-    return jax.tree_util.tree_map(lambda n, o: jnp.where(active, n, o), new, state)
+    new = jax.tree_util.tree_map(lambda n, o: jnp.where(active, n, o), new, state)
+    return new, new
 
 
 def solve_ivo(target_flow, start_deg, min_deg, max_deg, airflow_coeffs, *, n_steps: int = 4):

@@ -2,8 +2,9 @@
 
 One scan step is one engine cycle ``c`` (``n_cyl`` exhaust events, phase order):
 
-1. **plant**: the reference engine's window of cycle ``c``
-   (:func:`afrjax.plant.engine_model.engine_window`, which needs the air and fuel of cycles
+1. **plant**: one step of the :class:`~afrjax.plant.cycle_plant.CyclePlant` in
+   ``settings.plant`` -- the reference engine's window of cycle ``c``
+   (:func:`afrjax.plant.engine_model.engine_step`, which needs the air and fuel of cycles
    ``c-1, c, c+1``), or ``n_cyl`` steps of the event model
    (:func:`afrjax.plant.event_step.event_step`); the readings get sensor noise.
 2. **observer**: ``n_cyl`` Kalman steps of the known-input observer
@@ -13,7 +14,7 @@ One scan step is one engine cycle ``c`` (``n_cyl`` exhaust events, phase order):
    injector deviations cancel in it). The cyclic observers of :mod:`afrjax.observer.models`
    fold old events onto new ones, which biases them while the commands move (see
    :mod:`afrjax.observer.known_inputs`).
-3. **controller** (:func:`afrjax.control.balance.balance_update`, from ``start_cycle`` on):
+3. **controller** (:func:`afrjax.control.balance.balance_step`, from ``start_cycle`` on):
    each cylinder's base A/F times the effect of the commands already decided for cycle
    ``c+1`` is its predicted A/F; the controller balances those and runs the global lambda
    loop on the cycle's mean reading.
@@ -44,41 +45,36 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from ..observer.known_inputs import (KnownInputObserver, initial_known_input_state,
-                                     known_input_step)
-from ..plant.airflow import air_charge_mg, airflow_kg_h, event_period_s
-from ..plant.engine_model import (EngineGrid, EngineParams, cycle_air_fuel, engine_window,
-                                  initial_engine_state, pulse_tables, sensor_reading)
-from ..plant.event_model import EventInputs, EventModelParams
-from ..plant.event_step import event_step, initial_event_state
+from ..observer.known_inputs import KnownInputObserver, known_input_init, known_input_step
+from ..plant.airflow import airflow_kg_h, event_period_s
+from ..plant.cycle_plant import CyclePlant
+from ..plant.engine_model import EngineCyclePlant
+from ..plant.event_step import EventPlant
 from ..plant.firing_order import FiringOrder
-from .balance import (BalanceGains, BalanceLimits, balance_update, check_actuator, commands,
-                      initial_balance_state)
+from .balance import BalanceGains, BalanceLimits, balance_init, balance_step, check_actuator, commands
 
-PLANTS = ("engine", "event")
+__all__ = ["LoopInputs", "LoopSettings", "LoopTrace", "closed_loop"]
 
 
 @dataclass(frozen=True)
 class LoopSettings:
     """Static settings of a closed loop (hashable, for ``jit``).
 
-    **Fields:** ``plant``: ``"engine"`` or ``"event"``; ``actuator``: ``"fuel"`` or
-    ``"valve"``; ``firing_order``; ``n_cycles``; ``start_cycle``: the first cycle whose
-    readings update the controller (the observer converges before); ``grid``: the engine's
-    :class:`~afrjax.plant.engine_model.EngineGrid`; ``discretisation``: the event plant's;
-    ``observer_discretisation``: the observer's; ``max_delay_events``: the bound of both
-    delays; ``newton_steps``: of the valve's inversion.
+    **Fields:** ``plant``: the :class:`~afrjax.plant.cycle_plant.CyclePlant` (the reference
+    engine :class:`~afrjax.plant.engine_model.EngineCyclePlant` with its grid, or the event
+    model :class:`~afrjax.plant.event_step.EventCyclePlant` with its discretisation);
+    ``actuator``: ``"fuel"`` or ``"valve"``; ``firing_order``; ``n_cycles``;
+    ``start_cycle``: the first cycle whose readings update the controller (the observer
+    converges before); ``observer_discretisation``: the observer's; ``max_delay_events``:
+    the bound of its delay; ``newton_steps``: of the valve's inversion.
     """
 
-    plant: str = "engine"
+    plant: CyclePlant = EngineCyclePlant()
     actuator: str = "fuel"
     firing_order: tuple[int, ...] = (1, 3, 4, 2)
     n_cycles: int = 60
     start_cycle: int = 6
-    grid: EngineGrid = EngineGrid()
-    discretisation: str = "zoh"
     observer_discretisation: str = "zoh"
     max_delay_events: int = 12
     newton_steps: int = 4
@@ -86,14 +82,6 @@ class LoopSettings:
     @property
     def n_cyl(self) -> int:
         return len(self.firing_order)
-
-
-class EventPlant(NamedTuple):
-    """The event model as a plant: ``params`` (:class:`~afrjax.plant.event_model.
-    EventModelParams`, injector deviations folded into ``K``) and ``noise_std`` [A/F]."""
-
-    params: EventModelParams
-    noise_std: jax.Array
 
 
 class LoopInputs(NamedTuple):
@@ -156,8 +144,9 @@ def closed_loop(plant_params, observer: KnownInputObserver, gains: BalanceGains,
     """Run plant, observer and controller for ``settings.n_cycles`` cycles.
 
     **Arguments:**
-    - ``plant_params``: :class:`~afrjax.plant.engine_model.EngineParams` (``plant="engine"``)
-      or :class:`EventPlant` (``plant="event"``).
+    - ``plant_params``: the parameters of ``settings.plant``:
+      :class:`~afrjax.plant.engine_model.EngineParams` (the engine) or
+      :class:`~afrjax.plant.event_step.EventPlant` (the event model).
     - ``observer``: :class:`~afrjax.observer.known_inputs.KnownInputObserver` (identified
       or effective taps, sensor lag and delay; noise settings).
     - ``gains``: :class:`~afrjax.control.balance.BalanceGains`; ``limits``:
@@ -168,17 +157,17 @@ def closed_loop(plant_params, observer: KnownInputObserver, gains: BalanceGains,
 
     **Returns:** :class:`LoopTrace`.
     """
-    if settings.plant not in PLANTS:
-        raise ValueError(f"plant must be one of {PLANTS}, got {settings.plant!r}")
+    plant = settings.plant
     actuator = check_actuator(settings.actuator)
     fo = settings.firing_order
+    if tuple(plant.firing_order) != tuple(fo):
+        raise ValueError(f"the plant's firing order {plant.firing_order} is not the loop's {fo}")
     n_cyl, n_cycles = settings.n_cyl, settings.n_cycles
     to_phase = FiringOrder(fo).cylinder_of_phase  # x_phase = x_cyl[to_phase]
     to_cyl = FiringOrder(fo).phase_of_cylinder  # x_cyl = x_phase[to_cyl]
     dtype = inputs.base_fuel_mg.dtype
     coeffs = inputs.airflow_coeffs
     speed = inputs.speed_rpm
-    engine = settings.plant == "engine"
 
     key_scatter, key_noise = jax.random.split(key)
     eps = jax.random.normal(key_scatter, (n_cycles, n_cyl), dtype=jnp.float32)
@@ -187,13 +176,7 @@ def closed_loop(plant_params, observer: KnownInputObserver, gains: BalanceGains,
 
     def actual(cmd: _Cmd, eps_c):
         """Air and fuel of a cycle (phase order); ``eps_c`` = 0: without the scatter."""
-        ivo, fuel = cmd.ivo[to_phase], cmd.fuel[to_phase]
-        if engine:
-            cyc = cycle_air_fuel(plant_params, ivo, fuel, speed, eps_c, firing_order=fo)
-            return cyc.air_mg, cyc.fuel_mg
-        p = plant_params.params
-        air = air_charge_mg(ivo, p.K[to_phase], p.airflow_coeffs, speed, p.airflow_speed_rpm, n_cyl)
-        return air, fuel
+        return plant.charge(plant_params, cmd.ivo[to_phase], cmd.fuel[to_phase], speed, eps_c)
 
     nominal = lambda cmd: airflow_kg_h(cmd.ivo, coeffs) / cmd.fuel  # A/F up to K, injectors
 
@@ -202,46 +185,19 @@ def closed_loop(plant_params, observer: KnownInputObserver, gains: BalanceGains,
                 zeros, jnp.zeros((), dtype))
     air0, fuel0 = actual(base, eps[0])
     air1, fuel1 = actual(base, eps[1])
-    if engine:
-        grid = settings.grid
-        table = pulse_tables(plant_params, grid, dtype)
-        N, S = grid.steps_per_cycle, grid.steps_per_event
-        dt = grid.crank_step_deg / (6.0 * speed)
-        window = lambda st, tot, fu: engine_window(plant_params, table, st, tot, fu, dt, grid=grid)[0]
-        state0 = initial_engine_state(plant_params, air0 + fuel0, fuel0, speed, grid=grid)
-        tot_w, fuel_w = jnp.tile(air0 + fuel0, 3), jnp.tile(fuel0, 3)
-        state0 = jax.lax.fori_loop(0, grid.warmup_cycles, lambda _, st: window(st, tot_w, fuel_w), state0)
-    else:
-        p = plant_params.params
-        cyc = EventInputs(jnp.asarray(to_phase, jnp.int32), base.ivo[to_phase], base.fuel[to_phase],
-                          jnp.full((n_cyl,), speed, dtype))
-        state0 = initial_event_state(p, cyc, discretisation=settings.discretisation,
-                                     max_delay_events=settings.max_delay_events)
+    state0 = plant.init(plant_params, base.ivo[to_phase], base.fuel[to_phase], speed, eps[0])
     Ts = event_period_s(speed, n_cyl)
-    obs_init = lambda level, y0: initial_known_input_state(
+    obs_init = lambda level, y0: known_input_init(
         observer, level, y0, n_cyl, max_delay_events=settings.max_delay_events)
     obs0 = obs_init(jnp.zeros((), dtype), jnp.zeros((), dtype))
     carry0 = (state0, _stack(base, base, base), jnp.stack([air0, air0, air1]),
-              jnp.stack([fuel0, fuel0, fuel1]), obs0, initial_balance_state(n_cyl, dtype),
-              jnp.zeros((), dtype))
+              jnp.stack([fuel0, fuel0, fuel1]), obs0, balance_init(n_cyl, dtype))
 
     def cycle(carry, xs):
-        plant_state, cmds, air3, fuel3, obs, ctrl, t = carry
+        plant_state, cmds, air3, fuel3, obs, ctrl = carry
         c, eps_next, noise_c = xs
         # 1. the plant
-        if engine:
-            plant_state, out = engine_window(plant_params, table, plant_state,
-                                             (air3 + fuel3).reshape(-1), fuel3.reshape(-1), dt, grid=grid)
-            time_s = t + S * dt * jnp.arange(n_cyl, dtype=dtype)
-            y = sensor_reading(plant_params, out.afr_sensor_clean, time_s, noise_c)
-            t = t + N * dt
-        else:
-            L = air3[1] / fuel3[1]
-            step = lambda st, L_q: event_step(plant_params.params, st, L_q, speed,
-                                              discretisation=settings.discretisation,
-                                              max_delay_events=settings.max_delay_events)
-            plant_state, (_, clean) = jax.lax.scan(step, plant_state, L)
-            y = clean + plant_params.noise_std * noise_c.astype(dtype)
+        plant_state, y = plant.step(plant_params, plant_state, air3, fuel3, speed, noise_c)
         # 2. the observer, one event at a time, told what the commands did
         _, now, nxt = (jax.tree_util.tree_map(lambda x: x[i], cmds) for i in range(3))
         effect = lambda cmd: nominal(cmd) / nominal(base)  # cylinder order
@@ -261,8 +217,8 @@ def closed_loop(plant_params, observer: KnownInputObserver, gains: BalanceGains,
         est = x_base * effect(now)
         # 3. the controller, on the prediction for the cycle already decided
         pred = x_base * effect(nxt)
-        ctrl = balance_update(gains, limits, ctrl, pred, level, inputs.target_afr,
-                              actuator=actuator, active=c >= settings.start_cycle)
+        ctrl, _ = balance_step(gains, limits, ctrl, pred, level, inputs.target_afr,
+                               actuator=actuator, active=c >= settings.start_cycle)
         # 4. the commands of cycle c + 2
         ivo, fuel = commands(ctrl, base.ivo, base.fuel, actuator=actuator, airflow_coeffs=coeffs,
                              ivo_prev_deg=nxt.ivo, min_deg=inputs.min_deg, max_deg=inputs.max_deg,
@@ -277,7 +233,7 @@ def closed_loop(plant_params, observer: KnownInputObserver, gains: BalanceGains,
             ivo_duration_deg=now.ivo, fuel_mg=now.fuel)
         cmds = _stack(now, nxt, new)
         carry = (plant_state, cmds, jnp.stack([air3[1], air3[2], air_n]),
-                 jnp.stack([fuel3[1], fuel3[2], fuel_n]), obs, ctrl, t)
+                 jnp.stack([fuel3[1], fuel3[2], fuel_n]), obs, ctrl)
         return carry, record
 
     xs = (jnp.arange(n_cycles), eps[2:], noise)

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from omegaconf import DictConfig
 
+from ..plant.event_step import EventPlant
 from .problem import BalanceProblem, run_batch
 
 
@@ -104,7 +105,7 @@ def engine_batch(problem: BalanceProblem, engines: EngineSet):
     dtype = jnp.result_type(float)
     K = jnp.asarray(engines.K, dtype)
     dev = jnp.asarray(engines.injector_deviation, dtype)
-    if problem.settings.plant == "engine":
+    if not isinstance(p, EventPlant):  # the reference engine
         none = jax.tree_util.tree_map(lambda _: None, p)
         return p._replace(K=K, injector_deviation=dev), none._replace(K=0, injector_deviation=0)
     K_eff = (1.0 + K) / (1.0 + dev) - 1.0  # the event model has no injectors: fold into K

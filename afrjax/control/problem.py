@@ -34,8 +34,9 @@ from ..plant.airflow import air_charge_mg
 from ..plant.event_model import make_params
 from .balance import (BalanceGains, BalanceLimits, ValveSides, fuel_limits, make_gains,
                       valve_limits, valve_sides)
-from ..plant.engine_model import EngineGrid
-from .closed_loop import EventPlant, LoopInputs, LoopSettings, LoopTrace, closed_loop
+from ..plant.engine_model import EngineCyclePlant
+from ..plant.event_step import EventCyclePlant, EventPlant
+from .closed_loop import LoopInputs, LoopSettings, LoopTrace, closed_loop
 
 
 class BalanceProblem(NamedTuple):
@@ -142,10 +143,13 @@ def balance_problem(cfg: DictConfig, params=None, *, n_cycles: int | None = None
 
         plant = EventPlant(true_params(cfg), f(cfg.sensor.noise_std))
         grid = None
-    settings = LoopSettings(plant=cfg.plant, actuator=k.actuator, firing_order=fo,
+    if grid is not None:
+        cycle_plant = EngineCyclePlant(grid)
+    else:
+        cycle_plant = EventCyclePlant(fo, cfg.sensor.discretisation, int(cfg.sensor.max_delay_events))
+    settings = LoopSettings(plant=cycle_plant, actuator=k.actuator, firing_order=fo,
                             n_cycles=int(n_cycles or k.n_cycles), start_cycle=int(k.start_cycle),
-                            grid=grid if grid is not None else EngineGrid(fo),
-                            discretisation=cfg.sensor.discretisation, observer_discretisation=disc,
+                            observer_discretisation=disc,
                             max_delay_events=int(cfg.sensor.max_delay_events),
                             newton_steps=int(k.newton_steps))
     gains = make_gains(k.ki, k.kp, k.k_lambda, dtype)

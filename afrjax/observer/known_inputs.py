@@ -65,7 +65,7 @@ class KnownInputState(NamedTuple):
     effect_history: jax.Array
 
 
-def initial_known_input_state(obs: KnownInputObserver, afr_level, afr_sensor, n_cyl: int, *,
+def known_input_init(obs: KnownInputObserver, afr_level, afr_sensor, n_cyl: int, *,
                               max_delay_events: int = 12) -> KnownInputState:
     """Every cylinder at ``afr_level``, the sensor state at ``afr_sensor``, ``s = 1`` before.
 

@@ -22,17 +22,17 @@ from omegaconf import DictConfig
 
 from ..errors import AfrjaxError
 from .airflow import event_period_s
-from .engine_model import (CycleInputs, EngineGrid, EngineParams, EngineState, EngineTrace,
-                           StepTrace, WindowOutput, cycle_air_fuel, engine_window,
-                           history_cycles_for, initial_engine_state, make_cycle_inputs,
-                           pulse_tables, sensor_reading, simulate_engine, window_rows)
+from .engine_model import (CycleInputs, EngineCyclePlant, EngineGrid, EngineParams, EngineState,
+                           EngineTrace, StepTrace, WindowOutput, cycle_air_fuel, engine_init,
+                           engine_step, history_cycles_for, make_cycle_inputs, pulse_tables,
+                           sensor_reading, simulate_engine, window_rows)
 from .firing_order import FiringOrder
 from .pulses import PulseShape
 
 __all__ = [
-    "CycleInputs", "EngineGrid", "EngineParams", "EngineState", "EngineTrace", "StepTrace",
-    "WindowOutput", "cycle_air_fuel", "engine_grid", "engine_params", "engine_window",
-    "history_cycles_for", "initial_engine_state", "make_cycle_inputs", "pulse_tables",
+    "CycleInputs", "EngineCyclePlant", "EngineGrid", "EngineParams", "EngineState", "EngineTrace",
+    "StepTrace", "WindowOutput", "cycle_air_fuel", "engine_grid", "engine_init", "engine_params",
+    "engine_step", "history_cycles_for", "make_cycle_inputs", "pulse_tables",
     "scenario_cycles", "sensor_delay_s", "sensor_reading", "simulate_engine",
     "simulate_engine_plant", "simulate_plant", "window_rows",
 ]

@@ -22,12 +22,14 @@ of ``crank_step_deg`` (:func:`simulate_engine`):
 
 Structure: one ``lax.scan`` over engine cycles (720 deg CA windows that start at the first
 sample instant of the cycle), and inside it one ``lax.scan`` over the crank-angle steps of
-the junction. One window is the reusable step :func:`engine_window` (state
+the junction. One window is the reusable step :func:`engine_step` (state
 :class:`EngineState` in, the inputs of cycles ``c-1, c, c+1`` in, the window's samples out),
 so a closed loop (:mod:`afrjax.control`) can decide the inputs window by window. The pulse tables, the delay's interpolation indices and the sensor's
 per-event kernel are computed per cycle, vectorised; the step scan only carries the two
 junction masses. The simulation starts with ``warmup_cycles`` unlogged cycles on the first
-cycle's inputs, so the log starts (approximately) in periodic steady state.
+cycle's inputs (:func:`engine_init`), so the log starts (approximately) in periodic steady
+state. :func:`engine_init` and :func:`engine_step` are the plant's init/step pair
+(:class:`EngineCyclePlant` is the cycle-plant protocol over them, as the closed loop runs it).
 
 Exhaust phase ``p`` (0..n_cyl-1) is cylinder ``firing_order[p]``; event ``k`` is phase
 ``k % n_cyl`` of cycle ``k // n_cyl``; its exhaust BDC lies ``k * 720 / n_cyl`` deg CA after
@@ -288,14 +290,18 @@ class WindowOutput(NamedTuple):
     steps: tuple | None
 
 
-def initial_engine_state(params: EngineParams, total_mg, fuel_mg, speed_rpm, *,
-                         grid: EngineGrid) -> EngineState:
-    """The junction filled with one cycle's mean flow and composition, history flat.
+def engine_init(params: EngineParams, table, total_mg, fuel_mg, speed_rpm, *,
+                grid: EngineGrid) -> EngineState:
+    """The engine in (approximately) periodic steady state on one cycle's flows.
 
-    **Arguments:** ``total_mg``, ``fuel_mg``: shape (n_cyl,), exhaust mass (air + fuel) and
-    fuel of each phase of that cycle [mg]; ``speed_rpm``: scalar; ``grid``: static.
+    The junction filled with the cycle's mean flow and composition, the history flat, then
+    ``grid.warmup_cycles`` windows of :func:`engine_step` on that cycle repeated.
 
-    **Returns:** :class:`EngineState`.
+    **Arguments:** ``table``: :func:`pulse_tables` of ``params`` and ``grid``;
+    ``total_mg``, ``fuel_mg``: shape (n_cyl,), exhaust mass (air + fuel) and fuel of each
+    phase of that cycle [mg]; ``speed_rpm``: scalar; ``grid``: static.
+
+    **Returns:** :class:`EngineState`, the state at the start of the first logged window.
     """
     H, N = grid.history_cycles, grid.steps_per_cycle
     tau = params.junction_time_constant_s
@@ -305,11 +311,15 @@ def initial_engine_state(params: EngineParams, total_mg, fuel_mg, speed_rpm, *,
     L0 = (M0 - F0) / F0
     dtype = jnp.result_type(total_mg)
     dt0 = grid.crank_step_deg / (6.0 * speed_rpm)
-    return EngineState(M0, F0, L0, L0, jnp.full((H * N,), L0, dtype), jnp.full((H,), dt0, dtype))
+    state = EngineState(M0, F0, L0, L0, jnp.full((H * N,), L0, dtype), jnp.full((H,), dt0, dtype))
+    n_off = len(_OFFSETS)
+    tot_w, fuel_w = jnp.tile(total_mg, n_off), jnp.tile(fuel_mg, n_off)
+    warm = lambda _, st: engine_step(params, table, st, tot_w, fuel_w, dt0, grid=grid)[0]
+    return jax.lax.fori_loop(0, grid.warmup_cycles, warm, state)
 
 
-def engine_window(params: EngineParams, table, state: EngineState, total_mg, fuel_mg, dt_s, *,
-                  grid: EngineGrid, record_steps: bool = False) -> tuple[EngineState, WindowOutput]:
+def engine_step(params: EngineParams, table, state: EngineState, total_mg, fuel_mg, dt_s, *,
+                grid: EngineGrid, record_steps: bool = False) -> tuple[EngineState, WindowOutput]:
     """One 720 deg CA cycle window of the engine: junction, delay, sensor, samples.
 
     The window of cycle ``c`` starts at the first sample instant of the cycle; the pulses
@@ -383,14 +393,13 @@ def sensor_reading(params: EngineParams, afr_sensor_clean, time_s, noise):
             + params.noise_std * noise)
 
 
-def window_rows(x, before: int = 0):
+def window_rows(x):
     """Per-cycle phase rows -> per-window rows of cycles ``c-1, c, c+1``.
 
-    **Arguments:** ``x``: shape (n_cycles, n_cyl); ``before``: extra leading windows on the
-    first cycle (warm-up). The first cycle is repeated before the start and the last after
-    the end. **Returns:** shape (before + n_cycles, len(_OFFSETS) * n_cyl).
+    **Arguments:** ``x``: shape (n_cycles, n_cyl). The first cycle is repeated before the
+    start and the last after the end. **Returns:** shape (n_cycles, len(_OFFSETS) * n_cyl).
     """
-    x_ext = _extend(x, before + 1, 1)
+    x_ext = _extend(x, 1, 1)
     n_win = x_ext.shape[0] - 2
     return jnp.concatenate([x_ext[o + 1: o + 1 + n_win] for o in _OFFSETS], axis=1)
 
@@ -399,8 +408,8 @@ def simulate_engine(params: EngineParams, inputs: CycleInputs, *, key: jax.Array
                     grid: EngineGrid = EngineGrid(), record_steps: bool = False) -> EngineTrace:
     """Simulate the reference engine over per-cycle inputs.
 
-    A ``lax.scan`` of :func:`engine_window` over the cycles (after ``grid.warmup_cycles``
-    windows on the first cycle's inputs).
+    :func:`engine_init` on the first cycle (with its ``grid.warmup_cycles`` windows), then a
+    ``lax.scan`` of :func:`engine_step` over the cycles.
 
     **Arguments:**
     - ``params``: :class:`EngineParams` (its angles and delays within the bounds that
@@ -414,30 +423,72 @@ def simulate_engine(params: EngineParams, inputs: CycleInputs, *, key: jax.Array
     ``record_steps`` static) and ``vmap`` over params, inputs and keys.
     """
     n_cyl, S, N = grid.n_cyl, grid.steps_per_event, grid.steps_per_cycle
-    W = grid.warmup_cycles
     air, fuel, speed = inputs
     dtype = air.dtype
     total = air + fuel
-    # Windows: W warm-up cycles, then the log; each sees the pulses of cycles c-1, c, c+1.
-    speed_x = _extend(speed, W, 0)
-    dt_x = grid.crank_step_deg / (6.0 * speed_x)
+    # Each window sees the pulses of cycles c-1, c, c+1.
+    dt = grid.crank_step_deg / (6.0 * speed)
     table = pulse_tables(params, grid, dtype)  # (N, 3 n_cyl)
-    state0 = initial_engine_state(params, total[0], fuel[0], speed[0], grid=grid)
+    state0 = engine_init(params, table, total[0], fuel[0], speed[0], grid=grid)
 
     def window(state, xs):
-        tot_c, fuel_c, dt = xs
-        state, out = engine_window(params, table, state, tot_c, fuel_c, dt, grid=grid,
-                                   record_steps=record_steps)
-        return state, out
+        tot_c, fuel_c, dt_c = xs
+        return engine_step(params, table, state, tot_c, fuel_c, dt_c, grid=grid,
+                           record_steps=record_steps)
 
-    _, outs = jax.lax.scan(window, state0, (window_rows(total, W), window_rows(fuel, W), dt_x))
-    sensor, junction = outs.afr_sensor_clean[W:], outs.afr_junction[W:]
+    _, outs = jax.lax.scan(window, state0, (window_rows(total), window_rows(fuel), dt))
+    sensor, junction = outs.afr_sensor_clean, outs.afr_junction
     afr_cyl = (air / fuel).reshape(-1)
-    dt = dt_x[W:]
     starts = jnp.concatenate([jnp.zeros(1, dtype), jnp.cumsum(N * dt)[:-1]])
     time_s = (starts[:, None] + S * dt[:, None] * jnp.arange(n_cyl, dtype=dtype)).reshape(-1)
     clean = sensor.reshape(-1)
     noise = jax.random.normal(key, clean.shape, dtype=jnp.float32)
     reading = sensor_reading(params, clean, time_s, noise)
-    steps = StepTrace(*(x[W:] for x in outs.steps), dt) if record_steps else None
+    steps = StepTrace(*outs.steps, dt) if record_steps else None
     return EngineTrace(afr_cyl, junction.reshape(-1), clean, reading, time_s, steps)
+
+
+class EngineCycleState(NamedTuple):
+    """State of :class:`EngineCyclePlant`: ``engine`` (:class:`EngineState`), ``table``
+    (:func:`pulse_tables`, fixed), ``time_s`` (of the next window's first sample)."""
+
+    engine: EngineState
+    table: jax.Array
+    time_s: jax.Array
+
+
+@dataclass(frozen=True)
+class EngineCyclePlant:
+    """The reference engine as a cycle plant (see :mod:`afrjax.plant.cycle_plant`); params:
+    :class:`EngineParams`. Static and hashable (``grid``: :class:`EngineGrid`)."""
+
+    grid: EngineGrid = EngineGrid()
+
+    @property
+    def firing_order(self) -> tuple[int, ...]:
+        return self.grid.firing_order
+
+    def charge(self, params: EngineParams, ivo_duration_deg, fuel_mg, speed_rpm, scatter):
+        """Air and fuel of one cycle's phases, with the charge scatter ``scatter`` (phase order)."""
+        cyc = cycle_air_fuel(params, ivo_duration_deg, fuel_mg, speed_rpm, scatter,
+                             firing_order=self.grid.firing_order)
+        return cyc.air_mg, cyc.fuel_mg
+
+    def init(self, params: EngineParams, ivo_duration_deg, fuel_mg, speed_rpm, scatter) -> EngineCycleState:
+        """:func:`engine_init` on one cycle's commands (phase order)."""
+        air, fuel = self.charge(params, ivo_duration_deg, fuel_mg, speed_rpm, scatter)
+        table = pulse_tables(params, self.grid, air.dtype)
+        state = engine_init(params, table, air + fuel, fuel, speed_rpm, grid=self.grid)
+        return EngineCycleState(state, table, jnp.zeros((), air.dtype))
+
+    def step(self, params: EngineParams, state: EngineCycleState, air_mg, fuel_mg, speed_rpm, noise):
+        """One window (:func:`engine_step`); ``air_mg``, ``fuel_mg``: shape (3, n_cyl), cycles
+        ``c-1, c, c+1``; ``noise``: shape (n_cyl,). **Returns:** ``(state, readings (n_cyl,))``."""
+        grid = self.grid
+        dt = grid.crank_step_deg / (6.0 * speed_rpm)
+        engine, out = engine_step(params, state.table, state.engine, (air_mg + fuel_mg).reshape(-1),
+                                  fuel_mg.reshape(-1), dt, grid=grid)
+        t = state.time_s
+        time_s = t + grid.steps_per_event * dt * jnp.arange(grid.n_cyl, dtype=t.dtype)
+        y = sensor_reading(params, out.afr_sensor_clean, time_s, noise)
+        return EngineCycleState(engine, state.table, t + grid.steps_per_cycle * dt), y
