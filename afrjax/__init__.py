@@ -13,7 +13,7 @@ loads its subpackage on first use):
   :func:`estimation_errors`, :func:`check_observability`;
 - identification: :func:`identify`, :func:`identify_many`, :func:`identify_log`,
   :func:`identify_sensor_step`, :func:`identify_c_phase`, :func:`run_de`;
-- control: :func:`balance_problem`, :func:`run_balance`, :func:`closed_loop`;
+- control: :func:`~afrjax.workflows.models.balance_problem_from_config`, :func:`run_balance`, :func:`closed_loop`;
 - parameters files: :class:`IdentifiedParams`, :func:`read_params`, :func:`write_params`;
 - errors: :class:`AfrjaxError`, :class:`AfrjaxWarning`.
 
@@ -41,7 +41,7 @@ _LAZY = {
     "identify": "afrjax.identify", "identify_many": "afrjax.identify",
     "identify_log": "afrjax.identify.report", "identify_sensor_step": "afrjax.identify",
     "identify_c_phase": "afrjax.identify", "run_de": "afrjax.identify",
-    "balance_problem": "afrjax.control", "run_balance": "afrjax.control", "closed_loop": "afrjax.control",
+    "balance_problem_from_config": "afrjax.workflows.models", "run_balance": "afrjax.control", "closed_loop": "afrjax.control",
     "IdentifiedParams": "afrjax.paramsfile", "read_params": "afrjax.paramsfile",
     "write_params": "afrjax.paramsfile",
     "AfrjaxError": "afrjax.errors", "AfrjaxWarning": "afrjax.errors",

@@ -28,7 +28,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from afrjax.config import load_config  # noqa: E402
-from afrjax.plant.engine import engine_grid, engine_params, make_cycle_inputs, simulate_engine  # noqa: E402
+from afrjax.plant.engine import make_cycle_inputs, simulate_engine  # noqa: E402
+from afrjax.workflows.models import engine_grid_from_config, engine_params_from_config  # noqa: E402
 
 from .engine_numpy import simulate_numpy  # noqa: E402
 
@@ -44,8 +45,8 @@ def _inputs(params, grid, batch: int, n_cycles: int, seed: int = 0):
 
 
 def _job(cfg, batch: int, n_cycles: int, repeats: int) -> dict:
-    params = engine_params(cfg)
-    grid = engine_grid(cfg, max_speed_rpm=1700.0)
+    params = engine_params_from_config(cfg)
+    grid = engine_grid_from_config(cfg, max_speed_rpm=1700.0)
     inputs, keys = _inputs(params, grid, batch, n_cycles)
     fn = jax.jit(jax.vmap(lambda i, k: simulate_engine(params, i, key=k, grid=grid).afr_sensor_clean))
     t0 = time.perf_counter()

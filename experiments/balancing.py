@@ -16,10 +16,12 @@ import jax
 import numpy as np
 
 from afrjax.config import load_config
-from afrjax.control import (balance_problem, deviations, format_summary, run_balance, run_batch,
-                            summarise, target_afr)
+from afrjax.control import deviations, format_summary, run_balance, run_batch, summarise
 from afrjax.control.diagnosis import diagnosis_study
-from afrjax.control.problem import observer_params, trace_csv
+from afrjax.control.problem import trace_csv
+from afrjax.workflows.models import (balance_problem_from_config as balance_problem,
+                                     diagnosis_settings_from_config, target_afr_from_config as target_afr,
+                                     observer_params_from_config as observer_params)
 from afrjax.control.tuning import cost_function, tune_gains
 from afrjax.observer.estimate import settling_cycles
 from afrjax.report.balance_figures import (balance_figure, diagnosis_figure, settling_figure,
@@ -108,7 +110,7 @@ def body(cfg, run):
     # the imbalance monitor
     d = k.diagnosis
     diag_pb = balance_problem(cfg, observer=observer, n_cycles=d.n_cycles)
-    diag = diagnosis_study(diag_pb, d, k_diag)
+    diag = diagnosis_study(diag_pb, diagnosis_settings_from_config(cfg), k_diag)
     out["diagnosis"] = diag.report
     labels = {k: ("healthy" if k == "healthy" else f"injector fault {k[6:-3]} %") for k in diag.engine_index}
     fig = diagnosis_figure({labels[k]: v for k, v in diag.engine_index.items()}, diag.report["threshold"],

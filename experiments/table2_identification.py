@@ -18,9 +18,9 @@ def body(cfg, run):
     sensor = identify_log(step, cfg, variant="sensor-step")
     model = identify_log(sets, cfg, variant="model", sensor=(sensor.time_constant_s, sensor.delay_events))
     if cfg.plant == "engine":
-        from afrjax.plant.effective_taps import effective_taps
+        from afrjax.workflows.models import effective_taps_from_config
 
-        eff = np.asarray(effective_taps(cfg, n_taps=len(model.c)).c)
+        eff = np.asarray(effective_taps_from_config(cfg, n_taps=len(model.c)).c)
     else:
         eff = np.asarray(cfg.mixing.c)
     spread = model.extra["seed_spread"]

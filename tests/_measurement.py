@@ -88,7 +88,8 @@ def engine_sensor_trace(cfg):
     import jax
 
     from afrjax.data.scenarios import make_scenario, simulate_log
-    from afrjax.plant.engine import engine_grid, engine_params, scenario_cycles
+    from afrjax.plant.engine import scenario_cycles
+    from afrjax.workflows.models import engine_grid_from_config, engine_params_from_config
     from afrjax.plant.engine_model import make_cycle_inputs, simulate_engine
 
     log = simulate_log(cfg)
@@ -96,10 +97,10 @@ def engine_sensor_trace(cfg):
     sc = make_scenario(cfg, key_scenario)
     fo, ivo, fuel, speed = scenario_cycles(cfg.engine.firing_order, sc.cylinder, sc.ivo_duration_deg,
                                            sc.fuel_mg, sc.speed_rpm)
-    params = engine_params(cfg)
+    params = engine_params_from_config(cfg)
     key_scatter, key_noise = jax.random.split(key_plant)
     inputs = make_cycle_inputs(params, ivo, fuel, speed, key=key_scatter, firing_order=fo)
-    tr = simulate_engine(params, inputs, key=key_noise, grid=engine_grid(cfg), record_steps=True)
+    tr = simulate_engine(params, inputs, key=key_noise, grid=engine_grid_from_config(cfg), record_steps=True)
     u = np.asarray(tr.steps.afr_at_sensor)  # (n_cycles, N), at step boundaries 1..N
     dt = np.asarray(tr.steps.dt_s)
     T = float(cfg.reference.sensor_time_constant_s or cfg.sensor.time_constant_s)

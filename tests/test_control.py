@@ -17,11 +17,12 @@ from scipy.optimize import minimize
 
 from afrjax.cli import main
 from afrjax.config import load_config
-from afrjax.control import (balance_problem, deviations, make_gains, project_sum_zero,
+from afrjax.control import (deviations, make_gains, project_sum_zero,
                             run_balance, run_batch, summarise)
 from afrjax.control.diagnosis import (EngineSet, choose_threshold, diagnosis_study, draw_engines,
                                       engine_batch, engine_indices, imbalance_index)
-from afrjax.control.problem import observer_params
+from afrjax.workflows.models import balance_problem_from_config as balance_problem
+from afrjax.workflows.models import diagnosis_settings_from_config, observer_params_from_config as observer_params
 from afrjax.control.tuning import cost_function, tune_gains
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 from afrjax.observer import FilterInit, cylinder_estimates, filter_step, kalman_filter, make_observer_model
@@ -253,7 +254,7 @@ def test_imbalance_index_and_threshold_against_plain_numpy():
 
 def test_diagnosis_separates_faulty_from_healthy_engines_on_held_back_seeds():
     cfg = load_config([*EVENT, "control.diagnosis.n_engines=16", "control.diagnosis.window_cycles=30"])
-    report = diagnosis_study(balance_problem(cfg), cfg.control.diagnosis, jax.random.PRNGKey(3)).report
+    report = diagnosis_study(balance_problem(cfg), diagnosis_settings_from_config(cfg), jax.random.PRNGKey(3)).report
     held = report["held_back"]
     assert report["threshold_from"] == "training seeds" and report["n_held_back_per_group"] == 8
     assert held["healthy"]["false_alarm_rate"] == 0.0

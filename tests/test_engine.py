@@ -16,9 +16,9 @@ from afrjax.config import load_config
 from afrjax.data.eventlog import read_event_log
 from afrjax.data.scenarios import make_scenario, simulate_log
 from afrjax.errors import AfrjaxError
-from afrjax.plant.effective_taps import effective_taps
-from afrjax.plant.engine import (EngineGrid, engine_params, make_cycle_inputs, scenario_cycles,
-                                 simulate_engine, simulate_engine_plant)
+from afrjax.plant.engine import EngineGrid, make_cycle_inputs, scenario_cycles, simulate_engine
+from afrjax.workflows.models import effective_taps_from_config, engine_params_from_config
+from afrjax.workflows.models import simulate_engine_plant_from_config as simulate_engine_plant
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.engine_numpy import pulse_cdf as np_pulse_cdf  # noqa: E402
@@ -32,7 +32,7 @@ KEY = jax.random.PRNGKey(0)
 
 
 def _params(*overrides, dtype=jnp.float64):
-    return engine_params(load_config(["plant=engine", *overrides]), dtype)
+    return engine_params_from_config(load_config(["plant=engine", *overrides]), dtype)
 
 
 def _random_inputs(params, seed=0, speed=None, dtype=jnp.float64):
@@ -181,7 +181,7 @@ def test_sensor_offset_drift_and_noise():
 
 @pytest.fixture(scope="module")
 def tap_fits():
-    fit = lambda *o, **kw: effective_taps(load_config(["plant=engine", *o]), n_cycles=150, **kw)
+    fit = lambda *o, **kw: effective_taps_from_config(load_config(["plant=engine", *o]), n_cycles=150, **kw)
     return {"default": fit(),
             "symmetric": fit("engine.K=[0,0,0,0]", per_phase=True),
             "asymmetric": fit("engine.K=[0,0,0,0]", "reference.runner_delay_deg=[50,20,20,50]", per_phase=True)}

@@ -15,6 +15,7 @@ from filterpy.kalman import KalmanFilter
 from afrjax.cli import main
 from afrjax.config import load_config
 from afrjax.data.eventlog import read_event_log, write_event_log
+from afrjax.workflows.models import observer_settings_from_config
 from afrjax.data.scenarios import simulate_log, true_params
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 from afrjax.observer import (FilterInit, check_observability, constant_segments,
@@ -56,7 +57,7 @@ def identified(cfg, discretisation=None, c_phase=None):
 
 
 def observer_cfg(*overrides):
-    return load_config(list(overrides)).observer
+    return observer_settings_from_config(load_config(list(overrides)))
 
 
 def model_for(delay=2.0, disc="zoh", kind="augmented", c=C_PAPER, T=0.05, q=1e-6, r=4e-4,

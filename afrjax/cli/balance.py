@@ -29,7 +29,8 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     import jax
 
-    from ..control import balance_problem, format_summary, run_balance, summarise, target_afr
+    from ..control import format_summary, run_balance, summarise
+    from ..workflows.models import balance_problem_from_config, target_afr_from_config
     from ..control.problem import trace_csv
     from ..paramsfile import read_params
     from ..report.balance_figures import balance_figure
@@ -40,10 +41,10 @@ def run(args) -> int:
     cfg = setup(overrides)
     params = read_params(args.params, n_cyl=cfg.engine.n_cyl) if args.params else None
     run_dir = new_run_dir("balance", out=args.out)  # fails before the work if --out is taken
-    problem = balance_problem(cfg, params)
+    problem = balance_problem_from_config(cfg, params)
     run_dir.write_config(cfg, overrides)
     trace = run_balance(problem, jax.random.PRNGKey(cfg.seed))
-    target = target_afr(cfg)
+    target = target_afr_from_config(cfg)
     summary = summarise(trace, target, settle_tol=cfg.control.settle_tol)
     k = cfg.control
     print(f"afrjax balance: {cfg.engine.name}, {cfg.engine.speed_rpm:g} rpm, plant={cfg.plant}, "

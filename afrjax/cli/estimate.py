@@ -60,6 +60,7 @@ def run(args) -> int:
     from ..data.load import load_log
     from ..io import atomic_write_text, check_writable
     from ..observer import estimate_log, estimation_errors
+    from ..workflows.models import observer_settings_from_config
     from ..paramsfile import read_params
 
     check_writable(args.out, args.force)  # fail before the work
@@ -67,7 +68,7 @@ def run(args) -> int:
     log = load_log(args.log, cfg)
     params = read_params(args.params, n_cyl=log.n_cyl)
     o = cfg.observer
-    est = estimate_log(log, params, o)
+    est = estimate_log(log, params, observer_settings_from_config(cfg))
     meta = {"afrjax": "cylinder A/F estimates", "log": str(args.log), "params": str(args.params),
             "model": o.model, "discretisation": params.discretisation, "q": repr(float(o.q)),
             "q_step": repr(float(o.q_step)), "r": repr(float(o.r)),

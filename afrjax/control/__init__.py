@@ -5,21 +5,23 @@
   (on either side of the air-flow peak, never across it).
 - :mod:`.closed_loop` -- plant (reference engine or event model), observer and controller
   in one ``lax.scan`` over cycles; ``jit``/``vmap``/``grad``.
-- :mod:`.problem` -- from the config to a closed loop, and its scores.
+- :mod:`.problem` -- a closed loop as one object, its runs and scores (built from the
+  config by :mod:`afrjax.workflows.models`).
+- :mod:`.diagnosis` -- the imbalance monitor and its rates.
 """
 from .balance import (ACTUATORS, BalanceGains, BalanceLimits, BalanceState, ValveSides,
                       balance_step, commands, fuel_limits, balance_init, make_gains,
                       project_sum_zero, relative_imbalance, solve_ivo, valve_limits, valve_sides)
 from ..plant.event_step import EventPlant
 from .closed_loop import LoopInputs, LoopSettings, LoopTrace, closed_loop
-from .problem import (BalanceProblem, BalanceSummary, balance_problem, base_fuel_mg, deviations,
-                      format_summary, run_balance, run_batch, summarise, target_afr)
+from .problem import (BalanceProblem, BalanceSummary, check_balance_observable, deviations,
+                      format_summary, run_balance, run_batch, summarise)
 
 __all__ = [
     "ACTUATORS", "BalanceGains", "BalanceLimits", "BalanceProblem", "BalanceState",
     "BalanceSummary", "EventPlant", "LoopInputs", "LoopSettings", "LoopTrace", "ValveSides",
-    "balance_problem", "balance_step", "base_fuel_mg", "closed_loop", "commands",
+    "balance_step", "check_balance_observable", "closed_loop", "commands",
     "deviations", "format_summary", "fuel_limits", "balance_init", "make_gains",
     "project_sum_zero", "relative_imbalance", "run_balance", "run_batch", "solve_ivo",
-    "summarise", "target_afr", "valve_limits", "valve_sides",
+    "summarise", "valve_limits", "valve_sides",
 ]

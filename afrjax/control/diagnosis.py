@@ -23,7 +23,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from omegaconf import DictConfig
 
 from ..plant.event_step import EventPlant
 from .problem import BalanceProblem, run_batch
@@ -139,11 +138,32 @@ class DiagnosisResult(NamedTuple):
     engine_index: dict
 
 
-def diagnosis_study(problem: BalanceProblem, dcfg: DictConfig, key: jax.Array) -> DiagnosisResult:
+class DiagnosisSettings(NamedTuple):
+    """Settings of :func:`diagnosis_study` (the meaning of each field is that of
+    :class:`afrjax.config.DiagnosisConfig`; read by
+    :func:`afrjax.workflows.models.diagnosis_settings_from_config`).
+
+    **Fields:** ``n_engines``, ``k_spread``, ``injector_spread``, ``fault_sizes`` (tuple),
+    ``n_cycles``, ``window_cycles``, ``train_fraction``, ``threshold`` (None: chosen on the
+    training engines), ``balancing``.
+    """
+
+    n_engines: int
+    k_spread: float
+    injector_spread: float
+    fault_sizes: tuple
+    n_cycles: int
+    window_cycles: int
+    train_fraction: float
+    threshold: float | None
+    balancing: bool
+
+
+def diagnosis_study(problem: BalanceProblem, dcfg: DiagnosisSettings, key: jax.Array) -> DiagnosisResult:
     """Detection and false-alarm rates of the imbalance monitor on simulated engines.
 
     **Arguments:** ``problem``: a :class:`~afrjax.control.problem.BalanceProblem` built
-    with ``n_cycles = dcfg.n_cycles``; ``dcfg``: the ``control.diagnosis`` section;
+    with ``n_cycles = dcfg.n_cycles``; ``dcfg``: :class:`DiagnosisSettings`;
     ``key``: PRNG key.
 
     **Returns:** :class:`DiagnosisResult`; its report holds ``threshold`` (chosen on the

@@ -1,10 +1,10 @@
-"""From the config to a closed loop: plant, observer, gains, limits and inputs; and its scores.
+"""A closed loop as one object (plant, observer, gains, limits and inputs), its runs and scores.
 
-:func:`balance_problem` reads ``plant``, ``engine``, ``sensor``, ``reference``, ``observer``
-and ``control``; the observer's taps, lag and delay come from identified parameters
-(``PARAMS.json``) when given, else from the plant itself: the event model's true
-parameters, or the reference engine's effective taps
-(:func:`afrjax.plant.effective_taps.effective_taps`). :func:`run_balance` runs it
+:class:`BalanceProblem` holds everything :func:`~afrjax.control.closed_loop.closed_loop`
+needs; :func:`afrjax.workflows.models.balance_problem_from_config` builds one from the
+config (the observer's taps, lag and delay from identified parameters when given, else
+from the plant itself: the event model's true parameters, or the reference engine's
+effective taps, :func:`afrjax.plant.effective_taps.effective_taps`). :func:`run_balance` runs it
 (compiled once per :class:`~afrjax.control.closed_loop.LoopSettings`), :func:`run_batch`
 runs many engines in one call, :func:`summarise` scores a trace.
 
@@ -23,19 +23,12 @@ import warnings
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from omegaconf import DictConfig
 
-from ..errors import AfrjaxError, AfrjaxWarning
+from ..errors import AfrjaxWarning
 from ..observer.estimate import settling_cycles
 from ..observer.known_inputs import KnownInputObserver
-from ..plant.airflow import air_charge_mg
-from ..plant.event_model import make_params
-from .balance import (BalanceGains, BalanceLimits, ValveSides, fuel_limits, make_gains,
-                      valve_limits, valve_sides)
-from ..plant.engine_model import EngineCyclePlant
-from ..plant.event_step import EventCyclePlant, EventPlant
+from .balance import BalanceGains, BalanceLimits, ValveSides
 from .closed_loop import LoopInputs, LoopSettings, LoopTrace, closed_loop
 
 
@@ -57,115 +50,17 @@ class BalanceProblem(NamedTuple):
     observer_source: str
 
 
-def target_afr(cfg: DictConfig) -> float:
-    k = cfg.control
-    return float(k.target_afr if k.target_afr is not None else cfg.engine.stoich_afr)
-
-
-def base_fuel_mg(cfg: DictConfig) -> np.ndarray:
-    """``control.fuel_mg``, or per cylinder the fuel that makes its nominal air the target."""
-    e, k = cfg.engine, cfg.control
-    if k.fuel_mg is not None:
-        return np.full(e.n_cyl, float(k.fuel_mg))
-    air = np.asarray(air_charge_mg(np.asarray(k.ivo_duration_deg, float), 0.0, np.asarray(e.airflow_coeffs, float),
-                                   e.speed_rpm, e.airflow_speed_rpm, e.n_cyl))
-    return air / target_afr(cfg)
-
-
-def observer_params(cfg: DictConfig, params=None):
-    """The observer's model: ``(EventModelParams, discretisation, source)``.
-
-    From ``params`` (:class:`~afrjax.paramsfile.IdentifiedParams`) when given, else the
-    event model's true parameters (``plant=event``) or the reference engine's effective
-    taps (``plant=engine``; ``control.tap_cycles`` cycles, a few seconds).
-    """
-    e = cfg.engine
-    if params is not None:
-        c = np.asarray(params.c, float)
-        return (make_params(np.zeros(e.n_cyl), c, params.time_constant_s, params.delay_events,
-                            list(e.airflow_coeffs), e.airflow_speed_rpm),
-                params.discretisation, "identified parameters")
-    if cfg.plant == "event":
-        return (make_params(np.zeros(e.n_cyl), list(cfg.mixing.c), cfg.sensor.time_constant_s,
-                            cfg.sensor.delay_events, list(e.airflow_coeffs), e.airflow_speed_rpm),
-                cfg.sensor.discretisation, "the event model's true parameters")
-    from ..plant.effective_taps import effective_taps
-
-    fit = effective_taps(cfg, n_cycles=int(cfg.control.tap_cycles))
-    c = np.clip(fit.c, 0.0, None)
-    c = c / c.sum()
-    return (make_params(np.zeros(e.n_cyl), c, fit.time_constant_s, fit.delay_events,
-                        list(e.airflow_coeffs), e.airflow_speed_rpm),
-            "zoh", f"the reference engine's effective taps ({cfg.control.tap_cycles} cycles)")
-
-
-def balance_problem(cfg: DictConfig, params=None, *, n_cycles: int | None = None,
-                    observer=None) -> BalanceProblem:
-    """Build the closed loop of ``cfg``.
-
-    **Arguments:** ``cfg``: validated config; ``params``: optional
-    :class:`~afrjax.paramsfile.IdentifiedParams` for the observer; ``n_cycles``: default
-    ``control.n_cycles``; ``observer``: a result of :func:`observer_params` to reuse
-    (instead of ``params``).
-
-    **Returns:** :class:`BalanceProblem`. **Raises:** :class:`~afrjax.errors.AfrjaxError`
-    for a valve base duration at the air-flow peak, or a speed the engine cannot hold.
-    """
-    e, k = cfg.engine, cfg.control
-    n_cyl = e.n_cyl
-    if params is not None and len(params.K) != n_cyl:
-        raise AfrjaxError(f"the parameters have {len(params.K)} cylinders, the engine {n_cyl}")
-    dtype = jnp.result_type(float)
-    f = lambda x: jnp.asarray(x, dtype)
-    base_ivo = np.asarray(k.ivo_duration_deg, float)
-    sides = None
-    if k.actuator == "valve":
-        sides = valve_sides(base_ivo, e.airflow_coeffs, e.airflow_range_deg, k.peak_margin_deg)
-        limits = valve_limits(base_ivo, sides, e.airflow_coeffs, k.limit, k.lambda_limit, dtype)
-        min_deg, max_deg = sides.min_deg, sides.max_deg
-    else:
-        limits = fuel_limits(n_cyl, k.limit, k.lambda_limit, dtype)
-        min_deg, max_deg = np.full(n_cyl, e.airflow_range_deg[0]), np.full(n_cyl, e.airflow_range_deg[1])
-    ep, disc, source = observer if observer is not None else observer_params(cfg, params)
-    _check_observable(ep, disc, e)
-    o = cfg.observer
-    observer = KnownInputObserver(ep, f(k.observer_q), f(o.r), f(k.observer_q_sensor), f(o.p0))
-    inputs = LoopInputs(f(base_ivo), f(base_fuel_mg(cfg)), f(e.speed_rpm), f(target_afr(cfg)),
-                        f(min_deg), f(max_deg), f(list(e.airflow_coeffs)))
-    fo = tuple(int(c) for c in e.firing_order)
-    if cfg.plant == "engine":
-        from ..plant.engine import engine_grid, engine_params
-
-        plant = engine_params(cfg, dtype)
-        grid = engine_grid(cfg)
-    else:
-        from ..data.scenarios import true_params
-
-        plant = EventPlant(true_params(cfg), f(cfg.sensor.noise_std))
-        grid = None
-    if grid is not None:
-        cycle_plant = EngineCyclePlant(grid)
-    else:
-        cycle_plant = EventCyclePlant(fo, cfg.sensor.discretisation, int(cfg.sensor.max_delay_events))
-    settings = LoopSettings(plant=cycle_plant, actuator=k.actuator, firing_order=fo,
-                            n_cycles=int(n_cycles or k.n_cycles), start_cycle=int(k.start_cycle),
-                            observer_discretisation=disc,
-                            max_delay_events=int(cfg.sensor.max_delay_events),
-                            newton_steps=int(k.newton_steps))
-    gains = make_gains(k.ki, k.kp, k.k_lambda, dtype)
-    return BalanceProblem(plant, observer, gains, limits, inputs, settings, sides, source)
-
-
-def _check_observable(ep, discretisation: str, e) -> None:
-    """Warn when the readings cannot see a pattern (Tustin: the alternating one)."""
+def check_balance_observable(ep, discretisation: str, firing_order, speed_rpm: float) -> None:
+    """Warn when the balancing observer's readings cannot see a pattern (Tustin: the
+    alternating one). ``ep``: the observer's :class:`~afrjax.plant.event_model.EventModelParams`."""
     from ..observer.models import make_observer_model
     from ..observer.observability import check_observability
     from ..plant.airflow import event_period_s
 
-    fo = tuple(int(c) for c in e.firing_order)
-    model = make_observer_model(ep, event_period_s(e.speed_rpm, e.n_cyl), fo,
+    fo = tuple(int(c) for c in firing_order)
+    model = make_observer_model(ep, event_period_s(speed_rpm, len(fo)), fo,
                                 discretisation=discretisation)
-    report = check_observability(model, fo, e.n_cyl, warn=False,
+    report = check_observability(model, fo, len(fo), warn=False,
                                  label=f"the balancing observer ({discretisation})")
     if report.message:
         warnings.warn(report.message + "; the balancing cannot correct that pattern", AfrjaxWarning,

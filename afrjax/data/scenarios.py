@@ -129,9 +129,9 @@ def simulate_log(cfg: DictConfig) -> EventLog:
     if cfg.plant == "event":
         afr_cyl, sensor = simulate_event_plant(cfg, scenario, key_plant)
     else:
-        from ..plant.engine import simulate_engine_plant  # the reference engine
+        from ..workflows.models import simulate_engine_plant_from_config  # the reference engine
 
-        afr_cyl, sensor = simulate_engine_plant(cfg, scenario, key_plant)
+        afr_cyl, sensor = simulate_engine_plant_from_config(cfg, scenario, key_plant)
     meta = {
         "afrjax": "event log",
         "plant": cfg.plant,
@@ -150,13 +150,13 @@ def simulate_log(cfg: DictConfig) -> EventLog:
             "noise_std": repr(float(cfg.sensor.noise_std)),
         })
     else:
-        from ..plant.engine import sensor_delay_s
+        from ..workflows.models import sensor_delay_s_from_config
 
         r = cfg.reference
         meta.update({
             "sensor_time_constant_s": repr(float(r.sensor_time_constant_s if r.sensor_time_constant_s is not None
                                                  else cfg.sensor.time_constant_s)),
-            "sensor_delay_s": repr(float(sensor_delay_s(cfg))),
+            "sensor_delay_s": repr(float(sensor_delay_s_from_config(cfg))),
             "junction_time_constant_s": repr(float(r.junction_time_constant_s)),
             "charge_scatter_std": repr(float(r.charge_scatter_std)),
             "noise_std": repr(float(cfg.sensor.noise_std)),

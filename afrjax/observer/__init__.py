@@ -10,7 +10,7 @@
 - :mod:`.observability` -- rank of the observability matrix and the hidden patterns.
 - :mod:`.estimate` -- estimates in cylinder numbers, a log's estimate, and the scores.
 """
-from .estimate import (ErrorSummary, Estimate, constant_segments, cylinder_estimates,
+from .estimate import (ErrorSummary, Estimate, ObserverSettings, constant_segments, cylinder_estimates,
                        estimate_log, estimation_errors, settling_cycles, steady_state_mask,
                        true_cylinder_afr)
 from ._batched import symmetrize
@@ -23,7 +23,7 @@ from .observability import ObservabilityReport, check_observability, observabili
 from .steady_state import SteadyStateGains, steady_state_filter, steady_state_gains
 
 __all__ = [
-    "MODELS", "ErrorSummary", "Estimate", "FilterInit", "FilterResult", "ObservabilityReport",
+    "MODELS", "ErrorSummary", "Estimate", "ObserverSettings", "FilterInit", "FilterResult", "ObservabilityReport",
     "ObserverModel", "PredictionErrors", "StepResult", "SteadyStateGains", "check_observability",
     "constant_segments", "cyclic_shift", "cylinder_estimates", "estimate_log",
     "estimation_errors", "filter_step", "fold_taps", "initial_state", "kalman_filter", "kalman_filter_batch", "make_observer_model",

@@ -90,13 +90,35 @@ _steady_jit = jax.jit(lambda model, cycle_phase, y, phase, m0, gate, reset, wind
     gate_reset_events=reset, gate_window=window))
 
 
-def estimate_log(log, params, ocfg, *, warn: bool = True) -> Estimate:
+class ObserverSettings(NamedTuple):
+    """Settings of :func:`estimate_log` (variances in (A/F)^2; the meaning of each field is
+    that of :class:`afrjax.config.ObserverConfig`, read by
+    :func:`afrjax.workflows.models.observer_settings_from_config`).
+
+    **Fields:** ``model`` (``"augmented"``, ``"paper"`` or ``"periodic"``), ``q``,
+    ``q_step``, ``r``, ``q_sensor``, ``p0``, ``init_samples``, ``gate_chi2``,
+    ``gate_reset_events``, ``steady_state``.
+    """
+
+    model: str
+    q: float
+    q_step: float
+    r: float
+    q_sensor: float
+    p0: float
+    init_samples: int
+    gate_chi2: float
+    gate_reset_events: int
+    steady_state: bool
+
+
+def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> Estimate:
     """Run the observer of ``ocfg`` over a log.
 
     **Arguments:** ``log``: :class:`~afrjax.data.eventlog.EventLog`; ``params``:
     :class:`~afrjax.paramsfile.IdentifiedParams` (``c``, ``time_constant_s``,
     ``delay_events``, ``discretisation``, and ``c_phase`` for ``"periodic"``);
-    ``ocfg``: the ``observer`` config section (see :class:`afrjax.config.ObserverConfig`);
+    ``ocfg``: :class:`ObserverSettings`;
     ``warn``: warn if the model is not observable.
 
     The model is built for the log's speed; if the speed varies, one model per event (the

@@ -11,16 +11,17 @@ and fits them; ``per_phase=True`` fits one set per exhaust phase (the paper's RL
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
 
 from .airflow import event_period_s
 from .sensor import delay_weights, sensor_kernel
-from .engine import simulate_plant, engine_grid, engine_params
+from .engine import simulate_plant
+from .engine_model import EngineGrid, EngineParams, history_cycles_for
 
 
 class TapFit(NamedTuple):
@@ -80,34 +81,34 @@ def fit_event_taps(afr_events, afr_sensor, *, time_constant_s: float, period_s: 
                   float(period_s))
 
 
-def effective_taps(cfg: DictConfig, *, n_taps: int = 6, n_cycles: int = 300,
-                   speed_rpm: float | None = None, per_phase: bool = False,
+def effective_taps(params: EngineParams, grid: EngineGrid, *, ivo_range_deg, fuel_mg: float,
+                   speed_rpm: float, n_taps: int = 6, n_cycles: int = 300, per_phase: bool = False,
                    key: jax.Array | None = None) -> TapFit:
-    """Effective taps of the reference engine of ``cfg`` at one speed.
+    """Effective taps of a reference engine at one speed.
 
     Runs the engine noise-free (no sensor noise, offset or drift; the charge scatter kept)
     on ``n_cycles`` cycles whose per-cylinder durations are drawn uniformly, every cycle,
-    from ``scenarios.identification.ivo_min_deg..ivo_max_deg`` (fuel ``engine.fuel_mg``),
-    and fits :func:`fit_event_taps` with the sensor settings the event model would use:
-    the engine's sensor time constant, ``delay_events = sensor_delay_s / Ts``.
+    from ``ivo_range_deg = (low, high)`` (fuel ``fuel_mg``), and fits
+    :func:`fit_event_taps` with the sensor settings the event model would use: the
+    engine's sensor time constant, ``delay_events = sensor_delay_s / Ts``.
 
-    **Arguments:** ``speed_rpm``: default ``engine.speed_rpm`` (the delay in seconds stays
-    the config's); ``key``: PRNG key of the durations and the scatter (default key 0).
+    **Arguments:** ``params``, ``grid``: the engine (the grid's delay history is recomputed
+    for ``speed_rpm``); ``key``: PRNG key of the durations and the scatter (default key 0).
+    :func:`afrjax.workflows.models.effective_taps_from_config` reads them from a config.
 
     **Returns:** :class:`TapFit`.
     """
-    speed = float(speed_rpm if speed_rpm is not None else cfg.engine.speed_rpm)
-    quiet = OmegaConf.merge(cfg, {"sensor": {"noise_std": 0.0},
-                                  "reference": {"sensor_offset_afr": 0.0, "sensor_drift_afr_per_s": 0.0}})
-    params = engine_params(quiet)
-    grid = engine_grid(quiet, max_speed_rpm=speed)
+    speed = float(speed_rpm)
+    zero = jnp.zeros_like(params.noise_std)
+    params = params._replace(noise_std=zero, offset_afr=zero, drift_afr_per_s=zero)
+    grid = dataclasses.replace(grid, history_cycles=history_cycles_for(float(params.sensor_delay_s), speed))
     key = key if key is not None else jax.random.PRNGKey(0)
     key_ivo, key_sim = jax.random.split(key)
-    ident = cfg.scenarios.identification
     n_cyl = grid.n_cyl
     dtype = jnp.result_type(float)
-    ivo = jax.random.uniform(key_ivo, (n_cycles, n_cyl), dtype, ident.ivo_min_deg, ident.ivo_max_deg)
-    fuel = jnp.full((n_cycles, n_cyl), cfg.engine.fuel_mg, dtype)
+    low, high = ivo_range_deg
+    ivo = jax.random.uniform(key_ivo, (n_cycles, n_cyl), dtype, low, high)
+    fuel = jnp.full((n_cycles, n_cyl), fuel_mg, dtype)
     trace = simulate_plant(params, ivo, fuel, jnp.full((n_cycles,), speed, dtype), key_sim, grid=grid)
     Ts = float(event_period_s(speed, n_cyl))
     return fit_event_taps(np.asarray(trace.afr_cylinder), np.asarray(trace.afr_sensor_clean),

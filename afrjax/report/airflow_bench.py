@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 
 from ..data.scenarios import Scenario
 from ..plant import airflow
-from ..plant.engine import engine_params, simulate_engine_plant
+from ..workflows.models import engine_params_from_config, simulate_engine_plant_from_config
 from ..plant.engine_model import make_cycle_inputs
 
 
@@ -32,7 +32,7 @@ def bench_points(cfg: DictConfig, key: jax.Array) -> dict[str, np.ndarray]:
     fuel_cycles = np.full_like(ivo_cycles, e.fuel_mg)
     speed = float(e.speed_rpm)
     k_scatter, k_meter, k_plant = jax.random.split(key, 3)
-    params = engine_params(cfg)
+    params = engine_params_from_config(cfg)
     inputs = make_cycle_inputs(params, jnp.asarray(ivo_cycles), jnp.asarray(fuel_cycles),
                                jnp.full(ivo_cycles.shape[0], speed), key=k_scatter,
                                firing_order=tuple(int(c) for c in fo))
@@ -42,7 +42,7 @@ def bench_points(cfg: DictConfig, key: jax.Array) -> dict[str, np.ndarray]:
     meter = meter * (1.0 + x.airflow_meter_noise * np.asarray(jax.random.normal(k_meter, meter.shape)))
     sc = Scenario("airflow-bench", np.tile(fo, len(d) * cycles), ivo_cycles.reshape(-1),
                   fuel_cycles.reshape(-1), np.full(ivo_cycles.size, speed), None)
-    _, sensor = simulate_engine_plant(cfg, sc, k_plant)
+    _, sensor = simulate_engine_plant_from_config(cfg, sc, k_plant)
     settled = sensor.reshape(len(d), cycles * n_cyl)[:, cycles * n_cyl // 2:]
     lam = np.nanmean(settled, axis=1) * e.fuel_mg / kbar
     true = np.asarray(airflow.airflow_kg_h(d, e.airflow_coeffs, speed, e.airflow_speed_rpm)) * (1 + np.mean(e.K))

@@ -66,16 +66,17 @@ def reproduce(cfg: DictConfig, *, progress=None) -> Reproduction:
     model = timed("identify K and c (DE + polish)", lambda: identify_log(
         logs["identification"], cfg, variant="model", sensor=(sensor.time_constant_s, sensor.delay_events)))
     if cfg.plant == "engine":
-        from ..plant.effective_taps import effective_taps
+        from ..workflows.models import effective_taps_from_config, observer_settings_from_config
 
-        eff = timed("effective taps of the engine", lambda: np.asarray(effective_taps(cfg, n_taps=len(model.c)).c))
+        eff = timed("effective taps of the engine", lambda: np.asarray(effective_taps_from_config(cfg, n_taps=len(model.c)).c))
     else:
         eff = np.asarray(cfg.mixing.c, dtype=float)
     rep = Reproduction(logs, sensor, model, eff, timings=t)
     ivct = logs["ivct-steps"]
     for kind in ("paper", "augmented"):
-        ocfg = load_config([f"observer.model={kind}"], base=to_container(cfg)).observer
-        est = timed(f"estimate ({kind} observer)", lambda: estimate_log(ivct, model, ocfg, warn=False))
+        ocfg_cfg = load_config([f"observer.model={kind}"], base=to_container(cfg))
+        ocfg = ocfg_cfg.observer
+        est = timed(f"estimate ({kind} observer)", lambda: estimate_log(ivct, model, observer_settings_from_config(ocfg_cfg), warn=False))
         rep.estimates[kind] = est
         rep.errors[kind] = estimation_errors(est.afr_est, est.afr_cylinder_est, ivct,
                                              settle_tol=ocfg.settle_tol)

@@ -92,12 +92,13 @@ def noise_sweep(cfg: DictConfig, *, key: jax.Array, taps=None) -> dict:
         c = jnp.broadcast_to(jnp.asarray(cfg.mixing.c if taps is None else taps, dtype),
                              (G, len(cfg.mixing.c if taps is None else taps)))
     else:
-        from ..plant.engine import simulate_plant, engine_grid, engine_params, scenario_cycles
+        from ..plant.engine import scenario_cycles, simulate_plant
+        from ..workflows.models import engine_grid_from_config, engine_params_from_config
 
-        ep = engine_params(cfg, dtype)
+        ep = engine_params_from_config(cfg, dtype)
         ep = jax.tree.map(lambda a: jnp.broadcast_to(a, (G,) + jnp.shape(a)), ep)
         ep = ep._replace(sensor_time_constant_s=jnp.asarray(T, dtype), noise_std=jnp.asarray(N, dtype))
-        grid = engine_grid(cfg)
+        grid = engine_grid_from_config(cfg)
         run = jax.jit(jax.vmap(functools.partial(simulate_plant, grid=grid), in_axes=(0, None, None, None, 0)))
 
         def engine_runs(scenario, key):

@@ -1,0 +1,206 @@
+"""Config -> typed settings for the plant, observer and control packages.
+
+Each ``*_from_config`` reads the validated config (:func:`afrjax.config.load_config`) and
+calls or builds what the library takes: :class:`~afrjax.plant.engine_model.EngineParams`
+and :class:`~afrjax.plant.engine_model.EngineGrid` of the reference engine, a scenario's
+engine run, the engine's effective taps, the observer's
+:class:`~afrjax.observer.estimate.ObserverSettings`, the closed loop's
+:class:`~afrjax.control.problem.BalanceProblem` and the monitor's
+:class:`~afrjax.control.diagnosis.DiagnosisSettings`.
+
+Defaults: the engine's sensor lag is ``sensor.time_constant_s`` and its transport delay
+``sensor.delay_events * Ts`` at ``engine.speed_rpm``, so the event model with the config's
+sensor settings is the natural approximation of the engine at that speed.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from omegaconf import DictConfig
+
+from ..control.balance import fuel_limits, make_gains, valve_limits, valve_sides
+from ..control.diagnosis import DiagnosisSettings
+from ..control.problem import BalanceProblem, check_balance_observable
+from ..control.closed_loop import LoopInputs, LoopSettings
+from ..errors import AfrjaxError
+from ..observer.estimate import ObserverSettings
+from ..observer.known_inputs import KnownInputObserver
+from ..plant.airflow import air_charge_mg, event_period_s
+from ..plant.effective_taps import TapFit, effective_taps
+from ..plant.engine import simulate_engine_plant
+from ..plant.engine_model import EngineCyclePlant, EngineGrid, EngineParams, history_cycles_for
+from ..plant.event_model import make_params
+from ..plant.event_step import EventCyclePlant, EventPlant
+from ..plant.pulses import PulseShape
+
+
+def sensor_delay_s_from_config(cfg: DictConfig) -> float:
+    """The sensor's transport delay [s]: ``reference.sensor_delay_s`` or ``delay_events * Ts``."""
+    r = cfg.reference
+    if r.sensor_delay_s is not None:
+        return float(r.sensor_delay_s)
+    return float(cfg.sensor.delay_events * event_period_s(cfg.engine.speed_rpm, cfg.engine.n_cyl))
+
+
+def engine_params_from_config(cfg: DictConfig, dtype=None) -> EngineParams:
+    """:class:`~afrjax.plant.engine_model.EngineParams` of ``cfg`` (noise ``sensor.noise_std``)."""
+    e, r, s = cfg.engine, cfg.reference, cfg.sensor
+    f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
+    T = r.sensor_time_constant_s if r.sensor_time_constant_s is not None else s.time_constant_s
+    pulse = PulseShape(f(r.blowdown_start_deg), f(r.blowdown_end_deg), f(r.displacement_start_deg),
+                       f(r.displacement_end_deg), f(r.blowdown_fraction))
+    return EngineParams(
+        K=f(list(e.K)), injector_deviation=f(list(e.injector_deviation)),
+        airflow_coeffs=f(list(e.airflow_coeffs)), airflow_speed_rpm=f(e.airflow_speed_rpm),
+        charge_scatter_std=f(r.charge_scatter_std), runner_delay_deg=f(list(r.runner_delay_deg)),
+        pulse=pulse, junction_time_constant_s=f(r.junction_time_constant_s),
+        sensor_time_constant_s=f(T), sensor_delay_s=f(sensor_delay_s_from_config(cfg)),
+        sample_phase_deg=f(r.sample_phase_deg), noise_std=f(s.noise_std),
+        offset_afr=f(r.sensor_offset_afr), drift_afr_per_s=f(r.sensor_drift_afr_per_s))
+
+
+def engine_grid_from_config(cfg: DictConfig, max_speed_rpm: float | None = None,
+                max_delay_s: float | None = None) -> EngineGrid:
+    """The static :class:`~afrjax.plant.engine_model.EngineGrid` of ``cfg``.
+
+    The delay history covers ``max_delay_s`` (default the config's delay) at
+    ``max_speed_rpm`` (default ``engine.speed_rpm``); pass the batch's maxima when vmapping.
+    """
+    speed = max_speed_rpm if max_speed_rpm is not None else cfg.engine.speed_rpm
+    delay = max_delay_s if max_delay_s is not None else sensor_delay_s_from_config(cfg)
+    return EngineGrid(firing_order=tuple(int(c) for c in cfg.engine.firing_order),
+                      crank_step_deg=float(cfg.reference.crank_step_deg),
+                      history_cycles=history_cycles_for(delay, speed),
+                      warmup_cycles=int(cfg.reference.warmup_cycles),
+                      unroll=int(cfg.reference.unroll))
+
+
+def simulate_engine_plant_from_config(cfg: DictConfig, scenario, key: jax.Array):
+    """:func:`afrjax.plant.engine.simulate_engine_plant` with the engine of ``cfg``."""
+    dtype = jnp.result_type(float)
+    return simulate_engine_plant(engine_params_from_config(cfg, dtype), engine_grid_from_config(cfg),
+                                 scenario, key)
+
+
+def effective_taps_from_config(cfg: DictConfig, *, n_taps: int = 6, n_cycles: int = 300,
+                               speed_rpm: float | None = None, per_phase: bool = False,
+                               key: jax.Array | None = None) -> TapFit:
+    """:func:`afrjax.plant.effective_taps.effective_taps` of the reference engine of ``cfg``:
+    durations from ``scenarios.identification.ivo_min_deg..ivo_max_deg``, fuel
+    ``engine.fuel_mg``, speed default ``engine.speed_rpm`` (the delay in seconds stays the
+    config's)."""
+    ident = cfg.scenarios.identification
+    speed = float(speed_rpm if speed_rpm is not None else cfg.engine.speed_rpm)
+    return effective_taps(engine_params_from_config(cfg), engine_grid_from_config(cfg),
+                          ivo_range_deg=(ident.ivo_min_deg, ident.ivo_max_deg),
+                          fuel_mg=cfg.engine.fuel_mg, speed_rpm=speed, n_taps=n_taps,
+                          n_cycles=n_cycles, per_phase=per_phase, key=key)
+
+
+def observer_settings_from_config(cfg: DictConfig) -> ObserverSettings:
+    """The ``observer`` section as :class:`~afrjax.observer.estimate.ObserverSettings`."""
+    o = cfg.observer
+    return ObserverSettings(str(o.model), float(o.q), float(o.q_step), float(o.r), float(o.q_sensor),
+                            float(o.p0), int(o.init_samples), float(o.gate_chi2),
+                            int(o.gate_reset_events), bool(o.steady_state))
+
+
+def diagnosis_settings_from_config(cfg: DictConfig) -> DiagnosisSettings:
+    """The ``control.diagnosis`` section as :class:`~afrjax.control.diagnosis.DiagnosisSettings`."""
+    d = cfg.control.diagnosis
+    return DiagnosisSettings(int(d.n_engines), float(d.k_spread), float(d.injector_spread),
+                             tuple(float(s) for s in d.fault_sizes), int(d.n_cycles),
+                             int(d.window_cycles), float(d.train_fraction),
+                             None if d.threshold is None else float(d.threshold), bool(d.balancing))
+
+
+def target_afr_from_config(cfg: DictConfig) -> float:
+    k = cfg.control
+    return float(k.target_afr if k.target_afr is not None else cfg.engine.stoich_afr)
+
+
+def base_fuel_mg_from_config(cfg: DictConfig) -> np.ndarray:
+    """``control.fuel_mg``, or per cylinder the fuel that makes its nominal air the target."""
+    e, k = cfg.engine, cfg.control
+    if k.fuel_mg is not None:
+        return np.full(e.n_cyl, float(k.fuel_mg))
+    air = np.asarray(air_charge_mg(np.asarray(k.ivo_duration_deg, float), 0.0, np.asarray(e.airflow_coeffs, float),
+                                   e.speed_rpm, e.airflow_speed_rpm, e.n_cyl))
+    return air / target_afr_from_config(cfg)
+
+
+def observer_params_from_config(cfg: DictConfig, params=None):
+    """The observer's model: ``(EventModelParams, discretisation, source)``.
+
+    From ``params`` (:class:`~afrjax.paramsfile.IdentifiedParams`) when given, else the
+    event model's true parameters (``plant=event``) or the reference engine's effective
+    taps (``plant=engine``; ``control.tap_cycles`` cycles, a few seconds).
+    """
+    e = cfg.engine
+    if params is not None:
+        c = np.asarray(params.c, float)
+        return (make_params(np.zeros(e.n_cyl), c, params.time_constant_s, params.delay_events,
+                            list(e.airflow_coeffs), e.airflow_speed_rpm),
+                params.discretisation, "identified parameters")
+    if cfg.plant == "event":
+        return (make_params(np.zeros(e.n_cyl), list(cfg.mixing.c), cfg.sensor.time_constant_s,
+                            cfg.sensor.delay_events, list(e.airflow_coeffs), e.airflow_speed_rpm),
+                cfg.sensor.discretisation, "the event model's true parameters")
+    fit = effective_taps_from_config(cfg, n_cycles=int(cfg.control.tap_cycles))
+    c = np.clip(fit.c, 0.0, None)
+    c = c / c.sum()
+    return (make_params(np.zeros(e.n_cyl), c, fit.time_constant_s, fit.delay_events,
+                        list(e.airflow_coeffs), e.airflow_speed_rpm),
+            "zoh", f"the reference engine's effective taps ({cfg.control.tap_cycles} cycles)")
+
+
+def balance_problem_from_config(cfg: DictConfig, params=None, *, n_cycles: int | None = None,
+                    observer=None) -> BalanceProblem:
+    """Build the closed loop of ``cfg``.
+
+    **Arguments:** ``cfg``: validated config; ``params``: optional
+    :class:`~afrjax.paramsfile.IdentifiedParams` for the observer; ``n_cycles``: default
+    ``control.n_cycles``; ``observer``: a result of :func:`observer_params_from_config` to reuse
+    (instead of ``params``).
+
+    **Returns:** :class:`BalanceProblem`. **Raises:** :class:`~afrjax.errors.AfrjaxError`
+    for a valve base duration at the air-flow peak, or a speed the engine cannot hold.
+    """
+    e, k = cfg.engine, cfg.control
+    n_cyl = e.n_cyl
+    if params is not None and len(params.K) != n_cyl:
+        raise AfrjaxError(f"the parameters have {len(params.K)} cylinders, the engine {n_cyl}")
+    dtype = jnp.result_type(float)
+    f = lambda x: jnp.asarray(x, dtype)
+    base_ivo = np.asarray(k.ivo_duration_deg, float)
+    sides = None
+    if k.actuator == "valve":
+        sides = valve_sides(base_ivo, e.airflow_coeffs, e.airflow_range_deg, k.peak_margin_deg)
+        limits = valve_limits(base_ivo, sides, e.airflow_coeffs, k.limit, k.lambda_limit, dtype)
+        min_deg, max_deg = sides.min_deg, sides.max_deg
+    else:
+        limits = fuel_limits(n_cyl, k.limit, k.lambda_limit, dtype)
+        min_deg, max_deg = np.full(n_cyl, e.airflow_range_deg[0]), np.full(n_cyl, e.airflow_range_deg[1])
+    ep, disc, source = observer if observer is not None else observer_params_from_config(cfg, params)
+    check_balance_observable(ep, disc, e.firing_order, e.speed_rpm)
+    o = cfg.observer
+    observer = KnownInputObserver(ep, f(k.observer_q), f(o.r), f(k.observer_q_sensor), f(o.p0))
+    inputs = LoopInputs(f(base_ivo), f(base_fuel_mg_from_config(cfg)), f(e.speed_rpm), f(target_afr_from_config(cfg)),
+                        f(min_deg), f(max_deg), f(list(e.airflow_coeffs)))
+    fo = tuple(int(c) for c in e.firing_order)
+    if cfg.plant == "engine":
+        plant = engine_params_from_config(cfg, dtype)
+        cycle_plant = EngineCyclePlant(engine_grid_from_config(cfg))
+    else:
+        from ..data.scenarios import true_params
+
+        plant = EventPlant(true_params(cfg), f(cfg.sensor.noise_std))
+        cycle_plant = EventCyclePlant(fo, cfg.sensor.discretisation, int(cfg.sensor.max_delay_events))
+    settings = LoopSettings(plant=cycle_plant, actuator=k.actuator, firing_order=fo,
+                            n_cycles=int(n_cycles or k.n_cycles), start_cycle=int(k.start_cycle),
+                            observer_discretisation=disc,
+                            max_delay_events=int(cfg.sensor.max_delay_events),
+                            newton_steps=int(k.newton_steps))
+    gains = make_gains(k.ki, k.kp, k.k_lambda, dtype)
+    return BalanceProblem(plant, observer, gains, limits, inputs, settings, sides, source)
