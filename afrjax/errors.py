@@ -13,3 +13,11 @@ class AfrjaxError(ValueError):
 
 class AfrjaxWarning(UserWarning):
     """A diagnostic the user must see (identifiability, replaced samples, ...)."""
+
+
+def check_choice(value, choices, what: str, error: type[Exception] = ValueError):
+    """``value`` if it is one of ``choices``; else ``error`` with a one-line message naming
+    ``what`` and the choices (the one owner of the library's ``check_*`` helpers)."""
+    if value not in choices:
+        raise error(f"unknown {what} {value!r}; expected one of {tuple(choices)}")
+    return value

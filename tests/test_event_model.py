@@ -216,3 +216,42 @@ def test_closed_form_in_real_arithmetic_equals_the_dft_at_the_harmonics(disc):
                                        np.real(np.fft.ifft(np.fft.fft(afr) * H)), rtol=0, atol=1e-11)
             np.testing.assert_allclose(np.asarray(ss.afr_mix)[:, s],
                                        np.real(np.fft.ifft(np.fft.fft(afr) * M)), rtol=0, atol=1e-11)
+
+
+def test_sensor_kernel_per_event_delay_and_period_match_a_plain_loop():
+    """The one sensor kernel takes settings per event (a delay and a period each event):
+    delayed_lag equals the recursion written out event by event."""
+    from afrjax.plant.sensor import delayed_lag, sensor_kernel
+
+    rng = np.random.default_rng(0)
+    n, pad = 40, 14
+    u = rng.normal(size=(n + pad, 3))
+    delay = rng.uniform(0.0, 3.0, size=n)
+    period = rng.uniform(0.015, 0.025, size=n)
+    for disc in ("zoh", "tustin"):
+        kernel = sensor_kernel(0.05, delay[:, None], period[:, None], discretisation=disc, max_delay_events=12)
+        y = np.asarray(delayed_lag(kernel, jnp.asarray(u), pad, jnp.zeros(3)))
+        ref, y_prev = np.zeros((n, 3)), np.zeros(3)
+        for k in range(n):
+            Ts = period[k]
+            pole, b0, b1 = ((2 * 0.05 - Ts) / (2 * 0.05 + Ts), Ts / (2 * 0.05 + Ts), Ts / (2 * 0.05 + Ts)) \
+                if disc == "tustin" else (np.exp(-Ts / 0.05), 0.0, 1.0 - np.exp(-Ts / 0.05))
+            i = int(np.floor(delay[k]))
+            f = delay[k] - i
+            at = lambda m: u[pad + k - m]
+            y_prev = pole * y_prev + b0 * ((1 - f) * at(i) + f * at(i + 1)) + b1 * ((1 - f) * at(i + 1) + f * at(i + 2))
+            ref[k] = y_prev
+        np.testing.assert_allclose(y, ref, rtol=0, atol=1e-12)
+
+
+def test_firing_order_maps_cylinders_and_phases_both_ways():
+    from afrjax.plant.firing_order import FiringOrder
+
+    fo = FiringOrder([1, 3, 4, 2])
+    x_cyl = np.array([10.0, 20.0, 30.0, 40.0])
+    x_phase = x_cyl[fo.cylinder_of_phase]
+    assert list(x_phase) == [10.0, 30.0, 40.0, 20.0]  # cylinders 1, 3, 4, 2
+    np.testing.assert_array_equal(x_phase[fo.phase_of_cylinder], x_cyl)
+    assert fo.starting_at(4).cylinders == (4, 2, 1, 3)
+    assert list(fo.cylinder_at(np.arange(6), first_cylinder=3)) == [3, 4, 2, 1, 3, 4]
+    assert hash(fo) == hash(FiringOrder((1, 3, 4, 2)))  # static under jit

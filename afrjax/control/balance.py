@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import AfrjaxError
+from ..errors import AfrjaxError, check_choice
 from ..plant.airflow import airflow_kg_h, airflow_peak_deg, airflow_slope
 
 ACTUATORS = ("fuel", "valve")
@@ -89,9 +89,7 @@ class BalanceState(NamedTuple):
 
 
 def check_actuator(actuator: str) -> str:
-    if actuator not in ACTUATORS:
-        raise AfrjaxError(f"bad config: control.actuator must be 'fuel' or 'valve', got {actuator!r}")
-    return actuator
+    return check_choice(actuator, ACTUATORS, "actuator", AfrjaxError)
 
 
 def make_gains(ki, kp=0.0, k_lambda=0.3, dtype=None) -> BalanceGains:

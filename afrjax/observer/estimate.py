@@ -2,7 +2,7 @@
 
 - :func:`cylinder_estimates` maps the filter's cyclic state back to cylinder numbers via
   the firing order.
-- :func:`estimate_log` runs the observer of ``cfg.observer`` on an
+- :func:`estimate_log` runs the observer of :class:`ObserverSettings` on an
   :class:`~afrjax.data.eventlog.EventLog` with identified parameters (what
   ``afrjax estimate`` does).
 - :func:`constant_segments`, :func:`steady_state_mask`, :func:`true_cylinder_afr` and

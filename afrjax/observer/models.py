@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from ..plant.airflow import event_period_s
+from ..errors import check_choice
 from ..plant.event_model import EventModelParams
 from ..plant.firing_order import FiringOrder
 from ..plant.sensor import SensorKernel, check_discretisation, sensor_kernel, sensor_row
@@ -59,9 +60,7 @@ class ObserverModel(NamedTuple):
 
 
 def check_model(kind: str) -> str:
-    if kind not in MODELS:
-        raise ValueError(f"unknown observer model {kind!r}; expected one of {MODELS}")
-    return kind
+    return check_choice(kind, MODELS, "observer model")
 
 
 def fold_taps(c, n_cyl: int):

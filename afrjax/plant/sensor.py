@@ -32,14 +32,13 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..errors import check_choice
+
 DISCRETISATIONS = ("tustin", "zoh")
 
 
 def check_discretisation(discretisation: str) -> str:
-    if discretisation not in DISCRETISATIONS:
-        raise ValueError(
-            f"unknown discretisation {discretisation!r}; expected one of {DISCRETISATIONS}")
-    return discretisation
+    return check_choice(discretisation, DISCRETISATIONS, "discretisation")
 
 
 def lag_coefficients(time_constant_s, period_s, discretisation: str):
@@ -154,7 +153,9 @@ def delayed_lag(kernel: SensorKernel, u_ext, offset: int, y_init):
     """
     n = u_ext.shape[0] - offset
     k = jnp.arange(n)
-    drive = delayed_drive(kernel, lambda m: u_ext[offset + k - m])
+    # a per-event shift (leading events axis, trailing singletons) indexes event by event
+    events_of = lambda m: jnp.reshape(m, jnp.shape(m)[:1]) if jnp.ndim(m) else m
+    drive = delayed_drive(kernel, lambda m: u_ext[offset + k - events_of(m)])
     return lag_recursion(kernel.pole, drive, y_init)
 
 
