@@ -17,18 +17,19 @@ from scipy.optimize import minimize
 
 from afrjax.cli import main
 from afrjax.config import load_config
-from afrjax.control import (balance_problem, deviations, make_gains, project_sum_zero,
+from afrjax.control import (deviations, make_gains, project_sum_zero,
                             run_balance, run_batch, summarise)
 from afrjax.control.diagnosis import (EngineSet, choose_threshold, diagnosis_study, draw_engines,
                                       engine_batch, engine_indices, imbalance_index)
-from afrjax.control.problem import observer_params
+from afrjax.workflows.models import balance_problem_from_config as balance_problem
+from afrjax.workflows.models import diagnosis_settings_from_config, observer_params_from_config as observer_params
 from afrjax.control.tuning import cost_function, tune_gains
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 from afrjax.observer import FilterInit, cylinder_estimates, filter_step, kalman_filter, make_observer_model
-from afrjax.observer.known_inputs import (KnownInputObserver, initial_known_input_state,
+from afrjax.observer.known_inputs import (KnownInputObserver, known_input_init,
                                           known_input_step)
 from afrjax.plant.airflow import airflow_kg_h, event_period_s
-from afrjax.plant.engine import _simulate_plant
+from afrjax.plant.engine import simulate_plant
 from afrjax.plant.event_model import EventInputs, make_params
 from afrjax.plant.event_step import simulate_steps
 
@@ -95,7 +96,7 @@ def _known_input_run(obs, y, effect, level):
             state, _ = known_input_step(obs, state, y_c[q], s_c[q], q, TS, firing_order=FO)
         return state, state.filter.mean[:4]
 
-    state = initial_known_input_state(obs, level, y[0], 4)
+    state = known_input_init(obs, level, y[0], 4)
     return jax.lax.scan(cycle, state, (y.reshape(-1, 4), effect.reshape(-1, 4)))[1]
 
 
@@ -106,7 +107,7 @@ def test_known_input_observer_at_base_commands_is_the_augmented_filter():
     obs = KnownInputObserver(ep, 1e-5, 4e-4, 1e-6, 0.7)
     rng = np.random.default_rng(3)
     y = 14.7 + 0.2 * rng.standard_normal(160)
-    state = initial_known_input_state(obs, 14.5, y[0], 4)
+    state = known_input_init(obs, 14.5, y[0], 4)
     ref = kalman_filter(model, y, jnp.zeros(160, jnp.int32), FilterInit(state.filter.mean, state.filter.cov))
     ref_est, _ = cylinder_estimates(ref.mean, jnp.asarray(np.tile(np.asarray(FO) - 1, 40)), FO)
     est = _known_input_run(obs, jnp.asarray(y), jnp.ones(160), 14.5)  # after each cycle
@@ -168,9 +169,9 @@ def test_zero_gains_give_the_open_loop_engine(engine_problem):
     trace = run_balance(pb, key, gains=make_gains(0.0, 0.0, 0.0))
     n = pb.settings.n_cycles
     phase = np.asarray(FO) - 1
-    ref = _simulate_plant(pb.plant_params, jnp.tile(pb.inputs.base_ivo_deg[phase], (n, 1)),
+    ref = simulate_plant(pb.plant_params, jnp.tile(pb.inputs.base_ivo_deg[phase], (n, 1)),
                           jnp.tile(pb.inputs.base_fuel_mg[phase], (n, 1)), jnp.full((n,), 1600.0), key,
-                          grid=pb.settings.grid)
+                          grid=pb.settings.plant.grid)
     np.testing.assert_allclose(np.asarray(trace.afr_sensor).reshape(-1), ref.afr_sensor, rtol=1e-13)
     np.testing.assert_allclose(np.asarray(trace.afr_cylinder)[:, phase].reshape(-1), ref.afr_cylinder, rtol=1e-14)
 
@@ -253,7 +254,7 @@ def test_imbalance_index_and_threshold_against_plain_numpy():
 
 def test_diagnosis_separates_faulty_from_healthy_engines_on_held_back_seeds():
     cfg = load_config([*EVENT, "control.diagnosis.n_engines=16", "control.diagnosis.window_cycles=30"])
-    report = diagnosis_study(balance_problem(cfg), cfg.control.diagnosis, jax.random.PRNGKey(3)).report
+    report = diagnosis_study(balance_problem(cfg), diagnosis_settings_from_config(cfg), jax.random.PRNGKey(3)).report
     held = report["held_back"]
     assert report["threshold_from"] == "training seeds" and report["n_held_back_per_group"] == 8
     assert held["healthy"]["false_alarm_rate"] == 0.0
