@@ -39,7 +39,7 @@ _LAZY = {
     "estimate_log": "afrjax.observer", "estimation_errors": "afrjax.observer",
     "check_observability": "afrjax.observer",
     "identify": "afrjax.identify", "identify_many": "afrjax.identify",
-    "identify_log": "afrjax.identify.report", "identify_sensor_step": "afrjax.identify",
+    "identify_log": "afrjax.workflows.identify", "identify_sensor_step": "afrjax.identify",
     "identify_c_phase": "afrjax.identify", "run_de": "afrjax.identify",
     "balance_problem": "afrjax.control", "run_balance": "afrjax.control", "closed_loop": "afrjax.control",
     "IdentifiedParams": "afrjax.paramsfile", "read_params": "afrjax.paramsfile",

@@ -54,9 +54,9 @@ from afrjax.config import load_config  # noqa: E402
 from afrjax.data.eventlog import EventLog  # noqa: E402
 from afrjax.data.scenarios import event_times_s, make_scenario, simulate_log, true_params  # noqa: E402
 from afrjax.identify import (DESettings, batch_keys, batch_mesh, identify_data, pad_batch, polish_batch,  # noqa: E402
-                             run_de, settings_from_config, shard_batch, sharded_call, space_from_config, stack_data,
-                             steady_data, to_params)
-from afrjax.identify.pipeline import _fitness_fn, _residual_fn  # noqa: E402
+                             run_de, shard_batch, sharded_call, stack_data, steady_data, to_params)
+from afrjax.identify.pipeline import problem  # noqa: E402
+from afrjax.workflows.identify import settings_from_config, space_from_config  # noqa: E402
 
 from ._util import peak_rss_mb, record, time_call  # noqa: E402
 from afrjax.plant.event_model import simulate  # noqa: E402
@@ -183,7 +183,7 @@ class AfrjaxSearch:
         self.keys = shard_batch(keys, self.mesh)
         self._placed = {}
         self.batch = self.placed(self.mesh)
-        self.fit, self.res = _fitness_fn(lay, spec), _residual_fn(lay, spec)
+        self.problem = problem(lay, spec)
         self.space = space
 
     def placed(self, mesh):
@@ -203,11 +203,12 @@ class AfrjaxSearch:
             keys = shard_batch(pad_batch(np.asarray(self.keys if keys is None else keys),
                                          mesh.devices.size)[0], mesh)
         batch = self.placed(mesh)
-        de = run_de(self.fit, keys, batch, self.settings.layout.dim, de_settings, mesh=mesh,
+        de = run_de(self.problem.fitness, keys, batch, self.settings.layout.dim, de_settings,
+                    prepare=self.problem.prepare, mesh=mesh,
                     to_host=False)
         u = de.best_u
         if polish_steps:
-            u = sharded_call(lambda uu, dd, mesh: polish_batch(self.res, uu, dd, steps=polish_steps, mesh=mesh),
+            u = sharded_call(lambda uu, dd, mesh: polish_batch(self.problem.residuals, uu, dd, steps=polish_steps, mesh=mesh),
                              (u, batch), mesh, pass_mesh=True).u
         return np.asarray(u)[:self.n]  # best points (B, D), unit cube; taps by np_taps
 

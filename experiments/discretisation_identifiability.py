@@ -11,7 +11,7 @@ import numpy as np
 
 from afrjax.config import load_config, to_container
 from afrjax.data.scenarios import simulate_log
-from afrjax.identify.pipeline import identify
+from afrjax.workflows.identify import identify_from_config as identify
 from afrjax.report.experiment import run_experiment
 
 

@@ -1,6 +1,6 @@
 """Fig. 4 analogue: least-squares cubic of air mass flow against valve duration.
 
-Simulated bench points on the reference engine (see afrjax.report.airflow_bench): an
+Simulated bench points on the reference engine (see afrjax.workflows.airflow_bench): an
 air-mass meter and, indirectly, lambda x fuel. The paper's fit has a maximum relative error
 below 4 %.
 
@@ -10,7 +10,7 @@ import jax
 import numpy as np
 
 from afrjax.plant.airflow import fit_airflow_cubic
-from afrjax.report.airflow_bench import bench_points
+from afrjax.workflows.airflow_bench import bench_points
 from afrjax.report.experiment import run_experiment
 from afrjax.report.figures import airflow_fit_figure, close
 

@@ -4,7 +4,7 @@ paper's and the augmented observer, with parameters identified on the same plant
     python experiments/fig5_estimation.py [plant=engine|event] [key=value ...]
 """
 from afrjax.report.experiment import run_experiment
-from afrjax.report.reproduce import metrics, reproduce, table, write_figures
+from afrjax.workflows.reproduce import metrics, reproduce, table, write_figures
 
 
 def body(cfg, run):

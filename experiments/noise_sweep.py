@@ -8,7 +8,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from afrjax.report.experiment import run_experiment
-from afrjax.report.sweeps import noise_sweep
+from afrjax.workflows.sweeps import noise_sweep
 
 
 def body(cfg, run):

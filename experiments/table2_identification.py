@@ -7,9 +7,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from afrjax.data.scenarios import simulate_log
-from afrjax.identify.report import identify_log
+from afrjax.workflows.identify import identify_log
 from afrjax.report.experiment import run_experiment
-from afrjax.report.reproduce import PAPER_TABLE2_DE, PAPER_TABLE2_RLS_C1, with_scenario
+from afrjax.workflows.reproduce import PAPER_TABLE2_DE, PAPER_TABLE2_RLS_C1, with_scenario
 
 
 def body(cfg, run):

@@ -21,12 +21,15 @@ from afrjax.data.scenarios import simulate_log, true_params
 from afrjax.errors import AfrjaxError
 from afrjax.identify import (DESettings, ObjectiveSpec, SpaceLayout, analyse, batch_keys,
                              batch_mesh, describe_combination, fitness, from_params,
-                             identify, identify_c_phase, identify_many, identify_sensor_step,
+                             identify_c_phase,
                              jacobian_batch, make_space, phase_regressors, rls, run_de,
                              sensor_filter, stack_data, steady_data, to_params,
                              transient_data, unit_fitness)
-from afrjax.identify.evolution import distinct_indices
+from afrjax.identify.sampler import distinct_indices
 from afrjax.plant.event_model import make_params, simulate
+from afrjax.workflows.identify import identify_from_config as identify
+from afrjax.workflows.identify import identify_many_from_config as identify_many
+from afrjax.workflows.identify import sensor_step_from_config as identify_sensor_step
 
 FAST = ["identify.population_size=24", "identify.generations=40", "identify.chunk_generations=20",
         "identify.n_seeds=2", "identify.progress=false", "identify.polish_steps=25"]

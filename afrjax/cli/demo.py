@@ -3,7 +3,7 @@
 On the reference engine: simulate the identification sets, a sensor-step test and the
 Fig. 5 valve-closing steps; identify the sensor, then K and c with DE and polish; run the
 paper's and the augmented observer; print a short table and write a run folder (config,
-metrics.json, identified parameters, figures). See :mod:`afrjax.report.reproduce`.
+metrics.json, identified parameters, figures). See :mod:`afrjax.workflows.reproduce`.
 """
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ def run(args) -> int:
     run_dir = new_run_dir("demo", out=args.out)
     run_dir.write_config(cfg, overrides)
     from ..paramsfile import params_to_dict
-    from ..report.reproduce import metrics, reproduce, table, write_figures
+    from ..workflows.reproduce import metrics, reproduce, table, write_figures
 
     def progress(name):  # one line per step; DE shows its own bar
         print(f"[{time.perf_counter() - t0:6.1f} s] {name}", file=sys.stderr, flush=True)

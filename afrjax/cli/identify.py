@@ -51,7 +51,7 @@ def run(args) -> int:
         warnings.warn(f"{args.log} was simulated with discretisation {logged!r}, this run uses "
                       f"{cfg.sensor.discretisation!r} (set sensor.discretisation={logged})",
                       AfrjaxWarning)
-    from ..identify.report import identify_log
+    from ..workflows.identify import identify_log
 
     extra = {"sensor_source": sensor_src if not cfg.identify.fit_sensor else "identified"}
     params = identify_log(log, cfg, sensor=sensor, source=str(args.log), extra=extra)
@@ -59,7 +59,7 @@ def run(args) -> int:
         params.extra.pop("sensor_source", None)
     params.extra["timings"]["command_s"] = time.perf_counter() - t0
     write_params(args.out, params, force=args.force)
-    from ..identify.report import summary
+    from ..identify.results import summary
 
     print(f"wrote {args.out}")
     print(summary(params))

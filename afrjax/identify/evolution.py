@@ -26,10 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import AfrjaxError
+from .sampler import SAMPLERS, de_algorithm, words_per_member
 from .sharding import batch_mesh, pad_batch, per_device, shard_batch
 
 STRATEGIES = ("rand1", "best1")
-SAMPLERS = ("fast", "evosax")
 
 
 @dataclass(frozen=True)
@@ -93,125 +93,29 @@ class DEResult(NamedTuple):
     fitness: np.ndarray
 
 
-def _sort3(a, b, c):
-    """Three integers in ascending order (a sorting network: no ``sort`` kernel)."""
-    lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
-    mid, hi = jnp.minimum(hi, c), jnp.maximum(hi, c)
-    return jnp.minimum(lo, mid), jnp.maximum(lo, mid), hi
+class DEHyper(NamedTuple):
+    """The DE settings that are traced, not static (changing them does not recompile).
 
-
-def indices_from_uniform(v, population_size: int, member, base=None):
-    """Three indices ``(r1, r2, r3)`` in ``0 .. P-1``, distinct and all different from
-    ``member``, from three uniforms ``v`` (shape (3,), in [0, 1)); ``r1 = base`` when
-    ``base`` is given.
-
-    Each index is drawn from the remaining count and shifted past the excluded ones in
-    ascending order, so no sorting of the population and no rejection is needed.
+    **Fields** (each shape ()): ``elitism`` (bool: DE/best/1 instead of DE/rand/1),
+    ``differential_weight`` (F), ``crossover_rate`` (CR), ``generations`` (the last chunk
+    stops there).
     """
-    P = population_size
 
-    def draw(x, k):  # uniform integer in 0 .. k-1
-        return jnp.minimum(jnp.floor(x * k).astype(jnp.int32), k - 1)
+    elitism: jax.Array
+    differential_weight: jax.Array
+    crossover_rate: jax.Array
+    generations: jax.Array
 
-    def insert(x, excluded):  # the x-th element of 0..P-1 without `excluded` (ascending)
-        for e in excluded:
-            x = x + (x >= e)
-        return x
-
-    member = jnp.asarray(member, jnp.int32)
-    r1 = insert(draw(v[0], P - 1), [member]) if base is None else jnp.asarray(base, jnp.int32)
-    lo, hi = jnp.minimum(member, r1), jnp.maximum(member, r1)
-    same = hi == lo  # base == member: only one exclusion
-    hi = jnp.where(same, P, hi)
-    r2 = insert(draw(v[1], P - 2 + same.astype(jnp.int32)), [lo, hi])
-    e0, e1, e2 = _sort3(member, r1, r2)
-    # a repeat (member == r1) is pushed past the end, so the exclusions stay ascending
-    e1, e2 = jnp.where(e1 == e0, P, e1), jnp.where(e2 == e1, P, e2)
-    e0, e1, e2 = _sort3(e0, e1, e2)
-    n_excl = (e0 < P).astype(jnp.int32) + (e1 < P).astype(jnp.int32) + (e2 < P).astype(jnp.int32)
-    r3 = insert(draw(v[2], P - n_excl), [e0, e1, e2])
-    return r1, r2, r3
+    @classmethod
+    def of(cls, settings: DESettings, dtype) -> "DEHyper":
+        return cls(np.bool_(settings.strategy == "best1"), np.asarray(settings.differential_weight, dtype),
+                   np.asarray(settings.crossover_rate, dtype), np.int32(settings.generations))
 
 
-def distinct_indices(key, population_size: int, member, base=None):
-    """:func:`indices_from_uniform` with the three uniforms drawn from ``key``."""
-    return indices_from_uniform(jax.random.uniform(key, (3,)), population_size, member, base)
-
-
-@lru_cache(maxsize=None)
-def _make_fast_de():
-    from evosax.algorithms import DifferentialEvolution
-
-    class FastDifferentialEvolution(DifferentialEvolution):
-        """evosax's DE with a cheap ``ask``: the same DE/rand/1/bin (or DE/best/1/bin with
-        ``elitism``), state, ``init`` and ``tell``; only the randomness differs. evosax
-        draws the three distinct members with ``jax.random.choice`` over a probability
-        vector (O(P^2) per generation) from a key per member. Here each member takes
-        :attr:`ask_words` random 32-bit words: three for :func:`indices_from_uniform`, one
-        for the crossover index and one per two coordinates for the crossover mask (16
-        bits each, so ``CR`` is resolved to 1/65536). Random bits are the expensive part on
-        CPU (every threefry call is a rolled loop of its own), so :func:`run_de` draws the
-        words for a whole chunk of generations at once (measured on this project's 2-core
-        CPU, P = 64, D = 7: 0.95 ms per generation with evosax's ``ask``, 0.15 ms with a key
-        per member; with one block per chunk a whole generation, the fitness included, takes
-        about 0.04 ms)."""
-
-        @property
-        def ask_words(self) -> int:
-            return 4 + -(-self.num_dims // 2)
-
-        def ask_from_bits(self, bits, state, params):
-            """The trial population from random words ``bits`` (uint32, shape (P, ask_words))."""
-            P, D = self.population_size, self.num_dims
-            F = params.differential_weight
-            best = jnp.argmin(state.fitness)
-            pop = state.population
-            dtype = pop.dtype
-            u = bits[:, :4].astype(dtype) * (2.0 ** -32)  # uniforms in [0, 1)
-            half = [(bits[:, 4 + j // 2] >> (16 * (j % 2))) & 0xFFFF for j in range(D)]
-            cross = jnp.stack(half, axis=1).astype(dtype) < params.crossover_rate * 65536.0
-
-            def member(ui, i):
-                r = indices_from_uniform(ui[:3], P, i)
-                b = indices_from_uniform(ui[:3], P, i, base=best)
-                a, bb, c = (jnp.where(params.elitism, y, x) for x, y in zip(r, b))
-                j_rand = jnp.minimum(jnp.floor(ui[3] * D).astype(jnp.int32), D - 1)
-                return a, bb, c, j_rand
-
-            # the indices once per member, not once per coordinate (XLA would otherwise
-            # fuse the index arithmetic into the (P, D) update and repeat it D times)
-            a, bb, c, j_rand = jax.lax.optimization_barrier(jax.vmap(member)(u, jnp.arange(P)))
-            w = pop[a] + F * (pop[bb] - pop[c])
-            mask = cross | (jnp.arange(D)[None, :] == j_rand[:, None])
-            return jnp.where(mask, w, pop)
-
-        def _ask(self, key, state, params):
-            bits = jax.random.bits(key, (self.population_size, self.ask_words), jnp.uint32)
-            return self.ask_from_bits(bits, state, params), state
-
-    return FastDifferentialEvolution
-
-
-@lru_cache(maxsize=None)
-def _algorithm(dim: int, population_size: int, sampler: str, dtype):
-    if sampler == "evosax":
-        from evosax.algorithms import DifferentialEvolution as cls
-    else:
-        cls = _make_fast_de()
-    return cls(population_size, solution=jnp.zeros(dim, dtype))
-
-
-def _hyper(settings: DESettings, dtype) -> np.ndarray:
-    """The traced DE settings ``[elitism, F, CR, generations]`` (changing them does not
-    recompile)."""
-    return np.asarray([settings.strategy == "best1", settings.differential_weight,
-                       settings.crossover_rate, settings.generations], dtype)
-
-
-def _algo_params(algo, hyper):
-    F = hyper[1]
+def _algo_params(algo, hyper: DEHyper):
+    F = hyper.differential_weight
     return algo.default_params.replace(
-        elitism=hyper[0] > 0.5, crossover_rate=hyper[2], differential_weight=F,
+        elitism=hyper.elitism, crossover_rate=hyper.crossover_rate, differential_weight=F,
         differential_weight_min=F, differential_weight_max=F)
 
 
@@ -238,16 +142,13 @@ def _initial_state(algo, words, params, dtype):
     return algo.init(jax.random.PRNGKey(0), pop, jnp.full(P, jnp.inf, dtype), params)
 
 
-def _words_per_member(algo) -> int:
-    return max(getattr(algo, "ask_words", 0), algo.num_dims)
-
-
 @lru_cache(maxsize=None)
 def _state_shapes(batch: int, *, dim, population_size, sampler, dtype):
     """Shapes of the batched DE state (traced once per batch size; nothing is compiled)."""
-    algo = _algorithm(dim, population_size, sampler, dtype)
-    words = jax.ShapeDtypeStruct((batch, population_size, _words_per_member(algo)), jnp.uint32)
-    hyper = jax.ShapeDtypeStruct((4,), dtype)
+    algo = de_algorithm(dim, population_size, sampler, dtype)
+    words = jax.ShapeDtypeStruct((batch, population_size, words_per_member(algo)), jnp.uint32)
+    hyper = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
+                         DEHyper.of(DESettings(), dtype))
     return jax.eval_shape(jax.vmap(lambda w, h: _initial_state(
         algo, w, _algo_params(algo, h), dtype), (0, None)), words, hyper)
 
@@ -260,21 +161,19 @@ def _zero_states(batch: int, mesh, **static):
     return shard_batch(jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes), mesh)
 
 
-@partial(jax.jit, static_argnames=("fitness_fn", "dim", "population_size", "sampler", "chunk", "dtype",
-                                   "mesh"))
-def _de_chunk(states, keys, data, start, hyper, *, fitness_fn, dim, population_size, sampler,
-              chunk, dtype, mesh=None):
+@partial(jax.jit, static_argnames=("fitness_fn", "prepare", "dim", "population_size", "sampler", "chunk",
+                                   "dtype", "mesh"))
+def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, prepare, dim, population_size,
+              sampler, chunk, dtype, mesh=None):
     """``chunk`` generations from ``start``. At ``start == 0`` the state is the random initial
     population, and generation 0 evaluates it (``tell`` of the population itself replaces
     every +inf member): the initialisation and the fitness appear once in one program."""
-    algo = _algorithm(dim, population_size, sampler, dtype)
+    algo = de_algorithm(dim, population_size, sampler, dtype)
     params = _algo_params(algo, hyper)
     gens = start + jnp.arange(chunk)
 
     fast = hasattr(algo, "ask_from_bits")
-    W = _words_per_member(algo)
-
-    prepare = getattr(fitness_fn, "prepare", None)
+    W = words_per_member(algo)
 
     def one(state, key, d):
         if prepare is not None:  # per-run precomputation, once per chunk (not per generation)
@@ -304,7 +203,7 @@ def _de_chunk(states, keys, data, start, hyper, *, fitness_fn, dim, population_s
             new = step(state, g, k_gen, draw)
             # the last chunk may run past the end (a select: on CPU a lax.cond per
             # generation costs more than the generation)
-            active = g < hyper[3]
+            active = g < hyper.generations
             state = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
             return state, state.best_fitness
 
@@ -324,7 +223,7 @@ def _progress(total: int, desc: str, enabled: bool):
 
 
 def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
-           dtype=None, progress: bool = False, desc: str = "DE", mesh=None,
+           prepare: Callable | None = None, dtype=None, progress: bool = False, desc: str = "DE", mesh=None,
            to_host: bool = True) -> DEResult:
     """A batch of independent DE runs in one compiled call, sharded over devices.
 
@@ -334,12 +233,13 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     **Arguments:**
     - ``fitness_fn(u, d) -> f``: fitness of one candidate ``u`` (shape (D,), unit cube) on
       one batch entry's data ``d``; lower is better. Must be hashable and stable (a
-      module-level function or a cached closure) so that compiled code is reused. If it
-      has an attribute ``prepare(d) -> d2``, that runs once per run and chunk, before the
-      generations, and the fitness sees ``d2`` (for work that does not depend on ``u``).
+      module-level function or a cached closure) so that compiled code is reused.
     - ``keys``: shape (B, 2), one PRNG key per run.
     - ``data``: a pytree whose leaves have leading axis B (one entry per run).
     - ``dim``: D; ``settings``: :class:`DESettings`.
+    - ``prepare(d) -> d2``: optional (hashable like ``fitness_fn``); runs once per run and
+      chunk, before the generations, and the fitness sees ``d2`` (for work that does not
+      depend on ``u``).
     - ``progress``: show a tqdm bar (generation, best fitness over the batch).
     - ``mesh``: a one-dimensional device mesh (default: all devices).
     - ``to_host``: ``False`` leaves the results on the devices (jax arrays, sharded like
@@ -355,12 +255,12 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     mesh = batch_mesh(batch_size=np.shape(keys)[0]) if mesh is None else mesh
     (keys_p, data_p), n = pad_batch((keys, data), mesh.devices.size)
     chunk = settings.chunk
-    hyper = _hyper(settings, dtype)
+    hyper = DEHyper.of(settings, dtype)
     static = dict(dim=dim, population_size=settings.population_size, sampler=settings.sampler,
                   dtype=dtype)
     states = _zero_states(int(np.shape(keys_p)[0]), mesh, **static)
     keys_p, data_p = shard_batch((keys_p, data_p), mesh)
-    static.update(fitness_fn=fitness_fn, chunk=chunk)
+    static.update(fitness_fn=fitness_fn, prepare=prepare, chunk=chunk)
     n_chunks = -(-settings.generations // chunk)
     bar = _progress(settings.generations, desc, progress)
     history = []

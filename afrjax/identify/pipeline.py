@@ -27,14 +27,14 @@ import numpy as np
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
 from .datasets import DataInfo, stack_data, steady_data, transient_data
-from .evolution import DESettings, batch_keys, repeat_data, run_de
+from .evolution import DESettings, repeat_data
 from .identifiability import (Identifiability, ambiguity_warning, analyse, jacobian_batch,
                               seed_disagreement)
 from .objective import (ObjectiveSpec, get_objective, steady_fitness_normal_form, steady_normal_form,
                         unit_fitness, unit_residuals)
-from .polish import polish_batch
+from .search import Problem, search, seed_spread
 from .sharding import batch_mesh, sharded_call
-from .space import Space, SpaceLayout, natural_vector, space_from_config, to_params
+from .space import Space, SpaceLayout, natural_vector, to_params
 
 
 @dataclass(frozen=True)
@@ -52,30 +52,6 @@ class IdentifySettings:
     condition_warn: float = 1e6
 
 
-def choose_objective(cfg, log: EventLog) -> str:
-    """``identify.objective``, with ``auto`` resolved: steady sets with a known sensor ->
-    ``steady``; a log without sets, or ``fit_sensor`` -> ``simulate``."""
-    obj = cfg.identify.objective
-    if obj != "auto":
-        return obj
-    if log.set is not None and not cfg.identify.fit_sensor:
-        return "steady"
-    return "simulate"
-
-
-def settings_from_config(cfg, log: EventLog, n_taps: int | None = None) -> IdentifySettings:
-    """:class:`IdentifySettings` from ``cfg.identify`` for ``log``."""
-    idc = cfg.identify
-    n_cyl = cfg.engine.n_cyl
-    layout = SpaceLayout(n_cyl, n_taps or len(cfg.mixing.c), bool(idc.fit_sensor))
-    spec = ObjectiveSpec(choose_objective(cfg, log), str(cfg.sensor.discretisation),
-                         int(cfg.sensor.max_delay_events))
-    get_objective(spec.kind)  # fail early if not available
-    return IdentifySettings(layout, spec, DESettings.from_config(idc), int(idc.n_seeds),
-                            bool(idc.polish), int(idc.polish_steps), float(idc.settle_fraction),
-                            float(idc.rank_rtol), float(idc.condition_warn))
-
-
 def prepare(log: EventLog, settings: IdentifySettings, *, dtype=None):
     """The objective's data for ``log``. **Returns:** ``(data, DataInfo)``."""
     if settings.spec.kind == "steady":
@@ -90,16 +66,19 @@ def prepare(log: EventLog, settings: IdentifySettings, *, dtype=None):
 
 
 @lru_cache(maxsize=None)
-def _fitness_fn(layout: SpaceLayout, spec: ObjectiveSpec):
-    """The DE fitness of one candidate on one batch entry ``(space, data)``.
+def problem(layout: SpaceLayout, spec: ObjectiveSpec) -> Problem:
+    """The event model's search problem on one batch entry ``(space, data)``.
 
     Steady sets with the sensor known go through the normal form
     (:func:`~afrjax.identify.objective.steady_normal_form`), built once per run by the
-    ``prepare`` hook that :func:`~afrjax.identify.evolution.run_de` calls before the
-    generations.
+    problem's ``prepare`` before DE's generations.
     """
+    def res(u, d):
+        space, data = d
+        return unit_residuals(u, space, data, layout=layout, spec=spec)
+
     if spec.kind == "steady" and not layout.fit_sensor:
-        def f(u, d):
+        def fit(u, d):
             space, data, form = d
             return steady_fitness_normal_form(to_params(layout, space, u), form, data)
 
@@ -108,21 +87,12 @@ def _fitness_fn(layout: SpaceLayout, spec: ObjectiveSpec):
             fixed = to_params(layout, space, jnp.zeros(layout.dim, space.lower.dtype))
             return space, data, steady_normal_form(fixed, data, spec)
 
-        f.prepare = prepare
-        return f
+        return Problem(fit, res, prepare)
 
-    def f(u, d):
+    def fit(u, d):
         space, data = d
         return unit_fitness(u, space, data, layout=layout, spec=spec)
-    return f
-
-
-@lru_cache(maxsize=None)
-def _residual_fn(layout: SpaceLayout, spec: ObjectiveSpec):
-    def r(u, d):
-        space, data = d
-        return unit_residuals(u, space, data, layout=layout, spec=spec)
-    return r
+    return Problem(fit, res)
 
 
 @dataclass
@@ -184,46 +154,30 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
 
     **Returns:** one :class:`IdentifyResult` per data set.
     """
-    t0 = time.perf_counter()
     layout, spec = settings.layout, settings.spec
     n_data, n_seeds = len(datas), settings.n_seeds
-    if n_seeds < 1:
-        raise AfrjaxError(f"n_seeds must be at least 1, got {n_seeds}")
     mesh = batch_mesh(batch_size=n_data * n_seeds) if mesh is None else mesh
     dtype = np.asarray(spaces[0].lower).dtype
     stacked = _np_tree((jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *spaces),
                         stack_data(datas)))
-    batch = repeat_data(stacked, n_seeds)
-    keys = batch_keys(key, n_data, n_seeds)
-    de = run_de(_fitness_fn(layout, spec), keys, batch, layout.dim, settings.de, dtype=dtype,
-                progress=progress, desc=f"DE ({spec.kind}, {n_data}x{n_seeds} runs)", mesh=mesh)
-    t1 = time.perf_counter()
     obj = get_objective(spec.kind)
-    offset = np.asarray(obj.offset(batch[1]))
-    n_samples = np.asarray(obj.n_samples(batch[1]))
-    if settings.polish and settings.polish_steps > 0:
-        rfn = _residual_fn(layout, spec)
-        pol = sharded_call(lambda u, d, mesh: polish_batch(rfn, u, d, steps=settings.polish_steps, mesh=mesh),
-                           (de.best_u, batch), mesh, pass_mesh=True)
-        u_best = pol.u
-        fit_pol = 100.0 * np.sqrt((pol.cost[:, -1] + offset) / n_samples)
-    else:
-        u_best = de.best_u
-        fit_pol = np.asarray(de.best_fitness)
-    fit_pol = np.where(np.isfinite(fit_pol), fit_pol, np.inf)
+    n_samples = np.asarray(obj.n_samples(stacked[1]))
+    found = search(problem(layout, spec), stacked, key, dim=layout.dim, de=settings.de, n_seeds=n_seeds,
+                   polish_steps=settings.polish_steps if settings.polish else 0, n_samples=n_samples,
+                   offset=np.asarray(obj.offset(stacked[1])), dtype=dtype, mesh=mesh, progress=progress,
+                   desc=f"DE ({spec.kind}, {n_data}x{n_seeds} runs)")
     t2 = time.perf_counter()
+    fit_pol, fit_de, best_seed = found.fitness, found.fitness_de, found.best_seed
     params_b, nat = _np_tree(sharded_call(lambda u, sp: _params_batch(u, sp, layout=layout),
-                                          (u_best, batch[0]), mesh))
-    fit_pol = fit_pol.reshape(n_data, n_seeds)
-    fit_de = np.asarray(de.best_fitness).reshape(n_data, n_seeds)
+                                          (found.u.reshape(n_data * n_seeds, -1), repeat_data(stacked[0], n_seeds)),
+                                          mesh))
     nat = nat.reshape(n_data, n_seeds, -1)
-    best_seed = np.argmin(fit_pol, axis=1)
     flat_best = np.arange(n_data) * n_seeds + best_seed
     best_params = jax.tree.map(lambda x: x[flat_best], params_b)
     r, J = sharded_call(lambda p, d: jacobian_batch(p, d, layout=layout, spec=spec),
                         (best_params, stacked[1]), mesh)
     t3 = time.perf_counter()
-    hist = np.asarray(de.history).reshape(n_data, n_seeds, -1)
+    hist = found.history
     names = layout.natural_names
     results = []
     for i in range(n_data):
@@ -232,12 +186,12 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
         ident = analyse(r[i], J[i], d_i, layout=layout, spec=spec, rank_rtol=settings.rank_rtol,
                         condition_warn=settings.condition_warn,
                         delay_events=float(p_i.delay_events))
-        spread = {nm: float(np.std(nat[i, :, j])) for j, nm in enumerate(names)}
+        spread = seed_spread(names, nat[i])
         info = infos[i] if infos is not None else None
         warns = list(info.warnings) if info is not None else []
         warns += ident.warnings
         w = seed_disagreement(names, fit_pol[i], nat[i], ident.std_errors, ident.sigma,
-                              float(n_samples[i * n_seeds]), layout.dim)
+                              float(n_samples[i]), layout.dim)
         if w:
             warns.append(w)
         if layout.fit_sensor:
@@ -253,7 +207,7 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
             seed_fitness_de=[float(x) for x in fit_de[i]], names=names, seed_params=nat[i],
             seed_spread=spread, identifiability=ident, history=hist[i, best_seed[i]], info=info,
             warnings=warns,
-            timings={"de_s": t1 - t0, "polish_s": t2 - t1, "identifiability_s": t3 - t2,
+            timings={**found.timings, "identifiability_s": t3 - t2,
                      "n_batch": n_data * n_seeds}))
     return results
 
@@ -273,21 +227,15 @@ def settle_warning(info: DataInfo, time_constant_s: float, delay_events: float, 
     return None
 
 
-def _known_sensor(cfg, sensor):
-    if sensor is None:
-        return float(cfg.sensor.time_constant_s), float(cfg.sensor.delay_events)
-    return float(sensor[0]), float(sensor[1])
-
-
-def identify_many(logs: list[EventLog], cfg, *, key=None, progress: bool | None = None,
-                  sensor=None, dtype=None) -> list[IdentifyResult]:
+def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space, key, *,
+                  speed_rpm: float, progress: bool = False, dtype=None) -> list[IdentifyResult]:
     """Identify the event model from each of ``logs`` (one compiled call for all).
 
     **Arguments:** ``logs``: event logs of one kind (all with steady sets, or all
-    transient); ``cfg``: the config (``identify``, ``sensor``, ``engine``, ``mixing``
-    sections); ``key``: PRNG key (default from ``cfg.seed``); ``progress``: default
-    ``cfg.identify.progress``; ``sensor``: ``(time_constant_s, delay_events)`` of the known
-    sensor (default ``cfg.sensor``).
+    transient); ``settings``: :class:`IdentifySettings`; ``space``: the search box and the
+    known sensor (:func:`~afrjax.identify.space.make_space`); ``key``: PRNG key;
+    ``speed_rpm``: the engine speed the settling check assumes; ``progress``: a tqdm bar.
+    (``afrjax.workflows.identify`` builds the settings and the space from a config.)
 
     **Returns:** one :class:`IdentifyResult` per log.
     """
@@ -295,19 +243,15 @@ def identify_many(logs: list[EventLog], cfg, *, key=None, progress: bool | None 
     if not logs:
         raise AfrjaxError("no logs to identify")
     for log in logs:
-        check_cylinders(log, cfg.engine.n_cyl)
-    settings = settings_from_config(cfg, logs[0])
-    T, d = _known_sensor(cfg, sensor)
-    space = space_from_config(cfg, settings.layout, time_constant_s=T, delay_events=d, dtype=dtype)
+        check_cylinders(log, settings.layout.n_cyl)
+    T, d = float(space.time_constant_s), float(space.delay_events)
     prepared = [prepare(log, settings, dtype=dtype) for log in logs]
     datas = [p[0] for p in prepared]
     infos = [p[1] for p in prepared]
     for info in infos:
-        w = settle_warning(info, T, d, settings.layout.n_taps, cfg.engine.speed_rpm, cfg.engine.n_cyl)
+        w = settle_warning(info, T, d, settings.layout.n_taps, speed_rpm, settings.layout.n_cyl)
         if w:
             info.warnings.append(w)
-    key = jax.random.PRNGKey(cfg.seed) if key is None else key
-    progress = bool(cfg.identify.progress) if progress is None else progress
     t1 = time.perf_counter()
     results = identify_data([space] * len(logs), datas, settings, key, infos=infos,
                             progress=progress)
@@ -316,7 +260,6 @@ def identify_many(logs: list[EventLog], cfg, *, key=None, progress: bool | None 
     return results
 
 
-def identify(log: EventLog, cfg, *, key=None, progress: bool | None = None, sensor=None,
-             dtype=None) -> IdentifyResult:
+def identify(log: EventLog, settings: IdentifySettings, space: Space, key, **kw) -> IdentifyResult:
     """Identify the event model from one log; see :func:`identify_many`."""
-    return identify_many([log], cfg, key=key, progress=progress, sensor=sensor, dtype=dtype)[0]
+    return identify_many([log], settings, space, key, **kw)[0]

@@ -27,30 +27,28 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..data.eventlog import EventLog, check_cylinders
+from ..data.eventlog import EventLog
 from ..errors import AfrjaxError
 from ..plant.event_model import EventInputs, EventModelParams, simulate
-from .evolution import DESettings, batch_keys, repeat_data, run_de
+from .datasets import TransientData, transient_data
+from .evolution import finite_or_inf
 from .identifiability import Identifiability, fisher_analysis
 from .objective import ObjectiveSpec
-from .polish import polish_batch
-from .sharding import sharded_call
+from .pipeline import IdentifySettings
+from .search import Problem, search, seed_spread
 from .space import check_bounds
 
 
 class StepData(NamedTuple):
     """A step log and the fixed parts of its model (a pytree).
 
-    **Fields:** ``inputs``: :class:`EventInputs`, each (n_events,); ``afr_sensor``,
-    ``weight``: (n_events,); ``n_samples``: (); ``c``: (n_taps,), the assumed taps;
-    ``lower``, ``upper``: (2,), bounds of ``(time_constant_s, delay_events)``;
-    ``airflow_coeffs``: (4,); ``airflow_speed_rpm``: ().
+    **Fields:** ``log``: :class:`~afrjax.identify.datasets.TransientData` (inputs, sensor,
+    weights, sample count); ``c``: (n_taps,), the assumed taps; ``lower``, ``upper``: (2,),
+    bounds of ``(time_constant_s, delay_events)``; ``airflow_coeffs``: (4,);
+    ``airflow_speed_rpm``: ().
     """
 
-    inputs: EventInputs
-    afr_sensor: jax.Array
-    weight: jax.Array
-    n_samples: jax.Array
+    log: TransientData
     c: jax.Array
     lower: jax.Array
     upper: jax.Array
@@ -79,14 +77,13 @@ def step_data(log: EventLog, c_assumed, *, time_constant_bounds_s=(0.005, 0.3),
     c = np.asarray(c_assumed, dtype=float)
     if c.ndim != 1 or np.any(c < 0) or abs(c.sum() - 1.0) > 1e-6:
         raise AfrjaxError(f"the assumed taps c must be non-negative and sum to 1, got {c.tolist()}")
-    y = np.asarray(log.afr_sensor, dtype=float)
-    ok = ~np.isnan(y)
-    if ok.sum() < 4 * n_cyl:
-        raise AfrjaxError(f"{log.source}: too few sensor samples ({int(ok.sum())})")
+    n_ok = int(np.sum(~np.isnan(np.asarray(log.afr_sensor, dtype=float))))
+    if n_ok < 4 * n_cyl:
+        raise AfrjaxError(f"{log.source}: too few sensor samples ({n_ok})")
     f = lambda x: jnp.asarray(np.asarray(x), dtype=dtype if dtype is not None else jnp.result_type(float))
     coeffs = airflow.PAPER_AIRFLOW_COEFFS if airflow_coeffs is None else airflow_coeffs
-    return StepData(log.inputs(dtype), f(np.where(ok, y, 0.0)), f(ok.astype(float)), f(ok.sum()),
-                    f(c), f([t_lo, d_lo]), f([t_hi, d_hi]), f(coeffs), f(airflow_speed_rpm))
+    return StepData(transient_data(log, dtype=dtype)[0], f(c), f([t_lo, d_lo]), f([t_hi, d_hi]), f(coeffs),
+                    f(airflow_speed_rpm))
 
 
 def step_regressors(theta, data: StepData, n_cyl: int, spec: ObjectiveSpec):
@@ -97,7 +94,7 @@ def step_regressors(theta, data: StepData, n_cyl: int, spec: ObjectiveSpec):
     def one(e):
         p = EventModelParams(e - 1.0, data.c, theta[0], theta[1], data.airflow_coeffs,
                              data.airflow_speed_rpm)
-        return simulate(p, data.inputs, discretisation=spec.discretisation,
+        return simulate(p, data.log.inputs, discretisation=spec.discretisation,
                         max_delay_events=spec.max_delay_events).afr_sensor
 
     return jax.vmap(one)(eye).T
@@ -105,9 +102,9 @@ def step_regressors(theta, data: StepData, n_cyl: int, spec: ObjectiveSpec):
 
 def profiled_gains(X, data: StepData):
     """Least-squares per-cylinder gains ``1 + K`` for regressors ``X`` (n_events, n_cyl)."""
-    w = data.weight[:, None]
+    w = data.log.weight[:, None]
     A = (X * w).T @ X
-    b = (X * w).T @ data.afr_sensor
+    b = (X * w).T @ data.log.afr_sensor
     return jnp.linalg.solve(A, b)
 
 
@@ -115,20 +112,25 @@ def step_residuals(theta, data: StepData, *, n_cyl: int, spec: ObjectiveSpec):
     """Residuals of the profiled step model at ``theta = (T, d)``. Shape (n_events,)."""
     X = step_regressors(theta, data, n_cyl, spec)
     g = profiled_gains(X, data)
-    return data.weight * (data.afr_sensor - X @ g)
+    return data.log.weight * (data.log.afr_sensor - X @ g)
+
+
+def step_theta(u, data: StepData):
+    """``(time_constant_s, delay_events)`` of the search vector ``u`` (shape (..., 2))."""
+    return data.lower + u * (data.upper - data.lower)
 
 
 @lru_cache(maxsize=None)
-def _unit_fns(n_cyl: int, spec: ObjectiveSpec):
+def problem(n_cyl: int, spec: ObjectiveSpec) -> Problem:
+    """The sensor step as a search problem over ``u`` in [0, 1]^2 on one :class:`StepData`."""
     def res(u, d):
-        return step_residuals(d.lower + u * (d.upper - d.lower), d, n_cyl=n_cyl, spec=spec)
+        return step_residuals(step_theta(u, d), d, n_cyl=n_cyl, spec=spec)
 
     def fit(u, d):
         r = res(u, d)
-        f = 100.0 * jnp.sqrt(jnp.sum(r * r) / d.n_samples)
-        return jnp.where(jnp.isfinite(f), f, jnp.inf)
+        return finite_or_inf(100.0 * jnp.sqrt(jnp.sum(r * r) / d.log.n_samples))
 
-    return res, fit
+    return Problem(fit, res)
 
 
 @dataclass
@@ -155,57 +157,45 @@ class SensorStepResult:
     no_mixing: dict[str, float] = field(default_factory=dict)
 
 
-def identify_sensor_step(log: EventLog, cfg, *, c_assumed=None, key=None,
-                         progress: bool | None = None, dtype=None) -> SensorStepResult:
+def identify_sensor_step(log: EventLog, c_assumed, settings: IdentifySettings, key, *,
+                         time_constant_bounds_s=(0.005, 0.3), delay_bounds_events=(0.0, 6.0),
+                         airflow_coeffs=None, airflow_speed_rpm=1600.0, progress: bool = False,
+                         dtype=None) -> SensorStepResult:
     """The sensor's time constant and delay from a step log (see the module docstring).
 
     The same log is also fitted with no mixing (``c = [1, 0, ..., 0]``) in the same
     compiled call, so that the warning can say how far the result moves with the taps.
 
-    **Arguments:** ``log``: a step log; ``cfg``: config (``identify`` DE settings and sensor
-    bounds, ``sensor.discretisation``, ``engine``); ``c_assumed``: the mixing taps held fixed
-    (default ``cfg.mixing.c``); ``key``: PRNG key (default from ``cfg.seed``).
+    **Arguments:** ``log``: a step log; ``c_assumed``: the mixing taps held fixed;
+    ``settings``: DE, seeds, polish, discretisation (``settings.spec``) and the
+    identifiability thresholds (``settings.layout`` is not used); ``key``: PRNG key;
+    ``time_constant_bounds_s``, ``delay_bounds_events``: the search box; ``airflow_*``: the
+    air-flow cubic.
     """
     t0 = time.perf_counter()
-    check_cylinders(log, cfg.engine.n_cyl)
-    idc = cfg.identify
-    c = np.asarray(cfg.mixing.c if c_assumed is None else c_assumed, dtype=float)
+    c = np.asarray(c_assumed, dtype=float)
     no_mix = np.eye(len(c))[0]
-    datas = [step_data(log, cc, time_constant_bounds_s=list(idc.time_constant_bounds_s),
-                       delay_bounds_events=list(idc.delay_bounds_events),
-                       airflow_coeffs=list(cfg.engine.airflow_coeffs),
-                       airflow_speed_rpm=cfg.engine.airflow_speed_rpm, dtype=dtype)
+    datas = [step_data(log, cc, time_constant_bounds_s=time_constant_bounds_s,
+                       delay_bounds_events=delay_bounds_events, airflow_coeffs=airflow_coeffs,
+                       airflow_speed_rpm=airflow_speed_rpm, dtype=dtype)
              for cc in (c, no_mix)]
     data = datas[0]
-    spec = ObjectiveSpec("sensor-step", str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events))
+    spec = ObjectiveSpec("sensor-step", settings.spec.discretisation, settings.spec.max_delay_events)
     n_cyl = log.n_cyl
-    res_fn, fit_fn = _unit_fns(n_cyl, spec)
-    settings = DESettings.from_config(idc)
-    n_seeds = int(idc.n_seeds)
-    key = jax.random.PRNGKey(cfg.seed) if key is None else key
-    batch = repeat_data(jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *datas), n_seeds)
-    progress = bool(idc.progress) if progress is None else progress
-    de = run_de(fit_fn, batch_keys(key, 2, n_seeds), batch, 2, settings,
-                dtype=data.lower.dtype, progress=progress, desc="DE (sensor step)")
-    fit_de = np.asarray(de.best_fitness).reshape(2, n_seeds)
+    stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *datas)
+    found = search(problem(n_cyl, spec), stacked, key, dim=2, de=settings.de, n_seeds=settings.n_seeds,
+                   polish_steps=settings.polish_steps if settings.polish else 0,
+                   n_samples=float(data.log.n_samples), dtype=data.lower.dtype, progress=progress,
+                   desc="DE (sensor step)")
     t1 = time.perf_counter()
-    u = de.best_u
-    if idc.polish and idc.polish_steps > 0:
-        pol = sharded_call(lambda uu, dd, mesh: polish_batch(res_fn, uu, dd, steps=int(idc.polish_steps),
-                                                             mesh=mesh), (u, batch), pass_mesh=True)
-        u = pol.u
-        fit_pol = 100.0 * np.sqrt(pol.cost[:, -1] / float(data.n_samples))
-    else:
-        fit_pol = fit_de.ravel()
-    fit_pol = np.where(np.isfinite(fit_pol), fit_pol, np.inf).reshape(2, n_seeds)
-    theta_all = (batch.lower + u * (batch.upper - batch.lower)).reshape(2, n_seeds, 2)
-    best = np.argmin(fit_pol, axis=1)
+    fit_pol, fit_de, best = found.fitness, found.fitness_de, found.best_seed
+    theta_all = step_theta(found.u, jax.tree.map(lambda x: x[:, None], stacked))  # (2, n_seeds, 2)
     theta = theta_all[0, best[0]].astype(np.asarray(data.lower).dtype)
     r, J, gains = (np.asarray(x) for x in _jacobian(theta, data, n_cyl=n_cyl, spec=spec))
     names = ("time_constant_s", "delay_events")
     ident = fisher_analysis(r, np.asarray(J), names, np.eye(2), float(np.sum(r * r)),
-                            float(data.n_samples), rank_rtol=float(idc.rank_rtol),
-                            condition_warn=float(idc.condition_warn))
+                            float(data.log.n_samples), rank_rtol=settings.rank_rtol,
+                            condition_warn=settings.condition_warn)
     mean_delay = float(np.sum(np.arange(len(c)) * c))
     alt = theta_all[1, best[1]]
     text = (f"sensor-step: a step cannot fully separate the mixing spread from the sensor's "
@@ -218,12 +208,12 @@ def identify_sensor_step(log: EventLog, cfg, *, c_assumed=None, key=None,
                  f"(vs {fit_pol[0, best[0]]:.4g})")
     warns = [text]
     warns += ident.warnings
-    spread = {nm: float(np.std(theta_all[0, :, j])) for j, nm in enumerate(names)}
+    spread = seed_spread(names, theta_all[0])
     t2 = time.perf_counter()
     return SensorStepResult(
         float(theta[0]), float(theta[1]), gains - 1.0, c, mean_delay, spec.discretisation,
         float(fit_pol[0, best[0]]), float(np.min(fit_de[0])), [float(x) for x in fit_pol[0]],
-        spread, ident, warns, {"de_s": t1 - t0, "polish_s": t2 - t1, "total_s": t2 - t0},
+        spread, ident, warns, {**found.timings, "identifiability_s": t2 - t1, "total_s": t2 - t0},
         no_mixing={"time_constant_s": float(alt[0]), "delay_events": float(alt[1]),
                    "fitness": float(fit_pol[1, best[1]])})
 

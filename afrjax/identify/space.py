@@ -112,19 +112,6 @@ def make_space(layout: SpaceLayout, *, K_bounds=(-0.2, 0.2), time_constant_bound
                  f(airflow_speed_rpm))
 
 
-def space_from_config(cfg, layout: SpaceLayout, *, time_constant_s=None, delay_events=None,
-                      dtype=None) -> Space:
-    """:func:`make_space` from ``cfg.identify`` bounds and the known sensor ``cfg.sensor``."""
-    idc = cfg.identify
-    return make_space(
-        layout, K_bounds=list(idc.K_bounds), time_constant_bounds_s=list(idc.time_constant_bounds_s),
-        delay_bounds_events=list(idc.delay_bounds_events),
-        time_constant_s=cfg.sensor.time_constant_s if time_constant_s is None else time_constant_s,
-        delay_events=cfg.sensor.delay_events if delay_events is None else delay_events,
-        airflow_coeffs=list(cfg.engine.airflow_coeffs), airflow_speed_rpm=cfg.engine.airflow_speed_rpm,
-        dtype=dtype)
-
-
 def to_params(layout: SpaceLayout, space: Space, u) -> EventModelParams:
     """Map ``u`` (shape (D,), in the unit cube) to :class:`EventModelParams`."""
     x = space.lower + u * (space.upper - space.lower)

@@ -43,7 +43,8 @@ def _axes_only(tree, *fields: str):
 
 def _identified_taps(cfg, T, N, engine_runs, key):
     """Taps identified (K and c, sensor known) for every grid point, in one DE call."""
-    from ..identify import identify_data, prepare, settings_from_config, space_from_config
+    from ..identify import identify_data, prepare
+    from .identify import settings_from_config, space_from_config
 
     cfg_id = load_config(base={**to_container(cfg), "scenario": "identification"})
     sc = make_scenario(cfg_id, jax.random.fold_in(key, 1))

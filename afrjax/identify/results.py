@@ -130,38 +130,3 @@ def summary(params: IdentifiedParams) -> str:
     if sf:
         lines.append(f"seeds: {len(x['seed_fitness'])}, fitness {min(sf):.4g} .. {max(sf):.4g}")
     return "\n".join(lines)
-
-
-def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: str = "",
-                 extra: dict | None = None, c_assumed=None) -> IdentifiedParams:
-    """Identify from one log as ``afrjax identify`` does; **returns** PARAMS.json content.
-
-    ``variant``: ``"model"`` (K and c, all ten with ``identify.fit_sensor``) or
-    ``"sensor-step"``; default ``identify.variant`` (``auto``: sensor-step if the log's
-    metadata says so). ``sensor``: ``(time_constant_s, delay_events)`` of a known sensor
-    (default ``cfg.sensor``). ``c_assumed``: the taps a sensor-step fit assumes (default
-    ``mixing.c``). With ``identify.rls`` and a log with ``afr_cylinder``, the per-phase RLS
-    taps come as ``c_phase``.
-    """
-    variant = variant or cfg.identify.variant
-    if variant == "auto":
-        variant = "sensor-step" if log.meta.get("scenario") == "sensor-step" else "model"
-    extra = dict(extra or {})
-    extra.setdefault("config", {k: (list(v) if hasattr(v, "__len__") and not isinstance(v, str) else v)
-                                for k, v in cfg.identify.items()})
-    if variant == "sensor-step":
-        from .sensor_step import identify_sensor_step
-
-        return sensor_step_params(identify_sensor_step(log, cfg, c_assumed=c_assumed), source=source, extra=extra)
-    from .pipeline import identify
-    from .rls import identify_c_phase
-
-    res = identify(log, cfg, sensor=sensor)
-    rls = None
-    if cfg.identify.rls and log.afr_cylinder is not None:
-        p = res.params
-        rls = identify_c_phase(log, float(p.time_constant_s), float(p.delay_events),
-                               discretisation=cfg.sensor.discretisation, n_taps=len(p.c),
-                               max_delay_events=cfg.sensor.max_delay_events,
-                               condition_warn=cfg.identify.condition_warn)
-    return model_params(res, rls=rls, source=source, extra=extra)

@@ -21,9 +21,9 @@ from omegaconf import DictConfig
 from ..config import load_config, to_container
 from ..data.eventlog import EventLog
 from ..data.scenarios import simulate_log
-from ..identify.report import identify_log
 from ..observer import estimate_log, estimation_errors
 from ..paramsfile import IdentifiedParams
+from .identify import identify_log
 
 PAPER_TABLE2_DE = (0.516, 0.278, 0.132, 0.074)
 PAPER_TABLE2_RLS_C1 = (0.535, 0.543, 0.563, 0.537)
@@ -155,7 +155,7 @@ def write_figures(rep, cfg, run_dir) -> list[str]:
 
     from ..observer.estimate import true_cylinder_afr
     from ..plant.event_model import simulate
-    from .figures import close, estimation_figure, model_fit_figure
+    from ..report.figures import close, estimation_figure, model_fit_figure
 
     names = []
     ivct = rep.logs["ivct-steps"]

@@ -1,0 +1,110 @@
+"""The one identification driver: DE from several seeds, polish, best seed, spread.
+
+Every identification in afrjax is a :class:`Problem` -- a fitness and residuals of a search
+vector ``u`` in the unit cube on one data pytree -- run by :func:`search` for a batch of
+data sets x seeds in one compiled call per step:
+
+1. DE (:func:`~afrjax.identify.evolution.run_de`) from ``n_seeds`` seeds per data set;
+2. Levenberg-Marquardt polish (:func:`~afrjax.identify.polish.polish_batch`) of every
+   seed's best, its fitness ``100 sqrt((SSE + offset) / n_samples)``;
+3. the best seed per data set.
+
+The callers turn ``u`` into their parameters, the spread over seeds (:func:`seed_spread`)
+and the Fisher analysis at the best: :func:`afrjax.identify.pipeline.identify_data` (the
+event model) and :func:`afrjax.identify.sensor_step.identify_sensor_step` (the sensor from
+a step log).
+"""
+from __future__ import annotations
+
+import time
+from typing import Callable, NamedTuple
+
+import jax
+import numpy as np
+
+from ..errors import AfrjaxError
+from .evolution import DESettings, batch_keys, repeat_data, run_de
+from .polish import polish_batch
+from .sharding import batch_mesh, sharded_call
+
+
+class Problem(NamedTuple):
+    """A search space and objective (static, hashable: cached closures select compiled code).
+
+    **Fields:** ``fitness(u, d) -> f`` (eq. 17, shape ()); ``residuals(u, d) -> r`` (shape
+    (M,), the polish minimises ``sum r^2``); ``prepare(d) -> d2`` or ``None``: per-run work
+    that does not depend on ``u``, done once before DE's generations (the fitness then sees
+    ``d2``; the residuals always see ``d``).
+    """
+
+    fitness: Callable
+    residuals: Callable
+    prepare: Callable | None = None
+
+
+class SearchResult(NamedTuple):
+    """**Fields:** ``u``: shape (n_data, n_seeds, D), every seed's point after the polish;
+    ``fitness``: (n_data, n_seeds) after the polish (non-finite -> ``+inf``); ``fitness_de``:
+    (n_data, n_seeds), the DE best; ``best_seed``: (n_data,); ``history``: (n_data, n_seeds,
+    generations); ``timings``: ``de_s``, ``polish_s``."""
+
+    u: np.ndarray
+    fitness: np.ndarray
+    fitness_de: np.ndarray
+    best_seed: np.ndarray
+    history: np.ndarray
+    timings: dict
+
+    def best_u(self) -> np.ndarray:
+        """The best seed's point of each data set, shape (n_data, D)."""
+        return self.u[np.arange(len(self.best_seed)), self.best_seed]
+
+
+def finite_fitness(f) -> np.ndarray:
+    """Fitness values with NaN and +-inf mapped to ``+inf`` (numpy; a failed fit never wins)."""
+    f = np.asarray(f, dtype=float)
+    return np.where(np.isfinite(f), f, np.inf)
+
+
+def seed_spread(names, values) -> dict[str, float]:
+    """name -> standard deviation over seeds of ``values`` (shape (n_seeds, len(names)))."""
+    values = np.asarray(values)
+    return {nm: float(np.std(values[:, j])) for j, nm in enumerate(names)}
+
+
+def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: int,
+           polish_steps: int, n_samples, offset=0.0, dtype=None, mesh=None,
+           progress: bool = False, desc: str = "DE") -> SearchResult:
+    """Run ``problem`` on a batch of data sets from ``n_seeds`` seeds each.
+
+    **Arguments:** ``data``: a pytree whose leaves have leading axis n_data (one entry per
+    data set); ``key``: PRNG key (seed ``s`` of every data set uses the same key);
+    ``dim``: D; ``de``: :class:`DESettings`; ``polish_steps``: LM steps (0: no polish);
+    ``n_samples``, ``offset``: shape (n_data,) or scalars, for the polished fitness;
+    ``mesh``: device mesh (default: all devices for the batch); ``progress``: a tqdm bar.
+    """
+    if n_seeds < 1:
+        raise AfrjaxError(f"n_seeds must be at least 1, got {n_seeds}")
+    t0 = time.perf_counter()
+    n_data = int(np.shape(jax.tree.leaves(data)[0])[0])
+    mesh = batch_mesh(batch_size=n_data * n_seeds) if mesh is None else mesh
+    batch = repeat_data(data, n_seeds)
+    res = run_de(problem.fitness, batch_keys(key, n_data, n_seeds), batch, dim, de,
+                 prepare=problem.prepare, dtype=dtype, progress=progress, desc=desc, mesh=mesh)
+    t1 = time.perf_counter()
+    if polish_steps > 0:
+        pol = sharded_call(lambda u, d, mesh: polish_batch(problem.residuals, u, d, steps=polish_steps,
+                                                           mesh=mesh),
+                           (res.best_u, batch), mesh, pass_mesh=True)
+        u = pol.u
+        per_run = lambda x: np.repeat(np.broadcast_to(np.asarray(x, dtype=float), (n_data,)), n_seeds)
+        fit = 100.0 * np.sqrt((pol.cost[:, -1] + per_run(offset)) / per_run(n_samples))
+    else:
+        u = res.best_u
+        fit = res.best_fitness
+    fit = finite_fitness(fit).reshape(n_data, n_seeds)
+    t2 = time.perf_counter()
+    return SearchResult(np.asarray(u).reshape(n_data, n_seeds, dim), fit,
+                        np.asarray(res.best_fitness).reshape(n_data, n_seeds), np.argmin(fit, axis=1),
+                        np.asarray(res.history).reshape(n_data, n_seeds, -1),
+                        {"de_s": t1 - t0, "polish_s": t2 - t1})
