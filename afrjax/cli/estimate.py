@@ -9,9 +9,6 @@ prints the steady-state and overall maximum relative errors
 """
 from __future__ import annotations
 
-import csv
-import io
-
 import numpy as np
 
 
@@ -34,22 +31,18 @@ def add_parser(sub) -> None:
 
 def estimates_csv(log, est, meta: dict[str, str]) -> str:
     """The text of EST.csv: ``# key: value`` lines, header, one row per event."""
-    buf = io.StringIO()
-    for k, v in meta.items():
-        buf.write(f"# {k}: {v}\n")
-    w = csv.writer(buf, lineterminator="\n")
+    from ..data.csvtable import csv_text, format_number
+
     n_cyl = log.n_cyl
     header = ["event", "cylinder", *(f"afr_est_{i}" for i in range(1, n_cyl + 1)), "afr_cylinder_est"]
     cols = [est.afr_est[:, i] for i in range(n_cyl)] + [est.afr_cylinder_est]
     if log.afr_cylinder is not None:
         header.append("afr_cylinder")
         cols.append(log.afr_cylinder)
-    w.writerow(header)
     values = np.stack(cols, axis=1)
-    for k in range(log.n_events):
-        w.writerow([str(int(log.event[k])), str(int(log.cylinder[k])),
-                    *(repr(float(x)) for x in values[k])])
-    return buf.getvalue()
+    rows = ([str(int(log.event[k])), str(int(log.cylinder[k])), *(format_number(x) for x in values[k])]
+            for k in range(log.n_events))
+    return csv_text(header, rows, meta)
 
 
 def _pct(x: float) -> str:

@@ -13,8 +13,6 @@ range (e.g. fuel cut-off) becomes a missing sample, with one warning that counts
 """
 from __future__ import annotations
 
-import csv
-import io
 import math
 import os
 import warnings
@@ -25,6 +23,7 @@ import numpy as np
 
 from ..errors import AfrjaxError, AfrjaxWarning
 from ..io import atomic_write_text
+from .csvtable import csv_text, format_number, parse_number, read_csv_table
 
 REQUIRED = ("event", "cylinder", "speed_rpm", "ivo_duration_deg", "fuel_mg", "afr_sensor")
 OPTIONAL = ("set", "time_s", "afr_cylinder")
@@ -101,13 +100,6 @@ def parse_firing_order(text: str) -> tuple[int, ...]:
     return fo
 
 
-def _fmt(x) -> str:
-    x = float(x)
-    if math.isnan(x):
-        return "nan"
-    return repr(x)
-
-
 def event_log_to_csv(log: EventLog, meta: dict[str, str] | None = None) -> str:
     """The CSV text of an event log (metadata comments, header, rows)."""
     meta = {**log.meta, **(meta or {}), "firing_order": format_firing_order(log.firing_order)}
@@ -121,15 +113,9 @@ def event_log_to_csv(log: EventLog, meta: dict[str, str] | None = None) -> str:
              ("fuel_mg", log.fuel_mg, False), ("afr_sensor", log.afr_sensor, False)]
     if log.afr_cylinder is not None:
         cols.append(("afr_cylinder", log.afr_cylinder, False))
-    buf = io.StringIO()
-    for k, v in meta.items():
-        buf.write(f"# {k}: {str(v).replace(chr(10), ' ')}\n")
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow([c[0] for c in cols])
-    columns = [[str(int(v)) for v in arr] if is_int else [_fmt(v) for v in arr]
+    columns = [[str(int(v)) for v in arr] if is_int else [format_number(v) for v in arr]
                for _, arr, is_int in cols]
-    w.writerows(zip(*columns))
-    return buf.getvalue()
+    return csv_text([c[0] for c in cols], zip(*columns), meta)
 
 
 def write_event_log(log: EventLog, path: str | os.PathLike, *, force: bool = False,
@@ -150,58 +136,21 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
 
     **Returns:** :class:`EventLog`. **Raises:** :class:`AfrjaxError` (one line).
     """
-    p = Path(path)
-    name = str(path)
-    if not p.is_file():
-        raise AfrjaxError(f"{name}: no such file")
-    try:
-        text = p.read_text()
-    except UnicodeDecodeError:
-        raise AfrjaxError(f"{name}: not a text (CSV) file") from None
-    lines = text.splitlines()
-    meta: dict[str, str] = {}
-    i = 0
-    while i < len(lines) and (lines[i].lstrip().startswith("#") or not lines[i].strip()):
-        body = lines[i].lstrip()[1:].strip()
-        if ":" in body:
-            k, v = body.split(":", 1)
-            meta[k.strip()] = v.strip()
-        i += 1
-    if i >= len(lines):
-        raise AfrjaxError(f"{name}: empty file (no header row)")
-    header_line = i + 1
-    rows = list(csv.reader(lines[i:]))
-    header = [h.strip() for h in rows[0]]
-    if len(set(header)) != len(header):
-        dup = next(h for h in header if header.count(h) > 1)
-        raise AfrjaxError(f"{name}, line {header_line}: column {dup!r} appears twice")
+    table = read_csv_table(path)
+    name, header = table.name, table.header
     missing = [c for c in REQUIRED if c not in header]
     if missing:
-        raise AfrjaxError(f"{name}, line {header_line}: missing column {missing[0]!r} "
+        raise AfrjaxError(f"{name}, line {table.header_line}: missing column {missing[0]!r} "
                           f"(required: {', '.join(REQUIRED)})")
-    data_rows = [(header_line + 1 + j, r) for j, r in enumerate(rows[1:]) if any(x.strip() for x in r)]
-    if not data_rows:
-        raise AfrjaxError(f"{name}: no data rows after the header")
-    ncol = len(header)
-    for line_no, r in data_rows:
-        if len(r) != ncol:
-            raise AfrjaxError(f"{name}, line {line_no}: expected {ncol} cells, got {len(r)}")
-    line_nos = np.array([ln for ln, _ in data_rows])
     present = [c for c in REQUIRED + OPTIONAL if c in header]
     arrays: dict[str, np.ndarray] = {}
     for col in present:
-        j = header.index(col)
-        vals = np.empty(len(data_rows))
-        for n, (line_no, r) in enumerate(data_rows):
-            cell = r[j].strip()
+        vals = np.empty(len(table.rows))
+        for n, (line_no, cell) in enumerate(table.column(col)):
             if cell == "" and col in _NAN_ALLOWED:
                 vals[n] = math.nan
                 continue
-            try:
-                v = float(cell)
-            except ValueError:
-                raise AfrjaxError(f"{name}, line {line_no}, column {col!r}: "
-                                  f"{cell!r} is not a number") from None
+            v = parse_number(cell, name, line_no, col)
             if math.isnan(v) and col not in _NAN_ALLOWED:
                 raise AfrjaxError(f"{name}, line {line_no}, column {col!r}: NaN in an input column")
             if math.isinf(v):
@@ -211,8 +160,8 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
             vals[n] = v
         arrays[col] = vals
 
-    labels = [f"line {ln}" for ln in line_nos]
-    return validate_event_arrays(arrays, name, labels, firing_order=firing_order, meta=meta,
+    labels = [f"line {ln}" for ln, _ in table.rows]
+    return validate_event_arrays(arrays, name, labels, firing_order=firing_order, meta=table.meta,
                                  ivo_range_deg=ivo_range_deg, afr_range=afr_range)
 
 

@@ -1,26 +1,15 @@
 """One entry point for every log a command accepts: event-log CSV, MDF, time-based CSV."""
 from __future__ import annotations
 
-import csv
 import os
 from pathlib import Path
 
 from omegaconf import DictConfig
 
 from ..errors import AfrjaxError
+from .csvtable import csv_header
 from .eventlog import EventLog, read_event_log
 from .measurement import import_measurement, is_mdf
-
-
-def _csv_header(path: Path) -> list[str]:
-    try:
-        with open(path, newline="") as fh:
-            for line in fh:
-                if line.strip() and not line.lstrip().startswith("#"):
-                    return [h.strip() for h in next(csv.reader([line]))]
-    except UnicodeDecodeError:
-        raise AfrjaxError(f"{path}: not a text (CSV) file and not MDF") from None
-    return []
 
 
 def load_log(path: str | os.PathLike, cfg: DictConfig) -> EventLog:
@@ -33,8 +22,11 @@ def load_log(path: str | os.PathLike, cfg: DictConfig) -> EventLog:
     p = Path(path)
     if not p.is_file():
         raise AfrjaxError(f"{p}: no such file")
-    if is_mdf(p) or (p.suffix.lower() != ".json" and "event" not in _csv_header(p)
-                     and cfg.channels.time in _csv_header(p)):
+    try:
+        header = [] if is_mdf(p) or p.suffix.lower() == ".json" else csv_header(p)
+    except AfrjaxError:
+        raise AfrjaxError(f"{p}: not a text (CSV) file and not MDF") from None
+    if is_mdf(p) or (p.suffix.lower() != ".json" and "event" not in header and cfg.channels.time in header):
         return import_measurement(p, cfg)
     log = read_event_log(p, firing_order=None, ivo_range_deg=tuple(cfg.engine.airflow_range_deg),
                          afr_range=(cfg.sensor.afr_min, cfg.sensor.afr_max))

@@ -20,7 +20,6 @@ package (``pip install afrjax[mdf]``).
 """
 from __future__ import annotations
 
-import csv
 import gc
 import math
 import os
@@ -33,6 +32,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from ..errors import AfrjaxError, AfrjaxWarning
+from .csvtable import parse_number, read_csv_table
 from .eventlog import EventLog, format_firing_order, validate_event_arrays
 
 MDF_SUFFIXES = (".mf4", ".mdf", ".dat", ".mf3")
@@ -132,40 +132,22 @@ def read_timed_csv(path: str | os.PathLike, time_column: str = "time_s") -> Meas
 
     Channels at lower rates leave cells empty on the rows where they have no sample.
     """
-    name = str(path)
-    p = Path(path)
-    if not p.is_file():
-        raise AfrjaxError(f"{name}: no such file")
-    try:
-        lines = [l for l in p.read_text().splitlines() if l.strip() and not l.lstrip().startswith("#")]
-    except UnicodeDecodeError:
-        raise AfrjaxError(f"{name}: not a text (CSV) file") from None
-    if not lines:
-        raise AfrjaxError(f"{name}: empty file")
-    rows = list(csv.reader(lines))
-    header = [h.strip() for h in rows[0]]
+    csv_table = read_csv_table(path)
+    name, header = csv_table.name, csv_table.header
     if time_column not in header:
         raise AfrjaxError(f"{name}: no time column {time_column!r} (set channels.time)")
-    data = rows[1:]
-    if not data:
-        raise AfrjaxError(f"{name}: no data rows after the header")
-    table = np.full((len(data), len(header)), np.nan)
-    for i, r in enumerate(data):
-        if len(r) != len(header):
-            raise AfrjaxError(f"{name}, line {i + 2}: expected {len(header)} cells, got {len(r)}")
+    line_nos = [ln for ln, _ in csv_table.rows]
+    table = np.full((len(csv_table.rows), len(header)), np.nan)
+    for i, (line_no, r) in enumerate(csv_table.rows):
         for j, cell in enumerate(r):
             cell = cell.strip()
             if cell:
-                try:
-                    table[i, j] = float(cell)
-                except ValueError:
-                    raise AfrjaxError(f"{name}, line {i + 2}, column {header[j]!r}: "
-                                      f"{cell!r} is not a number") from None
+                table[i, j] = parse_number(cell, name, line_no, header[j])
     t = table[:, header.index(time_column)]
     if np.isnan(t).any():
-        raise AfrjaxError(f"{name}, line {int(np.argmax(np.isnan(t))) + 2}: empty time cell")
+        raise AfrjaxError(f"{name}, line {line_nos[int(np.argmax(np.isnan(t)))]}: empty time cell")
     if np.any(np.diff(t) < 0):
-        raise AfrjaxError(f"{name}, line {int(np.argmax(np.diff(t) < 0)) + 3}: time runs backwards")
+        raise AfrjaxError(f"{name}, line {line_nos[int(np.argmax(np.diff(t) < 0)) + 1]}: time runs backwards")
     channels = {}
     for j, col in enumerate(header):
         if col == time_column:
