@@ -90,9 +90,16 @@ def test_tustin_dc_gain_is_one_and_paper_sign_would_be_zero():
     for T in (0.005, 0.05, 0.3):
         assert complex(sensor.lag_response(T, Ts, 1.0 + 0j, "tustin")) == pytest.approx(1.0, abs=1e-12)
         assert complex(sensor.lag_response(T, Ts, 1.0 + 0j, "zoh")) == pytest.approx(1.0, abs=1e-12)
-        # eq. 12 as printed: b [u(k-d) - u(k-d-1)] -> numerator vanishes at z = 1
-        a, b, _ = sensor.lag_coefficients(T, Ts, "tustin")
-        assert float(b * (1 - 1) / (1 - a)) == 0.0
+        # eq. 12 as printed, y(k) = a y(k-1) + b [u(k) - u(k-1)], as a plain loop on a unit
+        # step: it responds, then decays to 0; with the sign corrected it settles at 1
+        a, b, _ = (float(x) for x in sensor.lag_coefficients(T, Ts, "tustin"))
+        printed, corrected, u_prev, peak = 0.0, 0.0, 0.0, 0.0
+        for _ in range(int(60 * T / Ts) + 200):
+            printed = a * printed + b * (1.0 - u_prev)
+            corrected = a * corrected + b * (1.0 + u_prev)
+            u_prev, peak = 1.0, max(peak, printed)
+        assert peak > 0.01 and abs(printed) < 1e-9
+        assert corrected == pytest.approx(1.0, abs=1e-9)
     # Tustin's numerator 1 + z^-1 vanishes at z = -1 (the alternating pattern)
     assert abs(complex(sensor.lag_response(0.05, Ts, -1.0 + 0j, "tustin"))) < 1e-12
     assert abs(complex(sensor.lag_response(0.05, Ts, -1.0 + 0j, "zoh"))) > 0.1
@@ -165,12 +172,27 @@ def test_grad_matches_finite_differences(disc):
             assert float(np.asarray(g).reshape(-1)[j]) == pytest.approx(fd, rel=1e-5, abs=1e-6)
 
 
-def test_transfer_function_consistent_with_simulation_at_harmonics():
-    # the closed form uses transfer_function; its DC value is sum(c) = 1 for any sensor
+@pytest.mark.parametrize("disc", ["zoh", "tustin"])
+def test_transfer_function_consistent_with_simulation_at_harmonics(disc):
+    """Steady per-cylinder inputs make the cylinder A/F periodic in the firing order; once the
+    simulation (started from a constant history) has settled, the DFT of the sensor over one
+    cycle equals ``H(z_m)`` times the DFT of the cylinder A/F at the harmonics
+    ``z_m = exp(2 pi i m / n_cyl)`` -- the DC value ``H(1) = sum(c) = 1`` and the three others."""
     p = make_params(TRUE["K"], TRUE["c"], 0.07, 3.3)
+    n_cycles = 60
+    cyl = np.tile(FO, n_cycles)
+    ivo = np.array([212.0, 231.0, 219.0, 225.0])[cyl]
+    inputs = EventInputs(jnp.asarray(cyl, jnp.int32), jnp.asarray(ivo), jnp.full(cyl.shape, 24.0),
+                         jnp.full(cyl.shape, 1600.0))
+    trace = sim(p, inputs, discretisation=disc, initial=14.7)
+    x = np.fft.fft(np.asarray(trace.afr_cylinder)[-4:])
+    y = np.fft.fft(np.asarray(trace.afr_sensor)[-4:])
     Ts = airflow.event_period_s(1600.0)
-    for disc in ("zoh", "tustin"):
-        assert complex(transfer_function(p, 1.0 + 0j, Ts, disc)) == pytest.approx(1.0, abs=1e-12)
+    z = np.exp(2j * np.pi * np.arange(4) / 4)
+    H = np.array([complex(transfer_function(p, zm, Ts, disc)) for zm in z])
+    assert H[0] == pytest.approx(1.0, abs=1e-12)
+    assert np.max(np.abs(x[1:])) > 0.1  # the cylinders differ: the harmonics are excited
+    np.testing.assert_allclose(y, H * x, atol=1e-9)
 
 
 def test_stick_breaking_is_a_bijection_onto_the_simplex():
