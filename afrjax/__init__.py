@@ -11,14 +11,16 @@ loads its subpackage on first use):
 - config: :func:`load_config`;
 - observers: :func:`make_observer_model`, :func:`kalman_filter`, :func:`estimate_log`,
   :func:`estimation_errors`, :func:`check_observability`;
-- identification: :func:`identify`, :func:`identify_many`, :func:`identify_log`,
-  :func:`identify_sensor_step`, :func:`identify_c_phase`, :func:`run_de`;
+- identification: :func:`identify_many`, :func:`identify_sensor_step`,
+  :func:`identify_c_phase`, :func:`run_de` (typed settings); :func:`identify_log` (from a
+  config, :mod:`afrjax.workflows.identify`); ``afrjax.identify`` is the subpackage;
 - control: :func:`balance_problem`, :func:`run_balance`, :func:`closed_loop`;
 - parameters files: :class:`IdentifiedParams`, :func:`read_params`, :func:`write_params`;
 - errors: :class:`AfrjaxError`, :class:`AfrjaxWarning`.
 
 Subpackages: :mod:`afrjax.plant`, :mod:`afrjax.data`, :mod:`afrjax.observer`,
-:mod:`afrjax.identify`, :mod:`afrjax.control`, :mod:`afrjax.report`.
+:mod:`afrjax.identify`, :mod:`afrjax.control`, :mod:`afrjax.report`; the config-reading
+flows above them: :mod:`afrjax.workflows`.
 """
 from __future__ import annotations
 
@@ -38,7 +40,7 @@ _LAZY = {
     "make_observer_model": "afrjax.observer", "kalman_filter": "afrjax.observer",
     "estimate_log": "afrjax.observer", "estimation_errors": "afrjax.observer",
     "check_observability": "afrjax.observer",
-    "identify": "afrjax.identify", "identify_many": "afrjax.identify",
+    "identify_many": "afrjax.identify",
     "identify_log": "afrjax.workflows.identify", "identify_sensor_step": "afrjax.identify",
     "identify_c_phase": "afrjax.identify", "run_de": "afrjax.identify",
     "balance_problem": "afrjax.control", "run_balance": "afrjax.control", "closed_loop": "afrjax.control",

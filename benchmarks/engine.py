@@ -5,7 +5,7 @@ durations and speeds per scenario), ``n_cycles`` cycles at 1 deg CA, the paper e
 defaults. ``afrjax_s`` is the jitted (vmapped) simulation after compilation, the best of
 ``repeats``; ``peak_mem_mb`` is XLA's memory analysis of the compiled call (arguments,
 outputs, temporaries); ``peer_peak_rss_growth_mb`` the growth of the process's peak RSS
-during the peer (0 when it stays below an earlier peak). ``peer_s`` is :func:`benchmarks.engine_numpy.simulate_numpy` on the same
+during the peer (0 when it stays below an earlier peak). ``peer_s`` is :func:`tests._engine_reference.simulate_numpy` on the same
 inputs (loops over steps, vectorised over the batch). Both run float64 and must agree.
 
     python -m benchmarks.engine          # 1 x 1000 and 64 x 1000 cycles
@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 from afrjax.config import load_config  # noqa: E402
 from afrjax.plant.engine import engine_grid, engine_params, make_cycle_inputs, simulate_engine  # noqa: E402
 
-from .engine_numpy import simulate_numpy  # noqa: E402
+from tests._engine_reference import simulate_numpy  # noqa: E402  (the test reference is the peer)
 
 
 def _inputs(params, grid, batch: int, n_cycles: int, seed: int = 0):

@@ -1,9 +1,12 @@
 """The benchmark harness runs in --quick mode and writes complete JSON (no timing assertions)."""
 import json
+import math
 import os
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -26,7 +29,9 @@ def test_quick_harness_writes_complete_json(tmp_path):
     assert any("data sets, one call" in j for j in jobs)             # many data sets in one call
     for r in records:
         if r.get("suite") in ("engine", "observer", "identify"):
-            assert r["afrjax_s"] > 0 and r["peer_s"] > 0 and r["ratio"] > 0 and r["first_call_s"] > 0
+            # the ratio is the peer's time over afrjax's, both measured (finite) in this run
+            assert all(math.isfinite(r[k]) for k in ("afrjax_s", "peer_s", "first_call_s")), r
+            assert r["ratio"] == pytest.approx(r["peer_s"] / r["afrjax_s"], rel=1e-12), r
     assert {"scaling: population size", "scaling: events per log", "scaling: data sets per call",
             "scaling: devices"} <= set(jobs)
     assert (tmp_path / "scaling.png").stat().st_size > 10_000

@@ -105,5 +105,9 @@ def test_console_script_exit_code_and_no_traceback(tmp_path):
 def test_public_api_resolves_every_name():
     import afrjax
 
+    import importlib
+
     for name in afrjax.__all__:
-        assert getattr(afrjax, name) is not None, name
+        # the lazy name is the object its module defines, and the name is documented
+        assert getattr(afrjax, name) is getattr(importlib.import_module(afrjax._LAZY[name]), name), name
+        assert name in dir(afrjax)

@@ -1,5 +1,6 @@
 """Configs: the paper preset, overrides, and one-line errors for bad ones."""
 import pytest
+from omegaconf.errors import ReadonlyConfigError
 
 from afrjax.config import load_config, to_yaml
 from afrjax.errors import AfrjaxError
@@ -12,12 +13,8 @@ def test_paper_preset_defaults():
     assert list(cfg.engine.airflow_coeffs) == [-0.0000209, 0.00444, 0.31, 7.0848]
     assert (cfg.engine.displacement_l, cfg.engine.bore_mm, cfg.engine.stroke_mm) == (1.8, 80.0, 89.0)
     assert sum(cfg.mixing.c) == pytest.approx(1.0)
-    for key in ("plant", "scenario", "seed", "engine.speed_rpm", "engine.firing_order", "engine.K",
-                "mixing.c", "sensor.time_constant_s", "sensor.delay_events", "sensor.discretisation",
-                "sensor.noise_std"):
-        node = cfg
-        for part in key.split("."):
-            node = node[part]
+    # the paper's Table 2 DE taps are the preset's true mixing
+    assert list(cfg.mixing.c) == [0.516, 0.278, 0.132, 0.074]
 
 
 def test_overrides_reach_the_config():
@@ -59,5 +56,8 @@ def test_bad_override_is_a_one_line_error(override, pattern):
 
 def test_config_is_read_only():
     cfg = load_config([])
-    with pytest.raises(Exception):
+    with pytest.raises(ReadonlyConfigError):
         cfg.seed = 3
+    with pytest.raises(ReadonlyConfigError):
+        cfg.sensor.time_constant_s = 0.1
+    assert cfg.seed == load_config([]).seed

@@ -6,8 +6,6 @@ Compiled functions are shared: the event-plant problems use one set of static se
 (``EVENT`` below, 60 cycles), the engine problem one (``control.n_cycles=150``).
 """
 import math
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -32,8 +30,7 @@ from afrjax.plant.engine import _simulate_plant
 from afrjax.plant.event_model import EventInputs, make_params
 from afrjax.plant.event_step import simulate_steps
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _reference import np_simulate  # noqa: E402
+from _reference import np_simulate
 
 FO = (1, 3, 4, 2)
 TS = float(event_period_s(1600.0, 4))
@@ -315,7 +312,10 @@ def test_balance_command_writes_a_run_folder_and_never_overwrites(tmp_path, caps
     out = tmp_path / "run"
     assert main(["balance", "--out", str(out), *EVENT]) == 0
     text = capsys.readouterr().out
-    assert "before 4.808 %" in text and "settling time" in text
+    # before any correction, with equal valves, cylinder i runs at (1 + K_i) / (1 + dev_i) of the target
+    cfg = load_config(EVENT)
+    before = np.max(np.abs((1 + np.asarray(cfg.engine.K)) / (1 + np.asarray(cfg.engine.injector_deviation)) - 1))
+    assert f"before {100 * before:.3f} %" in text and "settling time" in text
     assert {p.name for p in out.iterdir()} == {"config.yaml", "metrics.json", "trace.csv", "balance.png"}
     assert main(["balance", "--out", str(out), *EVENT]) == 2
     err = capsys.readouterr().err

@@ -3,8 +3,6 @@
 Compiled functions are shared: one module-level ``jit`` of the simulator and one small
 shape (``N_CYCLES`` cycles on ``GRID``) for most tests.
 """
-import sys
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -20,9 +18,8 @@ from afrjax.plant.effective_taps import effective_taps
 from afrjax.plant.engine import (EngineGrid, engine_params, make_cycle_inputs, scenario_cycles,
                                  simulate_engine, simulate_engine_plant)
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from benchmarks.engine_numpy import pulse_cdf as np_pulse_cdf  # noqa: E402
-from benchmarks.engine_numpy import simulate_numpy  # noqa: E402
+from _engine_reference import pulse_cdf as np_pulse_cdf
+from _engine_reference import simulate_numpy
 
 FO = (1, 3, 4, 2)
 N_CYCLES = 8

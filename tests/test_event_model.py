@@ -38,7 +38,10 @@ def test_air_charge_at_paper_point():
     assert float(airflow.air_charge_mg(220.0, 0.0, COEFFS, 1600.0)) == pytest.approx(
         flow * 1e6 / (30 * 1600 * 4), rel=1e-12)
     assert 350 < float(airflow.air_charge_mg(220.0, 0.0, COEFFS, 1600.0)) < 355
-    assert airflow.airflow_peak_deg(COEFFS) == pytest.approx(170.6, abs=0.1)
+    # the cubic's maximum: the larger root of its derivative 3 a x^2 + 2 b x + c (a < 0)
+    a, b, c, _ = COEFFS
+    peak = (-2 * b - np.sqrt(4 * b * b - 12 * a * c)) / (6 * a)
+    assert airflow.airflow_peak_deg(COEFFS) == pytest.approx(peak, rel=1e-9)
     d = np.linspace(150, 250, 11)
     fd = (airflow.airflow_kg_h(d + 1e-4, COEFFS) - airflow.airflow_kg_h(d - 1e-4, COEFFS)) / 2e-4
     np.testing.assert_allclose(airflow.airflow_slope(d, COEFFS), fd, rtol=1e-6)

@@ -1,5 +1,6 @@
 """Smoke runs of the demo and every experiment at tiny sizes: metrics, figures, run folders."""
 import json
+import math
 import runpy
 import sys
 from pathlib import Path
@@ -43,7 +44,7 @@ def test_experiment_writes_metrics_and_figures(name, monkeypatch, tmp_path, caps
     runs = list((tmp_path / "runs").iterdir())
     assert len(runs) == 1 and runs[0].name.startswith(name + "-")
     metrics = json.loads((runs[0] / "metrics.json").read_text())
-    assert metrics["experiment"] == name and metrics["wall_s"] > 0
+    assert metrics["experiment"] == name and math.isfinite(metrics["wall_s"])
     assert list(runs[0].glob("*.png")), "no figure written"
     config = (runs[0] / "config.yaml").read_text()
     assert "seed: 5" in config and "# override: seed=5" in config  # overrides reach the saved config
@@ -78,7 +79,9 @@ def test_demo_metrics_hold_identified_parameters_errors_and_timings(tmp_path, ca
     for kind in ("paper", "augmented"):
         assert 0 <= m["errors"][kind]["steady_max"] < 1
     assert m["errors"]["augmented"]["steady_max_vs_window_mean"] < m["errors"]["paper"]["steady_max_vs_window_mean"]
-    assert m["timings_s"]["total_s"] > 0 and "identify K and c (DE + polish)" in m["timings_s"]
+    # the command's wall time covers every step it timed
+    steps = {k: v for k, v in m["timings_s"].items() if k != "total_s"}
+    assert "identify K and c (DE + polish)" in steps and m["timings_s"]["total_s"] >= sum(steps.values())
     for f in ("config.yaml", "params.json", "sensor_params.json", "fig5_estimation.png"):
         assert (out / f).exists()
     assert "plant: engine" in (out / "config.yaml").read_text()

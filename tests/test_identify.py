@@ -374,7 +374,10 @@ def test_all_ten_jointly_from_the_transitions(logs):
     other = [cc for cc, dd in candidates if abs(found[1] - dd) > 1e-3][0]
     assert f"{other[0]:.4f}" in warn
     assert res.identifiability.rank == 9
-    assert max(res.seed_spread.values()) >= 0.0  # reported for every parameter
+    # reported for every parameter: the standard deviation over the seeds' parameters
+    assert list(res.seed_spread) == list(res.names)
+    np.testing.assert_allclose([res.seed_spread[n] for n in res.names], np.std(res.seed_params, axis=0),
+                               rtol=1e-12)
     assert len(res.seed_fitness) == 4
 
 

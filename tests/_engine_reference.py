@@ -4,7 +4,7 @@ Written independently of the JAX code, as explicit loops over crank-angle steps:
 exhaust pulses are scattered onto one global step grid, the junction and the sensor are
 stepped one crank-angle step at a time, and the sensor's transport delay is
 ``np.interp`` on absolute times. Used by ``tests/test_engine.py`` (float64 agreement) and
-as the peer in ``benchmarks/engine.py``. Noise-free: returns the sensor's clean reading.
+as the peer in ``benchmarks/engine.py`` (imported as ``tests._engine_reference``). Noise-free: returns the sensor's clean reading.
 
 Every array may carry leading batch axes ``B`` (scenarios); the loops run over steps and
 vectorise over the batch.
