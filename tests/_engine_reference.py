@@ -11,8 +11,6 @@ vectorise over the batch.
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 

@@ -248,3 +248,10 @@ def check_cylinders(log: EventLog, n_cyl: int) -> None:
     if log.n_cyl != n_cyl:
         raise AfrjaxError(f"{log.source}: the log has {log.n_cyl} cylinders, the config "
                           f"engine.n_cyl={n_cyl}")
+
+
+def check_events(log: EventLog, min_events: int, what: str) -> None:
+    """Check that a log has at least ``min_events`` events for ``what`` (e.g. ``"RLS"``)."""
+    if log.n_events < min_events:
+        raise AfrjaxError(f"{log.source}: too few events for {what} ({log.n_events}; need at least "
+                          f"{min_events})")

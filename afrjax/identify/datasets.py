@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..data.eventlog import EventLog
+from ..data.eventlog import EventLog, check_events
 from ..errors import AfrjaxError
 from ..plant.event_model import EventInputs
 
@@ -73,12 +73,6 @@ class DataInfo:
     warnings: list[str] = field(default_factory=list)
 
 
-def _check_log(log: EventLog, min_events: int) -> None:
-    if log.n_events < min_events:
-        raise AfrjaxError(f"{log.source}: too few events for identification ({log.n_events}; "
-                          f"need at least {min_events})")
-
-
 def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
                 ) -> tuple[SteadyData, DataInfo]:
     """Per-set, per-phase statistics of the settled part of each steady set.
@@ -90,7 +84,7 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
     sample in every phase is left out; none left gives a one-line :class:`AfrjaxError`.
     """
     n_cyl = log.n_cyl
-    _check_log(log, 2 * n_cyl)
+    check_events(log, 2 * n_cyl, "identification")
     if not 0.0 <= settle_fraction < 1.0:
         raise AfrjaxError(f"settle_fraction must lie in [0, 1), got {settle_fraction}")
     if log.set is None:
@@ -155,7 +149,7 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
 def transient_data(log: EventLog, *, dtype=None) -> tuple[TransientData, DataInfo]:
     """The whole log for the simulation objective. **Returns:** ``(TransientData, DataInfo)``."""
     n_cyl = log.n_cyl
-    _check_log(log, 2 * n_cyl)
+    check_events(log, 2 * n_cyl, "identification")
     y = np.asarray(log.afr_sensor, dtype=float)
     ok = ~np.isnan(y)
     if ok.sum() < n_cyl:

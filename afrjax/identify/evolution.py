@@ -120,8 +120,12 @@ def _algo_params(algo, hyper: DEHyper):
 
 
 def finite_or_inf(f):
-    """Map NaN and -inf/+inf fitness values to ``+inf`` (a failed candidate never wins)."""
-    return jnp.where(jnp.isfinite(f), f, jnp.inf)
+    """Map NaN and -inf/+inf fitness values to ``+inf`` (a failed candidate never wins).
+
+    The one owner of that rule: jax arrays (traced or not) stay jax, numpy values stay numpy
+    in their own precision."""
+    xp = np if isinstance(f, (np.ndarray, np.generic, float, int)) else jnp
+    return xp.where(xp.isfinite(f), f, xp.inf)
 
 
 def clip_unit(population):

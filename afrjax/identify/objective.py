@@ -36,6 +36,7 @@ from ..plant.airflow import event_period_s
 from ..plant.event_model import (EventInputs, EventModelParams, circular_convolve, cylinder_afr,
                                   periodic_sensor, periodic_steady_state, periodic_taps, simulate)
 from .datasets import SteadyData, TransientData
+from .evolution import finite_or_inf
 from .space import Space, SpaceLayout, to_params
 
 
@@ -134,7 +135,7 @@ def steady_fitness_normal_form(params: EventModelParams, form: SteadyNormalForm,
     dz = (periodic_taps(params.c, n)[:, None] * (1.0 + params.K)[None, :]).reshape(-1) - form.z0
     sse = form.r0_sq - 2.0 * form.h @ dz + dz @ (form.G @ dz)
     f = 100.0 * jnp.sqrt(jnp.maximum(sse, 0.0) / data.n_samples)
-    return jnp.where(jnp.isfinite(f), f, jnp.inf)
+    return finite_or_inf(f)
 
 
 def _simulate_residuals(params: EventModelParams, data: TransientData, spec: ObjectiveSpec):
@@ -171,7 +172,7 @@ def fitness_from_residuals(r, data, spec: ObjectiveSpec):
     """``100 * RMSE`` from residuals; non-finite -> ``+inf``. Shape ()."""
     obj = get_objective(spec.kind)
     f = 100.0 * jnp.sqrt((jnp.sum(r * r) + obj.offset(data)) / obj.n_samples(data))
-    return jnp.where(jnp.isfinite(f), f, jnp.inf)
+    return finite_or_inf(f)
 
 
 def fitness(params: EventModelParams, data, spec: ObjectiveSpec):

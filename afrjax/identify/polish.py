@@ -18,6 +18,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .evolution import finite_or_inf
 from .sharding import per_device
 
 
@@ -32,8 +33,7 @@ class PolishResult(NamedTuple):
 
 
 def _sumsq(r):
-    c = jnp.sum(r * r)
-    return jnp.where(jnp.isfinite(c), c, jnp.inf)
+    return finite_or_inf(jnp.sum(r * r))
 
 
 def default_tol(dtype) -> float:

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..data.eventlog import EventLog
+from ..data.eventlog import EventLog, check_events
 from ..errors import AfrjaxError
 from ..plant import airflow as _airflow
 from ..plant.sensor import check_discretisation, lag_coefficients, split_delay
@@ -180,9 +180,7 @@ def rls_regression(log: EventLog, time_constant_s: float, delay_events: float, *
     if log.afr_cylinder is None:
         raise AfrjaxError(f"{log.source}: RLS needs the known cylinder A/F (column 'afr_cylinder')")
     n_cyl = log.n_cyl
-    if log.n_events < 2 * n_cyl * n_taps:
-        raise AfrjaxError(f"{log.source}: too few events for RLS ({log.n_events}; need at least "
-                          f"{2 * n_cyl * n_taps})")
+    check_events(log, 2 * n_cyl * n_taps, "RLS")
     f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
     L = np.asarray(log.afr_cylinder, dtype=float)
     y = np.asarray(log.afr_sensor, dtype=float)

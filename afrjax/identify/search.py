@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 from ..errors import AfrjaxError
-from .evolution import DESettings, batch_keys, repeat_data, run_de
+from .evolution import DESettings, batch_keys, finite_or_inf, repeat_data, run_de
 from .polish import polish_batch
 from .sharding import batch_mesh, sharded_call
 
@@ -58,12 +58,6 @@ class SearchResult(NamedTuple):
     def best_u(self) -> np.ndarray:
         """The best seed's point of each data set, shape (n_data, D)."""
         return self.u[np.arange(len(self.best_seed)), self.best_seed]
-
-
-def finite_fitness(f) -> np.ndarray:
-    """Fitness values with NaN and +-inf mapped to ``+inf`` (numpy; a failed fit never wins)."""
-    f = np.asarray(f, dtype=float)
-    return np.where(np.isfinite(f), f, np.inf)
 
 
 def seed_spread(names, values) -> dict[str, float]:
@@ -102,7 +96,7 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     else:
         u = res.best_u
         fit = res.best_fitness
-    fit = finite_fitness(fit).reshape(n_data, n_seeds)
+    fit = finite_or_inf(np.asarray(fit, dtype=float)).reshape(n_data, n_seeds)
     t2 = time.perf_counter()
     return SearchResult(np.asarray(u).reshape(n_data, n_seeds, dim), fit,
                         np.asarray(res.best_fitness).reshape(n_data, n_seeds), np.argmin(fit, axis=1),

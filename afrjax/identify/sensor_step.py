@@ -27,16 +27,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..data.eventlog import EventLog
+from ..data.eventlog import EventLog, check_events
 from ..errors import AfrjaxError
-from ..plant.event_model import EventInputs, EventModelParams, simulate
+from ..plant.event_model import EventModelParams, simulate
 from .datasets import TransientData, transient_data
 from .evolution import finite_or_inf
 from .identifiability import Identifiability, fisher_analysis
 from .objective import ObjectiveSpec
 from .pipeline import IdentifySettings
 from .search import Problem, search, seed_spread
-from .space import check_bounds
+from .space import check_sensor_bounds
 
 
 class StepData(NamedTuple):
@@ -63,17 +63,12 @@ def step_data(log: EventLog, c_assumed, *, time_constant_bounds_s=(0.005, 0.3),
     from ..plant import airflow
 
     n_cyl = log.n_cyl
-    if log.n_events < 4 * n_cyl:
-        raise AfrjaxError(f"{log.source}: too few events for a sensor-step identification "
-                          f"({log.n_events}; need at least {4 * n_cyl})")
+    check_events(log, 4 * n_cyl, "a sensor-step identification")
     fuel = np.asarray(log.fuel_mg)
     if np.allclose(fuel, fuel[0]) and np.allclose(log.ivo_duration_deg, log.ivo_duration_deg[0]):
         raise AfrjaxError(f"{log.source}: no step in the inputs (fuel and valve durations are "
                           f"constant): a sensor-step identification needs one")
-    t_lo, t_hi = check_bounds("time_constant_bounds_s", time_constant_bounds_s)
-    d_lo, d_hi = check_bounds("delay_bounds_events", delay_bounds_events)
-    if t_lo <= 0 or d_lo < 0:
-        raise AfrjaxError("the sensor bounds need time_constant_s > 0 and delay_events >= 0")
+    (t_lo, t_hi), (d_lo, d_hi) = check_sensor_bounds(time_constant_bounds_s, delay_bounds_events)
     c = np.asarray(c_assumed, dtype=float)
     if c.ndim != 1 or np.any(c < 0) or abs(c.sum() - 1.0) > 1e-6:
         raise AfrjaxError(f"the assumed taps c must be non-negative and sum to 1, got {c.tolist()}")

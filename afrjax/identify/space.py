@@ -85,6 +85,18 @@ def check_bounds(name: str, bounds) -> tuple[float, float]:
     return lo, hi
 
 
+def check_sensor_bounds(time_constant_bounds_s, delay_bounds_events):
+    """The sensor's search box as ``((t_lo, t_hi), (d_lo, d_hi))``: finite, ordered, a
+    positive time constant and a non-negative delay (one-line :class:`AfrjaxError`)."""
+    t_lo, t_hi = check_bounds("time_constant_bounds_s", time_constant_bounds_s)
+    d_lo, d_hi = check_bounds("delay_bounds_events", delay_bounds_events)
+    if t_lo <= 0:
+        raise AfrjaxError(f"time_constant_bounds_s must be positive, got [{t_lo}, {t_hi}]")
+    if d_lo < 0:
+        raise AfrjaxError(f"delay_bounds_events must be non-negative, got [{d_lo}, {d_hi}]")
+    return (t_lo, t_hi), (d_lo, d_hi)
+
+
 def make_space(layout: SpaceLayout, *, K_bounds=(-0.2, 0.2), time_constant_bounds_s=(0.005, 0.3),
                delay_bounds_events=(0.0, 6.0), time_constant_s=0.05, delay_events=2.0,
                airflow_coeffs=_airflow.PAPER_AIRFLOW_COEFFS, airflow_speed_rpm=1600.0,
@@ -96,12 +108,7 @@ def make_space(layout: SpaceLayout, *, K_bounds=(-0.2, 0.2), time_constant_bound
     lower = [k_lo] * layout.n_cyl + [0.0] * (layout.n_taps - 1)
     upper = [k_hi] * layout.n_cyl + [1.0] * (layout.n_taps - 1)
     if layout.fit_sensor:
-        t_lo, t_hi = check_bounds("time_constant_bounds_s", time_constant_bounds_s)
-        d_lo, d_hi = check_bounds("delay_bounds_events", delay_bounds_events)
-        if t_lo <= 0:
-            raise AfrjaxError(f"time_constant_bounds_s must be positive, got [{t_lo}, {t_hi}]")
-        if d_lo < 0:
-            raise AfrjaxError(f"delay_bounds_events must be non-negative, got [{d_lo}, {d_hi}]")
+        (t_lo, t_hi), (d_lo, d_hi) = check_sensor_bounds(time_constant_bounds_s, delay_bounds_events)
         lower += [t_lo, d_lo]
         upper += [t_hi, d_hi]
     if not (float(time_constant_s) > 0 and float(delay_events) >= 0):
