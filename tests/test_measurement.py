@@ -7,8 +7,10 @@ import pytest
 from afrjax.cli import main
 from afrjax.config import load_config
 from afrjax.data.eventlog import read_event_log
-from afrjax.data.load import load_log
-from afrjax.data.measurement import Channel, Measurement, import_measurement, resample_to_events
+from afrjax.workflows.logs import load_log_from_config as load_log
+from afrjax.data.measurement import Channel, Measurement
+from afrjax.workflows.logs import import_measurement_from_config as import_measurement
+from afrjax.workflows.logs import resample_from_config as resample_to_events
 from afrjax.data.scenarios import simulate_log
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 

@@ -50,7 +50,7 @@ def _pct(x: float) -> str:
 
 
 def run(args) -> int:
-    from ..data.load import load_log
+    from ..workflows.logs import load_log_from_config as load_log
     from ..io import atomic_write_text, check_writable
     from ..observer import estimate_log, estimation_errors
     from ..paramsfile import read_params

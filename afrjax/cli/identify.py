@@ -27,7 +27,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     import warnings
 
-    from ..data.load import load_log
+    from ..workflows.logs import load_log_from_config as load_log
     from ..errors import AfrjaxWarning
     from ..io import check_writable
     from ..paramsfile import read_params, write_params

@@ -32,7 +32,7 @@ def summary(log) -> str:
 def run(args) -> int:
     from ..config import load_config
     from ..data.eventlog import write_event_log
-    from ..data.measurement import import_measurement
+    from ..workflows.logs import import_measurement_from_config as import_measurement
     from ..io import check_writable
 
     check_writable(args.out, args.force)

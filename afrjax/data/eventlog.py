@@ -17,6 +17,7 @@ import math
 import os
 import warnings
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +84,24 @@ class EventLog:
                        ivo_duration_deg=cut(self.ivo_duration_deg), fuel_mg=cut(self.fuel_mg),
                        afr_sensor=cut(self.afr_sensor), set=cut(self.set), time_s=cut(self.time_s),
                        afr_cylinder=cut(self.afr_cylinder))
+
+
+class LogSpec(NamedTuple):
+    """The engine and sensor a log is read for (what :func:`validate_event_arrays` checks).
+
+    **Fields:** ``firing_order`` (cylinder numbers, 1-based; ``n_cyl`` is its length);
+    ``stoich_afr`` (lambda channels -> A/F); ``ivo_range_deg``: the air-flow fit's valid
+    durations; ``afr_range``: the sensor's physical range.
+    """
+
+    firing_order: tuple[int, ...]
+    stoich_afr: float = 14.7
+    ivo_range_deg: tuple[float, float] = (120.0, 260.0)
+    afr_range: tuple[float, float] = (5.0, 30.0)
+
+    @property
+    def n_cyl(self) -> int:
+        return len(self.firing_order)
 
 
 def format_firing_order(firing_order) -> str:

@@ -29,11 +29,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig
 
 from ..errors import AfrjaxError, AfrjaxWarning
 from .csvtable import parse_number, read_csv_table
-from .eventlog import EventLog, format_firing_order, validate_event_arrays
+from .eventlog import EventLog, LogSpec, format_firing_order, validate_event_arrays
 
 MDF_SUFFIXES = (".mf4", ".mdf", ".dat", ".mf3")
 
@@ -157,9 +156,9 @@ def read_timed_csv(path: str | os.PathLike, time_column: str = "time_s") -> Meas
     return Measurement(channels, name, {"format": "CSV (time-based)"})
 
 
-def read_measurement(path: str | os.PathLike, cfg: DictConfig) -> Measurement:
-    """MDF (by suffix or magic bytes) or time-based CSV."""
-    return read_mdf(path) if is_mdf(path) else read_timed_csv(path, cfg.channels.time)
+def read_measurement(path: str | os.PathLike, time_column: str = "time_s") -> Measurement:
+    """MDF (by suffix or magic bytes) or time-based CSV (its time in ``time_column``)."""
+    return read_mdf(path) if is_mdf(path) else read_timed_csv(path, time_column)
 
 
 # --- resampling ---------------------------------------------------------------------------
@@ -243,12 +242,15 @@ def _hold(ch: Channel, times: np.ndarray) -> np.ndarray:
     return np.where(j >= 0, x[np.clip(j, 0, None)], np.nan)
 
 
-def resample_to_events(meas: Measurement, cfg: DictConfig) -> EventLog:
-    """Resample a time-based measurement into an event log (see the module docstring)."""
-    ch, e = cfg.channels, cfg.engine
+def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
+    """Resample a time-based measurement into an event log (see the module docstring).
+
+    ``channels``: the channel map (the ``channels`` config section's fields); ``spec``: the
+    engine and sensor the log is for."""
+    ch = channels
     src = meas.source
-    n_cyl = e.n_cyl
-    fo = np.asarray(e.firing_order)
+    n_cyl = spec.n_cyl
+    fo = np.asarray(spec.firing_order)
     speed = _sorted_channel(meas.get(ch.speed, "engine speed, channels.speed"), src)
     if ch.crank_angle:
         crank = _sorted_channel(meas.get(ch.crank_angle, "crank angle, channels.crank_angle"), src)
@@ -302,7 +304,7 @@ def resample_to_events(meas: Measurement, cfg: DictConfig) -> EventLog:
                                                                      if 5 <= med <= 30 else "")
             raise AfrjaxError(f"{src}: channel {ch.lambda_sensor!r} (lambda) has median {med:.4g}, not a "
                               f"lambda ratio (0.3..3){hint}")
-        afr = _interp_with_gaps(sens, times, ch.max_gap_s) * e.stoich_afr
+        afr = _interp_with_gaps(sens, times, ch.max_gap_s) * spec.stoich_afr
     # keep the span where every input is known (commanded inputs start at their first sample)
     ok = ~(np.isnan(fuel) | np.isnan(ivo) | np.isnan(speed_ev))
     if not ok.any():
@@ -322,10 +324,10 @@ def resample_to_events(meas: Measurement, cfg: DictConfig) -> EventLog:
         arrays["afr_cylinder"] = afr_cyl[sl]
     labels = [f"event at t = {t:.6g} s" for t in times[sl]]
     return validate_event_arrays(arrays, str(src), labels, firing_order=tuple(int(c) for c in fo),
-                                 meta=meta, ivo_range_deg=tuple(e.airflow_range_deg),
-                                 afr_range=(cfg.sensor.afr_min, cfg.sensor.afr_max))
+                                 meta=meta, ivo_range_deg=tuple(spec.ivo_range_deg),
+                                 afr_range=tuple(spec.afr_range))
 
 
-def import_measurement(path: str | os.PathLike, cfg: DictConfig) -> EventLog:
+def import_measurement(path: str | os.PathLike, channels, spec: LogSpec) -> EventLog:
     """Read a measurement file and resample it to exhaust events."""
-    return resample_to_events(read_measurement(path, cfg), cfg)
+    return resample_to_events(read_measurement(path, channels.time), channels, spec)

@@ -7,6 +7,8 @@ flow:
 - :mod:`.identify` -- ``afrjax identify``: a log to PARAMS.json content
   (:func:`~afrjax.workflows.identify.identify_log`), and the ``*_from_config`` adapters of
   :mod:`afrjax.identify`;
+- :mod:`.logs` -- a command's ``LOG`` argument read with the config's engine, sensor and
+  channel map;
 - :mod:`.reproduce` -- ``afrjax demo``: the paper end to end on the reference engine;
 - :mod:`.sweeps` -- the noise x time-constant sweep;
 - :mod:`.airflow_bench` -- the simulated air-flow bench test (Figs. 3-4).
