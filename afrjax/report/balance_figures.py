@@ -7,6 +7,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .figures import label_axes  # noqa: E402
+
 
 def balance_figure(trace, target_afr: float, *, settle_tol: float = 0.005, actuator: str = "fuel",
                    start_cycle: int | None = None, title: str | None = None):
@@ -72,11 +74,7 @@ def settling_figure(settle_cycles: dict, *, title: str | None = None):
     for (label, v), x in zip(settle_cycles.items(), finite):
         never = int(np.sum(~np.isfinite(np.asarray(v, float))))
         ax.hist(x, bins=bins, alpha=0.6, label=f"{label} ({never} not settled within the run)")
-    ax.set_xlabel("settling time [cycles]")
-    ax.set_ylabel("seeds [-]")
-    ax.set_title(title or "Settling time over seeds")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    label_axes(ax, "settling time [cycles]", "seeds [-]", title=title or "Settling time over seeds", legend=8)
     fig.tight_layout()
     return fig
 
@@ -92,11 +90,8 @@ def diagnosis_figure(indices: dict, threshold: float, *, title: str | None = Non
     for label, v in indices.items():
         ax.hist(100 * np.asarray(v, float), bins=bins, alpha=0.55, label=label)
     ax.axvline(100 * threshold, color="k", ls="--", label=f"threshold {100 * threshold:.1f} %")
-    ax.set_xlabel("engine imbalance index max_i |L_i / mean of the others - 1| [%]")
-    ax.set_ylabel("engines [-]")
-    ax.set_title(title or "Cylinder-imbalance monitor: healthy and faulty engines")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    label_axes(ax, "engine imbalance index max_i |L_i / mean of the others - 1| [%]", "engines [-]",
+               title=title or "Cylinder-imbalance monitor: healthy and faulty engines", legend=8)
     fig.tight_layout()
     return fig
 

@@ -8,6 +8,22 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def label_axes(ax, xlabel=None, ylabel=None, *, title=None, legend=None, zero_line: bool = False):
+    """Finish a panel: a zero line (residual panels), axis labels, title, legend (``legend``:
+    its font size, or ``True`` for the default), light grid."""
+    if zero_line:
+        ax.axhline(0, color="k", lw=0.5)
+    if xlabel:
+        ax.set_xlabel(xlabel)
+    if ylabel:
+        ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    if legend:
+        ax.legend(**({} if legend is True else {"fontsize": legend}))
+    ax.grid(alpha=0.3)
+
+
 def airflow_fit_figure(d, measured, coeffs, *, true=None, label="bench points", title=None):
     """Air mass flow against valve duration with the fitted cubic (the paper's Fig. 4)."""
     fig, (ax, ax_err) = plt.subplots(2, 1, figsize=(6.5, 6), sharex=True,
@@ -23,10 +39,7 @@ def airflow_fit_figure(d, measured, coeffs, *, true=None, label="bench points", 
     ax.grid(alpha=0.3)
     rel = 100 * (np.polyval(coeffs, d) - measured) / measured
     ax_err.bar(d, rel, width=(max(d) - min(d)) / len(d) * 0.6)
-    ax_err.axhline(0, color="k", lw=0.5)
-    ax_err.set_xlabel("intake-valve open duration [deg CA]")
-    ax_err.set_ylabel("fit error [%]")
-    ax_err.grid(alpha=0.3)
+    label_axes(ax_err, "intake-valve open duration [deg CA]", "fit error [%]", zero_line=True)
     fig.tight_layout()
     return fig
 
@@ -86,9 +99,6 @@ def model_fit_figure(time_s, measured, predicted, *, title, sets=None, max_time_
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     ax_r.plot(t, y - yh, ".", ms=2)
-    ax_r.axhline(0, color="k", lw=0.5)
-    ax_r.set_ylabel("residual [A/F]")
-    ax_r.set_xlabel("time [s]")
-    ax_r.grid(alpha=0.3)
+    label_axes(ax_r, "time [s]", "residual [A/F]", zero_line=True)
     fig.tight_layout()
     return fig
