@@ -27,7 +27,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     import warnings
 
-    from ..data.load import load_log
+    from ..workflows.logs import load_log_from_config as load_log
     from ..errors import AfrjaxWarning
     from ..paramsfile import read_params, write_params
 
@@ -50,7 +50,7 @@ def run(args) -> int:
         warnings.warn(f"{args.log} was simulated with discretisation {logged!r}, this run uses "
                       f"{cfg.sensor.discretisation!r} (set sensor.discretisation={logged})",
                       AfrjaxWarning)
-    from ..identify.report import identify_log
+    from ..workflows.identify import identify_log
 
     extra = {"sensor_source": sensor_src if not cfg.identify.fit_sensor else "identified"}
     params = identify_log(log, cfg, sensor=sensor, source=str(args.log), extra=extra)
@@ -58,7 +58,7 @@ def run(args) -> int:
         params.extra.pop("sensor_source", None)
     timings = params.extra.pop("timings", {})  # kept out: the same log and seed give the same file
     write_params(args.out, params, force=args.force)
-    from ..identify.report import summary
+    from ..identify.results import summary
 
     timings["command_s"] = time.perf_counter() - t0
     print(f"wrote {args.out}")

@@ -20,7 +20,6 @@ package (``pip install afrjax[mdf]``).
 """
 from __future__ import annotations
 
-import csv
 import gc
 import math
 import os
@@ -30,10 +29,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig
 
 from ..errors import AfrjaxError, AfrjaxWarning
-from .eventlog import EventLog, format_firing_order, validate_event_arrays
+from .csvtable import parse_number, read_csv_table
+from .eventlog import EventLog, LogSpec, format_firing_order, validate_event_arrays
 
 MDF_SUFFIXES = (".mf4", ".mdf", ".dat", ".mf3")
 
@@ -132,40 +131,22 @@ def read_timed_csv(path: str | os.PathLike, time_column: str = "time_s") -> Meas
 
     Channels at lower rates leave cells empty on the rows where they have no sample.
     """
-    name = str(path)
-    p = Path(path)
-    if not p.is_file():
-        raise AfrjaxError(f"{name}: no such file")
-    try:
-        lines = [l for l in p.read_text(encoding="utf-8-sig").splitlines() if l.strip() and not l.lstrip().startswith("#")]
-    except UnicodeDecodeError:
-        raise AfrjaxError(f"{name}: not a text (CSV) file") from None
-    if not lines:
-        raise AfrjaxError(f"{name}: empty file")
-    rows = list(csv.reader(lines))
-    header = [h.strip() for h in rows[0]]
+    csv_table = read_csv_table(path)
+    name, header = csv_table.name, csv_table.header
     if time_column not in header:
         raise AfrjaxError(f"{name}: no time column {time_column!r} (set channels.time)")
-    data = rows[1:]
-    if not data:
-        raise AfrjaxError(f"{name}: no data rows after the header")
-    table = np.full((len(data), len(header)), np.nan)
-    for i, r in enumerate(data):
-        if len(r) != len(header):
-            raise AfrjaxError(f"{name}, line {i + 2}: expected {len(header)} cells, got {len(r)}")
+    line_nos = [ln for ln, _ in csv_table.rows]
+    table = np.full((len(csv_table.rows), len(header)), np.nan)
+    for i, (line_no, r) in enumerate(csv_table.rows):
         for j, cell in enumerate(r):
             cell = cell.strip()
             if cell:
-                try:
-                    table[i, j] = float(cell)
-                except ValueError:
-                    raise AfrjaxError(f"{name}, line {i + 2}, column {header[j]!r}: "
-                                      f"{cell!r} is not a number") from None
+                table[i, j] = parse_number(cell, name, line_no, header[j])
     t = table[:, header.index(time_column)]
     if np.isnan(t).any():
-        raise AfrjaxError(f"{name}, line {int(np.argmax(np.isnan(t))) + 2}: empty time cell")
+        raise AfrjaxError(f"{name}, line {line_nos[int(np.argmax(np.isnan(t)))]}: empty time cell")
     if np.any(np.diff(t) < 0):
-        raise AfrjaxError(f"{name}, line {int(np.argmax(np.diff(t) < 0)) + 3}: time runs backwards")
+        raise AfrjaxError(f"{name}, line {line_nos[int(np.argmax(np.diff(t) < 0)) + 1]}: time runs backwards")
     channels = {}
     for j, col in enumerate(header):
         if col == time_column:
@@ -175,9 +156,9 @@ def read_timed_csv(path: str | os.PathLike, time_column: str = "time_s") -> Meas
     return Measurement(channels, name, {"format": "CSV (time-based)"})
 
 
-def read_measurement(path: str | os.PathLike, cfg: DictConfig) -> Measurement:
-    """MDF (by suffix or magic bytes) or time-based CSV."""
-    return read_mdf(path) if is_mdf(path) else read_timed_csv(path, cfg.channels.time)
+def read_measurement(path: str | os.PathLike, time_column: str = "time_s") -> Measurement:
+    """MDF (by suffix or magic bytes) or time-based CSV (its time in ``time_column``)."""
+    return read_mdf(path) if is_mdf(path) else read_timed_csv(path, time_column)
 
 
 # --- resampling ---------------------------------------------------------------------------
@@ -261,12 +242,15 @@ def _hold(ch: Channel, times: np.ndarray) -> np.ndarray:
     return np.where(j >= 0, x[np.clip(j, 0, None)], np.nan)
 
 
-def resample_to_events(meas: Measurement, cfg: DictConfig) -> EventLog:
-    """Resample a time-based measurement into an event log (see the module docstring)."""
-    ch, e = cfg.channels, cfg.engine
+def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
+    """Resample a time-based measurement into an event log (see the module docstring).
+
+    ``channels``: the channel map (the ``channels`` config section's fields); ``spec``: the
+    engine and sensor the log is for."""
+    ch = channels
     src = meas.source
-    n_cyl = e.n_cyl
-    fo = np.asarray(e.firing_order)
+    n_cyl = spec.n_cyl
+    fo = np.asarray(spec.firing_order)
     speed = _sorted_channel(meas.get(ch.speed, "engine speed, channels.speed"), src)
     if ch.crank_angle:
         crank = _sorted_channel(meas.get(ch.crank_angle, "crank angle, channels.crank_angle"), src)
@@ -320,7 +304,7 @@ def resample_to_events(meas: Measurement, cfg: DictConfig) -> EventLog:
                                                                      if 5 <= med <= 30 else "")
             raise AfrjaxError(f"{src}: channel {ch.lambda_sensor!r} (lambda) has median {med:.4g}, not a "
                               f"lambda ratio (0.3..3){hint}")
-        afr = _interp_with_gaps(sens, times, ch.max_gap_s) * e.stoich_afr
+        afr = _interp_with_gaps(sens, times, ch.max_gap_s) * spec.stoich_afr
     # keep the span where every input is known (commanded inputs start at their first sample)
     ok = ~(np.isnan(fuel) | np.isnan(ivo) | np.isnan(speed_ev))
     if not ok.any():
@@ -340,10 +324,10 @@ def resample_to_events(meas: Measurement, cfg: DictConfig) -> EventLog:
         arrays["afr_cylinder"] = afr_cyl[sl]
     labels = [f"event at t = {t:.6g} s" for t in times[sl]]
     return validate_event_arrays(arrays, str(src), labels, firing_order=tuple(int(c) for c in fo),
-                                 meta=meta, ivo_range_deg=tuple(e.airflow_range_deg),
-                                 afr_range=(cfg.sensor.afr_min, cfg.sensor.afr_max))
+                                 meta=meta, ivo_range_deg=tuple(spec.ivo_range_deg),
+                                 afr_range=tuple(spec.afr_range))
 
 
-def import_measurement(path: str | os.PathLike, cfg: DictConfig) -> EventLog:
+def import_measurement(path: str | os.PathLike, channels, spec: LogSpec) -> EventLog:
     """Read a measurement file and resample it to exhaust events."""
-    return resample_to_events(read_measurement(path, cfg), cfg)
+    return resample_to_events(read_measurement(path, channels.time), channels, spec)

@@ -85,6 +85,18 @@ def check_bounds(name: str, bounds) -> tuple[float, float]:
     return lo, hi
 
 
+def check_sensor_bounds(time_constant_bounds_s, delay_bounds_events):
+    """The sensor's search box as ``((t_lo, t_hi), (d_lo, d_hi))``: finite, ordered, a
+    positive time constant and a non-negative delay (one-line :class:`AfrjaxError`)."""
+    t_lo, t_hi = check_bounds("time_constant_bounds_s", time_constant_bounds_s)
+    d_lo, d_hi = check_bounds("delay_bounds_events", delay_bounds_events)
+    if t_lo <= 0:
+        raise AfrjaxError(f"time_constant_bounds_s must be positive, got [{t_lo}, {t_hi}]")
+    if d_lo < 0:
+        raise AfrjaxError(f"delay_bounds_events must be non-negative, got [{d_lo}, {d_hi}]")
+    return (t_lo, t_hi), (d_lo, d_hi)
+
+
 def make_space(layout: SpaceLayout, *, K_bounds=(-0.2, 0.2), time_constant_bounds_s=(0.005, 0.3),
                delay_bounds_events=(0.0, 6.0), time_constant_s=0.05, delay_events=2.0,
                airflow_coeffs=_airflow.PAPER_AIRFLOW_COEFFS, airflow_speed_rpm=1600.0,
@@ -96,12 +108,7 @@ def make_space(layout: SpaceLayout, *, K_bounds=(-0.2, 0.2), time_constant_bound
     lower = [k_lo] * layout.n_cyl + [0.0] * (layout.n_taps - 1)
     upper = [k_hi] * layout.n_cyl + [1.0] * (layout.n_taps - 1)
     if layout.fit_sensor:
-        t_lo, t_hi = check_bounds("time_constant_bounds_s", time_constant_bounds_s)
-        d_lo, d_hi = check_bounds("delay_bounds_events", delay_bounds_events)
-        if t_lo <= 0:
-            raise AfrjaxError(f"time_constant_bounds_s must be positive, got [{t_lo}, {t_hi}]")
-        if d_lo < 0:
-            raise AfrjaxError(f"delay_bounds_events must be non-negative, got [{d_lo}, {d_hi}]")
+        (t_lo, t_hi), (d_lo, d_hi) = check_sensor_bounds(time_constant_bounds_s, delay_bounds_events)
         lower += [t_lo, d_lo]
         upper += [t_hi, d_hi]
     if not (float(time_constant_s) > 0 and float(delay_events) >= 0):
@@ -110,19 +117,6 @@ def make_space(layout: SpaceLayout, *, K_bounds=(-0.2, 0.2), time_constant_bound
     f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
     return Space(f(lower), f(upper), f(time_constant_s), f(delay_events), f(airflow_coeffs),
                  f(airflow_speed_rpm))
-
-
-def space_from_config(cfg, layout: SpaceLayout, *, time_constant_s=None, delay_events=None,
-                      dtype=None) -> Space:
-    """:func:`make_space` from ``cfg.identify`` bounds and the known sensor ``cfg.sensor``."""
-    idc = cfg.identify
-    return make_space(
-        layout, K_bounds=list(idc.K_bounds), time_constant_bounds_s=list(idc.time_constant_bounds_s),
-        delay_bounds_events=list(idc.delay_bounds_events),
-        time_constant_s=cfg.sensor.time_constant_s if time_constant_s is None else time_constant_s,
-        delay_events=cfg.sensor.delay_events if delay_events is None else delay_events,
-        airflow_coeffs=list(cfg.engine.airflow_coeffs), airflow_speed_rpm=cfg.engine.airflow_speed_rpm,
-        dtype=dtype)
 
 
 def to_params(layout: SpaceLayout, space: Space, u) -> EventModelParams:
