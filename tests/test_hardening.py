@@ -116,6 +116,12 @@ def test_written_files_follow_the_umask(files, tmp_path, umask, mode):
 def _interrupt(args, delay_s, cwd):
     proc = subprocess.Popen([str(EXE), *args], cwd=cwd, env=ENV, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
+    # from the moment the command's watcher thread runs (before that is the interpreter's own
+    # start-up, where afrjax's code has not run yet; on a loaded machine that takes a while)
+    tasks = Path(f"/proc/{proc.pid}/task")
+    t0 = time.monotonic()
+    while tasks.is_dir() and len(list(tasks.iterdir())) < 2 and proc.poll() is None and time.monotonic() - t0 < 30:
+        time.sleep(0.01)
     time.sleep(delay_s)
     proc.send_signal(signal.SIGINT)
     try:
@@ -139,7 +145,7 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_nothing(files, tmp_path, command
     }[command]
     n130 = 0
     # from start-up (imports) through JAX compilation to the work and its progress bar
-    for delay in ((0.2, 0.4, 0.6, 0.9, 1.2) if command == "import" else (0.3, 1.5, 3.0, 6.0)):
+    for delay in ((0.0, 0.2, 0.4, 0.7, 1.0) if command == "import" else (0.0, 1.2, 2.7, 5.7)):
         cwd = tmp_path / f"at{delay}"
         cwd.mkdir()
         rc, _, err = _interrupt(args, delay, cwd)
