@@ -237,7 +237,9 @@ class ObserverConfig:
     """The Kalman observer (``afrjax estimate``). Variances are in (A/F)^2."""
 
     #: "augmented" (default: sensor lag and delay in the model), "paper" (eqs. 13-16,
-    #: sensor ignored) or "periodic" (one row of taps per exhausting cylinder, c_phase)
+    #: sensor ignored), "periodic" (one row of taps per exhausting cylinder, c_phase) or
+    #: "known-input" (the identified model and air-flow cubic predict each charge from the
+    #: logged inputs, the sensor corrects: afrjax.observer.known_input_log)
     model: str = "augmented"
     #: process-noise variance of each cylinder's A/F [(A/F)^2 per event]
     q: float = 1e-6
@@ -266,8 +268,8 @@ class ObserverConfig:
 
 def _validate_observer(cfg) -> None:
     o = cfg.observer
-    if o.model not in ("augmented", "paper", "periodic"):
-        raise _err("observer.model", f"must be 'augmented', 'paper' or 'periodic', got {o.model!r}")
+    if o.model not in ("augmented", "paper", "periodic", "known-input"):
+        raise _err("observer.model", f"must be 'augmented', 'paper', 'periodic' or 'known-input', got {o.model!r}")
     if not _finite("observer.q", o.q) >= 0:
         raise _err("observer.q", f"must be non-negative, got {o.q}")
     if not _finite("observer.q_step", o.q_step) >= 0:

@@ -34,9 +34,14 @@ class IdentifiedParams:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def event_model_params(self, airflow_coeffs=None, airflow_speed_rpm=None):
-        """As :class:`~afrjax.plant.event_model.EventModelParams` (air-flow cubic from the args)."""
+        """As :class:`~afrjax.plant.event_model.EventModelParams`; the air-flow cubic from the
+        args, else the file's ``airflow`` entry (written by ``afrjax identify``), else eq. 8."""
         from .plant import airflow
         from .plant.event_model import make_params
+
+        carried = self.extra.get("airflow") or {}
+        airflow_coeffs = carried.get("airflow_coeffs") if airflow_coeffs is None else airflow_coeffs
+        airflow_speed_rpm = carried.get("airflow_speed_rpm") if airflow_speed_rpm is None else airflow_speed_rpm
 
         return make_params(self.K, self.c, self.time_constant_s, self.delay_events,
                            airflow.PAPER_AIRFLOW_COEFFS if airflow_coeffs is None else airflow_coeffs,
@@ -93,6 +98,12 @@ def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "param
             raise AfrjaxError(f"{where}: 'c_phase' must be a list of lists of numbers") from None
         if c_phase.ndim != 2 or c_phase.shape[0] != len(K) or not np.all(np.isfinite(c_phase)):
             raise AfrjaxError(f"{where}: 'c_phase' must have one row of finite taps per cylinder ({len(K)})")
+    af = obj.get("airflow")
+    if af is not None:
+        if not isinstance(af, dict) or "airflow_coeffs" not in af or "airflow_speed_rpm" not in af:
+            raise AfrjaxError(f"{where}: 'airflow' must hold 'airflow_coeffs' and 'airflow_speed_rpm'")
+        if len(_num_list(af, "airflow_coeffs", where)) != 4 or not _number(af, "airflow_speed_rpm", where) > 0:
+            raise AfrjaxError(f"{where}: 'airflow' needs 4 cubic coefficients and a positive speed")
     extra = {k: v for k, v in obj.items() if k not in REQUIRED_KEYS and k != "c_phase"}
     return IdentifiedParams(c, K, T, d, disc, c_phase, extra)
 

@@ -16,7 +16,7 @@ from ..errors import AfrjaxError, AfrjaxWarning
 
 #: command name -> module in this package
 COMMANDS = {"simulate": "simulate", "import": "import_cmd", "identify": "identify",
-            "estimate": "estimate", "balance": "balance", "demo": "demo"}
+            "estimate": "estimate", "balance": "balance", "demo": "demo", "fit-airflow": "fit_airflow"}
 
 
 def _showwarning(message, category, filename, lineno, file=None, line=None):

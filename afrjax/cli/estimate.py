@@ -5,7 +5,8 @@ parameters and writes, per event, ``event``, ``cylinder``, ``afr_est_1..N`` (eac
 cylinder's current estimate, by cylinder number), ``afr_cylinder_est`` (the exhausting
 cylinder's estimate) and, when the log has it, ``afr_cylinder``. With ``afr_cylinder`` it
 prints the steady-state and overall maximum relative errors
-(:func:`afrjax.observer.estimation_errors`).
+(:func:`afrjax.observer.estimation_errors`), and those of the trivial estimator (every
+cylinder = the sensor's window mean, :func:`afrjax.observer.trivial_estimation_errors`).
 """
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ def _pct(x: float) -> str:
 def run(args) -> int:
     from ..data.load import load_log
     from ..io import atomic_write_text, check_writable
-    from ..observer import estimate_log, estimation_errors
+    from ..observer import estimate_log, estimation_errors, trivial_estimation_errors
     from ..paramsfile import read_params
 
     check_writable(args.out, args.force)  # fail before the work
@@ -86,4 +87,7 @@ def run(args) -> int:
               f"{_pct(e.steady_max_vs_mean)}), overall {_pct(e.overall_max)}; "
               f"{len(e.segments)} segments, settling to {100 * o.settle_tol:g} % after "
               f"[{settle}] cycles")
+        t = trivial_estimation_errors(log, settle_tol=o.settle_tol)
+        print(f"trivial estimator (every cylinder = the sensor's window mean): steady state "
+              f"{_pct(t.steady_max)}, against the windows' mean true A/F {_pct(t.steady_max_vs_mean)}")
     return 0

@@ -18,6 +18,8 @@ def add_parser(sub) -> None:
     p.add_argument("--sensor", metavar="SENSOR.json",
                    help="take the known sensor (time_constant_s, delay_events) from a PARAMS.json "
                         "of a sensor-step identification instead of the config")
+    p.add_argument("--airflow", metavar="AIRFLOW.json",
+                   help="take the air-flow cubic (engine.airflow_*) from afrjax fit-airflow's output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_force(p)
     add_overrides(p)
@@ -35,6 +37,10 @@ def run(args) -> int:
     t0 = time.perf_counter()
     check_writable(args.out, args.force)  # fail before the work
     overrides = list(args.overrides) + (["identify.progress=false"] if args.no_progress else [])
+    if args.airflow:
+        from ..data.bench import airflow_overrides, read_airflow_file
+
+        overrides = airflow_overrides(read_airflow_file(args.airflow)) + overrides
     cfg = setup(overrides)
     log = load_log(args.log, cfg)
     sensor = None
@@ -57,6 +63,9 @@ def run(args) -> int:
     params = identify_log(log, cfg, sensor=sensor, source=str(args.log), extra=extra)
     if params.extra.get("variant") == "sensor-step":
         params.extra.pop("sensor_source", None)
+    params.extra["airflow"] = {"airflow_coeffs": [float(x) for x in cfg.engine.airflow_coeffs],
+                               "airflow_speed_rpm": float(cfg.engine.airflow_speed_rpm),
+                               "source": str(args.airflow) if args.airflow else "config engine.airflow_*"}
     params.extra["timings"]["command_s"] = time.perf_counter() - t0
     write_params(args.out, params, force=args.force)
     from ..identify.report import summary

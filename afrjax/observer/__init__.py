@@ -9,7 +9,7 @@
 """
 from .estimate import (ErrorSummary, Estimate, constant_segments, cylinder_estimates,
                        estimate_log, estimation_errors, settling_cycles, steady_state_mask,
-                       true_cylinder_afr)
+                       trivial_estimation_errors, true_cylinder_afr, window_mean_estimate)
 from .kalman import (FilterInit, FilterResult, PredictionErrors, StepResult, SteadyStateGains,
                      filter_step, initial_state, kalman_filter, kalman_filter_batch, negative_log_likelihood,
                      prediction_errors,
@@ -25,5 +25,6 @@ __all__ = [
     "estimation_errors", "filter_step", "fold_taps", "initial_state", "kalman_filter", "kalman_filter_batch", "make_observer_model",
     "model_period_s", "n_cyl_of", "negative_log_likelihood", "observability_matrix",
     "phase_index", "prediction_errors", "settling_cycles", "steady_state_filter",
-    "steady_state_gains", "steady_state_mask", "symmetrize", "true_cylinder_afr",
+    "steady_state_gains", "steady_state_mask", "symmetrize", "trivial_estimation_errors",
+    "true_cylinder_afr", "window_mean_estimate",
 ]

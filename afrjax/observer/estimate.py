@@ -108,6 +108,10 @@ def estimate_log(log, params, ocfg, *, warn: bool = True) -> Estimate:
 
     **Returns:** :class:`Estimate`.
     """
+    if ocfg.model == "known-input":
+        from .known_input_log import estimate_log_known_inputs
+
+        return estimate_log_known_inputs(log, params, ocfg, warn=warn)
     kind = check_model(ocfg.model)
     fo = tuple(log.firing_order)
     n_cyl = len(fo)
@@ -264,16 +268,19 @@ def settling_cycles(rel_err, segments, n_cyl: int, tol: float) -> np.ndarray:
 
 
 def estimation_errors(afr_est, afr_cylinder_est, log, *, fraction: float = 0.5,
-                      settle_tol: float = 0.01) -> ErrorSummary:
+                      settle_tol: float = 0.01, min_segment_cycles: int = 0) -> ErrorSummary:
     """Score estimates against a log's ``afr_cylinder`` (see the module docstring).
 
     **Arguments:** ``afr_est``: shape (n_events, n_cyl); ``afr_cylinder_est``: shape
-    (n_events,); ``log``: an :class:`~afrjax.data.eventlog.EventLog` with ``afr_cylinder``.
+    (n_events,); ``log``: an :class:`~afrjax.data.eventlog.EventLog` with ``afr_cylinder``;
+    ``min_segment_cycles``: score only segments at least this many cycles long (e.g. 2 drops
+    the one-cycle segments where the cylinders' steps fall into different cycles).
     """
     if log.afr_cylinder is None:
         raise AfrjaxError(f"{log.source}: no afr_cylinder column to score against")
     n_cyl = log.n_cyl
     segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl, log.set)
+    segments = [s for s in segments if s[1] - s[0] >= min_segment_cycles * n_cyl]
     mask = steady_state_mask(segments, log.n_events, fraction)
     true = true_cylinder_afr(log.afr_cylinder, log.cylinder, n_cyl)
     rel = np.abs(np.asarray(afr_est) - true) / np.abs(true)
@@ -294,3 +301,34 @@ def estimation_errors(afr_est, afr_cylinder_est, log, *, fraction: float = 0.5,
                         fmax(rel_exh), settling_cycles(worst, segments, n_cyl, settle_tol),
                         segments, settle_tol,
                         settling_cycles(worst_vs_mean, segments, n_cyl, settle_tol))
+
+
+def window_mean_estimate(log, *, fraction: float = 0.5) -> np.ndarray:
+    """The trivial estimator: every cylinder = the sensor's mean over the steady window.
+
+    Per constant-input segment (:func:`constant_segments`, as the scores use), every
+    cylinder's estimate at every event of the segment is the mean sensor reading over the
+    segment's steady-state window (its last ``fraction``). It ignores the pattern
+    altogether, so the individual estimates are worth what they beat it by.
+
+    **Arguments:** ``log``: an :class:`~afrjax.data.eventlog.EventLog`. **Returns:** shape
+    (n_events, n_cyl).
+    """
+    n_cyl = log.n_cyl
+    segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl, log.set)
+    mask = steady_state_mask(segments, log.n_events, fraction)
+    y = np.asarray(log.afr_sensor, dtype=float)
+    out = np.full((log.n_events, n_cyl), np.nan)
+    for start, stop in segments:
+        window = np.nonzero(mask[start:stop])[0] + start
+        if window.size and np.any(np.isfinite(y[window])):
+            out[start:stop] = np.nanmean(y[window])
+    return out
+
+
+def trivial_estimation_errors(log, *, fraction: float = 0.5, settle_tol: float = 0.01,
+                              min_segment_cycles: int = 0) -> ErrorSummary:
+    """:func:`estimation_errors` of :func:`window_mean_estimate` (the trivial estimator)."""
+    est = window_mean_estimate(log, fraction=fraction)
+    return estimation_errors(est, est[:, 0], log, fraction=fraction, settle_tol=settle_tol,
+                             min_segment_cycles=min_segment_cycles)

@@ -11,6 +11,8 @@ The air mass per cylinder and cycle is ``m_ac,i = Kbar (1 + K_i) m_dot(d_i)`` wi
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -81,3 +83,36 @@ def fit_airflow_cubic(ivo_duration_deg, airflow_kg_h_measured):
     coeffs = np.polyfit(d, m, 3)
     rel = np.abs(np.polyval(coeffs, d) - m) / np.abs(m)
     return coeffs, float(rel.max())
+
+
+class AirflowFit(NamedTuple):
+    """A bench fit (:func:`fit_airflow`). **Fields:** ``coeffs``: shape (4,), kg/h, highest
+    power first; ``speed_rpm``: the bench's speed; ``range_deg``: ``(low, high)`` of the
+    durations; ``rel_error``: shape (n,), the fit's relative error per point;
+    ``max_rel_error``."""
+
+    coeffs: np.ndarray
+    speed_rpm: float
+    range_deg: tuple[float, float]
+    rel_error: np.ndarray
+    max_rel_error: float
+
+    def to_dict(self) -> dict:
+        """The ``airflow_*`` keys of an AIRFLOW.json / PARAMS.json."""
+        return {"airflow_coeffs": [float(x) for x in self.coeffs],
+                "airflow_speed_rpm": float(self.speed_rpm),
+                "airflow_range_deg": [float(x) for x in self.range_deg],
+                "max_rel_error": float(self.max_rel_error)}
+
+
+def fit_airflow(ivo_duration_deg, airflow_kg_h_measured, speed_rpm: float) -> AirflowFit:
+    """The paper's Fig. 4 fit of bench points (:func:`fit_airflow_cubic`), with its range.
+
+    **Arguments:** ``ivo_duration_deg``, ``airflow_kg_h_measured``: shape (n,), n >= 4
+    distinct durations; ``speed_rpm``: the bench's speed (the cubic's ``airflow_speed_rpm``).
+    """
+    d = np.asarray(ivo_duration_deg, dtype=float)
+    m = np.asarray(airflow_kg_h_measured, dtype=float)
+    coeffs, max_rel = fit_airflow_cubic(d, m)
+    rel = (np.polyval(coeffs, d) - m) / m
+    return AirflowFit(np.asarray(coeffs), float(speed_rpm), (float(d.min()), float(d.max())), rel, max_rel)

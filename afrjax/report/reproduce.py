@@ -22,7 +22,7 @@ from ..config import load_config, to_container
 from ..data.eventlog import EventLog
 from ..data.scenarios import simulate_log
 from ..identify.report import identify_log
-from ..observer import estimate_log, estimation_errors
+from ..observer import estimate_log, estimation_errors, trivial_estimation_errors
 from ..paramsfile import IdentifiedParams
 
 PAPER_TABLE2_DE = (0.516, 0.278, 0.132, 0.074)
@@ -79,6 +79,7 @@ def reproduce(cfg: DictConfig, *, progress=None) -> Reproduction:
         rep.estimates[kind] = est
         rep.errors[kind] = estimation_errors(est.afr_est, est.afr_cylinder_est, ivct,
                                              settle_tol=ocfg.settle_tol)
+    rep.errors["trivial"] = trivial_estimation_errors(ivct, settle_tol=cfg.observer.settle_tol)
     return rep
 
 
@@ -138,12 +139,15 @@ def table(m: dict) -> str:
                 f"(true {1e3 * m['truth']['time_constant_s']:.1f}), delay {m['identified']['delay_events']:.2f} events "
                 f"(true {m['truth']['delay_events']:.2f})")
     rows.append("estimation on ivct-steps   max steady-state error   vs window mean   settling [cycles]*")
-    for kind in ("paper", "augmented"):
+    for kind in ("paper", "augmented", "trivial"):
+        if kind not in m["errors"]:
+            continue
         e = m["errors"][kind]
         settle = [("-" if s is None else f"{s:.0f}") for s in e["settling_cycles_vs_window_mean"]]
         rows.append(f"  {kind:<24} {100 * e['steady_max']:10.2f} %        {100 * e['steady_max_vs_window_mean']:8.2f} %"
                     f"     {' '.join(settle)}")
-    rows.append("  (* per step, to within 1 % of each cylinder's steady level; '-': never. The per-event")
+    rows.append("  (trivial: every cylinder = the sensor's window mean, the pattern ignored;")
+    rows.append("  * per step, to within 1 % of each cylinder's steady level; '-': never. The per-event")
     rows.append("   truth scatters from cycle to cycle on the reference engine, hence the two error columns.)")
     return "\n".join(rows)
 

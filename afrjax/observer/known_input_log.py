@@ -1,0 +1,117 @@
+"""A log's estimates from the known-input observer: the identified model predicts, the sensor corrects.
+
+``observer.model=known-input`` runs :mod:`afrjax.observer.known_inputs` over an event log:
+the state is each cylinder's A/F at **base commands** (the log's first cycle) plus the
+sensor, and the logged inputs say by how much each charge moves from it,
+``s = (m_dot(d) / m_f) / (m_dot(d_base) / m_f,base)`` through the air-flow cubic the
+parameters carry (``afrjax identify --airflow``). The estimate of a cylinder is its base
+A/F times the ``s`` of its latest charge.
+
+The prior is the identified model: base A/F ``Kbar (1 + K_i) m_dot(d_base,i) / m_f,base,i``,
+scaled so its mean is the mean of the first valid sensor samples (the level comes from the
+sensor); covariance ``diag((x_i se(K_i))^2) + p0 11^T``: each cylinder's deviation as
+uncertain as its identified ``K_i`` (the parameters' ``std_errors``), the common level as
+``observer.p0``. Where the parameters carry no standard errors of ``K`` the deviations get
+``observer.p0`` as well (the sensor alone must find the pattern, as in ``augmented``).
+
+The estimates track what the sensor sees of each cylinder: its exhaust-gas A/F at the
+sensor, scavenged air included, not its trapped charge (see README, *OpenWAM*).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..plant.airflow import air_charge_mg, event_period_s
+from .kalman import FilterInit
+from .known_inputs import KnownInputObserver, initial_known_input_state, known_input_step
+from .models import make_observer_model
+from .observability import check_observability
+
+
+def charge_effects(log, airflow_coeffs, airflow_speed_rpm) -> tuple[np.ndarray, np.ndarray]:
+    """``s`` of every event and the base nominal A/F of every cylinder.
+
+    **Returns:** ``(s, base)``: shape (n_events,), the exhausting charge's nominal A/F over
+    its cylinder's at the log's first cycle; shape (n_cyl,), cylinder order, the nominal
+    (``K = 0``) A/F of each cylinder's first charge.
+    """
+    n_cyl = log.n_cyl
+    nominal = np.asarray(air_charge_mg(np.asarray(log.ivo_duration_deg, float), 0.0, airflow_coeffs,
+                                       np.asarray(log.speed_rpm, float), airflow_speed_rpm, n_cyl)) / log.fuel_mg
+    base = np.empty(n_cyl)
+    for c in range(1, n_cyl + 1):
+        base[c - 1] = nominal[np.nonzero(log.cylinder == c)[0][0]]
+    return nominal / base[log.cylinder - 1], base
+
+
+def latest_per_cylinder(values, cylinder, n_cyl: int) -> np.ndarray:
+    """Each cylinder's value at its latest exhaust event (its first before it).
+
+    **Arguments:** ``values``, ``cylinder`` (1-based): shape (n_events,). **Returns:** shape
+    (n_events, n_cyl).
+    """
+    from .estimate import true_cylinder_afr
+
+    return true_cylinder_afr(values, cylinder, n_cyl)
+
+
+def _runner(firing_order, discretisation: str, max_delay_events: int):
+    @jax.jit
+    def run(obs, init, y, s, phase, period_s):
+        def step(state, xs):
+            y_k, s_k, ph = xs
+            state, res = known_input_step(obs, state, y_k, s_k, ph, period_s, firing_order=firing_order,
+                                          discretisation=discretisation, max_delay_events=max_delay_events)
+            return state, (state.filter.mean, res.innovation, res.innovation_var, res.accepted)
+        return jax.lax.scan(step, init, (y, s, phase))
+    return run
+
+
+def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay_events: int = 12):
+    """:func:`afrjax.observer.estimate_log` for ``observer.model=known-input`` (module doc).
+
+    **Returns:** :class:`~afrjax.observer.estimate.Estimate` (``result.mean``: the base A/F
+    and sensor state per event; ``model``: the cyclic augmented model, for the report).
+    """
+    from .estimate import Estimate
+    from .kalman import FilterResult
+
+    fo = tuple(log.firing_order)
+    n_cyl = len(fo)
+    dtype = jnp.result_type(float)
+    ep = params.event_model_params()
+    s, base = charge_effects(log, np.asarray(ep.airflow_coeffs), float(ep.airflow_speed_rpm))
+    y = np.asarray(log.afr_sensor, float)
+    valid = y[np.isfinite(y)]
+    level = float(np.mean(valid[:ocfg.init_samples])) if valid.size else 14.7
+    x0 = base * (1.0 + np.asarray(params.K, float))
+    x0 = x0 * level / np.mean(x0)
+    se = (params.extra.get("std_errors") or {}).get("K")
+    if se is not None and all(v is not None for v in se):
+        p_dev = (x0 * np.asarray(se, float)) ** 2
+    else:
+        p_dev = np.full(n_cyl, float(ocfg.p0))
+    cov = np.zeros((n_cyl + 1, n_cyl + 1))
+    cov[:n_cyl, :n_cyl] = np.diag(p_dev) + float(ocfg.p0)
+    cov[n_cyl, n_cyl] = float(ocfg.p0)
+    obs = KnownInputObserver(ep._replace(K=jnp.zeros_like(ep.K)), jnp.asarray(ocfg.q, dtype),
+                             jnp.asarray(ocfg.r, dtype), jnp.asarray(ocfg.q_sensor, dtype), jnp.asarray(ocfg.p0, dtype))
+    state = initial_known_input_state(obs, level, level, n_cyl, max_delay_events=max_delay_events)
+    mean0 = np.concatenate([x0, [valid[0] if valid.size else level]])
+    state = state._replace(filter=FilterInit(jnp.asarray(mean0, dtype), jnp.asarray(cov, dtype)))
+    period = float(event_period_s(float(np.mean(log.speed_rpm)), n_cyl))
+    phase = jnp.asarray([fo.index(int(c)) for c in log.cylinder], jnp.int32)
+    run = _runner(fo, params.discretisation, max_delay_events)
+    final, (mean, innov, innov_var, accepted) = run(obs, state, jnp.asarray(y, dtype), jnp.asarray(s, dtype),
+                                                    phase, period)
+    est = np.asarray(mean)[:, :n_cyl] * latest_per_cylinder(s, log.cylinder, n_cyl)
+    exhausting = est[np.arange(log.n_events), log.cylinder - 1]
+    model = make_observer_model(ep, period, fo, kind="augmented", discretisation=params.discretisation,
+                                q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor)
+    report = check_observability(model, fo, n_cyl, first_cylinder=int(log.cylinder[0]), warn=warn,
+                                 label=f"observer model 'known-input' ({params.discretisation})")
+    result = FilterResult(np.asarray(mean), None, np.asarray(innov), np.asarray(innov_var), np.asarray(accepted),
+                          np.asarray(0, np.int32), final.filter)
+    return Estimate(est, exhausting, result, model, report)
