@@ -43,6 +43,17 @@ def write_json(path: str | os.PathLike, obj, force: bool = False) -> Path:
     return atomic_write_text(path, json.dumps(obj, indent=2, allow_nan=True) + "\n", force)
 
 
+def read_text_file(path: str | os.PathLike, what: str = "text (CSV)") -> str:
+    """The text of ``path``; one-line :class:`AfrjaxError` if it is missing or not text."""
+    p = Path(path)
+    if not p.is_file():
+        raise AfrjaxError(f"{path}: no such file")
+    try:
+        return p.read_text()
+    except UnicodeDecodeError:
+        raise AfrjaxError(f"{path}: not a {what} file") from None
+
+
 def read_json(path: str | os.PathLike) -> dict:
     p = Path(path)
     if not p.is_file():

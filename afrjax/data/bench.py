@@ -21,13 +21,12 @@ from __future__ import annotations
 import csv
 import math
 import os
-from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
 from ..errors import AfrjaxError
-from ..io import read_json, write_json
+from ..io import read_json, read_text_file, write_json
 from ..plant.airflow import kbar_mg_per_kg_h
 
 
@@ -63,14 +62,8 @@ def read_bench(path: str | os.PathLike, *, speed_rpm: float | None = None, n_cyl
     **Arguments:** ``speed_rpm``: the bench's speed when the file has no ``# speed_rpm:``
     line (the file's wins). **Raises:** :class:`AfrjaxError` (one line).
     """
-    p = Path(path)
     name = str(path)
-    if not p.is_file():
-        raise AfrjaxError(f"{name}: no such file")
-    try:
-        meta, body = _split_comments(p.read_text())
-    except UnicodeDecodeError:
-        raise AfrjaxError(f"{name}: not a text (CSV) file") from None
+    meta, body = _split_comments(read_text_file(path))
     if not body:
         raise AfrjaxError(f"{name}: no header row")
     rows = list(csv.reader(body))

@@ -33,6 +33,7 @@ import numpy as np
 from omegaconf import DictConfig
 
 from ..errors import AfrjaxError, AfrjaxWarning
+from ..io import read_text_file
 from .eventlog import EventLog, format_firing_order, validate_event_arrays
 
 MDF_SUFFIXES = (".mf4", ".mdf", ".dat", ".mf3")
@@ -133,13 +134,7 @@ def read_timed_csv(path: str | os.PathLike, time_column: str = "time_s") -> Meas
     Channels at lower rates leave cells empty on the rows where they have no sample.
     """
     name = str(path)
-    p = Path(path)
-    if not p.is_file():
-        raise AfrjaxError(f"{name}: no such file")
-    try:
-        lines = [l for l in p.read_text().splitlines() if l.strip() and not l.lstrip().startswith("#")]
-    except UnicodeDecodeError:
-        raise AfrjaxError(f"{name}: not a text (CSV) file") from None
+    lines = [l for l in read_text_file(path).splitlines() if l.strip() and not l.lstrip().startswith("#")]
     if not lines:
         raise AfrjaxError(f"{name}: empty file")
     rows = list(csv.reader(lines))

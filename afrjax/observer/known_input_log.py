@@ -15,16 +15,21 @@ uncertain as its identified ``K_i`` (the parameters' ``std_errors``), the common
 ``observer.p0`` as well (the sensor alone must find the pattern, as in ``augmented``).
 
 The estimates track what the sensor sees of each cylinder: its exhaust-gas A/F at the
-sensor, scavenged air included, not its trapped charge (see README, *OpenWAM*).
+sensor, scavenged air included, not its trapped charge (see README, *OpenWAM*). One
+model at the log's mean speed (the lag's coefficients); no gate, no ``q_step`` (the inputs
+say by how much a charge moves).
 """
 from __future__ import annotations
+
+from functools import lru_cache
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..plant.airflow import air_charge_mg, event_period_s
-from .kalman import FilterInit
+from .estimate import Estimate, true_cylinder_afr
+from .kalman import FilterInit, FilterResult
 from .known_inputs import KnownInputObserver, initial_known_input_state, known_input_step
 from .models import make_observer_model
 from .observability import check_observability
@@ -46,17 +51,7 @@ def charge_effects(log, airflow_coeffs, airflow_speed_rpm) -> tuple[np.ndarray, 
     return nominal / base[log.cylinder - 1], base
 
 
-def latest_per_cylinder(values, cylinder, n_cyl: int) -> np.ndarray:
-    """Each cylinder's value at its latest exhaust event (its first before it).
-
-    **Arguments:** ``values``, ``cylinder`` (1-based): shape (n_events,). **Returns:** shape
-    (n_events, n_cyl).
-    """
-    from .estimate import true_cylinder_afr
-
-    return true_cylinder_afr(values, cylinder, n_cyl)
-
-
+@lru_cache(maxsize=None)
 def _runner(firing_order, discretisation: str, max_delay_events: int):
     @jax.jit
     def run(obs, init, y, s, phase, period_s):
@@ -75,9 +70,6 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
     **Returns:** :class:`~afrjax.observer.estimate.Estimate` (``result.mean``: the base A/F
     and sensor state per event; ``model``: the cyclic augmented model, for the report).
     """
-    from .estimate import Estimate
-    from .kalman import FilterResult
-
     fo = tuple(log.firing_order)
     n_cyl = len(fo)
     dtype = jnp.result_type(float)
@@ -106,7 +98,7 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
     run = _runner(fo, params.discretisation, max_delay_events)
     final, (mean, innov, innov_var, accepted) = run(obs, state, jnp.asarray(y, dtype), jnp.asarray(s, dtype),
                                                     phase, period)
-    est = np.asarray(mean)[:, :n_cyl] * latest_per_cylinder(s, log.cylinder, n_cyl)
+    est = np.asarray(mean)[:, :n_cyl] * true_cylinder_afr(s, log.cylinder, n_cyl)
     exhausting = est[np.arange(log.n_events), log.cylinder - 1]
     model = make_observer_model(ep, period, fo, kind="augmented", discretisation=params.discretisation,
                                 q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor)
