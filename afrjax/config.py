@@ -216,8 +216,10 @@ class ObserverConfig:
     """The Kalman observer (``afrjax estimate``). Variances are in (A/F)^2."""
 
     #: "augmented" (default: sensor lag and delay in the model), "paper" (eqs. 13-16,
-    #: sensor ignored) or "periodic" (one row of taps per exhausting cylinder, c_phase)
-    model: str = _f("augmented", choices=("augmented", "paper", "periodic"))
+    #: sensor ignored), "periodic" (one row of taps per exhausting cylinder, c_phase) or
+    #: "known-input" (the identified model and air-flow cubic predict each charge from the
+    #: logged inputs, the sensor corrects: afrjax.observer.known_input_log)
+    model: str = _f("augmented", choices=("augmented", "paper", "periodic", "known-input"))
     #: process-noise variance of each cylinder's A/F [(A/F)^2 per event]
     q: float = _f(1e-6, ge=0)
     #: extra variance of a cylinder's A/F at an event where its inputs (valve duration,

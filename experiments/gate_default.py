@@ -14,7 +14,8 @@ import numpy as np
 from afrjax.config import load_config, to_container
 from afrjax.observer import estimate_log, estimation_errors
 from afrjax.report.experiment import run_experiment
-from afrjax.report.reproduce import reproduce
+from afrjax.workflows.models import observer_settings_from_config
+from afrjax.workflows.reproduce import reproduce
 
 
 def spiked(log, seed: int, share: float = 0.01, factor: float = 1.5):
@@ -36,7 +37,7 @@ def body(cfg, run):
             row = {"plant": plant, "seed": seed}
             for name, log in (("clean", ivct), ("spikes", spiked(ivct, seed))):
                 for gate in (0.0, 16.0):
-                    o = load_config([f"observer.gate_chi2={gate}"], base=to_container(c)).observer
+                    o = observer_settings_from_config(load_config([f"observer.gate_chi2={gate}"], base=to_container(c)))
                     est = estimate_log(log, rep.model, o, warn=False)
                     e = estimation_errors(est.afr_est, est.afr_cylinder_est, log, settle_tol=o.settle_tol)
                     row[f"{name}_gate{gate:g}_pct"] = 100 * getattr(e, key)

@@ -19,6 +19,7 @@ from afrjax.data.eventlog import read_event_log, write_event_log
 from afrjax.data.scenarios import simulate_log
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 from afrjax.paramsfile import IdentifiedParams, read_params, write_params
+from afrjax.workflows.models import observer_settings_from_config
 
 EXE = Path(sys.executable).with_name("afrjax")
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu"}
@@ -163,7 +164,7 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_nothing(files, tmp_path, command
 
 def test_an_interrupted_command_in_process_leaves_no_partial_output(tmp_path, monkeypatch):
     """Without the signal (e.g. in a thread): KeyboardInterrupt mid-run, exit 130, run folder gone."""
-    from afrjax.report import reproduce
+    from afrjax.workflows import reproduce
 
     def boom(*a, **k):
         raise KeyboardInterrupt
@@ -289,7 +290,7 @@ def test_a_long_sensor_gap_is_named_in_a_warning(files, paper_cfg):
     y = np.array(log.afr_sensor)
     y[100:140] = np.nan
     with pytest.warns(AfrjaxWarning, match=r"events 100\.\.139.*prediction"):
-        estimate_log(log.with_sensor(y), read_params(d / "p.json"), cfg.observer)
+        estimate_log(log.with_sensor(y), read_params(d / "p.json"), observer_settings_from_config(cfg))
 
 
 def test_params_files_get_the_configs_ranges(files, tmp_path, capsys):
@@ -328,7 +329,7 @@ def test_a_utf8_bom_is_accepted(files, tmp_path):
 def _estimate_warnings(log, params, *overrides):
     from afrjax.observer import estimate_log, estimation_errors
 
-    o = load_config(list(overrides)).observer
+    o = observer_settings_from_config(load_config(list(overrides)))
     with warnings.catch_warnings(record=True) as rec:
         warnings.simplefilter("always", AfrjaxWarning)
         est = estimate_log(log, params, o)

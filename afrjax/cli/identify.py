@@ -18,6 +18,8 @@ def add_parser(sub) -> None:
     p.add_argument("--sensor", metavar="SENSOR.json",
                    help="take the known sensor (time_constant_s, delay_events) from a PARAMS.json "
                         "of a sensor-step identification instead of the config")
+    p.add_argument("--airflow", metavar="AIRFLOW.json",
+                   help="take the air-flow cubic (engine.airflow_*) from afrjax fit-airflow's output")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_force(p)
     add_overrides(p)
@@ -34,6 +36,10 @@ def run(args) -> int:
     t0 = time.perf_counter()
     check_out(args)  # fail before the work
     overrides = list(args.overrides) + (["identify.progress=false"] if args.no_progress else [])
+    if args.airflow:
+        from ..data.bench import airflow_overrides, read_airflow_file
+
+        overrides = airflow_overrides(read_airflow_file(args.airflow)) + overrides
     cfg = setup(overrides)
     log = load_log(args.log, cfg)
     sensor = None
@@ -57,6 +63,9 @@ def run(args) -> int:
     if params.extra.get("variant") == "sensor-step":
         params.extra.pop("sensor_source", None)
     timings = params.extra.pop("timings", {})  # kept out: the same log and seed give the same file
+    params.extra["airflow"] = {"airflow_coeffs": [float(x) for x in cfg.engine.airflow_coeffs],
+                               "airflow_speed_rpm": float(cfg.engine.airflow_speed_rpm),
+                               "source": str(args.airflow) if args.airflow else "config engine.airflow_*"}
     write_params(args.out, params, force=args.force)
     from ..identify.results import summary
 
