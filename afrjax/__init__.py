@@ -35,7 +35,7 @@ _LAZY = {
     "simulate_engine": "afrjax.plant.engine_model", "effective_taps": "afrjax.plant.effective_taps",
     "EventLog": "afrjax.data.eventlog", "read_event_log": "afrjax.data.eventlog",
     "write_event_log": "afrjax.data.eventlog", "load_log": "afrjax.data.load",
-    "import_measurement": "afrjax.data.measurement", "simulate_log": "afrjax.data.scenarios",
+    "import_measurement": "afrjax.data.measurement", "simulate_log": "afrjax.workflows.scenarios",
     "load_config": "afrjax.config",
     "make_observer_model": "afrjax.observer", "kalman_filter": "afrjax.observer",
     "estimate_log": "afrjax.observer", "estimation_errors": "afrjax.observer",

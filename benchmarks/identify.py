@@ -52,7 +52,7 @@ import numpy as np  # noqa: E402
 
 from afrjax.config import load_config  # noqa: E402
 from afrjax.data.eventlog import EventLog  # noqa: E402
-from afrjax.data.scenarios import event_times_s, make_scenario, simulate_log, true_params  # noqa: E402
+from afrjax.workflows.scenarios import event_times_s, make_scenario, simulate_log, true_params  # noqa: E402
 from afrjax.identify import (DESettings, batch_keys, batch_mesh, identify_data, pad_batch, polish_batch,  # noqa: E402
                              run_de, shard_batch, sharded_call, stack_data, steady_data, to_params)
 from afrjax.identify.pipeline import problem  # noqa: E402

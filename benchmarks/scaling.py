@@ -19,7 +19,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from afrjax.config import load_config  # noqa: E402
-from afrjax.data.scenarios import simulate_log  # noqa: E402
+from afrjax.workflows.scenarios import simulate_log  # noqa: E402
 from afrjax.identify import batch_mesh  # noqa: E402
 
 from ._util import block  # noqa: E402

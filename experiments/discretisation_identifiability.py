@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from afrjax.config import load_config, to_container
-from afrjax.data.scenarios import simulate_log
+from afrjax.workflows.scenarios import simulate_log
 from afrjax.workflows.identify import identify_from_config as identify
 from afrjax.report.experiment import run_experiment
 

@@ -6,7 +6,7 @@ sets, beside the paper's values and the plant's effective taps.
 import matplotlib.pyplot as plt
 import numpy as np
 
-from afrjax.data.scenarios import simulate_log
+from afrjax.workflows.scenarios import simulate_log
 from afrjax.workflows.identify import identify_log
 from afrjax.report.experiment import run_experiment
 from afrjax.workflows.reproduce import PAPER_TABLE2_DE, PAPER_TABLE2_RLS_C1, with_scenario

@@ -87,7 +87,7 @@ def engine_sensor_trace(cfg):
     """
     import jax
 
-    from afrjax.data.scenarios import make_scenario, simulate_log
+    from afrjax.workflows.scenarios import make_scenario, simulate_log
     from afrjax.plant.engine import scenario_cycles
     from afrjax.workflows.models import engine_grid_from_config, engine_params_from_config
     from afrjax.plant.engine_model import make_cycle_inputs, simulate_engine

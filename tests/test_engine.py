@@ -12,7 +12,7 @@ import pytest
 from afrjax.cli import main
 from afrjax.config import load_config
 from afrjax.data.eventlog import read_event_log
-from afrjax.data.scenarios import make_scenario, simulate_log
+from afrjax.workflows.scenarios import make_scenario, simulate_log
 from afrjax.errors import AfrjaxError
 from afrjax.plant.engine import EngineGrid, make_cycle_inputs, scenario_cycles, simulate_engine
 from afrjax.workflows.models import effective_taps_from_config, engine_params_from_config

@@ -16,7 +16,7 @@ import pytest
 from afrjax.cli import main
 from afrjax.config import load_config
 from afrjax.data.eventlog import read_event_log, write_event_log
-from afrjax.data.scenarios import simulate_log
+from afrjax.workflows.scenarios import simulate_log
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 from afrjax.paramsfile import IdentifiedParams, read_params, write_params
 from afrjax.workflows.models import observer_settings_from_config

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from afrjax.config import load_config
-from afrjax.data.scenarios import simulate_log, true_params
+from afrjax.workflows.scenarios import simulate_log, true_params
 from afrjax.errors import AfrjaxError
 from afrjax.identify import (DESettings, ObjectiveSpec, SpaceLayout, analyse, batch_keys,
                              batch_mesh, describe_combination, fitness, from_params,

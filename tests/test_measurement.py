@@ -11,7 +11,7 @@ from afrjax.workflows.logs import load_log_from_config as load_log
 from afrjax.data.measurement import Channel, Measurement
 from afrjax.workflows.logs import import_measurement_from_config as import_measurement
 from afrjax.workflows.logs import resample_from_config as resample_to_events
-from afrjax.data.scenarios import simulate_log
+from afrjax.workflows.scenarios import simulate_log
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 
 from _measurement import retime, write_mdf, write_timed_csv

@@ -16,7 +16,7 @@ from afrjax.cli import main
 from afrjax.config import load_config
 from afrjax.data.eventlog import read_event_log, write_event_log
 from afrjax.workflows.models import observer_settings_from_config
-from afrjax.data.scenarios import simulate_log, true_params
+from afrjax.workflows.scenarios import simulate_log, true_params
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 from afrjax.observer import (FilterInit, check_observability, constant_segments,
                              cylinder_estimates, estimate_log, estimation_errors,

@@ -196,7 +196,7 @@ FUEL_SIDE = ["engine.K=[0.0,0.0,0.0,0.0]", "engine.injector_deviation=[0.03,-0.0
 
 
 def _identify_engine(side):
-    from afrjax.data.scenarios import simulate_log, true_params
+    from afrjax.workflows.scenarios import simulate_log, true_params
     from afrjax.workflows.identify import identify_log
 
     cfg = load_config(ENGINE + side + ["scenario=identification"])
@@ -207,7 +207,7 @@ def _identify_engine(side):
 def test_K_from_the_air_side_and_known_input_estimates_on_the_reference_engine():
     """A strong alternating pattern from charge deviations: K recovered, and the
     known-input observer within 1 % on the valve steps, a fifth of the trivial's error."""
-    from afrjax.data.scenarios import simulate_log
+    from afrjax.workflows.scenarios import simulate_log
 
     params, K_true = _identify_engine(AIR_SIDE)
     np.testing.assert_allclose(params.K, K_true, atol=0.004)

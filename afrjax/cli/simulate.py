@@ -29,7 +29,7 @@ def summary(log) -> str:
 
 def run(args) -> int:
     from ..data.eventlog import write_event_log
-    from ..data.scenarios import simulate_log
+    from ..workflows.scenarios import simulate_log
 
     check_out(args)  # fail before the work
     cfg = setup(args.overrides)

@@ -1,1 +1,1 @@
-"""Data: event logs and scenarios."""
+"""Data: event logs, the CSV layout, measurement import (scenarios: :mod:`afrjax.workflows.scenarios`)."""

@@ -2,7 +2,7 @@
 
 :func:`scenario_cycles` turns a scenario's per-event inputs into per-cycle arrays;
 :func:`simulate_plant` runs the engine on per-cycle commands; :func:`simulate_engine_plant`
-runs it on a scenario (what :func:`afrjax.data.scenarios.simulate_log` calls, through
+runs it on a scenario (what :func:`afrjax.workflows.scenarios.simulate_log` calls, through
 :mod:`afrjax.workflows.models`, which also reads :class:`EngineParams` and
 :class:`EngineGrid` from the config). The physics is in :mod:`afrjax.plant.engine_model`;
 the effective event-level taps in :mod:`afrjax.plant.effective_taps`.
@@ -92,7 +92,7 @@ def simulate_engine_plant(params: EngineParams, grid: EngineGrid, scenario,
     its :class:`~afrjax.plant.engine_model.EngineGrid` (firing order, step, warm-up; the
     delay history is sized here for the scenario's highest speed); ``scenario``: an object
     with per-event ``cylinder`` (numbers), ``ivo_duration_deg``, ``fuel_mg`` and
-    ``speed_rpm`` (e.g. :class:`afrjax.data.scenarios.Scenario`); ``key``: PRNG key
+    ``speed_rpm`` (e.g. :class:`afrjax.workflows.scenarios.Scenario`); ``key``: PRNG key
     (charge scatter and noise). :func:`afrjax.workflows.models.simulate_engine_plant_from_config`
     reads ``params`` and ``grid`` from a config.
 

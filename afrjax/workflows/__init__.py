@@ -9,6 +9,8 @@ flow:
   :mod:`afrjax.identify`;
 - :mod:`.logs` -- a command's ``LOG`` argument read with the config's engine, sensor and
   channel map;
+- :mod:`.scenarios` -- the paper's experiments as per-event inputs from the config, simulated on
+  either plant (``afrjax simulate``);
 - :mod:`.reproduce` -- ``afrjax demo``: the paper end to end on the reference engine;
 - :mod:`.sweeps` -- the noise x time-constant sweep;
 - :mod:`.airflow_bench` -- the simulated air-flow bench test (Figs. 3-4);

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from omegaconf import DictConfig
 
-from ..data.scenarios import Scenario
+from .scenarios import Scenario
 from ..plant import airflow
 from ..workflows.models import engine_params_from_config, simulate_engine_plant_from_config
 from ..plant.engine_model import make_cycle_inputs

@@ -193,7 +193,7 @@ def balance_problem_from_config(cfg: DictConfig, params=None, *, n_cycles: int |
         plant = engine_params_from_config(cfg, dtype)
         cycle_plant = EngineCyclePlant(engine_grid_from_config(cfg))
     else:
-        from ..data.scenarios import true_params
+        from .scenarios import true_params
 
         plant = EventPlant(true_params(cfg), f(cfg.sensor.noise_std))
         cycle_plant = EventCyclePlant(fo, cfg.sensor.discretisation, int(cfg.sensor.max_delay_events))

@@ -20,7 +20,7 @@ from omegaconf import DictConfig
 
 from ..config import load_config, to_container
 from ..data.eventlog import EventLog
-from ..data.scenarios import simulate_log
+from .scenarios import simulate_log
 from ..observer import estimate_log, estimation_errors, trivial_estimation_errors
 from ..paramsfile import IdentifiedParams
 from .identify import identify_log
@@ -86,7 +86,7 @@ def reproduce(cfg: DictConfig, *, progress=None) -> Reproduction:
 
 def metrics(rep: Reproduction, cfg: DictConfig) -> dict:
     """The numbers of a reproduction as a JSON-able dict."""
-    from ..data.scenarios import true_params
+    from .scenarios import true_params
 
     truth_K = np.asarray(true_params(cfg).K)
     out = {

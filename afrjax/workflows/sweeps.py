@@ -21,7 +21,7 @@ from omegaconf import DictConfig
 
 from ..config import load_config, to_container
 from ..data.eventlog import EventLog
-from ..data.scenarios import make_scenario, true_params
+from .scenarios import make_scenario, true_params
 from ..observer import (cylinder_estimates, estimation_errors, initial_state, kalman_filter,
                         make_observer_model, phase_index)
 from ..observer.estimate import input_steps

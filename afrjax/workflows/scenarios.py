@@ -23,7 +23,8 @@ from omegaconf import DictConfig
 
 from ..plant import airflow
 from ..plant.event_model import EventInputs, EventModelParams, make_params, simulate
-from .eventlog import EventLog, format_firing_order
+from ..data.eventlog import EventLog, format_firing_order
+from .models import sensor_delay_s_from_config, simulate_engine_plant_from_config
 
 
 class Scenario(NamedTuple):
@@ -129,7 +130,6 @@ def simulate_log(cfg: DictConfig) -> EventLog:
     if cfg.plant == "event":
         afr_cyl, sensor = simulate_event_plant(cfg, scenario, key_plant)
     else:
-        from ..workflows.models import simulate_engine_plant_from_config  # the reference engine
 
         afr_cyl, sensor = simulate_engine_plant_from_config(cfg, scenario, key_plant)
     meta = {
@@ -150,7 +150,6 @@ def simulate_log(cfg: DictConfig) -> EventLog:
             "noise_std": repr(float(cfg.sensor.noise_std)),
         })
     else:
-        from ..workflows.models import sensor_delay_s_from_config
 
         r = cfg.reference
         meta.update({
