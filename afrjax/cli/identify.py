@@ -72,7 +72,7 @@ def run(args) -> int:
     timings["command_s"] = time.perf_counter() - t0
     print(f"wrote {args.out}")
     print(summary(params))
-    print("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items() if isinstance(v, (int, float))))
+    print("timings: " + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items() if k.endswith("_s") and isinstance(v, (int, float))))
     for w in params.extra.get("warnings", []):
         warnings.warn(w, AfrjaxWarning)
     return 0
