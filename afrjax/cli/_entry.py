@@ -17,6 +17,17 @@ def _early(signum, frame):
 
 signal.signal(signal.SIGINT, _early)
 
-from . import main  # noqa: E402  (after the handler)
+from . import main as _main  # noqa: E402  (after the handler)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """:func:`afrjax.cli.main`; once it has returned, every output is complete, so a late
+    Ctrl-C is ignored (in interpreter shutdown Python would otherwise die of the signal:
+    status -2 and no message)."""
+    try:
+        return _main(argv)
+    finally:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
 
 __all__ = ["main"]
