@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .errors import AfrjaxError
-from .paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_RANGE_DEG
+from .paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_RANGE_DEG, PAPER_AIRFLOW_SPEED_RPM
 
 PLANTS = ("event", "engine")
 SCENARIOS = ("identification", "ivct-steps", "sensor-step", "speed-sweep")
@@ -90,7 +90,7 @@ class EngineConfig:
     injector_deviation: list[float] = _f([0.0, 0.0, 0.0, 0.0], gt=-0.5, lt=0.5, length="engine.n_cyl")
     #: air-flow cubic [kg/h] in the valve duration [deg CA], highest power first (eq. 8)
     airflow_coeffs: list[float] = _f(list(PAPER_AIRFLOW_COEFFS), length=4, note="a cubic")
-    airflow_speed_rpm: float = _f(1600.0, gt=0)
+    airflow_speed_rpm: float = _f(PAPER_AIRFLOW_SPEED_RPM, gt=0)
     #: the durations over which the cubic is valid [deg CA]
     airflow_range_deg: list[float] = _list(*PAPER_AIRFLOW_RANGE_DEG)
     #: nominal fuel per injection [mg] (stoichiometric at 220 deg CA, 1600 rpm)

@@ -9,3 +9,5 @@ from __future__ import annotations
 PAPER_AIRFLOW_COEFFS = (-0.0000209, 0.00444, 0.31, 7.0848)
 #: The durations over which the paper's cubic was fitted [deg CA].
 PAPER_AIRFLOW_RANGE_DEG = (120.0, 260.0)
+#: the speed at which the paper fitted eq. 8 [rpm]
+PAPER_AIRFLOW_SPEED_RPM = 1600.0

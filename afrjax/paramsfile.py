@@ -36,7 +36,7 @@ class IdentifiedParams:
     def event_model_params(self, airflow_coeffs=None, airflow_speed_rpm=None):
         """As :class:`~afrjax.plant.event_model.EventModelParams`; the air-flow cubic from the
         args, else the file's ``airflow`` entry (written by ``afrjax identify``), else eq. 8."""
-        from .paper import PAPER_AIRFLOW_COEFFS
+        from .paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_SPEED_RPM
         from .plant.event_model import make_params
 
         carried = self.extra.get("airflow") or {}
@@ -45,7 +45,7 @@ class IdentifiedParams:
 
         return make_params(self.K, self.c, self.time_constant_s, self.delay_events,
                            PAPER_AIRFLOW_COEFFS if airflow_coeffs is None else airflow_coeffs,
-                           1600.0 if airflow_speed_rpm is None else airflow_speed_rpm)
+                           PAPER_AIRFLOW_SPEED_RPM if airflow_speed_rpm is None else airflow_speed_rpm)
 
 
 def _num_list(obj, key: str, where: str) -> np.ndarray:

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..paper import PAPER_AIRFLOW_SPEED_RPM
 from ..data.eventlog import EventLog, check_events
 from ..errors import AfrjaxError
 from ..plant.event_model import EventModelParams, simulate
@@ -57,7 +58,7 @@ class StepData(NamedTuple):
 
 
 def step_data(log: EventLog, c_assumed, *, time_constant_bounds_s=(0.005, 0.3),
-              delay_bounds_events=(0.0, 6.0), airflow_coeffs=None, airflow_speed_rpm=1600.0,
+              delay_bounds_events=(0.0, 6.0), airflow_coeffs=None, airflow_speed_rpm=PAPER_AIRFLOW_SPEED_RPM,
               dtype=None) -> StepData:
     """:class:`StepData` of a step log (missing samples get weight 0)."""
     from ..plant import airflow
@@ -154,7 +155,7 @@ class SensorStepResult:
 
 def identify_sensor_step(log: EventLog, c_assumed, settings: IdentifySettings, key, *,
                          time_constant_bounds_s=(0.005, 0.3), delay_bounds_events=(0.0, 6.0),
-                         airflow_coeffs=None, airflow_speed_rpm=1600.0, progress: bool = False,
+                         airflow_coeffs=None, airflow_speed_rpm=PAPER_AIRFLOW_SPEED_RPM, progress: bool = False,
                          dtype=None) -> SensorStepResult:
     """The sensor's time constant and delay from a step log (see the module docstring).
 

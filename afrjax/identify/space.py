@@ -99,7 +99,7 @@ def check_sensor_bounds(time_constant_bounds_s, delay_bounds_events):
 
 def make_space(layout: SpaceLayout, *, K_bounds=(-0.2, 0.2), time_constant_bounds_s=(0.005, 0.3),
                delay_bounds_events=(0.0, 6.0), time_constant_s=0.05, delay_events=2.0,
-               airflow_coeffs=_airflow.PAPER_AIRFLOW_COEFFS, airflow_speed_rpm=1600.0,
+               airflow_coeffs=_airflow.PAPER_AIRFLOW_COEFFS, airflow_speed_rpm=_airflow.PAPER_AIRFLOW_SPEED_RPM,
                dtype=None) -> Space:
     """Build a :class:`Space`, checking the bounds (one-line :class:`AfrjaxError`)."""
     k_lo, k_hi = check_bounds("K_bounds", K_bounds)

@@ -16,10 +16,11 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from ..paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_RANGE_DEG  # noqa: F401 (re-exported)
+from ..paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_RANGE_DEG, PAPER_AIRFLOW_SPEED_RPM  # noqa: F401 (re-exported)
 
 
-def airflow_kg_h(ivo_duration_deg, coeffs, speed_rpm=1600.0, airflow_speed_rpm=1600.0):
+def airflow_kg_h(ivo_duration_deg, coeffs, speed_rpm=PAPER_AIRFLOW_SPEED_RPM,
+                 airflow_speed_rpm=PAPER_AIRFLOW_SPEED_RPM):
     """Engine air mass flow [kg/h] for an intake-valve open duration.
 
     **Arguments:** ``ivo_duration_deg`` [deg CA], any shape; ``coeffs``: shape (4,), the
@@ -44,7 +45,7 @@ def event_period_s(speed_rpm, n_cyl: int = 4):
     return 120.0 / (jnp.asarray(speed_rpm) * n_cyl)
 
 
-def air_charge_mg(ivo_duration_deg, K_cyl, coeffs, speed_rpm, airflow_speed_rpm=1600.0,
+def air_charge_mg(ivo_duration_deg, K_cyl, coeffs, speed_rpm, airflow_speed_rpm=PAPER_AIRFLOW_SPEED_RPM,
                   n_cyl: int = 4):
     """Air trapped per cylinder and cycle, ``Kbar (1 + K_i) m_dot(d_i)`` [mg] (eq. 9).
 
@@ -54,7 +55,8 @@ def air_charge_mg(ivo_duration_deg, K_cyl, coeffs, speed_rpm, airflow_speed_rpm=
     return kbar_mg_per_kg_h(speed_rpm, n_cyl) * (1.0 + jnp.asarray(K_cyl)) * flow
 
 
-def airflow_slope(ivo_duration_deg, coeffs, speed_rpm=1600.0, airflow_speed_rpm=1600.0):
+def airflow_slope(ivo_duration_deg, coeffs, speed_rpm=PAPER_AIRFLOW_SPEED_RPM,
+                  airflow_speed_rpm=PAPER_AIRFLOW_SPEED_RPM):
     """d(m_dot)/d(d) [kg/h per deg CA]: the local gain of air flow on valve duration."""
     c = jnp.asarray(coeffs)
     d = jnp.asarray(ivo_duration_deg)

@@ -69,7 +69,7 @@ class EventTrace(NamedTuple):
 
 
 def make_params(K, c, time_constant_s, delay_events,
-                airflow_coeffs=_airflow.PAPER_AIRFLOW_COEFFS, airflow_speed_rpm=1600.0,
+                airflow_coeffs=_airflow.PAPER_AIRFLOW_COEFFS, airflow_speed_rpm=_airflow.PAPER_AIRFLOW_SPEED_RPM,
                 dtype=None) -> EventModelParams:
     """Build :class:`EventModelParams` from plain numbers or arrays."""
     f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
