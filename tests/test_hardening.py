@@ -162,6 +162,42 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_nothing(files, tmp_path, command
     assert n130 >= 2
 
 
+_WRITER_RACING_THE_INTERRUPT = r"""
+import os, signal, sys
+from pathlib import Path
+from afrjax import io
+from afrjax.cli import _signals
+
+d = Path(sys.argv[1])
+d.mkdir()
+with _signals.interrupts_end_the_process():
+    io.register_partial(d)
+    os.kill(os.getpid(), signal.SIGINT)
+    try:
+        while True:  # writes into the run folder until the interrupt has removed it
+            (d / "config.yaml").write_text("x")
+    except OSError as exc:
+        _signals.yield_to_interrupt()  # what afrjax.cli does before it reports a failure
+        print(f"afrjax: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+"""
+
+
+def test_an_error_caused_by_the_interrupts_cleanup_prints_nothing_more():
+    """The interrupt removes the run folder while the command still writes into it: the
+    command's resulting error must not print a second line (seen in CI on ``demo``)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        for _ in range(3):
+            run_dir = Path(tmp) / f"out{_}"
+            p = subprocess.run([sys.executable, "-c", _WRITER_RACING_THE_INTERRUPT, str(run_dir)],
+                               capture_output=True, text=True, timeout=60)
+            assert p.returncode == 130, p.stderr
+            assert p.stderr.strip().splitlines() == ["afrjax: interrupted"], p.stderr
+            assert not run_dir.exists()
+
+
 def test_an_interrupted_command_in_process_leaves_no_partial_output(tmp_path, monkeypatch):
     """Without the signal (e.g. in a thread): KeyboardInterrupt mid-run, exit 130, run folder gone."""
     from afrjax.workflows import reproduce

@@ -76,10 +76,12 @@ def _main(argv: list[str] | None) -> int:
     warnings.showwarning = _showwarning
     warnings.simplefilter("always", AfrjaxWarning)
     from ..io import commit_partial, remove_partial
+    from ._signals import yield_to_interrupt
 
     try:
         rc = int(args.run(args) or 0)
     except BaseException as exc:
+        yield_to_interrupt()  # the failure may be the interrupt's removal of the outputs
         remove_partial()  # output appears complete or not at all
         return _failure(exc)
     commit_partial()

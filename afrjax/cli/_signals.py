@@ -17,6 +17,14 @@ import sys
 import threading
 
 _STOP = b"\x00"
+_INTERRUPTING = threading.Event()  # set the moment the watcher takes over
+
+
+def yield_to_interrupt() -> None:
+    """In the main thread: if an interrupt is being handled, wait for the watcher to end the
+    process (an error caused by its removal of the outputs must not print a second line)."""
+    if _INTERRUPTING.is_set() and threading.current_thread() is threading.main_thread():
+        threading.Event().wait()
 
 
 def _flush_stdout() -> None:
@@ -28,6 +36,7 @@ def _flush_stdout() -> None:
 def _interrupted() -> None:
     from ..io import remove_partial
 
+    _INTERRUPTING.set()
     remove_partial()
     _flush_stdout()
     bar = "tqdm" in sys.modules and bool(getattr(sys.modules["tqdm"].tqdm, "_instances", None))
@@ -69,6 +78,7 @@ def interrupts_end_the_process():
     try:
         yield
     finally:
+        yield_to_interrupt()
         signal.signal(signal.SIGINT, old_handler)
         signal.set_wakeup_fd(old_fd)
         os.write(w, _STOP)
