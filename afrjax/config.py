@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .errors import AfrjaxError
-from .paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_RANGE_DEG, PAPER_AIRFLOW_SPEED_RPM
+from .paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_RANGE_DEG, PAPER_AIRFLOW_SPEED_RPM, PAPER_SENSOR_DELAY_S
 
 PLANTS = ("event", "engine")
 SCENARIOS = ("identification", "ivct-steps", "sensor-step", "speed-sweep")
@@ -106,8 +106,19 @@ class MixingConfig:
 
 @dataclass
 class SensorConfig:
+    #: the lag's time constant [s]
     time_constant_s: float = _f(0.05, gt=0)
-    delay_events: float = _f(2.0, ge=0, le="sensor.max_delay_events")
+    #: the transport delay [s], the same at every speed; null: from sensor.delay_events,
+    #: else 0.0375 s (the paper's 2 events at 1600 rpm)
+    delay_s: Optional[float] = _f(None, ge=0, null=True)
+    #: shorthand at one speed: the delay in events at engine.speed_rpm (delay_s = this x Ts);
+    #: set one of delay_s and delay_events
+    delay_events: Optional[float] = _f(None, ge=0, le="sensor.max_delay_events", null=True)
+    #: sampling instant after each exhaust BDC [deg CA], within (-720/n_cyl, 720/n_cyl);
+    #: null: chosen per event where the alternating cylinder pattern is best observable
+    #: (afrjax.observer.observability.best_sample_phase_deg); simulated logs carry it as
+    #: their sample_phase_deg column
+    sample_phase_deg: Optional[float] = _f(None, null=True)
     #: "zoh" (default) or "tustin" (the paper's eq. 12, sign corrected)
     discretisation: str = _f("zoh", choices=("zoh", "tustin"))
     #: white sensor noise, standard deviation [A/F]
@@ -193,13 +204,11 @@ class ReferenceEngineConfig:
     #: runner transport delay to the junction per cylinder (cylinder order) [deg CA];
     #: equal entries = symmetric manifold, unequal = asymmetric
     runner_delay_deg: list[float] = _f([30.0, 30.0, 30.0, 30.0], ge=0, le=180, length="engine.n_cyl")
-    #: sample instant after each exhaust BDC [deg CA], within (-720/n_cyl, 720/n_cyl)
-    sample_phase_deg: float = 0.0
     #: relative cycle-to-cycle scatter of the trapped air (standard deviation)
     charge_scatter_std: float = _f(0.005, ge=0, lt=0.2)
     #: sensor lag [s]; null: sensor.time_constant_s
     sensor_time_constant_s: Optional[float] = _f(None, gt=0, null=True)
-    #: transport delay junction -> sensor [s]; null: sensor.delay_events * Ts at engine.speed_rpm
+    #: transport delay junction -> sensor [s]; null: the sensor's (sensor.delay_s)
     sensor_delay_s: Optional[float] = _f(None, ge=0, null=True)
     #: constant offset of the reading [A/F]
     sensor_offset_afr: float = 0.0
@@ -282,7 +291,11 @@ class IdentifyConfig:
     #: search bounds
     K_bounds: list[float] = _list(-0.2, 0.2)
     time_constant_bounds_s: list[float] = _list(0.005, 0.3)
-    delay_bounds_events: list[float] = _list(0.0, 6.0)
+    #: the sensor delay's search bounds [s]; in events they follow the log's speed (clipped
+    #: to sensor.max_delay_events)
+    delay_bounds_s: list[float] = _list(0.0, 0.1)
+    #: the same in events at the log's speed, instead of delay_bounds_s; null: from it
+    delay_bounds_events: Optional[list[float]] = _f(None, null=True)
     #: per-phase RLS taps (c_phase) when the log has afr_cylinder
     rls: bool = True
     #: relative singular value below which a direction counts as not determined
@@ -620,6 +633,17 @@ def _scenario_duration_s(cfg) -> float:
     return sum(sw.cycles_per_speed * 120.0 / v for v in sw.speeds_rpm)
 
 
+def sensor_delay_s(cfg) -> float:
+    """The sensor's transport delay [s]: ``sensor.delay_s``, else ``sensor.delay_events``
+    events at ``engine.speed_rpm``, else the paper's 0.0375 s."""
+    s, e = cfg.sensor, cfg.engine
+    if s.delay_s is not None:
+        return float(s.delay_s)
+    if s.delay_events is not None:
+        return float(s.delay_events) * 120.0 / (float(e.speed_rpm) * int(e.n_cyl))
+    return PAPER_SENSOR_DELAY_S
+
+
 def _check_links(cfg) -> None:
     e = cfg.engine
     n = e.n_cyl
@@ -655,11 +679,13 @@ def _check_links(cfg) -> None:
         a, b = float(r[start]), float(r[end])
         if not -180.0 <= a < b <= 360.0:
             raise _err(f"reference.{start}/{end}", f"must satisfy -180 <= start < end <= 360 deg CA, got [{a}, {b}]")
-    if not -ev < r.sample_phase_deg < ev:
-        raise _err("reference.sample_phase_deg", f"must lie in ({-ev:g}, {ev:g}) deg CA, got {r.sample_phase_deg}")
+    if s.sample_phase_deg is not None and not -ev < s.sample_phase_deg < ev:
+        raise _err("sensor.sample_phase_deg", f"must lie in ({-ev:g}, {ev:g}) deg CA, got {s.sample_phase_deg}")
+    if s.delay_s is not None and s.delay_events is not None:
+        raise _err("sensor.delay_s/delay_events", f"set one of them, not both (got {s.delay_s} s "
+                                                  f"and {s.delay_events} events)")
     if cfg.plant == "engine":
-        delay_s = r.sensor_delay_s if r.sensor_delay_s is not None else (
-            s.delay_events * 120.0 / (e.speed_rpm * n))
+        delay_s = r.sensor_delay_s if r.sensor_delay_s is not None else sensor_delay_s(cfg)
         log_s = _scenario_duration_s(cfg)
         if delay_s >= log_s:
             raise _err("reference.sensor_delay_s",
@@ -672,10 +698,14 @@ def _check_links(cfg) -> None:
     t_lo, _ = _range(i.time_constant_bounds_s, "identify.time_constant_bounds_s")
     if t_lo <= 0:
         raise _err("identify.time_constant_bounds_s", f"must be positive, got {list(i.time_constant_bounds_s)}")
-    d_lo, d_hi = _range(i.delay_bounds_events, "identify.delay_bounds_events")
-    if d_lo < 0 or d_hi > s.max_delay_events:
-        raise _err("identify.delay_bounds_events", f"must lie in [0, sensor.max_delay_events={s.max_delay_events}], "
-                                                   f"got {list(i.delay_bounds_events)}")
+    d_lo, _ = _range(i.delay_bounds_s, "identify.delay_bounds_s")
+    if d_lo < 0:
+        raise _err("identify.delay_bounds_s", f"must be non-negative, got {list(i.delay_bounds_s)}")
+    if i.delay_bounds_events is not None:
+        d_lo, d_hi = _range(i.delay_bounds_events, "identify.delay_bounds_events")
+        if d_lo < 0 or d_hi > s.max_delay_events:
+            raise _err("identify.delay_bounds_events", f"must lie in [0, sensor.max_delay_events={s.max_delay_events}], "
+                                                       f"got {list(i.delay_bounds_events)}")
     # the channel map
     ch = cfg.channels
     if not (ch.afr_sensor or ch.lambda_sensor):

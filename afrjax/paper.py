@@ -11,3 +11,5 @@ PAPER_AIRFLOW_COEFFS = (-0.0000209, 0.00444, 0.31, 7.0848)
 PAPER_AIRFLOW_RANGE_DEG = (120.0, 260.0)
 #: the speed at which the paper fitted eq. 8 [rpm]
 PAPER_AIRFLOW_SPEED_RPM = 1600.0
+#: the sensor transport delay the paper assumes: 2 exhaust events at 1600 rpm [s]
+PAPER_SENSOR_DELAY_S = 2.0 * 120.0 / (PAPER_AIRFLOW_SPEED_RPM * 4)

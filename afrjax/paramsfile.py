@@ -1,10 +1,17 @@
 """Identified-parameter files (design section 6): JSON with the event model's parameters.
 
 Required keys: ``c`` (list, sum 1), ``K`` (list, cylinder-number order),
-``time_constant_s``, ``delay_events``, ``discretisation``. Written by ``afrjax identify``
-with ``fitness``, ``std_errors``, ``warnings`` and more; read by ``afrjax estimate``, which
-ignores keys it does not know. ``c_phase`` (optional, one row of taps per exhaust phase) is
-used by the periodic observer.
+``time_constant_s``, ``delay_s`` (the sensor's transport delay [s], physical: the same at
+every speed), ``discretisation``. Written by ``afrjax identify`` with ``format_version``
+(:data:`FORMAT_VERSION`), ``operating_point`` (the ranges of speed, valve duration and
+sampling phase of the data it came from), ``delay_events`` (the delay in events at the
+operating point's mean speed, sampled at the exhaust BDC; for other tools), ``fitness``,
+``std_errors``, ``warnings`` and more; read by ``afrjax estimate``, which ignores keys it
+does not know. ``c_phase`` (optional, one row of taps per exhaust phase) is used by the
+periodic observer.
+
+Files from before version 2 have ``delay_events`` and no ``delay_s``: their delay stays
+that many events at whatever speed a log runs (as they were used then).
 """
 from __future__ import annotations
 
@@ -18,7 +25,11 @@ import numpy as np
 from .errors import AfrjaxError
 from .io import read_json, write_json
 
-REQUIRED_KEYS = ("c", "K", "time_constant_s", "delay_events", "discretisation")
+#: the version written; files without ``format_version`` are version 1 (delay in events)
+FORMAT_VERSION = 2
+REQUIRED_KEYS = ("c", "K", "time_constant_s", "delay_s", "discretisation")
+#: what a version-1 file has instead of ``delay_s``
+LEGACY_DELAY_KEY = "delay_events"
 
 
 @dataclass(frozen=True)
@@ -32,10 +43,33 @@ class IdentifiedParams:
     discretisation: str
     c_phase: np.ndarray | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    #: the physical delay [s]; ``None`` for a version-1 file (``delay_events`` at any speed)
+    delay_s: float | None = None
 
-    def event_model_params(self, airflow_coeffs=None, airflow_speed_rpm=None):
+    def delay_events_at(self, period_s, sample_phase_deg=0.0):
+        """The delay the event model sees at event period(s) ``period_s`` [s] and sampling
+        phase(s) ``sample_phase_deg`` [deg CA] (broadcasting; numpy)."""
+        from .plant.sensor import event_angle_deg
+
+        n_cyl = len(self.K)
+        phase = np.asarray(sample_phase_deg, dtype=float) / event_angle_deg(n_cyl)
+        if self.delay_s is None:
+            return np.asarray(self.delay_events, dtype=float) - phase + 0.0 * np.asarray(period_s, dtype=float)
+        return float(self.delay_s) / np.asarray(period_s, dtype=float) - phase
+
+    @property
+    def operating_point(self) -> dict:
+        """``{"speed_rpm": [lo, hi], "ivo_duration_deg": [lo, hi], ...}`` of the data the
+        parameters came from (empty for files that do not say)."""
+        op = self.extra.get("operating_point")
+        return dict(op) if isinstance(op, dict) else {}
+
+    def event_model_params(self, airflow_coeffs=None, airflow_speed_rpm=None, *, period_s=None,
+                           sample_phase_deg=0.0):
         """As :class:`~afrjax.plant.event_model.EventModelParams`; the air-flow cubic from the
-        args, else the file's ``airflow`` entry (written by ``afrjax identify``), else eq. 8."""
+        args, else the file's ``airflow`` entry (written by ``afrjax identify``), else eq. 8.
+        The delay: at ``period_s`` and ``sample_phase_deg`` (:meth:`delay_events_at`; may be
+        per event), or (``period_s=None``) ``delay_events``, the file's operating point."""
         from .paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_SPEED_RPM
         from .plant.event_model import make_params
 
@@ -43,7 +77,8 @@ class IdentifiedParams:
         airflow_coeffs = carried.get("airflow_coeffs") if airflow_coeffs is None else airflow_coeffs
         airflow_speed_rpm = carried.get("airflow_speed_rpm") if airflow_speed_rpm is None else airflow_speed_rpm
 
-        return make_params(self.K, self.c, self.time_constant_s, self.delay_events,
+        delay = self.delay_events if period_s is None else self.delay_events_at(period_s, sample_phase_deg)
+        return make_params(self.K, self.c, self.time_constant_s, delay,
                            PAPER_AIRFLOW_COEFFS if airflow_coeffs is None else airflow_coeffs,
                            PAPER_AIRFLOW_SPEED_RPM if airflow_speed_rpm is None else airflow_speed_rpm)
 
@@ -67,7 +102,8 @@ def _number(obj, key: str, where: str) -> float:
 
 #: the config key whose range (:mod:`afrjax.config`'s table) each parameter must satisfy
 CONFIG_KEYS = {"c": "mixing.c", "K": "engine.K", "time_constant_s": "sensor.time_constant_s",
-               "delay_events": "sensor.delay_events", "discretisation": "sensor.discretisation"}
+               "delay_s": "sensor.delay_s", "delay_events": "sensor.delay_events",
+               "discretisation": "sensor.discretisation"}
 
 
 def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "params",
@@ -77,16 +113,25 @@ def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "param
     :class:`AfrjaxError` naming the key."""
     from .config import check_value
 
-    missing = [k for k in REQUIRED_KEYS if k not in obj]
+    legacy = "delay_s" not in obj and LEGACY_DELAY_KEY in obj
+    missing = [k for k in REQUIRED_KEYS if k not in obj and not (legacy and k == "delay_s")]
     if missing:
-        raise AfrjaxError(f"{where}: missing key {missing[0]!r} (required: {', '.join(REQUIRED_KEYS)})")
+        raise AfrjaxError(f"{where}: missing key {missing[0]!r} (required: {', '.join(REQUIRED_KEYS)}; "
+                          f"files before version {FORMAT_VERSION} have {LEGACY_DELAY_KEY!r} instead of 'delay_s')")
+    version = obj.get("format_version", 1 if legacy else FORMAT_VERSION)
+    if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= FORMAT_VERSION:
+        raise AfrjaxError(f"{where}: 'format_version' {version!r} is not one this afrjax reads "
+                          f"(1..{FORMAT_VERSION}); a newer afrjax wrote it?")
     c = _num_list(obj, "c", where)
     K = _num_list(obj, "K", where)
     T = _number(obj, "time_constant_s", where)
-    d = _number(obj, "delay_events", where)
+    delay_s = None if legacy else _number(obj, "delay_s", where)
+    d = _number(obj, LEGACY_DELAY_KEY, where) if LEGACY_DELAY_KEY in obj else math.nan
     disc = obj["discretisation"]
-    for key, value in (("c", c.tolist()), ("K", K.tolist()), ("time_constant_s", T), ("delay_events", d),
-                       ("discretisation", disc)):
+    checks = [("c", c.tolist()), ("K", K.tolist()), ("time_constant_s", T), ("discretisation", disc)]
+    # the delay in events of a version-1 file is what the log's delay line must hold
+    checks.append(("delay_events", d) if legacy else ("delay_s", delay_s))
+    for key, value in checks:
         # a list's length is the log's (n_cyl below), not the config's
         msg = check_value(CONFIG_KEYS[key], value, cfg, check_length=False)
         if msg:
@@ -110,8 +155,14 @@ def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "param
             raise AfrjaxError(f"{where}: 'airflow' must hold 'airflow_coeffs' and 'airflow_speed_rpm'")
         if len(_num_list(af, "airflow_coeffs", where)) != 4 or not _number(af, "airflow_speed_rpm", where) > 0:
             raise AfrjaxError(f"{where}: 'airflow' needs 4 cubic coefficients and a positive speed")
-    extra = {k: v for k, v in obj.items() if k not in REQUIRED_KEYS and k != "c_phase"}
-    return IdentifiedParams(c, K, T, d, disc, c_phase, extra)
+    op = obj.get("operating_point")
+    if op is not None and not (isinstance(op, dict) and all(
+            isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                         for x in v) for v in op.values())):
+        raise AfrjaxError(f"{where}: 'operating_point' must map names to [low, high] ranges")
+    extra = {k: v for k, v in obj.items()
+             if k not in REQUIRED_KEYS + (LEGACY_DELAY_KEY, "c_phase", "format_version")}
+    return IdentifiedParams(c, K, T, d, disc, c_phase, extra, delay_s)
 
 
 def read_params(path: str | os.PathLike, *, n_cyl: int | None = None, cfg=None) -> IdentifiedParams:
@@ -120,9 +171,14 @@ def read_params(path: str | os.PathLike, *, n_cyl: int | None = None, cfg=None) 
 
 
 def params_to_dict(p: IdentifiedParams) -> dict:
-    out = {"c": [float(x) for x in p.c], "K": [float(x) for x in p.K],
-           "time_constant_s": float(p.time_constant_s), "delay_events": float(p.delay_events),
-           "discretisation": p.discretisation}
+    out: dict[str, Any] = {"format_version": FORMAT_VERSION if p.delay_s is not None else 1}
+    out.update({"c": [float(x) for x in p.c], "K": [float(x) for x in p.K],
+                "time_constant_s": float(p.time_constant_s)})
+    if p.delay_s is not None:
+        out["delay_s"] = float(p.delay_s)
+    if math.isfinite(float(p.delay_events)):
+        out[LEGACY_DELAY_KEY] = float(p.delay_events)
+    out["discretisation"] = p.discretisation
     if p.c_phase is not None:
         out["c_phase"] = np.asarray(p.c_phase, dtype=float).tolist()
     out.update(p.extra)

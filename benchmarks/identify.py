@@ -171,7 +171,7 @@ class AfrjaxSearch:
     def __init__(self, cfg, logs, key):
         self.settings = settings_from_config(cfg, logs[0])
         lay, spec = self.settings.layout, self.settings.spec
-        space = space_from_config(cfg, lay)
+        space = space_from_config(cfg, lay, logs[0])
         datas = [steady_data(lg, settle_fraction=self.settings.settle_fraction)[0] for lg in logs]
         self.spaces, self.datas = [space] * len(logs), datas
         batch = jax.tree.map(np.asarray, (jax.tree.map(lambda *x: np.stack(x), *self.spaces),

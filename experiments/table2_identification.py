@@ -16,7 +16,7 @@ def body(cfg, run):
     step = simulate_log(with_scenario(cfg, "sensor-step"))
     sets = simulate_log(with_scenario(cfg, "identification"))
     sensor = identify_log(step, cfg, variant="sensor-step")
-    model = identify_log(sets, cfg, variant="model", sensor=(sensor.time_constant_s, sensor.delay_events))
+    model = identify_log(sets, cfg, variant="model", sensor=sensor)
     if cfg.plant == "engine":
         from afrjax.workflows.models import effective_taps_from_config
 

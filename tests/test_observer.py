@@ -16,6 +16,7 @@ from afrjax.cli import main
 from afrjax.config import load_config
 from afrjax.data.eventlog import read_event_log, write_event_log
 from afrjax.workflows.models import observer_settings_from_config
+from afrjax.config import sensor_delay_s
 from afrjax.workflows.scenarios import simulate_log, true_params
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 from afrjax.observer import (FilterInit, check_observability, constant_segments,
@@ -52,8 +53,8 @@ def scenario_log(*overrides):
 def identified(cfg, discretisation=None, c_phase=None):
     s = cfg.sensor
     return IdentifiedParams(np.asarray(cfg.mixing.c), np.asarray(true_params(cfg).K),
-                            s.time_constant_s, s.delay_events,
-                            discretisation or s.discretisation, c_phase)
+                            s.time_constant_s, math.nan, discretisation or s.discretisation, c_phase,
+                            delay_s=sensor_delay_s(cfg))
 
 
 def observer_cfg(*overrides):
@@ -288,8 +289,10 @@ def test_augmented_zoh_converges_to_true_afr_noise_free():
     assert len(ends) == 4
     rel = np.abs(est.afr_est[ends] - true[ends]) / true[ends]
     assert rel.max() < 1e-6
-    # the gate (with its burst reset) does not lock the filter out at the steps
-    gated = estimate_log(log, identified(cfg), observer_cfg("observer.r=1e-10", "observer.gate_chi2=16"))
+    # the gate (with its burst reset) does not lock the filter out at the steps (q_step off,
+    # so that the steps surprise the filter and the gate rejects)
+    gated = estimate_log(log, identified(cfg), observer_cfg("observer.r=1e-10", "observer.gate_chi2=16",
+                                                            "observer.q_step=0"))
     assert int(gated.result.n_rejected) > 0
     assert np.max(np.abs(gated.afr_est[ends] - true[ends]) / true[ends]) < 1e-6
 
@@ -584,7 +587,7 @@ def test_estimate_refuses_to_overwrite_before_the_work(cli_files, capsys):
 
 
 @pytest.mark.parametrize("change,message", [
-    ({"drop": "delay_events"}, "missing key 'delay_events'"),
+    ({"drop": "delay_events"}, "missing key 'delay_s'"),
     ({"K": [0.01, 0.02, 0.0]}, "'K' has 3 entries"),
     ({"c": [0.5, 0.3, 0.1, 0.05]}, "must sum to 1"),
     ({"time_constant_s": -0.05}, "'time_constant_s' must be positive"),

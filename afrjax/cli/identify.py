@@ -46,7 +46,7 @@ def run(args) -> int:
     sensor_src = "config sensor.*"
     if args.sensor:
         sp = read_params(args.sensor, n_cyl=cfg.engine.n_cyl, cfg=cfg)
-        sensor = (sp.time_constant_s, sp.delay_events)
+        sensor = sp
         sensor_src = str(args.sensor)
         if sp.discretisation != cfg.sensor.discretisation:
             warnings.warn(f"{args.sensor} was identified with discretisation {sp.discretisation!r}, "

@@ -4,7 +4,9 @@ Format: ``# key: value`` metadata lines, then a header row, then one row per eve
 Required columns: ``event`` (consecutive from 0), ``cylinder`` (1..n_cyl, following one
 firing order), ``speed_rpm``, ``ivo_duration_deg``, ``fuel_mg``, ``afr_sensor``. Optional:
 ``set`` (steady-state set id, contiguous), ``time_s``, ``afr_cylinder`` (true A/F of the
-exhausting cylinder, simulations only).
+exhausting cylinder, simulations only), ``sample_phase_deg`` (the sensor's sampling instant
+after the event's exhaust BDC [deg CA], within ``(-720/n_cyl, 720/n_cyl)``; absent: 0, at
+the BDC).
 
 :func:`read_event_log` validates everything and raises a one-line
 :class:`~afrjax.errors.AfrjaxError` naming the file, the line and the column. A missing
@@ -27,7 +29,7 @@ from ..io import atomic_write_text
 from .csvtable import csv_text, format_number, parse_number, read_csv_table
 
 REQUIRED = ("event", "cylinder", "speed_rpm", "ivo_duration_deg", "fuel_mg", "afr_sensor")
-OPTIONAL = ("set", "time_s", "afr_cylinder")
+OPTIONAL = ("set", "time_s", "afr_cylinder", "sample_phase_deg")
 _INT_COLUMNS = ("event", "cylinder", "set")
 _NAN_ALLOWED = ("afr_sensor", "afr_cylinder")
 
@@ -50,6 +52,7 @@ class EventLog:
     set: np.ndarray | None = None
     time_s: np.ndarray | None = None
     afr_cylinder: np.ndarray | None = None
+    sample_phase_deg: np.ndarray | None = None
     meta: dict[str, str] = field(default_factory=dict)
     source: str = "<memory>"
 
@@ -71,6 +74,20 @@ class EventLog:
         return EventInputs(jnp.asarray(self.cylinder - 1, dtype=jnp.int32), f(self.ivo_duration_deg),
                            f(self.fuel_mg), f(self.speed_rpm))
 
+    def phase_deg(self) -> np.ndarray:
+        """The sampling instant of each event [deg CA after its exhaust BDC] (0 where the
+        log does not say)."""
+        if self.sample_phase_deg is None:
+            return np.zeros(self.n_events)
+        return np.asarray(self.sample_phase_deg, dtype=float)
+
+    def operating_point(self) -> dict[str, list[float]]:
+        """The ranges ``[low, high]`` of ``speed_rpm``, ``ivo_duration_deg`` and
+        ``sample_phase_deg`` over the log (what a params file says it was identified on)."""
+        rng = lambda x: [float(np.min(x)), float(np.max(x))]
+        return {"speed_rpm": rng(self.speed_rpm), "ivo_duration_deg": rng(self.ivo_duration_deg),
+                "sample_phase_deg": rng(self.phase_deg())}
+
     def with_sensor(self, afr_sensor) -> "EventLog":
         return replace(self, afr_sensor=np.asarray(afr_sensor, dtype=float))
 
@@ -83,7 +100,7 @@ class EventLog:
                        cylinder=self.cylinder[start:stop], speed_rpm=cut(self.speed_rpm),
                        ivo_duration_deg=cut(self.ivo_duration_deg), fuel_mg=cut(self.fuel_mg),
                        afr_sensor=cut(self.afr_sensor), set=cut(self.set), time_s=cut(self.time_s),
-                       afr_cylinder=cut(self.afr_cylinder))
+                       afr_cylinder=cut(self.afr_cylinder), sample_phase_deg=cut(self.sample_phase_deg))
 
 
 class LogSpec(NamedTuple):
@@ -132,6 +149,8 @@ def event_log_to_csv(log: EventLog, meta: dict[str, str] | None = None) -> str:
              ("fuel_mg", log.fuel_mg, False), ("afr_sensor", log.afr_sensor, False)]
     if log.afr_cylinder is not None:
         cols.append(("afr_cylinder", log.afr_cylinder, False))
+    if log.sample_phase_deg is not None:
+        cols.append(("sample_phase_deg", log.sample_phase_deg, False))
     columns = [[str(int(v)) for v in arr] if is_int else [format_number(v) for v in arr]
                for _, arr, is_int in cols]
     return csv_text([c[0] for c in cols], zip(*columns), meta)
@@ -194,7 +213,7 @@ def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list
     errors read ``"{name}, {label}, column 'x': ..."``.
     """
     meta = dict(meta or {})
-    for col in REQUIRED[:-1] + ("set", "time_s"):
+    for col in REQUIRED[:-1] + ("set", "time_s", "sample_phase_deg"):
         if col in arrays and np.isnan(arrays[col]).any():
             r = int(np.argmax(np.isnan(arrays[col])))
             raise AfrjaxError(f"{name}, {labels[r]}, column {col!r}: NaN in an input column")
@@ -238,6 +257,12 @@ def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list
     if out.size:
         fail(int(out[0]), "ivo_duration_deg",
              f"{ivo[out[0]]:g} deg CA lies outside the air-flow fit's range [{lo:g}, {hi:g}]")
+    phase = arrays.get("sample_phase_deg")
+    if phase is not None:
+        ev = 720.0 / n_cyl
+        out = np.nonzero(~((-ev < phase) & (phase < ev)))[0]
+        if out.size:
+            fail(int(out[0]), "sample_phase_deg", f"{phase[out[0]]:g} deg CA lies outside ({-ev:g}, {ev:g})")
     set_ids = None
     if "set" in arrays:
         set_ids = arrays["set"].astype(int)
@@ -259,7 +284,7 @@ def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list
     return EventLog(event=event, cylinder=cyl, speed_rpm=arrays["speed_rpm"],
                     ivo_duration_deg=ivo, fuel_mg=arrays["fuel_mg"], afr_sensor=sensor,
                     firing_order=firing_order, set=set_ids, time_s=arrays.get("time_s"),
-                    afr_cylinder=arrays.get("afr_cylinder"), meta=meta, source=name)
+                    afr_cylinder=arrays.get("afr_cylinder"), sample_phase_deg=phase, meta=meta, source=name)
 
 
 def check_cylinders(log: EventLog, n_cyl: int) -> None:

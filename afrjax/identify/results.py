@@ -1,7 +1,8 @@
 """Identification results as PARAMS.json content (design section 6) and as text.
 
-Keys written besides the required ``c``, ``K``, ``time_constant_s``, ``delay_events``,
-``discretisation``: ``fitness`` (eq. 17 after the polish), ``fitness_de`` (before it),
+Keys written besides the required ``c``, ``K``, ``time_constant_s``, ``delay_s``,
+``discretisation``: ``delay_events`` (at the log's mean speed, sampled at the exhaust BDC),
+``operating_point``, ``fitness`` (eq. 17 after the polish), ``fitness_de`` (before it),
 ``std_errors`` (per parameter, ``null`` where not determined or not fitted),
 ``identified`` (the fitted parameters), ``warnings``, ``seed_spread``, ``seed_fitness``,
 ``identifiability`` (rank, condition number, undetermined combinations), ``timings``,
@@ -15,6 +16,7 @@ import math
 import numpy as np
 
 from ..paramsfile import IdentifiedParams
+from ..plant.sensor import delay_s_of
 
 
 def clean_json(obj):
@@ -45,9 +47,26 @@ def _group(names, values: dict):
     return out
 
 
-def model_params(result, *, rls=None, source: str = "", extra: dict | None = None) -> IdentifiedParams:
+def _physical_delay(delay_events: float, seen_at, n_cyl: int, std_errors: dict) -> tuple[float, float | None]:
+    """``(delay_events at the exhaust BDC, delay_s)`` of a delay the samples saw at
+    ``seen_at = (period_s, sample_phase_deg)`` (``None``: kept in events); adds
+    ``std_errors["delay_s"]``."""
+    if seen_at is None:
+        return float(delay_events), None
+    period_s, phase_deg = (float(v) for v in seen_at)
+    delay_s = float(delay_s_of(float(delay_events), period_s, phase_deg, n_cyl=n_cyl))
+    se = std_errors.get("delay_events")
+    std_errors["delay_s"] = None if se is None else float(se) * period_s
+    return delay_s / period_s, delay_s
+
+
+def model_params(result, *, rls=None, source: str = "", extra: dict | None = None,
+                 seen_at=None) -> IdentifiedParams:
     """:class:`~afrjax.paramsfile.IdentifiedParams` of an
-    :class:`~afrjax.identify.pipeline.IdentifyResult` (plus an optional RLS result)."""
+    :class:`~afrjax.identify.pipeline.IdentifyResult` (plus an optional RLS result);
+    ``seen_at``: ``(period_s, sample_phase_deg)`` at which the log's samples saw the
+    result's delay in events (its mean event period and sampling phase): the file then holds
+    the physical ``delay_s`` and the delay in events at the exhaust BDC."""
     p = result.params
     ident = result.identifiability
     names = list(result.names)
@@ -77,14 +96,16 @@ def model_params(result, *, rls=None, source: str = "", extra: dict | None = Non
                        "method": "recursive least squares through the known sensor"}
         warnings.extend(rls.warnings)
     info.update(extra or {})
+    d_bdc, delay_s = _physical_delay(float(p.delay_events), seen_at, len(p.K), std)
     return IdentifiedParams(np.asarray(p.c, float), np.asarray(p.K, float),
-                            float(p.time_constant_s), float(p.delay_events), result.discretisation,
-                            c_phase, clean_json(info))
+                            float(p.time_constant_s), d_bdc, result.discretisation,
+                            c_phase, clean_json(info), delay_s)
 
 
-def sensor_step_params(result, *, source: str = "", extra: dict | None = None) -> IdentifiedParams:
+def sensor_step_params(result, *, source: str = "", extra: dict | None = None,
+                       seen_at=None) -> IdentifiedParams:
     """:class:`~afrjax.paramsfile.IdentifiedParams` of a
-    :class:`~afrjax.identify.sensor_step.SensorStepResult`."""
+    :class:`~afrjax.identify.sensor_step.SensorStepResult` (``seen_at`` as :func:`model_params`)."""
     ident = result.identifiability
     n = len(result.K)
     info = {
@@ -101,9 +122,10 @@ def sensor_step_params(result, *, source: str = "", extra: dict | None = None) -
         "timings": dict(result.timings),
     }
     info.update(extra or {})
+    d_bdc, delay_s = _physical_delay(float(result.delay_events), seen_at, n, info["std_errors"])
     return IdentifiedParams(np.asarray(result.c_assumed, float), np.asarray(result.K, float),
-                            result.time_constant_s, result.delay_events, result.discretisation,
-                            None, clean_json(info))
+                            result.time_constant_s, d_bdc, result.discretisation,
+                            None, clean_json(info), delay_s)
 
 
 def _fmt(v, spec=".4f"):
@@ -121,8 +143,10 @@ def summary(params: IdentifiedParams) -> str:
         errs = se.get(key) or [None] * len(vals)
         lines.append(f"{key} = [" + ", ".join(f"{v:.4f}" for v in vals) + "]  +- ["
                      + ", ".join(_fmt(e) for e in errs) + "]")
+    delay = "" if params.delay_s is None else f"delay_s = {params.delay_s:.5g} ("
     lines.append(f"time_constant_s = {params.time_constant_s:.5g} +- {_fmt(se.get('time_constant_s'), '.3g')}, "
-                 f"delay_events = {params.delay_events:.4g} +- {_fmt(se.get('delay_events'), '.3g')}")
+                 f"{delay}delay_events = {params.delay_events:.4g} +- {_fmt(se.get('delay_events'), '.3g')}"
+                 + (" at the log's mean speed)" if delay else ""))
     if params.c_phase is not None:
         lines.append("c_phase (RLS, by cylinder): " + "; ".join(
             "#%d [%s]" % (i + 1, ", ".join(f"{v:.3f}" for v in row)) for i, row in enumerate(params.c_phase)))

@@ -121,8 +121,10 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     ``ocfg``: :class:`ObserverSettings`;
     ``warn``: warn if the model is not observable.
 
-    The model is built for the log's speed; if the speed varies, one model per event (the
-    lag's coefficients follow the event period; the delay stays ``delay_events``). Where a
+    The model is built for the log's speed and sampling phase (its ``sample_phase_deg``
+    column); if either varies, one model per event: the lag's coefficients follow the event
+    period, the delay in events is the physical ``delay_s`` at that period less the phase
+    (:meth:`~afrjax.paramsfile.IdentifiedParams.delay_events_at`). Where a
     cylinder's inputs differ from its previous cycle's, its state gets the extra variance
     ``ocfg.q_step`` (the log says *when* its A/F may jump, not by how much). With
     ``ocfg.steady_state`` the fixed gains of :func:`~afrjax.observer.steady_state.steady_state_gains`
@@ -147,22 +149,25 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     elif kind == "periodic" and warn:
         warnings.warn("observer.model=periodic, but the parameters have no c_phase: every "
                       "exhaust phase uses c (the augmented model)", AfrjaxWarning, stacklevel=2)
-    build = lambda period: make_observer_model(
-        ep, period, fo, kind=kind, discretisation=params.discretisation, q=ocfg.q, r=ocfg.r,
-        q_sensor=ocfg.q_sensor, c_phase=c_phase)
+    build = lambda period, delay: make_observer_model(
+        ep._replace(delay_events=delay), period, fo, kind=kind, discretisation=params.discretisation,
+        q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor, c_phase=c_phase)
     cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)
     y = jnp.asarray(log.afr_sensor, dtype)
-    model = build(event_period_s(float(np.mean(log.speed_rpm)), n_cyl))
+    period_s = 120.0 / (np.asarray(log.speed_rpm, dtype=float) * n_cyl)  # per event
+    delay = params.delay_events_at(period_s, log.phase_deg())  # per event, as the samples see it
+    mean_period = 120.0 / (float(np.mean(log.speed_rpm)) * n_cyl)
+    model = build(mean_period, float(params.delay_events_at(mean_period, float(np.mean(log.phase_deg())))))
     label = f"observer model {kind!r} ({params.discretisation})" if kind != "paper" else "observer model 'paper'"
     report = check_observability(model, fo, n_cyl_of(model, kind),
                                  first_cylinder=int(log.cylinder[0]), warn=warn, label=label)
-    if _constant(log.speed_rpm):
+    if _constant(log.speed_rpm) and _constant(log.phase_deg()):
         phase = phase_index(model, cylinder)
         run_model = model
     else:
         if ocfg.steady_state:
-            raise AfrjaxError("observer.steady_state=true needs a log at one constant speed")
-        per_event = jax.vmap(build)(event_period_s(jnp.asarray(log.speed_rpm, dtype), n_cyl))
+            raise AfrjaxError("observer.steady_state=true needs a log at one constant speed and sampling phase")
+        per_event = jax.vmap(build)(jnp.asarray(period_s, dtype), jnp.asarray(delay, dtype))
         k = jnp.arange(log.n_events)
         ph = phase_index(model, cylinder)
         run_model = ObserverModel(per_event.F[k, ph], per_event.H[k, ph], model.Q, model.R)
@@ -176,7 +181,8 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
         result = _steady_jit(run_model, cycle_phase, y, phase, init.mean,
                              ocfg.gate_chi2, ocfg.gate_reset_events, n_cyl)
     else:
-        q_event = ocfg.q_step * input_steps(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl)
+        q_event = step_variance(input_steps(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl),
+                                delay, n_cyl, run_model.F.shape[-1], ocfg.q_step)
         result = _filter_jit(run_model, y, phase, init, q_event=jnp.asarray(q_event, dtype),
                              gate_chi2=ocfg.gate_chi2,
                              gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl,
@@ -256,6 +262,28 @@ def input_steps(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl: int):
         x = np.asarray(x, dtype=float)
         changed[n_cyl:] |= np.abs(x[n_cyl:] - x[:-n_cyl]) > 1e-9 * np.maximum(np.abs(x[:-n_cyl]), 1.0)
     return changed
+
+
+def step_variance(steps, delay_events, n_cyl: int, n_state: int, q_step: float) -> np.ndarray:
+    """Where a cylinder's A/F may jump, as the observer sees it: an input change at event
+    ``k`` reaches the readings ``floor(d_k)`` events later (``d_k``: the delay the samples
+    see, :meth:`~afrjax.paramsfile.IdentifiedParams.delay_events_at`); then the changed
+    cylinder sits in state ``floor(d_k) mod n_cyl`` (state ``j`` at event ``k`` holds the
+    cylinder that exhausted at ``k - j``), and gets the extra variance ``q_step`` there.
+    Boosting it at the change itself would let the unchanged readings of the delay undo it.
+
+    **Arguments:** ``steps``: shape (n_events,), bool (:func:`input_steps`);
+    ``delay_events``: scalar or shape (n_events,). **Returns:** shape (n_events, n_state).
+    """
+    steps = np.asarray(steps, bool)
+    n = steps.shape[0]
+    shift = np.floor(np.maximum(np.broadcast_to(np.asarray(delay_events, float), (n,)), 0.0)).astype(int)
+    q = np.zeros((n, n_state))
+    k = np.nonzero(steps)[0]
+    at = k + shift[k]
+    keep = at < n
+    np.add.at(q, (at[keep], shift[k][keep] % n_cyl), float(q_step))
+    return q
 
 
 # --- Scores ---------------------------------------------------------------------------

@@ -192,6 +192,8 @@ def _filter_core(model, y, phase, mean0, P0, q_event, gate_chi2, gate_reset_even
     valid = mask if shared else jnp.isfinite(y)
     y_safe = jnp.where(ex(valid, y.ndim - valid.ndim), y, 0.0)
     first = _first_entry(n, y.dtype, P0.ndim - 2)
+    if q_event.ndim == 2 and P0.ndim == 2:  # one log, a variance per state: diagonal matrices
+        q_event, first = jax.vmap(jnp.diag)(q_event), jnp.ones((), y.dtype)
     gate = None if shared else (gate_chi2, gate_reset_events, gate_window)
 
     def step(carry, xs):
@@ -227,7 +229,10 @@ def kalman_filter(model: ObserverModel, afr_sensor, phase, init: FilterInit, *,
     - ``init``: :class:`FilterInit`, the state before event 0.
     - ``q_event``: optional, shape (n_events,): extra process-noise variance of the
       exhausting cylinder's state (state 0) at each event [(A/F)^2], e.g. where that
-      cylinder's inputs changed (:func:`~afrjax.observer.estimate.input_steps`).
+      cylinder's inputs changed (:func:`~afrjax.observer.estimate.input_steps`); or shape
+      (n_events, n_state): extra variance of every state (a diagonal), e.g. of a cylinder
+      whose change reaches the sensor only after the delay
+      (:func:`~afrjax.observer.estimate.step_variance`).
     - ``gate_chi2``: chi-square threshold (1 dof) of the innovation gate; ``<= 0`` is off.
     - ``gate_reset_events``, ``gate_window``: a burst of rejections ends after
       ``gate_window`` accepted samples in a row; once a burst holds ``gate_reset_events``

@@ -74,7 +74,8 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
     fo = tuple(log.firing_order)
     n_cyl = len(fo)
     dtype = jnp.result_type(float)
-    ep = params.event_model_params()
+    period = float(event_period_s(float(np.mean(log.speed_rpm)), n_cyl))  # one model, the mean speed's
+    ep = params.event_model_params(period_s=period, sample_phase_deg=float(np.mean(log.phase_deg())))
     s, base = charge_effects(log, np.asarray(ep.airflow_coeffs), float(ep.airflow_speed_rpm))
     y = np.asarray(log.afr_sensor, float)
     valid = y[np.isfinite(y)]
@@ -94,7 +95,6 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
     state = known_input_init(obs, level, level, n_cyl, max_delay_events=max_delay_events)
     mean0 = np.concatenate([x0, [valid[0] if valid.size else level]])
     state = state._replace(filter=FilterInit(jnp.asarray(mean0, dtype), jnp.asarray(cov, dtype)))
-    period = float(event_period_s(float(np.mean(log.speed_rpm)), n_cyl))
     phase = jnp.asarray(FiringOrder.of(fo).phase_of_cylinder[np.asarray(log.cylinder) - 1], jnp.int32)
     run = _runner(fo, params.discretisation, max_delay_events)
     final, (mean, innov, innov_var, accepted) = run(obs, state, jnp.asarray(y, dtype), jnp.asarray(s, dtype),

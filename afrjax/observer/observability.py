@@ -127,3 +127,59 @@ def check_observability(model: ObserverModel, firing_order, n_cyl: int, *, first
         if warn:
             warnings.warn(message, AfrjaxWarning, stacklevel=2)
     return ObservabilityReport(rank, n, s_rel, patterns, message)
+
+
+def pattern_margin(c, time_constant_s, delay_events, period_s, *, n_cyl: int,
+                   discretisation: str = "zoh"):
+    """How well the sensor sees a cylinder pattern: the smallest gain of taps, delay and lag
+    at the cycle harmonics ``z_m = exp(2 pi i m / n_cyl)``, ``m = 1 .. n_cyl - 1``, relative
+    to the DC gain.
+
+    A pattern repeated every cycle reaches the sensor through these gains alone; 0 means
+    that a pattern (e.g. the one alternating in firing order, ``m = n_cyl / 2``) leaves no
+    trace and the model is not observable. **Arguments** (broadcasting): ``c``: shape
+    (n_taps,); ``time_constant_s`` [s]; ``delay_events``: the delay the model sees
+    (:func:`~afrjax.plant.sensor.event_delay`); ``period_s`` [s]. **Returns:** in [0, 1],
+    the shape of the broadcast ``delay_events`` and ``period_s``.
+    """
+    from ..plant.mixing import taps_response
+    from ..plant.sensor import delay_response, lag_response
+
+    m = np.arange(1, n_cyl)
+    z = jnp.exp(2j * jnp.pi * m / n_cyl)  # (n_cyl - 1,)
+    d = jnp.asarray(delay_events)[..., None]
+    ts = jnp.asarray(period_s)[..., None]
+    gain = lambda zz: jnp.abs(taps_response(c, zz) * delay_response(d, zz)
+                              * lag_response(time_constant_s, ts, zz, discretisation))
+    return jnp.min(gain(z), axis=-1) / gain(jnp.ones((1,), z.dtype))[..., 0]
+
+
+def best_sample_phase_deg(c, time_constant_s, delay_s, period_s, *, n_cyl: int,
+                          discretisation: str = "zoh", n_grid: int = 72):
+    """The sampling instant after each exhaust BDC where the cylinder pattern is best seen.
+
+    Maximises :func:`pattern_margin` over phases in ``[0, 720 / n_cyl)`` deg CA that keep
+    the seen delay non-negative: a grid of ``n_grid`` phases plus the phase that makes the
+    seen delay a whole number of events (where the fractional delay's interpolation does not
+    attenuate the pattern). One sample per event (an ECU's budget).
+
+    **Arguments:** as :func:`pattern_margin`, with the physical ``delay_s`` [s] and
+    ``period_s`` scalar or shape (n_events,). **Returns:** ``(phase_deg, margin)``, numpy,
+    each of the shape of ``period_s``.
+    """
+    from ..plant.sensor import event_angle_deg, event_delay
+
+    ev = event_angle_deg(n_cyl)
+    ts = np.asarray(period_s, dtype=float)
+    d = np.asarray(delay_s, dtype=float) / ts
+    whole = (d - np.floor(d)) * ev  # the seen delay becomes floor(d)
+    grid = np.arange(n_grid) * ev / n_grid
+    phases = np.concatenate([np.broadcast_to(grid[:, None] if ts.ndim else grid, (n_grid,) + ts.shape),
+                             whole[None]], axis=0)  # (n_grid + 1, ...)
+    seen = np.asarray(event_delay(delay_s, ts, phases, n_cyl=n_cyl))
+    margin = np.asarray(pattern_margin(jnp.asarray(c), time_constant_s, seen, ts, n_cyl=n_cyl,
+                                       discretisation=discretisation))
+    margin = np.where(seen >= -1e-12, margin, -1.0)
+    best = np.argmax(margin, axis=0)
+    pick = lambda a: np.take_along_axis(a, best[None], axis=0)[0]
+    return pick(phases), pick(margin)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .airflow import event_period_s
-from .sensor import delay_weights, sensor_kernel
+from .sensor import delay_weights, event_delay, sensor_kernel
 from .engine import simulate_plant
 from .engine_model import EngineGrid, EngineParams, history_cycles_for
 
@@ -90,7 +90,8 @@ def effective_taps(params: EngineParams, grid: EngineGrid, *, ivo_range_deg, fue
     on ``n_cycles`` cycles whose per-cylinder durations are drawn uniformly, every cycle,
     from ``ivo_range_deg = (low, high)`` (fuel ``fuel_mg``), and fits
     :func:`fit_event_taps` with the sensor settings the event model would use: the
-    engine's sensor time constant, ``delay_events = sensor_delay_s / Ts``.
+    engine's sensor time constant, and its delay as the samples see it,
+    ``delay_events = sensor_delay_s / Ts - sample_phase_deg / (720 / n_cyl)``.
 
     **Arguments:** ``params``, ``grid``: the engine (the grid's delay history is recomputed
     for ``speed_rpm``); ``key``: PRNG key of the durations and the scatter (default key 0).
@@ -113,5 +114,6 @@ def effective_taps(params: EngineParams, grid: EngineGrid, *, ivo_range_deg, fue
     Ts = float(event_period_s(speed, n_cyl))
     return fit_event_taps(np.asarray(trace.afr_cylinder), np.asarray(trace.afr_sensor_clean),
                           time_constant_s=float(params.sensor_time_constant_s), period_s=Ts,
-                          delay_events=float(params.sensor_delay_s) / Ts, n_taps=n_taps,
+                          delay_events=float(event_delay(params.sensor_delay_s, Ts, params.sample_phase_deg,
+                                                         n_cyl=n_cyl)), n_taps=n_taps,
                           per_phase=per_phase, n_cyl=n_cyl)

@@ -33,7 +33,10 @@ class EventModelParams(NamedTuple):
     - ``K``: shape (n_cyl,), charge deviation of each cylinder, cylinder-number order.
     - ``c``: shape (n_taps,), mixing taps, ``sum c = 1``.
     - ``time_constant_s``: sensor lag time constant [s].
-    - ``delay_events``: sensor transport delay [events], may be fractional.
+    - ``delay_events``: sensor transport delay as the model sees it [events], may be
+      fractional; :func:`simulate` also takes one per event, shape (n_events,)
+      (:func:`~afrjax.plant.sensor.event_delay` of a delay in seconds at each event's
+      period and sampling phase).
     - ``airflow_coeffs``: shape (4,), air-flow cubic [kg/h], highest power first.
     - ``airflow_speed_rpm``: the speed the cubic was fitted at [rpm].
     """
@@ -220,7 +223,9 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
     kernel = sensor_kernel(params.time_constant_s, params.delay_events, period_s,
                            discretisation=discretisation, max_delay_events=max_delay_events)
     if isinstance(initial, str):
-        ss = periodic_steady_state(params, _first_cycle(inputs, n_cyl),
+        d = params.delay_events  # a delay per event (a speed or phase that varies): event 0's
+        first = params if jnp.ndim(d) == 0 else params._replace(delay_events=jnp.reshape(d, (-1,))[0])
+        ss = periodic_steady_state(first, _first_cycle(inputs, n_cyl),
                                    discretisation=discretisation)
         y_init = ss.afr_sensor[n_cyl - 1]  # event -1 has phase n_cyl - 1
     else:

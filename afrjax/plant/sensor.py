@@ -2,7 +2,9 @@
 
 Continuous model ``G(s) = exp(-delay_s * s) / (time_constant_s * s + 1)``. (The paper's
 eq. 3 calls the time constant ``T_lag`` a delay and the delay ``tau`` a time constant; the
-names here say what they are.) The delay in events is ``delay_events = delay_s / Ts``.
+names here say what they are.) The delay is physical, in seconds; an event-level model sees
+it in events, ``delay_events = delay_s / Ts`` at each event's period, less the sampling
+phase (:func:`event_delay`).
 
 Discretisations over exhaust events with period ``Ts``:
 
@@ -157,6 +159,30 @@ def delayed_lag(kernel: SensorKernel, u_ext, offset: int, y_init):
     events_of = lambda m: jnp.reshape(m, jnp.shape(m)[:1]) if jnp.ndim(m) else m
     drive = delayed_drive(kernel, lambda m: u_ext[offset + k - events_of(m)])
     return lag_recursion(kernel.pole, drive, y_init)
+
+
+def event_angle_deg(n_cyl: int) -> float:
+    """Crank angle between two exhaust events, ``720 / n_cyl`` [deg CA]."""
+    return 720.0 / n_cyl
+
+
+def event_delay(delay_s, period_s, sample_phase_deg=0.0, *, n_cyl: int):
+    """The delay an event-level model sees [events]: ``delay_s / Ts - phase / (720 / n_cyl)``.
+
+    A sample taken ``sample_phase_deg`` after the exhaust BDC sees the delayed, lagged gas
+    that much later, i.e. the delay in events is shorter by the phase in events (exact for
+    a time-invariant sensor). **Arguments** (broadcasting over events): ``delay_s`` [s];
+    ``period_s``: event period(s) ``Ts`` [s]; ``sample_phase_deg`` [deg CA after BDC].
+    **Returns:** the delay in events, not clipped (:func:`split_delay` clips).
+    """
+    return (jnp.asarray(delay_s) / jnp.asarray(period_s)
+            - jnp.asarray(sample_phase_deg) / event_angle_deg(n_cyl))
+
+
+def delay_s_of(delay_events, period_s, sample_phase_deg=0.0, *, n_cyl: int):
+    """The inverse of :func:`event_delay`: the physical delay [s] of a delay in events seen
+    at period ``period_s`` and sampling phase ``sample_phase_deg`` (numpy or JAX)."""
+    return (delay_events + sample_phase_deg / event_angle_deg(n_cyl)) * period_s
 
 
 def delay_response(delay_events, z):

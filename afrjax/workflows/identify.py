@@ -27,7 +27,9 @@ from ..identify.results import model_params, sensor_step_params
 from ..identify.rls import identify_c_phase
 from ..identify.sensor_step import SensorStepResult, identify_sensor_step
 from ..identify.space import Space, SpaceLayout, make_space
+from ..config import sensor_delay_s
 from ..paramsfile import IdentifiedParams
+from ..plant.sensor import event_delay
 
 
 def choose_objective(cfg, log: EventLog) -> str:
@@ -53,16 +55,48 @@ def settings_from_config(cfg, log: EventLog, n_taps: int | None = None) -> Ident
                             float(idc.rank_rtol), float(idc.condition_warn))
 
 
-def space_from_config(cfg, layout: SpaceLayout, *, time_constant_s=None, delay_events=None,
-                      dtype=None) -> Space:
-    """:func:`~afrjax.identify.space.make_space` from ``cfg.identify`` bounds and the known
-    sensor ``cfg.sensor``."""
+def log_sampling(log: EventLog) -> tuple[float, float]:
+    """``(period_s, sample_phase_deg)``: the event period of the log's mean speed and its
+    mean sampling phase, at which an identification sees the sensor's delay in events."""
+    return 120.0 / (float(np.mean(log.speed_rpm)) * log.n_cyl), float(np.mean(log.phase_deg()))
+
+
+def seen_delay_events(delay_s: float, log: EventLog) -> float:
+    """The delay ``delay_s`` [s] in events as the samples of ``log`` see it (:func:`log_sampling`)."""
+    period_s, phase = log_sampling(log)
+    return float(event_delay(delay_s, period_s, phase, n_cyl=log.n_cyl))
+
+
+def delay_bounds_from_config(cfg, log: EventLog) -> list[float]:
+    """The delay's search bounds in events for ``log``: ``identify.delay_bounds_events``, or
+    ``identify.delay_bounds_s`` as the log's samples see them (so they widen with speed),
+    within ``[0, sensor.max_delay_events]``."""
     idc = cfg.identify
+    if idc.delay_bounds_events is not None:
+        return [float(v) for v in idc.delay_bounds_events]
+    top = float(cfg.sensor.max_delay_events)
+    lo, hi = (min(max(seen_delay_events(float(v), log), 0.0), top) for v in idc.delay_bounds_s)
+    return [lo, max(hi, lo)]
+
+
+def known_sensor(cfg, log: EventLog, sensor=None) -> tuple[float, float]:
+    """``(time_constant_s, delay_events)`` of the known sensor as ``log``'s samples see it:
+    from ``sensor`` (:class:`~afrjax.paramsfile.IdentifiedParams`, e.g. a sensor-step file)
+    or the config's ``sensor.*``."""
+    if sensor is None:
+        return float(cfg.sensor.time_constant_s), seen_delay_events(sensor_delay_s(cfg), log)
+    period_s, phase = log_sampling(log)
+    return float(sensor.time_constant_s), float(sensor.delay_events_at(period_s, phase))
+
+
+def space_from_config(cfg, layout: SpaceLayout, log: EventLog, *, sensor=None, dtype=None) -> Space:
+    """:func:`~afrjax.identify.space.make_space` from ``cfg.identify`` bounds and the known
+    sensor (:func:`known_sensor`), for ``log``."""
+    idc = cfg.identify
+    T, d = known_sensor(cfg, log, sensor)
     return make_space(
         layout, K_bounds=list(idc.K_bounds), time_constant_bounds_s=list(idc.time_constant_bounds_s),
-        delay_bounds_events=list(idc.delay_bounds_events),
-        time_constant_s=cfg.sensor.time_constant_s if time_constant_s is None else time_constant_s,
-        delay_events=cfg.sensor.delay_events if delay_events is None else delay_events,
+        delay_bounds_events=delay_bounds_from_config(cfg, log), time_constant_s=T, delay_events=d,
         airflow_coeffs=list(cfg.engine.airflow_coeffs), airflow_speed_rpm=cfg.engine.airflow_speed_rpm,
         dtype=dtype)
 
@@ -81,16 +115,15 @@ def identify_many_from_config(logs: list[EventLog], cfg, *, key=None, progress: 
 
     ``cfg``: the ``identify``, ``sensor``, ``engine`` and ``mixing`` sections; ``key``:
     default from ``cfg.seed``; ``progress``: default ``cfg.identify.progress``; ``sensor``:
-    ``(time_constant_s, delay_events)`` of the known sensor (default ``cfg.sensor``).
+    the known sensor (:func:`known_sensor`). The search box and the known sensor's delay in
+    events are those of the first log (the logs of one call share their sampling).
     """
     if not logs:
         raise AfrjaxError("no logs to identify")
     for log in logs:
         check_cylinders(log, cfg.engine.n_cyl)
     settings = settings_from_config(cfg, logs[0])
-    T, d = (cfg.sensor.time_constant_s, cfg.sensor.delay_events) if sensor is None else sensor
-    space = space_from_config(cfg, settings.layout, time_constant_s=float(T), delay_events=float(d),
-                              dtype=dtype)
+    space = space_from_config(cfg, settings.layout, logs[0], sensor=sensor, dtype=dtype)
     return identify_many(logs, settings, space, _key(cfg, key), speed_rpm=float(cfg.engine.speed_rpm),
                          progress=_progress(cfg, progress), dtype=dtype)
 
@@ -104,7 +137,7 @@ def sensor_step_from_config(log: EventLog, cfg, *, c_assumed=None, key=None,
                             progress: bool | None = None, dtype=None) -> SensorStepResult:
     """:func:`~afrjax.identify.sensor_step.identify_sensor_step` with the config's settings:
     DE, seeds and polish from ``identify``, the search box ``identify.time_constant_bounds_s``
-    and ``identify.delay_bounds_events``, ``sensor.discretisation``, the engine's air-flow
+    and the delay's (:func:`delay_bounds_from_config`), ``sensor.discretisation``, the engine's air-flow
     cubic; ``c_assumed``: default ``mixing.c``; ``key``: default from ``cfg.seed``."""
     check_cylinders(log, cfg.engine.n_cyl)
     idc = cfg.identify
@@ -116,7 +149,7 @@ def sensor_step_from_config(log: EventLog, cfg, *, c_assumed=None, key=None,
     c = np.asarray(cfg.mixing.c if c_assumed is None else c_assumed, dtype=float)
     return identify_sensor_step(
         log, c, settings, _key(cfg, key), time_constant_bounds_s=list(idc.time_constant_bounds_s),
-        delay_bounds_events=list(idc.delay_bounds_events), airflow_coeffs=list(cfg.engine.airflow_coeffs),
+        delay_bounds_events=delay_bounds_from_config(cfg, log), airflow_coeffs=list(cfg.engine.airflow_coeffs),
         airflow_speed_rpm=cfg.engine.airflow_speed_rpm, progress=_progress(cfg, progress), dtype=dtype)
 
 
@@ -126,8 +159,10 @@ def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: s
 
     ``variant``: ``"model"`` (K and c, all ten with ``identify.fit_sensor``) or
     ``"sensor-step"``; default ``identify.variant`` (``auto``: sensor-step if the log's
-    metadata says so). ``sensor``: ``(time_constant_s, delay_events)`` of a known sensor
-    (default ``cfg.sensor``). ``c_assumed``: the taps a sensor-step fit assumes (default
+    metadata says so). ``sensor``: a known sensor's
+    :class:`~afrjax.paramsfile.IdentifiedParams` (default ``cfg.sensor``). The file holds
+    the physical delay ``delay_s``, from the delay in events the log's samples saw
+    (:func:`log_sampling`), and the log's ``operating_point``. ``c_assumed``: the taps a sensor-step fit assumes (default
     ``mixing.c``). With ``identify.rls`` and a log with ``afr_cylinder``, the per-phase RLS
     taps come as ``c_phase``.
     """
@@ -135,11 +170,12 @@ def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: s
     if variant == "auto":
         variant = "sensor-step" if log.meta.get("scenario") == "sensor-step" else "model"
     extra = dict(extra or {})
+    extra.setdefault("operating_point", log.operating_point())
     extra.setdefault("config", {k: (list(v) if hasattr(v, "__len__") and not isinstance(v, str) else v)
                                 for k, v in cfg.identify.items()})
     if variant == "sensor-step":
         return sensor_step_params(sensor_step_from_config(log, cfg, c_assumed=c_assumed), source=source,
-                                  extra=extra)
+                                  extra=extra, seen_at=log_sampling(log))
     res = identify_from_config(log, cfg, sensor=sensor)
     rls = None
     if cfg.identify.rls and log.afr_cylinder is not None:
@@ -148,4 +184,4 @@ def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: s
                                discretisation=cfg.sensor.discretisation, n_taps=len(p.c),
                                max_delay_events=cfg.sensor.max_delay_events,
                                condition_warn=cfg.identify.condition_warn)
-    return model_params(res, rls=rls, source=source, extra=extra)
+    return model_params(res, rls=rls, source=source, extra=extra, seen_at=log_sampling(log))

@@ -9,7 +9,7 @@ engine run, the engine's effective taps, the observer's
 :class:`~afrjax.control.diagnosis.DiagnosisSettings`.
 
 Defaults: the engine's sensor lag is ``sensor.time_constant_s`` and its transport delay
-``sensor.delay_events * Ts`` at ``engine.speed_rpm``, so the event model with the config's
+the sensor's (``sensor.delay_s``), so the event model with the config's
 sensor settings is the natural approximation of the engine at that speed.
 """
 from __future__ import annotations
@@ -23,6 +23,7 @@ from ..control.balance import fuel_limits, make_gains, valve_limits, valve_sides
 from ..control.diagnosis import DiagnosisSettings
 from ..control.problem import BalanceProblem, check_balance_observable
 from ..control.closed_loop import LoopInputs, LoopSettings
+from ..config import sensor_delay_s
 from ..errors import AfrjaxError
 from ..observer.estimate import ObserverSettings
 from ..observer.known_inputs import KnownInputObserver
@@ -36,11 +37,39 @@ from ..plant.pulses import PulseShape
 
 
 def sensor_delay_s_from_config(cfg: DictConfig) -> float:
-    """The sensor's transport delay [s]: ``reference.sensor_delay_s`` or ``delay_events * Ts``."""
+    """The reference engine's transport delay to the sensor [s]: ``reference.sensor_delay_s``,
+    else the sensor's (:func:`afrjax.config.sensor_delay_s`)."""
     r = cfg.reference
     if r.sensor_delay_s is not None:
         return float(r.sensor_delay_s)
-    return float(cfg.sensor.delay_events * event_period_s(cfg.engine.speed_rpm, cfg.engine.n_cyl))
+    return sensor_delay_s(cfg)
+
+
+def sensor_delay_events_from_config(cfg: DictConfig) -> float:
+    """The sensor's delay in events at ``engine.speed_rpm``, sampled at the exhaust BDC."""
+    return sensor_delay_s(cfg) / float(event_period_s(cfg.engine.speed_rpm, cfg.engine.n_cyl))
+
+
+def sample_phase_deg_from_config(cfg: DictConfig, speed_rpm, *, delay_s: float | None = None) -> np.ndarray:
+    """The sampling instant of each event [deg CA after its exhaust BDC]: ``sensor.sample_phase_deg``,
+    or where it is null the phase at which the sensor (``sensor.time_constant_s``, the delay
+    ``delay_s``, default the config's, and the taps ``mixing.c``) sees the cylinder pattern
+    best at each event's speed (:func:`~afrjax.observer.observability.best_sample_phase_deg`).
+
+    **Arguments:** ``speed_rpm``: scalar or shape (n_events,). **Returns:** its shape.
+    """
+    speed = np.asarray(speed_rpm, dtype=float)
+    if cfg.sensor.sample_phase_deg is not None:
+        return np.full(speed.shape, float(cfg.sensor.sample_phase_deg))
+    from ..observer.observability import best_sample_phase_deg
+
+    n_cyl = int(cfg.engine.n_cyl)
+    values, where = np.unique(speed, return_inverse=True)  # a few distinct speeds in most logs
+    phase, _ = best_sample_phase_deg(np.asarray(cfg.mixing.c, float), float(cfg.sensor.time_constant_s),
+                                     sensor_delay_s(cfg) if delay_s is None else float(delay_s),
+                                     120.0 / (values * n_cyl), n_cyl=n_cyl,  # event periods, float64
+                                     discretisation=str(cfg.sensor.discretisation))
+    return np.asarray(phase, dtype=float)[where].reshape(speed.shape)
 
 
 def engine_params_from_config(cfg: DictConfig, dtype=None) -> EngineParams:
@@ -56,7 +85,8 @@ def engine_params_from_config(cfg: DictConfig, dtype=None) -> EngineParams:
         charge_scatter_std=f(r.charge_scatter_std), runner_delay_deg=f(list(r.runner_delay_deg)),
         pulse=pulse, junction_time_constant_s=f(r.junction_time_constant_s),
         sensor_time_constant_s=f(T), sensor_delay_s=f(sensor_delay_s_from_config(cfg)),
-        sample_phase_deg=f(r.sample_phase_deg), noise_std=f(s.noise_std),
+        sample_phase_deg=f(float(sample_phase_deg_from_config(
+            cfg, cfg.engine.speed_rpm, delay_s=sensor_delay_s_from_config(cfg)))), noise_std=f(s.noise_std),
         offset_afr=f(r.sensor_offset_afr), drift_afr_per_s=f(r.sensor_drift_afr_per_s))
 
 
@@ -64,7 +94,7 @@ def engine_grid_from_config(cfg: DictConfig, max_speed_rpm: float | None = None,
                 max_delay_s: float | None = None) -> EngineGrid:
     """The static :class:`~afrjax.plant.engine_model.EngineGrid` of ``cfg``.
 
-    The delay history covers ``max_delay_s`` (default the config's delay) at
+    The delay history covers ``max_delay_s`` (default the engine's delay) at
     ``max_speed_rpm`` (default ``engine.speed_rpm``); pass the batch's maxima when vmapping.
     """
     speed = max_speed_rpm if max_speed_rpm is not None else cfg.engine.speed_rpm
@@ -138,14 +168,18 @@ def observer_params_from_config(cfg: DictConfig, params=None):
     taps (``plant=engine``; ``control.tap_cycles`` cycles, a few seconds).
     """
     e = cfg.engine
+    period_s = 120.0 / (float(e.speed_rpm) * int(e.n_cyl))
+    phase = float(sample_phase_deg_from_config(cfg, e.speed_rpm, delay_s=sensor_delay_s_from_config(cfg)))
     if params is not None:
         c = np.asarray(params.c, float)
-        return (make_params(np.zeros(e.n_cyl), c, params.time_constant_s, params.delay_events,
+        return (make_params(np.zeros(e.n_cyl), c, params.time_constant_s,
+                            float(params.delay_events_at(period_s, phase)),
                             list(e.airflow_coeffs), e.airflow_speed_rpm),
                 params.discretisation, "identified parameters")
     if cfg.plant == "event":
-        return (make_params(np.zeros(e.n_cyl), list(cfg.mixing.c), cfg.sensor.time_constant_s,
-                            cfg.sensor.delay_events, list(e.airflow_coeffs), e.airflow_speed_rpm),
+        from .scenarios import true_params
+
+        return (true_params(cfg)._replace(K=jnp.zeros(e.n_cyl, jnp.result_type(float))),
                 cfg.sensor.discretisation, "the event model's true parameters")
     fit = effective_taps_from_config(cfg, n_cycles=int(cfg.control.tap_cycles))
     c = np.clip(fit.c, 0.0, None)

@@ -64,7 +64,7 @@ def reproduce(cfg: DictConfig, *, progress=None) -> Reproduction:
         logs[sc] = timed(f"simulate {sc}", lambda: simulate_log(with_scenario(cfg, sc)))
     sensor = timed("identify sensor (step)", lambda: identify_log(logs["sensor-step"], cfg, variant="sensor-step"))
     model = timed("identify K and c (DE + polish)", lambda: identify_log(
-        logs["identification"], cfg, variant="model", sensor=(sensor.time_constant_s, sensor.delay_events)))
+        logs["identification"], cfg, variant="model", sensor=sensor))
     if cfg.plant == "engine":
         from ..workflows.models import effective_taps_from_config, observer_settings_from_config
 

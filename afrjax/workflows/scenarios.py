@@ -24,7 +24,9 @@ from omegaconf import DictConfig
 from ..plant import airflow
 from ..plant.event_model import EventInputs, EventModelParams, make_params, simulate
 from ..data.eventlog import EventLog, format_firing_order
-from .models import sensor_delay_s_from_config, simulate_engine_plant_from_config
+from ..config import sensor_delay_s
+from ..plant.sensor import event_delay
+from .models import sample_phase_deg_from_config, sensor_delay_s_from_config, simulate_engine_plant_from_config
 
 
 class Scenario(NamedTuple):
@@ -95,13 +97,16 @@ def make_scenario(cfg: DictConfig, key: jax.Array) -> Scenario:
 
 
 def true_params(cfg: DictConfig) -> EventModelParams:
-    """The event-model parameters of ``cfg`` (injector deviations folded into K)."""
+    """The event-model parameters of ``cfg`` (injector deviations folded into K) at
+    ``engine.speed_rpm``: the delay in events as sampled there (:func:`sample_phase_deg_from_config`)."""
     e = cfg.engine
     K = np.asarray(e.K, dtype=float)
     dev = np.asarray(e.injector_deviation, dtype=float)
     K_eff = np.where(dev == 0.0, K, (1.0 + K) / (1.0 + dev) - 1.0)
+    ts = airflow.event_period_s(float(e.speed_rpm), e.n_cyl)
+    delay = event_delay(sensor_delay_s(cfg), ts, sample_phase_deg_from_config(cfg, e.speed_rpm), n_cyl=e.n_cyl)
     return make_params(K_eff, list(cfg.mixing.c), cfg.sensor.time_constant_s,
-                       cfg.sensor.delay_events, list(e.airflow_coeffs), e.airflow_speed_rpm)
+                       float(delay), list(e.airflow_coeffs), e.airflow_speed_rpm)
 
 
 def event_times_s(speed_rpm: np.ndarray, n_cyl: int) -> np.ndarray:
@@ -112,7 +117,12 @@ def event_times_s(speed_rpm: np.ndarray, n_cyl: int) -> np.ndarray:
 
 def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array) -> tuple[np.ndarray, np.ndarray]:
     """Run the event model on a scenario. **Returns:** ``(afr_cylinder, afr_sensor)``."""
+    n_cyl = int(cfg.engine.n_cyl)
+    ts = airflow.event_period_s(scenario.speed_rpm, n_cyl)
+    delay = event_delay(sensor_delay_s(cfg), ts, sample_phase_deg_from_config(cfg, scenario.speed_rpm),
+                        n_cyl=n_cyl)  # per event: the delay in seconds at each event's speed
     params = true_params(cfg)
+    params = params._replace(delay_events=jnp.asarray(delay, params.K.dtype))
     sim = jax.jit(simulate, static_argnames=("discretisation", "max_delay_events"))
     trace = sim(params, scenario.inputs(), discretisation=cfg.sensor.discretisation,
                 max_delay_events=cfg.sensor.max_delay_events)
@@ -144,7 +154,7 @@ def simulate_log(cfg: DictConfig) -> EventLog:
         meta.update({
             "discretisation": cfg.sensor.discretisation,
             "time_constant_s": repr(float(cfg.sensor.time_constant_s)),
-            "delay_events": repr(float(cfg.sensor.delay_events)),
+            "delay_s": repr(float(sensor_delay_s(cfg))),
             "c": " ".join(repr(float(v)) for v in cfg.mixing.c),
             "K": " ".join(repr(float(v)) for v in true_params(cfg).K),
             "noise_std": repr(float(cfg.sensor.noise_std)),
@@ -161,8 +171,13 @@ def simulate_log(cfg: DictConfig) -> EventLog:
             "noise_std": repr(float(cfg.sensor.noise_std)),
         })
     n = len(scenario.cylinder)
+    sensor_delay = sensor_delay_s(cfg) if cfg.plant == "event" else sensor_delay_s_from_config(cfg)
+    if cfg.plant == "event":
+        phase = sample_phase_deg_from_config(cfg, scenario.speed_rpm, delay_s=sensor_delay)
+    else:  # the reference engine samples at one phase, that of engine.speed_rpm
+        phase = np.full(n, float(sample_phase_deg_from_config(cfg, cfg.engine.speed_rpm, delay_s=sensor_delay)))
     return EventLog(event=np.arange(n), cylinder=scenario.cylinder, speed_rpm=scenario.speed_rpm,
                     ivo_duration_deg=scenario.ivo_duration_deg, fuel_mg=scenario.fuel_mg,
                     afr_sensor=sensor, firing_order=tuple(cfg.engine.firing_order),
                     set=scenario.set, time_s=event_times_s(scenario.speed_rpm, cfg.engine.n_cyl),
-                    afr_cylinder=afr_cyl, meta=meta)
+                    afr_cylinder=afr_cyl, sample_phase_deg=phase, meta=meta)

@@ -54,8 +54,8 @@ def _identified_taps(cfg, T, N, engine_runs, key):
                      ivo_duration_deg=sc.ivo_duration_deg, fuel_mg=sc.fuel_mg, afr_sensor=np.asarray(y[g]),
                      firing_order=fo, set=sc.set, afr_cylinder=np.asarray(afr_cyl[g])) for g in range(len(T))]
     settings = settings_from_config(cfg_id, logs[0])
-    spaces = [space_from_config(cfg_id, settings.layout, time_constant_s=float(t),
-                                delay_events=float(cfg.sensor.delay_events)) for t in T]
+    spaces = [space_from_config(cfg_id, settings.layout, log)._replace(
+        time_constant_s=jnp.asarray(float(t), dtype=jnp.result_type(float))) for t, log in zip(T, logs)]
     datas = [prepare(log, settings)[0] for log in logs]
     res = identify_data(spaces, datas, settings, jax.random.fold_in(key, 3), progress=False)
     return jnp.asarray(np.stack([r.c for r in res]))
