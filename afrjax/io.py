@@ -48,7 +48,12 @@ def remove_partial() -> None:
         try:
             if p.is_dir() and not p.is_symlink():
                 if remove_self:
-                    shutil.rmtree(p, ignore_errors=True)
+                    # a writer still running (an interrupt's cleanup runs beside it) may add a
+                    # file between rmtree's listing and its rmdir: again until the folder is gone
+                    for _ in range(100):
+                        shutil.rmtree(p, ignore_errors=True)
+                        if not p.exists():
+                            break
                 else:
                     for child in p.iterdir():
                         if child.is_dir() and not child.is_symlink():

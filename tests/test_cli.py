@@ -27,7 +27,9 @@ def test_simulated_log_reproduces_from_its_own_columns(zoh_log):
     meta = log.meta
     K = [float(v) for v in meta["K"].split()]
     c = [float(v) for v in meta["c"].split()]
-    _, _, y = np_simulate(K, c, float(meta["time_constant_s"]), float(meta["delay_events"]),
+    delay_events = float(meta["delay_s"]) / (120.0 / (1600.0 * 4)) - log.phase_deg()[0] / 180.0
+    assert np.all(log.phase_deg() == log.phase_deg()[0])
+    _, _, y = np_simulate(K, c, float(meta["time_constant_s"]), delay_events,
                           (-0.0000209, 0.00444, 0.31, 7.0848), 1600.0, log.cylinder - 1,
                           log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, meta["discretisation"])
     np.testing.assert_allclose(log.afr_sensor, y, rtol=0, atol=1e-10)

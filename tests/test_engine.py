@@ -29,7 +29,9 @@ KEY = jax.random.PRNGKey(0)
 
 
 def _params(*overrides, dtype=jnp.float64):
-    return engine_params_from_config(load_config(["plant=engine", *overrides]), dtype)
+    """The engine of a config; sampled at the exhaust BDC unless the overrides say otherwise
+    (the default, null, chooses the phase from the delay)."""
+    return engine_params_from_config(load_config(["plant=engine", "sensor.sample_phase_deg=0", *overrides]), dtype)
 
 
 def _random_inputs(params, seed=0, speed=None, dtype=jnp.float64):
@@ -54,7 +56,7 @@ def _numpy(params, inputs):
 # --- against the plain-numpy loop ------------------------------------------------------
 
 def test_matches_numpy_loop_float64_with_speed_changes_and_asymmetry():
-    params = _params("reference.runner_delay_deg=[55,20,35,5]", "reference.sample_phase_deg=-25.5",
+    params = _params("reference.runner_delay_deg=[55,20,35,5]", "sensor.sample_phase_deg=-25.5",
                      "reference.sensor_delay_s=0.0413", "reference.blowdown_start_deg=-50")
     speed = np.repeat([1600.0, 2600.0, 1100.0, 1600.0], 2)
     inputs = _random_inputs(params, seed=3, speed=speed)
@@ -94,7 +96,7 @@ def test_equal_cylinders_give_a_flat_trace_at_their_afr():
 
 
 def test_junction_conserves_fuel_and_air():
-    params = _params("reference.runner_delay_deg=[50,10,30,20]", "reference.sample_phase_deg=33")
+    params = _params("reference.runner_delay_deg=[50,10,30,20]", "sensor.sample_phase_deg=33")
     rng = np.random.default_rng(7)
     # constant per-cycle inputs (unequal cylinders): a periodic steady state
     air = jnp.asarray(np.tile(rng.uniform(300.0, 380.0, 4), (N_CYCLES, 1)))
@@ -118,7 +120,7 @@ def test_junction_conserves_fuel_and_air():
 
 
 def test_pulses_enter_the_junction_as_their_crank_angle_cdf():
-    params = _params("reference.runner_delay_deg=[50,10,30,20]", "reference.sample_phase_deg=-60")
+    params = _params("reference.runner_delay_deg=[50,10,30,20]", "sensor.sample_phase_deg=-60")
     inputs = _random_inputs(params, seed=11)
     steps = _sim(params, inputs, key=KEY, grid=GRID, record_steps=True).steps
     # numpy: the fuel of every cycle (warm-up copies included) spread by the pulse CDF
@@ -265,7 +267,7 @@ def test_cli_writes_a_valid_engine_log(tmp_path):
     ("reference.runner_delay_deg=[10,20,30,200]", r"entries must lie in \[0, 180\]"),
     ("reference.blowdown_end_deg=-50", "reference.blowdown_start_deg/blowdown_end_deg must satisfy"),
     ("reference.blowdown_fraction=1.5", "reference.blowdown_fraction must lie in"),
-    ("reference.sample_phase_deg=200", "reference.sample_phase_deg must lie in"),
+    ("sensor.sample_phase_deg=200", "sensor.sample_phase_deg must lie in"),
     ("reference.charge_scatter_std=-0.1", "reference.charge_scatter_std must lie in"),
     ("reference.warmup_cycles=0", "reference.warmup_cycles must be at least 1"),
 ])

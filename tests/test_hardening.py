@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from afrjax.cli import main
-from afrjax.config import load_config
+from afrjax.config import load_config, sensor_delay_s
 from afrjax.data.eventlog import read_event_log, write_event_log
 from afrjax.workflows.scenarios import simulate_log
 from afrjax.errors import AfrjaxError, AfrjaxWarning
@@ -34,7 +34,8 @@ def files(tmp_path_factory):
     log = simulate_log(cfg)
     write_event_log(log, d / "log.csv")
     write_params(d / "p.json", IdentifiedParams(np.asarray(cfg.mixing.c), np.asarray(cfg.engine.K),
-                                                cfg.sensor.time_constant_s, cfg.sensor.delay_events, "zoh"))
+                                                cfg.sensor.time_constant_s, 2.0, "zoh",
+                                                delay_s=sensor_delay_s(cfg)))
     from _measurement import retime, write_timed_csv
 
     write_timed_csv(retime(log)[0], d / "bench.csv")
@@ -332,7 +333,8 @@ def test_a_long_sensor_gap_is_named_in_a_warning(files, paper_cfg):
 def test_params_files_get_the_configs_ranges(files, tmp_path, capsys):
     d, _, _ = files
     obj = json.loads((d / "p.json").read_text())
-    for key, value, pattern in (("delay_events", 1e6, "'delay_events' must lie in [0, sensor.max_delay_events=12]"),
+    v1 = {k: v for k, v in obj.items() if k not in ("delay_s", "format_version")}  # a version-1 file
+    for key, value, pattern in (("delay_s", -0.01, "'delay_s' must be non-negative"),
                                 ("time_constant_s", 0.0, "'time_constant_s' must be positive"),
                                 ("K", [0.6, 0, 0, 0], "'K' entries must lie in (-0.5, 0.5)"),
                                 ("c", [1.5, -0.5], "'c' entries must be non-negative")):
@@ -340,8 +342,12 @@ def test_params_files_get_the_configs_ranges(files, tmp_path, capsys):
         assert main(["estimate", str(d / "log.csv"), "--params", str(tmp_path / "bad.json"),
                      "--out", str(tmp_path / "e.csv")]) == 2
         _one_line(capsys, pattern)
+    (tmp_path / "bad.json").write_text(json.dumps({**v1, "delay_events": 1e6}))
+    assert main(["estimate", str(d / "log.csv"), "--params", str(tmp_path / "bad.json"),
+                 "--out", str(tmp_path / "e.csv")]) == 2
+    _one_line(capsys, "'delay_events' must lie in [0, sensor.max_delay_events=12]")
     # the bound follows the run's config
-    (tmp_path / "d13.json").write_text(json.dumps({**obj, "delay_events": 13.0}))
+    (tmp_path / "d13.json").write_text(json.dumps({**v1, "delay_events": 13.0}))
     with pytest.raises(AfrjaxError, match="max_delay_events=12"):
         read_params(tmp_path / "d13.json", cfg=load_config([]))
     assert read_params(tmp_path / "d13.json", cfg=load_config(["sensor.max_delay_events=16"])).delay_events == 13
@@ -353,7 +359,7 @@ def test_a_utf8_bom_is_accepted(files, tmp_path):
         (tmp_path / name).write_bytes(b"\xef\xbb\xbf" + (d / name).read_bytes())
     got = read_event_log(tmp_path / "log.csv")
     np.testing.assert_array_equal(got.afr_sensor, log.afr_sensor)
-    assert read_params(tmp_path / "p.json").delay_events == cfg.sensor.delay_events
+    assert read_params(tmp_path / "p.json").delay_s == sensor_delay_s(cfg)
     assert main(["import", str(tmp_path / "bench.csv"), "--out", str(tmp_path / "i.csv"),
                  "channels.crank_angle=crank"]) == 0
     assert main(["estimate", str(tmp_path / "log.csv"), "--params", str(tmp_path / "p.json"),

@@ -36,7 +36,9 @@ FAST = ["identify.population_size=24", "identify.generations=40", "identify.chun
 
 
 def cfg_of(*overrides):
-    return load_config([*FAST, *overrides])
+    """Sampled at the exhaust BDC, so a fractional delay in events stays fractional (the
+    identification of c and a fractional delay is what these tests are about)."""
+    return load_config([*FAST, "sensor.sample_phase_deg=0", *overrides])
 
 
 @pytest.fixture(scope="module")
@@ -528,6 +530,8 @@ def test_cli_identify_writes_params_and_refuses_to_overwrite(logs, tmp_path, cap
     assert "timings" not in obj and "timings:" in printed  # printed, not written
     assert isinstance(obj["warnings"], list) and len(obj["identified"]) == 10
     assert obj["delay_events"] == pytest.approx(2.3, abs=1e-4)
+    assert obj["delay_s"] == pytest.approx(2.3 * 120 / (1600 * 4), rel=1e-4)  # physical, version 2
+    assert obj["format_version"] == 2 and obj["operating_point"]["speed_rpm"] == [1600.0, 1600.0]
     assert obj["time_constant_s"] == pytest.approx(0.05, abs=1e-5)
     assert len(obj["std_errors"]["c"]) == 4 and obj["std_errors"]["delay_events"] is not None
     assert len(obj["seed_spread"]["K"]) == 4 and "fitness" in printed

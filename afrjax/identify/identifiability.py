@@ -302,3 +302,44 @@ def ambiguity_warning(c, delay_events) -> str | None:
             f"exchange a root of M(z) D(z), and {listed} fit exactly as well as the result "
             f"(the data cannot choose; prefer the one that matches the exhaust geometry, or fix "
             f"the delay from a sensor-step log)")
+
+
+#: a parameter closer than this fraction of its search range to a bound counts as on it
+ON_BOUND_FRACTION = 0.005
+
+
+def bound_warnings(values: dict, bounds: dict) -> list[str]:
+    """One warning per parameter that ended on its search bound (the optimum may lie beyond
+    it). **Arguments:** ``values``: name -> number or list; ``bounds``: name -> ``(low,
+    high)`` (a lower bound of 0 on the delay is physical and not warned about)."""
+    out = []
+    for name, (lo, hi) in bounds.items():
+        if name not in values:
+            continue
+        tol = ON_BOUND_FRACTION * (hi - lo)
+        for i, v in enumerate(np.atleast_1d(np.asarray(values[name], dtype=float))):
+            label = name if np.ndim(values[name]) == 0 else f"{name}[{i + 1}]"
+            if v >= hi - tol:
+                side = f"upper bound {hi:.4g}"
+            elif v <= lo + tol and not (name == "delay_events" and lo == 0.0):
+                side = f"lower bound {lo:.4g}"
+            else:
+                continue
+            out.append(f"{label} = {v:.4g} ended on its search {side}: the best fit may lie beyond it "
+                       f"(widen the bound, identify.*_bounds*, or check the log)")
+    return out
+
+
+def taps_warning(c, delay_s: float | None) -> str | None:
+    """A warning when the mixing taps are implausible for a junction: the largest tap is
+    not among the first two, i.e. the mixture would peak two or more events after the
+    exhaust. The likely cause is a sensor delay assumed too short."""
+    c = np.asarray(c, dtype=float)
+    j = int(np.argmax(c))
+    if j < 2:
+        return None
+    assumed = "" if delay_s is None else f" (assumed {delay_s:.4g} s)"
+    return (f"implausible taps c = [{', '.join(f'{v:.3f}' for v in c)}]: the largest is c_{j + 1}, so the "
+            f"mixture would peak {j} events after the exhaust; the sensor delay{assumed} is likely "
+            f"about {j} events too short: identify the sensor at this speed (a sensor-step log, or "
+            f"identify.fit_sensor=true)")

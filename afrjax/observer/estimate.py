@@ -133,6 +133,8 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
 
     **Returns:** :class:`Estimate`.
     """
+    if warn:
+        warn_operating_range(log, params)
     if ocfg.model == "known-input":
         from .known_input_log import estimate_log_known_inputs
 
@@ -233,6 +235,35 @@ def warn_outliers(result, log, n_cyl: int, gate_chi2: float) -> None:
         warnings.warn(f"{log.source}: {n_out} sensor samples lie beyond 4 sigma of the observer's prediction "
                       f"(spikes or dropouts?); set observer.gate_chi2=16 to reject them", AfrjaxWarning,
                       stacklevel=3)
+
+
+#: a log may run this far (relative) outside the range its parameters were identified on
+#: before :func:`warn_operating_range` warns (speed; valve duration: 10 % of the range or 2 deg)
+OPERATING_RANGE_TOLERANCE = 0.05
+
+
+def warn_operating_range(log, params) -> str | None:
+    """Warn when the log leaves the operating point its parameters come from
+    (``params.operating_point``: speed and valve-duration ranges): the taps, charge
+    deviations and the delay in events change with speed and load, so the estimate is an
+    extrapolation. **Returns:** the warning text, or ``None``."""
+    op = params.operating_point
+    parts = []
+    for key, unit, tol in (("speed_rpm", "rpm", None), ("ivo_duration_deg", "deg CA", 2.0)):
+        if key not in op:
+            continue
+        lo, hi = (float(v) for v in op[key])
+        x = np.asarray(getattr(log, key), dtype=float)
+        margin = OPERATING_RANGE_TOLERANCE * hi if tol is None else max(tol, 0.1 * (hi - lo))
+        if float(np.min(x)) < lo - margin or float(np.max(x)) > hi + margin:
+            parts.append(f"{key} {np.min(x):.6g}..{np.max(x):.6g} {unit} (identified on {lo:.6g}..{hi:.6g})")
+    if not parts:
+        return None
+    msg = (f"{log.source} runs outside the operating point of its parameters: {'; '.join(parts)}; "
+           f"taps, charge deviations and the delay in events change with speed and load, so these "
+           f"estimates extrapolate (identify on a log at this operating point)")
+    warnings.warn(msg, AfrjaxWarning, stacklevel=3)
+    return msg
 
 
 def warn_mean_afr(log, ep) -> None:

@@ -21,6 +21,7 @@ import numpy as np
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
 from ..identify.evolution import DESettings
+from ..identify.identifiability import bound_warnings, taps_warning
 from ..identify.objective import ObjectiveSpec, get_objective
 from ..identify.pipeline import IdentifyResult, IdentifySettings, identify_many
 from ..identify.results import model_params, sensor_step_params
@@ -173,9 +174,15 @@ def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: s
     extra.setdefault("operating_point", log.operating_point())
     extra.setdefault("config", {k: (list(v) if hasattr(v, "__len__") and not isinstance(v, str) else v)
                                 for k, v in cfg.identify.items()})
+    idc = cfg.identify
+    bounds = {"time_constant_s": tuple(idc.time_constant_bounds_s),
+              "delay_events": tuple(delay_bounds_from_config(cfg, log))}
     if variant == "sensor-step":
-        return sensor_step_params(sensor_step_from_config(log, cfg, c_assumed=c_assumed), source=source,
-                                  extra=extra, seen_at=log_sampling(log))
+        step = sensor_step_from_config(log, cfg, c_assumed=c_assumed)
+        out = sensor_step_params(step, source=source, extra=extra, seen_at=log_sampling(log))
+        out.extra["warnings"] += bound_warnings(
+            {"time_constant_s": step.time_constant_s, "delay_events": step.delay_events}, bounds)
+        return out
     res = identify_from_config(log, cfg, sensor=sensor)
     rls = None
     if cfg.identify.rls and log.afr_cylinder is not None:
@@ -184,4 +191,13 @@ def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: s
                                discretisation=cfg.sensor.discretisation, n_taps=len(p.c),
                                max_delay_events=cfg.sensor.max_delay_events,
                                condition_warn=cfg.identify.condition_warn)
-    return model_params(res, rls=rls, source=source, extra=extra, seen_at=log_sampling(log))
+    out = model_params(res, rls=rls, source=source, extra=extra, seen_at=log_sampling(log))
+    p = res.params
+    values = {"K": np.asarray(p.K)}
+    if res.fit_sensor:
+        values.update(time_constant_s=float(p.time_constant_s), delay_events=float(p.delay_events))
+    out.extra["warnings"] += bound_warnings(values, {"K": tuple(idc.K_bounds), **bounds})
+    w = taps_warning(out.c, out.delay_s)
+    if w:
+        out.extra["warnings"].append(w)
+    return out

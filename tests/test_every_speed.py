@@ -1,0 +1,225 @@
+"""Every speed: the sensor delay in seconds, the sampling phase, the observer at any delay,
+params files with their operating point, and the warnings against silent extrapolation."""
+from __future__ import annotations
+
+import json
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from afrjax.cli import main
+from afrjax.config import load_config, sensor_delay_s
+from afrjax.data.eventlog import read_event_log, write_event_log
+from afrjax.errors import AfrjaxError, AfrjaxWarning
+from afrjax.identify.identifiability import bound_warnings, taps_warning
+from afrjax.observer.estimate import estimate_log, estimation_errors, step_variance, warn_operating_range
+from afrjax.observer.observability import best_sample_phase_deg, pattern_margin
+from afrjax.paramsfile import IdentifiedParams, params_from_dict, read_params, write_params
+from afrjax.plant.sensor import delay_s_of, event_delay
+from afrjax.workflows.models import observer_settings_from_config
+from afrjax.workflows.scenarios import simulate_log, true_params
+
+C = [0.516, 0.278, 0.132, 0.074]
+
+
+def _np_margin(c, T, d, ts, n_cyl=4):
+    """Independent: the zoh lag, the interpolated delay and the taps as polynomials in z^-1."""
+    alpha = math.exp(-ts / T)
+    i, f = int(math.floor(d)), d - math.floor(d)
+
+    def gain(z):
+        taps = sum(cj * z ** (-j) for j, cj in enumerate(c))
+        delay = ((1 - f) + f / z) * z ** (-i)
+        lag = (1 - alpha) / z / (1 - alpha / z)
+        return abs(taps * delay * lag)
+
+    return min(gain(np.exp(2j * np.pi * m / n_cyl)) for m in range(1, n_cyl)) / gain(1.0 + 0j)
+
+
+def test_event_delay_is_seconds_over_the_period_less_the_phase():
+    ts = np.array([0.01875, 0.01, 0.0075])
+    d = np.asarray(event_delay(0.0375, ts, np.array([0.0, 45.0, 90.0]), n_cyl=4))
+    np.testing.assert_allclose(d, [2.0, 3.75 - 0.25, 5.0 - 0.5], rtol=1e-6)
+    np.testing.assert_allclose(delay_s_of(d, ts, np.array([0.0, 45.0, 90.0]), n_cyl=4), 0.0375, rtol=1e-6)
+
+
+@pytest.mark.parametrize("d", [0.0, 1.25, 2.5, 3.8])
+def test_pattern_margin_against_the_transfer_function_in_numpy(d):
+    got = float(pattern_margin(np.asarray(C), 0.05, d, 0.01875, n_cyl=4))
+    assert got == pytest.approx(_np_margin(C, 0.05, d, 0.01875), rel=1e-4, abs=1e-7)
+
+
+def test_the_best_phase_makes_the_seen_delay_whole_and_beats_every_other_phase():
+    ts = np.array([0.03, 0.01875, 0.01, 0.0075])  # 1000, 1600, 3000, 4000 rpm
+    phase, margin = best_sample_phase_deg(np.asarray(C), 0.05, 0.0375, ts, n_cyl=4)
+    seen = 0.0375 / ts - phase / 180.0
+    np.testing.assert_allclose(seen, np.round(seen), atol=1e-9)
+    assert np.all(seen >= 0)
+    for k, t in enumerate(ts):  # no phase of a fine grid does better (numpy reference)
+        others = [_np_margin(C, 0.05, 0.0375 / t - p / 180.0, t) for p in np.linspace(0, 179, 180)
+                  if 0.0375 / t - p / 180.0 >= 0]
+        assert margin[k] >= max(others) * (1 - 1e-4)
+    # at x.5 events and the exhaust BDC the alternating pattern is hidden
+    assert _np_margin(C, 0.05, 2.5, 0.01875) < 1e-9
+
+
+def test_config_delay_in_seconds_and_the_events_shorthand():
+    assert sensor_delay_s(load_config([])) == pytest.approx(0.0375)
+    assert sensor_delay_s(load_config(["sensor.delay_events=3", "engine.speed_rpm=3200"])) == pytest.approx(
+        3 * 120 / (3200 * 4))
+    assert sensor_delay_s(load_config(["sensor.delay_s=0.05", "engine.speed_rpm=3200"])) == 0.05
+    with pytest.raises(AfrjaxError, match="set one of them"):
+        load_config(["sensor.delay_s=0.05", "sensor.delay_events=2"])
+    with pytest.raises(AfrjaxError, match="sensor.sample_phase_deg must lie in"):
+        load_config(["sensor.sample_phase_deg=200"])
+
+
+def _np_event_sensor(afr_cyl, c, T, delay_events, ts, n_pre=300):
+    """A plain loop of the event model's sensor: mixture, interpolated per-event delay, zoh
+    lag; before the log the first cycle repeats (the log starts in periodic steady state)."""
+    n = len(afr_cyl)
+    L = np.concatenate([np.tile(afr_cyl[:4], n_pre), afr_cyl])
+    d = np.concatenate([np.full(4 * n_pre, delay_events[0]), delay_events])
+    t = np.concatenate([np.full(4 * n_pre, ts[0]), ts])
+    mix = np.array([sum(c[j] * L[k - j] for j in range(len(c)) if k >= j) for k in range(len(L))])
+    y, out = mix[0], np.empty(len(L))
+    for k in range(len(L)):
+        i, f = int(np.floor(d[k])), d[k] - np.floor(d[k])
+        if k >= i + 2:
+            a = math.exp(-t[k] / T)
+            y = a * y + (1 - a) * ((1 - f) * mix[k - i - 1] + f * mix[k - i - 2])
+        out[k] = y
+    return out[-n:]
+
+
+def test_a_speed_sweep_sees_the_delay_in_seconds_at_every_speed():
+    cfg = load_config(["plant=event", "scenario=speed-sweep", "sensor.noise_std=0", "sensor.delay_s=0.03",
+                       "sensor.sample_phase_deg=0", "scenarios.speed_sweep.cycles_per_speed=12"])
+    log = simulate_log(cfg)
+    ts = 120.0 / (log.speed_rpm * 4)
+    d = 0.03 / ts
+    assert len(np.unique(np.round(d, 6))) == len(cfg.scenarios.speed_sweep.speeds_rpm)
+    ref = _np_event_sensor(log.afr_cylinder, C, 0.05, d, ts)
+    np.testing.assert_allclose(log.afr_sensor, ref, rtol=2e-5)
+
+
+def test_step_variance_lands_where_and_when_the_readings_see_the_change():
+    steps = np.zeros(20, bool)
+    steps[[5, 9]] = True
+    q = step_variance(steps, 6.3, 4, 5, 0.7)  # seen 6 events later, in state 6 mod 4 = 2
+    expected = np.zeros((20, 5))
+    expected[11, 2] = expected[15, 2] = 0.7
+    np.testing.assert_array_equal(q, expected)
+    q = step_variance(steps, np.r_[np.zeros(10), np.full(10, 1.9)], 4, 5, 1.0)
+    assert q[5, 0] == 1.0 and q[9, 0] == 1.0 and q.sum() == 2.0
+
+
+def _true_params_file(cfg):
+    tp = true_params(cfg)
+    return IdentifiedParams(np.asarray(cfg.mixing.c), np.asarray(tp.K), float(cfg.sensor.time_constant_s),
+                            math.nan, str(cfg.sensor.discretisation), delay_s=sensor_delay_s(cfg))
+
+
+@pytest.mark.parametrize("delay_events", [0.5, 2.5, 3.75, 6.0])
+def test_true_parameters_estimate_at_any_delay(delay_events):
+    """The issue's target: event model, true parameters, no noise, default sampling (the
+    phase chosen per event): <= 0.2 % steady-state error and settling within 4 cycles."""
+    cfg = load_config(["plant=event", "scenario=ivct-steps", "sensor.noise_std=0",
+                       f"sensor.delay_events={delay_events}"])
+    log = simulate_log(cfg)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", AfrjaxWarning)  # observable, inside its operating point
+        est = estimate_log(log, _true_params_file(cfg), observer_settings_from_config(cfg))
+    e = estimation_errors(est.afr_est, est.afr_cylinder_est, log)
+    assert e.steady_max <= 0.002, e
+    assert np.nanmax(e.settling_cycles) <= 4, e.settling_cycles
+    # sampled at the exhaust BDC, x.5 events hide the alternating pattern
+    if delay_events % 1 == 0.5:
+        at_bdc = load_config(["plant=event", "scenario=ivct-steps", "sensor.noise_std=0",
+                              f"sensor.delay_events={delay_events}", "sensor.sample_phase_deg=0"])
+        with pytest.warns(AfrjaxWarning, match="not observable"):
+            estimate_log(simulate_log(at_bdc), _true_params_file(at_bdc), observer_settings_from_config(at_bdc))
+
+
+def test_the_log_says_how_it_was_sampled(tmp_path):
+    cfg = load_config(["plant=event", "scenario=ivct-steps", "sensor.delay_events=2.5",
+                       "scenarios.ivct_steps.step_cycles=20"])
+    log = simulate_log(cfg)
+    np.testing.assert_allclose(log.sample_phase_deg, 90.0)
+    write_event_log(log, tmp_path / "log.csv")
+    back = read_event_log(tmp_path / "log.csv")
+    np.testing.assert_allclose(back.sample_phase_deg, 90.0)
+    text = (tmp_path / "log.csv").read_text().replace(",90.0\n", ",190.0\n", 1)
+    (tmp_path / "bad.csv").write_text(text)
+    with pytest.raises(AfrjaxError, match=r"column 'sample_phase_deg': 190 deg CA lies outside \(-180, 180\)"):
+        read_event_log(tmp_path / "bad.csv")
+
+
+def test_params_files_hold_seconds_and_their_operating_point_and_old_files_read(tmp_path):
+    base = {"c": C, "K": [0.02, -0.03, 0.04, -0.01], "time_constant_s": 0.05, "discretisation": "zoh"}
+    old = params_from_dict({**base, "delay_events": 2.0})  # version 1: events at any speed
+    assert old.delay_s is None
+    np.testing.assert_allclose(old.delay_events_at(np.array([0.01875, 0.0075]), 45.0), [1.75, 1.75])
+    new = params_from_dict({**base, "format_version": 2, "delay_s": 0.0375,
+                            "operating_point": {"speed_rpm": [1600, 1600]}})
+    np.testing.assert_allclose(new.delay_events_at(np.array([0.01875, 0.0075]), 45.0), [1.75, 4.75])
+    write_params(tmp_path / "p.json", new)
+    obj = json.loads((tmp_path / "p.json").read_text())
+    assert obj["format_version"] == 2 and obj["delay_s"] == 0.0375
+    assert read_params(tmp_path / "p.json").operating_point == {"speed_rpm": [1600, 1600]}
+    with pytest.raises(AfrjaxError, match="'format_version' 3 is not one this afrjax reads"):
+        params_from_dict({**base, "format_version": 3, "delay_s": 0.0375})
+    with pytest.raises(AfrjaxError, match="missing key 'delay_s'"):
+        params_from_dict(base)
+
+
+def test_estimate_warns_outside_the_operating_point():
+    cfg = load_config(["plant=event", "scenario=ivct-steps", "engine.speed_rpm=3000",
+                       "scenarios.ivct_steps.step_cycles=20"])
+    log = simulate_log(cfg)
+    p = _true_params_file(cfg)
+    inside = IdentifiedParams(p.c, p.K, p.time_constant_s, p.delay_events, p.discretisation,
+                              extra={"operating_point": {"speed_rpm": [2950.0, 3050.0]}}, delay_s=p.delay_s)
+    assert warn_operating_range(log, inside) is None
+    outside = IdentifiedParams(p.c, p.K, p.time_constant_s, p.delay_events, p.discretisation,
+                               extra={"operating_point": {"speed_rpm": [1600.0, 1600.0],
+                                                          "ivo_duration_deg": [205.0, 235.0]}}, delay_s=p.delay_s)
+    with pytest.warns(AfrjaxWarning, match=r"speed_rpm 3000..3000 rpm \(identified on 1600..1600\)"):
+        warn_operating_range(log, outside)
+
+
+def test_bound_and_taps_warnings():
+    w = bound_warnings({"delay_events": 6.0, "time_constant_s": 0.05, "K": [0.2, 0.01]},
+                       {"delay_events": (0.0, 6.0), "time_constant_s": (0.005, 0.3), "K": (-0.2, 0.2)})
+    assert len(w) == 2 and w[0].startswith("delay_events = 6 ended on its search upper bound 6")
+    assert "K[1] = 0.2" in w[1]
+    assert bound_warnings({"delay_events": 0.0}, {"delay_events": (0.0, 6.0)}) == []
+    assert taps_warning([0.5, 0.3, 0.1, 0.1], 0.0375) is None
+    assert "likely about 3 events too short" in taps_warning([0.36, 0.10, 0.03, 0.51], 0.0375)
+
+
+def test_identify_at_another_speed_writes_seconds_the_estimate_reads(tmp_path, capsys):
+    """CLI, defaults but the speed: identify (sensor known) at 3000 rpm, the file's delay is
+    the config's in seconds; estimate on a log at 3000 rpm with it, no warning; at 1600 rpm a
+    warning that it extrapolates."""
+    small = ["scenarios.identification.n_sets=12", "identify.generations=60", "identify.n_seeds=1"]
+    for name, scen, speed in (("ident", "identification", 3000), ("steps", "ivct-steps", 3000),
+                              ("slow", "ivct-steps", 1600)):
+        assert main(["simulate", "--out", str(tmp_path / f"{name}.csv"), f"scenario={scen}",
+                     f"engine.speed_rpm={speed}", "scenarios.ivct_steps.step_cycles=20", *small]) == 0
+    assert main(["identify", str(tmp_path / "ident.csv"), "--out", str(tmp_path / "p.json"), "--no-progress",
+                 "engine.speed_rpm=3000", *small]) == 0
+    p = read_params(tmp_path / "p.json")
+    assert p.delay_s == pytest.approx(0.0375, rel=1e-9)
+    assert p.delay_events == pytest.approx(3.75, rel=1e-9)
+    assert p.operating_point["speed_rpm"] == [3000.0, 3000.0]
+    capsys.readouterr()
+    assert main(["estimate", str(tmp_path / "steps.csv"), "--params", str(tmp_path / "p.json"),
+                 "--out", str(tmp_path / "e.csv")]) == 0
+    assert "afrjax: warning" not in capsys.readouterr().err
+    assert main(["estimate", str(tmp_path / "slow.csv"), "--params", str(tmp_path / "p.json"),
+                 "--out", str(tmp_path / "e2.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "afrjax: warning" in err and "outside the operating point of its parameters: speed_rpm 1600" in err
