@@ -27,7 +27,7 @@ from .errors import AfrjaxError
 from .paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_RANGE_DEG, PAPER_AIRFLOW_SPEED_RPM
 
 PLANTS = ("event", "engine")
-SCENARIOS = ("identification", "ivct-steps", "sensor-step", "speed-sweep")
+SCENARIOS = ("identification", "ivct-steps", "sensor-step", "speed-sweep", "speed-ramp")
 PRECISIONS = ("float64", "float32")
 IDENTIFY_OBJECTIVES = ("auto", "steady", "simulate")
 IDENTIFY_STRATEGIES = ("rand1", "best1")
@@ -84,6 +84,10 @@ class EngineConfig:
     n_cyl: int = _f(4, ge=2, le=64)
     firing_order: list[int] = _list(1, 3, 4, 2)
     speed_rpm: float = _f(1600.0, gt=0)
+    #: base intake-valve open duration [deg CA]: the operating point's load (the EMVT
+    #: engine's throttle). With engine.speed_rpm it is the one setting of the operating
+    #: point: every scenario's durations and the default fuel follow it (the paper: 220)
+    ivo_base_deg: float = 220.0
     #: true charge deviations K_i for simulation, cylinder-number order
     K: list[float] = _f([0.02, -0.03, 0.04, -0.01], gt=-0.5, lt=0.5, length="engine.n_cyl")
     #: relative injector deviations (fuel delivered = fuel_mg * (1 + dev)), cylinder order
@@ -93,8 +97,10 @@ class EngineConfig:
     airflow_speed_rpm: float = _f(PAPER_AIRFLOW_SPEED_RPM, gt=0)
     #: the durations over which the cubic is valid [deg CA]
     airflow_range_deg: list[float] = _list(*PAPER_AIRFLOW_RANGE_DEG)
-    #: nominal fuel per injection [mg] (stoichiometric at 220 deg CA, 1600 rpm)
-    fuel_mg: float = _f(23.96, gt=0)
+    #: nominal fuel per injection [mg]; null: the fuel that makes the nominal air charge
+    #: (K = 0) of engine.ivo_base_deg at engine.speed_rpm stoichiometric (engine.stoich_afr;
+    #: 23.96 mg at the paper's 220 deg CA), see afrjax.workflows.models.fuel_mg_from_config
+    fuel_mg: Optional[float] = _f(None, gt=0, null=True)
     stoich_afr: float = _f(14.7, gt=0)
 
 
@@ -125,21 +131,28 @@ class IdentificationScenario:
 
     n_sets: int = _f(40, ge=1)
     set_cycles: int = _f(30, ge=2)
-    ivo_min_deg: float = 205.0
-    ivo_max_deg: float = 235.0
+    #: durations drawn uniformly from engine.ivo_base_deg -/+ this [deg CA] (205..235)
+    ivo_span_deg: float = _f(15.0, ge=0)
+    #: absolute bounds [deg CA]; null: engine.ivo_base_deg -/+ ivo_span_deg (a value set
+    #: here holds whatever the base)
+    ivo_min_deg: Optional[float] = _f(None, null=True)
+    ivo_max_deg: Optional[float] = _f(None, null=True)
 
 
 @dataclass
 class IvctStepsScenario:
     """The paper's Fig. 5: constant fuel, per-cylinder steps in valve closing."""
 
-    #: one row per step: the durations of cylinders 1..n [deg CA]
-    ivo_steps_deg: list[list[float]] = _f([
-        [220.0, 220.0, 220.0, 220.0],
-        [210.0, 220.0, 228.0, 220.0],
-        [210.0, 232.0, 228.0, 214.0],
-        [224.0, 216.0, 212.0, 230.0],
+    #: one row per step: the durations of cylinders 1..n relative to engine.ivo_base_deg
+    #: [deg CA] (the paper's steps around 220)
+    ivo_step_offsets_deg: list[list[float]] = _f([
+        [0.0, 0.0, 0.0, 0.0],
+        [-10.0, 0.0, 8.0, 0.0],
+        [-10.0, 12.0, 8.0, -6.0],
+        [4.0, -4.0, -8.0, 10.0],
     ], nonempty=True, note="at least one step")
+    #: absolute rows [deg CA]; null: engine.ivo_base_deg + ivo_step_offsets_deg
+    ivo_steps_deg: Optional[list[list[float]]] = _f(None, nonempty=True, null=True, note="at least one step")
     step_cycles: int = _f(60, ge=1)
 
 
@@ -147,7 +160,8 @@ class IvctStepsScenario:
 class SensorStepScenario:
     """A fuel step on all cylinders (low, high, low) to identify the sensor lag and delay."""
 
-    ivo_duration_deg: float = 220.0
+    #: the duration of every cylinder [deg CA]; null: engine.ivo_base_deg
+    ivo_duration_deg: Optional[float] = _f(None, null=True)
     #: relative fuel step, non-zero
     fuel_step: float = _f(0.1, gt=-0.5, lt=0.5)
     segment_cycles: int = _f(30, ge=2)
@@ -159,8 +173,26 @@ class SpeedSweepScenario:
 
     speeds_rpm: list[float] = _f([1200.0, 1600.0, 2000.0, 2800.0], gt=0, nonempty=True)
     cycles_per_speed: int = _f(40, ge=2)
-    #: durations of cylinders 1..n [deg CA], held at every speed
-    ivo_duration_deg: list[float] = _f([214.0, 226.0, 218.0, 222.0], length="engine.n_cyl")
+    #: durations of cylinders 1..n relative to engine.ivo_base_deg [deg CA], held at every speed
+    ivo_offsets_deg: list[float] = _f([-6.0, 6.0, -2.0, 2.0], length="engine.n_cyl")
+    #: absolute durations [deg CA]; null: engine.ivo_base_deg + ivo_offsets_deg
+    ivo_duration_deg: Optional[list[float]] = _f(None, length="engine.n_cyl", null=True)
+
+
+@dataclass
+class SpeedRampScenario:
+    """A linear speed ramp with the valve steps of ``ivct-steps`` on top (constant fuel).
+
+    The speed goes linearly, event by event, from ``speed_start_rpm`` (first event) to
+    ``speed_end_rpm`` (last event) over ``ramp_cycles`` cycles; the durations are the rows
+    of ``scenarios.ivct_steps`` in turn, each held ``step_cycles`` cycles (cyclically).
+    """
+
+    speed_start_rpm: float = _f(1200.0, gt=0)
+    speed_end_rpm: float = _f(3000.0, gt=0)
+    ramp_cycles: int = _f(300, ge=2)
+    #: cycles per valve step; null: scenarios.ivct_steps.step_cycles
+    step_cycles: Optional[int] = _f(None, ge=1, null=True)
 
 
 @dataclass
@@ -169,6 +201,7 @@ class ScenariosConfig:
     ivct_steps: IvctStepsScenario = field(default_factory=IvctStepsScenario)
     sensor_step: SensorStepScenario = field(default_factory=SensorStepScenario)
     speed_sweep: SpeedSweepScenario = field(default_factory=SpeedSweepScenario)
+    speed_ramp: SpeedRampScenario = field(default_factory=SpeedRampScenario)
 
 
 @dataclass
@@ -223,7 +256,8 @@ class ObserverConfig:
     #: process-noise variance of each cylinder's A/F [(A/F)^2 per event]
     q: float = _f(1e-6, ge=0)
     #: extra variance of a cylinder's A/F at an event where its inputs (valve duration,
-    #: fuel, speed) differ from its previous cycle's [(A/F)^2]; 0 = off
+    #: fuel; not speed, which leaves the charge per cycle) differ from its previous
+    #: cycle's [(A/F)^2]; 0 = off
     q_step: float = _f(1.0, ge=0)
     #: sensor-noise variance [(A/F)^2]; 4e-4 = (0.02 A/F)^2
     r: float = _f(4e-4, gt=0)
@@ -423,7 +457,7 @@ class ControlConfig:
 class Config:
     #: "event" (the event model) or "engine" (the crank-angle reference engine)
     plant: str = _f("event", choices=PLANTS)
-    #: "identification", "ivct-steps", "sensor-step" or "speed-sweep"
+    #: "identification", "ivct-steps", "sensor-step", "speed-sweep" or "speed-ramp"
     scenario: str = _f("identification", choices=SCENARIOS)
     seed: int = 0
     #: "float64" or "float32"
@@ -586,6 +620,49 @@ def _check_table(cfg) -> None:
             raise _err(key, msg)
 
 
+# --- The operating point: what the scenarios' nulls mean. ----------------------------
+# A scenario's durations are engine.ivo_base_deg plus its offsets unless set absolutely;
+# the default fuel (engine.fuel_mg null) is afrjax.workflows.models.fuel_mg_from_config.
+
+def identification_range_deg(cfg) -> tuple[float, float]:
+    """``scenarios.identification``'s duration bounds [deg CA]: the absolute ones where
+    set, else ``engine.ivo_base_deg -/+ ivo_span_deg``."""
+    s, base = cfg.scenarios.identification, float(cfg.engine.ivo_base_deg)
+    lo = s.ivo_min_deg if s.ivo_min_deg is not None else base - s.ivo_span_deg
+    hi = s.ivo_max_deg if s.ivo_max_deg is not None else base + s.ivo_span_deg
+    return float(lo), float(hi)
+
+
+def ivct_steps_deg(cfg) -> list[list[float]]:
+    """``scenarios.ivct_steps``'s rows [deg CA], cylinder order: ``ivo_steps_deg`` where
+    set, else ``engine.ivo_base_deg + ivo_step_offsets_deg``."""
+    s, base = cfg.scenarios.ivct_steps, float(cfg.engine.ivo_base_deg)
+    if s.ivo_steps_deg is not None:
+        return [[float(v) for v in row] for row in s.ivo_steps_deg]
+    return [[base + float(v) for v in row] for row in s.ivo_step_offsets_deg]
+
+
+def sensor_step_ivo_deg(cfg) -> float:
+    """``scenarios.sensor_step``'s duration [deg CA] (null: ``engine.ivo_base_deg``)."""
+    d = cfg.scenarios.sensor_step.ivo_duration_deg
+    return float(d if d is not None else cfg.engine.ivo_base_deg)
+
+
+def speed_sweep_ivo_deg(cfg) -> list[float]:
+    """``scenarios.speed_sweep``'s durations [deg CA], cylinder order (null:
+    ``engine.ivo_base_deg + ivo_offsets_deg``)."""
+    s, base = cfg.scenarios.speed_sweep, float(cfg.engine.ivo_base_deg)
+    if s.ivo_duration_deg is not None:
+        return [float(v) for v in s.ivo_duration_deg]
+    return [base + float(v) for v in s.ivo_offsets_deg]
+
+
+def speed_ramp_step_cycles(cfg) -> int:
+    """Cycles per valve step of ``scenarios.speed_ramp`` (null: the ivct-steps')."""
+    n = cfg.scenarios.speed_ramp.step_cycles
+    return int(n if n is not None else cfg.scenarios.ivct_steps.step_cycles)
+
+
 # --- What ties several fields together. ----------------------------------------------
 
 def _range(pair, key: str, strict: bool = True) -> tuple[float, float]:
@@ -613,9 +690,14 @@ def _scenario_duration_s(cfg) -> float:
     if cfg.scenario == "identification":
         return sc.identification.n_sets * sc.identification.set_cycles * cycle_s
     if cfg.scenario == "ivct-steps":
-        return len(sc.ivct_steps.ivo_steps_deg) * sc.ivct_steps.step_cycles * cycle_s
+        return len(ivct_steps_deg(cfg)) * sc.ivct_steps.step_cycles * cycle_s
     if cfg.scenario == "sensor-step":
         return 3 * sc.sensor_step.segment_cycles * cycle_s
+    if cfg.scenario == "speed-ramp":
+        r = sc.speed_ramp  # the event periods of a linear ramp, event by event
+        n = r.ramp_cycles * cfg.engine.n_cyl
+        return sum(120.0 / cfg.engine.n_cyl / (r.speed_start_rpm + (r.speed_end_rpm - r.speed_start_rpm)
+                                               * k / (n - 1)) for k in range(n))
     sw = sc.speed_sweep
     return sum(sw.cycles_per_speed * 120.0 / v for v in sw.speeds_rpm)
 
@@ -632,17 +714,27 @@ def _check_links(cfg) -> None:
     s = cfg.sensor
     _range([s.afr_min, s.afr_max], "sensor.afr_min/afr_max")
     sc = cfg.scenarios
+    _within([e.ivo_base_deg], lo, hi, "engine.ivo_base_deg")
+    # the scenarios' durations as the operating point resolves them (base + offsets, or
+    # the absolute values set); a bad one is named by the key that set it
     ident = sc.identification
-    pair = [ident.ivo_min_deg, ident.ivo_max_deg]
-    _within(pair, lo, hi, "scenarios.identification.ivo_min_deg/ivo_max_deg")
-    _range(pair, "scenarios.identification.ivo_min_deg/ivo_max_deg", strict=False)
-    for row in sc.ivct_steps.ivo_steps_deg:
+    key = ("scenarios.identification.ivo_min_deg/ivo_max_deg"
+           if ident.ivo_min_deg is not None or ident.ivo_max_deg is not None
+           else "scenarios.identification.ivo_span_deg (around engine.ivo_base_deg)")
+    pair = list(identification_range_deg(cfg))
+    _within(pair, lo, hi, key)
+    _range(pair, key, strict=False)
+    key = ("scenarios.ivct_steps.ivo_steps_deg" if sc.ivct_steps.ivo_steps_deg is not None
+           else "scenarios.ivct_steps.ivo_step_offsets_deg (around engine.ivo_base_deg)")
+    for row in ivct_steps_deg(cfg):
         if len(row) != n:
-            raise _err("scenarios.ivct_steps.ivo_steps_deg", f"rows must have {n} durations (engine.n_cyl), got {len(row)}")
-        _within(row, lo, hi, "scenarios.ivct_steps.ivo_steps_deg")
-    _within(sc.speed_sweep.ivo_duration_deg, lo, hi, "scenarios.speed_sweep.ivo_duration_deg")
+            raise _err(key.split()[0], f"rows must have {n} durations (engine.n_cyl), got {len(row)}")
+        _within(row, lo, hi, key)
+    key = ("scenarios.speed_sweep.ivo_duration_deg" if sc.speed_sweep.ivo_duration_deg is not None
+           else "scenarios.speed_sweep.ivo_offsets_deg (around engine.ivo_base_deg)")
+    _within(speed_sweep_ivo_deg(cfg), lo, hi, key)
     ss = sc.sensor_step
-    _within([ss.ivo_duration_deg], lo, hi, "scenarios.sensor_step.ivo_duration_deg")
+    _within([sensor_step_ivo_deg(cfg)], lo, hi, "scenarios.sensor_step.ivo_duration_deg")
     if ss.fuel_step == 0:
         raise _err("scenarios.sensor_step.fuel_step", f"must be non-zero within (-0.5, 0.5), got {ss.fuel_step}")
     # the reference engine
@@ -710,9 +802,10 @@ def memory_needs(cfg) -> dict[str, float]:
     ident = sc.identification
     events = {
         "scenarios.identification.n_sets": ident.n_sets * ident.set_cycles * n,
-        "scenarios.ivct_steps.step_cycles": len(sc.ivct_steps.ivo_steps_deg) * sc.ivct_steps.step_cycles * n,
+        "scenarios.ivct_steps.step_cycles": len(ivct_steps_deg(cfg)) * sc.ivct_steps.step_cycles * n,
         "scenarios.sensor_step.segment_cycles": 3 * sc.sensor_step.segment_cycles * n,
         "scenarios.speed_sweep.cycles_per_speed": len(sc.speed_sweep.speeds_rpm) * sc.speed_sweep.cycles_per_speed * n,
+        "scenarios.speed_ramp.ramp_cycles": sc.speed_ramp.ramp_cycles * n,
     }
     if ident.n_sets < ident.set_cycles:  # name the larger factor
         events["scenarios.identification.set_cycles"] = events.pop("scenarios.identification.n_sets")

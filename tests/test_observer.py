@@ -275,8 +275,7 @@ def test_gating_rejects_and_counts_outliers(outlier_data):
 # --- Convergence and observability ----------------------------------------------------------
 
 def segment_ends(log):
-    return [stop - 1 for _, stop in constant_segments(log.ivo_duration_deg, log.fuel_mg,
-                                                      log.speed_rpm, 4)]
+    return [stop - 1 for _, stop in constant_segments(log.ivo_duration_deg, log.fuel_mg, 4)]
 
 
 def test_augmented_zoh_converges_to_true_afr_noise_free():
@@ -464,8 +463,7 @@ def test_speed_varying_log_uses_one_model_per_event():
     est = estimate_log(log, identified(cfg), observer_cfg("observer.r=1e-10"))
     assert est.model.F.shape == (log.n_events, 5, 5)
     true = true_cylinder_afr(log.afr_cylinder, log.cylinder, 4)
-    ends = [stop - 1 for _, stop in constant_segments(log.ivo_duration_deg, log.fuel_mg,
-                                                      log.speed_rpm, 4, log.set)]
+    ends = [stop - 1 for _, stop in constant_segments(log.ivo_duration_deg, log.fuel_mg, 4, log.set)]
     assert len(ends) == 4
     assert np.max(np.abs(est.afr_est[ends] - true[ends]) / true[ends]) < 1e-6
     with pytest.raises(AfrjaxError, match="constant speed"):
@@ -490,12 +488,12 @@ def test_cylinder_estimates_follow_the_firing_order():
 
 def test_segments_masks_truth_and_settling():
     _, log = scenario_log()
-    seg = constant_segments(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, 4)
+    seg = constant_segments(log.ivo_duration_deg, log.fuel_mg, 4)
     n = 4 * STEP_CYCLES
     assert seg == [(0, n), (n, 2 * n), (2 * n, 3 * n), (3 * n, 4 * n)]
     mask = steady_state_mask(seg, log.n_events)
     assert mask.sum() == log.n_events // 2 and mask[n // 2:n].all() and not mask[:n // 2].any()
-    steps = input_steps(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, 4)
+    steps = input_steps(log.ivo_duration_deg, log.fuel_mg, 4)
     assert set(np.nonzero(steps)[0]) <= {s + j for s, _ in seg[1:] for j in range(4)}
     true = true_cylinder_afr(log.afr_cylinder, log.cylinder, 4)
     for k in range(4, log.n_events):

@@ -99,7 +99,7 @@ def test_fit_airflow_never_overwrites(tmp_path, capsys):
 def test_window_mean_estimate_against_a_plain_loop():
     log = load_log(DATA / "ivct_steps.csv", load_config([]))
     est = window_mean_estimate(log)
-    segs = constant_segments(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, 4, log.set)
+    segs = constant_segments(log.ivo_duration_deg, log.fuel_mg, 4, log.set)
     true = true_cylinder_afr(log.afr_cylinder, log.cylinder, 4)
     worst = 0.0
     for start, stop in segs:

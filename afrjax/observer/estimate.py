@@ -123,8 +123,8 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
 
     The model is built for the log's speed; if the speed varies, one model per event (the
     lag's coefficients follow the event period; the delay stays ``delay_events``). Where a
-    cylinder's inputs differ from its previous cycle's, its state gets the extra variance
-    ``ocfg.q_step`` (the log says *when* its A/F may jump, not by how much). With
+    cylinder's inputs (valve duration, fuel; not speed: :func:`input_steps`) differ from its
+    previous cycle's, its state gets the extra variance ``ocfg.q_step`` (the log says *when* its A/F may jump, not by how much). With
     ``ocfg.steady_state`` the fixed gains of :func:`~afrjax.observer.steady_state.steady_state_gains`
     are used: no ``q_step`` and no covariance inflation at gate resets (for long logs at
     steady conditions).
@@ -176,7 +176,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
         result = _steady_jit(run_model, cycle_phase, y, phase, init.mean,
                              ocfg.gate_chi2, ocfg.gate_reset_events, n_cyl)
     else:
-        q_event = ocfg.q_step * input_steps(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl)
+        q_event = ocfg.q_step * input_steps(log.ivo_duration_deg, log.fuel_mg, n_cyl)
         result = _filter_jit(run_model, y, phase, init, q_event=jnp.asarray(q_event, dtype),
                              gate_chi2=ocfg.gate_chi2,
                              gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl,
@@ -219,7 +219,7 @@ def warn_outliers(result, log, n_cyl: int, gate_chi2: float) -> None:
     nu = np.asarray(result.innovation)
     chi2 = np.where(np.abs(nu) > 0.01 * np.abs(np.asarray(log.afr_sensor)), nu ** 2, 0.0) / np.asarray(
         result.innovation_var)
-    steps = input_steps(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl).astype(int)
+    steps = input_steps(log.ivo_duration_deg, log.fuel_mg, n_cyl).astype(int)
     quiet = np.convolve(steps, np.ones(3 * n_cyl, int))[:log.n_events] == 0  # 3 cycles after a step
     quiet[:3 * n_cyl] = False
     n_out = int(np.sum((chi2 > 16.0) & quiet))
@@ -245,14 +245,19 @@ def warn_mean_afr(log, ep) -> None:
                       f"estimate", AfrjaxWarning, stacklevel=3)
 
 
-def input_steps(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl: int):
-    """Events whose exhausting cylinder's inputs differ from its previous cycle's.
+def input_steps(ivo_duration_deg, fuel_mg, n_cyl: int):
+    """Events whose exhausting cylinder's inputs (valve duration, fuel) differ from its
+    previous cycle's.
 
-    **Arguments:** the log's input columns, each shape (n_events,). **Returns:** shape
-    (n_events,), bool (False in the first cycle).
+    Speed is not an input step: at constant commands the trapped charge per cycle does not
+    follow speed (eq. 8 scaled at constant volumetric efficiency), so a speed change, a
+    ramp included, gives no ``q_step`` boost and does not end a steady window.
+
+    **Arguments:** the log's valve-duration and fuel columns, each shape (n_events,).
+    **Returns:** shape (n_events,), bool (False in the first cycle).
     """
     changed = np.zeros(len(np.asarray(fuel_mg)), bool)
-    for x in (ivo_duration_deg, fuel_mg, speed_rpm):
+    for x in (ivo_duration_deg, fuel_mg):
         x = np.asarray(x, dtype=float)
         changed[n_cyl:] |= np.abs(x[n_cyl:] - x[:-n_cyl]) > 1e-9 * np.maximum(np.abs(x[:-n_cyl]), 1.0)
     return changed
@@ -260,13 +265,17 @@ def input_steps(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl: int):
 
 # --- Scores ---------------------------------------------------------------------------
 
-def constant_segments(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl: int, set_ids=None):
+def constant_segments(ivo_duration_deg, fuel_mg, n_cyl: int, set_ids=None):
     """Segments of constant (cycle-periodic) inputs, starting on cycle boundaries.
 
-    **Arguments:** the log's input columns, each shape (n_events,); ``set_ids``: optional
-    ``set`` column. **Returns:** list of ``(start, stop)`` event ranges covering the log.
+    The inputs are the valve durations and the fuel (:func:`input_steps`), not the speed:
+    a speed ramp at constant commands is one steady segment; a ``set`` column (the speed
+    sweep's one set per speed) still splits.
+
+    **Arguments:** the log's valve-duration and fuel columns, each shape (n_events,);
+    ``set_ids``: optional ``set`` column. **Returns:** list of ``(start, stop)`` event ranges covering the log.
     """
-    changed = input_steps(ivo_duration_deg, fuel_mg, speed_rpm, n_cyl)
+    changed = input_steps(ivo_duration_deg, fuel_mg, n_cyl)
     n = len(changed)
     if set_ids is not None:
         s = np.asarray(set_ids)
@@ -362,7 +371,7 @@ def estimation_errors(afr_est, afr_cylinder_est, log, *, fraction: float = 0.5,
     if log.afr_cylinder is None:
         raise AfrjaxError(f"{log.source}: no afr_cylinder column to score against")
     n_cyl = log.n_cyl
-    segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl, log.set)
+    segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, n_cyl, log.set)
     segments = [s for s in segments if s[1] - s[0] >= min_segment_cycles * n_cyl]
     mask = steady_state_mask(segments, log.n_events, fraction)
     true = true_cylinder_afr(log.afr_cylinder, log.cylinder, n_cyl)
@@ -398,7 +407,7 @@ def window_mean_estimate(log, *, fraction: float = 0.5) -> np.ndarray:
     (n_events, n_cyl).
     """
     n_cyl = log.n_cyl
-    segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, n_cyl, log.set)
+    segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, n_cyl, log.set)
     mask = steady_state_mask(segments, log.n_events, fraction)
     y = np.asarray(log.afr_sensor, dtype=float)
     out = np.full((log.n_events, n_cyl), np.nan)

@@ -17,7 +17,7 @@ from omegaconf import DictConfig
 
 from .scenarios import Scenario
 from ..plant import airflow
-from ..workflows.models import engine_params_from_config, simulate_engine_plant_from_config
+from ..workflows.models import engine_params_from_config, fuel_mg_from_config, simulate_engine_plant_from_config
 from ..plant.engine_model import make_cycle_inputs
 
 
@@ -29,7 +29,8 @@ def bench_points(cfg: DictConfig, key: jax.Array) -> dict[str, np.ndarray]:
     n_cyl, cycles = e.n_cyl, x.airflow_cycles
     d = np.asarray(x.airflow_points_deg, dtype=float)
     ivo_cycles = np.repeat(d, cycles)[:, None] * np.ones((1, n_cyl))
-    fuel_cycles = np.full_like(ivo_cycles, e.fuel_mg)
+    fuel = fuel_mg_from_config(cfg)
+    fuel_cycles = np.full_like(ivo_cycles, fuel)
     speed = float(e.speed_rpm)
     k_scatter, k_meter, k_plant = jax.random.split(key, 3)
     params = engine_params_from_config(cfg)
@@ -44,6 +45,6 @@ def bench_points(cfg: DictConfig, key: jax.Array) -> dict[str, np.ndarray]:
                   fuel_cycles.reshape(-1), np.full(ivo_cycles.size, speed), None)
     _, sensor = simulate_engine_plant_from_config(cfg, sc, k_plant)
     settled = sensor.reshape(len(d), cycles * n_cyl)[:, cycles * n_cyl // 2:]
-    lam = np.nanmean(settled, axis=1) * e.fuel_mg / kbar
+    lam = np.nanmean(settled, axis=1) * fuel / kbar
     true = np.asarray(airflow.airflow_kg_h(d, e.airflow_coeffs, speed, e.airflow_speed_rpm)) * (1 + np.mean(e.K))
     return {"durations_deg": d, "meter_kg_h": meter, "lambda_kg_h": lam, "true_kg_h": true}

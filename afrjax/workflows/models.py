@@ -23,6 +23,7 @@ from ..control.balance import fuel_limits, make_gains, valve_limits, valve_sides
 from ..control.diagnosis import DiagnosisSettings
 from ..control.problem import BalanceProblem, check_balance_observable
 from ..control.closed_loop import LoopInputs, LoopSettings
+from ..config import identification_range_deg
 from ..errors import AfrjaxError
 from ..observer.estimate import ObserverSettings
 from ..observer.known_inputs import KnownInputObserver
@@ -33,6 +34,24 @@ from ..plant.engine_model import EngineCyclePlant, EngineGrid, EngineParams, his
 from ..plant.event_model import make_params
 from ..plant.event_step import EventCyclePlant, EventPlant
 from ..plant.pulses import PulseShape
+
+
+def fuel_mg_from_config(cfg: DictConfig) -> float:
+    """The scenarios' fuel per injection [mg]: ``engine.fuel_mg``, or (null) the fuel that
+    makes the nominal air charge (K = 0) of ``engine.ivo_base_deg`` at ``engine.speed_rpm``
+    stoichiometric (``engine.stoich_afr``).
+
+    **Raises:** :class:`~afrjax.errors.AfrjaxError` where the air-flow cubic gives no air
+    at the base duration."""
+    e = cfg.engine
+    if e.fuel_mg is not None:
+        return float(e.fuel_mg)
+    air = float(air_charge_mg(float(e.ivo_base_deg), 0.0, np.asarray(e.airflow_coeffs, float), float(e.speed_rpm),
+                              float(e.airflow_speed_rpm), int(e.n_cyl)))
+    if not air > 0:
+        raise AfrjaxError(f"bad config: engine.ivo_base_deg={e.ivo_base_deg:g} gives no air through the air-flow "
+                          f"cubic ({air:.4g} mg); set engine.fuel_mg or another base duration")
+    return air / float(e.stoich_afr)
 
 
 def sensor_delay_s_from_config(cfg: DictConfig) -> float:
@@ -87,14 +106,13 @@ def effective_taps_from_config(cfg: DictConfig, *, n_taps: int = 6, n_cycles: in
                                speed_rpm: float | None = None, per_phase: bool = False,
                                key: jax.Array | None = None) -> TapFit:
     """:func:`afrjax.plant.effective_taps.effective_taps` of the reference engine of ``cfg``:
-    durations from ``scenarios.identification.ivo_min_deg..ivo_max_deg``, fuel
-    ``engine.fuel_mg``, speed default ``engine.speed_rpm`` (the delay in seconds stays the
-    config's)."""
-    ident = cfg.scenarios.identification
+    durations from the identification scenario's range
+    (:func:`afrjax.config.identification_range_deg`), fuel :func:`fuel_mg_from_config`,
+    speed default ``engine.speed_rpm`` (the delay in seconds stays the config's)."""
     speed = float(speed_rpm if speed_rpm is not None else cfg.engine.speed_rpm)
     return effective_taps(engine_params_from_config(cfg), engine_grid_from_config(cfg),
-                          ivo_range_deg=(ident.ivo_min_deg, ident.ivo_max_deg),
-                          fuel_mg=cfg.engine.fuel_mg, speed_rpm=speed, n_taps=n_taps,
+                          ivo_range_deg=identification_range_deg(cfg),
+                          fuel_mg=fuel_mg_from_config(cfg), speed_rpm=speed, n_taps=n_taps,
                           n_cycles=n_cycles, per_phase=per_phase, key=key)
 
 

@@ -110,7 +110,7 @@ def openwam_validation(cfg, data_dir, *, clean: bool = False, added_noise_std: f
         label: {"steady_max_vs_window_mean": (t := trivial_estimation_errors(steps, min_segment_cycles=k)).steady_max_vs_mean,
                 "steady_max": t.steady_max}
         for label, k in (("all_segments", 0), ("steps_only", 2))}
-    segs = constant_segments(steps.ivo_duration_deg, steps.fuel_mg, steps.speed_rpm, steps.n_cyl, steps.set)
+    segs = constant_segments(steps.ivo_duration_deg, steps.fuel_mg, steps.n_cyl, steps.set)
     mask = steady_state_mask(segs, steps.n_events)
     out["level_offset_sensor_vs_trapped"] = float(np.nanmean(steps.afr_sensor[mask]) / np.mean(steps.afr_cylinder[mask]) - 1)
     out["_arrays"] = {**arrays, "steps": steps, "params": params, "fit": fit, "bench": bench}

@@ -8,6 +8,14 @@
   the sensor's lag and delay.
 - ``speed-sweep`` -- several steady speeds, fixed per-cylinder durations; one ``set`` per
   speed, for operating-point work.
+- ``speed-ramp`` -- a linear speed ramp, event by event, with the valve steps of
+  ``ivct-steps`` on top (constant fuel): a speed transient that is not an input step.
+
+The operating point is ``engine.speed_rpm`` and ``engine.ivo_base_deg``: every scenario's
+durations are the base plus its offsets (or the absolute values set in its section, see
+:func:`afrjax.config.ivct_steps_deg` and its siblings), the fuel is
+:func:`afrjax.workflows.models.fuel_mg_from_config` (stoichiometric at the base duration),
+and the scenarios at one speed run at ``engine.speed_rpm``.
 
 Events are numbered from 0; event ``k`` is exhausted by ``firing_order[k % n_cyl]``.
 Durations are rounded to 1e-6 deg CA so a written log reproduces from its own columns.
@@ -24,7 +32,9 @@ from omegaconf import DictConfig
 from ..plant import airflow
 from ..plant.event_model import EventInputs, EventModelParams, make_params, simulate
 from ..data.eventlog import EventLog, format_firing_order
-from .models import sensor_delay_s_from_config, simulate_engine_plant_from_config
+from ..config import (identification_range_deg, ivct_steps_deg, sensor_step_ivo_deg,
+                      speed_ramp_step_cycles, speed_sweep_ivo_deg)
+from .models import fuel_mg_from_config, sensor_delay_s_from_config, simulate_engine_plant_from_config
 
 
 class Scenario(NamedTuple):
@@ -62,34 +72,44 @@ def make_scenario(cfg: DictConfig, key: jax.Array) -> Scenario:
     e = cfg.engine
     n_cyl = e.n_cyl
     sc = cfg.scenarios
+    fuel_mg = fuel_mg_from_config(cfg)
     set_ids = None
+    speed = None
     if cfg.scenario == "identification":
         s = sc.identification
-        d = np.asarray(jax.random.uniform(key, (s.n_sets, n_cyl), minval=s.ivo_min_deg,
-                                          maxval=s.ivo_max_deg, dtype=jnp.float32), dtype=float)
+        lo, hi = identification_range_deg(cfg)
+        d = np.asarray(jax.random.uniform(key, (s.n_sets, n_cyl), minval=lo,
+                                          maxval=hi, dtype=jnp.float32), dtype=float)
         ivo = np.repeat(d, s.set_cycles, axis=0)
-        fuel = np.full_like(ivo, e.fuel_mg)
+        fuel = np.full_like(ivo, fuel_mg)
         set_ids = np.repeat(np.arange(s.n_sets), s.set_cycles * n_cyl)
     elif cfg.scenario == "ivct-steps":
         s = sc.ivct_steps
-        ivo = np.repeat(np.asarray(s.ivo_steps_deg, dtype=float), s.step_cycles, axis=0)
-        fuel = np.full_like(ivo, e.fuel_mg)
+        ivo = np.repeat(np.asarray(ivct_steps_deg(cfg), dtype=float), s.step_cycles, axis=0)
+        fuel = np.full_like(ivo, fuel_mg)
     elif cfg.scenario == "sensor-step":
         s = sc.sensor_step
         levels = np.array([1.0, 1.0 + s.fuel_step, 1.0])
-        fuel = np.repeat(levels, s.segment_cycles)[:, None] * e.fuel_mg * np.ones((1, n_cyl))
-        ivo = np.full_like(fuel, s.ivo_duration_deg)
+        fuel = np.repeat(levels, s.segment_cycles)[:, None] * fuel_mg * np.ones((1, n_cyl))
+        ivo = np.full_like(fuel, sensor_step_ivo_deg(cfg))
     elif cfg.scenario == "speed-sweep":
         s = sc.speed_sweep
         n_cycles = s.cycles_per_speed * len(s.speeds_rpm)
-        ivo = np.tile(np.asarray(s.ivo_duration_deg, dtype=float), (n_cycles, 1))
-        fuel = np.full_like(ivo, e.fuel_mg)
+        ivo = np.tile(np.asarray(speed_sweep_ivo_deg(cfg), dtype=float), (n_cycles, 1))
+        fuel = np.full_like(ivo, fuel_mg)
         speed = np.repeat(np.asarray(s.speeds_rpm, dtype=float), s.cycles_per_speed * n_cyl)
         set_ids = np.repeat(np.arange(len(s.speeds_rpm)), s.cycles_per_speed * n_cyl)
+    elif cfg.scenario == "speed-ramp":
+        s = sc.speed_ramp
+        rows = np.asarray(ivct_steps_deg(cfg), dtype=float)
+        step = np.arange(s.ramp_cycles) // speed_ramp_step_cycles(cfg) % len(rows)
+        ivo = rows[step]
+        fuel = np.full_like(ivo, fuel_mg)
+        speed = np.round(np.linspace(s.speed_start_rpm, s.speed_end_rpm, s.ramp_cycles * n_cyl), 6)
     else:  # validated by the config
         raise ValueError(cfg.scenario)
     cylinder, ivo_e, fuel_e = _per_event(cfg, ivo, fuel)
-    if cfg.scenario != "speed-sweep":
+    if speed is None:
         speed = np.full(len(cylinder), float(e.speed_rpm))
     return Scenario(cfg.scenario, cylinder, ivo_e, fuel_e, speed, set_ids)
 

@@ -115,7 +115,7 @@ def noise_sweep(cfg: DictConfig, *, key: jax.Array, taps=None) -> dict:
         c = _identified_taps(cfg, T, N, engine_runs, key) if taps is None else \
             jnp.broadcast_to(jnp.asarray(taps, dtype), (G, len(taps)))
     cylinder = inputs.cylinder
-    q_event = jnp.asarray(cfg.observer.q_step * input_steps(sc.ivo_duration_deg, sc.fuel_mg, sc.speed_rpm, n_cyl),
+    q_event = jnp.asarray(cfg.observer.q_step * input_steps(sc.ivo_duration_deg, sc.fuel_mg, n_cyl),
                           dtype)
     period = event_period_s(float(cfg.engine.speed_rpm), n_cyl)
     r = jnp.maximum(jnp.asarray(N, dtype), 0.005) ** 2
