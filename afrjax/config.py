@@ -214,6 +214,7 @@ class ReferenceEngineConfig:
     #: crank-angle step of the simulation [deg CA]; must divide 720 / engine.n_cyl (180)
     crank_step_deg: float = _f(1.0, gt=0)
     #: residence time of the well-stirred junction volume [s] (outflow = contents / tau)
+    #: at the reference flow (flow_reference_*); elsewhere volume / flow (flow_exponent)
     junction_time_constant_s: float = _f(0.023, gt=0)
     #: blowdown pulse: from exhaust-valve opening to its end [deg CA after BDC]
     blowdown_start_deg: float = -40.0
@@ -232,8 +233,18 @@ class ReferenceEngineConfig:
     charge_scatter_std: float = _f(0.005, ge=0, lt=0.2)
     #: sensor lag [s]; null: sensor.time_constant_s
     sensor_time_constant_s: Optional[float] = _f(None, gt=0, null=True)
-    #: transport delay junction -> sensor [s]; null: sensor.delay_events * Ts at engine.speed_rpm
+    #: transport delay junction -> sensor at the reference flow [s]; elsewhere the pipe's
+    #: volume / flow (plug flow); null: sensor.delay_events * Ts at flow_reference_speed_rpm
+    #: (so 2 events at any speed at the reference duration)
     sensor_delay_s: Optional[float] = _f(None, ge=0, null=True)
+    #: the junction's residence time and the sensor delay scale as (Q_ref / Q)^flow_exponent
+    #: with the exhaust volume flow Q (exhaust mass per cycle * cycles per second, constant
+    #: density); 1 = volume / flow, 0 = constant in seconds (the engine before issue 15)
+    flow_exponent: float = _f(1.0, ge=0, le=4)
+    #: the reference flow: every cylinder at this speed and duration, fuel stoichiometric
+    #: for the nominal air (the paper's point, where the defaults above were calibrated)
+    flow_reference_speed_rpm: float = _f(PAPER_AIRFLOW_SPEED_RPM, gt=0)
+    flow_reference_ivo_deg: float = 220.0
     #: constant offset of the reading [A/F]
     sensor_offset_afr: float = 0.0
     #: linear drift of the reading from the first sample [A/F per s]
@@ -749,9 +760,12 @@ def _check_links(cfg) -> None:
             raise _err(f"reference.{start}/{end}", f"must satisfy -180 <= start < end <= 360 deg CA, got [{a}, {b}]")
     if not -ev < r.sample_phase_deg < ev:
         raise _err("reference.sample_phase_deg", f"must lie in ({-ev:g}, {ev:g}) deg CA, got {r.sample_phase_deg}")
+    _within([r.flow_reference_ivo_deg], lo, hi, "reference.flow_reference_ivo_deg")
     if cfg.plant == "engine":
-        delay_s = r.sensor_delay_s if r.sensor_delay_s is not None else (
-            s.delay_events * 120.0 / (e.speed_rpm * n))
+        # the delay at engine.speed_rpm (the flow's load dependence left to the plant's check)
+        delay_s = (r.sensor_delay_s if r.sensor_delay_s is not None else
+                   s.delay_events * 120.0 / (r.flow_reference_speed_rpm * n))
+        delay_s *= (r.flow_reference_speed_rpm / e.speed_rpm) ** r.flow_exponent
         log_s = _scenario_duration_s(cfg)
         if delay_s >= log_s:
             raise _err("reference.sensor_delay_s",

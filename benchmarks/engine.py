@@ -70,7 +70,8 @@ def _job(cfg, batch: int, n_cycles: int, repeats: int) -> dict:
         junction_time_constant_s=float(params.junction_time_constant_s),
         sensor_time_constant_s=float(params.sensor_time_constant_s),
         sensor_delay_s=float(params.sensor_delay_s), sample_phase_deg=float(params.sample_phase_deg),
-        warmup_cycles=grid.warmup_cycles)
+        warmup_cycles=grid.warmup_cycles, flow_reference_mg_per_s=float(params.flow_reference_mg_per_s),
+        flow_exponent=float(params.flow_exponent))
     peer_s = time.perf_counter() - t0
     peer_rss_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024.0
     steps = batch * (n_cycles + grid.warmup_cycles) * grid.steps_per_cycle

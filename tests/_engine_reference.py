@@ -32,8 +32,13 @@ def pulse_cdf(phi_deg, bd_start, bd_end, disp_start, disp_end, bd_fraction):
 
 def simulate_numpy(air_mg, fuel_mg, speed_rpm, *, firing_order, crank_step_deg, runner_delay_deg,
                    pulse, junction_time_constant_s, sensor_time_constant_s, sensor_delay_s,
-                   sample_phase_deg, warmup_cycles):
+                   sample_phase_deg, warmup_cycles, flow_reference_mg_per_s=1.0, flow_exponent=0.0):
     """Simulate the reference engine with explicit step loops (float64).
+
+    The flow law: per simulated cycle ``w``, ``r = (Q_w / Q_ref)^flow_exponent`` with
+    ``Q_w`` its exhaust mass times ``speed / 120``; the junction's time constant is
+    ``junction_time_constant_s / r`` and the delay is read on the flow time
+    ``v(t) = int r dt``: ``u(t) = L(v^-1(v(t) - sensor_delay_s))`` (plug flow).
 
     **Arguments:**
     - ``air_mg``, ``fuel_mg``: shape (B, n_cycles, n_cyl), trapped air and delivered fuel
@@ -85,23 +90,27 @@ def simulate_numpy(air_mg, fuel_mg, speed_rpm, *, firing_order, crank_step_deg, 
             frac = np.diff(pulse_cdf(theta[lo:hi + 1] - pos, *pulse))
             m_tot[..., lo:hi] += frac * (air_x[..., c, p] + fuel_x[..., c, p])[..., None]
             m_fuel[..., lo:hi] += frac * fuel_x[..., c, p][..., None]
+    # The flow ratio of each simulated cycle (extended cycle w + 1), held over its steps.
+    q = (air_x[..., 1:n_win + 1, :] + fuel_x[..., 1:n_win + 1, :]).sum(-1) * speed_x / 120.0
+    r = np.repeat((q / flow_reference_mg_per_s) ** flow_exponent, N, axis=-1)  # (B, n_steps)
     # Junction: a well-stirred volume, outflow = mass / tau, inflow constant within a step.
-    tau = junction_time_constant_s
+    tau = junction_time_constant_s / r
     cycle_s = 120.0 / speed_x[..., 0]
-    M = tau * (air_x[..., 1, :] + fuel_x[..., 1, :]).sum(-1) / cycle_s
-    F = tau * fuel_x[..., 1, :].sum(-1) / cycle_s
+    M = tau[..., 0] * (air_x[..., 1, :] + fuel_x[..., 1, :]).sum(-1) / cycle_s
+    F = tau[..., 0] * fuel_x[..., 1, :].sum(-1) / cycle_s
     L = np.empty(batch + (n_steps + 1,))
     L[..., 0] = (M - F) / F
     for s in range(n_steps):
-        a = np.exp(-dt[..., s] / tau)
-        g = tau * (1.0 - a) / dt[..., s]
+        a = np.exp(-dt[..., s] / tau[..., s])
+        g = tau[..., s] * (1.0 - a) / dt[..., s]
         M = a * M + g * m_tot[..., s]
         F = a * F + g * m_fuel[..., s]
         L[..., s + 1] = (M - F) / F
-    # Transport delay to the sensor (absolute times, linear interpolation).
+    # Transport delay to the sensor (flow times, linear interpolation).
+    v = np.concatenate([np.zeros(batch + (1,)), np.cumsum(dt * r, axis=-1)], axis=-1)
     u = np.empty_like(L)
     for idx in np.ndindex(*batch):
-        u[idx] = np.interp(t[idx] - sensor_delay_s, t[idx], L[idx])
+        u[idx] = np.interp(v[idx] - sensor_delay_s, v[idx], L[idx])
     # Sensor: first-order lag, exact for an input linear within each step.
     T = sensor_time_constant_s
     y = np.empty_like(L)

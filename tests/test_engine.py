@@ -47,7 +47,8 @@ def _numpy(params, inputs):
         firing_order=FO, crank_step_deg=GRID.crank_step_deg, runner_delay_deg=np.asarray(params.runner_delay_deg),
         pulse=tuple(float(v) for v in params.pulse), junction_time_constant_s=float(params.junction_time_constant_s),
         sensor_time_constant_s=float(params.sensor_time_constant_s), sensor_delay_s=float(params.sensor_delay_s),
-        sample_phase_deg=float(params.sample_phase_deg), warmup_cycles=GRID.warmup_cycles)
+        sample_phase_deg=float(params.sample_phase_deg), warmup_cycles=GRID.warmup_cycles,
+        flow_reference_mg_per_s=float(params.flow_reference_mg_per_s), flow_exponent=float(params.flow_exponent))
     return y[0], L[0]
 
 
@@ -102,7 +103,9 @@ def test_junction_conserves_fuel_and_air():
     inputs = type(_random_inputs(params))(air, fuel, jnp.full(N_CYCLES, 1600.0, jnp.float64))
     steps = _sim(params, inputs, key=KEY, grid=GRID, record_steps=True).steps
     dt = float(steps.dt_s[-1])
-    tau = float(params.junction_time_constant_s)
+    # the residence time at this flow: volume / flow, tau_ref * Q_ref / Q (Q: exhaust mass * n / 120)
+    flow = float(jnp.sum(air[0] + fuel[0])) * 1600.0 / 120.0
+    tau = float(params.junction_time_constant_s) * float(params.flow_reference_mg_per_s) / flow
     # what enters the junction per cycle is what the cylinders exhausted
     np.testing.assert_allclose(steps.inflow_mg[-1].sum(), float(jnp.sum(air[0] + fuel[0])), rtol=1e-12)
     np.testing.assert_allclose(steps.inflow_fuel_mg[-1].sum(), float(jnp.sum(fuel[0])), rtol=1e-12)
@@ -146,7 +149,8 @@ def test_sensor_step_response_is_the_delayed_first_order_lag():
     params = _params("reference.blowdown_fraction=0", "reference.runner_delay_deg=[0,0,0,0]",
                      "reference.junction_time_constant_s=1e-5", "reference.charge_scatter_std=0",
                      "engine.K=[0,0,0,0]", f"reference.sensor_time_constant_s={T}",
-                     f"reference.sensor_delay_s={D}", "sensor.noise_std=0")
+                     f"reference.sensor_delay_s={D}", "sensor.noise_std=0",
+                     "reference.flow_exponent=0")  # a delay constant in seconds across the step
     fuel = np.full((N_CYCLES, 4), 24.0)
     fuel[2:] *= 1.1  # the step: from event 8 on
     inputs = make_cycle_inputs(params, jnp.full((N_CYCLES, 4), 220.0), jnp.asarray(fuel),
@@ -178,7 +182,10 @@ def test_sensor_offset_drift_and_noise():
 
 @pytest.fixture(scope="module")
 def tap_fits():
-    fit = lambda *o, **kw: effective_taps_from_config(load_config(["plant=engine", *o]), n_cycles=150, **kw)
+    # the taps' structure at one flow: the flow law off (under it, durations drawn anew every
+    # cycle make the junction and the delay change from cycle to cycle, tested below)
+    fit = lambda *o, **kw: effective_taps_from_config(load_config(["plant=engine", "reference.flow_exponent=0", *o]),
+                                                      n_cycles=150, **kw)
     return {"default": fit(),
             "symmetric": fit("engine.K=[0,0,0,0]", per_phase=True),
             "asymmetric": fit("engine.K=[0,0,0,0]", "reference.runner_delay_deg=[50,20,20,50]", per_phase=True)}

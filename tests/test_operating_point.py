@@ -209,3 +209,90 @@ def test_q_step_fires_on_input_steps_not_on_speed(steps):
     off = estimate_log(log, params, ocfg._replace(q_step=0.0), warn=False)
     same = np.allclose(off.afr_est, est.afr_est, rtol=0, atol=1e-12)
     assert same != steps
+
+
+# --- the reference engine's flow law -------------------------------------------------
+
+def _engine(*overrides):
+    from afrjax.workflows.models import engine_grid_from_config, engine_params_from_config
+
+    cfg = load_config(["plant=engine", "engine.K=[0,0,0,0]", "reference.charge_scatter_std=0",
+                       "sensor.noise_std=0", *overrides])
+    return cfg, engine_params_from_config(cfg, jnp.float64), engine_grid_from_config(cfg)
+
+
+def _run(params, grid, air, fuel, speed, record_steps=False):
+    import dataclasses
+
+    from afrjax.plant.engine import CycleInputs, history_cycles_needed, simulate_engine
+
+    n = air.shape[0]
+    speed = np.full(n, float(speed))
+    grid = dataclasses.replace(grid, history_cycles=history_cycles_needed(params, air + fuel, speed))
+    inputs = CycleInputs(jnp.asarray(air), jnp.asarray(fuel), jnp.asarray(speed))
+    return simulate_engine(params, inputs, key=jax.random.PRNGKey(0), grid=grid, record_steps=record_steps)
+
+
+def _step_inputs(n=12, at=4):
+    """An A/F step at constant exhaust mass (air + fuel = 376 mg per cylinder): the flow
+    does not move, the composition does."""
+    air, fuel = np.full((n, 4), 352.0), np.full((n, 4), 24.0)
+    air[at:], fuel[at:] = 350.0, 26.0
+    return air, fuel
+
+
+@pytest.mark.parametrize("speed", [1600.0, 3200.0])
+def test_sensor_delay_is_pipe_volume_over_flow(speed):
+    """The step reaches the sensor after D = D_ref * Q_ref / Q, Q = 4 * 376 mg * n / 120:
+    doubling the speed at the same mass per cycle halves the delay in seconds."""
+    T, D_ref = 0.04, 0.0301
+    cfg, params, grid = _engine("reference.blowdown_fraction=0", "reference.runner_delay_deg=[0,0,0,0]",
+                                "reference.junction_time_constant_s=1e-5", f"reference.sensor_time_constant_s={T}",
+                                f"reference.sensor_delay_s={D_ref}")
+    air, fuel = _step_inputs()
+    trace = _run(params, grid, air, fuel, speed)
+    q_ref = float(params.flow_reference_mg_per_s)
+    D = D_ref * q_ref / (4 * 376.0 * speed / 120.0)
+    if speed == 3200.0:
+        D_1600 = D_ref * q_ref / (4 * 376.0 * 1600.0 / 120.0)
+        assert abs(D - D_1600 / 2) < 1e-15
+    L0, L1 = 352.0 / 24.0, 350.0 / 26.0
+    dt = 1.0 / (6.0 * speed)
+    t = np.asarray(trace.time_s) - float(trace.time_s[16]) - D - 0.5 * dt
+    expected = L0 + (L1 - L0) * np.where(t > 0, 1.0 - np.exp(-np.maximum(t, 0.0) / T), 0.0)
+    np.testing.assert_allclose(trace.afr_sensor, expected, rtol=0, atol=1e-3 * abs(L1 - L0))
+
+
+@pytest.mark.parametrize("speed, air", [(1600.0, 352.0), (3200.0, 352.0), (1600.0, 300.0)])
+def test_junction_residence_time_is_volume_over_flow(speed, air):
+    """In periodic steady state the junction holds tau * (inflow per second): its mean mass
+    over a cycle divided by the exhaust mass flow is tau_ref * Q_ref / Q."""
+    cfg, params, grid = _engine()
+    air_c, fuel_c = np.full((6, 4), air), np.full((6, 4), 24.0)
+    steps = _run(params, grid, air_c, fuel_c, speed, record_steps=True).steps
+    flow = 4 * (air + 24.0) * speed / 120.0
+    tau = float(params.junction_time_constant_s) * float(params.flow_reference_mg_per_s) / flow
+    m = np.asarray(steps.mass_mg[-1])
+    # the contents leave at m / tau: over a cycle that is what entered
+    np.testing.assert_allclose(np.mean(m) / flow, tau, rtol=2e-3)
+
+
+def test_the_paper_point_is_the_calibration():
+    """At 1600 rpm, every cylinder at 220 deg and the default fuel the flow ratio is 1, the
+    residence time 23 ms and the delay 2 events (37.5 ms): the engine equals the one with
+    the flow law off (constant seconds) there, to rounding."""
+    from afrjax.plant.engine import flow_ratio
+    from afrjax.workflows.models import engine_params_from_config, fuel_mg_from_config
+
+    cfg = load_config(["plant=engine"])
+    params = engine_params_from_config(cfg, jnp.float64)
+    air = np_stoich_fuel_mg(220.0, 1600.0) * 14.7 * (1 + np.asarray(cfg.engine.K))
+    fuel = np.full(4, fuel_mg_from_config(cfg))
+    assert abs(float(flow_ratio(params, air + fuel, 1600.0)) - 1.0) < 1e-6
+    assert float(params.junction_time_constant_s) == 0.023
+    np.testing.assert_allclose(float(params.sensor_delay_s), 2 * 120.0 / (1600.0 * 4), rtol=1e-12)
+    _, on, grid = _engine("engine.K=[0.02,-0.03,0.04,-0.01]")
+    _, off, _ = _engine("engine.K=[0.02,-0.03,0.04,-0.01]", "reference.flow_exponent=0")
+    a = _run(on, grid, np.tile(air, (6, 1)), np.tile(fuel, (6, 1)), 1600.0)
+    b = _run(off, grid, np.tile(air, (6, 1)), np.tile(fuel, (6, 1)), 1600.0)
+    np.testing.assert_allclose(a.afr_sensor, b.afr_sensor, rtol=1e-6)

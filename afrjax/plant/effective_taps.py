@@ -21,7 +21,7 @@ import numpy as np
 from .airflow import event_period_s
 from .sensor import delay_weights, sensor_kernel
 from .engine import simulate_plant
-from .engine_model import EngineGrid, EngineParams, history_cycles_for
+from .engine_model import EngineGrid, EngineParams, cycle_air_fuel, flow_ratio, history_cycles_needed
 
 
 class TapFit(NamedTuple):
@@ -90,7 +90,9 @@ def effective_taps(params: EngineParams, grid: EngineGrid, *, ivo_range_deg, fue
     on ``n_cycles`` cycles whose per-cylinder durations are drawn uniformly, every cycle,
     from ``ivo_range_deg = (low, high)`` (fuel ``fuel_mg``), and fits
     :func:`fit_event_taps` with the sensor settings the event model would use: the
-    engine's sensor time constant, ``delay_events = sensor_delay_s / Ts``.
+    engine's sensor time constant and its mean transport delay over the run in events
+    (``sensor_delay_s / r / Ts``, the flow ratio ``r`` of each cycle's nominal charge,
+    :func:`~afrjax.plant.engine_model.flow_ratio`).
 
     **Arguments:** ``params``, ``grid``: the engine (the grid's delay history is recomputed
     for ``speed_rpm``); ``key``: PRNG key of the durations and the scatter (default key 0).
@@ -101,7 +103,6 @@ def effective_taps(params: EngineParams, grid: EngineGrid, *, ivo_range_deg, fue
     speed = float(speed_rpm)
     zero = jnp.zeros_like(params.noise_std)
     params = params._replace(noise_std=zero, offset_afr=zero, drift_afr_per_s=zero)
-    grid = dataclasses.replace(grid, history_cycles=history_cycles_for(float(params.sensor_delay_s), speed))
     key = key if key is not None else jax.random.PRNGKey(0)
     key_ivo, key_sim = jax.random.split(key)
     n_cyl = grid.n_cyl
@@ -109,9 +110,14 @@ def effective_taps(params: EngineParams, grid: EngineGrid, *, ivo_range_deg, fue
     low, high = ivo_range_deg
     ivo = jax.random.uniform(key_ivo, (n_cycles, n_cyl), dtype, low, high)
     fuel = jnp.full((n_cycles, n_cyl), fuel_mg, dtype)
-    trace = simulate_plant(params, ivo, fuel, jnp.full((n_cycles,), speed, dtype), key_sim, grid=grid)
+    speeds = jnp.full((n_cycles,), speed, dtype)
+    nominal = cycle_air_fuel(params, ivo, fuel, speeds, jnp.zeros_like(ivo), firing_order=grid.firing_order)
+    total = np.asarray(nominal.air_mg + nominal.fuel_mg)
+    grid = dataclasses.replace(grid, history_cycles=history_cycles_needed(params, total, np.asarray(speeds)))
+    trace = simulate_plant(params, ivo, fuel, speeds, key_sim, grid=grid)
     Ts = float(event_period_s(speed, n_cyl))
+    delay_s = float(np.mean(float(params.sensor_delay_s) / np.asarray(flow_ratio(params, total, speed))))
     return fit_event_taps(np.asarray(trace.afr_cylinder), np.asarray(trace.afr_sensor_clean),
                           time_constant_s=float(params.sensor_time_constant_s), period_s=Ts,
-                          delay_events=float(params.sensor_delay_s) / Ts, n_taps=n_taps,
+                          delay_events=delay_s / Ts, n_taps=n_taps,
                           per_phase=per_phase, n_cyl=n_cyl)

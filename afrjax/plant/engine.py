@@ -19,14 +19,14 @@ import numpy as np
 from ..errors import AfrjaxError
 from .engine_model import (CycleInputs, EngineCyclePlant, EngineGrid, EngineParams, EngineState,
                            EngineTrace, StepTrace, WindowOutput, cycle_air_fuel, engine_init,
-                           engine_step, history_cycles_for, make_cycle_inputs, pulse_tables,
-                           sensor_reading, simulate_engine, window_rows)
+                           engine_step, flow_ratio, history_cycles_for, history_cycles_needed,
+                           make_cycle_inputs, pulse_tables, sensor_reading, simulate_engine, window_rows)
 from .firing_order import FiringOrder
 
 __all__ = [
     "CycleInputs", "EngineCyclePlant", "EngineGrid", "EngineParams", "EngineState", "EngineTrace",
     "StepTrace", "WindowOutput", "cycle_air_fuel", "engine_init",
-    "engine_step", "history_cycles_for", "make_cycle_inputs", "pulse_tables",
+    "engine_step", "flow_ratio", "history_cycles_for", "history_cycles_needed", "make_cycle_inputs", "pulse_tables",
     "scenario_cycles", "sensor_reading", "simulate_engine",
     "simulate_engine_plant", "simulate_plant", "window_rows",
 ]
@@ -105,13 +105,17 @@ def simulate_engine_plant(params: EngineParams, grid: EngineGrid, scenario,
     n = len(np.asarray(scenario.cylinder))
     if not np.all(np.isfinite(speed)) or np.any(speed <= 0):
         raise AfrjaxError("the reference engine needs finite, positive speeds")
-    delay = float(params.sensor_delay_s)
+    dtype = jnp.result_type(float)
+    # the flow-scaled delay (:func:`~afrjax.plant.engine_model.flow_ratio`) of the nominal charges
+    nominal = cycle_air_fuel(params, jnp.asarray(ivo, dtype), jnp.asarray(fuel, dtype), jnp.asarray(speed, dtype),
+                             jnp.zeros(ivo.shape, dtype), firing_order=fo)
+    total = np.asarray(nominal.air_mg + nominal.fuel_mg)
+    delay = float(params.sensor_delay_s) / float(flow_ratio(params, total[0], float(speed[0])))
     log_s = float(np.sum(120.0 / speed))
     if delay >= log_s:
         raise AfrjaxError(f"bad config: the sensor delay ({delay:.4g} s) must be shorter than the log ({log_s:.4g} s)")
     grid = dataclasses.replace(grid, firing_order=fo,
-                               history_cycles=history_cycles_for(delay, float(speed.max())))
-    dtype = jnp.result_type(float)
+                               history_cycles=history_cycles_needed(params, total, speed))
     trace = simulate_plant(params, jnp.asarray(ivo, dtype), jnp.asarray(fuel, dtype),
                            jnp.asarray(speed, dtype), key, grid=grid)
     return (np.asarray(trace.afr_cylinder, dtype=float)[:n], np.asarray(trace.afr_sensor, dtype=float)[:n])

@@ -13,8 +13,17 @@ of ``crank_step_deg`` (:func:`simulate_engine`):
    it integrates the total mass ``M`` and the fuel-derived mass ``F`` exactly over each
    step (inflow constant within a step), and its outflow has the fuel fraction ``F / M``,
    i.e. the A/F ``(M - F) / F`` -- mixing in fuel fraction, not in A/F;
-3. the gas reaches the sensor after a transport delay ``sensor_delay_s`` (in seconds, also
-   across speed changes: linear interpolation on the step grid's times);
+3. the gas reaches the sensor after a transport delay (linear interpolation on the step
+   grid, also across speed and load changes);
+
+Both are volumes passed by the exhaust flow (:func:`flow_ratio`): with the cycle's exhaust
+volume flow ``Q`` (its exhaust mass per cycle times cycles per second, at constant
+density) relative to the reference flow ``Q_ref`` (``flow_reference_mg_per_s``), raised
+to ``flow_exponent`` (1: volume / flow; 0: constant in seconds), ``r = (Q / Q_ref)^e``,
+the junction's residence time is ``junction_time_constant_s / r`` and the transport delay
+is the time in which ``sensor_delay_s`` seconds' worth of reference flow passes:
+``int_{t-D}^{t} r dt = sensor_delay_s`` (plug flow; ``D = sensor_delay_s / r`` at a steady
+point). ``r`` is held over each cycle window;
 4. the sensor is a continuous first-order lag on the A/F, integrated exactly over each step
    for an input linear within the step;
 5. it is sampled once per exhaust event, ``sample_phase_deg`` after each exhaust BDC; noise,
@@ -66,12 +75,17 @@ class EngineParams(NamedTuple):
     - ``runner_delay_deg``: shape (n_cyl,), runner transport delay to the junction
       [deg CA], cylinder order.
     - ``pulse``: :class:`~afrjax.plant.pulses.PulseShape`.
-    - ``junction_time_constant_s``: residence time of the stirred junction volume [s].
+    - ``junction_time_constant_s``: residence time of the stirred junction volume at the
+      reference flow [s].
     - ``sensor_time_constant_s``: the sensor's first-order lag [s].
-    - ``sensor_delay_s``: transport delay from the junction to the sensor [s].
+    - ``sensor_delay_s``: transport delay from the junction to the sensor at the reference
+      flow [s].
     - ``sample_phase_deg``: sample instant after each exhaust BDC [deg CA].
     - ``noise_std``: white noise on the reading [A/F]; ``offset_afr``: constant offset
       [A/F]; ``drift_afr_per_s``: linear drift from the first sample [A/F per s].
+    - ``flow_reference_mg_per_s``: the exhaust mass flow at which the junction time
+      constant and the sensor delay hold [mg/s]; ``flow_exponent``: the law's exponent
+      (1: residence time and delay = volume / volume flow; 0: constant in seconds).
     """
 
     K: jax.Array
@@ -88,6 +102,21 @@ class EngineParams(NamedTuple):
     noise_std: jax.Array
     offset_afr: jax.Array
     drift_afr_per_s: jax.Array
+    flow_reference_mg_per_s: jax.Array
+    flow_exponent: jax.Array
+
+
+def flow_ratio(params: EngineParams, total_mg, speed_rpm):
+    """``r = (Q / Q_ref)^flow_exponent`` of cycles: ``Q`` = the cycle's exhaust mass (all
+    phases) times its cycles per second ``speed / 120`` [mg/s].
+
+    **Arguments:** ``total_mg``: shape (..., n_cyl), exhaust mass (air + fuel) per phase
+    [mg]; ``speed_rpm``: shape (...). **Returns:** shape (...). The junction's residence
+    time is ``junction_time_constant_s / r``; the delay's plug flow passes ``r`` seconds of
+    reference flow per second.
+    """
+    q = jnp.sum(jnp.asarray(total_mg), axis=-1) * jnp.asarray(speed_rpm) / 120.0
+    return (q / params.flow_reference_mg_per_s) ** params.flow_exponent
 
 
 @dataclass(frozen=True)
@@ -124,8 +153,22 @@ class EngineGrid:
 
 
 def history_cycles_for(sensor_delay_s: float, max_speed_rpm: float) -> int:
-    """Cycles of junction history the sensor delay needs at the highest speed."""
+    """Cycles of junction history a delay of ``sensor_delay_s`` (real seconds) needs at the
+    highest speed."""
     return int(math.ceil(float(sensor_delay_s) * float(max_speed_rpm) / 120.0 + 1e-9)) + 1
+
+
+def history_cycles_needed(params: EngineParams, total_mg, speed_rpm, margin: float = 0.05) -> int:
+    """Cycles of junction history the flow-scaled delay needs over these cycles (eager):
+    the largest ``sensor_delay_s / r`` in cycles (:func:`flow_ratio`), ``margin`` more for
+    the charge scatter, plus one.
+
+    **Arguments:** ``total_mg``: shape (n_cycles, n_cyl) [mg]; ``speed_rpm``: shape (n_cycles,).
+    """
+    r = np.asarray(flow_ratio(params, total_mg, speed_rpm), dtype=float)
+    per_cycle = np.asarray(speed_rpm, dtype=float) / 120.0 / r
+    cycles = float(params.sensor_delay_s) * float(np.max(per_cycle)) * (1.0 + margin)
+    return int(math.ceil(cycles + 1e-9)) + 1
 
 
 class CycleInputs(NamedTuple):
@@ -264,8 +307,9 @@ class EngineState(NamedTuple):
     contents [mg]; ``afr_sensor_clean``: the sensor's lag output at the window start (the
     next window's first sample) [A/F]; ``afr_at_sensor``: the delayed junction A/F at the
     window start [A/F]; ``history_afr``: shape (history_cycles * steps_per_cycle,), the
-    junction A/F at the step boundaries of the last windows, oldest first; ``history_dt_s``:
-    shape (history_cycles,), those windows' step durations [s].
+    junction A/F at the step boundaries of the last windows, oldest first;
+    ``history_flow_dt_s``: shape (history_cycles,), those windows' step durations times
+    their flow ratio (:func:`flow_ratio`): the reference flow's seconds per step [s].
     """
 
     mass_mg: jax.Array
@@ -273,7 +317,7 @@ class EngineState(NamedTuple):
     afr_sensor_clean: jax.Array
     afr_at_sensor: jax.Array
     history_afr: jax.Array
-    history_dt_s: jax.Array
+    history_flow_dt_s: jax.Array
 
 
 class WindowOutput(NamedTuple):
@@ -304,14 +348,15 @@ def engine_init(params: EngineParams, table, total_mg, fuel_mg, speed_rpm, *,
     **Returns:** :class:`EngineState`, the state at the start of the first logged window.
     """
     H, N = grid.history_cycles, grid.steps_per_cycle
-    tau = params.junction_time_constant_s
+    r0 = flow_ratio(params, total_mg, speed_rpm)
+    tau = params.junction_time_constant_s / r0
     cycle_s = 120.0 / speed_rpm
     M0 = tau * jnp.sum(total_mg) / cycle_s
     F0 = tau * jnp.sum(fuel_mg) / cycle_s
     L0 = (M0 - F0) / F0
     dtype = jnp.result_type(total_mg)
     dt0 = grid.crank_step_deg / (6.0 * speed_rpm)
-    state = EngineState(M0, F0, L0, L0, jnp.full((H * N,), L0, dtype), jnp.full((H,), dt0, dtype))
+    state = EngineState(M0, F0, L0, L0, jnp.full((H * N,), L0, dtype), jnp.full((H,), dt0 * r0, dtype))
     n_off = len(_OFFSETS)
     tot_w, fuel_w = jnp.tile(total_mg, n_off), jnp.tile(fuel_mg, n_off)
     warm = lambda _, st: engine_step(params, table, st, tot_w, fuel_w, dt0, grid=grid)[0]
@@ -323,7 +368,8 @@ def engine_step(params: EngineParams, table, state: EngineState, total_mg, fuel_
     """One 720 deg CA cycle window of the engine: junction, delay, sensor, samples.
 
     The window of cycle ``c`` starts at the first sample instant of the cycle; the pulses
-    of cycles ``c-1, c, c+1`` reach into it, so it needs their inputs.
+    of cycles ``c-1, c, c+1`` reach into it, so it needs their inputs. The junction's
+    residence time and the delay's flow follow cycle ``c``'s :func:`flow_ratio`.
 
     **Arguments:**
     - ``table``: :func:`pulse_tables` of ``params`` and ``grid``.
@@ -338,13 +384,15 @@ def engine_step(params: EngineParams, table, state: EngineState, total_mg, fuel_
     n_cyl, S, N = grid.n_cyl, grid.steps_per_event, grid.steps_per_cycle
     H = grid.history_cycles
     dtype = table.dtype
-    tau = params.junction_time_constant_s
+    dt = dt_s
+    r = flow_ratio(params, total_mg[n_cyl:2 * n_cyl], grid.crank_step_deg / (6.0 * dt))
+    tau = params.junction_time_constant_s / r
     T = params.sensor_time_constant_s
-    D = params.sensor_delay_s
+    D = params.sensor_delay_s  # in the reference flow's seconds
     steps_n = jnp.arange(1, N + 1, dtype=dtype)
     k_seg = jnp.arange(S - 1, -1, -1, dtype=dtype)  # powers S - i, i = 1..S
-    M, F, y, u_prev, hist, dt_hist = state
-    dt = dt_s
+    M, F, y, u_prev, hist, du_hist = state
+    du = dt * r  # the reference flow's seconds per step
     # 1. inflow per step, 2. the junction, exactly over each step.
     inflow = table @ jnp.stack([total_mg, fuel_mg], axis=1)  # (N, 2)
     a = jnp.exp(-dt / tau)
@@ -356,13 +404,14 @@ def engine_step(params: EngineParams, table, state: EngineState, total_mg, fuel_
 
     mf_end, mf = jax.lax.scan(step, jnp.stack([M, F]), inflow, unroll=grid.unroll)
     L = (mf[:, 0] - mf[:, 1]) / mf[:, 1]
-    # 3. transport delay: read the junction history at t - D (window-relative times).
+    # 3. transport delay (plug flow): read the junction history where D seconds of the
+    # reference flow have passed since (window-relative flow times, linear in each window).
     hist_all = jnp.concatenate([hist, L])  # (H + 1) N boundaries, oldest first
-    dts = jnp.concatenate([dt_hist, dt[None]])  # (H + 1,), oldest first
-    starts = N * dt - jnp.flip(jnp.cumsum(jnp.flip(N * dts)))  # window starts; current at 0
-    target = steps_n * dt - D
+    dus = jnp.concatenate([du_hist, jnp.reshape(du, (1,))])  # (H + 1,), oldest first
+    starts = N * du - jnp.flip(jnp.cumsum(jnp.flip(N * dus)))  # window starts; current at 0
+    target = steps_n * du - D
     w = jnp.clip(jnp.sum(starts[None, :] < target[:, None], axis=1) - 1, 0, H)
-    idx = w * N - 1 + (target - starts[w]) / dts[w]
+    idx = w * N - 1 + (target - starts[w]) / dus[w]
     idx = jnp.clip(idx, 0.0, (H + 1) * N - 1.0)
     i0 = jnp.clip(jnp.floor(idx).astype(jnp.int32), 0, (H + 1) * N - 2)
     frac = idx - i0
@@ -378,7 +427,7 @@ def engine_step(params: EngineParams, table, state: EngineState, total_mg, fuel_
     # 5. samples at the boundaries q S of the window.
     L_at = jnp.concatenate([hist[-1:], L[S - 1: N - 1: S]])
     steps = (inflow[:, 0], inflow[:, 1], mf[:, 0], mf[:, 1], L, u) if record_steps else None
-    new_state = EngineState(mf_end[0], mf_end[1], ys[-1], u[-1], hist_all[N:], dts[1:])
+    new_state = EngineState(mf_end[0], mf_end[1], ys[-1], u[-1], hist_all[N:], dus[1:])
     return new_state, WindowOutput(jnp.stack(ys[:-1]), L_at, steps)
 
 

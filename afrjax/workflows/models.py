@@ -30,7 +30,7 @@ from ..observer.known_inputs import KnownInputObserver
 from ..plant.airflow import air_charge_mg, event_period_s
 from ..plant.effective_taps import TapFit, effective_taps
 from ..plant.engine import simulate_engine_plant
-from ..plant.engine_model import EngineCyclePlant, EngineGrid, EngineParams, history_cycles_for
+from ..plant.engine_model import EngineCyclePlant, EngineGrid, EngineParams, flow_ratio, history_cycles_for
 from ..plant.event_model import make_params
 from ..plant.event_step import EventCyclePlant, EventPlant
 from ..plant.pulses import PulseShape
@@ -55,11 +55,29 @@ def fuel_mg_from_config(cfg: DictConfig) -> float:
 
 
 def sensor_delay_s_from_config(cfg: DictConfig) -> float:
-    """The sensor's transport delay [s]: ``reference.sensor_delay_s`` or ``delay_events * Ts``."""
+    """The sensor's transport delay at the reference flow [s]: ``reference.sensor_delay_s``
+    or ``delay_events * Ts`` at ``reference.flow_reference_speed_rpm``."""
     r = cfg.reference
     if r.sensor_delay_s is not None:
         return float(r.sensor_delay_s)
-    return float(cfg.sensor.delay_events * event_period_s(cfg.engine.speed_rpm, cfg.engine.n_cyl))
+    return float(cfg.sensor.delay_events * event_period_s(r.flow_reference_speed_rpm, cfg.engine.n_cyl))
+
+
+def flow_reference_mg_per_s_from_config(cfg: DictConfig) -> float:
+    """The engine's exhaust mass flow at the reference point [mg/s]: every cylinder at
+    ``reference.flow_reference_ivo_deg`` and ``flow_reference_speed_rpm`` (its ``K_i``),
+    the fuel stoichiometric for the nominal air (K = 0) times ``1 + injector_deviation_i``."""
+    e, r = cfg.engine, cfg.reference
+    coeffs = np.asarray(e.airflow_coeffs, float)
+    args = (float(r.flow_reference_ivo_deg),)
+    nominal = float(air_charge_mg(*args, 0.0, coeffs, r.flow_reference_speed_rpm, e.airflow_speed_rpm, e.n_cyl))
+    air = np.asarray(air_charge_mg(*args, np.asarray(e.K, float), coeffs, r.flow_reference_speed_rpm,
+                                   e.airflow_speed_rpm, e.n_cyl))
+    fuel = nominal / float(e.stoich_afr) * (1.0 + np.asarray(e.injector_deviation, float))
+    if not nominal > 0:
+        raise AfrjaxError(f"bad config: reference.flow_reference_ivo_deg={r.flow_reference_ivo_deg:g} gives no "
+                          f"air through the air-flow cubic ({nominal:.4g} mg)")
+    return float(np.sum(air + fuel) * r.flow_reference_speed_rpm / 120.0)
 
 
 def engine_params_from_config(cfg: DictConfig, dtype=None) -> EngineParams:
@@ -76,18 +94,28 @@ def engine_params_from_config(cfg: DictConfig, dtype=None) -> EngineParams:
         pulse=pulse, junction_time_constant_s=f(r.junction_time_constant_s),
         sensor_time_constant_s=f(T), sensor_delay_s=f(sensor_delay_s_from_config(cfg)),
         sample_phase_deg=f(r.sample_phase_deg), noise_std=f(s.noise_std),
-        offset_afr=f(r.sensor_offset_afr), drift_afr_per_s=f(r.sensor_drift_afr_per_s))
+        offset_afr=f(r.sensor_offset_afr), drift_afr_per_s=f(r.sensor_drift_afr_per_s),
+        flow_reference_mg_per_s=f(flow_reference_mg_per_s_from_config(cfg)), flow_exponent=f(r.flow_exponent))
 
 
 def engine_grid_from_config(cfg: DictConfig, max_speed_rpm: float | None = None,
                 max_delay_s: float | None = None) -> EngineGrid:
     """The static :class:`~afrjax.plant.engine_model.EngineGrid` of ``cfg``.
 
-    The delay history covers ``max_delay_s`` (default the config's delay) at
-    ``max_speed_rpm`` (default ``engine.speed_rpm``); pass the batch's maxima when vmapping.
+    The delay history covers ``max_delay_s`` (default the config's delay at the reference
+    flow) at ``max_speed_rpm`` (default ``engine.speed_rpm``), scaled to the flow of the
+    operating point (base duration, fuel :func:`fuel_mg_from_config`) with a 25 % margin for
+    the scenarios' spread around it; pass the batch's maxima when vmapping.
+    (:func:`~afrjax.plant.engine.simulate_engine_plant` resizes it to its inputs.)
     """
     speed = max_speed_rpm if max_speed_rpm is not None else cfg.engine.speed_rpm
     delay = max_delay_s if max_delay_s is not None else sensor_delay_s_from_config(cfg)
+    e = cfg.engine
+    params = engine_params_from_config(cfg)
+    air = air_charge_mg(float(e.ivo_base_deg), np.asarray(e.K, float), np.asarray(e.airflow_coeffs, float),
+                        float(speed), e.airflow_speed_rpm, e.n_cyl)
+    total = np.asarray(air) + fuel_mg_from_config(cfg) * (1.0 + np.asarray(e.injector_deviation, float))
+    delay = 1.25 * delay / float(flow_ratio(params, total, float(speed)))
     return EngineGrid(firing_order=tuple(int(c) for c in cfg.engine.firing_order),
                       crank_step_deg=float(cfg.reference.crank_step_deg),
                       history_cycles=history_cycles_for(delay, speed),

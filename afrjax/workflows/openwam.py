@@ -16,7 +16,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ..config import load_config, to_container
+from ..config import identification_range_deg, load_config, to_container
 from ..data.bench import airflow_overrides, read_bench
 from ..observer import estimate_log, estimation_errors, trivial_estimation_errors
 from ..observer.estimate import constant_segments, steady_state_mask
@@ -82,7 +82,7 @@ def openwam_validation(cfg, data_dir, *, clean: bool = False, added_noise_std: f
     steps = load_log(data_dir / f"ivct_steps{suffix}.csv", cfg)
     steps = _with_noise(steps, added_noise_std, k_steps)
     blind = replace(steps, afr_cylinder=None)
-    lo, hi = cfg.scenarios.identification.ivo_min_deg, cfg.scenarios.identification.ivo_max_deg
+    lo, hi = identification_range_deg(cfg)
     in_range = (bench.durations_deg >= lo - 5) & (bench.durations_deg <= hi + 5)
     bench_K = bench.K_cyl[in_range].mean(axis=0) if bench.K_cyl is not None else None
     out = {"bench": {"coeffs": fit.coeffs.tolist(), "max_rel_error": fit.max_rel_error,

@@ -34,7 +34,8 @@ from ..plant.event_model import EventInputs, EventModelParams, make_params, simu
 from ..data.eventlog import EventLog, format_firing_order
 from ..config import (identification_range_deg, ivct_steps_deg, sensor_step_ivo_deg,
                       speed_ramp_step_cycles, speed_sweep_ivo_deg)
-from .models import fuel_mg_from_config, sensor_delay_s_from_config, simulate_engine_plant_from_config
+from .models import (flow_reference_mg_per_s_from_config, fuel_mg_from_config, sensor_delay_s_from_config,
+                     simulate_engine_plant_from_config)
 
 
 class Scenario(NamedTuple):
@@ -177,6 +178,9 @@ def simulate_log(cfg: DictConfig) -> EventLog:
                                                  else cfg.sensor.time_constant_s)),
             "sensor_delay_s": repr(float(sensor_delay_s_from_config(cfg))),
             "junction_time_constant_s": repr(float(r.junction_time_constant_s)),
+            # the two above hold at the reference flow; elsewhere they scale as (Q_ref / Q)^e
+            "flow_exponent": repr(float(r.flow_exponent)),
+            "flow_reference_mg_per_s": repr(float(flow_reference_mg_per_s_from_config(cfg))),
             "charge_scatter_std": repr(float(r.charge_scatter_std)),
             "noise_std": repr(float(cfg.sensor.noise_std)),
         })
