@@ -427,8 +427,9 @@ class ControlConfig:
     actuator: str = _f("fuel", choices=("fuel", "valve"))
     #: target A/F of every cylinder; null: engine.stoich_afr
     target_afr: Optional[float] = _f(None, gt=0, null=True)
-    #: base intake-valve open durations, cylinder order [deg CA]
-    ivo_duration_deg: list[float] = _f([220.0, 220.0, 220.0, 220.0], length="engine.n_cyl")
+    #: base intake-valve open durations, cylinder order [deg CA]; null: engine.ivo_base_deg
+    #: for every cylinder
+    ivo_duration_deg: Optional[list[float]] = _f(None, length="engine.n_cyl", null=True)
     #: base fuel per injection [mg]; null: the fuel that makes each base duration's nominal
     #: air (K = 0) the target A/F
     fuel_mg: Optional[float] = _f(None, gt=0, null=True)
@@ -668,6 +669,13 @@ def speed_sweep_ivo_deg(cfg) -> list[float]:
     return [base + float(v) for v in s.ivo_offsets_deg]
 
 
+def control_ivo_deg(cfg) -> list[float]:
+    """``control.ivo_duration_deg``, cylinder order [deg CA] (null: ``engine.ivo_base_deg``
+    for every cylinder)."""
+    d = cfg.control.ivo_duration_deg
+    return [float(v) for v in d] if d is not None else [float(cfg.engine.ivo_base_deg)] * int(cfg.engine.n_cyl)
+
+
 def speed_ramp_step_cycles(cfg) -> int:
     """Cycles per valve step of ``scenarios.speed_ramp`` (null: the ivct-steps')."""
     n = cfg.scenarios.speed_ramp.step_cycles
@@ -793,7 +801,7 @@ def _check_links(cfg) -> None:
     if ch.afr_cylinder and len(ch.afr_cylinder) != n:
         raise _err("channels.afr_cylinder", f"must name {n} channels or none, got {len(ch.afr_cylinder)}")
     # control and experiments
-    _within(cfg.control.ivo_duration_deg, lo, hi, "control.ivo_duration_deg")
+    _within(control_ivo_deg(cfg), lo, hi, "control.ivo_duration_deg")
     x = cfg.experiment
     _within(x.airflow_points_deg, lo, hi, "experiment.airflow_points_deg")
     if len(set(x.airflow_points_deg)) < 4:

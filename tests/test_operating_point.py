@@ -296,3 +296,14 @@ def test_the_paper_point_is_the_calibration():
     a = _run(on, grid, np.tile(air, (6, 1)), np.tile(fuel, (6, 1)), 1600.0)
     b = _run(off, grid, np.tile(air, (6, 1)), np.tile(fuel, (6, 1)), 1600.0)
     np.testing.assert_allclose(a.afr_sensor, b.afr_sensor, rtol=1e-6)
+
+
+def test_the_balancing_follows_the_base():
+    from afrjax.workflows.models import balance_problem_from_config
+
+    pb = balance_problem_from_config(load_config(["engine.ivo_base_deg=190", "control.n_cycles=20"]))
+    np.testing.assert_array_equal(np.asarray(pb.inputs.base_ivo_deg), 190.0)
+    np.testing.assert_allclose(np.asarray(pb.inputs.base_fuel_mg), np_stoich_fuel_mg(190.0, 1600.0), rtol=1e-9)
+    own = balance_problem_from_config(load_config(["engine.ivo_base_deg=190", "control.n_cycles=20",
+                                                   "control.ivo_duration_deg=[221,222,223,224]"]))
+    np.testing.assert_array_equal(np.asarray(own.inputs.base_ivo_deg), [221.0, 222.0, 223.0, 224.0])

@@ -23,7 +23,7 @@ from ..control.balance import fuel_limits, make_gains, valve_limits, valve_sides
 from ..control.diagnosis import DiagnosisSettings
 from ..control.problem import BalanceProblem, check_balance_observable
 from ..control.closed_loop import LoopInputs, LoopSettings
-from ..config import identification_range_deg
+from ..config import control_ivo_deg, identification_range_deg
 from ..errors import AfrjaxError
 from ..observer.estimate import ObserverSettings
 from ..observer.known_inputs import KnownInputObserver
@@ -171,7 +171,7 @@ def base_fuel_mg_from_config(cfg: DictConfig) -> np.ndarray:
     e, k = cfg.engine, cfg.control
     if k.fuel_mg is not None:
         return np.full(e.n_cyl, float(k.fuel_mg))
-    air = np.asarray(air_charge_mg(np.asarray(k.ivo_duration_deg, float), 0.0, np.asarray(e.airflow_coeffs, float),
+    air = np.asarray(air_charge_mg(np.asarray(control_ivo_deg(cfg), float), 0.0, np.asarray(e.airflow_coeffs, float),
                                    e.speed_rpm, e.airflow_speed_rpm, e.n_cyl))
     return air / target_afr_from_config(cfg)
 
@@ -219,7 +219,7 @@ def balance_problem_from_config(cfg: DictConfig, params=None, *, n_cycles: int |
         raise AfrjaxError(f"the parameters have {len(params.K)} cylinders, the engine {n_cyl}")
     dtype = jnp.result_type(float)
     f = lambda x: jnp.asarray(x, dtype)
-    base_ivo = np.asarray(k.ivo_duration_deg, float)
+    base_ivo = np.asarray(control_ivo_deg(cfg), float)
     sides = None
     if k.actuator == "valve":
         sides = valve_sides(base_ivo, e.airflow_coeffs, e.airflow_range_deg, k.peak_margin_deg)
