@@ -8,9 +8,11 @@ engine run, the engine's effective taps, the observer's
 :class:`~afrjax.control.problem.BalanceProblem` and the monitor's
 :class:`~afrjax.control.diagnosis.DiagnosisSettings`.
 
-Defaults: the engine's sensor lag is ``sensor.time_constant_s`` and its transport delay
-``sensor.delay_events * Ts`` at ``engine.speed_rpm``, so the event model with the config's
-sensor settings is the natural approximation of the engine at that speed.
+Defaults: the engine's sensor lag is ``sensor.time_constant_s`` and its transport delay at
+the reference flow ``sensor.delay_events * Ts`` at ``reference.flow_reference_speed_rpm``;
+the flow law (:func:`~afrjax.plant.engine_model.flow_ratio`) keeps it at
+``sensor.delay_events`` events at any speed at the reference duration, so the event model
+with the config's sensor settings is the natural approximation of the engine there.
 """
 from __future__ import annotations
 
