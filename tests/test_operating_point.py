@@ -88,6 +88,14 @@ def test_the_speed_moves_every_scenario_at_one_speed(name):
                                / np_stoich_fuel_mg(220.0, 1600.0), rtol=1e-8)
 
 
+@pytest.mark.parametrize("name", ["speed-sweep", "speed-ramp"])
+def test_the_speed_scenarios_keep_their_own_speeds(name):
+    a, b = scenario([], name), scenario(["engine.speed_rpm=3000"], name)
+    np.testing.assert_array_equal(b.speed_rpm, a.speed_rpm)
+    np.testing.assert_array_equal(b.ivo_duration_deg, a.ivo_duration_deg)
+    np.testing.assert_allclose(b.fuel_mg, a.fuel_mg, rtol=1e-9)  # constant volumetric efficiency
+
+
 def test_explicit_values_hold_whatever_the_base():
     over = ["engine.ivo_base_deg=190", "engine.fuel_mg=25.0"]
     ident = scenario(over + ["scenarios.identification.ivo_min_deg=200",
@@ -165,6 +173,20 @@ def test_speed_ramp_on_the_engine_plant(tmp_path):
         seg = cyc[10 * i: 10 * (i + 1)]
         assert np.all(np.abs(seg / seg.mean(axis=0) - 1) < 0.03)  # 0.5 % charge scatter
     assert np.all(np.abs(log.afr_sensor / np.mean(log.afr_cylinder) - 1) < 0.1)
+
+
+def test_identify_works_on_a_speed_ramp():
+    """K and c from a noise-free ramp with valve steps (the event model, the delay known)."""
+    from afrjax.workflows.identify import identify_log
+
+    cfg = load_config(["scenario=speed-ramp", "scenarios.speed_ramp.ramp_cycles=32",
+                       "scenarios.speed_ramp.step_cycles=8", "sensor.noise_std=0", "identify.generations=30",
+                       "identify.population_size=32", "identify.n_seeds=1", "identify.progress=false", "identify.polish_steps=15",
+                       "identify.rls=false"])
+    log = simulate_log(cfg)
+    params = identify_log(log, cfg, variant="model")
+    np.testing.assert_allclose(params.K, np.asarray(true_params(cfg).K), atol=2e-3)
+    np.testing.assert_allclose(params.c, list(cfg.mixing.c), atol=5e-3)
 
 
 def _boosts(log, n_cyl=4):
