@@ -8,9 +8,11 @@ engine run, the engine's effective taps, the observer's
 :class:`~afrjax.control.problem.BalanceProblem` and the monitor's
 :class:`~afrjax.control.diagnosis.DiagnosisSettings`.
 
-Defaults: the engine's sensor lag is ``sensor.time_constant_s`` and its transport delay
-the sensor's (``sensor.delay_s``), so the event model with the config's
-sensor settings is the natural approximation of the engine at that speed.
+Defaults: the engine's sensor lag is ``sensor.time_constant_s`` and its transport delay at
+the reference flow the sensor's (``sensor.delay_s``); with ``reference.flow_exponent > 0``
+the flow law (:func:`~afrjax.plant.engine_model.flow_ratio`) scales it with the exhaust
+flow. So the event model with the config's sensor settings is the natural approximation of
+the engine at the reference point.
 """
 from __future__ import annotations
 
@@ -23,31 +25,51 @@ from ..control.balance import fuel_limits, make_gains, valve_limits, valve_sides
 from ..control.diagnosis import DiagnosisSettings
 from ..control.problem import BalanceProblem, check_balance_observable
 from ..control.closed_loop import LoopInputs, LoopSettings
-from ..config import sensor_delay_s
+from ..config import control_ivo_deg, identification_range_deg, sensor_delay_s
 from ..errors import AfrjaxError
 from ..observer.estimate import ObserverSettings
 from ..observer.known_inputs import KnownInputObserver
 from ..plant.airflow import air_charge_mg, event_period_s
 from ..plant.effective_taps import TapFit, effective_taps
 from ..plant.engine import simulate_engine_plant
-from ..plant.engine_model import EngineCyclePlant, EngineGrid, EngineParams, history_cycles_for
+from ..plant.engine_model import EngineCyclePlant, EngineGrid, EngineParams, flow_ratio, history_cycles_for
 from ..plant.event_model import make_params
 from ..plant.event_step import EventCyclePlant, EventPlant
 from ..plant.pulses import PulseShape
 
 
+def fuel_mg_from_config(cfg: DictConfig) -> float:
+    """The scenarios' fuel per injection [mg]: ``engine.fuel_mg``, or (null) the fuel that
+    makes the nominal air charge (K = 0) of ``engine.ivo_base_deg`` at ``engine.speed_rpm``
+    stoichiometric (``engine.stoich_afr``).
+
+    **Raises:** :class:`~afrjax.errors.AfrjaxError` where the air-flow cubic gives no air
+    at the base duration."""
+    e = cfg.engine
+    if e.fuel_mg is not None:
+        return float(e.fuel_mg)
+    air = float(air_charge_mg(float(e.ivo_base_deg), 0.0, np.asarray(e.airflow_coeffs, float), float(e.speed_rpm),
+                              float(e.airflow_speed_rpm), int(e.n_cyl)))
+    if not air > 0:
+        raise AfrjaxError(f"bad config: engine.ivo_base_deg={e.ivo_base_deg:g} gives no air through the air-flow "
+                          f"cubic ({air:.4g} mg); set engine.fuel_mg or another base duration")
+    return air / float(e.stoich_afr)
+
+
 def sensor_delay_s_from_config(cfg: DictConfig) -> float:
-    """The reference engine's transport delay to the sensor [s]: ``reference.sensor_delay_s``,
-    else the sensor's (:func:`afrjax.config.sensor_delay_s`)."""
+    """The reference engine's transport delay to the sensor at the reference flow [s]:
+    ``reference.sensor_delay_s``, else the sensor's (:func:`afrjax.config.sensor_delay_s`)."""
     r = cfg.reference
     if r.sensor_delay_s is not None:
         return float(r.sensor_delay_s)
     return sensor_delay_s(cfg)
 
 
-def sensor_delay_events_from_config(cfg: DictConfig) -> float:
-    """The sensor's delay in events at ``engine.speed_rpm``, sampled at the exhaust BDC."""
-    return sensor_delay_s(cfg) / float(event_period_s(cfg.engine.speed_rpm, cfg.engine.n_cyl))
+def engine_sensor_delay_at_speed_s(cfg: DictConfig) -> float:
+    """The engine's transport delay at ``engine.speed_rpm`` and the reference duration [s]
+    (:func:`sensor_delay_s_from_config` scaled by the flow law)."""
+    r = cfg.reference
+    return sensor_delay_s_from_config(cfg) * (float(r.flow_reference_speed_rpm) / float(cfg.engine.speed_rpm)) ** float(r.flow_exponent)
 
 
 def sample_phase_deg_from_config(cfg: DictConfig, speed_rpm, *, delay_s: float | None = None) -> np.ndarray:
@@ -72,6 +94,23 @@ def sample_phase_deg_from_config(cfg: DictConfig, speed_rpm, *, delay_s: float |
     return np.asarray(phase, dtype=float)[where].reshape(speed.shape)
 
 
+def flow_reference_mg_per_s_from_config(cfg: DictConfig) -> float:
+    """The engine's exhaust mass flow at the reference point [mg/s]: every cylinder at
+    ``reference.flow_reference_ivo_deg`` and ``flow_reference_speed_rpm`` (its ``K_i``),
+    the fuel stoichiometric for the nominal air (K = 0) times ``1 + injector_deviation_i``."""
+    e, r = cfg.engine, cfg.reference
+    coeffs = np.asarray(e.airflow_coeffs, float)
+    args = (float(r.flow_reference_ivo_deg),)
+    nominal = float(air_charge_mg(*args, 0.0, coeffs, r.flow_reference_speed_rpm, e.airflow_speed_rpm, e.n_cyl))
+    air = np.asarray(air_charge_mg(*args, np.asarray(e.K, float), coeffs, r.flow_reference_speed_rpm,
+                                   e.airflow_speed_rpm, e.n_cyl))
+    fuel = nominal / float(e.stoich_afr) * (1.0 + np.asarray(e.injector_deviation, float))
+    if not nominal > 0:
+        raise AfrjaxError(f"bad config: reference.flow_reference_ivo_deg={r.flow_reference_ivo_deg:g} gives no "
+                          f"air through the air-flow cubic ({nominal:.4g} mg)")
+    return float(np.sum(air + fuel) * r.flow_reference_speed_rpm / 120.0)
+
+
 def engine_params_from_config(cfg: DictConfig, dtype=None) -> EngineParams:
     """:class:`~afrjax.plant.engine_model.EngineParams` of ``cfg`` (noise ``sensor.noise_std``)."""
     e, r, s = cfg.engine, cfg.reference, cfg.sensor
@@ -86,19 +125,29 @@ def engine_params_from_config(cfg: DictConfig, dtype=None) -> EngineParams:
         pulse=pulse, junction_time_constant_s=f(r.junction_time_constant_s),
         sensor_time_constant_s=f(T), sensor_delay_s=f(sensor_delay_s_from_config(cfg)),
         sample_phase_deg=f(float(sample_phase_deg_from_config(
-            cfg, cfg.engine.speed_rpm, delay_s=sensor_delay_s_from_config(cfg)))), noise_std=f(s.noise_std),
-        offset_afr=f(r.sensor_offset_afr), drift_afr_per_s=f(r.sensor_drift_afr_per_s))
+            cfg, cfg.engine.speed_rpm, delay_s=engine_sensor_delay_at_speed_s(cfg)))), noise_std=f(s.noise_std),
+        offset_afr=f(r.sensor_offset_afr), drift_afr_per_s=f(r.sensor_drift_afr_per_s),
+        flow_reference_mg_per_s=f(flow_reference_mg_per_s_from_config(cfg)), flow_exponent=f(r.flow_exponent))
 
 
 def engine_grid_from_config(cfg: DictConfig, max_speed_rpm: float | None = None,
                 max_delay_s: float | None = None) -> EngineGrid:
     """The static :class:`~afrjax.plant.engine_model.EngineGrid` of ``cfg``.
 
-    The delay history covers ``max_delay_s`` (default the engine's delay) at
-    ``max_speed_rpm`` (default ``engine.speed_rpm``); pass the batch's maxima when vmapping.
+    The delay history covers ``max_delay_s`` (default the config's delay at the reference
+    flow) at ``max_speed_rpm`` (default ``engine.speed_rpm``), scaled to the flow of the
+    operating point (base duration, fuel :func:`fuel_mg_from_config`) with a 25 % margin for
+    the scenarios' spread around it; pass the batch's maxima when vmapping.
+    (:func:`~afrjax.plant.engine.simulate_engine_plant` resizes it to its inputs.)
     """
     speed = max_speed_rpm if max_speed_rpm is not None else cfg.engine.speed_rpm
     delay = max_delay_s if max_delay_s is not None else sensor_delay_s_from_config(cfg)
+    e = cfg.engine
+    params = engine_params_from_config(cfg)
+    air = air_charge_mg(float(e.ivo_base_deg), np.asarray(e.K, float), np.asarray(e.airflow_coeffs, float),
+                        float(speed), e.airflow_speed_rpm, e.n_cyl)
+    total = np.asarray(air) + fuel_mg_from_config(cfg) * (1.0 + np.asarray(e.injector_deviation, float))
+    delay = 1.25 * delay / float(flow_ratio(params, total, float(speed)))
     return EngineGrid(firing_order=tuple(int(c) for c in cfg.engine.firing_order),
                       crank_step_deg=float(cfg.reference.crank_step_deg),
                       history_cycles=history_cycles_for(delay, speed),
@@ -117,14 +166,13 @@ def effective_taps_from_config(cfg: DictConfig, *, n_taps: int = 6, n_cycles: in
                                speed_rpm: float | None = None, per_phase: bool = False,
                                key: jax.Array | None = None) -> TapFit:
     """:func:`afrjax.plant.effective_taps.effective_taps` of the reference engine of ``cfg``:
-    durations from ``scenarios.identification.ivo_min_deg..ivo_max_deg``, fuel
-    ``engine.fuel_mg``, speed default ``engine.speed_rpm`` (the delay in seconds stays the
-    config's)."""
-    ident = cfg.scenarios.identification
+    durations from the identification scenario's range
+    (:func:`afrjax.config.identification_range_deg`), fuel :func:`fuel_mg_from_config`,
+    speed default ``engine.speed_rpm`` (the delay in seconds stays the config's)."""
     speed = float(speed_rpm if speed_rpm is not None else cfg.engine.speed_rpm)
     return effective_taps(engine_params_from_config(cfg), engine_grid_from_config(cfg),
-                          ivo_range_deg=(ident.ivo_min_deg, ident.ivo_max_deg),
-                          fuel_mg=cfg.engine.fuel_mg, speed_rpm=speed, n_taps=n_taps,
+                          ivo_range_deg=identification_range_deg(cfg),
+                          fuel_mg=fuel_mg_from_config(cfg), speed_rpm=speed, n_taps=n_taps,
                           n_cycles=n_cycles, per_phase=per_phase, key=key)
 
 
@@ -155,7 +203,7 @@ def base_fuel_mg_from_config(cfg: DictConfig) -> np.ndarray:
     e, k = cfg.engine, cfg.control
     if k.fuel_mg is not None:
         return np.full(e.n_cyl, float(k.fuel_mg))
-    air = np.asarray(air_charge_mg(np.asarray(k.ivo_duration_deg, float), 0.0, np.asarray(e.airflow_coeffs, float),
+    air = np.asarray(air_charge_mg(np.asarray(control_ivo_deg(cfg), float), 0.0, np.asarray(e.airflow_coeffs, float),
                                    e.speed_rpm, e.airflow_speed_rpm, e.n_cyl))
     return air / target_afr_from_config(cfg)
 
@@ -169,7 +217,8 @@ def observer_params_from_config(cfg: DictConfig, params=None):
     """
     e = cfg.engine
     period_s = 120.0 / (float(e.speed_rpm) * int(e.n_cyl))
-    phase = float(sample_phase_deg_from_config(cfg, e.speed_rpm, delay_s=sensor_delay_s_from_config(cfg)))
+    phase = float(sample_phase_deg_from_config(cfg, e.speed_rpm, delay_s=(
+        sensor_delay_s(cfg) if cfg.plant == "event" else engine_sensor_delay_at_speed_s(cfg))))
     if params is not None:
         c = np.asarray(params.c, float)
         return (make_params(np.zeros(e.n_cyl), c, params.time_constant_s,
@@ -207,7 +256,7 @@ def balance_problem_from_config(cfg: DictConfig, params=None, *, n_cycles: int |
         raise AfrjaxError(f"the parameters have {len(params.K)} cylinders, the engine {n_cyl}")
     dtype = jnp.result_type(float)
     f = lambda x: jnp.asarray(x, dtype)
-    base_ivo = np.asarray(k.ivo_duration_deg, float)
+    base_ivo = np.asarray(control_ivo_deg(cfg), float)
     sides = None
     if k.actuator == "valve":
         sides = valve_sides(base_ivo, e.airflow_coeffs, e.airflow_range_deg, k.peak_margin_deg)
