@@ -15,6 +15,8 @@ def np_cylinder_afr(K, coeffs, ref_speed, cyl, ivo, fuel, speed, n_cyl):
 def np_simulate(K, c, T, delay, coeffs, ref_speed, cyl, ivo, fuel, speed, disc, warmup_cycles=3000):
     """Eqs. 1-12 as an explicit event loop; the history before event 0 repeats the first cycle.
 
+    ``delay``: in events, one for all events or one per event (shape (n_events,)).
+
     ``cyl`` is 0-based. The sensor's state at event -1 comes from running the recursion
     ``warmup_cycles`` cycles on the repeated first cycle (not from a closed form).
     """
@@ -29,19 +31,21 @@ def np_simulate(K, c, T, delay, coeffs, ref_speed, cyl, ivo, fuel, speed, disc, 
     def mix(k):
         return sum(c[j] * L_at(k - j) for j in range(len(c)))
 
-    i_d = math.floor(delay)
-    f = delay - i_d
+    delays = np.broadcast_to(np.asarray(delay, float), (n,))  # one per event, or one for all
 
-    def u(k):  # u(k - delay)
+    def u(k, d):  # u(k - d)
+        i_d = math.floor(d)
+        f = d - i_d
         return (1 - f) * mix(k - i_d) + f * mix(k - i_d - 1)
 
     def step(y_prev, k, Ts):
+        d = delays[max(k, 0)]  # the delay of event k (before event 0: event 0's)
         if disc == "tustin":
             a = (2 * T - Ts) / (2 * T + Ts)
             b = Ts / (2 * T + Ts)
-            return a * y_prev + b * (u(k) + u(k - 1))
+            return a * y_prev + b * (u(k, d) + u(k - 1, d))
         alpha = math.exp(-Ts / T)
-        return alpha * y_prev + (1 - alpha) * u(k - 1)
+        return alpha * y_prev + (1 - alpha) * u(k - 1, d)
 
     Ts0 = 120.0 / (speed[0] * n_cyl)
     y = mix(-1)

@@ -107,7 +107,8 @@ def test_junction_conserves_fuel_and_air():
     dt = float(steps.dt_s[-1])
     # the residence time at this flow: volume / flow, tau_ref * Q_ref / Q (Q: exhaust mass * n / 120)
     flow = float(jnp.sum(air[0] + fuel[0])) * 1600.0 / 120.0
-    tau = float(params.junction_time_constant_s) * float(params.flow_reference_mg_per_s) / flow
+    tau = float(params.junction_time_constant_s) * (float(params.flow_reference_mg_per_s) / flow) ** float(
+        params.flow_exponent)
     # what enters the junction per cycle is what the cylinders exhausted
     np.testing.assert_allclose(steps.inflow_mg[-1].sum(), float(jnp.sum(air[0] + fuel[0])), rtol=1e-12)
     np.testing.assert_allclose(steps.inflow_fuel_mg[-1].sum(), float(jnp.sum(fuel[0])), rtol=1e-12)

@@ -3,11 +3,13 @@ transients (the ``speed-ramp`` scenario; speed is not an input step for ``q_step
 scorer's steady windows), against independent numpy arithmetic."""
 import jax
 import jax.numpy as jnp
+import math
+
 import numpy as np
 import pytest
 
 from afrjax.cli import main
-from afrjax.config import load_config
+from afrjax.config import load_config, sensor_delay_s
 from afrjax.data.eventlog import read_event_log
 from afrjax.observer import constant_segments, estimate_log, initial_state, kalman_filter
 from afrjax.observer.models import n_cyl_of
@@ -153,7 +155,10 @@ def test_speed_ramp_on_the_event_plant_is_the_event_model(tmp_path):
     assert log.meta["scenario"] == "speed-ramp"
     np.testing.assert_allclose(log.speed_rpm, np.linspace(1200.0, 3000.0, 160), atol=1e-6)
     cfg = load_config(["scenario=speed-ramp"])
-    _, _, y = np_simulate(np.asarray(true_params(cfg).K), list(cfg.mixing.c), 0.05, 2.0,
+    # the delay in seconds (0.0375 s) at each event's speed, less the phase the log was sampled at
+    delay_events = 0.0375 * log.speed_rpm * 4 / 120.0 - log.phase_deg() / 180.0
+    assert np.ptp(delay_events + log.phase_deg() / 180.0) > 1.0  # 1.5 events at 1200 rpm, 3.75 at 3000
+    _, _, y = np_simulate(np.asarray(true_params(cfg).K), list(cfg.mixing.c), 0.05, delay_events,
                           (-0.0000209, 0.00444, 0.31, 7.0848), 1600.0, log.cylinder - 1,
                           log.ivo_duration_deg, log.fuel_mg, log.speed_rpm, "zoh")
     np.testing.assert_allclose(log.afr_sensor, y, rtol=0, atol=1e-9)
@@ -213,7 +218,7 @@ def test_q_step_fires_on_input_steps_not_on_speed(steps):
     assert np.ptp(log.speed_rpm) > 1000
     s = cfg.sensor
     params = IdentifiedParams(np.asarray(cfg.mixing.c), np.asarray(true_params(cfg).K), s.time_constant_s,
-                              s.delay_events, s.discretisation, None)
+                              math.nan, s.discretisation, None, delay_s=sensor_delay_s(cfg))
     ocfg = observer_settings_from_config(cfg)
     assert ocfg.q_step == 1.0
     est = estimate_log(log, params, ocfg, warn=False)
@@ -225,8 +230,15 @@ def test_q_step_fires_on_input_steps_not_on_speed(steps):
     model = est.model
     init = initial_state(model, jnp.asarray(log.afr_sensor), n_cyl_of(model, "augmented"),
                          n_samples=ocfg.init_samples, p0=ocfg.p0)
+    # seen floor(d_k) events later, in state floor(d_k) mod 4 (observer.estimate.step_variance)
+    d = params.delay_events_at(120.0 / (log.speed_rpm * 4), log.phase_deg())
+    q_state = np.zeros((log.n_events, 5))
+    for k in np.flatnonzero(q):
+        at = k + int(np.floor(d[k]))
+        if at < log.n_events:
+            q_state[at, int(np.floor(d[k])) % 4] += ocfg.q_step
     ref = kalman_filter(model, jnp.asarray(log.afr_sensor), jnp.arange(log.n_events, dtype=jnp.int32), init,
-                        q_event=jnp.asarray(ocfg.q_step * q), cov="diag")
+                        q_event=jnp.asarray(q_state), cov="diag")
     np.testing.assert_allclose(np.asarray(est.result.mean), np.asarray(ref.mean), rtol=0, atol=1e-9)
     off = estimate_log(log, params, ocfg._replace(q_step=0.0), warn=False)
     same = np.allclose(off.afr_est, est.afr_est, rtol=0, atol=1e-12)
@@ -239,7 +251,7 @@ def _engine(*overrides):
     from afrjax.workflows.models import engine_grid_from_config, engine_params_from_config
 
     cfg = load_config(["plant=engine", "engine.K=[0,0,0,0]", "reference.charge_scatter_std=0",
-                       "sensor.noise_std=0", *overrides])
+                       "sensor.noise_std=0", "reference.flow_exponent=1", "sensor.sample_phase_deg=0", *overrides])
     return cfg, engine_params_from_config(cfg, jnp.float64), engine_grid_from_config(cfg)
 
 

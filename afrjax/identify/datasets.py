@@ -50,13 +50,31 @@ class TransientData(NamedTuple):
 
     **Fields:** ``inputs``: :class:`EventInputs`, each shape (n_events,);
     ``afr_sensor``: shape (n_events,), missing samples set to 0; ``weight``: shape
-    (n_events,), 1 for a used sample, 0 for a missing or padded one; ``n_samples``: shape ().
+    (n_events,), 1 for a used sample, 0 for a missing or padded one; ``n_samples``: shape ();
+    ``delay_scale``, ``delay_offset``: shape (n_events,), the delay each sample sees from the
+    searched one, ``d_k = d * scale_k + offset_k`` (:func:`seen_delay_map`).
     """
 
     inputs: EventInputs
     afr_sensor: jax.Array
     weight: jax.Array
     n_samples: jax.Array
+    delay_scale: jax.Array
+    delay_offset: jax.Array
+
+
+def seen_delay_map(log) -> tuple[np.ndarray, np.ndarray]:
+    """How the delay each sample of ``log`` sees follows from one delay ``d`` in events at
+    the log's mean event period and mean sampling phase (what an identification searches,
+    :func:`afrjax.workflows.identify.log_sampling`): the physical delay is the same in
+    seconds, so ``d_k = d * scale_k + offset_k`` with ``scale_k = Ts_mean / Ts_k`` and
+    ``offset_k = phase_mean / ev * scale_k - phase_k / ev`` (``ev = 720 / n_cyl``); 1 and 0
+    at one speed and phase. **Returns:** ``(scale, offset)``, each shape (n_events,)."""
+    ev = 720.0 / log.n_cyl
+    speed = np.asarray(log.speed_rpm, dtype=float)
+    scale = speed / float(np.mean(speed))  # Ts_mean / Ts_k
+    phase = log.phase_deg()
+    return scale, float(np.mean(phase)) / ev * scale - phase / ev
 
 
 @dataclass(frozen=True)
@@ -156,7 +174,8 @@ def transient_data(log: EventLog, *, dtype=None) -> tuple[TransientData, DataInf
         raise AfrjaxError(f"{log.source}: too few sensor samples ({int(ok.sum())}) for identification")
     f = lambda x: jnp.asarray(np.asarray(x), dtype=dtype if dtype is not None else jnp.result_type(float))
     inputs = log.inputs(dtype)
-    data = TransientData(inputs, f(np.where(ok, y, 0.0)), f(ok.astype(float)), f(int(ok.sum())))
+    scale, offset = seen_delay_map(log)
+    data = TransientData(inputs, f(np.where(ok, y, 0.0)), f(ok.astype(float)), f(int(ok.sum())), f(scale), f(offset))
     n_sets = 0 if log.set is None else len(np.unique(log.set))
     return data, DataInfo("transient", log.n_events, int(ok.sum()), n_sets)
 
@@ -200,7 +219,8 @@ def stack_data(datas: list) -> SteadyData | TransientData:
         def pad(d):
             ins = EventInputs(*(_pad_axis(x, n, 0, "last") for x in d.inputs))
             return TransientData(ins, _pad_axis(d.afr_sensor, n, 0, "zero"),
-                                 _pad_axis(d.weight, n, 0, "zero"), np.asarray(d.n_samples))
+                                 _pad_axis(d.weight, n, 0, "zero"), np.asarray(d.n_samples),
+                                 _pad_axis(d.delay_scale, n, 0, "last"), _pad_axis(d.delay_offset, n, 0, "last"))
     padded = [pad(d) for d in datas]
     return jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *padded)
 

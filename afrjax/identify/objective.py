@@ -139,6 +139,8 @@ def steady_fitness_normal_form(params: EventModelParams, form: SteadyNormalForm,
 
 
 def _simulate_residuals(params: EventModelParams, data: TransientData, spec: ObjectiveSpec):
+    # the delay each sample sees (a speed or sampling phase that varies over the log)
+    params = params._replace(delay_events=params.delay_events * data.delay_scale + data.delay_offset)
     trace = simulate(params, data.inputs, discretisation=spec.discretisation,
                      max_delay_events=spec.max_delay_events)
     used = data.weight > 0

@@ -88,7 +88,8 @@ def step_regressors(theta, data: StepData, n_cyl: int, spec: ObjectiveSpec):
     eye = jnp.eye(n_cyl, dtype=data.c.dtype)
 
     def one(e):
-        p = EventModelParams(e - 1.0, data.c, theta[0], theta[1], data.airflow_coeffs,
+        delay = theta[1] * data.log.delay_scale + data.log.delay_offset  # as each sample sees it
+        p = EventModelParams(e - 1.0, data.c, theta[0], delay, data.airflow_coeffs,
                              data.airflow_speed_rpm)
         return simulate(p, data.log.inputs, discretisation=spec.discretisation,
                         max_delay_events=spec.max_delay_events).afr_sensor
