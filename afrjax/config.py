@@ -398,6 +398,8 @@ class ChannelMapConfig:
 class ExperimentConfig:
     """Settings of the experiment scripts (experiments/*.py) beyond the model's own."""
 
+    #: every_speed: cycles after each valve step left out of the speed ramp's error
+    ramp_skip_cycles: int = _f(4, ge=0)
     #: noise_sweep: sensor noise levels [A/F] and sensor time constants [s], crossed
     noise_stds: list[float] = _f([0.0, 0.01, 0.02, 0.05, 0.1], ge=0, nonempty=True)
     time_constants_s: list[float] = _f([0.01, 0.03, 0.05, 0.1, 0.2], gt=0, nonempty=True)

@@ -197,7 +197,8 @@ def test_bound_and_taps_warnings():
     assert "K[1] = 0.2" in w[1]
     assert bound_warnings({"delay_events": 0.0}, {"delay_events": (0.0, 6.0)}) == []
     assert taps_warning([0.5, 0.3, 0.1, 0.1], 0.0375) is None
-    assert "likely about 3 events too short" in taps_warning([0.36, 0.10, 0.03, 0.51], 0.0375)
+    # the case: 1000 rpm with a delay of 2 events, 0.75 too long (the peak moves back)
+    assert "about 3 events too short or 1 too long" in taps_warning([0.36, 0.10, 0.03, 0.51], 0.0375)
 
 
 def test_identify_at_another_speed_writes_seconds_the_estimate_reads(tmp_path, capsys):

@@ -355,7 +355,8 @@ def test_sensor_needs_transients_steady_sets_are_rank_deficient(logs):
 
 
 ALL_TEN = ["identify.fit_sensor=true", "identify.population_size=32", "identify.generations=60",
-           "identify.n_seeds=4", "identify.strategy=best1", "identify.chunk_generations=30"]
+           "identify.n_seeds=4", "identify.strategy=best1", "identify.chunk_generations=30",
+           "identify.delay_bounds_events=[0,6]"]
 
 
 def test_all_ten_jointly_from_the_transitions(logs):

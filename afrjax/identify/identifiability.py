@@ -330,16 +330,18 @@ def bound_warnings(values: dict, bounds: dict) -> list[str]:
     return out
 
 
-def taps_warning(c, delay_s: float | None) -> str | None:
+def taps_warning(c, delay_s: float | None, n_cyl: int = 4) -> str | None:
     """A warning when the mixing taps are implausible for a junction: the largest tap is
     not among the first two, i.e. the mixture would peak two or more events after the
-    exhaust. The likely cause is a sensor delay assumed too short."""
+    exhaust. The likely cause is a wrong sensor delay: in a periodic pattern a delay off by
+    ``e`` events moves the taps' peak by ``e`` modulo ``n_cyl``, so a peak at ``c_(j+1)``
+    means about ``j`` events too short or ``n_cyl - j`` too long."""
     c = np.asarray(c, dtype=float)
     j = int(np.argmax(c))
     if j < 2:
         return None
     assumed = "" if delay_s is None else f" (assumed {delay_s:.4g} s)"
     return (f"implausible taps c = [{', '.join(f'{v:.3f}' for v in c)}]: the largest is c_{j + 1}, so the "
-            f"mixture would peak {j} events after the exhaust; the sensor delay{assumed} is likely "
-            f"about {j} events too short: identify the sensor at this speed (a sensor-step log, or "
-            f"identify.fit_sensor=true)")
+            f"mixture would peak {j} events after the exhaust; the sensor delay{assumed} is likely off, "
+            f"about {j} events too short or {n_cyl - j} too long: identify the sensor at this speed "
+            f"(a sensor-step log, or identify.fit_sensor=true)")

@@ -197,7 +197,7 @@ def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: s
     if res.fit_sensor:
         values.update(time_constant_s=float(p.time_constant_s), delay_events=float(p.delay_events))
     out.extra["warnings"] += bound_warnings(values, {"K": tuple(idc.K_bounds), **bounds})
-    w = taps_warning(out.c, out.delay_s)
+    w = taps_warning(out.c, out.delay_s, log.n_cyl)
     if w:
         out.extra["warnings"].append(w)
     return out
