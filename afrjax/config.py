@@ -392,6 +392,10 @@ class ChannelMapConfig:
     #: a sensor sample farther than this from its neighbours is missing [s]; 0 = 3x the
     #: channel's median sample interval
     max_gap_s: float = _f(0.0, ge=0)
+    #: read the sensor this far after each exhaust BDC [deg CA], within (-720/n_cyl,
+    #: 720/n_cyl), e.g. where the cylinder pattern is best seen (see README, "Every
+    #: speed"); the log's sample_phase_deg column says so
+    sample_phase_deg: float = 0.0
 
 
 @dataclass
@@ -831,6 +835,8 @@ def _check_links(cfg) -> None:
         raise _err("channels.injector_flow_mg_per_ms", "must be positive when channels.pulse_width_ms is used")
     if not ch.ivo_duration_current and len(ch.ivo_duration) != n:
         raise _err("channels.ivo_duration", f"must name {n} channels (engine.n_cyl), got {len(ch.ivo_duration)}")
+    if not -ev < ch.sample_phase_deg < ev:
+        raise _err("channels.sample_phase_deg", f"must lie in ({-ev:g}, {ev:g}) deg CA, got {ch.sample_phase_deg}")
     if ch.afr_cylinder and len(ch.afr_cylinder) != n:
         raise _err("channels.afr_cylinder", f"must name {n} channels or none, got {len(ch.afr_cylinder)}")
     # control and experiments

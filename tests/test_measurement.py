@@ -71,6 +71,21 @@ def test_smooth_sensor_is_recovered_within_interpolation_error(sim_log):
     assert err.max() <= bound * 1.01 and err.max() > bound * 0.01
 
 
+def test_the_sensor_is_read_at_the_sample_phase(sim_log):
+    """channels.sample_phase_deg: the sensor at BDC + phase (the time of phase / (6 n)
+    after each event), the log says so in its sample_phase_deg column; the rest at the BDC."""
+    f = lambda t: 14.7 + 0.5 * np.sin(2 * np.pi * 7.0 * t)
+    m, _ = retime(sim_log, sensor=f)
+    at_bdc = resample_to_events(m, load_config(CRANK))
+    log = resample_to_events(m, load_config([*CRANK, "channels.sample_phase_deg=45"]))
+    np.testing.assert_allclose(log.time_s, at_bdc.time_s)
+    t_read = log.time_s + 45.0 / (6.0 * log.speed_rpm)
+    np.testing.assert_allclose(log.afr_sensor, f(t_read), atol=0.5 * (2 * np.pi * 7.0) ** 2 * 1e-6 / 8 * 1.01)
+    assert np.all(log.sample_phase_deg == 45.0) and at_bdc.sample_phase_deg is None
+    with pytest.raises(AfrjaxError, match="channels.sample_phase_deg must lie in"):
+        load_config([*CRANK, "channels.sample_phase_deg=180"])
+
+
 def test_trigger_and_speed_only_instants(sim_log, meas):
     m, t_ev = meas
     # a BDC trigger: a 1 ms pulse at every event, sampled at 10 kHz

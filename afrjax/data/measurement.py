@@ -10,7 +10,8 @@ stamps) and resamples it crank-synchronously into an :class:`~afrjax.data.eventl
    ``channels.reference_time_s`` (with a warning: the instants drift with any speed error).
 2. **Exhausting cylinder**: from the crank angle, or from ``channels.phase_offset`` and the
    firing order.
-3. **Channels at the events**: the sensor and speed interpolated linearly; commanded inputs
+3. **Channels at the events**: the sensor (read ``channels.sample_phase_deg`` after the
+   exhaust BDC, the log's ``sample_phase_deg`` column) and speed interpolated linearly; commanded inputs
    (fuel or pulse width, valve durations) held, read ``channels.input_lead_deg`` before the
    event (the cylinder's intake). A sensor sample in a gap (farther than ``max_gap_s`` from
    a neighbour) or NaN becomes NaN in ``afr_sensor``: nothing is invented.
@@ -289,13 +290,15 @@ def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
         per_cyl = np.stack([_interp_with_gaps(_sorted_channel(meas.get(name, f"true A/F of cylinder {i + 1}"), src),
                                               times, ch.max_gap_s) for i, name in enumerate(ch.afr_cylinder)])
         afr_cyl = per_cyl[cylinder - 1, np.arange(len(times))]
+    phase_deg = float(getattr(ch, "sample_phase_deg", 0.0))
+    t_sensor = times + phase_deg / (6.0 * np.maximum(speed_ev, 1.0))  # the sampling instants
     if ch.afr_sensor:
         sens = _sorted_channel(meas.get(ch.afr_sensor, "A/F sensor, channels.afr_sensor"), src)
         med = float(np.nanmedian(sens.samples))
         if not 5.0 <= med <= 30.0:
             raise AfrjaxError(f"{src}: channel {ch.afr_sensor!r} (A/F) has median {med:.4g}, not an A/F "
                               f"(5..30); a lambda channel goes in channels.lambda_sensor")
-        afr = _interp_with_gaps(sens, times, ch.max_gap_s)
+        afr = _interp_with_gaps(sens, t_sensor, ch.max_gap_s)
     else:
         sens = _sorted_channel(meas.get(ch.lambda_sensor, "lambda sensor, channels.lambda_sensor"), src)
         med = float(np.nanmedian(sens.samples))
@@ -304,7 +307,7 @@ def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
                                                                      if 5 <= med <= 30 else "")
             raise AfrjaxError(f"{src}: channel {ch.lambda_sensor!r} (lambda) has median {med:.4g}, not a "
                               f"lambda ratio (0.3..3){hint}")
-        afr = _interp_with_gaps(sens, times, ch.max_gap_s) * spec.stoich_afr
+        afr = _interp_with_gaps(sens, t_sensor, ch.max_gap_s) * spec.stoich_afr
     # keep the span where every input is known (commanded inputs start at their first sample)
     ok = ~(np.isnan(fuel) | np.isnan(ivo) | np.isnan(speed_ev))
     if not ok.any():
@@ -322,6 +325,8 @@ def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
               "afr_sensor": afr[sl], "time_s": times[sl]}
     if afr_cyl is not None:
         arrays["afr_cylinder"] = afr_cyl[sl]
+    if phase_deg != 0.0:
+        arrays["sample_phase_deg"] = np.full(n, phase_deg)
     labels = [f"event at t = {t:.6g} s" for t in times[sl]]
     return validate_event_arrays(arrays, str(src), labels, firing_order=tuple(int(c) for c in fo),
                                  meta=meta, ivo_range_deg=tuple(spec.ivo_range_deg),

@@ -18,12 +18,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from omegaconf import DictConfig
 
-from ..config import load_config, to_container
+from ..config import load_config, sensor_delay_s, to_container
 from ..data.eventlog import EventLog
 from .scenarios import simulate_log
 from ..observer import estimate_log, estimation_errors, trivial_estimation_errors
 from ..paramsfile import IdentifiedParams
 from .identify import identify_log
+from .models import engine_sensor_delay_at_speed_s
 
 PAPER_TABLE2_DE = (0.516, 0.278, 0.132, 0.074)
 PAPER_TABLE2_RLS_C1 = (0.535, 0.543, 0.563, 0.537)
@@ -89,11 +90,13 @@ def metrics(rep: Reproduction, cfg: DictConfig) -> dict:
     from .scenarios import true_params
 
     truth_K = np.asarray(true_params(cfg).K)
+    true_delay_s = float(engine_sensor_delay_at_speed_s(cfg) if cfg.plant == "engine" else sensor_delay_s(cfg))
     out = {
         "plant": cfg.plant,
         "identified": {
             "c": rep.model.c.tolist(), "K": rep.model.K.tolist(),
             "time_constant_s": rep.sensor.time_constant_s, "delay_events": rep.sensor.delay_events,
+            "delay_s": rep.sensor.delay_s,
             "fitness": rep.model.extra.get("fitness"), "fitness_de": rep.model.extra.get("fitness_de"),
             "sensor_fitness": rep.sensor.extra.get("fitness"),
             "std_errors": rep.model.extra.get("std_errors"), "seed_spread": rep.model.extra.get("seed_spread"),
@@ -103,7 +106,8 @@ def metrics(rep: Reproduction, cfg: DictConfig) -> dict:
         "truth": {"K": truth_K.tolist(), "effective_c": rep.effective_c.tolist(),
                   "time_constant_s": float(cfg.reference.sensor_time_constant_s or cfg.sensor.time_constant_s)
                   if cfg.plant == "engine" else float(cfg.sensor.time_constant_s),
-                  "delay_events": float(cfg.sensor.delay_events)},
+                  "delay_s": true_delay_s,
+                  "delay_events": true_delay_s * float(cfg.engine.speed_rpm) * int(cfg.engine.n_cyl) / 120.0},
         "paper_table2": {"c_DE": list(PAPER_TABLE2_DE), "c1_RLS": list(PAPER_TABLE2_RLS_C1)},
         "errors": {},
         "timings_s": dict(rep.timings),
