@@ -111,3 +111,31 @@ def test_public_api_resolves_every_name():
         # the lazy name is the object its module defines, and the name is documented
         assert getattr(afrjax, name) is getattr(importlib.import_module(afrjax._LAZY[name]), name), name
         assert name in dir(afrjax)
+
+
+_NO_JAX_FOR = r"""
+import sys
+from afrjax.cli import main
+
+rc = main(sys.argv[1:])
+heavy = sorted({m.split(".")[0] for m in sys.modules} & {"jax", "jaxlib", "numpy", "omegaconf", "evosax"})
+print("HEAVY", ",".join(heavy))
+sys.exit(rc)
+"""
+
+
+@pytest.mark.parametrize("flag", [["--version"], ["--help"], ["identify", "--help"], ["estimate", "--help"]])
+def test_version_and_help_import_neither_jax_nor_numpy(flag):
+    """``--version`` prints the installed package's version; it and every ``--help`` stay
+    instant: no JAX (nor numpy, omegaconf, evosax) is imported for them."""
+    from importlib.metadata import version
+
+    p = subprocess.run([sys.executable, "-c", _NO_JAX_FOR, *flag], capture_output=True, text=True,
+                       env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip().splitlines()[-1] == "HEAVY", p.stdout
+    if flag == ["--version"]:
+        assert p.stdout.splitlines()[0] == f"afrjax {version('afrjax')}"
+    exe = Path(sys.executable).with_name("afrjax")
+    q = subprocess.run([str(exe), *flag], capture_output=True, text=True, timeout=60)
+    assert q.returncode == 0 and q.stdout.strip() and "Traceback" not in q.stderr

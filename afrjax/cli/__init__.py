@@ -2,7 +2,8 @@
 
 Each command lives in its own module with ``add_parser(subparsers)`` and ``run(args)``. A
 user error (:class:`~afrjax.errors.AfrjaxError`) prints one line and exits with status 2,
-no traceback; warnings print as one line each.
+no traceback; warnings print as one line each. ``--help`` and ``--version`` import neither
+JAX nor numpy (the command modules import what they need inside ``run``).
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ import re
 import sys
 import warnings
 
+from .. import __version__
 from ..errors import AfrjaxError, AfrjaxWarning
 
 #: command name -> module in this package
@@ -30,6 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="afrjax",
         description="Individual-cylinder A/F estimation from one wide-band lambda sensor.")
+    parser.add_argument("--version", action="version", version=f"afrjax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module in COMMANDS.values():
         importlib.import_module(f".{module}", __name__).add_parser(sub)

@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
-from omegaconf import DictConfig
+if TYPE_CHECKING:  # omegaconf loads in setup(): --help and --version stay instant
+    from omegaconf import DictConfig
 
 
 def add_overrides(p: argparse.ArgumentParser) -> None:

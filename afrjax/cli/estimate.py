@@ -10,9 +10,6 @@ cylinder = the sensor's window mean, :func:`afrjax.observer.trivial_estimation_e
 """
 from __future__ import annotations
 
-import numpy as np
-
-
 from ._common import add_force, add_overrides, check_out, setup
 
 
@@ -32,6 +29,8 @@ def add_parser(sub) -> None:
 
 def estimates_csv(log, est, meta: dict[str, str]) -> str:
     """The text of EST.csv: ``# key: value`` lines, header, one row per event."""
+    import numpy as np
+
     from ..data.csvtable import csv_text, format_number
 
     n_cyl = log.n_cyl
@@ -48,6 +47,8 @@ def estimates_csv(log, est, meta: dict[str, str]) -> str:
 
 def settling_text(cycles, most: int = 8) -> str:
     """Settling times for the summary line; a long list as its range, median and count."""
+    import numpy as np
+
     c = np.asarray(cycles, dtype=float)
     if len(c) <= most:
         return ", ".join("never" if not np.isfinite(s) else f"{s:g}" for s in c)
@@ -57,10 +58,14 @@ def settling_text(cycles, most: int = 8) -> str:
 
 
 def _pct(x: float) -> str:
+    import numpy as np
+
     return "n/a" if not np.isfinite(x) else f"{100 * x:.3f} %"
 
 
 def run(args) -> int:
+    import numpy as np
+
     from ..workflows.logs import load_log_from_config as load_log
     from ..io import atomic_write_text
     from ..observer import estimate_log, estimation_errors, trivial_estimation_errors

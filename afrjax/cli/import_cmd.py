@@ -1,8 +1,6 @@
 """``afrjax import MEASUREMENT --out LOG.csv [key=value ...]``: time-based log -> event log."""
 from __future__ import annotations
 
-import numpy as np
-
 from ._common import add_force, add_overrides, check_out
 
 
@@ -18,6 +16,8 @@ def add_parser(sub) -> None:
 
 
 def summary(log) -> str:
+    import numpy as np
+
     s = log.afr_sensor
     missing = int(np.isnan(s).sum())
     return "\n".join([

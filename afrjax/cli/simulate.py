@@ -1,8 +1,6 @@
 """``afrjax simulate --out LOG.csv [key=value ...]``: an event log of a scenario."""
 from __future__ import annotations
 
-import numpy as np
-
 from ._common import add_force, add_overrides, check_out, setup
 
 
@@ -16,6 +14,8 @@ def add_parser(sub) -> None:
 
 
 def summary(log) -> str:
+    import numpy as np
+
     s = log.afr_sensor[~np.isnan(log.afr_sensor)]
     lines = [f"{log.n_events} events ({log.n_events // log.n_cyl} cycles), "
              f"{len(np.unique(log.set)) if log.set is not None else 0} steady sets, "
