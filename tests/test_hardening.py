@@ -134,10 +134,13 @@ def _interrupt(args, delay_s, cwd):
     return proc.returncode, out, err
 
 
-@pytest.mark.parametrize("command", ["simulate", "identify", "import", "demo"])
+@pytest.mark.parametrize("command", ["simulate", "identify", "import", "demo", "identify-many"])
 def test_ctrl_c_is_one_line_exit_130_and_leaves_nothing(files, tmp_path, command):
     d, _, _ = files
     args = {
+        "identify-many": ["identify", str(d / "log.csv"), str(d / "bench.csv"), "--out", "out",
+                          "identify.generations=100000", "identify.chunk_generations=20",
+                          "channels.crank_angle=crank"],
         "simulate": ["simulate", "--out", "out.csv", "plant=engine", "scenarios.identification.n_sets=400"],
         "identify": ["identify", str(d / "log.csv"), "--out", "out.json", "identify.generations=100000",
                      "identify.chunk_generations=20"],
@@ -151,6 +154,9 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_nothing(files, tmp_path, command
         cwd.mkdir()
         rc, _, err = _interrupt(args, delay, cwd)
         assert "Traceback" not in err, err[-2000:]
+        if rc in (0, 2) and command == "identify-many":  # finished: the folder, complete
+            assert (cwd / "out" / "log.json").exists()
+            continue
         if rc == 0:  # finished before the signal: complete output
             assert (cwd / args[args.index("--out") + 1]).exists()
             continue
@@ -411,3 +417,58 @@ def test_long_settling_lists_are_summarised():
     cycles = np.r_[np.arange(2499) % 7 + 1.0, np.nan]
     text = settling_text(cycles)
     assert len(text) < 80 and "1 .. 7" in text and "median 4" in text and "1 of 2500 never" in text
+
+
+# --- several logs per call ----------------------------------------------------------------
+
+def test_several_logs_keep_every_guarantee_of_one(files, tmp_path, capsys):
+    """``estimate``/``identify`` with several logs or a folder: no output may be an input
+    (also through ``..``), no existing file replaced without ``--force``, a file as the
+    folder, two logs of one name: each one line, exit 2, before any work; per log the
+    same file as the one-log form; a bad log is one line and skipped."""
+    d, _, _ = files
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    for name in ("a.csv", "b.csv"):
+        (logs / name).write_bytes((d / "log.csv").read_bytes())
+    (logs / "c.csv").write_text("# afrjax: event log\nevent,cylinder,afr_sensor\n")
+    before = {p: p.read_bytes() for p in logs.iterdir()}
+    est = ["estimate", "--params", str(d / "p.json")]
+    refused = [
+        ([*est, str(logs), "--out", str(logs)], "is the input"),
+        ([*est, str(logs / "a.csv"), str(logs / "b.csv"), "--out", str(logs / "../logs"), "--force"],
+         "is the input"),
+        ([*est, str(logs), "--out", str(d / "p.json")], "is a file; with several logs --out names a folder"),
+        ([*est, str(logs / "a.csv"), str(tmp_path / "other/a.csv"), "--out", str(tmp_path / "o")],
+         "would both write"),
+        (["identify", str(logs), "--sensor", str(logs / "a.json"), "--out", str(logs)], "is the input"),
+        ([*est, str(logs / "a.csv"), "bareword", "--out", str(tmp_path / "o")], "'bareword' is neither"),
+        ([*est, str(tmp_path / "empty"), str(logs / "a.csv"), "--out", str(tmp_path / "o")], "no logs"),
+    ]
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other/a.csv").write_bytes((d / "log.csv").read_bytes())
+    (logs / "a.json").write_text("{}")  # a --sensor file that the output a.json would be
+    before[logs / "a.json"] = b"{}"
+    for args, pattern in refused:
+        assert main(args) == 2, args
+        _one_line(capsys, pattern)
+    assert {p: p.read_bytes() for p in logs.iterdir()} == before
+    assert not (tmp_path / "o").exists()
+    (logs / "a.json").unlink()
+
+    out = tmp_path / "est"
+    assert main([*est, str(logs), "--out", str(out)]) == 2
+    captured = capsys.readouterr()
+    (line,) = captured.err.strip().splitlines()
+    assert line.startswith(f"afrjax: error: {logs / 'c.csv'}") and line.endswith("(skipped)"), line
+    assert sorted(p.name for p in out.iterdir()) == ["a.csv", "b.csv"]  # no temporary left
+    for name in ("a.csv", "b.csv"):  # the one-log form's file, byte for byte
+        one = tmp_path / f"one-{name}"
+        assert main([*est, str(logs / name), "--out", str(one)]) == 0
+        assert (out / name).read_bytes() == one.read_bytes()
+    mtime = (out / "a.csv").stat().st_mtime_ns
+    assert main([*est, str(logs / "a.csv"), str(logs / "b.csv"), "--out", str(out)]) == 2
+    _one_line(capsys, "exists; pass --force")
+    assert (out / "a.csv").stat().st_mtime_ns == mtime
+    assert main([*est, str(logs / "a.csv"), str(logs / "b.csv"), "--out", str(out), "--force"]) == 0

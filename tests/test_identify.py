@@ -695,3 +695,52 @@ def test_equivalent_taps_and_delay_give_the_same_response():
                                        atol=1e-10)
     assert n_alt >= 2
     assert equivalent_taps_and_delay([1.0, 0.0, 0.0, 0.0], 2.0) == []  # no mixing: unique
+
+
+def test_cli_identify_several_logs_in_one_call_equal_one_by_one(logs, tmp_path, capsys):
+    """``afrjax identify DIR --out OUT`` and ``afrjax identify LOG1 LOG2 ... --out OUT``: one
+    params file per log, named after it, equal to what ``afrjax identify LOG --out P.json``
+    writes for that log (the batch is that of ``steady_results``: no new compile); a bad log
+    is one line and skipped, the others are written, the status is 2."""
+    from afrjax.cli import main
+    from afrjax.data.eventlog import write_event_log
+
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    names = {"a": "zoh", "b": "zoh_noise", "c": "small_zoh"}
+    for stem, key in names.items():
+        write_event_log(logs[key], folder / f"{stem}.csv")
+    (folder / "bad.csv").write_text("event,cylinder\n1,x\n")
+    (folder / "notes.txt").write_text("not a log")
+    single = {}
+    for stem in names:
+        out = tmp_path / f"{stem}.json"
+        assert main(["identify", str(folder / f"{stem}.csv"), "--out", str(out), *FAST]) == 0
+        single[stem] = json.loads(out.read_text())
+    capsys.readouterr()
+
+    assert main(["identify", str(folder), "--out", str(tmp_path / "out"), *FAST]) == 2
+    captured = capsys.readouterr()
+    (line,) = [x for x in captured.err.splitlines() if x.startswith("afrjax: error:")]
+    assert str(folder / "bad.csv") in line and "skipped" in line and "Traceback" not in captured.err
+    assert "3 of 4 logs identified" in captured.out
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.json", "b.json", "c.json"]
+
+    missing = tmp_path / "missing.csv"
+    listed = [str(folder / f"{stem}.csv") for stem in names]
+    assert main(["identify", listed[0], str(missing), *listed[1:], "--out", str(tmp_path / "out2"),
+                 *FAST]) == 2
+    err = capsys.readouterr().err
+    assert err.count("afrjax: error:") == 1 and f"{missing}: no such file (skipped)" in err
+    for stem in names:
+        for out in ("out", "out2"):
+            many = json.loads((tmp_path / out / f"{stem}.json").read_text())
+            one = single[stem]
+            assert many["source"] == one["source"] == str(folder / f"{stem}.csv")
+            assert set(many) == set(one)
+            np.testing.assert_allclose(many["c"], one["c"], rtol=0, atol=1e-7)
+            np.testing.assert_allclose(many["K"], one["K"], rtol=0, atol=1e-7)
+            assert many["fitness"] == pytest.approx(one["fitness"], rel=1e-7)
+            np.testing.assert_allclose(many["std_errors"]["c"], one["std_errors"]["c"], rtol=1e-5)
+            np.testing.assert_allclose(many["c_phase"], one["c_phase"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(single["a"]["c"], _truth().c, atol=1e-4)  # and they are right

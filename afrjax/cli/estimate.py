@@ -7,21 +7,25 @@ cylinder's estimate) and, when the log has it, ``afr_cylinder``. With ``afr_cyli
 prints the steady-state and overall maximum relative errors
 (:func:`afrjax.observer.estimation_errors`), and those of the trivial estimator (every
 cylinder = the sensor's window mean, :func:`afrjax.observer.trivial_estimation_errors`).
+
+Several logs (or a folder of logs): ``afrjax estimate LOG1.csv LOG2.csv ... --params
+PARAMS.json --out DIR`` writes ``DIR/<log name>.csv`` per log in one process; a log that
+fails is named in one line and skipped, the others are written, and the exit status is 2.
 """
 from __future__ import annotations
 
-from ._common import add_force, add_overrides, check_out, setup
+from ._common import add_force, add_logs, add_overrides, check_out, check_out_folder, log_paths, setup
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("estimate", help="estimate every cylinder's A/F from an event log",
                        description="Run the Kalman observer over LOG.csv with the identified "
                                    "parameters of PARAMS.json and write EST.csv.")
-    p.add_argument("log", metavar="LOG.csv", help="event log (CSV), or an MDF4/MDF3 or time-based CSV "
-                                                "measurement (imported with the channels.* map)")
+    add_logs(p)
     p.add_argument("--params", required=True, metavar="PARAMS.json",
                    help="identified parameters (c, K, time_constant_s, delay_events, discretisation)")
-    p.add_argument("--out", required=True, metavar="EST.csv", help="estimates to write (CSV)")
+    p.add_argument("--out", required=True, metavar="EST.csv",
+                   help="estimates to write (CSV; several logs: the folder of their estimates)")
     add_force(p)
     add_overrides(p)
     p.set_defaults(run=run)
@@ -64,29 +68,66 @@ def _pct(x: float) -> str:
 
 
 def run(args) -> int:
-    import numpy as np
-
-    from ..workflows.logs import load_log_from_config as load_log
-    from ..io import atomic_write_text
-    from ..observer import estimate_log, estimation_errors, trivial_estimation_errors
-    from ..workflows.models import observer_settings_from_config
+    logs = log_paths(args)
+    if logs is not None:
+        return _run_many(args, logs)
     from ..paramsfile import read_params
+    from ..workflows.logs import load_log_from_config as load_log
 
     check_out(args)  # fail before the work
     cfg = setup(args.overrides)
     log = load_log(args.log, cfg)
     params = read_params(args.params, n_cyl=log.n_cyl, cfg=cfg)
+    _estimate(args, log, args.log, params, args.out, cfg)
+    return 0
+
+
+def _run_many(args, paths) -> int:
+    """Several logs, one process: each log's EST.csv in the folder ``--out``; logs of one
+    length share one compiled filter."""
+    from ..errors import AfrjaxError
+    from ..paramsfile import read_params
+    from ..workflows.logs import load_log_from_config as load_log
+    from ._common import skip_failed
+
+    outs = check_out_folder(args, paths, ".csv")  # fail before the work
+    cfg = setup(args.overrides)
+    params = read_params(args.params, n_cyl=cfg.engine.n_cyl, cfg=cfg)
+    n_failed = 0
+    for path, out in zip(paths, outs):
+        try:
+            log = load_log(path, cfg)
+            _estimate(args, log, path, params, out, cfg)
+        except (AfrjaxError, OSError) as exc:
+            skip_failed(path, exc)
+            n_failed += 1
+    print(f"{len(paths) - n_failed} of {len(paths)} logs estimated")
+    return 2 if n_failed else 0
+
+
+def _estimate(args, log, log_path, params, out, cfg) -> None:
+    """Estimate one log, write ``out`` and print its summary."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from ..io import atomic_write_text
+    from ..observer import estimate_log, estimation_errors, trivial_estimation_errors
+    from ..workflows.models import observer_settings_from_config
+
     o = cfg.observer
     est = estimate_log(log, params, observer_settings_from_config(cfg))
-    meta = {"afrjax": "cylinder A/F estimates", "log": str(args.log), "params": str(args.params),
+    meta = {"afrjax": "cylinder A/F estimates", "log": str(log_path), "params": str(args.params),
             "model": o.model, "discretisation": params.discretisation, "q": repr(float(o.q)),
             "q_step": repr(float(o.q_step)), "r": repr(float(o.r)),
             "gate_chi2": repr(float(o.gate_chi2)), "steady_state": str(bool(o.steady_state)),
             "observability_rank": f"{est.observability.rank} of {est.observability.n_state}",
             "firing_order": "-".join(map(str, log.firing_order))}
-    atomic_write_text(args.out, estimates_csv(log, est, meta), args.force)
+    text = estimates_csv(log, est, meta)
+    Path(out).parent.mkdir(exist_ok=True)  # a several-log call's folder, made on its first file
+    atomic_write_text(out, text, args.force)
     n_missing = int(np.sum(~np.isfinite(log.afr_sensor)))
-    print(f"wrote {args.out}: {log.n_events} events, observer {o.model} ({params.discretisation}), "
+    print(f"wrote {out}: {log.n_events} events, observer {o.model} ({params.discretisation}), "
           f"{n_missing} missing and {int(est.result.n_rejected)} gated samples")
     if log.afr_cylinder is not None:
         e = estimation_errors(est.afr_est, est.afr_cylinder_est, log, settle_tol=o.settle_tol)
@@ -99,4 +140,3 @@ def run(args) -> int:
         t = trivial_estimation_errors(log, settle_tol=o.settle_tol)
         print(f"trivial estimator (every cylinder = the sensor's window mean): steady state "
               f"{_pct(t.steady_max)}, against the windows' mean true A/F {_pct(t.steady_max_vs_mean)}")
-    return 0

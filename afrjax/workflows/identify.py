@@ -120,6 +120,32 @@ def sensor_step_from_config(log: EventLog, cfg, *, c_assumed=None, key=None,
         airflow_speed_rpm=cfg.engine.airflow_speed_rpm, progress=_progress(cfg, progress), dtype=dtype)
 
 
+def _variant(log: EventLog, cfg, variant: str | None) -> str:
+    variant = variant or cfg.identify.variant
+    if variant == "auto":
+        variant = "sensor-step" if log.meta.get("scenario") == "sensor-step" else "model"
+    return variant
+
+
+def _with_config(cfg, extra: dict | None) -> dict:
+    extra = dict(extra or {})
+    extra.setdefault("config", {k: (list(v) if hasattr(v, "__len__") and not isinstance(v, str) else v)
+                                for k, v in cfg.identify.items()})
+    return extra
+
+
+def _model_params(res: IdentifyResult, log: EventLog, cfg, source: str, extra: dict) -> IdentifiedParams:
+    """PARAMS.json content of a model identification, with the RLS taps where asked for."""
+    rls = None
+    if cfg.identify.rls and log.afr_cylinder is not None:
+        p = res.params
+        rls = identify_c_phase(log, float(p.time_constant_s), float(p.delay_events),
+                               discretisation=cfg.sensor.discretisation, n_taps=len(p.c),
+                               max_delay_events=cfg.sensor.max_delay_events,
+                               condition_warn=cfg.identify.condition_warn)
+    return model_params(res, rls=rls, source=source, extra=extra)
+
+
 def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: str = "",
                  extra: dict | None = None, c_assumed=None) -> IdentifiedParams:
     """Identify from one log as ``afrjax identify`` does; **returns** PARAMS.json content.
@@ -131,21 +157,54 @@ def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: s
     ``mixing.c``). With ``identify.rls`` and a log with ``afr_cylinder``, the per-phase RLS
     taps come as ``c_phase``.
     """
-    variant = variant or cfg.identify.variant
-    if variant == "auto":
-        variant = "sensor-step" if log.meta.get("scenario") == "sensor-step" else "model"
-    extra = dict(extra or {})
-    extra.setdefault("config", {k: (list(v) if hasattr(v, "__len__") and not isinstance(v, str) else v)
-                                for k, v in cfg.identify.items()})
+    variant = _variant(log, cfg, variant)
+    extra = _with_config(cfg, extra)
     if variant == "sensor-step":
         return sensor_step_params(sensor_step_from_config(log, cfg, c_assumed=c_assumed), source=source,
                                   extra=extra)
     res = identify_from_config(log, cfg, sensor=sensor)
-    rls = None
-    if cfg.identify.rls and log.afr_cylinder is not None:
-        p = res.params
-        rls = identify_c_phase(log, float(p.time_constant_s), float(p.delay_events),
-                               discretisation=cfg.sensor.discretisation, n_taps=len(p.c),
-                               max_delay_events=cfg.sensor.max_delay_events,
-                               condition_warn=cfg.identify.condition_warn)
-    return model_params(res, rls=rls, source=source, extra=extra)
+    return _model_params(res, log, cfg, source, extra)
+
+
+def identify_logs(logs: list[EventLog], cfg, *, sensor=None, sources: list[str] | None = None,
+                  extra: dict | None = None) -> list[IdentifiedParams | AfrjaxError]:
+    """:func:`identify_log` for several logs in one process: the model identifications of
+    one objective go through :func:`identify_many_from_config`, one compiled (vmapped) call
+    for all of them (padded to the longest); sensor-step logs one by one.
+
+    A log whose data cannot be identified (wrong cylinders, no settled steady set, ...)
+    gets its :class:`~afrjax.errors.AfrjaxError` in its place; the others are still
+    identified. Every data set draws the same random numbers as it would alone, so each
+    result equals :func:`identify_log`'s on that log up to rounding (a different batch
+    shape compiles to a different program).
+
+    **Returns:** per log, its PARAMS.json content or the error.
+    """
+    from ..identify.pipeline import prepare
+
+    sources = [log.source for log in logs] if sources is None else list(sources)
+    extra = _with_config(cfg, extra)
+    out: list = [None] * len(logs)
+    groups: dict[str, list[int]] = {}
+    for i, log in enumerate(logs):
+        if _variant(log, cfg, None) == "sensor-step":
+            try:
+                out[i] = identify_log(log, cfg, variant="sensor-step", source=sources[i], extra=extra)
+            except AfrjaxError as exc:
+                out[i] = exc
+            continue
+        try:  # the checks identify_many makes, per log, so that one bad log fails alone
+            check_cylinders(log, cfg.engine.n_cyl)
+            prepare(log, settings_from_config(cfg, log))
+        except AfrjaxError as exc:
+            out[i] = exc
+            continue
+        groups.setdefault(choose_objective(cfg, log), []).append(i)
+    for idx in groups.values():
+        results = identify_many_from_config([logs[i] for i in idx], cfg, sensor=sensor)
+        for i, res in zip(idx, results):
+            try:
+                out[i] = _model_params(res, logs[i], cfg, sources[i], dict(extra))
+            except AfrjaxError as exc:
+                out[i] = exc
+    return out
