@@ -16,7 +16,10 @@ loads its subpackage on first use):
   config, :mod:`afrjax.workflows.identify`); ``afrjax.identify`` is the subpackage;
 - control: :func:`~afrjax.workflows.models.balance_problem_from_config`, :func:`run_balance`, :func:`closed_loop`;
 - parameters files: :class:`IdentifiedParams`, :func:`read_params`, :func:`write_params`;
-- errors: :class:`AfrjaxError`, :class:`AfrjaxWarning`.
+- errors: :class:`AfrjaxError`, :class:`AfrjaxWarning`;
+- JAX set-up: :func:`enable_compilation_cache` (``import afrjax`` turns JAX's persistent
+  compilation cache on already; ``AFRJAX_CACHE=0`` in the environment turns that off,
+  ``AFRJAX_CACHE_DIR`` moves it: :mod:`afrjax._jax`).
 
 Subpackages: :mod:`afrjax.plant`, :mod:`afrjax.data`, :mod:`afrjax.observer`,
 :mod:`afrjax.identify`, :mod:`afrjax.control`, :mod:`afrjax.report`; the config-reading
@@ -26,7 +29,11 @@ from __future__ import annotations
 
 import importlib
 
+from ._jax import use_default_cache as _use_default_cache
+
 __version__ = "0.1.0"
+
+_use_default_cache()  # compiled programs survive the process (AFRJAX_CACHE=0: not)
 
 _LAZY = {
     "EventModelParams": "afrjax.plant.event_model", "EventInputs": "afrjax.plant.event_model",
@@ -47,6 +54,7 @@ _LAZY = {
     "IdentifiedParams": "afrjax.paramsfile", "read_params": "afrjax.paramsfile",
     "write_params": "afrjax.paramsfile",
     "AfrjaxError": "afrjax.errors", "AfrjaxWarning": "afrjax.errors",
+    "enable_compilation_cache": "afrjax._jax",
 }
 
 __all__ = sorted(_LAZY)

@@ -1,10 +1,18 @@
-"""JAX set-up shared by the CLI, the experiments and the tests."""
+"""JAX set-up shared by the CLI, the experiments, the tests and the Python API.
+
+``import afrjax`` turns on JAX's persistent compilation cache (:func:`use_default_cache`), so
+compiled programs survive the process in the API as in the CLI; ``AFRJAX_CACHE=0`` in the
+environment before the import turns that off (also for the CLI), ``AFRJAX_CACHE_DIR`` moves
+it. This module imports JAX only inside its functions: ``import afrjax`` stays light.
+"""
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
-import jax
+#: values of ``AFRJAX_CACHE`` that turn the persistent compilation cache off
+CACHE_OFF = ("0", "false", "no", "off")
 
 
 def default_cache_dir() -> Path:
@@ -14,22 +22,61 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "afrjax" / "xla"
 
 
-def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
+def cache_wanted() -> bool:
+    """Whether the default persistent compilation cache is wanted (``AFRJAX_CACHE`` not off)."""
+    return os.environ.get("AFRJAX_CACHE", "1").strip().lower() not in CACHE_OFF
+
+
+def _configure(folder: str) -> None:
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
     """Turn on JAX's persistent compilation cache (compiled programs survive the process).
 
     **Arguments:** ``path``: cache folder; default ``$AFRJAX_CACHE_DIR`` or
-    ``~/.cache/afrjax/xla``.
+    ``~/.cache/afrjax/xla``, and none at all with ``AFRJAX_CACHE=0``.
 
-    **Returns:** the folder used.
+    **Returns:** the folder used (``None``: the cache stays off).
     """
+    if path is None and not cache_wanted():
+        return None
     folder = Path(path) if path is not None else default_cache_dir()
     folder.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(folder))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    _configure(str(folder))
     return folder
+
+
+def use_default_cache() -> None:
+    """The Python API's default (run by ``import afrjax``): the persistent cache in
+    :func:`default_cache_dir`, unless ``AFRJAX_CACHE=0`` or the cache is set already.
+
+    If JAX is not imported yet, this sets JAX's own environment variables
+    (``JAX_COMPILATION_CACHE_DIR`` and the two thresholds, each only if unset), which JAX
+    reads when it is imported, so ``import afrjax`` does not import JAX; processes started
+    from this one inherit them. If JAX is imported already, its config is set, unless it
+    has a cache folder of its own.
+    """
+    if not cache_wanted():
+        return
+    folder = str(default_cache_dir())
+    if "jax" in sys.modules:
+        import jax
+
+        if not jax.config.jax_compilation_cache_dir:
+            _configure(folder)
+        return
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", folder)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 
 def set_precision(precision: str) -> None:
     """``"float64"`` enables x64 (the default for the CLI); ``"float32"`` keeps JAX's default."""
+    import jax
+
     jax.config.update("jax_enable_x64", precision == "float64")

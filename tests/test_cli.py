@@ -139,3 +139,36 @@ def test_version_and_help_import_neither_jax_nor_numpy(flag):
     exe = Path(sys.executable).with_name("afrjax")
     q = subprocess.run([str(exe), *flag], capture_output=True, text=True, timeout=60)
     assert q.returncode == 0 and q.stdout.strip() and "Traceback" not in q.stderr
+
+
+_COMPILE_ONE = r"""
+import sys
+if sys.argv[1] == "jax-first":
+    import jax
+    jax.config.update("jax_compilation_cache_dir", sys.argv[2])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+import afrjax
+import jax, jax.numpy as jnp
+print("DIR", jax.config.jax_compilation_cache_dir)
+jax.jit(lambda x: jnp.sin(x) * 3.0 + x)(jnp.arange(5.0)).block_until_ready()
+"""
+
+
+@pytest.mark.parametrize("case", ["default", "off", "jax-first"])
+def test_the_python_api_uses_the_persistent_cache_unless_told_not_to(tmp_path, case):
+    """``import afrjax`` turns JAX's persistent compilation cache on (the folder
+    ``AFRJAX_CACHE_DIR`` gets the compiled program); ``AFRJAX_CACHE=0`` keeps it off; a
+    cache folder the user set before is left alone."""
+    cache, own = tmp_path / "cache", tmp_path / "own"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_") and not k.startswith("AFRJAX_")}
+    env.update(JAX_PLATFORMS="cpu", AFRJAX_CACHE_DIR=str(cache), **({"AFRJAX_CACHE": "0"} if case == "off" else {}))
+    p = subprocess.run([sys.executable, "-c", _COMPILE_ONE, case, str(own)], capture_output=True,
+                       text=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    files = lambda d: [q for q in d.rglob("*") if q.is_file()] if d.exists() else []
+    if case == "default":
+        assert p.stdout.split() == ["DIR", str(cache)] and files(cache)
+    if case == "off":
+        assert p.stdout.split() == ["DIR", "None"] and not files(cache)
+    if case == "jax-first":
+        assert p.stdout.split() == ["DIR", str(own)] and files(own) and not files(cache)
