@@ -99,7 +99,8 @@ def jacobian_batch(base: EventModelParams, data, *, layout: SpaceLayout, spec: O
     def one(p, d):
         f = lambda th: residuals(_reduced_to_params(th, p, B, layout), d, spec)
         th0 = jnp.zeros(n_free, p.c.dtype)
-        return f(th0), jax.jacfwd(f)(th0)
+        J, r = jax.jacfwd(lambda th: (lambda r: (r, r))(f(th)), has_aux=True)(th0)  # one trace
+        return r, J
 
     return jax.vmap(one)(base, data)
 

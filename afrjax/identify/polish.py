@@ -32,6 +32,10 @@ class PolishResult(NamedTuple):
     n_steps: jax.Array
 
 
+def _twice(r):
+    return r, r
+
+
 def _sumsq(r):
     return finite_or_inf(jnp.sum(r * r))
 
@@ -54,14 +58,13 @@ def levenberg_marquardt(residual_fn: Callable, u0, data, *, steps: int = 30,
     **Returns:** :class:`PolishResult` (``u`` shape (D,), ``cost`` shape (steps + 1,)).
     """
     res = lambda u: residual_fn(u, data)
-    jac = jax.jacfwd(res)
+    jac_and_res = jax.jacfwd(lambda u: _twice(res(u)), has_aux=True)  # one trace for r and J
     u0 = jnp.clip(u0, 0.0, 1.0)
     tol = default_tol(u0.dtype) if tol is None else float(tol)
 
     def step(carry):
         i, u, cost, lam, _, costs = carry
-        r = res(u)
-        J = jac(u)
+        J, r = jac_and_res(u)
         A = J.T @ J
         g = J.T @ r
         dA = jnp.diag(A)

@@ -15,10 +15,12 @@ harmonics, done in real arithmetic as circular convolutions over one cycle).
 """
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import airflow as _airflow
 from .mixing import taps_response
@@ -110,9 +112,24 @@ def transfer_function(params: EventModelParams, z, period_s, discretisation: str
 # Every array below has the phase on axis 0; further axes (independent sets) broadcast.
 
 def circular_convolve(g, x):
-    """``y[p] = sum_j g[j] x[(p - j) mod n]`` along axis 0 (shapes (n, ...), broadcast)."""
+    """``y[p] = sum_j g[j] x[(p - j) mod n]`` along axis 0 (shapes (n, ...), broadcast).
+
+    As a few array operations (the circulant matrix of ``g`` from constant shift matrices,
+    then one product and a sum), not n^2 scalar ones: JAX traces this inside every
+    identification's objective, and the traced program's size is the CLI's start-up time."""
     n = g.shape[0]
-    return jnp.stack([sum(g[j] * x[(p - j) % n] for j in range(n)) for p in range(n)])
+    rank = max(g.ndim, x.ndim)
+    g = g.reshape(g.shape + (1,) * (rank - g.ndim))
+    x = x.reshape(x.shape + (1,) * (rank - x.ndim))
+    G = jnp.tensordot(jnp.asarray(_shifts(n), g.dtype), g, axes=(0, 0))  # G[p, q] = g[(p - q) mod n]
+    return jnp.sum(G * x[None], axis=1)
+
+
+@lru_cache(maxsize=None)
+def _shifts(n: int) -> np.ndarray:
+    """``S[j, p, q] = 1`` where ``q = (p - j) mod n``. Shape (n, n, n)."""
+    j, p, q = np.ogrid[:n, :n, :n]
+    return (q == (p - j) % n).astype(float)
 
 
 def periodic_taps(c, n_cyl: int):
