@@ -59,6 +59,7 @@ from afrjax.identify.pipeline import problem  # noqa: E402
 from afrjax.workflows.identify import settings_from_config, space_from_config  # noqa: E402
 
 from ._util import peak_rss_mb, record, time_call  # noqa: E402
+from .scipy_identify import NumpySteadyObjective  # noqa: E402
 from afrjax.plant.event_model import simulate  # noqa: E402
 
 ACCURACY = 0.005
@@ -69,51 +70,7 @@ DE = ["identify.population_size=64", "identify.strategy=rand1", "identify.differ
 
 # --- the scipy peer: the same objective in vectorised numpy --------------------------
 
-class NumpySteadyObjective:
-    """Eq. 17 on steady sets for a population at once (numpy; ``u`` of shape (D, S))."""
-
-    def __init__(self, data, space, discretisation: str = "zoh"):
-        ci = data.cycle_inputs
-        self.cyl = np.asarray(ci.cylinder)
-        speed = np.asarray(ci.speed_rpm).mean(axis=1, keepdims=True)
-        coeffs = np.asarray(space.airflow_coeffs)
-        flow = np.polyval(coeffs, np.asarray(ci.ivo_duration_deg)) * speed / float(space.airflow_speed_rpm)
-        self.base = 1e6 / 3600 * 120 / (speed * 4) * flow / np.asarray(ci.fuel_mg)  # (n_sets, 4)
-        self.mean = np.asarray(data.afr_mean)
-        self.count = np.asarray(data.count)
-        self.scatter = float(data.scatter)
-        self.n = float(data.n_samples)
-        self.lower = np.asarray(space.lower)
-        self.upper = np.asarray(space.upper)
-        T, d = float(space.time_constant_s), float(space.delay_events)
-        ts = 120.0 / (float(speed.mean()) * 4)
-        z = np.exp(2j * np.pi * np.arange(4) / 4)
-        i, f = np.floor(d), d - np.floor(d)
-        D = ((1 - f) + f / z) * z ** (-i)
-        if discretisation == "zoh":
-            a = np.exp(-ts / T)
-            S = (1 - a) / z / (1 - a / z)
-        else:
-            a, b = (2 * T - ts) / (2 * T + ts), ts / (2 * T + ts)
-            S = b * (1 + 1 / z) / (1 - a / z)
-        self.DS = D * S
-        self.zpow = z[None, :] ** (-np.arange(4)[:, None])  # (tap j, harmonic m)
-
-    def params(self, u):
-        x = self.lower[:, None] + u * (self.upper - self.lower)[:, None]
-        K, s = x[:4].T, x[4:].T  # (S, 4), (S, 3)
-        rem = np.concatenate([np.ones((s.shape[0], 1)), np.cumprod(1 - s, axis=1)], axis=1)
-        c = np.concatenate([s, np.ones((s.shape[0], 1))], axis=1) * rem
-        return K, c
-
-    def __call__(self, u):
-        u = np.atleast_2d(u.T).T if u.ndim == 1 else u
-        K, c = self.params(u)
-        afr = self.base[None] * (1 + K[:, self.cyl])  # (S, n_sets, 4)
-        H = (c @ self.zpow) * self.DS[None]  # (S, 4)
-        yhat = np.real(np.fft.ifft(np.fft.fft(afr, axis=-1) * H[:, None, :], axis=-1))
-        sse = np.sum(self.count * (self.mean - yhat) ** 2, axis=(1, 2)) + self.scatter
-        return 100 * np.sqrt(sse / self.n)
+# NumpySteadyObjective: benchmarks/scipy_identify.py (also the whole-process peer of `afrjax identify`)
 
 
 def scipy_de(obj: NumpySteadyObjective, seed: int, *, c_true=None, maxiter: int = 5000,

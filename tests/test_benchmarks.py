@@ -27,8 +27,11 @@ def test_quick_harness_writes_complete_json(tmp_path):
     assert any("logs x" in j and "full filter" in j for j in jobs)    # filter a batch of logs
     assert any(j.startswith("de+polish") for j in jobs)              # identify the 40-set data set
     assert any("data sets, one call" in j for j in jobs)             # many data sets in one call
+    # whole processes: afrjax identify against the plain scipy script, one log and several
+    assert {"identify whole process, 1 log, warm cache",
+            "identify whole process, 2 logs in one call, warm cache"} <= set(jobs)
     for r in records:
-        if r.get("suite") in ("engine", "observer", "identify"):
+        if r.get("suite") in ("engine", "observer", "identify", "cli"):
             # the ratio is the peer's time over afrjax's, both measured (finite) in this run
             assert all(math.isfinite(r[k]) for k in ("afrjax_s", "peer_s", "first_call_s")), r
             assert r["ratio"] == pytest.approx(r["peer_s"] / r["afrjax_s"], rel=1e-12), r

@@ -1,0 +1,128 @@
+"""Whole-process times: ``afrjax identify`` against the plain scipy script, as a user runs them.
+
+Jobs (each a fresh process, wall time from start to exit, the same logs for both):
+
+- ``identify whole process, 1 log, warm cache`` -- ``afrjax identify LOG --out P.json
+  --no-progress`` with JAX's persistent compilation cache already filled by an earlier run,
+  against ``python benchmarks/scipy_identify.py LOG --out P.json`` (numpy closed form +
+  ``differential_evolution(vectorized=True, polish=True)`` to convergence). The log: a
+  held-out 40-set identification log (seed 101, sensor noise 0.02 A/F, sensor known).
+  ``first_call_s`` is afrjax's first run in this benchmark (warm if the cache already held
+  the programs from another run, else cold).
+- ``identify whole process, N logs in one call, warm cache`` -- the same with N logs
+  (``--out DIR``): one process and one compiled call for afrjax, one process and a loop for
+  the script; ``afrjax_per_log_s`` and ``peer_per_log_s`` per log.
+- ``identify whole process, 1 log, cold cache`` (full runs only) -- afrjax with an empty
+  cache folder (every program compiled), against the same script.
+
+The machine is shared: every time is the minimum over ``repeats`` runs (the median is
+recorded beside it as ``afrjax_median_s`` / ``peer_median_s``).
+
+    python -m benchmarks.cli [--quick]
+"""
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from ._util import record
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "benchmarks" / "scipy_identify.py"
+AFRJAX = Path(sys.executable).with_name("afrjax")
+
+
+def _env(cache_dir=None) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # the CLI as a user runs it
+    env["JAX_PLATFORMS"] = "cpu"
+    if cache_dir is not None:
+        env["AFRJAX_CACHE_DIR"] = str(cache_dir)
+    return env
+
+
+def _wall(cmd, env) -> float:
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    dt = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(map(str, cmd))}: exit {p.returncode}: {p.stderr[-1000:]}")
+    return dt
+
+
+def _times(cmd_of, repeats: int, env) -> list[float]:
+    out = []
+    for i in range(repeats):
+        out.append(_wall(cmd_of(i), env))
+    return out
+
+
+def make_logs(folder: Path, n: int, seed0: int = 101) -> list[Path]:
+    """``n`` held-out identification logs (40 sets, default sensor noise), seeds ``seed0 ...``."""
+    paths = []
+    for i in range(n):
+        path = folder / f"log{seed0 + i}.csv"
+        _wall([str(AFRJAX), "simulate", "--out", str(path), f"seed={seed0 + i}"], _env())
+        paths.append(path)
+    return paths
+
+
+def run(quick: bool = False) -> list[dict]:
+    repeats = 2 if quick else 5
+    n_logs = 2 if quick else 10
+    records = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        logs = make_logs(tmp, n_logs)
+        env = _env()  # the user's cache (AFRJAX_CACHE_DIR or ~/.cache/afrjax/xla)
+        afr = lambda i, ls=logs[:1]: [str(AFRJAX), "identify", *map(str, ls), "--out",
+                                      str(tmp / f"a{i}.json" if len(ls) == 1 else tmp / f"a{i}"),
+                                      "--no-progress"]
+        peer = lambda i, ls=logs[:1]: [sys.executable, str(SCRIPT), *map(str, ls), "--out",
+                                       str(tmp / f"s{i}.json" if len(ls) == 1 else tmp / f"s{i}")]
+        first = _wall(afr("first"), env)
+        a = _times(afr, repeats, env)
+        s = _times(peer, repeats, env)
+        common = {"log": "40 steady sets x 30 cycles, sensor noise 0.02 A/F, sensor known (K, c)",
+                  "peer": "python benchmarks/scipy_identify.py: numpy closed form + scipy "
+                          "differential_evolution(vectorized=True, polish=True) to convergence",
+                  "repeats": repeats, "timing": "wall time of the whole process, min over repeats"}
+        records.append(record("identify whole process, 1 log, warm cache", min(a), min(s),
+                              first_call_s=first, afrjax_median_s=statistics.median(a),
+                              peer_median_s=statistics.median(s), **common))
+        afr_n = lambda i: afr(f"n{i}", logs)
+        peer_n = lambda i: peer(f"n{i}", logs)
+        first = _wall(afr_n("first"), env)
+        a = _times(afr_n, repeats, env)
+        s = _times(peer_n, repeats, env)
+        records.append(record(f"identify whole process, {n_logs} logs in one call, warm cache", min(a), min(s),
+                              first_call_s=first, afrjax_median_s=statistics.median(a),
+                              peer_median_s=statistics.median(s), afrjax_per_log_s=min(a) / n_logs,
+                              peer_per_log_s=min(s) / n_logs, n_logs=n_logs, **common))
+        if not quick:
+            cold = [_wall(afr(f"c{i}"), _env(tmp / f"cache{i}")) for i in range(3)]
+            s = _times(peer, 3, env)
+            records.append(record("identify whole process, 1 log, cold cache", min(cold), min(s),
+                                  first_call_s=min(cold), afrjax_median_s=statistics.median(cold),
+                                  peer_median_s=statistics.median(s), **{**common, "repeats": 3}))
+    return records
+
+
+def main(argv=None) -> int:
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(prog="python -m benchmarks.cli", description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    args = p.parse_args(argv)
+    for r in run(quick=args.quick):
+        print(json.dumps(r))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
