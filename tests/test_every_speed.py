@@ -224,3 +224,13 @@ def test_identify_at_another_speed_writes_seconds_the_estimate_reads(tmp_path, c
                  "--out", str(tmp_path / "e2.csv")]) == 0
     err = capsys.readouterr().err
     assert "afrjax: warning" in err and "outside the operating point of its parameters: speed_rpm 1600" in err
+
+
+def test_the_estimate_reports_the_pattern_margin_of_the_log_as_sampled():
+    from afrjax.observer.observability import log_pattern_margin
+
+    for phase, seen in (("null", 2.0), ("0", 2.5)):
+        cfg = load_config(["plant=event", "scenario=ivct-steps", "sensor.delay_events=2.5",
+                           f"sensor.sample_phase_deg={phase}", "scenarios.ivct_steps.step_cycles=8"])
+        got = log_pattern_margin(simulate_log(cfg), _true_params_file(cfg))
+        assert got == pytest.approx(_np_margin(C, 0.05, seen, 0.01875), rel=1e-4, abs=1e-7)

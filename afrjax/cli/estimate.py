@@ -115,20 +115,25 @@ def _estimate(args, log, log_path, params, out, cfg) -> None:
     from ..observer import estimate_log, estimation_errors, trivial_estimation_errors
     from ..workflows.models import observer_settings_from_config
 
+    from ..observer.observability import log_pattern_margin
+
     o = cfg.observer
     est = estimate_log(log, params, observer_settings_from_config(cfg))
+    margin = log_pattern_margin(log, params)
     meta = {"afrjax": "cylinder A/F estimates", "log": str(log_path), "params": str(args.params),
             "model": o.model, "discretisation": params.discretisation, "q": repr(float(o.q)),
             "q_step": repr(float(o.q_step)), "r": repr(float(o.r)),
             "gate_chi2": repr(float(o.gate_chi2)), "steady_state": str(bool(o.steady_state)),
             "observability_rank": f"{est.observability.rank} of {est.observability.n_state}",
+            "pattern_margin": f"{margin:.4g}",
             "firing_order": "-".join(map(str, log.firing_order))}
     text = estimates_csv(log, est, meta)
     Path(out).parent.mkdir(exist_ok=True)  # a several-log call's folder, made on its first file
     atomic_write_text(out, text, args.force)
     n_missing = int(np.sum(~np.isfinite(log.afr_sensor)))
     print(f"wrote {out}: {log.n_events} events, observer {o.model} ({params.discretisation}), "
-          f"{n_missing} missing and {int(est.result.n_rejected)} gated samples")
+          f"{n_missing} missing and {int(est.result.n_rejected)} gated samples; pattern margin {margin:.3g} "
+          f"(the cylinder pattern's smallest gain to the sensor against DC, as sampled)")
     if log.afr_cylinder is not None:
         e = estimation_errors(est.afr_est, est.afr_cylinder_est, log, settle_tol=o.settle_tol)
         settle = settling_text(e.settling_cycles)

@@ -183,3 +183,18 @@ def best_sample_phase_deg(c, time_constant_s, delay_s, period_s, *, n_cyl: int,
     best = np.argmax(margin, axis=0)
     pick = lambda a: np.take_along_axis(a, best[None], axis=0)[0]
     return pick(phases), pick(margin)
+
+
+def log_pattern_margin(log, params) -> float:
+    """The smallest :func:`pattern_margin` over a log's events for identified parameters
+    (:class:`~afrjax.paramsfile.IdentifiedParams`): each event at its period and sampling
+    phase. Estimation errors grow about as its inverse (the cylinder pattern that reaches
+    the sensor, against its noise)."""
+    speed = np.asarray(log.speed_rpm, dtype=float)
+    phase = log.phase_deg()
+    pairs = np.unique(np.stack([speed, phase]), axis=1)  # a few distinct (speed, phase) in most logs
+    period = 120.0 / (pairs[0] * log.n_cyl)
+    seen = params.delay_events_at(period, pairs[1])
+    m = pattern_margin(jnp.asarray(params.c), float(params.time_constant_s), jnp.asarray(seen), jnp.asarray(period),
+                       n_cyl=log.n_cyl, discretisation=params.discretisation)
+    return float(np.min(np.asarray(m)))
