@@ -71,12 +71,6 @@ class DESettings:
     def chunk(self) -> int:
         return min(self.chunk_generations, self.generations)
 
-    @classmethod
-    def from_config(cls, idc) -> "DESettings":
-        return cls(int(idc.population_size), int(idc.generations), int(idc.chunk_generations),
-                   str(idc.strategy), float(idc.differential_weight), float(idc.crossover_rate),
-                   str(idc.de_sampler)).check()
-
 
 class DEResult(NamedTuple):
     """Result of a batch of DE runs.

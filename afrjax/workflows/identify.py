@@ -44,6 +44,13 @@ def choose_objective(cfg, log: EventLog) -> str:
     return "simulate"
 
 
+def de_settings_from_config(idc) -> DESettings:
+    """:class:`~afrjax.identify.evolution.DESettings` of the ``identify`` section, checked."""
+    return DESettings(int(idc.population_size), int(idc.generations), int(idc.chunk_generations),
+                      str(idc.strategy), float(idc.differential_weight), float(idc.crossover_rate),
+                      str(idc.de_sampler)).check()
+
+
 def settings_from_config(cfg, log: EventLog, n_taps: int | None = None) -> IdentifySettings:
     """:class:`IdentifySettings` from ``cfg.identify`` for ``log``."""
     idc = cfg.identify
@@ -51,7 +58,7 @@ def settings_from_config(cfg, log: EventLog, n_taps: int | None = None) -> Ident
     spec = ObjectiveSpec(choose_objective(cfg, log), str(cfg.sensor.discretisation),
                          int(cfg.sensor.max_delay_events))
     get_objective(spec.kind)  # fail early if not available
-    return IdentifySettings(layout, spec, DESettings.from_config(idc), int(idc.n_seeds),
+    return IdentifySettings(layout, spec, de_settings_from_config(idc), int(idc.n_seeds),
                             bool(idc.polish), int(idc.polish_steps), float(idc.settle_fraction),
                             float(idc.rank_rtol), float(idc.condition_warn))
 
@@ -144,7 +151,7 @@ def sensor_step_from_config(log: EventLog, cfg, *, c_assumed=None, key=None,
     idc = cfg.identify
     settings = IdentifySettings(
         spec=ObjectiveSpec("sensor-step", str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events)),
-        de=DESettings.from_config(idc), n_seeds=int(idc.n_seeds), polish=bool(idc.polish),
+        de=de_settings_from_config(idc), n_seeds=int(idc.n_seeds), polish=bool(idc.polish),
         polish_steps=int(idc.polish_steps), rank_rtol=float(idc.rank_rtol),
         condition_warn=float(idc.condition_warn))
     c = np.asarray(cfg.mixing.c if c_assumed is None else c_assumed, dtype=float)
