@@ -244,10 +244,47 @@ def run(quick: bool = False) -> list[dict]:
         agree = float(np.abs(np.moveaxis(np.asarray(out), -1, 0) - np.asarray(ref)).max())
         records.append(_record(f"{n_logs} logs x {n_batch} events, {name}, means (events, state, logs)",
                                total, t, first, mb, fp_s, np_s, n_peer, flops, 8 * N_STATE, rates, agree))
+    records.append(multirate_record(model, Y, m0, n_single, n_peer, repeats))
     peak = peak_rss_mb()
     for r in records:
         r["process_peak_rss_mb"] = peak
     return records
+
+
+def multirate_record(model, Y, m0, n_events: int, n_peer: int, repeats: int, m: int = 4) -> dict:
+    """Four readings per event (phases 0, 45, 90, 135 deg CA) on one log: the multi-rate
+    observer (:mod:`afrjax.observer.multirate`, sequential scalar updates) against filterpy
+    with the event's readings as one measurement vector, on the same readings."""
+    from afrjax.observer.multirate import last_reading_means, make_multirate_model
+
+    params = make_params([0.02, -0.03, 0.04, -0.01], [0.516, 0.278, 0.132, 0.074], 0.05, 2.0)
+    mr = make_multirate_model(params, event_period_s(1600.0, 4), FO, 2.0 - np.arange(m) * 0.25, r=4e-4)
+    n = 4 + m
+    rng = np.random.default_rng(1)
+    y = np.repeat(Y[0, :n_events, None], m, axis=1) + 0.02 * rng.standard_normal((n_events, m))
+    q_diag = np.r_[np.full(4, 1e-6), np.zeros(m)]
+    q_steps = np.zeros((n_events, m, n))
+    q_steps[:, 0] = q_diag
+    mean0 = np.r_[np.asarray(m0[0])[:4], np.full(m, float(m0[0][4]))]
+    init = FilterInit(jnp.asarray(mean0), jnp.eye(n))
+    yf, ph, qf = jnp.asarray(y.reshape(-1)), jnp.tile(jnp.arange(m, dtype=jnp.int32), n_events), jnp.asarray(
+        q_steps.reshape(-1, n))
+    (res, t, first, mb) = _time(lambda y, i: kalman_filter(mr, y, ph, i, q_event=qf, cov="diag"), (yf, init), repeats)
+    kf = KalmanFilter(dim_x=n, dim_z=m)
+    kf.F, kf.H, kf.Q, kf.R = np.asarray(mr.F[0]), np.asarray(mr.H), np.diag(q_diag), 4e-4 * np.eye(m)
+    kf.x, kf.P = mean0[:, None].copy(), np.eye(n)
+    out = np.empty((n_peer, n))
+    t0 = time.perf_counter()
+    for k in range(n_peer):
+        kf.predict()
+        kf.update(y[k][:, None])
+        out[k] = kf.x[:, 0]
+    fp_s = (time.perf_counter() - t0) / n_peer
+    agree = float(np.abs(np.asarray(last_reading_means(res.mean, m))[:n_peer] - out).max())
+    return record(f"1 log x {n_events} events x {m} readings, multi-rate filter", t, fp_s * n_events,
+                  first_call_s=first, peak_mem_mb=mb, events=n_events, readings_per_event=m,
+                  events_per_s=n_events / t, filterpy_events_per_s=1 / fp_s, peer_events=n_peer,
+                  peer_extrapolated=True, max_abs_diff_vs_peers=agree)
 
 
 def main(argv=None) -> int:

@@ -27,6 +27,8 @@ def test_quick_harness_writes_complete_json(tmp_path):
     assert any("logs x" in j and "full filter" in j for j in jobs)    # filter a batch of logs
     assert any(j.startswith("de+polish") for j in jobs)              # identify the 40-set data set
     assert any("data sets, one call" in j for j in jobs)             # many data sets in one call
+    multi = next(r for r in records if "multi-rate filter" in r["job"])  # several readings per event
+    assert multi["max_abs_diff_vs_peers"] < 1e-9, multi                # equals filterpy's vector updates
     # whole processes: afrjax identify against the plain scipy script, one log and several
     assert {"identify whole process, 1 log, warm cache",
             "identify whole process, 2 logs in one call, warm cache"} <= set(jobs)

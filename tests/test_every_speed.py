@@ -234,3 +234,54 @@ def test_the_estimate_reports_the_pattern_margin_of_the_log_as_sampled():
                            f"sensor.sample_phase_deg={phase}", "scenarios.ivct_steps.step_cycles=8"])
         got = log_pattern_margin(simulate_log(cfg), _true_params_file(cfg))
         assert got == pytest.approx(_np_margin(C, 0.05, seen, 0.01875), rel=1e-4, abs=1e-7)
+
+
+def test_several_readings_per_event_filter_equals_filterpy_vector_updates(tmp_path):
+    """The multi-rate observer (sequential scalar updates of an event's readings) against
+    filterpy's KalmanFilter with the event's readings as one measurement vector."""
+    import jax.numpy as jnp
+    from filterpy.kalman import KalmanFilter
+
+    from afrjax.observer.multirate import last_reading_means, make_multirate_model
+
+    cfg = load_config(["plant=event", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=10",
+                       "sensor.extra_sample_phases_deg=[60,120]", "observer.q_step=0", "observer.gate_chi2=0"])
+    log = simulate_log(cfg)
+    assert log.samples_per_event == 3
+    write_event_log(log, tmp_path / "log.csv")  # the readings round-trip through the file
+    log = read_event_log(tmp_path / "log.csv")
+    np.testing.assert_allclose(log.extra_phase_deg, np.tile([60.0, 120.0], (log.n_events, 1)))
+    p = _true_params_file(cfg)
+    o = observer_settings_from_config(cfg)
+    est = estimate_log(log, p, o, warn=False)
+    # filterpy: one predict and one vector update per event, the same model
+    ts = 120.0 / (1600.0 * 4)
+    seen = p.delay_events_at(ts, np.r_[log.phase_deg()[0], 60.0, 120.0])
+    model = make_multirate_model(p.event_model_params(), ts, log.firing_order, seen, r=o.r)
+    F, H = np.asarray(model.F[0]), np.asarray(model.H)
+    kf = KalmanFilter(dim_x=7, dim_z=3)
+    kf.F, kf.H, kf.R = F, H, o.r * np.eye(3)
+    kf.Q = np.diag([o.q] * 4 + [o.q_sensor] * 3)
+    y = np.column_stack([log.afr_sensor, log.extra_afr_sensor])
+    level = float(np.mean(y.reshape(-1)[:o.init_samples]))
+    kf.x = np.r_[np.full(4, level), np.full(3, y[0, 0])]
+    kf.P = o.p0 * np.eye(7)
+    ref = []
+    for z in y:
+        kf.predict()
+        kf.update(z)
+        ref.append(kf.x.copy())
+    got = np.asarray(last_reading_means(est.result.mean, 3))
+    np.testing.assert_allclose(got, np.asarray(ref), rtol=0, atol=1e-9)
+
+
+def test_more_readings_per_event_lower_the_error_at_speed():
+    """At 4000 rpm (a 50 ms lag over 6.7 events), four readings per event instead of one."""
+    errs = []
+    for extra in ("[]", "[45,90,135]"):
+        cfg = load_config(["plant=event", "scenario=ivct-steps", "engine.speed_rpm=4000",
+                           f"sensor.extra_sample_phases_deg={extra}"])
+        log = simulate_log(cfg)
+        est = estimate_log(log, _true_params_file(cfg), observer_settings_from_config(cfg), warn=False)
+        errs.append(estimation_errors(est.afr_est, est.afr_cylinder_est, log).steady_max)
+    assert errs[1] < 0.85 * errs[0], errs

@@ -6,7 +6,8 @@ firing order), ``speed_rpm``, ``ivo_duration_deg``, ``fuel_mg``, ``afr_sensor``.
 ``set`` (steady-state set id, contiguous), ``time_s``, ``afr_cylinder`` (true A/F of the
 exhausting cylinder, simulations only), ``sample_phase_deg`` (the sensor's sampling instant
 after the event's exhaust BDC [deg CA], within ``(-720/n_cyl, 720/n_cyl)``; absent: 0, at
-the BDC).
+the BDC). More samples of the same event (a high-rate trace, several reads per event):
+``afr_sensor_2``, ``sample_phase_deg_2``, ``afr_sensor_3``, ... in pairs, numbered from 2.
 
 :func:`read_event_log` validates everything and raises a one-line
 :class:`~afrjax.errors.AfrjaxError` naming the file, the line and the column. A missing
@@ -53,6 +54,9 @@ class EventLog:
     time_s: np.ndarray | None = None
     afr_cylinder: np.ndarray | None = None
     sample_phase_deg: np.ndarray | None = None
+    #: further samples of each event, shape (n_events, m - 1), and their phases [deg CA]
+    extra_afr_sensor: np.ndarray | None = None
+    extra_phase_deg: np.ndarray | None = None
     meta: dict[str, str] = field(default_factory=dict)
     source: str = "<memory>"
 
@@ -81,6 +85,10 @@ class EventLog:
             return np.zeros(self.n_events)
         return np.asarray(self.sample_phase_deg, dtype=float)
 
+    @property
+    def samples_per_event(self) -> int:
+        return 1 if self.extra_afr_sensor is None else 1 + int(np.shape(self.extra_afr_sensor)[1])
+
     def operating_point(self) -> dict[str, list[float]]:
         """The ranges ``[low, high]`` of ``speed_rpm``, ``ivo_duration_deg`` and
         ``sample_phase_deg`` over the log (what a params file says it was identified on)."""
@@ -100,7 +108,8 @@ class EventLog:
                        cylinder=self.cylinder[start:stop], speed_rpm=cut(self.speed_rpm),
                        ivo_duration_deg=cut(self.ivo_duration_deg), fuel_mg=cut(self.fuel_mg),
                        afr_sensor=cut(self.afr_sensor), set=cut(self.set), time_s=cut(self.time_s),
-                       afr_cylinder=cut(self.afr_cylinder), sample_phase_deg=cut(self.sample_phase_deg))
+                       afr_cylinder=cut(self.afr_cylinder), sample_phase_deg=cut(self.sample_phase_deg),
+                       extra_afr_sensor=cut(self.extra_afr_sensor), extra_phase_deg=cut(self.extra_phase_deg))
 
 
 class LogSpec(NamedTuple):
@@ -151,6 +160,9 @@ def event_log_to_csv(log: EventLog, meta: dict[str, str] | None = None) -> str:
         cols.append(("afr_cylinder", log.afr_cylinder, False))
     if log.sample_phase_deg is not None:
         cols.append(("sample_phase_deg", log.sample_phase_deg, False))
+    for j in range(log.samples_per_event - 1):
+        cols += [(f"afr_sensor_{j + 2}", log.extra_afr_sensor[:, j], False),
+                 (f"sample_phase_deg_{j + 2}", log.extra_phase_deg[:, j], False)]
     columns = [[str(int(v)) for v in arr] if is_int else [format_number(v) for v in arr]
                for _, arr, is_int in cols]
     return csv_text([c[0] for c in cols], zip(*columns), meta)
@@ -180,16 +192,23 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
     if missing:
         raise AfrjaxError(f"{name}, line {table.header_line}: missing column {missing[0]!r} "
                           f"(required: {', '.join(REQUIRED)})")
-    present = [c for c in REQUIRED + OPTIONAL if c in header]
+    extra, j = [], 2
+    while f"afr_sensor_{j}" in header:
+        if f"sample_phase_deg_{j}" not in header:
+            raise AfrjaxError(f"{name}, line {table.header_line}: column 'afr_sensor_{j}' needs its "
+                              f"'sample_phase_deg_{j}'")
+        extra += [f"afr_sensor_{j}", f"sample_phase_deg_{j}"]
+        j += 1
+    present = [c for c in REQUIRED + OPTIONAL if c in header] + extra
     arrays: dict[str, np.ndarray] = {}
     for col in present:
         vals = np.empty(len(table.rows))
         for n, (line_no, cell) in enumerate(table.column(col)):
-            if cell == "" and col in _NAN_ALLOWED:
+            if cell == "" and (col in _NAN_ALLOWED or col.startswith("afr_sensor_")):
                 vals[n] = math.nan
                 continue
             v = parse_number(cell, name, line_no, col)
-            if math.isnan(v) and col not in _NAN_ALLOWED:
+            if math.isnan(v) and col not in _NAN_ALLOWED and not col.startswith("afr_sensor_"):
                 raise AfrjaxError(f"{name}, line {line_no}, column {col!r}: NaN in an input column")
             if math.isinf(v):
                 raise AfrjaxError(f"{name}, line {line_no}, column {col!r}: infinite value")
@@ -258,11 +277,21 @@ def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list
         fail(int(out[0]), "ivo_duration_deg",
              f"{ivo[out[0]]:g} deg CA lies outside the air-flow fit's range [{lo:g}, {hi:g}]")
     phase = arrays.get("sample_phase_deg")
-    if phase is not None:
-        ev = 720.0 / n_cyl
-        out = np.nonzero(~((-ev < phase) & (phase < ev)))[0]
+    m = 2
+    while f"afr_sensor_{m}" in arrays:
+        m += 1
+    ev = 720.0 / n_cyl
+    for col in ["sample_phase_deg"] * (phase is not None) + [f"sample_phase_deg_{j}" for j in range(2, m)]:
+        ph = arrays[col]
+        out = np.nonzero(~((-ev < ph) & (ph < ev)))[0]
         if out.size:
-            fail(int(out[0]), "sample_phase_deg", f"{phase[out[0]]:g} deg CA lies outside ({-ev:g}, {ev:g})")
+            fail(int(out[0]), col, f"{ph[out[0]]:g} deg CA lies outside ({-ev:g}, {ev:g})")
+    extra_y = extra_ph = None
+    if m > 2:
+        extra_y = np.stack([arrays[f"afr_sensor_{j}"] for j in range(2, m)], axis=1)
+        extra_ph = np.stack([arrays[f"sample_phase_deg_{j}"] for j in range(2, m)], axis=1)
+        amin, amax = afr_range
+        extra_y = np.where((extra_y < amin) | (extra_y > amax), math.nan, extra_y)
     set_ids = None
     if "set" in arrays:
         set_ids = arrays["set"].astype(int)
@@ -284,7 +313,8 @@ def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list
     return EventLog(event=event, cylinder=cyl, speed_rpm=arrays["speed_rpm"],
                     ivo_duration_deg=ivo, fuel_mg=arrays["fuel_mg"], afr_sensor=sensor,
                     firing_order=firing_order, set=set_ids, time_s=arrays.get("time_s"),
-                    afr_cylinder=arrays.get("afr_cylinder"), sample_phase_deg=phase, meta=meta, source=name)
+                    afr_cylinder=arrays.get("afr_cylinder"), sample_phase_deg=phase,
+                    extra_afr_sensor=extra_y, extra_phase_deg=extra_ph, meta=meta, source=name)
 
 
 def check_cylinders(log: EventLog, n_cyl: int) -> None:

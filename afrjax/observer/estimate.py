@@ -163,7 +163,10 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     model = build(mean_period, float(params.delay_events_at(mean_period, float(np.mean(log.phase_deg())))))
     label = f"observer model {kind!r} ({params.discretisation})" if kind != "paper" else "observer model 'paper'"
     report = check_observability(model, fo, n_cyl_of(model, kind),
-                                 first_cylinder=int(log.cylinder[0]), warn=warn, label=label)
+                                 first_cylinder=int(log.cylinder[0]), warn=warn and log.samples_per_event == 1,
+                                 label=label)
+    if log.samples_per_event > 1:
+        return _estimate_multirate(log, params, ocfg, ep, kind, delay, report, warn)
     if _constant(log.speed_rpm) and _constant(log.phase_deg()):
         phase = phase_index(model, cylinder)
         run_model = model
@@ -195,6 +198,39 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
         warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
         warn_mean_afr(log, ep)
     return Estimate(np.asarray(est), np.asarray(exhausting), result, run_model, report)
+
+
+def _estimate_multirate(log, params, ocfg: ObserverSettings, ep, kind: str, delay, report, warn: bool) -> Estimate:
+    """:func:`estimate_log` for a log with several readings per event
+    (:mod:`afrjax.observer.multirate`)."""
+    from .multirate import last_reading_means, make_multirate_model, multirate_inputs
+
+    if kind != "augmented" or ocfg.steady_state:
+        raise AfrjaxError(f"{log.source}: several readings per event need observer.model=augmented "
+                          f"and observer.steady_state=false")
+    fo = tuple(log.firing_order)
+    n_cyl = len(fo)
+    dtype = jnp.result_type(float)
+    y, phase, q_steps, seen = multirate_inputs(log, params, None, q=ocfg.q, q_sensor=ocfg.q_sensor)
+    # a change is seen first by the reading with the shortest delay
+    steps = step_variance(input_steps(log.ivo_duration_deg, log.fuel_mg, n_cyl), float(np.min(seen)), n_cyl,
+                          n_cyl + 1, ocfg.q_step)
+    q_steps = q_steps.reshape(log.n_events, len(seen), -1)
+    q_steps[:, 0, :n_cyl] += steps[:, :n_cyl]
+    q_steps = q_steps.reshape(log.n_events * len(seen), -1)
+    m = len(seen)
+    period = 120.0 / (float(log.speed_rpm[0]) * n_cyl)
+    model = make_multirate_model(ep, period, fo, seen, discretisation=params.discretisation, r=ocfg.r)
+    yj = jnp.asarray(y, dtype)
+    init = initial_state(model, yj, n_cyl, n_samples=ocfg.init_samples, p0=ocfg.p0)
+    result = _filter_jit(model, yj, jnp.asarray(phase), init, q_event=jnp.asarray(q_steps, dtype),
+                         gate_chi2=ocfg.gate_chi2, gate_reset_events=ocfg.gate_reset_events,
+                         gate_window=n_cyl * m, cov="diag")
+    cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)
+    est, exhausting = cylinder_estimates(last_reading_means(result.mean, m), cylinder, fo)
+    if warn:
+        warn_mean_afr(log, ep)
+    return Estimate(np.asarray(est), np.asarray(exhausting), result, model, report)
 
 
 #: the model's stated accuracy of the mean A/F (air-flow fit and K): a logged mean farther

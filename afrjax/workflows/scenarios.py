@@ -135,30 +135,42 @@ def event_times_s(speed_rpm: np.ndarray, n_cyl: int) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(ts)[:-1]])
 
 
-def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array) -> tuple[np.ndarray, np.ndarray]:
-    """Run the event model on a scenario. **Returns:** ``(afr_cylinder, afr_sensor)``."""
+def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array, *,
+                         extra_phases_deg=()) -> tuple[np.ndarray, np.ndarray]:
+    """Run the event model on a scenario. **Returns:** ``(afr_cylinder, afr_sensor)``; with
+    ``extra_phases_deg`` (m - 1 phases), ``afr_sensor`` has shape (n_events, m): the reading
+    at the sampling phase first, then one per extra phase, each with its own noise."""
     n_cyl = int(cfg.engine.n_cyl)
     ts = airflow.event_period_s(scenario.speed_rpm, n_cyl)
-    delay = event_delay(sensor_delay_s(cfg), ts, sample_phase_deg_from_config(cfg, scenario.speed_rpm),
-                        n_cyl=n_cyl)  # per event: the delay in seconds at each event's speed
+    phases = [sample_phase_deg_from_config(cfg, scenario.speed_rpm)]
+    phases += [np.full(len(scenario.speed_rpm), float(p)) for p in extra_phases_deg]
     params = true_params(cfg)
-    params = params._replace(delay_events=jnp.asarray(delay, params.K.dtype))
     sim = jax.jit(simulate, static_argnames=("discretisation", "max_delay_events"))
-    trace = sim(params, scenario.inputs(), discretisation=cfg.sensor.discretisation,
-                max_delay_events=cfg.sensor.max_delay_events)
-    sensor = np.asarray(trace.afr_sensor, dtype=float)
-    if cfg.sensor.noise_std > 0:
-        sensor = sensor + cfg.sensor.noise_std * np.asarray(
-            jax.random.normal(key, sensor.shape, dtype=jnp.float32), dtype=float)
-    return np.asarray(trace.afr_cylinder, dtype=float), sensor
+    sensors = []
+    for phase in phases:  # per event: the delay in seconds at each event's speed, less the phase
+        delay = event_delay(sensor_delay_s(cfg), ts, phase, n_cyl=n_cyl)
+        trace = sim(params._replace(delay_events=jnp.asarray(delay, params.K.dtype)), scenario.inputs(),
+                    discretisation=cfg.sensor.discretisation, max_delay_events=cfg.sensor.max_delay_events)
+        sensors.append(np.asarray(trace.afr_sensor, dtype=float))
+    if cfg.sensor.noise_std > 0:  # the first reading's noise as with one reading per event
+        keys = [key] + [jax.random.fold_in(key, j) for j in range(1, len(sensors))]
+        sensors = [y + cfg.sensor.noise_std * np.asarray(jax.random.normal(k, y.shape, dtype=jnp.float32), dtype=float)
+                   for y, k in zip(sensors, keys)]
+    sensor = np.stack(sensors, axis=1)
+    return np.asarray(trace.afr_cylinder, dtype=float), sensor if extra_phases_deg else sensor[:, 0]
 
 
 def simulate_log(cfg: DictConfig) -> EventLog:
     """Simulate ``cfg.scenario`` on ``cfg.plant`` into an :class:`EventLog` (seeded by ``cfg.seed``)."""
     key_scenario, key_plant = jax.random.split(jax.random.PRNGKey(cfg.seed))
     scenario = make_scenario(cfg, key_scenario)
+    extra = [float(v) for v in cfg.sensor.extra_sample_phases_deg]
+    extra_y = extra_ph = None
     if cfg.plant == "event":
-        afr_cyl, sensor = simulate_event_plant(cfg, scenario, key_plant)
+        afr_cyl, sensor = simulate_event_plant(cfg, scenario, key_plant, extra_phases_deg=extra)
+        if extra:
+            sensor, extra_y = sensor[:, 0], sensor[:, 1:]
+            extra_ph = np.tile(np.asarray(extra), (len(sensor), 1))
     else:
 
         afr_cyl, sensor = simulate_engine_plant_from_config(cfg, scenario, key_plant)
@@ -203,4 +215,5 @@ def simulate_log(cfg: DictConfig) -> EventLog:
                     ivo_duration_deg=scenario.ivo_duration_deg, fuel_mg=scenario.fuel_mg,
                     afr_sensor=sensor, firing_order=tuple(cfg.engine.firing_order),
                     set=scenario.set, time_s=event_times_s(scenario.speed_rpm, cfg.engine.n_cyl),
-                    afr_cylinder=afr_cyl, sample_phase_deg=phase, meta=meta)
+                    afr_cylinder=afr_cyl, sample_phase_deg=phase, extra_afr_sensor=extra_y,
+                    extra_phase_deg=extra_ph, meta=meta)
