@@ -400,6 +400,9 @@ class ChannelMapConfig:
     #: 720/n_cyl), e.g. where the cylinder pattern is best seen (see README, "Every
     #: speed"); the log's sample_phase_deg column says so
     sample_phase_deg: float = 0.0
+    #: further readings of each event from the same trace, at these phases [deg CA]: the
+    #: log's afr_sensor_2, sample_phase_deg_2, ... (the multi-rate observer uses them all)
+    extra_sample_phases_deg: list[float] = _list()
 
 
 @dataclass
@@ -844,6 +847,9 @@ def _check_links(cfg) -> None:
         raise _err("channels.injector_flow_mg_per_ms", "must be positive when channels.pulse_width_ms is used")
     if not ch.ivo_duration_current and len(ch.ivo_duration) != n:
         raise _err("channels.ivo_duration", f"must name {n} channels (engine.n_cyl), got {len(ch.ivo_duration)}")
+    for v in ch.extra_sample_phases_deg:
+        if not -ev < v < ev:
+            raise _err("channels.extra_sample_phases_deg", f"entries must lie in ({-ev:g}, {ev:g}) deg CA, got {v}")
     if not -ev < ch.sample_phase_deg < ev:
         raise _err("channels.sample_phase_deg", f"must lie in ({-ev:g}, {ev:g}) deg CA, got {ch.sample_phase_deg}")
     if ch.afr_cylinder and len(ch.afr_cylinder) != n:

@@ -84,6 +84,16 @@ def test_the_sensor_is_read_at_the_sample_phase(sim_log):
     assert np.all(log.sample_phase_deg == 45.0) and at_bdc.sample_phase_deg is None
     with pytest.raises(AfrjaxError, match="channels.sample_phase_deg must lie in"):
         load_config([*CRANK, "channels.sample_phase_deg=180"])
+    # several readings of each event from the same trace
+    multi = resample_to_events(m, load_config([*CRANK, "channels.extra_sample_phases_deg=[60,120]"]))
+    assert multi.samples_per_event == 3
+    for j, p in enumerate((60.0, 120.0)):
+        got = multi.extra_afr_sensor[:, j]
+        ok = np.isfinite(got)  # a reading after the trace's end is missing, not invented
+        assert ok[:-2].all()
+        np.testing.assert_allclose(got[ok], f(multi.time_s + p / (6.0 * multi.speed_rpm))[ok],
+                                   atol=0.5 * (2 * np.pi * 7.0) ** 2 * 1e-6 / 8 * 1.01)
+        assert np.all(multi.extra_phase_deg[:, j] == p)
 
 
 def test_trigger_and_speed_only_instants(sim_log, meas):

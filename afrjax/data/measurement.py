@@ -291,7 +291,9 @@ def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
                                               times, ch.max_gap_s) for i, name in enumerate(ch.afr_cylinder)])
         afr_cyl = per_cyl[cylinder - 1, np.arange(len(times))]
     phase_deg = float(getattr(ch, "sample_phase_deg", 0.0))
-    t_sensor = times + phase_deg / (6.0 * np.maximum(speed_ev, 1.0))  # the sampling instants
+    extra_phases = [float(v) for v in getattr(ch, "extra_sample_phases_deg", ())]
+    deg_per_s = 6.0 * np.maximum(speed_ev, 1.0)
+    t_sensor = times + phase_deg / deg_per_s  # the sampling instants
     if ch.afr_sensor:
         sens = _sorted_channel(meas.get(ch.afr_sensor, "A/F sensor, channels.afr_sensor"), src)
         med = float(np.nanmedian(sens.samples))
@@ -299,6 +301,7 @@ def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
             raise AfrjaxError(f"{src}: channel {ch.afr_sensor!r} (A/F) has median {med:.4g}, not an A/F "
                               f"(5..30); a lambda channel goes in channels.lambda_sensor")
         afr = _interp_with_gaps(sens, t_sensor, ch.max_gap_s)
+        extra = [_interp_with_gaps(sens, times + p / deg_per_s, ch.max_gap_s) for p in extra_phases]
     else:
         sens = _sorted_channel(meas.get(ch.lambda_sensor, "lambda sensor, channels.lambda_sensor"), src)
         med = float(np.nanmedian(sens.samples))
@@ -308,6 +311,8 @@ def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
             raise AfrjaxError(f"{src}: channel {ch.lambda_sensor!r} (lambda) has median {med:.4g}, not a "
                               f"lambda ratio (0.3..3){hint}")
         afr = _interp_with_gaps(sens, t_sensor, ch.max_gap_s) * spec.stoich_afr
+        extra = [_interp_with_gaps(sens, times + p / deg_per_s, ch.max_gap_s) * spec.stoich_afr
+                 for p in extra_phases]
     # keep the span where every input is known (commanded inputs start at their first sample)
     ok = ~(np.isnan(fuel) | np.isnan(ivo) | np.isnan(speed_ev))
     if not ok.any():
@@ -325,8 +330,10 @@ def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
               "afr_sensor": afr[sl], "time_s": times[sl]}
     if afr_cyl is not None:
         arrays["afr_cylinder"] = afr_cyl[sl]
-    if phase_deg != 0.0:
+    if phase_deg != 0.0 or extra_phases:
         arrays["sample_phase_deg"] = np.full(n, phase_deg)
+    for j, (p, y) in enumerate(zip(extra_phases, extra)):
+        arrays[f"afr_sensor_{j + 2}"], arrays[f"sample_phase_deg_{j + 2}"] = y[sl], np.full(n, p)
     labels = [f"event at t = {t:.6g} s" for t in times[sl]]
     return validate_event_arrays(arrays, str(src), labels, firing_order=tuple(int(c) for c in fo),
                                  meta=meta, ivo_range_deg=tuple(spec.ivo_range_deg),
