@@ -166,7 +166,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
                                  first_cylinder=int(log.cylinder[0]), warn=warn and log.samples_per_event == 1,
                                  label=label)
     if log.samples_per_event > 1:
-        return _estimate_multirate(log, params, ocfg, ep, kind, delay, report, warn)
+        return _estimate_multirate(log, params, ocfg, ep, kind, report, warn)
     if _constant(log.speed_rpm) and _constant(log.phase_deg()):
         phase = phase_index(model, cylinder)
         run_model = model
@@ -200,7 +200,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     return Estimate(np.asarray(est), np.asarray(exhausting), result, run_model, report)
 
 
-def _estimate_multirate(log, params, ocfg: ObserverSettings, ep, kind: str, delay, report, warn: bool) -> Estimate:
+def _estimate_multirate(log, params, ocfg: ObserverSettings, ep, kind: str, report, warn: bool) -> Estimate:
     """:func:`estimate_log` for a log with several readings per event
     (:mod:`afrjax.observer.multirate`)."""
     from .multirate import last_reading_means, make_multirate_model, multirate_inputs
@@ -211,13 +211,7 @@ def _estimate_multirate(log, params, ocfg: ObserverSettings, ep, kind: str, dela
     fo = tuple(log.firing_order)
     n_cyl = len(fo)
     dtype = jnp.result_type(float)
-    y, phase, q_steps, seen = multirate_inputs(log, params, None, q=ocfg.q, q_sensor=ocfg.q_sensor)
-    # a change is seen first by the reading with the shortest delay
-    steps = step_variance(input_steps(log.ivo_duration_deg, log.fuel_mg, n_cyl), float(np.min(seen)), n_cyl,
-                          n_cyl + 1, ocfg.q_step)
-    q_steps = q_steps.reshape(log.n_events, len(seen), -1)
-    q_steps[:, 0, :n_cyl] += steps[:, :n_cyl]
-    q_steps = q_steps.reshape(log.n_events * len(seen), -1)
+    y, phase, q_steps, seen = multirate_inputs(log, params, q=ocfg.q, q_sensor=ocfg.q_sensor, q_step=ocfg.q_step)
     m = len(seen)
     period = 120.0 / (float(log.speed_rpm[0]) * n_cyl)
     model = make_multirate_model(ep, period, fo, seen, discretisation=params.discretisation, r=ocfg.r)

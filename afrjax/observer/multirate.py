@@ -68,16 +68,19 @@ def readings(log) -> tuple[np.ndarray, np.ndarray]:
     return y, ph
 
 
-def multirate_inputs(log, params, q_event_per_event, *, q: float, q_sensor: float):
+def multirate_inputs(log, params, *, q: float, q_sensor: float, q_step: float):
     """The flattened readings, phase indices and per-step variances for :func:`kalman_filter`.
 
-    **Arguments:** ``q_event_per_event``: ``None`` or shape (n_events, n_cyl + 1), step
-    boosts (:func:`~afrjax.observer.estimate.step_variance`): the sensor column is
-    dropped, the cylinder columns go to the event's first reading.
+    The process noise (``q`` on the cylinders, ``q_sensor`` on the lag states) and the
+    input-step boosts (:func:`~afrjax.observer.estimate.step_variance`, ``q_step``, placed
+    by the reading with the shortest delay, which sees a change first) go to the event's
+    first reading.
 
     **Returns:** ``(y, phase, q_steps, seen_delays)``: shapes (n_events * m,), (n_events *
     m,), (n_events * m, n_cyl + m), (m,).
     """
+    from .estimate import input_steps, step_variance
+
     y, ph = readings(log)
     if not all(np.allclose(ph[:, j], ph[0, j]) for j in range(ph.shape[1])) or not np.allclose(
             log.speed_rpm, log.speed_rpm[0]):
@@ -87,8 +90,10 @@ def multirate_inputs(log, params, q_event_per_event, *, q: float, q_sensor: floa
     n_cyl = log.n_cyl
     period = 120.0 / (float(log.speed_rpm[0]) * n_cyl)
     seen = np.asarray(params.delay_events_at(period, ph[0]), float)
+    steps = step_variance(input_steps(log.ivo_duration_deg, log.fuel_mg, n_cyl), float(np.min(seen)), n_cyl,
+                          n_cyl, q_step)
     q_steps = np.zeros((n_ev, m, n_cyl + m))
-    q_steps[:, 0, :n_cyl] = q + (0.0 if q_event_per_event is None else np.asarray(q_event_per_event)[:, :n_cyl])
+    q_steps[:, 0, :n_cyl] = q + steps
     q_steps[:, 0, n_cyl:] = q_sensor
     phase = np.tile(np.arange(m, dtype=np.int32), n_ev)
     return y.reshape(-1), phase, q_steps.reshape(n_ev * m, n_cyl + m), seen
