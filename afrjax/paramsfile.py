@@ -27,6 +27,8 @@ from .io import read_json, write_json
 
 #: the version written; files without ``format_version`` are version 1 (delay in events)
 FORMAT_VERSION = 2
+#: the newest version read: 3 is a map (:mod:`afrjax.paramsmap`), whose top level is one point
+MAX_READ_VERSION = 3
 REQUIRED_KEYS = ("c", "K", "time_constant_s", "delay_s", "discretisation")
 #: what a version-1 file has instead of ``delay_s``
 LEGACY_DELAY_KEY = "delay_events"
@@ -119,9 +121,9 @@ def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "param
         raise AfrjaxError(f"{where}: missing key {missing[0]!r} (required: {', '.join(REQUIRED_KEYS)}; "
                           f"files before version {FORMAT_VERSION} have {LEGACY_DELAY_KEY!r} instead of 'delay_s')")
     version = obj.get("format_version", 1 if legacy else FORMAT_VERSION)
-    if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= FORMAT_VERSION:
+    if not isinstance(version, int) or isinstance(version, bool) or not 1 <= version <= MAX_READ_VERSION:
         raise AfrjaxError(f"{where}: 'format_version' {version!r} is not one this afrjax reads "
-                          f"(1..{FORMAT_VERSION}); a newer afrjax wrote it?")
+                          f"(1..{MAX_READ_VERSION}); a newer afrjax wrote it?")
     c = _num_list(obj, "c", where)
     K = _num_list(obj, "K", where)
     T = _number(obj, "time_constant_s", where)
@@ -161,7 +163,7 @@ def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "param
                                                          for x in v) for v in op.values())):
         raise AfrjaxError(f"{where}: 'operating_point' must map names to [low, high] ranges")
     extra = {k: v for k, v in obj.items()
-             if k not in REQUIRED_KEYS + (LEGACY_DELAY_KEY, "c_phase", "format_version")}
+             if k not in REQUIRED_KEYS + (LEGACY_DELAY_KEY, "c_phase", "format_version", "map")}
     return IdentifiedParams(c, K, T, d, disc, c_phase, extra, delay_s)
 
 

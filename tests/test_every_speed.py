@@ -169,8 +169,8 @@ def test_params_files_hold_seconds_and_their_operating_point_and_old_files_read(
     obj = json.loads((tmp_path / "p.json").read_text())
     assert obj["format_version"] == 2 and obj["delay_s"] == 0.0375
     assert read_params(tmp_path / "p.json").operating_point == {"speed_rpm": [1600, 1600]}
-    with pytest.raises(AfrjaxError, match="'format_version' 3 is not one this afrjax reads"):
-        params_from_dict({**base, "format_version": 3, "delay_s": 0.0375})
+    with pytest.raises(AfrjaxError, match="'format_version' 4 is not one this afrjax reads"):
+        params_from_dict({**base, "format_version": 4, "delay_s": 0.0375})
     with pytest.raises(AfrjaxError, match="missing key 'delay_s'"):
         params_from_dict(base)
 
