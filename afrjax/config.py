@@ -102,6 +102,15 @@ class EngineConfig:
     #: 23.96 mg at the paper's 220 deg CA), see afrjax.workflows.models.fuel_mg_from_config
     fuel_mg: Optional[float] = _f(None, gt=0, null=True)
     stoich_afr: float = _f(14.7, gt=0)
+    #: where the air charge comes from: "emvt" (the valve durations through the air-flow
+    #: cubic, a log's ivo_duration_deg column), "charge" (a conventional engine: the ECU's
+    #: air-charge estimate common to all cylinders, a log's air_mg column [mg per cylinder
+    #: and cycle]; the cylinder's charge is air_mg (1 + K_i)), or "auto": by the log's
+    #: columns (ivo_duration_deg where present). Simulated logs: "charge" writes air_mg
+    #: (the cycle's mean true charge) instead of the valve durations
+    air_path: str = _f("auto", choices=("auto", "emvt", "charge"))
+    #: the simulated ECU air-charge estimate's relative error per cycle (std; charge path)
+    air_error_std: float = _f(0.0, ge=0)
 
 
 @dataclass
@@ -152,6 +161,10 @@ class IdentificationScenario:
     #: here holds whatever the base)
     ivo_min_deg: Optional[float] = _f(None, null=True)
     ivo_max_deg: Optional[float] = _f(None, null=True)
+    #: engine.air_path=charge (a conventional engine): per set, one duration for every
+    #: cylinder (the load) and per-cylinder fuel trims drawn uniformly from -/+ this
+    #: (relative); small, because the engine mixes masses, not A/F ratios
+    fuel_trim: float = _f(0.05, ge=0, lt=0.5)
 
 
 @dataclass
@@ -388,6 +401,13 @@ class ChannelMapConfig:
     ivo_duration: list[str] = _list("ivo_duration_1", "ivo_duration_2", "ivo_duration_3", "ivo_duration_4")
     #: ... or one channel holding the current cylinder's value (used when set)
     ivo_duration_current: str = ""
+    #: the ECU's air charge [mg per cylinder and cycle], common to all cylinders: the
+    #: log's air_mg (the charge air path; the valve-duration channels are then not read) ...
+    air_mg: str = ""
+    #: ... or a mass air flow channel, converted to mg per cylinder and cycle at each
+    #: event's speed (unit channels.maf_unit)
+    maf: str = ""
+    maf_unit: str = _f("kg/h", choices=("kg/h", "g/s"))
     #: optional true A/F per cylinder (simulations, per-runner sensors), cylinder order
     afr_cylinder: list[str] = _list()
     #: commanded inputs (fuel, valve duration) are read this far before the event [deg CA];
@@ -845,7 +865,9 @@ def _check_links(cfg) -> None:
         raise _err("channels.afr_sensor/lambda_sensor", "one sensor channel must be named")
     if ch.pulse_width_ms and not ch.injector_flow_mg_per_ms > 0:
         raise _err("channels.injector_flow_mg_per_ms", "must be positive when channels.pulse_width_ms is used")
-    if not ch.ivo_duration_current and len(ch.ivo_duration) != n:
+    if ch.air_mg and ch.maf:
+        raise _err("channels.air_mg/maf", "name one of the air-charge and the air-flow channel, not both")
+    if not (ch.ivo_duration_current or ch.air_mg or ch.maf) and len(ch.ivo_duration) != n:
         raise _err("channels.ivo_duration", f"must name {n} channels (engine.n_cyl), got {len(ch.ivo_duration)}")
     for v in ch.extra_sample_phases_deg:
         if not -ev < v < ev:

@@ -6,7 +6,9 @@ every speed), ``discretisation``. Written by ``afrjax identify`` with ``format_v
 (:data:`FORMAT_VERSION`), ``operating_point`` (the ranges of speed, valve duration and
 sampling phase of the data it came from), ``delay_events`` (the delay in events at the
 operating point's mean speed, sampled at the exhaust BDC; for other tools), ``fitness``,
-``std_errors``, ``warnings`` and more; read by ``afrjax estimate``, which ignores keys it
+``std_errors``, ``warnings``, ``air_path`` (``"emvt"``: K relative to the air-flow
+cubic's charge, the default for files that do not say; ``"charge"``: K relative to the log's
+ECU air charge ``air_mg``) and more; read by ``afrjax estimate``, which ignores keys it
 does not know. ``c_phase`` (optional, one row of taps per exhaust phase) is used by the
 periodic observer.
 
@@ -30,6 +32,8 @@ FORMAT_VERSION = 2
 REQUIRED_KEYS = ("c", "K", "time_constant_s", "delay_s", "discretisation")
 #: what a version-1 file has instead of ``delay_s``
 LEGACY_DELAY_KEY = "delay_events"
+#: the ``air_path`` values a file may hold (:attr:`IdentifiedParams.air_path`)
+AIR_PATHS = ("emvt", "charge")
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,13 @@ class IdentifiedParams:
         if self.delay_s is None:
             return np.asarray(self.delay_events, dtype=float) - phase + 0.0 * np.asarray(period_s, dtype=float)
         return float(self.delay_s) / np.asarray(period_s, dtype=float) - phase
+
+    @property
+    def air_path(self) -> str:
+        """The air path the parameters came from (``air_path`` in the file): ``"emvt"`` (K
+        relative to the air-flow cubic's charge; files that do not say) or ``"charge"`` (K
+        relative to the ECU's logged air charge)."""
+        return str(self.extra.get("air_path", "emvt"))
 
     @property
     def operating_point(self) -> dict:
@@ -155,6 +166,8 @@ def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "param
             raise AfrjaxError(f"{where}: 'airflow' must hold 'airflow_coeffs' and 'airflow_speed_rpm'")
         if len(_num_list(af, "airflow_coeffs", where)) != 4 or not _number(af, "airflow_speed_rpm", where) > 0:
             raise AfrjaxError(f"{where}: 'airflow' needs 4 cubic coefficients and a positive speed")
+    if obj.get("air_path", "emvt") not in AIR_PATHS:
+        raise AfrjaxError(f"{where}: 'air_path' must be one of {', '.join(AIR_PATHS)}, got {obj.get('air_path')!r}")
     op = obj.get("operating_point")
     if op is not None and not (isinstance(op, dict) and all(
             isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)

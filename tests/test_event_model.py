@@ -78,7 +78,7 @@ def test_closed_form_steady_state_matches_long_simulation(disc):
                          jnp.full(n, 1600.0))
     p = make_params(TRUE["K"], TRUE["c"], TRUE["T"], 2.6)
     trace = sim(p, inputs, discretisation=disc, initial=13.0)  # starts far from steady state
-    ss = periodic_steady_state(p, EventInputs(*(x[:4] for x in inputs)), discretisation=disc)
+    ss = periodic_steady_state(p, jax.tree.map(lambda x: x[:4], inputs), discretisation=disc)
     assert abs(float(trace.afr_sensor[4] - ss.afr_sensor[0])) > 0.1
     np.testing.assert_allclose(trace.afr_sensor[-4:], ss.afr_sensor, rtol=0, atol=1e-10)
     np.testing.assert_allclose(trace.afr_mix[-4:], ss.afr_mix, rtol=0, atol=1e-10)

@@ -2,7 +2,10 @@
 
 Format: ``# key: value`` metadata lines, then a header row, then one row per event.
 Required columns: ``event`` (consecutive from 0), ``cylinder`` (1..n_cyl, following one
-firing order), ``speed_rpm``, ``ivo_duration_deg``, ``fuel_mg``, ``afr_sensor``. Optional:
+firing order), ``speed_rpm``, the air path's load (``ivo_duration_deg``, the EMVT engine's
+intake-valve open duration, or ``air_mg``, a conventional engine's ECU air-charge estimate
+[mg per cylinder and cycle], common to all cylinders; see :func:`select_air_path`),
+``fuel_mg``, ``afr_sensor``. Optional:
 ``set`` (steady-state set id, contiguous), ``time_s``, ``afr_cylinder`` (true A/F of the
 exhausting cylinder, simulations only), ``sample_phase_deg`` (the sensor's sampling instant
 after the event's exhaust BDC [deg CA], within ``(-720/n_cyl, 720/n_cyl)``; absent: 0, at
@@ -29,8 +32,15 @@ from ..errors import AfrjaxError, AfrjaxWarning
 from ..io import atomic_write_text
 from .csvtable import csv_text, format_number, parse_number, read_csv_table
 
-REQUIRED = ("event", "cylinder", "speed_rpm", "ivo_duration_deg", "fuel_mg", "afr_sensor")
-OPTIONAL = ("set", "time_s", "afr_cylinder", "sample_phase_deg")
+REQUIRED = ("event", "cylinder", "speed_rpm", "fuel_mg", "afr_sensor")
+#: the load of each air path; a log has at least one (:func:`select_air_path`)
+AIR_COLUMNS = {"emvt": "ivo_duration_deg", "charge": "air_mg"}
+AIR_PATHS = ("auto", *AIR_COLUMNS)
+OPTIONAL = ("set", "time_s", "afr_cylinder", "sample_phase_deg", *AIR_COLUMNS.values())
+#: a relative change of the logged air charge beyond this is an input step (the ECU's
+#: estimate follows the true charge's cycle-to-cycle scatter; a valve duration or fuel
+#: command is exact, so any change of them is one)
+CHARGE_STEP_TOLERANCE = 0.02
 _INT_COLUMNS = ("event", "cylinder", "set")
 _NAN_ALLOWED = ("afr_sensor", "afr_cylinder")
 
@@ -40,13 +50,15 @@ class EventLog:
     """An event log in memory (numpy arrays, one entry per event).
 
     ``cylinder`` holds cylinder numbers (1-based) as in the file; :meth:`inputs` gives the
-    model's 0-based :class:`~afrjax.plant.event_model.EventInputs`.
+    model's 0-based :class:`~afrjax.plant.event_model.EventInputs`. The air path
+    (:attr:`air_path`) is ``"emvt"`` where ``ivo_duration_deg`` is given, else ``"charge"``
+    (``air_mg`` given); :func:`select_air_path` chooses one for a log with both.
     """
 
     event: np.ndarray
     cylinder: np.ndarray
     speed_rpm: np.ndarray
-    ivo_duration_deg: np.ndarray
+    ivo_duration_deg: np.ndarray | None
     fuel_mg: np.ndarray
     afr_sensor: np.ndarray
     firing_order: tuple[int, ...]
@@ -57,6 +69,8 @@ class EventLog:
     #: further samples of each event, shape (n_events, m - 1), and their phases [deg CA]
     extra_afr_sensor: np.ndarray | None = None
     extra_phase_deg: np.ndarray | None = None
+    #: the ECU's air charge [mg per cylinder and cycle], common to all cylinders (charge path)
+    air_mg: np.ndarray | None = None
     meta: dict[str, str] = field(default_factory=dict)
     source: str = "<memory>"
 
@@ -68,15 +82,32 @@ class EventLog:
     def n_cyl(self) -> int:
         return len(self.firing_order)
 
+    @property
+    def air_path(self) -> str:
+        """``"emvt"`` (the valve durations give the charge) or ``"charge"`` (``air_mg``)."""
+        return "emvt" if self.ivo_duration_deg is not None else "charge"
+
+    @property
+    def load(self) -> np.ndarray:
+        """The air path's load column, shape (n_events,): ``ivo_duration_deg`` or ``air_mg``."""
+        return np.asarray(self.ivo_duration_deg if self.air_path == "emvt" else self.air_mg, dtype=float)
+
+    @property
+    def load_step_tolerance(self) -> float:
+        """The relative change of :attr:`load` that counts as an input step."""
+        return 1e-9 if self.air_path == "emvt" else CHARGE_STEP_TOLERANCE
+
     def inputs(self, dtype=None):
-        """The model inputs as :class:`~afrjax.plant.event_model.EventInputs` (jax arrays)."""
+        """The model inputs as :class:`~afrjax.plant.event_model.EventInputs` (jax arrays),
+        on the log's air path (the other load column is left out)."""
         import jax.numpy as jnp
 
         from ..plant.event_model import EventInputs
 
         f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
-        return EventInputs(jnp.asarray(self.cylinder - 1, dtype=jnp.int32), f(self.ivo_duration_deg),
-                           f(self.fuel_mg), f(self.speed_rpm))
+        emvt = self.air_path == "emvt"
+        return EventInputs(jnp.asarray(self.cylinder - 1, dtype=jnp.int32), f(self.ivo_duration_deg) if emvt else None,
+                           f(self.fuel_mg), f(self.speed_rpm), None if emvt else f(self.air_mg))
 
     def phase_deg(self) -> np.ndarray:
         """The sampling instant of each event [deg CA after its exhaust BDC] (0 where the
@@ -90,10 +121,11 @@ class EventLog:
         return 1 if self.extra_afr_sensor is None else 1 + int(np.shape(self.extra_afr_sensor)[1])
 
     def operating_point(self) -> dict[str, list[float]]:
-        """The ranges ``[low, high]`` of ``speed_rpm``, ``ivo_duration_deg`` and
-        ``sample_phase_deg`` over the log (what a params file says it was identified on)."""
+        """The ranges ``[low, high]`` of ``speed_rpm``, the load (``ivo_duration_deg`` or
+        ``air_mg``, by the air path) and ``sample_phase_deg`` over the log (what a params
+        file says it was identified on)."""
         rng = lambda x: [float(np.min(x)), float(np.max(x))]
-        return {"speed_rpm": rng(self.speed_rpm), "ivo_duration_deg": rng(self.ivo_duration_deg),
+        return {"speed_rpm": rng(self.speed_rpm), AIR_COLUMNS[self.air_path]: rng(self.load),
                 "sample_phase_deg": rng(self.phase_deg())}
 
     def with_sensor(self, afr_sensor) -> "EventLog":
@@ -106,7 +138,7 @@ class EventLog:
         cut = lambda x: None if x is None else np.asarray(x)[start:stop]
         return replace(self, event=np.arange(len(self.event[start:stop])),
                        cylinder=self.cylinder[start:stop], speed_rpm=cut(self.speed_rpm),
-                       ivo_duration_deg=cut(self.ivo_duration_deg), fuel_mg=cut(self.fuel_mg),
+                       ivo_duration_deg=cut(self.ivo_duration_deg), air_mg=cut(self.air_mg), fuel_mg=cut(self.fuel_mg),
                        afr_sensor=cut(self.afr_sensor), set=cut(self.set), time_s=cut(self.time_s),
                        afr_cylinder=cut(self.afr_cylinder), sample_phase_deg=cut(self.sample_phase_deg),
                        extra_afr_sensor=cut(self.extra_afr_sensor), extra_phase_deg=cut(self.extra_phase_deg))
@@ -124,10 +156,29 @@ class LogSpec(NamedTuple):
     stoich_afr: float = 14.7
     ivo_range_deg: tuple[float, float] = (120.0, 260.0)
     afr_range: tuple[float, float] = (5.0, 30.0)
+    #: ``engine.air_path``: "auto", "emvt" or "charge" (:func:`select_air_path`)
+    air_path: str = "auto"
 
     @property
     def n_cyl(self) -> int:
         return len(self.firing_order)
+
+
+def select_air_path(log: EventLog, air_path: str = "auto") -> EventLog:
+    """The log on the air path ``air_path``: ``"emvt"`` (the valve durations and the air-flow
+    cubic give the charge), ``"charge"`` (the logged ``air_mg``; a log with both columns
+    then drops ``ivo_duration_deg``), or ``"auto"``: by the log's columns (the valve
+    durations where given). **Raises:** :class:`AfrjaxError` (one line) where the log lacks
+    the path's column."""
+    if air_path not in AIR_PATHS:
+        raise AfrjaxError(f"engine.air_path must be one of {', '.join(AIR_PATHS)}, got {air_path!r}")
+    if air_path == "auto":
+        return log
+    col = AIR_COLUMNS[air_path]
+    if getattr(log, col) is None:
+        raise AfrjaxError(f"{log.source}: engine.air_path={air_path} needs a column {col!r}; the log has "
+                          f"{AIR_COLUMNS[log.air_path]!r} (set engine.air_path=auto or {log.air_path})")
+    return replace(log, ivo_duration_deg=None) if air_path == "charge" else log
 
 
 def format_firing_order(firing_order) -> str:
@@ -154,8 +205,9 @@ def event_log_to_csv(log: EventLog, meta: dict[str, str] | None = None) -> str:
         cols.append(("set", log.set, True))
     if log.time_s is not None:
         cols.append(("time_s", log.time_s, False))
-    cols += [("speed_rpm", log.speed_rpm, False), ("ivo_duration_deg", log.ivo_duration_deg, False),
-             ("fuel_mg", log.fuel_mg, False), ("afr_sensor", log.afr_sensor, False)]
+    cols.append(("speed_rpm", log.speed_rpm, False))
+    cols += [(c, getattr(log, c), False) for c in AIR_COLUMNS.values() if getattr(log, c) is not None]
+    cols += [("fuel_mg", log.fuel_mg, False), ("afr_sensor", log.afr_sensor, False)]
     if log.afr_cylinder is not None:
         cols.append(("afr_cylinder", log.afr_cylinder, False))
     if log.sample_phase_deg is not None:
@@ -191,7 +243,10 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
     missing = [c for c in REQUIRED if c not in header]
     if missing:
         raise AfrjaxError(f"{name}, line {table.header_line}: missing column {missing[0]!r} "
-                          f"(required: {', '.join(REQUIRED)})")
+                          f"(required: {', '.join(REQUIRED)}, and ivo_duration_deg or air_mg)")
+    if not any(c in header for c in AIR_COLUMNS.values()):
+        raise AfrjaxError(f"{name}, line {table.header_line}: missing the load: a column 'ivo_duration_deg' "
+                          f"(EMVT valve duration [deg CA]) or 'air_mg' (ECU air charge [mg per cylinder and cycle])")
     extra, j = [], 2
     while f"afr_sensor_{j}" in header:
         if f"sample_phase_deg_{j}" not in header:
@@ -232,7 +287,7 @@ def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list
     errors read ``"{name}, {label}, column 'x': ..."``.
     """
     meta = dict(meta or {})
-    for col in REQUIRED[:-1] + ("set", "time_s", "sample_phase_deg"):
+    for col in REQUIRED[:-1] + ("set", "time_s", "sample_phase_deg", *AIR_COLUMNS.values()):
         if col in arrays and np.isnan(arrays[col]).any():
             r = int(np.argmax(np.isnan(arrays[col])))
             raise AfrjaxError(f"{name}, {labels[r]}, column {col!r}: NaN in an input column")
@@ -266,14 +321,16 @@ def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list
         r = int(bad[0])
         fail(r, "cylinder", f"cylinder {cyl[r]} breaks the firing order "
              f"{format_firing_order(firing_order)} (expected {expected[r]})")
-    for col in ("speed_rpm", "fuel_mg"):
+    for col in ("speed_rpm", "fuel_mg") + (("air_mg",) if "air_mg" in arrays else ()):
         nonpos = np.nonzero(arrays[col] <= 0)[0]
         if nonpos.size:
             fail(int(nonpos[0]), col, f"must be positive, got {arrays[col][nonpos[0]]:g}")
+    if "ivo_duration_deg" not in arrays and "air_mg" not in arrays:
+        raise AfrjaxError(f"{name}: no load: give the valve durations (ivo_duration_deg) or the air charge (air_mg)")
     lo, hi = ivo_range_deg
-    ivo = arrays["ivo_duration_deg"]
-    out = np.nonzero((ivo < lo) | (ivo > hi))[0]
-    if out.size:
+    ivo = arrays.get("ivo_duration_deg")
+    out = np.nonzero((ivo < lo) | (ivo > hi))[0] if ivo is not None else []
+    if len(out):
         fail(int(out[0]), "ivo_duration_deg",
              f"{ivo[out[0]]:g} deg CA lies outside the air-flow fit's range [{lo:g}, {hi:g}]")
     phase = arrays.get("sample_phase_deg")
@@ -311,7 +368,7 @@ def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list
                       AfrjaxWarning, stacklevel=2)
         sensor[outside] = math.nan
     return EventLog(event=event, cylinder=cyl, speed_rpm=arrays["speed_rpm"],
-                    ivo_duration_deg=ivo, fuel_mg=arrays["fuel_mg"], afr_sensor=sensor,
+                    ivo_duration_deg=ivo, air_mg=arrays.get("air_mg"), fuel_mg=arrays["fuel_mg"], afr_sensor=sensor,
                     firing_order=firing_order, set=set_ids, time_s=arrays.get("time_s"),
                     afr_cylinder=arrays.get("afr_cylinder"), sample_phase_deg=phase,
                     extra_afr_sensor=extra_y, extra_phase_deg=extra_ph, meta=meta, source=name)

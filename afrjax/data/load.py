@@ -6,7 +6,7 @@ from pathlib import Path
 
 from ..errors import AfrjaxError
 from .csvtable import csv_header
-from .eventlog import EventLog, LogSpec, read_event_log
+from .eventlog import EventLog, LogSpec, read_event_log, select_air_path
 from .measurement import import_measurement, is_mdf
 
 
@@ -16,7 +16,7 @@ def load_log(path: str | os.PathLike, channels, spec: LogSpec) -> EventLog:
     MDF4/MDF3 (by suffix or magic bytes) and CSVs without an ``event`` column go through
     :func:`~afrjax.data.measurement.import_measurement` with the channel map ``channels``; an
     event-log CSV is read and validated against ``spec`` (cylinders and firing order
-    included). From a config: :func:`afrjax.workflows.logs.load_log_from_config`.
+    included), on the air path ``spec.air_path`` (:func:`~afrjax.data.eventlog.select_air_path`). From a config: :func:`afrjax.workflows.logs.load_log_from_config`.
     """
     p = Path(path)
     if not p.is_file():
@@ -26,7 +26,7 @@ def load_log(path: str | os.PathLike, channels, spec: LogSpec) -> EventLog:
     except AfrjaxError:
         raise AfrjaxError(f"{p}: not a text (CSV) file and not MDF") from None
     if is_mdf(p) or (p.suffix.lower() != ".json" and "event" not in header and channels.time in header):
-        return import_measurement(p, channels, spec)
+        return select_air_path(import_measurement(p, channels, spec), spec.air_path)
     log = read_event_log(p, firing_order=None, ivo_range_deg=tuple(spec.ivo_range_deg),
                          afr_range=tuple(spec.afr_range))
     if log.n_cyl != spec.n_cyl:
@@ -34,4 +34,4 @@ def load_log(path: str | os.PathLike, channels, spec: LogSpec) -> EventLog:
     if tuple(log.firing_order) != tuple(spec.firing_order):
         raise AfrjaxError(f"{p}: the log's firing order {'-'.join(map(str, log.firing_order))} differs from "
                           f"engine.firing_order={list(spec.firing_order)}; override engine.firing_order")
-    return log
+    return select_air_path(log, spec.air_path)

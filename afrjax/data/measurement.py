@@ -15,6 +15,11 @@ stamps) and resamples it crank-synchronously into an :class:`~afrjax.data.eventl
    (fuel or pulse width, valve durations) held, read ``channels.input_lead_deg`` before the
    event (the cylinder's intake). A sensor sample in a gap (farther than ``max_gap_s`` from
    a neighbour) or NaN becomes NaN in ``afr_sensor``: nothing is invented.
+4. **The load**: the valve durations (``channels.ivo_duration*``, the log's
+   ``ivo_duration_deg``), or on a conventional engine the ECU's air charge
+   (``channels.air_mg``, held like a command) or a mass-air-flow channel (``channels.maf``
+   [``channels.maf_unit``], interpolated at the intake and converted to mg per cylinder and
+   cycle at the event's speed, :func:`maf_to_air_mg`): the log's ``air_mg``.
 
 The channel map is the ``channels`` config section. MDF needs the optional ``asammdf``
 package (``pip install afrjax[mdf]``).
@@ -243,6 +248,20 @@ def _hold(ch: Channel, times: np.ndarray) -> np.ndarray:
     return np.where(j >= 0, x[np.clip(j, 0, None)], np.nan)
 
 
+#: kg/h per unit of a mass-air-flow channel (``channels.maf_unit``)
+MAF_UNITS_KG_H = {"kg/h": 1.0, "g/s": 3.6}
+
+
+def maf_to_air_mg(maf, unit: str, speed_rpm, n_cyl: int) -> np.ndarray:
+    """Mass air flow [``unit``: kg/h or g/s] -> air per cylinder and cycle [mg] at the speed
+    ``speed_rpm`` [rpm] (:func:`~afrjax.plant.airflow.kbar_mg_per_kg_h`). Shapes broadcast."""
+    from ..plant.airflow import kbar_mg_per_kg_h
+
+    if unit not in MAF_UNITS_KG_H:
+        raise AfrjaxError(f"channels.maf_unit must be one of {', '.join(MAF_UNITS_KG_H)}, got {unit!r}")
+    return np.asarray(maf, float) * MAF_UNITS_KG_H[unit] * np.asarray(kbar_mg_per_kg_h(np.asarray(speed_rpm, float), n_cyl))
+
+
 def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
     """Resample a time-based measurement into an event log (see the module docstring).
 
@@ -276,7 +295,15 @@ def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
         fuel = ch.injector_flow_mg_per_ms * (_hold(pw, t_in) - ch.injector_dead_time_ms)
     else:
         fuel = _hold(_sorted_channel(meas.get(ch.fuel_mg, "fuel mass, channels.fuel_mg"), src), t_in)
-    if ch.ivo_duration_current:
+    air = None
+    if getattr(ch, "air_mg", ""):  # the charge air path: the ECU's charge, or the air flow converted
+        air = _hold(_sorted_channel(meas.get(ch.air_mg, "air charge, channels.air_mg"), src), t_in)
+        ivo = np.zeros_like(air)
+    elif getattr(ch, "maf", ""):
+        air = maf_to_air_mg(_interp_with_gaps(_sorted_channel(meas.get(ch.maf, "mass air flow, channels.maf"), src),
+                                              t_in, ch.max_gap_s), ch.maf_unit, speed_ev, n_cyl)
+        ivo = np.zeros_like(air)
+    elif ch.ivo_duration_current:
         cur = _sorted_channel(meas.get(ch.ivo_duration_current, "current cylinder's valve duration, "
                                        "channels.ivo_duration_current"), src)
         ivo = _hold(cur, t_in)
@@ -314,9 +341,10 @@ def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
         extra = [_interp_with_gaps(sens, times + p / deg_per_s, ch.max_gap_s) * spec.stoich_afr
                  for p in extra_phases]
     # keep the span where every input is known (commanded inputs start at their first sample)
-    ok = ~(np.isnan(fuel) | np.isnan(ivo) | np.isnan(speed_ev))
+    ok = ~(np.isnan(fuel) | np.isnan(ivo if air is None else air) | np.isnan(speed_ev))
     if not ok.any():
-        raise AfrjaxError(f"{src}: no exhaust event has speed, fuel and valve duration all known")
+        raise AfrjaxError(f"{src}: no exhaust event has speed, fuel and {'valve duration' if air is None else 'air charge'} "
+                          f"all known")
     first, last = int(np.argmax(ok)), len(ok) - int(np.argmax(ok[::-1]))
     if not ok[first:last].all():
         k = first + int(np.argmax(~ok[first:last]))
@@ -326,8 +354,11 @@ def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
     meta = {"afrjax": "event log", "source": str(src), "imported_from": meas.meta.get("format", ""),
             "event_instants": method, "firing_order": format_firing_order(fo)}
     arrays = {"event": np.arange(n, dtype=float), "cylinder": cylinder[sl].astype(float),
-              "speed_rpm": speed_ev[sl], "ivo_duration_deg": ivo[sl], "fuel_mg": fuel[sl],
-              "afr_sensor": afr[sl], "time_s": times[sl]}
+              "speed_rpm": speed_ev[sl], "fuel_mg": fuel[sl], "afr_sensor": afr[sl], "time_s": times[sl]}
+    if air is None:
+        arrays["ivo_duration_deg"] = ivo[sl]
+    else:
+        arrays["air_mg"] = air[sl]
     if afr_cyl is not None:
         arrays["afr_cylinder"] = afr_cyl[sl]
     if phase_deg != 0.0 or extra_phases:

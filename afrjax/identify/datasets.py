@@ -113,7 +113,8 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
     stops = np.concatenate([starts[1:], [log.n_events]])
     phase = np.asarray(log.event) % n_cyl
     y = np.asarray(log.afr_sensor, dtype=float)
-    cols = (log.ivo_duration_deg, log.fuel_mg, log.speed_rpm)
+    cols = (log.load, log.fuel_mg, log.speed_rpm)  # the air path's load: valve duration or air charge
+    tols = (log.load_step_tolerance, 0.0, 0.0)  # within-set variation tolerated without a warning
     cyl0 = np.asarray(log.cylinder) - 1
     inputs, means, counts, ids, skips, lengths = [], [], [], [], [], []
     scatter = 0.0
@@ -131,10 +132,11 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
         scatter += float(np.sum((ys[ok] - mean[ph[ok]]) ** 2))
         ph_all = phase[a:b]
         row, spread = [], 0.0
-        for col in cols:
+        for col, tol in zip(cols, tols):
             v = np.asarray(col[a:b], dtype=float)
             m = np.bincount(ph_all, weights=v, minlength=n_cyl) / np.bincount(ph_all, minlength=n_cyl)
-            spread = max(spread, float(np.max(np.abs(v - m[ph_all]) / np.abs(m[ph_all]))))
+            rel = float(np.max(np.abs(v - m[ph_all]) / np.abs(m[ph_all])))
+            spread = max(spread, rel if rel > tol else 0.0)
             row.append(m)
         if spread > 1e-6:
             unsteady.append((int(set_col[a]), spread))
@@ -155,9 +157,11 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
         warn.append(f"{len(unsteady)} set(s) are not steady: their inputs vary within a phase "
                     f"(worst: set {sid}, {spread:.2g} relative); their per-phase means are used")
     f = lambda x: jnp.asarray(np.asarray(x), dtype=dtype if dtype is not None else jnp.result_type(float))
-    cyl, ivo, fuel, speed = (np.stack([r[i] for r in inputs]) for i in range(4))
+    cyl, load, fuel, speed = (np.stack([r[i] for r in inputs]) for i in range(4))
     n_samples = int(np.sum(counts))
-    data = SteadyData(EventInputs(jnp.asarray(cyl, jnp.int32), f(ivo), f(fuel), f(speed)),
+    emvt = log.air_path == "emvt"
+    data = SteadyData(EventInputs(jnp.asarray(cyl, jnp.int32), f(load) if emvt else None, f(fuel), f(speed),
+                                  None if emvt else f(load)),
                       f(means), f(counts), f(scatter), f(n_samples))
     info = DataInfo("steady", log.n_events, n_samples, len(ids), tuple(ids), tuple(skips),
                     min(lengths), warn)
@@ -210,14 +214,14 @@ def stack_data(datas: list) -> SteadyData | TransientData:
     if isinstance(d0, SteadyData):
         n = max(d.afr_mean.shape[0] for d in datas)
         def pad(d):
-            ci = EventInputs(*(_pad_axis(x, n, 0, "repeat") for x in d.cycle_inputs))
+            ci = jax.tree.map(lambda x: _pad_axis(x, n, 0, "repeat"), d.cycle_inputs)
             return SteadyData(ci, _pad_axis(d.afr_mean, n, 0, "repeat"),
                               _pad_axis(d.count, n, 0, "zero"), np.asarray(d.scatter),
                               np.asarray(d.n_samples))
     else:
         n = max(d.afr_sensor.shape[0] for d in datas)
         def pad(d):
-            ins = EventInputs(*(_pad_axis(x, n, 0, "last") for x in d.inputs))
+            ins = jax.tree.map(lambda x: _pad_axis(x, n, 0, "last"), d.inputs)
             return TransientData(ins, _pad_axis(d.afr_sensor, n, 0, "zero"),
                                  _pad_axis(d.weight, n, 0, "zero"), np.asarray(d.n_samples),
                                  _pad_axis(d.delay_scale, n, 0, "last"), _pad_axis(d.delay_offset, n, 0, "last"))

@@ -74,7 +74,7 @@ class Objective:
 def _steady_residuals(params: EventModelParams, data: SteadyData, spec: ObjectiveSpec):
     # phase-major (n_cyl, n_sets) throughout: the closed form vectorises along the sets, and
     # the residuals come out in that order (phase 0 of every set first)
-    ci = EventInputs(*(x.T for x in data.cycle_inputs))
+    ci = jax.tree.map(lambda x: x.T, data.cycle_inputs)
     y = periodic_steady_state(params, ci, discretisation=spec.discretisation).afr_sensor
     count, mean = data.count.T, data.afr_mean.T
     used = count > 0
@@ -110,7 +110,7 @@ def steady_normal_form(params: EventModelParams, data: SteadyData, spec: Objecti
                        ) -> SteadyNormalForm:
     """:class:`SteadyNormalForm` of ``data`` for the sensor and air flow of ``params``
     (its ``K`` and ``c`` are not used)."""
-    ci = EventInputs(*(x.T for x in data.cycle_inputs))  # phase-major (n_cyl, n_sets)
+    ci = jax.tree.map(lambda x: x.T, data.cycle_inputs)  # phase-major (n_cyl, n_sets)
     n = ci.cylinder.shape[0]
     base = cylinder_afr(params._replace(K=jnp.zeros_like(params.K)), ci)  # A/F at K = 0
     period_s = event_period_s(jnp.mean(ci.speed_rpm, axis=0), params.K.shape[-1])

@@ -66,9 +66,9 @@ def step_data(log: EventLog, c_assumed, *, time_constant_bounds_s=(0.005, 0.3),
     n_cyl = log.n_cyl
     check_events(log, 4 * n_cyl, "a sensor-step identification")
     fuel = np.asarray(log.fuel_mg)
-    if np.allclose(fuel, fuel[0]) and np.allclose(log.ivo_duration_deg, log.ivo_duration_deg[0]):
-        raise AfrjaxError(f"{log.source}: no step in the inputs (fuel and valve durations are "
-                          f"constant): a sensor-step identification needs one")
+    if np.allclose(fuel, fuel[0]) and np.allclose(log.load, log.load[0], rtol=log.load_step_tolerance):
+        raise AfrjaxError(f"{log.source}: no step in the inputs (fuel and {'valve durations' if log.air_path == 'emvt' else 'air charge'} "
+                          f"are constant): a sensor-step identification needs one")
     (t_lo, t_hi), (d_lo, d_hi) = check_sensor_bounds(time_constant_bounds_s, delay_bounds_events)
     c = np.asarray(c_assumed, dtype=float)
     if c.ndim != 1 or np.any(c < 0) or abs(c.sum() - 1.0) > 1e-6:

@@ -134,6 +134,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
 
     **Returns:** :class:`Estimate`.
     """
+    check_air_path(log, params)
     if warn:
         warn_operating_range(log, params)
     if ocfg.model == "known-input":
@@ -187,7 +188,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
         result = _steady_jit(run_model, cycle_phase, y, phase, init.mean,
                              ocfg.gate_chi2, ocfg.gate_reset_events, n_cyl)
     else:
-        q_event = step_variance(input_steps(log.ivo_duration_deg, log.fuel_mg, n_cyl),
+        q_event = step_variance(log_input_steps(log),
                                 delay, n_cyl, run_model.F.shape[-1], ocfg.q_step)
         result = _filter_jit(run_model, y, phase, init, q_event=jnp.asarray(q_event, dtype),
                              gate_chi2=ocfg.gate_chi2,
@@ -258,7 +259,7 @@ def warn_outliers(result, log, n_cyl: int, gate_chi2: float) -> None:
     nu = np.asarray(result.innovation)
     chi2 = np.where(np.abs(nu) > 0.01 * np.abs(np.asarray(log.afr_sensor)), nu ** 2, 0.0) / np.asarray(
         result.innovation_var)
-    steps = input_steps(log.ivo_duration_deg, log.fuel_mg, n_cyl).astype(int)
+    steps = log_input_steps(log).astype(int)
     quiet = np.convolve(steps, np.ones(3 * n_cyl, int))[:log.n_events] == 0  # 3 cycles after a step
     quiet[:3 * n_cyl] = False
     n_out = int(np.sum((chi2 > 16.0) & quiet))
@@ -280,8 +281,8 @@ def warn_operating_range(log, params) -> str | None:
     extrapolation. **Returns:** the warning text, or ``None``."""
     op = params.operating_point
     parts = []
-    for key, unit, tol in (("speed_rpm", "rpm", None), ("ivo_duration_deg", "deg CA", 2.0)):
-        if key not in op:
+    for key, unit, tol in (("speed_rpm", "rpm", None), ("ivo_duration_deg", "deg CA", 2.0), ("air_mg", "mg", None)):
+        if key not in op or getattr(log, key) is None:
             continue
         lo, hi = (float(v) for v in op[key])
         x = np.asarray(getattr(log, key), dtype=float)
@@ -297,15 +298,27 @@ def warn_operating_range(log, params) -> str | None:
     return msg
 
 
+def check_air_path(log, params) -> None:
+    """Refuse parameters of one air path on a log of the other (one line): their charge
+    deviations are relative to another charge (the air-flow cubic's or the ECU's), and the
+    log lacks the column the parameters' path reads."""
+    from ..data.eventlog import AIR_COLUMNS
+
+    if params.air_path != log.air_path:
+        need, have = AIR_COLUMNS[params.air_path], AIR_COLUMNS[log.air_path]
+        raise AfrjaxError(f"{log.source}: the parameters come from the {params.air_path} air path ({need}), the log "
+                          f"is on the {log.air_path} air path ({have}); identify on a log of this engine's air path"
+                          f"{f' or set engine.air_path={params.air_path}' if getattr(log, need) is not None else ''}")
+
+
 def warn_mean_afr(log, ep) -> None:
     """Warn when the logged mean A/F and the model's (air path and fuel of the log, K of the
     parameters) disagree by more than :data:`MEAN_AFR_TOLERANCE`: an offset of the sensor
     passes into every estimate and no observer can see it from the sensor alone."""
-    from ..plant.event_model import EventInputs, cylinder_afr
+    from ..plant.event_model import cylinder_afr
 
     valid = np.isfinite(log.afr_sensor)
-    model = np.asarray(cylinder_afr(ep, EventInputs(jnp.asarray(log.cylinder - 1), log.ivo_duration_deg,
-                                                    log.fuel_mg, log.speed_rpm)))
+    model = np.asarray(cylinder_afr(ep, log.inputs()))
     rel = float(np.mean(log.afr_sensor[valid]) / np.mean(model[valid]) - 1.0)
     if abs(rel) > MEAN_AFR_TOLERANCE and np.isfinite(rel):
         warnings.warn(f"{log.source}: the logged mean A/F is {100 * rel:+.2f} % off the model's (fuel and air "
@@ -313,22 +326,34 @@ def warn_mean_afr(log, ep) -> None:
                       f"estimate", AfrjaxWarning, stacklevel=3)
 
 
-def input_steps(ivo_duration_deg, fuel_mg, n_cyl: int):
-    """Events whose exhausting cylinder's inputs (valve duration, fuel) differ from its
-    previous cycle's.
+def input_steps(ivo_duration_deg, fuel_mg, n_cyl: int, load_tol: float = 1e-9):
+    """Events whose exhausting cylinder's inputs (valve duration or air charge, fuel) differ
+    from its previous cycle's.
 
     Speed is not an input step: at constant commands the trapped charge per cycle does not
     follow speed (eq. 8 scaled at constant volumetric efficiency), so a speed change, a
     ramp included, gives no ``q_step`` boost and does not end a steady window.
 
-    **Arguments:** the log's valve-duration and fuel columns, each shape (n_events,).
+    **Arguments:** the log's load (valve-duration or air-charge, :attr:`EventLog.load
+    <afrjax.data.eventlog.EventLog.load>`) and fuel columns, each shape (n_events,);
+    ``load_tol``: the relative change of the load that counts (the fuel's is 1e-9).
     **Returns:** shape (n_events,), bool (False in the first cycle).
     """
     changed = np.zeros(len(np.asarray(fuel_mg)), bool)
-    for x in (ivo_duration_deg, fuel_mg):
+    for x, tol in ((ivo_duration_deg, load_tol), (fuel_mg, 1e-9)):
         x = np.asarray(x, dtype=float)
-        changed[n_cyl:] |= np.abs(x[n_cyl:] - x[:-n_cyl]) > 1e-9 * np.maximum(np.abs(x[:-n_cyl]), 1.0)
+        changed[n_cyl:] |= np.abs(x[n_cyl:] - x[:-n_cyl]) > tol * np.maximum(np.abs(x[:-n_cyl]), 1.0)
     return changed
+
+
+def log_input_steps(log):
+    """:func:`input_steps` of a log on its air path. **Returns:** shape (n_events,), bool."""
+    return input_steps(log.load, log.fuel_mg, log.n_cyl, log.load_step_tolerance)
+
+
+def log_constant_segments(log):
+    """:func:`constant_segments` of a log on its air path (its ``set`` column included)."""
+    return constant_segments(log.load, log.fuel_mg, log.n_cyl, log.set, load_tol=log.load_step_tolerance)
 
 
 def step_variance(steps, delay_events, n_cyl: int, n_state: int, q_step: float) -> np.ndarray:
@@ -355,7 +380,7 @@ def step_variance(steps, delay_events, n_cyl: int, n_state: int, q_step: float) 
 
 # --- Scores ---------------------------------------------------------------------------
 
-def constant_segments(ivo_duration_deg, fuel_mg, n_cyl: int, set_ids=None):
+def constant_segments(ivo_duration_deg, fuel_mg, n_cyl: int, set_ids=None, *, load_tol: float = 1e-9):
     """Segments of constant (cycle-periodic) inputs, starting on cycle boundaries.
 
     The inputs are the valve durations and the fuel (:func:`input_steps`), not the speed:
@@ -365,7 +390,7 @@ def constant_segments(ivo_duration_deg, fuel_mg, n_cyl: int, set_ids=None):
     **Arguments:** the log's valve-duration and fuel columns, each shape (n_events,);
     ``set_ids``: optional ``set`` column. **Returns:** list of ``(start, stop)`` event ranges covering the log.
     """
-    changed = input_steps(ivo_duration_deg, fuel_mg, n_cyl)
+    changed = input_steps(ivo_duration_deg, fuel_mg, n_cyl, load_tol)
     n = len(changed)
     if set_ids is not None:
         s = np.asarray(set_ids)
@@ -461,7 +486,7 @@ def estimation_errors(afr_est, afr_cylinder_est, log, *, fraction: float = 0.5,
     if log.afr_cylinder is None:
         raise AfrjaxError(f"{log.source}: no afr_cylinder column to score against")
     n_cyl = log.n_cyl
-    segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, n_cyl, log.set)
+    segments = log_constant_segments(log)
     segments = [s for s in segments if s[1] - s[0] >= min_segment_cycles * n_cyl]
     mask = steady_state_mask(segments, log.n_events, fraction)
     true = true_cylinder_afr(log.afr_cylinder, log.cylinder, n_cyl)
@@ -497,7 +522,7 @@ def window_mean_estimate(log, *, fraction: float = 0.5) -> np.ndarray:
     (n_events, n_cyl).
     """
     n_cyl = log.n_cyl
-    segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, n_cyl, log.set)
+    segments = log_constant_segments(log)
     mask = steady_state_mask(segments, log.n_events, fraction)
     y = np.asarray(log.afr_sensor, dtype=float)
     out = np.full((log.n_events, n_cyl), np.nan)

@@ -27,7 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..plant.airflow import air_charge_mg, event_period_s
+from ..plant.airflow import event_period_s
+from ..plant.event_model import common_charge_mg, make_params
 from ..plant.firing_order import FiringOrder
 from .estimate import Estimate, true_cylinder_afr
 from .kalman import FilterInit, FilterResult
@@ -44,8 +45,8 @@ def charge_effects(log, airflow_coeffs, airflow_speed_rpm) -> tuple[np.ndarray, 
     (``K = 0``) A/F of each cylinder's first charge.
     """
     n_cyl = log.n_cyl
-    nominal = np.asarray(air_charge_mg(np.asarray(log.ivo_duration_deg, float), 0.0, airflow_coeffs,
-                                       np.asarray(log.speed_rpm, float), airflow_speed_rpm, n_cyl)) / log.fuel_mg
+    ep = make_params(np.zeros(n_cyl), [1.0], 0.0, 0.0, airflow_coeffs, airflow_speed_rpm)
+    nominal = np.asarray(common_charge_mg(ep, log.inputs())) / log.fuel_mg
     base = np.empty(n_cyl)
     for c in range(1, n_cyl + 1):
         base[c - 1] = nominal[np.nonzero(log.cylinder == c)[0][0]]

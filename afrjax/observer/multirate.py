@@ -79,7 +79,7 @@ def multirate_inputs(log, params, *, q: float, q_sensor: float, q_step: float):
     **Returns:** ``(y, phase, q_steps, seen_delays)``: shapes (n_events * m,), (n_events *
     m,), (n_events * m, n_cyl + m), (m,).
     """
-    from .estimate import input_steps, step_variance
+    from .estimate import log_input_steps, step_variance
 
     y, ph = readings(log)
     if not all(np.allclose(ph[:, j], ph[0, j]) for j in range(ph.shape[1])) or not np.allclose(
@@ -90,7 +90,7 @@ def multirate_inputs(log, params, *, q: float, q_sensor: float, q_step: float):
     n_cyl = log.n_cyl
     period = 120.0 / (float(log.speed_rpm[0]) * n_cyl)
     seen = np.asarray(params.delay_events_at(period, ph[0]), float)
-    steps = step_variance(input_steps(log.ivo_duration_deg, log.fuel_mg, n_cyl), float(np.min(seen)), n_cyl,
+    steps = step_variance(log_input_steps(log), float(np.min(seen)), n_cyl,
                           n_cyl, q_step)
     q_steps = np.zeros((n_ev, m, n_cyl + m))
     q_steps[:, 0, :n_cyl] = q + steps

@@ -55,14 +55,19 @@ class EventInputs(NamedTuple):
     """Per-event inputs, each shape (n_events,).
 
     **Fields:** ``cylinder``: int, 0-based index of the exhausting cylinder (number - 1);
-    ``ivo_duration_deg``: its intake-valve open duration [deg CA]; ``fuel_mg``: its fuel
-    [mg]; ``speed_rpm``: engine speed [rpm].
+    ``ivo_duration_deg``: its intake-valve open duration [deg CA] (the EMVT air path; None
+    on the charge path); ``fuel_mg``: its fuel [mg]; ``speed_rpm``: engine speed [rpm];
+    ``air_mg``: None (EMVT air path: the charge from the air-flow cubic), or the ECU's air
+    charge estimate common to all cylinders [mg per cylinder and cycle] (the charge air
+    path of a conventional engine). :func:`common_charge_mg` is the one place that reads
+    either.
     """
 
     cylinder: jax.Array
-    ivo_duration_deg: jax.Array
+    ivo_duration_deg: jax.Array | None
     fuel_mg: jax.Array
     speed_rpm: jax.Array
+    air_mg: jax.Array | None = None
 
 
 class EventTrace(NamedTuple):
@@ -91,14 +96,31 @@ def take_cylinder(values, cylinder):
     return sum(values[i] * (cylinder == i) for i in range(n_cyl))
 
 
+def air_path_of(inputs: EventInputs) -> str:
+    """``"charge"`` where the inputs carry the air charge (``air_mg``), else ``"emvt"``."""
+    return "emvt" if inputs.air_mg is None else "charge"
+
+
+def common_charge_mg(params: EventModelParams, inputs: EventInputs):
+    """The air charge per cylinder and cycle that all cylinders share at each event [mg]:
+    the cylinder's charge is this times ``1 + K_i``.
+
+    The one owner of "the charge from the log": on the EMVT air path the air-flow cubic at
+    the event's valve duration and speed, ``Kbar m_dot(d)`` (eq. 9 with ``K = 0``); on the
+    charge path the ECU's estimate ``inputs.air_mg`` as logged. Shape of the inputs' fields.
+    """
+    if inputs.air_mg is not None:
+        return jnp.asarray(inputs.air_mg)
+    return _airflow.air_charge_mg(inputs.ivo_duration_deg, 0.0, params.airflow_coeffs, inputs.speed_rpm,
+                                  params.airflow_speed_rpm, params.K.shape[-1])
+
+
 def cylinder_afr(params: EventModelParams, inputs: EventInputs):
     """A/F of the exhausting cylinder at each event, ``m_ac / m_f`` (eq. 11). Shape of the
     inputs' fields."""
-    n_cyl = params.K.shape[-1]
     # air charge (eq. 9) over fuel, with the factor (1 + K_i) last: when only K varies
     # (a vmapped population), everything before it is computed once
-    base = _airflow.air_charge_mg(inputs.ivo_duration_deg, 0.0, params.airflow_coeffs, inputs.speed_rpm,
-                                  params.airflow_speed_rpm, n_cyl) / inputs.fuel_mg
+    base = common_charge_mg(params, inputs) / inputs.fuel_mg
     return base * (1.0 + take_cylinder(params.K, inputs.cylinder))
 
 
@@ -195,7 +217,7 @@ def periodic_steady_state(params: EventModelParams, cycle_inputs: EventInputs, *
 
 def _first_cycle(inputs: EventInputs, n_cyl: int) -> EventInputs:
     """The first cycle's inputs at the speed of event 0 (the history before the log)."""
-    first = EventInputs(*(x[:n_cyl] for x in inputs))
+    first = jax.tree.map(lambda x: x[:n_cyl], inputs)
     return first._replace(speed_rpm=jnp.full_like(first.speed_rpm, inputs.speed_rpm[0]))
 
 

@@ -191,7 +191,7 @@ def _model_params(res: IdentifyResult, log: EventLog, cfg, source: str, extra: d
                                discretisation=cfg.sensor.discretisation, n_taps=len(p.c),
                                max_delay_events=cfg.sensor.max_delay_events,
                                condition_warn=cfg.identify.condition_warn)
-    extra = {**extra, "operating_point": log.operating_point()}
+    extra = {**extra, "operating_point": log.operating_point(), "air_path": log.air_path}
     out = model_params(res, rls=rls, source=source, extra=extra, seen_at=log_sampling(log))
     values = {"K": np.asarray(p.K)}
     if res.fit_sensor:
@@ -221,7 +221,8 @@ def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: s
     bounds = _sensor_bounds(cfg, log)
     if variant == "sensor-step":
         step = sensor_step_from_config(log, cfg, c_assumed=c_assumed)
-        out = sensor_step_params(step, source=source, extra={**extra, "operating_point": log.operating_point()},
+        out = sensor_step_params(step, source=source, extra={**extra, "operating_point": log.operating_point(),
+                                                                    "air_path": log.air_path},
                                  seen_at=log_sampling(log))
         out.extra["warnings"] += bound_warnings(
             {"time_constant_s": step.time_constant_s, "delay_events": step.delay_events}, bounds)

@@ -19,7 +19,7 @@ def log_spec(cfg) -> LogSpec:
     e = cfg.engine
     return LogSpec(tuple(int(c) for c in e.firing_order), float(e.stoich_afr),
                    tuple(float(x) for x in e.airflow_range_deg),
-                   (float(cfg.sensor.afr_min), float(cfg.sensor.afr_max)))
+                   (float(cfg.sensor.afr_min), float(cfg.sensor.afr_max)), str(e.air_path))
 
 
 def load_log_from_config(path: str | os.PathLike, cfg) -> EventLog:

@@ -17,6 +17,17 @@ durations are the base plus its offsets (or the absolute values set in its secti
 :func:`afrjax.workflows.models.fuel_mg_from_config` (stoichiometric at the base duration),
 and the scenarios at one speed run at ``engine.speed_rpm``.
 
+**Conventional engines** (``engine.air_path=charge``): the load is the air charge, common
+to all cylinders. ``identification`` draws one duration per set for every cylinder (the
+set's load) and per-cylinder fuel trims (``scenarios.identification.fuel_trim``) around the
+set's stoichiometric fuel. In the other scenarios each cycle's valve duration is the mean of
+the scenario's per-cylinder durations for every cylinder, and the per-cylinder differences
+move into the fuel (the fuel scaled by ``m_dot(d_mean) / m_dot(d_i)``), so the cylinders' A/F
+pattern is the EMVT scenario's (:func:`charge_path_commands`). Both plants keep their physics (the charge is what
+their air model gives); the log's ``air_mg`` is the ECU's estimate, each cycle's mean true
+charge over the cylinders, times ``1 + engine.air_error_std * N(0, 1)`` per cycle
+(:func:`ecu_air_mg`), and the log has no ``ivo_duration_deg``.
+
 Events are numbered from 0; event ``k`` is exhausted by ``firing_order[k % n_cyl]``.
 Durations are rounded to 1e-6 deg CA so a written log reproduces from its own columns.
 """
@@ -77,6 +88,7 @@ def make_scenario(cfg: DictConfig, key: jax.Array) -> Scenario:
     fuel_mg = fuel_mg_from_config(cfg)
     set_ids = None
     speed = None
+    charge = cfg.engine.air_path == "charge"
     if cfg.scenario == "identification":
         s = sc.identification
         lo, hi = identification_range_deg(cfg)
@@ -84,6 +96,14 @@ def make_scenario(cfg: DictConfig, key: jax.Array) -> Scenario:
                                           maxval=hi, dtype=jnp.float32), dtype=float)
         ivo = np.repeat(d, s.set_cycles, axis=0)
         fuel = np.full_like(ivo, fuel_mg)
+        if charge:  # one load per set, per-cylinder fuel trims at the set's stoichiometric fuel
+            load = np.repeat(d[:, :1], n_cyl, axis=1)
+            trim = np.asarray(jax.random.uniform(jax.random.fold_in(key, 1), (s.n_sets, n_cyl), minval=-s.fuel_trim,
+                                                 maxval=s.fuel_trim, dtype=jnp.float32), dtype=float)
+            base = np.asarray(airflow.airflow_kg_h(load, np.asarray(e.airflow_coeffs, float)), float) / float(
+                airflow.airflow_kg_h(float(e.ivo_base_deg), np.asarray(e.airflow_coeffs, float)))
+            ivo = np.repeat(load, s.set_cycles, axis=0)
+            fuel = np.repeat(fuel_mg * base * (1.0 + trim), s.set_cycles, axis=0)
         set_ids = np.repeat(np.arange(s.n_sets), s.set_cycles * n_cyl)
     elif cfg.scenario == "ivct-steps":
         s = sc.ivct_steps
@@ -110,10 +130,53 @@ def make_scenario(cfg: DictConfig, key: jax.Array) -> Scenario:
         speed = np.round(np.linspace(s.speed_start_rpm, s.speed_end_rpm, s.ramp_cycles * n_cyl), 6)
     else:  # validated by the config
         raise ValueError(cfg.scenario)
+    if charge and cfg.scenario != "identification":
+        ivo, fuel = charge_path_commands(ivo, fuel, np.asarray(e.airflow_coeffs, float))
     cylinder, ivo_e, fuel_e = _per_event(cfg, ivo, fuel)
     if speed is None:
         speed = np.full(len(cylinder), float(e.speed_rpm))
     return Scenario(cfg.scenario, cylinder, ivo_e, fuel_e, speed, set_ids)
+
+
+def charge_path_commands(ivo_duration_deg, fuel_mg, airflow_coeffs) -> tuple[np.ndarray, np.ndarray]:
+    """A scenario's commands for a conventional engine (module docstring): every cylinder at
+    its cycle's mean valve duration, and the fuel scaled by ``m_dot(d_mean) / m_dot(d_i)`` so
+    the nominal A/F of each cylinder stays the EMVT scenario's.
+
+    **Arguments:** ``ivo_duration_deg``, ``fuel_mg``: shape (n_cycles, n_cyl);
+    ``airflow_coeffs``: shape (4,), the cubic. **Returns:** ``(ivo, fuel)``, the same shapes."""
+    d = np.asarray(ivo_duration_deg, float)
+    mean = np.repeat(d.mean(axis=1, keepdims=True), d.shape[1], axis=1)
+    flow = lambda x: np.asarray(airflow.airflow_kg_h(x, airflow_coeffs), float)  # the speed factor cancels
+    return mean, np.asarray(fuel_mg, float) * flow(mean) / flow(d)
+
+
+def ecu_air_mg(afr_cylinder, fuel_mg, cylinder, injector_deviation, n_cyl: int, error_std: float = 0.0,
+               key: jax.Array | None = None) -> np.ndarray:
+    """The ECU's air-charge estimate per event [mg per cylinder and cycle]: the mean over the
+    cycle's cylinders of the true charge (``afr_cylinder * fuel_mg * (1 + injector
+    deviation)``, events ``n_cyl c .. n_cyl c + n_cyl - 1`` form cycle ``c``), times ``1 +
+    error_std * N(0, 1)`` per cycle (drawn from ``key``).
+
+    **Arguments:** ``afr_cylinder``, ``fuel_mg`` (commanded), ``cylinder`` (numbers): shape
+    (n_events,); ``injector_deviation``: shape (n_cyl,). **Returns:** shape (n_events,)."""
+    cyl = np.asarray(cylinder) - 1
+    true_air = np.asarray(afr_cylinder, float) * np.asarray(fuel_mg, float) * (1.0 + np.asarray(injector_deviation, float)[cyl])
+    cycle = np.arange(len(cyl)) // n_cyl
+    mean = (np.bincount(cycle, weights=true_air) / np.bincount(cycle))[cycle]
+    if error_std > 0:
+        eps = np.asarray(jax.random.normal(key, (int(cycle[-1]) + 1,), dtype=jnp.float32), float)
+        mean = mean * (1.0 + error_std * eps[cycle])
+    return np.round(mean, 9)
+
+
+def charge_path_K(cfg: DictConfig) -> np.ndarray:
+    """The charge deviations a charge-path log of ``cfg`` holds, cylinder order: the true
+    ``(1 + K_i) / (1 + mean K) / (1 + injector_deviation_i) - 1`` (the ECU's charge is the
+    cylinders' mean; exact without charge scatter)."""
+    e = cfg.engine
+    K = np.asarray(e.K, float)
+    return (1.0 + K) / (1.0 + np.mean(K)) / (1.0 + np.asarray(e.injector_deviation, float)) - 1.0
 
 
 def true_params(cfg: DictConfig) -> EventModelParams:
@@ -174,8 +237,14 @@ def simulate_log(cfg: DictConfig) -> EventLog:
     else:
 
         afr_cyl, sensor = simulate_engine_plant_from_config(cfg, scenario, key_plant)
+    charge = cfg.engine.air_path == "charge"
+    air = None
+    if charge:
+        air = ecu_air_mg(afr_cyl, scenario.fuel_mg, scenario.cylinder, cfg.engine.injector_deviation,
+                         int(cfg.engine.n_cyl), float(cfg.engine.air_error_std), jax.random.fold_in(key_plant, 17))
     meta = {
         "afrjax": "event log",
+        **({"air_path": "charge"} if charge else {}),
         "plant": cfg.plant,
         "scenario": cfg.scenario,
         "seed": str(cfg.seed),
@@ -188,7 +257,7 @@ def simulate_log(cfg: DictConfig) -> EventLog:
             "time_constant_s": repr(float(cfg.sensor.time_constant_s)),
             "delay_s": repr(float(sensor_delay_s(cfg))),
             "c": " ".join(repr(float(v)) for v in cfg.mixing.c),
-            "K": " ".join(repr(float(v)) for v in true_params(cfg).K),
+            "K": " ".join(repr(float(v)) for v in (charge_path_K(cfg) if charge else true_params(cfg).K)),
             "noise_std": repr(float(cfg.sensor.noise_std)),
         })
     else:
@@ -212,7 +281,7 @@ def simulate_log(cfg: DictConfig) -> EventLog:
     else:  # the reference engine samples at one phase, that of engine.speed_rpm
         phase = np.full(n, float(sample_phase_deg_from_config(cfg, cfg.engine.speed_rpm, delay_s=sensor_delay)))
     return EventLog(event=np.arange(n), cylinder=scenario.cylinder, speed_rpm=scenario.speed_rpm,
-                    ivo_duration_deg=scenario.ivo_duration_deg, fuel_mg=scenario.fuel_mg,
+                    ivo_duration_deg=None if charge else scenario.ivo_duration_deg, air_mg=air, fuel_mg=scenario.fuel_mg,
                     afr_sensor=sensor, firing_order=tuple(cfg.engine.firing_order),
                     set=scenario.set, time_s=event_times_s(scenario.speed_rpm, cfg.engine.n_cyl),
                     afr_cylinder=afr_cyl, sample_phase_deg=phase, extra_afr_sensor=extra_y,
