@@ -59,12 +59,19 @@ def case(tmp: Path, base, air_path: str, speed: float, seed: int) -> dict:
 
 
 def body(cfg, run):
+    import sys
+
+    base = [a for a in sys.argv[1:] if "=" in a]  # the user's overrides, on every command
+    speeds = [float(cfg.engine.speed_rpm)] if any(a.startswith("engine.speed_rpm=") for a in base) else SPEEDS_RPM
+    seeds = [int(cfg.seed)] if any(a.startswith("seed=") for a in base) else SEEDS
+    paths = [cfg.engine.air_path] if any(a.startswith("engine.air_path=") for a in base) else ("charge", "emvt")
+    base = [a for a in base if not a.startswith(("engine.speed_rpm=", "seed=", "engine.air_path="))]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for speed in SPEEDS_RPM:
-            for seed in SEEDS:
-                for air_path in ("charge", "emvt"):
-                    rows.append(case(Path(tmp), [], air_path, speed, seed))
+        for speed in speeds:
+            for seed in seeds:
+                for air_path in paths:
+                    rows.append(case(Path(tmp), base, air_path, speed, seed))
     return {"cases": rows}
 
 
