@@ -163,8 +163,10 @@ class IdentificationScenario:
     ivo_max_deg: Optional[float] = _f(None, null=True)
     #: engine.air_path=charge (a conventional engine): per set, one duration for every
     #: cylinder (the load) and per-cylinder fuel trims drawn uniformly from -/+ this
-    #: (relative); small, because the engine mixes masses, not A/F ratios
-    fuel_trim: float = _f(0.05, ge=0, lt=0.5)
+    #: (relative). The reference engine mixes masses: at one air charge its junction reads
+    #: the harmonic mean of the cylinders' A/F, the event model the arithmetic mean, a
+    #: bias that grows as the trims squared (README, "Conventional engines")
+    fuel_trim: float = _f(0.1, ge=0, lt=0.5)
 
 
 @dataclass

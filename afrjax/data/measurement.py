@@ -295,14 +295,12 @@ def resample_to_events(meas: Measurement, channels, spec: LogSpec) -> EventLog:
         fuel = ch.injector_flow_mg_per_ms * (_hold(pw, t_in) - ch.injector_dead_time_ms)
     else:
         fuel = _hold(_sorted_channel(meas.get(ch.fuel_mg, "fuel mass, channels.fuel_mg"), src), t_in)
-    air = None
+    air = ivo = None
     if getattr(ch, "air_mg", ""):  # the charge air path: the ECU's charge, or the air flow converted
         air = _hold(_sorted_channel(meas.get(ch.air_mg, "air charge, channels.air_mg"), src), t_in)
-        ivo = np.zeros_like(air)
     elif getattr(ch, "maf", ""):
         air = maf_to_air_mg(_interp_with_gaps(_sorted_channel(meas.get(ch.maf, "mass air flow, channels.maf"), src),
                                               t_in, ch.max_gap_s), ch.maf_unit, speed_ev, n_cyl)
-        ivo = np.zeros_like(air)
     elif ch.ivo_duration_current:
         cur = _sorted_channel(meas.get(ch.ivo_duration_current, "current cylinder's valve duration, "
                                        "channels.ivo_duration_current"), src)
