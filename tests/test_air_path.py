@@ -182,3 +182,19 @@ def test_air_path_selection_and_refusals_are_one_line(tmp_path, capsys):
     rc, out = _cli(["estimate", both, "--params", charge_params, "--out", tmp_path / "e.csv",
                     "engine.air_path=charge"], capsys)
     assert rc == 0, out.err
+
+
+def test_simulated_charge_log_is_the_cycle_mean_true_charge_with_the_ecu_error():
+    over = ["plant=event", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=6", "engine.air_path=charge",
+            "engine.injector_deviation=[0.02,0,-0.03,0.01]"]
+    clean = simulate_log(load_config(over))
+    noisy = simulate_log(load_config([*over, "engine.air_error_std=0.01"]))
+    # the true charge of each event: its A/F times the fuel the injector delivered
+    dev = np.array([0.02, 0.0, -0.03, 0.01])
+    true_air = clean.afr_cylinder * clean.fuel_mg * (1 + dev[clean.cylinder - 1])
+    cycle_mean = true_air.reshape(-1, 4).mean(axis=1)
+    np.testing.assert_allclose(clean.air_mg, np.repeat(cycle_mean, 4), rtol=1e-8)
+    ratio = (noisy.air_mg / clean.air_mg).reshape(-1, 4)
+    np.testing.assert_allclose(ratio, ratio[:, :1] * np.ones((1, 4)), rtol=1e-8)  # one error per cycle
+    assert 0.007 < np.std(ratio[:, 0] - 1) < 0.013 and abs(np.mean(ratio[:, 0] - 1)) < 0.004
+    np.testing.assert_array_equal(noisy.afr_cylinder, clean.afr_cylinder)  # the plant is untouched
