@@ -1,10 +1,8 @@
 """Conventional engines: the charge air path (``air_mg`` given) beside the EMVT cubic."""
 import json
 
-import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from afrjax.cli import main
 from afrjax.config import load_config

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 
 from ..errors import AfrjaxError
 from ..plant.airflow import event_period_s
-from ..plant.event_model import (EventInputs, EventModelParams, circular_convolve, cylinder_afr,
+from ..plant.event_model import (EventModelParams, circular_convolve, cylinder_afr,
                                   periodic_sensor, periodic_steady_state, periodic_taps, simulate)
 from .datasets import SteadyData, TransientData
 from .evolution import finite_or_inf
