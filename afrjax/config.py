@@ -27,7 +27,7 @@ from .errors import AfrjaxError
 from .paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_RANGE_DEG, PAPER_AIRFLOW_SPEED_RPM, PAPER_SENSOR_DELAY_S
 
 PLANTS = ("event", "engine")
-SCENARIOS = ("identification", "ivct-steps", "sensor-step", "speed-sweep", "speed-ramp")
+SCENARIOS = ("identification", "ivct-steps", "sensor-step", "speed-sweep", "speed-ramp", "drive-cycle")
 PRECISIONS = ("float64", "float32")
 IDENTIFY_OBJECTIVES = ("auto", "steady", "simulate")
 IDENTIFY_STRATEGIES = ("rand1", "best1")
@@ -211,12 +211,40 @@ class SpeedRampScenario:
 
 
 @dataclass
+class DriveCycleScenario:
+    """Speed and load changing together: steady holds joined by ramps, tip-ins and tip-outs,
+    the cylinders' imbalance fixed (``engine.K``, ``ivo_offsets_deg``).
+
+    The cycle visits ``points`` in turn (``[speed_rpm, ivo_base_deg]`` each, the load as the
+    base valve duration), holding each ``hold_cycles`` cycles; from one hold to the next the
+    speed moves linearly event by event and the load cycle by cycle over ``ramp_cycles[i]``
+    cycles (a few cycles: a tip-in or tip-out). The fuel is stoichiometric for the nominal
+    air of each cycle's duration; in the transitions it follows through a first-order lag of
+    ``fuel_lag_cycles`` (a wall film: tip-ins run lean, tip-outs rich). The log's ``set``
+    column numbers the holds 0, 1, ... and the transitions -1, -2, ...: only the holds are
+    steady windows for the scores (:func:`afrjax.observer.estimate.constant_segments`).
+    """
+
+    points: list[list[float]] = _f([[1200.0, 200.0], [1200.0, 230.0], [2000.0, 225.0], [2800.0, 230.0],
+                                    [2800.0, 200.0], [3500.0, 220.0], [1800.0, 210.0]], nonempty=True,
+                                   note="[speed_rpm, ivo_base_deg] each")
+    hold_cycles: int = _f(60, ge=2)
+    #: cycles of each transition (len(points) - 1 of them), at least 1
+    ramp_cycles: list[int] = _f([3, 60, 60, 3, 60, 90], ge=1)
+    #: durations of cylinders 1..n relative to the load [deg CA], the whole cycle long
+    ivo_offsets_deg: list[float] = _f([0.0, 0.0, 0.0, 0.0], length="engine.n_cyl")
+    #: time constant of the fuel's lag behind the load [cycles]; 0 = none
+    fuel_lag_cycles: float = _f(1.0, ge=0)
+
+
+@dataclass
 class ScenariosConfig:
     identification: IdentificationScenario = field(default_factory=IdentificationScenario)
     ivct_steps: IvctStepsScenario = field(default_factory=IvctStepsScenario)
     sensor_step: SensorStepScenario = field(default_factory=SensorStepScenario)
     speed_sweep: SpeedSweepScenario = field(default_factory=SpeedSweepScenario)
     speed_ramp: SpeedRampScenario = field(default_factory=SpeedRampScenario)
+    drive_cycle: DriveCycleScenario = field(default_factory=DriveCycleScenario)
 
 
 @dataclass
@@ -496,7 +524,7 @@ class ControlConfig:
 class Config:
     #: "event" (the event model) or "engine" (the crank-angle reference engine)
     plant: str = _f("event", choices=PLANTS)
-    #: "identification", "ivct-steps", "sensor-step", "speed-sweep" or "speed-ramp"
+    #: "identification", "ivct-steps", "sensor-step", "speed-sweep", "speed-ramp" or "drive-cycle"
     scenario: str = _f("identification", choices=SCENARIOS)
     seed: int = 0
     #: "float64" or "float32"
@@ -744,6 +772,10 @@ def _scenario_duration_s(cfg) -> float:
         n = r.ramp_cycles * cfg.engine.n_cyl
         return sum(120.0 / cfg.engine.n_cyl / (r.speed_start_rpm + (r.speed_end_rpm - r.speed_start_rpm)
                                                * k / (n - 1)) for k in range(n))
+    if cfg.scenario == "drive-cycle":
+        from .workflows.scenarios import drive_cycle_speed_rpm  # the event periods, event by event
+
+        return float((120.0 / cfg.engine.n_cyl / drive_cycle_speed_rpm(cfg)).sum())
     sw = sc.speed_sweep
     return sum(sw.cycles_per_speed * 120.0 / v for v in sw.speeds_rpm)
 
@@ -790,6 +822,14 @@ def _check_links(cfg) -> None:
     key = ("scenarios.speed_sweep.ivo_duration_deg" if sc.speed_sweep.ivo_duration_deg is not None
            else "scenarios.speed_sweep.ivo_offsets_deg (around engine.ivo_base_deg)")
     _within(speed_sweep_ivo_deg(cfg), lo, hi, key)
+    dc = sc.drive_cycle
+    if any(len(p) != 2 or not float(p[0]) > 0 for p in dc.points):
+        raise _err("scenarios.drive_cycle.points", "must be [speed_rpm, ivo_base_deg] pairs with a positive speed")
+    if len(dc.ramp_cycles) != len(dc.points) - 1:
+        raise _err("scenarios.drive_cycle.ramp_cycles", f"needs one entry per transition ({len(dc.points) - 1}), "
+                                                        f"got {len(dc.ramp_cycles)}")
+    _within([float(p[1]) + float(o) for p in dc.points for o in dc.ivo_offsets_deg], lo, hi,
+            "scenarios.drive_cycle.points (loads plus ivo_offsets_deg)")
     ss = sc.sensor_step
     _within([sensor_step_ivo_deg(cfg)], lo, hi, "scenarios.sensor_step.ivo_duration_deg")
     if ss.fuel_step == 0:
@@ -882,6 +922,8 @@ def memory_needs(cfg) -> dict[str, float]:
         "scenarios.sensor_step.segment_cycles": 3 * sc.sensor_step.segment_cycles * n,
         "scenarios.speed_sweep.cycles_per_speed": len(sc.speed_sweep.speeds_rpm) * sc.speed_sweep.cycles_per_speed * n,
         "scenarios.speed_ramp.ramp_cycles": sc.speed_ramp.ramp_cycles * n,
+        "scenarios.drive_cycle.hold_cycles": (len(sc.drive_cycle.points) * sc.drive_cycle.hold_cycles
+                                              + sum(sc.drive_cycle.ramp_cycles)) * n,
     }
     if ident.n_sets < ident.set_cycles:  # name the larger factor
         events["scenarios.identification.set_cycles"] = events.pop("scenarios.identification.n_sets")

@@ -140,21 +140,35 @@ def _axis_weights(axis: np.ndarray, x: np.ndarray):
 def interpolate(m: ParamsMap, speed_rpm, load) -> Interpolated:
     """The map's parameters at each (speed, load) query (broadcast to (n,)): bilinear between
     the surrounding grid points, clamped at the map's edges (``outside`` says where)."""
+    grid = m.stacked()
+    blended, outside = interpolate_values(m, tuple(grid), speed_rpm, load)
+    return Interpolated(MapArrays(*blended), outside)
+
+
+def interpolate_values(m: ParamsMap, values, speed_rpm, load):
+    """Blend any arrays tabulated on the map's grid with :func:`interpolate`'s weights.
+
+    **Arguments:** ``values``: one array of shape (n_speed, n_load, ...) or a tuple of them
+    (e.g. steady-state gains per grid point); ``speed_rpm``, ``load``: the queries
+    (broadcast to (n,)). **Returns:** ``(blended, outside)``: each array at the queries,
+    shape (n, ...) (a tuple where ``values`` is one), and the (n,) mask of queries outside
+    the map (clamped to its edge)."""
     s, ld = np.broadcast_arrays(np.atleast_1d(np.asarray(speed_rpm, dtype=float)),
                                 np.atleast_1d(np.asarray(load, dtype=float)))
-    grid = m.stacked()
     i, wi, out_s = _axis_weights(np.asarray(m.speed_rpm, dtype=float), s)
     j, wj, out_l = _axis_weights(np.asarray(m.load, dtype=float), ld)
     i1 = np.minimum(i + 1, len(m.speed_rpm) - 1)
     j1 = np.minimum(j + 1, len(m.load) - 1)
 
     def blend(g):
+        g = np.asarray(g)
         extra = (slice(None),) + (None,) * (g.ndim - 2)
         a, b = wi[extra], wj[extra]
         return ((1 - a) * (1 - b) * g[i, j] + (1 - a) * b * g[i, j1]
                 + a * (1 - b) * g[i1, j] + a * b * g[i1, j1])
 
-    return Interpolated(MapArrays(*(blend(g) for g in grid)), out_s | out_l)
+    blended = tuple(blend(g) for g in values) if isinstance(values, tuple) else blend(values)
+    return blended, out_s | out_l
 
 
 def map_to_dict(m: ParamsMap) -> dict:

@@ -23,7 +23,8 @@ def add_parser(sub) -> None:
                                    "parameters of PARAMS.json and write EST.csv.")
     add_logs(p)
     p.add_argument("--params", required=True, metavar="PARAMS.json",
-                   help="identified parameters (c, K, time_constant_s, delay_s, discretisation)")
+                   help="identified parameters (c, K, time_constant_s, delay_s, discretisation), or a "
+                        "map of them over speed x load (the scheduled observer)")
     p.add_argument("--out", required=True, metavar="EST.csv",
                    help="estimates to write (CSV; several logs: the folder of their estimates)")
     add_force(p)
@@ -71,13 +72,13 @@ def run(args) -> int:
     logs = log_paths(args)
     if logs is not None:
         return _run_many(args, logs)
-    from ..paramsfile import read_params
+    from ..paramsmap import read_params_or_map
     from ..workflows.logs import load_log_from_config as load_log
 
     check_out(args)  # fail before the work
     cfg = setup(args.overrides)
     log = load_log(args.log, cfg)
-    params = read_params(args.params, n_cyl=log.n_cyl, cfg=cfg)
+    params = read_params_or_map(args.params, n_cyl=log.n_cyl, cfg=cfg)
     _estimate(args, log, args.log, params, args.out, cfg)
     return 0
 
@@ -86,13 +87,13 @@ def _run_many(args, paths) -> int:
     """Several logs, one process: each log's EST.csv in the folder ``--out``; logs of one
     length share one compiled filter."""
     from ..errors import AfrjaxError
-    from ..paramsfile import read_params
+    from ..paramsmap import read_params_or_map
     from ..workflows.logs import load_log_from_config as load_log
     from ._common import skip_failed
 
     outs = check_out_folder(args, paths, ".csv")  # fail before the work
     cfg = setup(args.overrides)
-    params = read_params(args.params, n_cyl=cfg.engine.n_cyl, cfg=cfg)
+    params = read_params_or_map(args.params, n_cyl=cfg.engine.n_cyl, cfg=cfg)
     n_failed = 0
     for path, out in zip(paths, outs):
         try:
@@ -116,22 +117,31 @@ def _estimate(args, log, log_path, params, out, cfg) -> None:
     from ..workflows.models import observer_settings_from_config
 
     from ..observer.observability import log_pattern_margin
+    from ..observer.scheduled import log_pattern_margin_map
+    from ..paramsmap import ParamsMap
 
     o = cfg.observer
     est = estimate_log(log, params, observer_settings_from_config(cfg))
-    margin = log_pattern_margin(log, params)
+    is_map = isinstance(params, ParamsMap)
+    margin = log_pattern_margin_map(log, params) if is_map else log_pattern_margin(log, params)
+    disc = params.central().discretisation if is_map else params.discretisation
     meta = {"afrjax": "cylinder A/F estimates", "log": str(log_path), "params": str(args.params),
-            "model": o.model, "discretisation": params.discretisation, "q": repr(float(o.q)),
+            "model": o.model, "discretisation": disc, "q": repr(float(o.q)),
             "q_step": repr(float(o.q_step)), "r": repr(float(o.r)),
             "gate_chi2": repr(float(o.gate_chi2)), "steady_state": str(bool(o.steady_state)),
             "observability_rank": f"{est.observability.rank} of {est.observability.n_state}",
             "pattern_margin": f"{margin:.4g}",
             "firing_order": "-".join(map(str, log.firing_order))}
+    if is_map:  # the scheduled observer: say over what
+        meta["params_map"] = (f"{params.shape[0]} x {params.shape[1]} points, speed_rpm "
+                              f"{params.ranges['speed_rpm'][0]:g}..{params.ranges['speed_rpm'][1]:g}, "
+                              f"{params.load_key} {params.ranges[params.load_key][0]:g}.."
+                              f"{params.ranges[params.load_key][1]:g}")
     text = estimates_csv(log, est, meta)
     Path(out).parent.mkdir(exist_ok=True)  # a several-log call's folder, made on its first file
     atomic_write_text(out, text, args.force)
     n_missing = int(np.sum(~np.isfinite(log.afr_sensor)))
-    print(f"wrote {out}: {log.n_events} events, observer {o.model} ({params.discretisation}), "
+    print(f"wrote {out}: {log.n_events} events, observer {o.model} ({disc}){', scheduled by the map' if is_map else ''}, "
           f"{n_missing} missing and {int(est.result.n_rejected)} gated samples; pattern margin {margin:.3g} "
           f"(the cylinder pattern's smallest gain to the sensor against DC, as sampled)")
     if log.afr_cylinder is not None:

@@ -18,7 +18,7 @@ def summary(log) -> str:
 
     s = log.afr_sensor[~np.isnan(log.afr_sensor)]
     lines = [f"{log.n_events} events ({log.n_events // log.n_cyl} cycles), "
-             f"{len(np.unique(log.set)) if log.set is not None else 0} steady sets, "
+             f"{len(np.unique(log.set[log.set >= 0])) if log.set is not None else 0} steady sets, "
              f"firing order {'-'.join(map(str, log.firing_order))}",
              f"sensor A/F {s.min():.3f} .. {s.max():.3f} (mean {s.mean():.3f})"]
     if log.afr_cylinder is not None:

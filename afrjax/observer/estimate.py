@@ -12,7 +12,8 @@
   cylinder's estimate over the **last half of every constant-input segment**. A segment
   starts with the cycle (``n_cyl`` events, counted from event 0) in which a cylinder's
   inputs (``ivo_duration_deg``, ``fuel_mg``, ``speed_rpm``) first differ from its previous
-  cycle's, or where ``set`` changes. ``true`` is the per-event true A/F of each cylinder:
+  cycle's, or where ``set`` changes; a negative ``set`` marks a transition (the
+  ``drive-cycle``'s ramps), whose segments are not steady (:func:`steady_segments`). ``true`` is the per-event true A/F of each cylinder:
   ``afr_cylinder`` of its latest exhaust event (held between its events). The
   *settling time* of a segment is the number of cycles from its start after which that
   error stays below ``settle_tol`` until the segment ends.
@@ -132,8 +133,18 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     are used: no ``q_step`` and no covariance inflation at gate resets (for long logs at
     steady conditions).
 
+    With a :class:`~afrjax.paramsmap.ParamsMap` for ``params``: the scheduled observer
+    (:func:`afrjax.observer.scheduled.estimate_log_map`), the parameters interpolated per
+    event at its speed and load.
+
     **Returns:** :class:`Estimate`.
     """
+    from ..paramsmap import ParamsMap
+
+    if isinstance(params, ParamsMap):
+        from .scheduled import estimate_log_map
+
+        return estimate_log_map(log, params, ocfg, warn=warn)
     if warn:
         warn_operating_range(log, params)
     if ocfg.model == "known-input":
@@ -378,6 +389,16 @@ def constant_segments(ivo_duration_deg, fuel_mg, n_cyl: int, set_ids=None):
     return list(zip(starts, starts[1:] + [n]))
 
 
+def steady_segments(log):
+    """:func:`constant_segments` of a log without those in a transition (a negative ``set``,
+    e.g. the ``drive-cycle``'s ramps): the segments whose last part the scores call steady."""
+    segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, log.n_cyl, log.set)
+    if log.set is None:
+        return segments
+    s = np.asarray(log.set)
+    return [(a, b) for a, b in segments if s[a] >= 0]
+
+
 def steady_state_mask(segments, n_events: int, fraction: float = 0.5):
     """Events in the last ``fraction`` of each segment. **Returns:** shape (n_events,), bool."""
     mask = np.zeros(n_events, bool)
@@ -461,8 +482,7 @@ def estimation_errors(afr_est, afr_cylinder_est, log, *, fraction: float = 0.5,
     if log.afr_cylinder is None:
         raise AfrjaxError(f"{log.source}: no afr_cylinder column to score against")
     n_cyl = log.n_cyl
-    segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, n_cyl, log.set)
-    segments = [s for s in segments if s[1] - s[0] >= min_segment_cycles * n_cyl]
+    segments = [s for s in steady_segments(log) if s[1] - s[0] >= min_segment_cycles * n_cyl]
     mask = steady_state_mask(segments, log.n_events, fraction)
     true = true_cylinder_afr(log.afr_cylinder, log.cylinder, n_cyl)
     rel = np.abs(np.asarray(afr_est) - true) / np.abs(true)
@@ -497,7 +517,7 @@ def window_mean_estimate(log, *, fraction: float = 0.5) -> np.ndarray:
     (n_events, n_cyl).
     """
     n_cyl = log.n_cyl
-    segments = constant_segments(log.ivo_duration_deg, log.fuel_mg, n_cyl, log.set)
+    segments = steady_segments(log)
     mask = steady_state_mask(segments, log.n_events, fraction)
     y = np.asarray(log.afr_sensor, dtype=float)
     out = np.full((log.n_events, n_cyl), np.nan)

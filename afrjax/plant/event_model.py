@@ -35,6 +35,11 @@ class EventModelParams(NamedTuple):
     - ``K``: shape (n_cyl,), charge deviation of each cylinder, cylinder-number order.
     - ``c``: shape (n_taps,), mixing taps, ``sum c = 1``.
     - ``time_constant_s``: sensor lag time constant [s].
+
+    :func:`simulate` also takes ``K`` shape (n_events, n_cyl), ``c`` shape (n_events,
+    n_taps) and ``time_constant_s`` shape (n_events,): parameters that follow the operating
+    point event by event (a map interpolated per event, :mod:`afrjax.observer.scheduled`);
+    the mixture at event ``k`` uses the taps of event ``k``.
     - ``delay_events``: sensor transport delay as the model sees it [events], may be
       fractional; :func:`simulate` also takes one per event, shape (n_events,)
       (:func:`~afrjax.plant.sensor.event_delay` of a delay in seconds at each event's
@@ -86,9 +91,10 @@ def take_cylinder(values, cylinder):
     """``values[cylinder]`` for ``values`` of shape (n_cyl,) and integer ``cylinder`` of any
     shape, as a sum of one-hot products: under ``vmap`` over ``values`` a gather is several
     times slower on CPU than these ``n_cyl`` fused multiply-adds (an index outside
-    ``0 .. n_cyl-1`` gives 0)."""
+    ``0 .. n_cyl-1`` gives 0). ``values`` of shape (n_events, n_cyl) (one row per event)
+    take event ``k``'s row at event ``k``."""
     n_cyl = values.shape[-1]
-    return sum(values[i] * (cylinder == i) for i in range(n_cyl))
+    return sum(values[..., i] * (cylinder == i) for i in range(n_cyl))
 
 
 def cylinder_afr(params: EventModelParams, inputs: EventInputs):
@@ -199,6 +205,16 @@ def _first_cycle(inputs: EventInputs, n_cyl: int) -> EventInputs:
     return first._replace(speed_rpm=jnp.full_like(first.speed_rpm, inputs.speed_rpm[0]))
 
 
+def _at_first_event(params: EventModelParams) -> EventModelParams:
+    """The parameters of event 0 where they are given per event (a delay per event: a speed
+    or phase that varies; taps, K and lag per event: a map)."""
+    per_event = {k: getattr(params, k)[0] for k, nd in (("K", 2), ("c", 2), ("time_constant_s", 1))
+                 if jnp.ndim(getattr(params, k)) == nd}
+    if jnp.ndim(params.delay_events):
+        per_event["delay_events"] = jnp.reshape(params.delay_events, (-1,))[0]
+    return params._replace(**per_event)
+
+
 def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: str = "zoh",
              max_delay_events: int = 12, initial: str | float = "periodic") -> EventTrace:
     """Simulate the event model over a log's inputs.
@@ -223,6 +239,7 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
         raise ValueError(f"a log needs at least one cycle ({n_cyl} events), got {n}")
     afr = cylinder_afr(params, inputs)
     dtype = afr.dtype
+    first_params = _at_first_event(params)
     # History before event 0: periodic repetition of the first cycle (or a constant).
     n_pad = n_taps - 1 + max_delay_events + 2
     n_pad += (-n_pad) % n_cyl
@@ -233,16 +250,17 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
     else:
         history = jnp.full((n_pad,), initial, dtype)
     ext = jnp.concatenate([history, afr])
-    # Mixture at events -(n_pad - n_taps + 1) .. n-1.
-    mix_ext = sum(params.c[j] * ext[n_taps - 1 - j: ext.shape[0] - j] for j in range(n_taps))
+    # Mixture at events -(n_pad - n_taps + 1) .. n-1 (per-event taps: event 0's before the log).
     offset = n_pad - n_taps + 1  # index of event 0 in mix_ext
+    c = params.c
+    if c.ndim == 2:
+        c = jnp.concatenate([jnp.broadcast_to(c[0], (offset, n_taps)), c]).T  # (n_taps, offset + n)
+    mix_ext = sum(c[j] * ext[n_taps - 1 - j: ext.shape[0] - j] for j in range(n_taps))
     period_s = _airflow.event_period_s(inputs.speed_rpm, n_cyl)
     kernel = sensor_kernel(params.time_constant_s, params.delay_events, period_s,
                            discretisation=discretisation, max_delay_events=max_delay_events)
     if isinstance(initial, str):
-        d = params.delay_events  # a delay per event (a speed or phase that varies): event 0's
-        first = params if jnp.ndim(d) == 0 else params._replace(delay_events=jnp.reshape(d, (-1,))[0])
-        ss = periodic_steady_state(first, _first_cycle(inputs, n_cyl),
+        ss = periodic_steady_state(first_params, _first_cycle(inputs, n_cyl),
                                    discretisation=discretisation)
         y_init = ss.afr_sensor[n_cyl - 1]  # event -1 has phase n_cyl - 1
     else:

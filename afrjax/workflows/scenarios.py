@@ -10,6 +10,9 @@
   speed, for operating-point work.
 - ``speed-ramp`` -- a linear speed ramp, event by event, with the valve steps of
   ``ivct-steps`` on top (constant fuel): a speed transient that is not an input step.
+- ``drive-cycle`` -- speed and load together: steady holds joined by ramps, tip-ins and
+  tip-outs (:func:`drive_cycle_plan`); the holds are sets 0, 1, ..., the transitions
+  sets -1, -2, ... (not steady windows).
 
 The operating point is ``engine.speed_rpm`` and ``engine.ivo_base_deg``: every scenario's
 durations are the base plus its offsets (or the absolute values set in its section, see
@@ -108,12 +111,72 @@ def make_scenario(cfg: DictConfig, key: jax.Array) -> Scenario:
         ivo = rows[step]
         fuel = np.full_like(ivo, fuel_mg)
         speed = np.round(np.linspace(s.speed_start_rpm, s.speed_end_rpm, s.ramp_cycles * n_cyl), 6)
+    elif cfg.scenario == "drive-cycle":
+        plan = drive_cycle_plan(cfg)
+        ivo = plan.load_deg[:, None] + np.asarray(sc.drive_cycle.ivo_offsets_deg, dtype=float)[None, :]
+        fuel = np.repeat(plan.fuel_mg[:, None], n_cyl, axis=1)
+        speed, set_ids = plan.speed_rpm, np.repeat(plan.set_id, n_cyl)
     else:  # validated by the config
         raise ValueError(cfg.scenario)
     cylinder, ivo_e, fuel_e = _per_event(cfg, ivo, fuel)
     if speed is None:
         speed = np.full(len(cylinder), float(e.speed_rpm))
     return Scenario(cfg.scenario, cylinder, ivo_e, fuel_e, speed, set_ids)
+
+
+class DriveCyclePlan(NamedTuple):
+    """The ``drive-cycle`` scenario's schedule: ``load_deg`` (n_cycles,), the base valve
+    duration of each cycle [deg CA]; ``fuel_mg`` (n_cycles,); ``set_id`` (n_cycles,), the
+    hold (0, 1, ...) or transition (-1, -2, ...) of each cycle; ``speed_rpm``
+    (n_cycles * n_cyl,), per event."""
+
+    load_deg: np.ndarray
+    fuel_mg: np.ndarray
+    set_id: np.ndarray
+    speed_rpm: np.ndarray
+
+
+def drive_cycle_plan(cfg: DictConfig) -> DriveCyclePlan:
+    """The holds and transitions of ``scenarios.drive_cycle`` (see its docstring in
+    :class:`afrjax.config.DriveCycleScenario`): in a transition of ``m`` cycles the load
+    moves linearly cycle by cycle and the speed linearly event by event from one hold's
+    values to the next's; the fuel is stoichiometric for each cycle's nominal air, lagged."""
+    dc, n_cyl = cfg.scenarios.drive_cycle, int(cfg.engine.n_cyl)
+    points = np.asarray(dc.points, dtype=float)
+    load, set_id, speed = [], [], []
+    for h, (s_rpm, l_deg) in enumerate(points):
+        load.append(np.full(dc.hold_cycles, l_deg))
+        set_id.append(np.full(dc.hold_cycles, h))
+        speed.append(np.full(dc.hold_cycles * n_cyl, s_rpm))
+        if h + 1 < len(points):
+            m = int(dc.ramp_cycles[h])
+            (s1, l1) = points[h + 1]
+            t_cyc = np.arange(1, m + 1) / (m + 1)
+            t_ev = np.arange(1, m * n_cyl + 1) / (m * n_cyl + 1)
+            load.append(l_deg + (l1 - l_deg) * t_cyc)
+            set_id.append(np.full(m, -(h + 1)))
+            speed.append(s_rpm + (s1 - s_rpm) * t_ev)
+    load = np.round(np.concatenate(load), 6)
+    e = cfg.engine
+    if e.fuel_mg is not None:
+        target = np.full(load.shape, float(e.fuel_mg))
+    else:  # stoichiometric for the nominal air (K = 0) of each cycle's duration
+        target = np.array(airflow.air_charge_mg(load, 0.0, np.asarray(e.airflow_coeffs, float), 1.0,
+                                                  1.0, n_cyl), dtype=float)
+        target *= fuel_mg_from_config(cfg) / float(airflow.air_charge_mg(
+            float(e.ivo_base_deg), 0.0, np.asarray(e.airflow_coeffs, float), 1.0, 1.0, n_cyl))
+    fuel = target.copy()
+    set_id = np.concatenate(set_id)
+    if dc.fuel_lag_cycles > 0:  # first order per cycle in the transitions; each hold at its own
+        a = float(np.exp(-1.0 / dc.fuel_lag_cycles))
+        for k in np.nonzero(set_id < 0)[0]:
+            fuel[k] = a * fuel[k - 1] + (1.0 - a) * target[k]
+    return DriveCyclePlan(load, fuel, set_id, np.round(np.concatenate(speed), 6))
+
+
+def drive_cycle_speed_rpm(cfg: DictConfig) -> np.ndarray:
+    """The ``drive-cycle`` scenario's speed per event [rpm] (:func:`drive_cycle_plan`)."""
+    return drive_cycle_plan(cfg).speed_rpm
 
 
 def true_params(cfg: DictConfig) -> EventModelParams:

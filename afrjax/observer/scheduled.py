@@ -1,0 +1,245 @@
+"""The scheduled observer: the parameters of a speed x load map, event by event (issue 17).
+
+With a :class:`~afrjax.paramsmap.ParamsMap` the observer is a linear-parameter-varying
+Kalman filter: at every event the map is interpolated (bilinear, clamped,
+:func:`afrjax.paramsmap.interpolate`) at the event's speed and load (:func:`event_load`),
+and the event's model is built from those taps, that lag and that delay -- the delay in
+seconds seen in events at the event's own period and sampling phase
+(:func:`~afrjax.plant.sensor.event_delay`). The per-event models are one ``vmap`` of
+:func:`~afrjax.observer.models.make_observer_model` (:func:`scheduled_model`); the filter
+is the one ``lax.scan`` of :func:`~afrjax.observer.kalman.kalman_filter`, each event its own
+phase index.
+
+The fast path (``observer.steady_state=true``) tabulates the steady-state gains per grid
+point (:func:`tabulated_gains`: each grid point's model at that point's speed and the log's
+sampling phase, :func:`~afrjax.observer.steady_state.steady_state_gains` vmapped over the
+grid) and blends them per event with the same bilinear weights as the parameters, while
+the state prediction uses the event's own interpolated model. This is gain scheduling: the
+gain is the exact steady-state gain at the grid points and in a hold there; between grid
+points it is the blend of its neighbours' gains, not the steady-state gain of the
+interpolated model, and during transients it ignores the covariance's own transient. The
+full filter (the default) has neither approximation; the fast path needs one sampling
+phase over the log (the gains are tabulated at it).
+
+Outside the map the parameters are those of its edge (clamped), and :func:`warn_map_range`
+says which range the log left.
+"""
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import AfrjaxError, AfrjaxWarning
+from ..paramsmap import ParamsMap, interpolate, interpolate_values
+from ..plant.event_model import make_params
+from ..plant.sensor import event_delay
+from .models import ObserverModel, make_observer_model
+from .steady_state import SteadyStateGains, steady_state_gains
+
+
+def cycle_mean(values, cylinder, n_cyl: int) -> np.ndarray:
+    """Per event, the mean over the cylinders of each one's latest value (its current
+    cycle; before a cylinder's first event its first value). **Arguments:** ``values``,
+    ``cylinder`` (1-based): shape (n_events,). **Returns:** shape (n_events,)."""
+    from .estimate import true_cylinder_afr  # the one owner of "latest value per cylinder, held"
+
+    return np.nanmean(true_cylinder_afr(values, cylinder, n_cyl), axis=1)
+
+
+def event_load(log, load_key: str) -> np.ndarray:
+    """The load of every event of ``log`` in the unit of a map's ``load_key``.
+
+    ``"ivo_duration_deg"``: the mean intake-valve open duration over the cylinders of the
+    current cycle (:func:`cycle_mean`); ``"air_mg"``: the same of the log's ``air_mg``
+    column (the ECU's air-charge estimate). **Returns:** shape (n_events,)."""
+    column = getattr(log, load_key, None) if load_key in ("ivo_duration_deg", "air_mg") else None
+    if load_key not in ("ivo_duration_deg", "air_mg"):
+        raise AfrjaxError(f"map load {load_key!r} is not one of ivo_duration_deg, air_mg")
+    if column is None:
+        raise AfrjaxError(f"{log.source}: the map's load is {load_key!r}, but the log has no {load_key} column")
+    return cycle_mean(column, log.cylinder, log.n_cyl)
+
+
+def warn_map_range(log, pmap: ParamsMap, speed_rpm, load, outside) -> str | None:
+    """Warn (and say so) where the log leaves the map: its parameters there are clamped to
+    the map's edge. **Returns:** the warning text, or ``None``."""
+    outside = np.asarray(outside, bool)
+    if not outside.any():
+        return None
+    s, ld = np.asarray(speed_rpm, float), np.asarray(load, float)
+    r = pmap.ranges
+    parts = []
+    for name, x, (lo, hi) in (("speed_rpm", s, r["speed_rpm"]), (pmap.load_key, ld, r[pmap.load_key])):
+        if x.min() < lo or x.max() > hi:
+            parts.append(f"{name} {x.min():.6g}..{x.max():.6g} (map {lo:.6g}..{hi:.6g})")
+    msg = (f"{log.source} runs outside its parameter map: {'; '.join(parts)}; {int(outside.sum())} of "
+           f"{len(outside)} events use the parameters of the map's edge (clamped), an extrapolation")
+    warnings.warn(msg, AfrjaxWarning, stacklevel=5)
+    return msg
+
+
+def _models(c, time_constant_s, delay_events, period_s, firing_order, kind, discretisation, q, r, q_sensor):
+    """One :func:`make_observer_model` per row of the (vmapped) arguments."""
+    n_cyl = len(firing_order)
+
+    def build(c_k, T_k, d_k, ts_k):
+        return make_observer_model(make_params(jnp.zeros(n_cyl, c_k.dtype), c_k, T_k, d_k), ts_k, firing_order,
+                                   kind=kind, discretisation=discretisation, q=q, r=r, q_sensor=q_sensor)
+
+    return jax.vmap(build)(c, time_constant_s, delay_events, period_s)
+
+
+def scheduled_model(c, time_constant_s, delay_s, period_s, sample_phase_deg, firing_order, *,
+                    kind: str = "augmented", discretisation: str = "zoh", q=1e-6, r=4e-4,
+                    q_sensor=0.0) -> ObserverModel:
+    """The observer model of every event from per-event parameters.
+
+    **Arguments:** ``c``: shape (n_events, n_taps); ``time_constant_s``, ``delay_s`` [s],
+    ``period_s`` (each event's period), ``sample_phase_deg``: shape (n_events,);
+    ``firing_order``: static; ``kind``: ``"augmented"`` or ``"paper"``; the rest as
+    :func:`~afrjax.observer.models.make_observer_model`. Traceable (jit, vmap).
+
+    **Returns:** :class:`ObserverModel` with ``F`` shape (n_events, n_state, n_state) and
+    ``H`` shape (n_events, n_state): event ``k``'s model is phase index ``k``.
+    """
+    fo = tuple(int(v) for v in firing_order)
+    c = jnp.asarray(c)
+    delay = event_delay(jnp.asarray(delay_s, c.dtype), jnp.asarray(period_s, c.dtype),
+                        jnp.asarray(sample_phase_deg, c.dtype), n_cyl=len(fo))
+    m = _models(c, jnp.asarray(time_constant_s, c.dtype), delay, jnp.asarray(period_s, c.dtype), fo, kind,
+                discretisation, q, r, q_sensor)
+    return ObserverModel(m.F[:, 0], m.H[:, 0], m.Q[0], m.R[0])
+
+
+_scheduled_jit = jax.jit(scheduled_model, static_argnames=("firing_order", "kind", "discretisation"))
+
+
+def tabulated_gains(pmap: ParamsMap, sample_phase_deg: float, firing_order, *, kind: str = "augmented",
+                    discretisation: str = "zoh", q=1e-6, r=4e-4, q_sensor=0.0) -> SteadyStateGains:
+    """Steady-state gains of every grid point's model (at that point's speed and the sampling
+    phase ``sample_phase_deg``). **Returns:** :class:`SteadyStateGains` with leading axes
+    (n_speed, n_load) and no phase axis: ``gain`` (n_s, n_l, n_state), ``innovation_var``
+    (n_s, n_l), ``cov`` (n_s, n_l, n_state, n_state), ``change`` (n_s, n_l)."""
+    fo = tuple(int(v) for v in firing_order)
+    grid = pmap.stacked()
+    n_s, n_l = pmap.shape
+    period = np.broadcast_to(120.0 / (np.asarray(pmap.speed_rpm, float)[:, None] * len(fo)), (n_s, n_l))
+    flat = lambda x: jnp.asarray(np.reshape(x, (n_s * n_l,) + np.shape(x)[2:]), jnp.result_type(float))
+    model = _scheduled_jit(flat(grid.c), flat(grid.time_constant_s), flat(grid.delay_s), flat(period),
+                           jnp.full(n_s * n_l, float(sample_phase_deg)), fo, kind=kind,
+                           discretisation=discretisation, q=q, r=r, q_sensor=q_sensor)
+    one = jax.vmap(lambda F, H: steady_state_gains(ObserverModel(F[None], H[None], model.Q, model.R),
+                                                   jnp.zeros(1, jnp.int32)))
+    g = jax.jit(one)(model.F, model.H)
+    shape = lambda x: np.reshape(np.asarray(x)[:, 0] if np.ndim(x) > 1 else np.asarray(x), (n_s, n_l) + np.shape(x)[2:])
+    return SteadyStateGains(shape(g.gain), shape(g.innovation_var), shape(g.cov), np.reshape(np.asarray(g.change), (n_s, n_l)))
+
+
+def scheduled_gains(pmap: ParamsMap, table: SteadyStateGains, speed_rpm, load) -> SteadyStateGains:
+    """:func:`tabulated_gains` blended per event with the map's bilinear weights: one row
+    per event (phase index ``k``), for :func:`~afrjax.observer.steady_state.steady_state_filter`."""
+    (gain, S, cov), _ = interpolate_values(pmap, (table.gain, table.innovation_var, table.cov), speed_rpm, load)
+    dtype = jnp.result_type(float)
+    return SteadyStateGains(jnp.asarray(gain, dtype), jnp.asarray(S, dtype), jnp.asarray(cov, dtype),
+                            jnp.asarray(np.max(table.change), dtype))
+
+
+def event_schedule(log, pmap: ParamsMap, *, warn: bool = True):
+    """The map at every event of ``log``: ``(interpolated, speed_rpm, load)``
+    (:func:`afrjax.paramsmap.interpolate` at the log's speed and :func:`event_load`), with
+    :func:`warn_map_range` where it leaves the map."""
+    speed = np.asarray(log.speed_rpm, dtype=float)
+    load = event_load(log, pmap.load_key)
+    interp = interpolate(pmap, speed, load)
+    if warn:
+        warn_map_range(log, pmap, speed, load, interp.outside)
+    return interp, speed, load
+
+
+def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
+    """:func:`~afrjax.observer.estimate.estimate_log` with a map: the scheduled observer.
+
+    Observer models ``"augmented"`` and ``"paper"``, one reading per event. Where the inputs
+    step, ``ocfg.q_step`` as in the single-point observer (at each event's own delay).
+    **Returns:** :class:`~afrjax.observer.estimate.Estimate` (``model``: the per-event
+    models; ``observability``: that of the event whose pattern margin is smallest).
+    """
+    from .estimate import (Estimate, check_sensor_samples, cylinder_estimates, input_steps, step_variance,
+                           warn_mean_afr, warn_outliers)
+    from .kalman import initial_state, kalman_filter
+    from .models import check_model, n_cyl_of
+    from .observability import check_observability
+    from .steady_state import steady_state_filter
+
+    kind = check_model(ocfg.model)
+    if kind not in ("augmented", "paper"):
+        raise AfrjaxError(f"observer.model={ocfg.model} does not take a parameter map (its points have no "
+                          f"per-phase taps to interpolate); use observer.model=augmented")
+    if log.samples_per_event > 1:
+        raise AfrjaxError(f"{log.source}: a parameter map takes one reading per event; this log has "
+                          f"{log.samples_per_event}")
+    discs = {p.discretisation for row in pmap.points for p in row}
+    if len(discs) > 1:
+        raise AfrjaxError(f"the map's points mix discretisations ({', '.join(sorted(discs))})")
+    disc = discs.pop()
+    fo = tuple(int(v) for v in log.firing_order)
+    n_cyl = len(fo)
+    check_sensor_samples(log, n_cyl, ocfg.init_samples, warn=warn)
+    interp, speed, load = event_schedule(log, pmap, warn=warn)
+    pe = interp.params
+    dtype = jnp.result_type(float)
+    period = 120.0 / (speed * n_cyl)
+    phase_deg = np.asarray(log.phase_deg(), dtype=float)
+    model = _scheduled_jit(jnp.asarray(pe.c, dtype), jnp.asarray(pe.time_constant_s, dtype),
+                           jnp.asarray(pe.delay_s, dtype), jnp.asarray(period, dtype), jnp.asarray(phase_deg, dtype),
+                           fo, kind=kind, discretisation=disc, q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor)
+    delay = np.asarray(event_delay(pe.delay_s, period, phase_deg, n_cyl=n_cyl))  # per event, as the samples see it
+    worst = int(np.argmin(event_margins(pe, period, delay, n_cyl, disc)))
+    report = check_observability(ObserverModel(model.F[worst:worst + 1], model.H[worst:worst + 1], model.Q, model.R),
+                                 fo, n_cyl_of(model, kind), first_cylinder=int(log.cylinder[0]), warn=warn,
+                                 label=f"scheduled observer model {kind!r} ({disc}) at event {worst}")
+    cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)
+    y = jnp.asarray(log.afr_sensor, dtype)
+    phase = jnp.arange(log.n_events, dtype=jnp.int32)
+    init = initial_state(model, y, n_cyl_of(model, kind), n_samples=ocfg.init_samples, p0=ocfg.p0)
+    if ocfg.steady_state:
+        if not np.all(phase_deg == phase_deg[0]):
+            raise AfrjaxError(f"{log.source}: observer.steady_state=true with a map needs one sampling phase over "
+                              f"the log (the gains are tabulated at it); use the full filter")
+        table = tabulated_gains(pmap, float(phase_deg[0]), fo, kind=kind, discretisation=disc, q=ocfg.q,
+                                r=ocfg.r, q_sensor=ocfg.q_sensor)
+        gains = scheduled_gains(pmap, table, speed, load)
+        result = jax.jit(steady_state_filter)(model, gains, y, phase, init.mean, gate_chi2=ocfg.gate_chi2,
+                                               gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl)
+    else:
+        q_event = step_variance(input_steps(log.ivo_duration_deg, log.fuel_mg, n_cyl), delay, n_cyl,
+                                model.F.shape[-1], ocfg.q_step)
+        result = jax.jit(kalman_filter, static_argnames=("cov",))(
+            model, y, phase, init, q_event=jnp.asarray(q_event, dtype), gate_chi2=ocfg.gate_chi2,
+            gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl, cov="diag")
+    est, exhausting = cylinder_estimates(result.mean, cylinder, fo)
+    if warn:
+        warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
+        warn_mean_afr(log, pmap.central().event_model_params()._replace(K=jnp.asarray(pe.K, dtype)))
+    return Estimate(np.asarray(est), np.asarray(exhausting), result, model, report)
+
+
+def log_pattern_margin_map(log, pmap: ParamsMap) -> float:
+    """:func:`~afrjax.observer.observability.log_pattern_margin` with a map: the smallest
+    pattern margin over the log's events, each with its interpolated parameters."""
+    interp, speed, _ = event_schedule(log, pmap, warn=False)
+    period = 120.0 / (speed * log.n_cyl)
+    delay = event_delay(interp.params.delay_s, period, log.phase_deg(), n_cyl=log.n_cyl)
+    return float(np.min(event_margins(interp.params, period, delay, log.n_cyl, pmap.central().discretisation)))
+
+
+def event_margins(per_event, period_s, delay_events, n_cyl: int, discretisation: str) -> np.ndarray:
+    """:func:`~afrjax.observer.observability.pattern_margin` of every event's parameters
+    (``per_event``: :class:`~afrjax.paramsmap.MapArrays` per event). Shape (n_events,)."""
+    from .observability import pattern_margin
+
+    f = jax.vmap(lambda c, T, d, ts: pattern_margin(c, T, d, ts, n_cyl=n_cyl, discretisation=discretisation))
+    return np.asarray(f(*(jnp.asarray(x) for x in (per_event.c, per_event.time_constant_s, delay_events, period_s))))
