@@ -220,7 +220,8 @@ class DriveCycleScenario:
     speed moves linearly event by event and the load cycle by cycle over ``ramp_cycles[i]``
     cycles (a few cycles: a tip-in or tip-out). The fuel is stoichiometric for the nominal
     air of each cycle's duration; in the transitions it follows through a first-order lag of
-    ``fuel_lag_cycles`` (a wall film: tip-ins run lean, tip-outs rich). The log's ``set``
+    ``fuel_lag_cycles`` (a wall film: tip-ins run lean, tip-outs rich; on the EMVT engine
+    above the air-flow peak, about 171 deg CA, a longer duration is less air). The log's ``set``
     column numbers the holds 0, 1, ... and the transitions -1, -2, ...: only the holds are
     steady windows for the scores (:func:`afrjax.observer.estimate.constant_segments`).
     """
