@@ -450,6 +450,15 @@ class ExperimentConfig:
     airflow_meter_noise: float = _f(0.01, ge=0)
     #: number of identification data sets / engines where an experiment repeats a run
     n_repeats: int = _f(4, ge=1)
+    #: drive_cycle: the map's grid (speeds [rpm] x base valve durations [deg CA]), each point
+    #: identified on its own; a map file to reuse instead (null: identify); the one point the
+    #: single-point parameters come from; the ivct-steps points between the grid points
+    map_speeds_rpm: list[float] = _f([1000.0, 1600.0, 2500.0, 4000.0], gt=0, nonempty=True)
+    map_loads_deg: list[float] = _f([190.0, 215.0, 240.0], nonempty=True)
+    params_map: Optional[str] = _f(None, null=True)
+    one_point: list[float] = _f([1600.0, 215.0], length=2, note="[speed_rpm, ivo_base_deg]")
+    between_points: list[list[float]] = _f([[2800.0, 230.0], [1300.0, 200.0], [2000.0, 225.0], [3300.0, 205.0]],
+                                           nonempty=True, note="[speed_rpm, ivo_base_deg] each")
 
 
 @dataclass

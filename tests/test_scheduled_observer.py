@@ -278,3 +278,23 @@ def test_drive_cycle_has_the_holds_and_speeds_it_says(drive_cfg):
     air = np.asarray(air_charge_mg(plan.load_deg[tip], 0.0, np.asarray(cfg.engine.airflow_coeffs), 1500.0,
                                    cfg.engine.airflow_speed_rpm, n_cyl))
     assert np.all(np.diff(air) < 0) and np.all(air / plan.fuel_mg[tip] < cfg.engine.stoich_afr * 0.995)
+
+
+def test_cli_simulates_the_drive_cycle_on_the_engine_and_estimates_with_a_map(tmp_path, true_map):
+    from afrjax.cli import main
+    from afrjax.data.eventlog import read_event_log
+    from afrjax.paramsmap import write_map
+
+    small = ["scenarios.drive_cycle.points=[[1500,210],[2100,222]]", "scenarios.drive_cycle.hold_cycles=12",
+             "scenarios.drive_cycle.ramp_cycles=[4]"]
+    log_path, map_path, out = tmp_path / "dc.csv", tmp_path / "map.json", tmp_path / "est.csv"
+    assert main(["simulate", "--out", str(log_path), "plant=engine", "scenario=drive-cycle", *small]) == 0
+    log = read_event_log(log_path)
+    assert sorted(set(log.set.tolist())) == [-1, 0, 1] and log.n_events == (2 * 12 + 4) * 4
+    write_map(map_path, true_map)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AfrjaxWarning)
+        assert main(["estimate", str(log_path), "--params", str(map_path), "--out", str(out)]) == 0
+    text = out.read_text()
+    assert "# params_map: 2 x 2 points, speed_rpm 1200..2400, ivo_duration_deg 200..230" in text
+    assert len([ln for ln in text.splitlines() if ln and not ln.startswith("#")]) == log.n_events + 1

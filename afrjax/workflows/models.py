@@ -94,6 +94,36 @@ def sample_phase_deg_from_config(cfg: DictConfig, speed_rpm, *, delay_s: float |
     return np.asarray(phase, dtype=float)[where].reshape(speed.shape)
 
 
+def engine_sample_phase_deg_from_config(cfg: DictConfig) -> float:
+    """The reference engine's sampling phase [deg CA], one for the whole log (it samples at
+    one crank angle): :func:`sample_phase_deg_from_config` at ``engine.speed_rpm``; for the
+    ``drive-cycle`` scenario (holds at several speeds; ``sensor.sample_phase_deg`` null) the
+    phase whose smallest pattern margin over the holds' speeds is largest, so that no hold
+    sits where the delay's fraction hides the cylinder pattern."""
+    delay_s = engine_sensor_delay_at_speed_s(cfg)
+    if cfg.sensor.sample_phase_deg is not None or cfg.scenario != "drive-cycle":
+        return float(sample_phase_deg_from_config(cfg, cfg.engine.speed_rpm, delay_s=delay_s))
+    return common_sample_phase_deg(cfg, np.asarray(cfg.scenarios.drive_cycle.points, dtype=float)[:, 0], delay_s)
+
+
+def common_sample_phase_deg(cfg: DictConfig, speeds_rpm, delay_s: float) -> float:
+    """One sampling phase for several speeds [deg CA]: the one (of 72 in an event) whose
+    smallest pattern margin over ``speeds_rpm`` is largest (the sensor ``sensor.*``, the taps
+    ``mixing.c``, the delay ``delay_s`` [s])."""
+    from ..observer.observability import pattern_margin
+    from ..plant.sensor import event_angle_deg, event_delay
+
+    n_cyl = int(cfg.engine.n_cyl)
+    ts = 120.0 / (np.unique(np.asarray(speeds_rpm, dtype=float)) * n_cyl)
+    phases = np.arange(72) * event_angle_deg(n_cyl) / 72  # (72,)
+    seen = np.asarray(event_delay(delay_s, ts[None, :], phases[:, None], n_cyl=n_cyl))
+    margin = np.asarray(pattern_margin(jnp.asarray(np.asarray(cfg.mixing.c, float)), float(cfg.sensor.time_constant_s),
+                                       jnp.asarray(seen), jnp.asarray(np.broadcast_to(ts, seen.shape)), n_cyl=n_cyl,
+                                       discretisation=str(cfg.sensor.discretisation)))
+    worst = np.where(seen >= 0, margin, -1.0).min(axis=1)
+    return float(phases[int(np.argmax(worst))])
+
+
 def flow_reference_mg_per_s_from_config(cfg: DictConfig) -> float:
     """The engine's exhaust mass flow at the reference point [mg/s]: every cylinder at
     ``reference.flow_reference_ivo_deg`` and ``flow_reference_speed_rpm`` (its ``K_i``),
@@ -124,8 +154,7 @@ def engine_params_from_config(cfg: DictConfig, dtype=None) -> EngineParams:
         charge_scatter_std=f(r.charge_scatter_std), runner_delay_deg=f(list(r.runner_delay_deg)),
         pulse=pulse, junction_time_constant_s=f(r.junction_time_constant_s),
         sensor_time_constant_s=f(T), sensor_delay_s=f(sensor_delay_s_from_config(cfg)),
-        sample_phase_deg=f(float(sample_phase_deg_from_config(
-            cfg, cfg.engine.speed_rpm, delay_s=engine_sensor_delay_at_speed_s(cfg)))), noise_std=f(s.noise_std),
+        sample_phase_deg=f(engine_sample_phase_deg_from_config(cfg)), noise_std=f(s.noise_std),
         offset_afr=f(r.sensor_offset_afr), drift_afr_per_s=f(r.sensor_drift_afr_per_s),
         flow_reference_mg_per_s=f(flow_reference_mg_per_s_from_config(cfg)), flow_exponent=f(r.flow_exponent))
 

@@ -38,7 +38,7 @@ from ..data.eventlog import EventLog, format_firing_order
 from ..config import (identification_range_deg, ivct_steps_deg, sensor_delay_s, sensor_step_ivo_deg,
                       speed_ramp_step_cycles, speed_sweep_ivo_deg)
 from ..plant.sensor import event_delay
-from .models import (engine_sensor_delay_at_speed_s, flow_reference_mg_per_s_from_config, fuel_mg_from_config,
+from .models import (engine_sample_phase_deg_from_config, engine_sensor_delay_at_speed_s, flow_reference_mg_per_s_from_config, fuel_mg_from_config,
                      sample_phase_deg_from_config, sensor_delay_s_from_config, simulate_engine_plant_from_config)
 
 
@@ -272,8 +272,8 @@ def simulate_log(cfg: DictConfig) -> EventLog:
     sensor_delay = sensor_delay_s(cfg) if cfg.plant == "event" else engine_sensor_delay_at_speed_s(cfg)
     if cfg.plant == "event":
         phase = sample_phase_deg_from_config(cfg, scenario.speed_rpm, delay_s=sensor_delay)
-    else:  # the reference engine samples at one phase, that of engine.speed_rpm
-        phase = np.full(n, float(sample_phase_deg_from_config(cfg, cfg.engine.speed_rpm, delay_s=sensor_delay)))
+    else:  # the reference engine samples at one phase, that of engine.speed_rpm (drive-cycle: of its holds)
+        phase = np.full(n, engine_sample_phase_deg_from_config(cfg))
     return EventLog(event=np.arange(n), cylinder=scenario.cylinder, speed_rpm=scenario.speed_rpm,
                     ivo_duration_deg=scenario.ivo_duration_deg, fuel_mg=scenario.fuel_mg,
                     afr_sensor=sensor, firing_order=tuple(cfg.engine.firing_order),
