@@ -3,10 +3,10 @@
     python experiments/drive_cycle.py [key=value ...]
 
 As a new user runs it, with the command line and the defaults (noise 0.02 A/F, 0.5 %
-charge scatter), every log sampled at one crank angle (``sensor.sample_phase_deg``; null: the
-phase whose smallest pattern margin over all the speeds below is largest,
-:func:`afrjax.workflows.models.common_sample_phase_deg`): the reference engine samples at one
-phase, and taps identified at one phase do not carry over to another exactly.
+charge scatter). Each log is sampled at its default phase: the reference engine samples at
+one crank angle per log, the best one at its ``engine.speed_rpm`` (the drive cycle: the best
+worst case over its holds' speeds, :func:`afrjax.workflows.models.common_sample_phase_deg`);
+``sensor.sample_phase_deg=P`` samples every log, the identification logs included, at ``P``.
 
 - ``map``: for every grid point (``experiment.map_speeds_rpm`` x ``experiment.map_loads_deg``)
   ``afrjax simulate plant=engine scenario=identification engine.speed_rpm=S
@@ -43,8 +43,7 @@ from afrjax.paramsfile import read_params
 from afrjax.paramsmap import ParamsMap, read_params_or_map, write_map
 from afrjax.report.experiment import run_experiment
 from afrjax.report.map_figures import drive_cycle_figure, params_map_figure
-from afrjax.workflows.models import (common_sample_phase_deg, engine_sensor_delay_at_speed_s,
-                                     observer_settings_from_config)
+from afrjax.workflows.models import observer_settings_from_config
 
 
 def _cli(*args):
@@ -111,7 +110,7 @@ def between(tmp: Path, base, cfg, pmap, one):
             path = tmp / f"steps_{s:g}_{ld:g}_{seed}.csv"
             _cli("simulate", "--out", path, "scenario=ivct-steps", *over)
             log = read_event_log(path)
-            row = {"speed_rpm": s, "ivo_base_deg": ld, "seed": seed}
+            row = {"speed_rpm": s, "ivo_base_deg": ld, "seed": seed, "sample_phase_deg": float(log.phase_deg()[0])}
             for name, p in (("map", pmap), ("one_point", one)):
                 est, warned = _estimate(log, p, over)
                 row[name] = {**_scores(log, est), "warnings": warned}
@@ -130,7 +129,7 @@ def drive_cycle(tmp: Path, base, cfg, pmap, one, run):
         _cli("simulate", "--out", path, "scenario=drive-cycle", *over)
         _cli("estimate", path, "--params", map_file, "--out", tmp / f"est_{seed}.csv", *over)  # as a user runs it
         log = read_event_log(path)
-        row, ests = {"seed": seed}, {}
+        row, ests = {"seed": seed, "sample_phase_deg": float(log.phase_deg()[0])}, {}
         for name, p, extra in (("map", pmap, []), ("map_fast", pmap, ["observer.steady_state=true"]),
                                ("one_point", one, [])):
             est, warned = _estimate(log, p, [*over, *extra])
@@ -173,18 +172,9 @@ def _seeds(cfg):
     return [cfg.seed + 1 + i for i in range(cfg.experiment.n_repeats)]
 
 
-def _phase(cfg) -> float:
-    if cfg.sensor.sample_phase_deg is not None:
-        return float(cfg.sensor.sample_phase_deg)
-    x = cfg.experiment
-    speeds = [*x.map_speeds_rpm, *(p[0] for p in x.between_points), *(p[0] for p in cfg.scenarios.drive_cycle.points)]
-    return common_sample_phase_deg(cfg, speeds, engine_sensor_delay_at_speed_s(cfg))
-
-
 def body(cfg, run):
-    phase = _phase(cfg)
-    base = [f"seed={cfg.seed}", f"sensor.sample_phase_deg={phase:g}"]
-    print(f"every log sampled at {phase:g} deg CA after its exhaust BDC", flush=True)
+    phase = cfg.sensor.sample_phase_deg
+    base = [f"seed={cfg.seed}"] + ([] if phase is None else [f"sensor.sample_phase_deg={phase:g}"])
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         pmap = build_map(tmp, base, cfg)
@@ -192,7 +182,7 @@ def body(cfg, run):
         run.savefig(params_map_figure(pmap, title="Reference engine: the map identified point by point"),
                     "params_map.png")
         one, at = _one_point(pmap, cfg)
-        out = {"sample_phase_deg": phase,
+        out = {"sample_phase_deg": "default per log" if phase is None else phase,
                "grid": {"speed_rpm": pmap.speed_rpm.tolist(), "ivo_base_deg": pmap.load.tolist()},
                "one_point": list(at),
                "taps": pmap.stacked().c.tolist(), "delay_s": pmap.stacked().delay_s.tolist()}

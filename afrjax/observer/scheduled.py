@@ -37,7 +37,7 @@ from ..paramsmap import ParamsMap, interpolate, interpolate_values
 from ..plant.event_model import make_params
 from ..plant.sensor import event_delay
 from .models import ObserverModel, make_observer_model
-from .steady_state import SteadyStateGains, steady_state_gains
+from .steady_state import SteadyStateGains, steady_state_filter, steady_state_gains
 
 
 def cycle_mean(values, cylinder, n_cyl: int) -> np.ndarray:
@@ -115,6 +115,7 @@ def scheduled_model(c, time_constant_s, delay_s, period_s, sample_phase_deg, fir
 
 
 _scheduled_jit = jax.jit(scheduled_model, static_argnames=("firing_order", "kind", "discretisation"))
+_fixed_gain_jit = jax.jit(steady_state_filter)
 
 
 def tabulated_gains(pmap: ParamsMap, sample_phase_deg: float, firing_order, *, kind: str = "augmented",
@@ -167,12 +168,11 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     **Returns:** :class:`~afrjax.observer.estimate.Estimate` (``model``: the per-event
     models; ``observability``: that of the event whose pattern margin is smallest).
     """
-    from .estimate import (Estimate, check_sensor_samples, cylinder_estimates, input_steps, step_variance,
-                           warn_mean_afr, warn_outliers)
-    from .kalman import initial_state, kalman_filter
+    from .estimate import (Estimate, _filter_jit, check_sensor_samples, cylinder_estimates, input_steps,
+                           step_variance, warn_mean_afr, warn_outliers)
+    from .kalman import initial_state
     from .models import check_model, n_cyl_of
     from .observability import check_observability
-    from .steady_state import steady_state_filter
 
     kind = check_model(ocfg.model)
     if kind not in ("augmented", "paper"):
@@ -212,14 +212,13 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
         table = tabulated_gains(pmap, float(phase_deg[0]), fo, kind=kind, discretisation=disc, q=ocfg.q,
                                 r=ocfg.r, q_sensor=ocfg.q_sensor)
         gains = scheduled_gains(pmap, table, speed, load)
-        result = jax.jit(steady_state_filter)(model, gains, y, phase, init.mean, gate_chi2=ocfg.gate_chi2,
-                                               gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl)
+        result = _fixed_gain_jit(model, gains, y, phase, init.mean, gate_chi2=ocfg.gate_chi2,
+                                 gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl)
     else:
         q_event = step_variance(input_steps(log.ivo_duration_deg, log.fuel_mg, n_cyl), delay, n_cyl,
                                 model.F.shape[-1], ocfg.q_step)
-        result = jax.jit(kalman_filter, static_argnames=("cov",))(
-            model, y, phase, init, q_event=jnp.asarray(q_event, dtype), gate_chi2=ocfg.gate_chi2,
-            gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl, cov="diag")
+        result = _filter_jit(model, y, phase, init, q_event=jnp.asarray(q_event, dtype), gate_chi2=ocfg.gate_chi2,
+                             gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl, cov="diag")
     est, exhausting = cylinder_estimates(result.mean, cylinder, fo)
     if warn:
         warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
