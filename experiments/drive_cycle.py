@@ -21,7 +21,8 @@ worst case over its holds' speeds, :func:`afrjax.workflows.models.common_sample_
   holds the largest steady-state error against the window mean; over the transitions (the
   ramps, tip-ins and tip-outs) the largest and the RMS of the worst cylinder's relative error
   against the per-event truth; the map (full filter and the fast path of tabulated gains)
-  beside the one point.
+  beside the one point; and both with ``observer.q_step=0`` (no extra variance where the
+  inputs change: the drive cycle's imbalance does not change, its load does).
 
 Writes ``metrics.json``, ``map.json``, ``params_map.png`` and ``drive_cycle.png``.
 """
@@ -131,13 +132,15 @@ def drive_cycle(tmp: Path, base, cfg, pmap, one, run):
         log = read_event_log(path)
         row, ests = {"seed": seed, "sample_phase_deg": float(log.phase_deg()[0])}, {}
         for name, p, extra in (("map", pmap, []), ("map_fast", pmap, ["observer.steady_state=true"]),
-                               ("one_point", one, [])):
+                               ("one_point", one, []), ("map_q_step_0", pmap, ["observer.q_step=0"]),
+                               ("one_point_q_step_0", one, ["observer.q_step=0"])):
             est, warned = _estimate(log, p, [*over, *extra])
             row[name] = {**_scores(log, est), "warnings": warned}
             ests[name] = est.afr_est
         rows.append(row)
         print(f"drive cycle, seed {seed}: holds map {row['map']['steady_vs_mean_pct']:.2f} % "
-              f"(fast path {row['map_fast']['steady_vs_mean_pct']:.2f} %), one point "
+              f"(fast path {row['map_fast']['steady_vs_mean_pct']:.2f} %, q_step=0 "
+              f"{row['map_q_step_0']['steady_vs_mean_pct']:.2f} %), one point "
               f"{row['one_point']['steady_vs_mean_pct']:.2f} %; transitions max / RMS: map "
               f"{row['map']['transient_max_pct']:.2f} / {row['map']['transient_rms_pct']:.2f} %, one point "
               f"{row['one_point']['transient_max_pct']:.2f} / {row['one_point']['transient_rms_pct']:.2f} %",
