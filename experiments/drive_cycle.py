@@ -152,7 +152,8 @@ def drive_cycle(tmp: Path, base, cfg, pmap, one, run):
     s1, l1 = cfg.experiment.one_point
     fig = drive_cycle_figure(log.time_s, log.speed_rpm, event_load(log, "ivo_duration_deg"), true,
                              {"scheduled observer (map)": ests["map"],
-                              f"one point ({s1:g} rpm, {l1:g} deg)": ests["one_point"]},
+                              f"one point ({s1:g} rpm, {l1:g} deg)": ests["one_point"],
+                              "map, observer.q_step=0": ests["map_q_step_0"]},
                              holds=np.asarray(log.set) >= 0,
                              title=f"Drive cycle on the reference engine (seed {rows[0]['seed']}): the map against one point")
     run.savefig(fig, "drive_cycle.png")

@@ -8,7 +8,9 @@ seconds seen in events at the event's own period and sampling phase
 (:func:`~afrjax.plant.sensor.event_delay`). The per-event models are one ``vmap`` of
 :func:`~afrjax.observer.models.make_observer_model` (:func:`scheduled_model`); the filter
 is the one ``lax.scan`` of :func:`~afrjax.observer.kalman.kalman_filter`, each event its own
-phase index.
+phase index. An event's model applies that event's taps to the mixtures its reading sees
+(``floor(d)`` to ``floor(d) + 2`` events back), where the plant mixed them with their own
+events' taps: exact in a hold, a few events' lag of the taps in a ramp.
 
 The fast path (``observer.steady_state=true``) tabulates the steady-state gains per grid
 point (:func:`tabulated_gains`: each grid point's model at that point's speed and the log's
@@ -33,7 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import AfrjaxError, AfrjaxWarning
-from ..paramsmap import ParamsMap, interpolate, interpolate_values
+from ..paramsmap import LOAD_KEYS, ParamsMap, interpolate, interpolate_values
 from ..plant.event_model import make_params
 from ..plant.sensor import event_delay
 from .models import ObserverModel, make_observer_model
@@ -55,9 +57,9 @@ def event_load(log, load_key: str) -> np.ndarray:
     ``"ivo_duration_deg"``: the mean intake-valve open duration over the cylinders of the
     current cycle (:func:`cycle_mean`); ``"air_mg"``: the same of the log's ``air_mg``
     column (the ECU's air-charge estimate). **Returns:** shape (n_events,)."""
-    column = getattr(log, load_key, None) if load_key in ("ivo_duration_deg", "air_mg") else None
-    if load_key not in ("ivo_duration_deg", "air_mg"):
-        raise AfrjaxError(f"map load {load_key!r} is not one of ivo_duration_deg, air_mg")
+    if load_key not in LOAD_KEYS:
+        raise AfrjaxError(f"map load {load_key!r} is not one of {', '.join(LOAD_KEYS)}")
+    column = getattr(log, load_key, None)
     if column is None:
         raise AfrjaxError(f"{log.source}: the map's load is {load_key!r}, but the log has no {load_key} column")
     return cycle_mean(column, log.cylinder, log.n_cyl)
