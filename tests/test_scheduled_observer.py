@@ -7,6 +7,7 @@ plant against a numpy loop, and a 1 x 1 map against the single-point observer.
 """
 import dataclasses
 import math
+import types
 import warnings
 
 import jax
@@ -188,6 +189,13 @@ def test_event_load_is_the_cycle_mean_duration_and_air_mg_is_required(drive_log)
         assert load[k] == pytest.approx(np.mean(latest), abs=1e-12)
     with pytest.raises(AfrjaxError, match="no air_mg column"):
         event_load(drive_log, "air_mg")
+    # a log with the ECU's air charge (the air path of another branch): its cycle mean
+    air = 300.0 + np.arange(drive_log.n_events, dtype=float) % 7
+    with_air = types.SimpleNamespace(air_mg=air, cylinder=cyl, n_cyl=4, source="air.csv")
+    got = event_load(with_air, "air_mg")
+    for k in (3, 100, 250):
+        latest = [air[max(j for j in range(k + 1) if cyl[j] == c)] for c in range(1, 5)]
+        assert got[k] == pytest.approx(np.mean(latest), abs=1e-12)
 
 
 def test_per_event_plant_equals_a_numpy_loop(drive_log, true_map, drive_cfg):
