@@ -120,11 +120,14 @@ CONFIG_KEYS = {"c": "mixing.c", "K": "engine.K", "time_constant_s": "sensor.time
 
 
 def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "params",
-                     cfg=None) -> IdentifiedParams:
-    """Validate a parameter mapping with the config's own ranges (bounds that name another
-    key, e.g. ``sensor.max_delay_events``, from ``cfg``, default the schema's); one-line
-    :class:`AfrjaxError` naming the key."""
+                     max_delay_events: int | None = None) -> IdentifiedParams:
+    """Validate a parameter mapping with the config schema's own ranges; one-line
+    :class:`AfrjaxError` naming the key. The one bound that names another setting, the delay
+    line's length (``sensor.max_delay_events``), is ``max_delay_events`` (default: the
+    schema's)."""
     from .config import check_value
+
+    limits = None if max_delay_events is None else {"sensor": {"max_delay_events": int(max_delay_events)}}
 
     legacy = "delay_s" not in obj and LEGACY_DELAY_KEY in obj
     missing = [k for k in REQUIRED_KEYS if k not in obj and not (legacy and k == "delay_s")]
@@ -146,7 +149,7 @@ def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "param
     checks.append(("delay_events", d) if legacy else ("delay_s", delay_s))
     for key, value in checks:
         # a list's length is the log's (n_cyl below), not the config's
-        msg = check_value(CONFIG_KEYS[key], value, cfg, check_length=False)
+        msg = check_value(CONFIG_KEYS[key], value, limits, check_length=False)
         if msg:
             raise AfrjaxError(f"{where}: {key!r} {msg}")
     if abs(c.sum() - 1.0) > 1e-3:
@@ -180,9 +183,10 @@ def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "param
     return IdentifiedParams(c, K, T, d, disc, c_phase, extra, delay_s)
 
 
-def read_params(path: str | os.PathLike, *, n_cyl: int | None = None, cfg=None) -> IdentifiedParams:
+def read_params(path: str | os.PathLike, *, n_cyl: int | None = None,
+                max_delay_events: int | None = None) -> IdentifiedParams:
     """Read and validate a PARAMS.json file (ranges as :func:`params_from_dict`)."""
-    return params_from_dict(read_json(path), n_cyl=n_cyl, where=str(path), cfg=cfg)
+    return params_from_dict(read_json(path), n_cyl=n_cyl, where=str(path), max_delay_events=max_delay_events)
 
 
 def params_to_dict(p: IdentifiedParams) -> dict:

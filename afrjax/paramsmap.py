@@ -182,7 +182,8 @@ def map_to_dict(m: ParamsMap) -> dict:
     return out
 
 
-def map_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "params", cfg=None) -> ParamsMap:
+def map_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "params",
+                  max_delay_events: int | None = None) -> ParamsMap:
     """Validate a version-3 mapping's ``map`` entry (each point as a single-point file)."""
     mp = obj.get("map")
     if not isinstance(mp, dict) or not isinstance(mp.get("axes"), dict) or "points" not in mp:
@@ -199,7 +200,8 @@ def map_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "params",
     rows = mp["points"]
     if not isinstance(rows, list) or not all(isinstance(r, list) and all(isinstance(p, dict) for p in r) for r in rows):
         raise AfrjaxError(f"{where}: map 'points' must be a list (speeds) of lists (loads) of parameter objects")
-    points = tuple(tuple(params_from_dict(p, n_cyl=n_cyl, where=f"{where}: map point [{i}][{j}]", cfg=cfg)
+    points = tuple(tuple(params_from_dict(p, n_cyl=n_cyl, where=f"{where}: map point [{i}][{j}]",
+                                         max_delay_events=max_delay_events)
                          for j, p in enumerate(r)) for i, r in enumerate(rows))
     extra = {k: v for k, v in mp.items() if k not in ("axes", "points")}
     try:
@@ -216,12 +218,12 @@ def single_point_map(p: IdentifiedParams, *, speed_rpm: float, load: float,
 
 
 def read_params_or_map(path: str | os.PathLike, *, n_cyl: int | None = None,
-                       cfg=None) -> IdentifiedParams | ParamsMap:
+                       max_delay_events: int | None = None) -> IdentifiedParams | ParamsMap:
     """A params file: a :class:`ParamsMap` where it carries ``map``, else the single point."""
     obj = read_json(path)
     if "map" in obj:
-        return map_from_dict(obj, n_cyl=n_cyl, where=str(path), cfg=cfg)
-    return params_from_dict(obj, n_cyl=n_cyl, where=str(path), cfg=cfg)
+        return map_from_dict(obj, n_cyl=n_cyl, where=str(path), max_delay_events=max_delay_events)
+    return params_from_dict(obj, n_cyl=n_cyl, where=str(path), max_delay_events=max_delay_events)
 
 
 def write_map(path: str | os.PathLike, m: ParamsMap, *, force: bool = False):

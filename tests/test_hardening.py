@@ -355,8 +355,8 @@ def test_params_files_get_the_configs_ranges(files, tmp_path, capsys):
     # the bound follows the run's config
     (tmp_path / "d13.json").write_text(json.dumps({**v1, "delay_events": 13.0}))
     with pytest.raises(AfrjaxError, match="max_delay_events=12"):
-        read_params(tmp_path / "d13.json", cfg=load_config([]))
-    assert read_params(tmp_path / "d13.json", cfg=load_config(["sensor.max_delay_events=16"])).delay_events == 13
+        read_params(tmp_path / "d13.json")
+    assert read_params(tmp_path / "d13.json", max_delay_events=16).delay_events == 13
 
 
 def test_a_utf8_bom_is_accepted(files, tmp_path):

@@ -39,7 +39,8 @@ def run(args) -> int:
 
     overrides = ["plant=engine", *args.overrides]
     cfg = setup(overrides)
-    params = read_params(args.params, n_cyl=cfg.engine.n_cyl, cfg=cfg) if args.params else None
+    params = (read_params(args.params, n_cyl=cfg.engine.n_cyl, max_delay_events=cfg.sensor.max_delay_events)
+              if args.params else None)
     run_dir = new_run_dir("balance", out=args.out)  # fails before the work if --out is taken
     problem = balance_problem_from_config(cfg, params)
     run_dir.write_config(cfg, overrides)

@@ -78,7 +78,8 @@ def run(args) -> int:
     check_out(args)  # fail before the work
     cfg = setup(args.overrides)
     log = load_log(args.log, cfg)
-    params = read_params_or_map(args.params, n_cyl=log.n_cyl, cfg=cfg)
+    params = read_params_or_map(args.params, n_cyl=log.n_cyl,
+                                max_delay_events=cfg.sensor.max_delay_events)
     _estimate(args, log, args.log, params, args.out, cfg)
     return 0
 
@@ -93,7 +94,8 @@ def _run_many(args, paths) -> int:
 
     outs = check_out_folder(args, paths, ".csv")  # fail before the work
     cfg = setup(args.overrides)
-    params = read_params_or_map(args.params, n_cyl=cfg.engine.n_cyl, cfg=cfg)
+    params = read_params_or_map(args.params, n_cyl=cfg.engine.n_cyl,
+                                max_delay_events=cfg.sensor.max_delay_events)
     n_failed = 0
     for path, out in zip(paths, outs):
         try:

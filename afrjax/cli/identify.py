@@ -48,7 +48,7 @@ def _setup(args):
     sensor = None
     sensor_src = "config sensor.*"
     if args.sensor:
-        sp = read_params(args.sensor, n_cyl=cfg.engine.n_cyl, cfg=cfg)
+        sp = read_params(args.sensor, n_cyl=cfg.engine.n_cyl, max_delay_events=cfg.sensor.max_delay_events)
         sensor = sp
         sensor_src = str(args.sensor)
         if sp.discretisation != cfg.sensor.discretisation:
