@@ -27,7 +27,7 @@ from .errors import AfrjaxError
 from .paper import PAPER_AIRFLOW_COEFFS, PAPER_AIRFLOW_RANGE_DEG, PAPER_AIRFLOW_SPEED_RPM, PAPER_SENSOR_DELAY_S
 
 PLANTS = ("event", "engine")
-SCENARIOS = ("identification", "ivct-steps", "sensor-step", "speed-sweep", "speed-ramp")
+SCENARIOS = ("identification", "ivct-steps", "sensor-step", "speed-sweep", "speed-ramp", "operating-grid")
 PRECISIONS = ("float64", "float32")
 IDENTIFY_OBJECTIVES = ("auto", "steady", "simulate")
 IDENTIFY_STRATEGIES = ("rand1", "best1")
@@ -211,12 +211,30 @@ class SpeedRampScenario:
 
 
 @dataclass
+class OperatingGridScenario:
+    """A speed x load grid (issue 17): at every point its steady identification sets
+    (``scenarios.identification`` around the point's base duration, ``n_sets`` of them) and,
+    with ``sensor_step``, a sensor step (``scenarios.sensor_step``) first; the log's
+    ``grid_point`` column says which point a row belongs to (speed-major:
+    ``i * len(ivo_base_deg) + j``)."""
+
+    speeds_rpm: list[float] = _f([1000.0, 1750.0, 2500.0, 3250.0, 4000.0], gt=0, nonempty=True)
+    #: the loads: base valve durations [deg CA] (engine.ivo_base_deg per point)
+    ivo_base_deg: list[float] = _f([190.0, 215.0, 240.0], nonempty=True)
+    #: steady sets per point (of scenarios.identification.set_cycles cycles each)
+    n_sets: int = _f(16, ge=1)
+    #: a sensor step per point, for its sensor lag and delay
+    sensor_step: bool = True
+
+
+@dataclass
 class ScenariosConfig:
     identification: IdentificationScenario = field(default_factory=IdentificationScenario)
     ivct_steps: IvctStepsScenario = field(default_factory=IvctStepsScenario)
     sensor_step: SensorStepScenario = field(default_factory=SensorStepScenario)
     speed_sweep: SpeedSweepScenario = field(default_factory=SpeedSweepScenario)
     speed_ramp: SpeedRampScenario = field(default_factory=SpeedRampScenario)
+    operating_grid: OperatingGridScenario = field(default_factory=OperatingGridScenario)
 
 
 @dataclass
@@ -354,6 +372,14 @@ class IdentifyConfig:
     condition_warn: float = _f(1e6, gt=1)
     #: show a progress bar
     progress: bool = True
+    #: a log over several operating points (a grid_point column) gives a map: "none" or
+    #: "neighbours" (each point's parameters averaged with its grid neighbours', weighted by
+    #: inverse variance: its standard error squared, theirs plus the point-to-point variation
+    #: estimated from the map itself; afrjax.workflows.grid.smooth_map)
+    grid_smoothing: str = _f("none", choices=("none", "neighbours"))
+    #: the numbers of taps a map may have; several: the one with the lowest BIC over all
+    #: points (afrjax.workflows.grid.choose_n_taps); empty: len(mixing.c)
+    grid_n_taps: list[int] = _f([3, 4, 5, 6], ge=1)
 
 
 @dataclass
@@ -496,7 +522,7 @@ class ControlConfig:
 class Config:
     #: "event" (the event model) or "engine" (the crank-angle reference engine)
     plant: str = _f("event", choices=PLANTS)
-    #: "identification", "ivct-steps", "sensor-step", "speed-sweep" or "speed-ramp"
+    #: "identification", "ivct-steps", "sensor-step", "speed-sweep", "speed-ramp" or "operating-grid"
     scenario: str = _f("identification", choices=SCENARIOS)
     seed: int = 0
     #: "float64" or "float32"
@@ -744,8 +770,16 @@ def _scenario_duration_s(cfg) -> float:
         n = r.ramp_cycles * cfg.engine.n_cyl
         return sum(120.0 / cfg.engine.n_cyl / (r.speed_start_rpm + (r.speed_end_rpm - r.speed_start_rpm)
                                                * k / (n - 1)) for k in range(n))
+    if cfg.scenario == "operating-grid":
+        return min(120.0 / v for v in sc.operating_grid.speeds_rpm) * _grid_point_cycles(cfg)
     sw = sc.speed_sweep
     return sum(sw.cycles_per_speed * 120.0 / v for v in sw.speeds_rpm)
+
+
+def _grid_point_cycles(cfg) -> int:
+    """Cycles per point of ``scenarios.operating_grid``."""
+    g, sc = cfg.scenarios.operating_grid, cfg.scenarios
+    return g.n_sets * sc.identification.set_cycles + (3 * sc.sensor_step.segment_cycles if g.sensor_step else 0)
 
 
 def sensor_delay_s(cfg) -> float:
@@ -790,6 +824,13 @@ def _check_links(cfg) -> None:
     key = ("scenarios.speed_sweep.ivo_duration_deg" if sc.speed_sweep.ivo_duration_deg is not None
            else "scenarios.speed_sweep.ivo_offsets_deg (around engine.ivo_base_deg)")
     _within(speed_sweep_ivo_deg(cfg), lo, hi, key)
+    g = sc.operating_grid
+    for name, ax in (("speeds_rpm", g.speeds_rpm), ("ivo_base_deg", g.ivo_base_deg)):
+        if any(b <= a for a, b in zip(ax[:-1], ax[1:])):
+            raise _err(f"scenarios.operating_grid.{name}", f"must be strictly increasing, got {list(ax)}")
+    span = (pair[0] - float(e.ivo_base_deg), pair[1] - float(e.ivo_base_deg))
+    _within([b + d for b in g.ivo_base_deg for d in span], lo, hi,
+            "scenarios.operating_grid.ivo_base_deg (with the identification span around each)")
     ss = sc.sensor_step
     _within([sensor_step_ivo_deg(cfg)], lo, hi, "scenarios.sensor_step.ivo_duration_deg")
     if ss.fuel_step == 0:
@@ -882,6 +923,8 @@ def memory_needs(cfg) -> dict[str, float]:
         "scenarios.sensor_step.segment_cycles": 3 * sc.sensor_step.segment_cycles * n,
         "scenarios.speed_sweep.cycles_per_speed": len(sc.speed_sweep.speeds_rpm) * sc.speed_sweep.cycles_per_speed * n,
         "scenarios.speed_ramp.ramp_cycles": sc.speed_ramp.ramp_cycles * n,
+        "scenarios.operating_grid.n_sets": (len(sc.operating_grid.speeds_rpm) * len(sc.operating_grid.ivo_base_deg)
+                                            * _grid_point_cycles(cfg) * n),
     }
     if ident.n_sets < ident.set_cycles:  # name the larger factor
         events["scenarios.identification.set_cycles"] = events.pop("scenarios.identification.n_sets")

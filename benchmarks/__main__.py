@@ -1,7 +1,8 @@
 """All benchmarks in one process: ``python -m benchmarks [--quick] [--out FILE.json]``.
 
-Runs the reference engine, the observer, identification, the scaling curves and the whole-process
-CLI against the plain scipy script (:mod:`benchmarks.cli`) on the same
+Runs the reference engine, the observer, identification, the scaling curves, the whole-process
+CLI against the plain scipy script (:mod:`benchmarks.cli`) and an operating grid in one call
+against its points one by one (:mod:`benchmarks.grid`) on the same
 machine in one run, prints a table and writes a JSON list of records (one per job; keys
 ``job``, ``afrjax_s``, ``peer_s``, ``ratio`` and more) plus ``scaling.png`` beside it.
 """
@@ -23,7 +24,7 @@ import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 
-SUITES = ("engine", "observer", "identify", "scaling", "cli")
+SUITES = ("engine", "observer", "identify", "scaling", "cli", "grid")
 
 
 def _fmt(v) -> str:

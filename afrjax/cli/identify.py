@@ -110,10 +110,39 @@ def run(args) -> int:
     check_out(args)  # fail before the work
     cfg, sensor, extra = _setup(args)
     log = _load(args.log, cfg)
+    from ..workflows.grid import is_grid_log
+
+    if is_grid_log(log):
+        return _write_map(args, log, cfg, sensor, extra, t0)
     from ..workflows.identify import identify_log
 
     params = identify_log(log, cfg, sensor=sensor, source=str(args.log), extra=extra)
     _write(args, args.out, params, cfg, t0)
+    return 0
+
+
+def _write_map(args, log, cfg, sensor, extra, t0) -> int:
+    """A log over several operating points: identify every point, write a map file."""
+    import warnings
+
+    from ..errors import AfrjaxWarning
+    from ..paramsmap import write_map
+    from ..workflows.grid import identify_grid, map_summary, map_warnings
+
+    res = identify_grid(log, cfg, sensor=sensor, source=str(args.log), extra=extra)
+    m = res.map
+    airflow = {"airflow_coeffs": [float(x) for x in cfg.engine.airflow_coeffs],
+               "airflow_speed_rpm": float(cfg.engine.airflow_speed_rpm),
+               "source": str(args.airflow) if args.airflow else "config engine.airflow_*"}
+    for row in m.points:
+        for p in row:
+            p.extra["airflow"] = airflow
+    write_map(args.out, m, force=args.force)
+    print(f"wrote {args.out}")
+    print(map_summary(m))
+    _print_timings({"command_s": time.perf_counter() - t0})
+    for w in map_warnings(m):
+        warnings.warn(w, AfrjaxWarning)
     return 0
 
 

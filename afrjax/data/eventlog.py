@@ -8,6 +8,8 @@ exhausting cylinder, simulations only), ``sample_phase_deg`` (the sensor's sampl
 after the event's exhaust BDC [deg CA], within ``(-720/n_cyl, 720/n_cyl)``; absent: 0, at
 the BDC). More samples of the same event (a high-rate trace, several reads per event):
 ``afr_sensor_2``, ``sample_phase_deg_2``, ``afr_sensor_3``, ... in pairs, numbered from 2.
+A log over several operating points (``scenario=operating-grid``): ``grid_point`` (the
+point's index, its rows contiguous; :mod:`afrjax.workflows.grid`).
 
 :func:`read_event_log` validates everything and raises a one-line
 :class:`~afrjax.errors.AfrjaxError` naming the file, the line and the column. A missing
@@ -30,8 +32,8 @@ from ..io import atomic_write_text
 from .csvtable import csv_text, format_number, parse_number, read_csv_table
 
 REQUIRED = ("event", "cylinder", "speed_rpm", "ivo_duration_deg", "fuel_mg", "afr_sensor")
-OPTIONAL = ("set", "time_s", "afr_cylinder", "sample_phase_deg")
-_INT_COLUMNS = ("event", "cylinder", "set")
+OPTIONAL = ("set", "time_s", "afr_cylinder", "sample_phase_deg", "grid_point")
+_INT_COLUMNS = ("event", "cylinder", "set", "grid_point")
 _NAN_ALLOWED = ("afr_sensor", "afr_cylinder")
 
 
@@ -59,6 +61,8 @@ class EventLog:
     extra_phase_deg: np.ndarray | None = None
     meta: dict[str, str] = field(default_factory=dict)
     source: str = "<memory>"
+    #: the operating point of each row in a grid log (contiguous ids), else None
+    grid_point: np.ndarray | None = None
 
     @property
     def n_events(self) -> int:
@@ -109,7 +113,8 @@ class EventLog:
                        ivo_duration_deg=cut(self.ivo_duration_deg), fuel_mg=cut(self.fuel_mg),
                        afr_sensor=cut(self.afr_sensor), set=cut(self.set), time_s=cut(self.time_s),
                        afr_cylinder=cut(self.afr_cylinder), sample_phase_deg=cut(self.sample_phase_deg),
-                       extra_afr_sensor=cut(self.extra_afr_sensor), extra_phase_deg=cut(self.extra_phase_deg))
+                       extra_afr_sensor=cut(self.extra_afr_sensor), extra_phase_deg=cut(self.extra_phase_deg),
+                       grid_point=cut(self.grid_point))
 
 
 class LogSpec(NamedTuple):
@@ -150,6 +155,8 @@ def event_log_to_csv(log: EventLog, meta: dict[str, str] | None = None) -> str:
     meta = {**log.meta, **(meta or {}), "firing_order": format_firing_order(log.firing_order)}
     cols: list[tuple[str, np.ndarray, bool]] = [
         ("event", log.event, True), ("cylinder", log.cylinder, True)]
+    if log.grid_point is not None:
+        cols.append(("grid_point", log.grid_point, True))
     if log.set is not None:
         cols.append(("set", log.set, True))
     if log.time_s is not None:
@@ -232,7 +239,7 @@ def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list
     errors read ``"{name}, {label}, column 'x': ..."``.
     """
     meta = dict(meta or {})
-    for col in REQUIRED[:-1] + ("set", "time_s", "sample_phase_deg"):
+    for col in REQUIRED[:-1] + ("set", "time_s", "sample_phase_deg", "grid_point"):
         if col in arrays and np.isnan(arrays[col]).any():
             r = int(np.argmax(np.isnan(arrays[col])))
             raise AfrjaxError(f"{name}, {labels[r]}, column {col!r}: NaN in an input column")
@@ -292,16 +299,21 @@ def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list
         extra_ph = np.stack([arrays[f"sample_phase_deg_{j}"] for j in range(2, m)], axis=1)
         amin, amax = afr_range
         extra_y = np.where((extra_y < amin) | (extra_y > amax), math.nan, extra_y)
-    set_ids = None
-    if "set" in arrays:
-        set_ids = arrays["set"].astype(int)
-        change = np.nonzero(np.diff(set_ids))[0] + 1
+    ids = {}
+    for col in ("set", "grid_point"):
+        if col not in arrays:
+            continue
+        ids[col] = arrays[col].astype(int)
+        change = np.nonzero(np.diff(ids[col]))[0] + 1
         starts = np.concatenate([[0], change])
         seen: set[int] = set()
         for s in starts:
-            if set_ids[s] in seen:
-                fail(int(s), "set", f"rows of set {set_ids[s]} are not contiguous")
-            seen.add(int(set_ids[s]))
+            if ids[col][s] in seen:
+                fail(int(s), col, f"rows of {col} {ids[col][s]} are not contiguous")
+            seen.add(int(ids[col][s]))
+    if "grid_point" in ids and ids["grid_point"].min() < 0:
+        fail(int(np.argmin(ids["grid_point"])), "grid_point", "must be a non-negative point index")
+    set_ids = ids.get("set")
     sensor = arrays["afr_sensor"].copy()
     amin, amax = afr_range
     outside = np.nonzero(~np.isnan(sensor) & ((sensor < amin) | (sensor > amax)))[0]
@@ -314,7 +326,8 @@ def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list
                     ivo_duration_deg=ivo, fuel_mg=arrays["fuel_mg"], afr_sensor=sensor,
                     firing_order=firing_order, set=set_ids, time_s=arrays.get("time_s"),
                     afr_cylinder=arrays.get("afr_cylinder"), sample_phase_deg=phase,
-                    extra_afr_sensor=extra_y, extra_phase_deg=extra_ph, meta=meta, source=name)
+                    extra_afr_sensor=extra_y, extra_phase_deg=extra_ph, meta=meta, source=name,
+                    grid_point=ids.get("grid_point"))
 
 
 def check_cylinders(log: EventLog, n_cyl: int) -> None:

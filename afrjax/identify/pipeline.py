@@ -228,14 +228,16 @@ def settle_warning(info: DataInfo, time_constant_s: float, delay_events: float, 
     return None
 
 
-def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space, key, *,
-                  speed_rpm: float, progress: bool = False, dtype=None) -> list[IdentifyResult]:
+def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space | list[Space], key, *,
+                  speed_rpm: float | list[float], progress: bool = False, dtype=None) -> list[IdentifyResult]:
     """Identify the event model from each of ``logs`` (one compiled call for all).
 
     **Arguments:** ``logs``: event logs of one kind (all with steady sets, or all
     transient); ``settings``: :class:`IdentifySettings`; ``space``: the search box and the
-    known sensor (:func:`~afrjax.identify.space.make_space`); ``key``: PRNG key;
-    ``speed_rpm``: the engine speed the settling check assumes; ``progress``: a tqdm bar.
+    known sensor (:func:`~afrjax.identify.space.make_space`), or one per log (e.g. the grid
+    points of a map, each with its own sensor); ``key``: PRNG key;
+    ``speed_rpm``: the engine speed the settling check assumes (or one per log);
+    ``progress``: a tqdm bar.
     (``afrjax.workflows.identify`` builds the settings and the space from a config.)
 
     **Returns:** one :class:`IdentifyResult` per log.
@@ -245,17 +247,18 @@ def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space
         raise AfrjaxError("no logs to identify")
     for log in logs:
         check_cylinders(log, settings.layout.n_cyl)
-    T, d = float(space.time_constant_s), float(space.delay_events)
+    spaces = list(space) if isinstance(space, list) else [space] * len(logs)  # (a Space is a tuple)
+    speeds = list(speed_rpm) if isinstance(speed_rpm, list) else [speed_rpm] * len(logs)
     prepared = [prepare(log, settings, dtype=dtype) for log in logs]
     datas = [p[0] for p in prepared]
     infos = [p[1] for p in prepared]
-    for info in infos:
-        w = settle_warning(info, T, d, settings.layout.n_taps, speed_rpm, settings.layout.n_cyl)
+    for info, sp, speed in zip(infos, spaces, speeds):
+        w = settle_warning(info, float(sp.time_constant_s), float(sp.delay_events), settings.layout.n_taps,
+                           speed, settings.layout.n_cyl)
         if w:
             info.warnings.append(w)
     t1 = time.perf_counter()
-    results = identify_data([space] * len(logs), datas, settings, key, infos=infos,
-                            progress=progress)
+    results = identify_data(spaces, datas, settings, key, infos=infos, progress=progress)
     for res in results:
         res.timings = {"prepare_s": t1 - t0, **res.timings, "total_s": time.perf_counter() - t0}
     return results

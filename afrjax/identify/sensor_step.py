@@ -31,7 +31,7 @@ from ..paper import PAPER_AIRFLOW_SPEED_RPM
 from ..data.eventlog import EventLog, check_events
 from ..errors import AfrjaxError
 from ..plant.event_model import EventModelParams, simulate
-from .datasets import TransientData, transient_data
+from .datasets import TransientData, stack_data, transient_data
 from .evolution import finite_or_inf
 from .identifiability import Identifiability, fisher_analysis
 from .objective import ObjectiveSpec
@@ -169,50 +169,71 @@ def identify_sensor_step(log: EventLog, c_assumed, settings: IdentifySettings, k
     ``time_constant_bounds_s``, ``delay_bounds_events``: the search box; ``airflow_*``: the
     air-flow cubic.
     """
+    return identify_sensor_steps([log], c_assumed, settings, key, time_constant_bounds_s=time_constant_bounds_s,
+                                 delay_bounds_events=[delay_bounds_events], airflow_coeffs=airflow_coeffs,
+                                 airflow_speed_rpm=airflow_speed_rpm, progress=progress, dtype=dtype)[0]
+
+
+def identify_sensor_steps(logs: list[EventLog], c_assumed, settings: IdentifySettings, key, *,
+                          time_constant_bounds_s=(0.005, 0.3), delay_bounds_events=None,
+                          airflow_coeffs=None, airflow_speed_rpm=PAPER_AIRFLOW_SPEED_RPM, progress: bool = False,
+                          no_mixing: bool = True, dtype=None) -> list[SensorStepResult]:
+    """:func:`identify_sensor_step` for several step logs in one compiled call (the logs,
+    each with and, with ``no_mixing``, without mixing, on the batch axis; padded to the
+    longest with weight 0). ``delay_bounds_events``: one ``(low, high)`` per log (default
+    ``(0, 6)`` each). Every log draws the random numbers it draws alone, so each result
+    equals :func:`identify_sensor_step`'s up to rounding. **Returns:** one result per log."""
     t0 = time.perf_counter()
     c = np.asarray(c_assumed, dtype=float)
     no_mix = np.eye(len(c))[0]
+    variants = (c, no_mix) if no_mixing else (c,)
+    bounds = [(0.0, 6.0)] * len(logs) if delay_bounds_events is None else list(delay_bounds_events)
     datas = [step_data(log, cc, time_constant_bounds_s=time_constant_bounds_s,
-                       delay_bounds_events=delay_bounds_events, airflow_coeffs=airflow_coeffs,
+                       delay_bounds_events=b, airflow_coeffs=airflow_coeffs,
                        airflow_speed_rpm=airflow_speed_rpm, dtype=dtype)
-             for cc in (c, no_mix)]
-    data = datas[0]
+             for log, b in zip(logs, bounds) for cc in variants]
+    nv = len(variants)
     spec = ObjectiveSpec("sensor-step", settings.spec.discretisation, settings.spec.max_delay_events)
-    n_cyl = log.n_cyl
-    stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *datas)
+    n_cyl = logs[0].n_cyl
+    rest = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *[d._replace(log=None) for d in datas])
+    stacked = rest._replace(log=jax.tree.map(np.asarray, stack_data([d.log for d in datas])))
+    n_samples = np.asarray(stacked.log.n_samples, dtype=float)
     found = search(problem(n_cyl, spec), stacked, key, dim=2, de=settings.de, n_seeds=settings.n_seeds,
                    polish_steps=settings.polish_steps if settings.polish else 0,
-                   n_samples=float(data.log.n_samples), dtype=data.lower.dtype, progress=progress,
-                   desc="DE (sensor step)")
+                   n_samples=n_samples, dtype=datas[0].lower.dtype, progress=progress,
+                   desc=f"DE (sensor step, {len(datas)}x{settings.n_seeds} runs)")
     t1 = time.perf_counter()
     fit_pol, fit_de, best = found.fitness, found.fitness_de, found.best_seed
-    theta_all = step_theta(found.u, jax.tree.map(lambda x: x[:, None], stacked))  # (2, n_seeds, 2)
-    theta = theta_all[0, best[0]].astype(np.asarray(data.lower).dtype)
-    r, J, gains = (np.asarray(x) for x in _jacobian(theta, data, n_cyl=n_cyl, spec=spec))
+    theta_all = np.asarray(step_theta(found.u, jax.tree.map(lambda x: x[:, None], stacked)))  # (n_data, n_seeds, 2)
     names = ("time_constant_s", "delay_events")
-    ident = fisher_analysis(r, np.asarray(J), names, np.eye(2), float(np.sum(r * r)),
-                            float(data.log.n_samples), rank_rtol=settings.rank_rtol,
-                            condition_warn=settings.condition_warn)
     mean_delay = float(np.sum(np.arange(len(c)) * c))
-    alt = theta_all[1, best[1]]
-    text = (f"sensor-step: a step cannot fully separate the mixing spread from the sensor's "
-            f"delay and lag; the taps were held at the assumed c = "
-            f"[{', '.join(f'{x:.4g}' for x in c)}] (mean mixing delay {mean_delay:.3g} events), "
-            f"and time_constant_s and delay_events hold for that c only")
-    if not np.allclose(c, no_mix):
-        text += (f": with no mixing (c = [1, 0, ...]) this log gives time_constant_s = "
-                 f"{alt[0]:.4g}, delay_events = {alt[1]:.4g} at fitness {fit_pol[1, best[1]]:.4g} "
-                 f"(vs {fit_pol[0, best[0]]:.4g})")
-    warns = [text]
-    warns += ident.warnings
-    spread = seed_spread(names, theta_all[0])
-    t2 = time.perf_counter()
-    return SensorStepResult(
-        float(theta[0]), float(theta[1]), gains - 1.0, c, mean_delay, spec.discretisation,
-        float(fit_pol[0, best[0]]), float(np.min(fit_de[0])), [float(x) for x in fit_pol[0]],
-        spread, ident, warns, {**found.timings, "identifiability_s": t2 - t1, "total_s": t2 - t0},
-        no_mixing={"time_constant_s": float(alt[0]), "delay_events": float(alt[1]),
-                   "fitness": float(fit_pol[1, best[1]])})
+    out = []
+    for i, log in enumerate(logs):
+        a, data = i * nv, datas[i * nv]
+        theta = theta_all[a, best[a]].astype(np.asarray(data.lower).dtype)
+        r, J, gains = (np.asarray(x) for x in _jacobian(theta, data, n_cyl=n_cyl, spec=spec))
+        ident = fisher_analysis(r, np.asarray(J), names, np.eye(2), float(np.sum(r * r)),
+                                float(data.log.n_samples), rank_rtol=settings.rank_rtol,
+                                condition_warn=settings.condition_warn)
+        text = (f"sensor-step: a step cannot fully separate the mixing spread from the sensor's "
+                f"delay and lag; the taps were held at the assumed c = "
+                f"[{', '.join(f'{x:.4g}' for x in c)}] (mean mixing delay {mean_delay:.3g} events), "
+                f"and time_constant_s and delay_events hold for that c only")
+        alt = {}
+        if no_mixing:
+            th, fb = theta_all[a + 1, best[a + 1]], fit_pol[a + 1, best[a + 1]]
+            alt = {"time_constant_s": float(th[0]), "delay_events": float(th[1]), "fitness": float(fb)}
+            if not np.allclose(c, no_mix):
+                text += (f": with no mixing (c = [1, 0, ...]) this log gives time_constant_s = "
+                         f"{th[0]:.4g}, delay_events = {th[1]:.4g} at fitness {fb:.4g} "
+                         f"(vs {fit_pol[a, best[a]]:.4g})")
+        t2 = time.perf_counter()
+        out.append(SensorStepResult(
+            float(theta[0]), float(theta[1]), gains - 1.0, c, mean_delay, spec.discretisation,
+            float(fit_pol[a, best[a]]), float(np.min(fit_de[a])), [float(x) for x in fit_pol[a]],
+            seed_spread(names, theta_all[a]), ident, [text] + ident.warnings,
+            {**found.timings, "identifiability_s": t2 - t1, "total_s": t2 - t0}, no_mixing=alt))
+    return out
 
 
 @partial(jax.jit, static_argnames=("n_cyl", "spec"))

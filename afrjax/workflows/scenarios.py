@@ -10,6 +10,10 @@
   speed, for operating-point work.
 - ``speed-ramp`` -- a linear speed ramp, event by event, with the valve steps of
   ``ivct-steps`` on top (constant fuel): a speed transient that is not an input step.
+- ``operating-grid`` -- a speed x load grid (``scenarios.operating_grid``): per point a
+  sensor step and that point's ``identification`` sets, each simulated at the point
+  (:func:`grid_point_config`) and joined into one log with a ``grid_point`` column
+  (:func:`simulate_grid_log`).
 
 The operating point is ``engine.speed_rpm`` and ``engine.ivo_base_deg``: every scenario's
 durations are the base plus its offsets (or the absolute values set in its section, see
@@ -32,6 +36,7 @@ from omegaconf import DictConfig
 from ..plant import airflow
 from ..plant.event_model import EventInputs, EventModelParams, make_params, simulate
 from ..data.eventlog import EventLog, format_firing_order
+from ..errors import AfrjaxError
 from ..config import (identification_range_deg, ivct_steps_deg, sensor_delay_s, sensor_step_ivo_deg,
                       speed_ramp_step_cycles, speed_sweep_ivo_deg)
 from ..plant.sensor import event_delay
@@ -108,6 +113,8 @@ def make_scenario(cfg: DictConfig, key: jax.Array) -> Scenario:
         ivo = rows[step]
         fuel = np.full_like(ivo, fuel_mg)
         speed = np.round(np.linspace(s.speed_start_rpm, s.speed_end_rpm, s.ramp_cycles * n_cyl), 6)
+    elif cfg.scenario == "operating-grid":
+        raise AfrjaxError("scenario=operating-grid is simulated point by point: use simulate_log")
     else:  # validated by the config
         raise ValueError(cfg.scenario)
     cylinder, ivo_e, fuel_e = _per_event(cfg, ivo, fuel)
@@ -160,9 +167,74 @@ def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array, *,
     return np.asarray(trace.afr_cylinder, dtype=float), sensor if extra_phases_deg else sensor[:, 0]
 
 
-def simulate_log(cfg: DictConfig) -> EventLog:
-    """Simulate ``cfg.scenario`` on ``cfg.plant`` into an :class:`EventLog` (seeded by ``cfg.seed``)."""
-    key_scenario, key_plant = jax.random.split(jax.random.PRNGKey(cfg.seed))
+def grid_point_config(cfg: DictConfig, speed_rpm: float, ivo_base_deg: float, scenario: str) -> DictConfig:
+    """``cfg`` at one operating point (``engine.speed_rpm``, ``engine.ivo_base_deg``) with
+    ``scenario``; the identification sets ``scenarios.operating_grid.n_sets``."""
+    from ..config import load_config, to_container
+
+    d = to_container(cfg)
+    d["scenario"] = scenario
+    d["engine"].update(speed_rpm=float(speed_rpm), ivo_base_deg=float(ivo_base_deg))
+    d["scenarios"]["identification"]["n_sets"] = int(cfg.scenarios.operating_grid.n_sets)
+    return load_config([], base=d)
+
+
+def _join_logs(parts: list[EventLog], grid_point: list[int], meta: dict) -> EventLog:
+    """Consecutive logs (each whole cycles from ``firing_order[0]``) as one, events
+    renumbered, set ids made unique, time continuous, the ``grid_point`` of each part."""
+    cat = lambda f: None if f(parts[0]) is None else np.concatenate([np.asarray(f(p)) for p in parts])
+    n = [p.n_events for p in parts]
+    sets, base = [], 0
+    for p in parts:  # a part without sets (the sensor step) is one set
+        ids = np.zeros(p.n_events, dtype=int) if p.set is None else np.asarray(p.set) - np.min(p.set)
+        sets.append(ids + base)
+        base += int(ids.max()) + 1
+    t, t0 = [], 0.0
+    for p in parts:
+        t.append(np.asarray(p.time_s) + t0)
+        t0 = t[-1][-1] + float(airflow.event_period_s(float(p.speed_rpm[-1]), p.n_cyl))
+    return EventLog(event=np.arange(sum(n)), cylinder=cat(lambda p: p.cylinder), speed_rpm=cat(lambda p: p.speed_rpm),
+                    ivo_duration_deg=cat(lambda p: p.ivo_duration_deg), fuel_mg=cat(lambda p: p.fuel_mg),
+                    afr_sensor=cat(lambda p: p.afr_sensor), firing_order=parts[0].firing_order,
+                    set=np.concatenate(sets), time_s=np.concatenate(t), afr_cylinder=cat(lambda p: p.afr_cylinder),
+                    sample_phase_deg=cat(lambda p: p.sample_phase_deg),
+                    extra_afr_sensor=cat(lambda p: p.extra_afr_sensor), extra_phase_deg=cat(lambda p: p.extra_phase_deg),
+                    meta=meta, grid_point=np.repeat(np.asarray(grid_point), n))
+
+
+def simulate_grid_log(cfg: DictConfig, key: jax.Array | None = None) -> EventLog:
+    """``scenario=operating-grid``: at each (speed, base duration) of
+    ``scenarios.operating_grid`` (speed-major, point ``i * n_load + j``), a sensor step
+    (with ``sensor_step``) then the point's identification sets, simulated on ``cfg.plant``
+    at that point (its fuel, sampling phase and, on the reference engine, flow-dependent
+    sensor) and joined; each point starts from the periodic steady state of its first
+    cycle. The metadata ``grid_speeds_rpm`` and ``grid_ivo_base_deg`` give the axes."""
+    g = cfg.scenarios.operating_grid
+    key = jax.random.PRNGKey(cfg.seed) if key is None else key
+    parts, points, meta = [], [], None
+    for i, speed in enumerate(g.speeds_rpm):
+        for j, ivo in enumerate(g.ivo_base_deg):
+            p = i * len(g.ivo_base_deg) + j
+            k = jax.random.fold_in(key, p)
+            for n, sc in enumerate(["sensor-step"] * bool(g.sensor_step) + ["identification"]):
+                log = simulate_log(grid_point_config(cfg, speed, ivo, sc), key=jax.random.fold_in(k, n))
+                meta = meta or dict(log.meta)
+                parts.append(log)
+                points.append(p)
+    meta.update({"scenario": "operating-grid", "seed": str(cfg.seed),
+                 "grid_speeds_rpm": " ".join(repr(float(v)) for v in g.speeds_rpm),
+                 "grid_ivo_base_deg": " ".join(repr(float(v)) for v in g.ivo_base_deg),
+                 "initial_state": "each grid point: the periodic steady state of its first cycle's inputs"})
+    return _join_logs(parts, points, meta)
+
+
+def simulate_log(cfg: DictConfig, key: jax.Array | None = None) -> EventLog:
+    """Simulate ``cfg.scenario`` on ``cfg.plant`` into an :class:`EventLog` (seeded by
+    ``cfg.seed``, or by ``key``)."""
+    key = jax.random.PRNGKey(cfg.seed) if key is None else key
+    if cfg.scenario == "operating-grid":
+        return simulate_grid_log(cfg, key)
+    key_scenario, key_plant = jax.random.split(key)
     scenario = make_scenario(cfg, key_scenario)
     extra = [float(v) for v in cfg.sensor.extra_sample_phases_deg]
     extra_y = extra_ph = None

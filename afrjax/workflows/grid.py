@@ -1,0 +1,394 @@
+"""Identification over an operating grid: one log of many (speed, load) points -> a
+:class:`~afrjax.paramsmap.ParamsMap` (issue 17 items 2 and 6).
+
+A grid log (``scenario=operating-grid``, or any log with a ``grid_point`` column) holds, per
+point, its steady sets and optionally a sensor step: the point's sets whose inputs vary
+within them (:func:`split_grid_log`). :func:`identify_grid` then identifies
+
+1. the sensor (lag, delay) of every point from its step, all points in one compiled call
+   (:func:`afrjax.identify.sensor_step.identify_sensor_steps`), or the known sensor
+   (``--sensor`` file or the config) at every point;
+2. ``K`` and ``c`` of every point from its steady sets with that point's sensor, all
+   points on the batch axis of one call
+   (:func:`afrjax.identify.pipeline.identify_many`, one search space per point), once per
+   number of taps in ``identify.grid_n_taps``; the map keeps the number with the lowest
+   BIC over all points (:func:`choose_n_taps`);
+3. with ``identify.grid_smoothing=neighbours``, each parameter averaged with its grid
+   neighbours' by inverse variance (:func:`smooth_map`).
+
+Each point of the map is a complete single-point parameter set (its own standard errors,
+fitness, sampling phase, operating point), so a point equals what ``afrjax identify`` gives
+on that point's data alone.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import NamedTuple
+
+import numpy as np
+
+from ..data.eventlog import EventLog, check_cylinders
+from ..errors import AfrjaxError
+from ..identify.pipeline import identify_many
+from ..identify.results import clean_json, sensor_step_params
+from ..identify.sensor_step import identify_sensor_steps
+from ..paramsfile import IdentifiedParams
+from ..paramsmap import ParamsMap
+from .identify import (_key, _model_params, _progress, _with_config, delay_bounds_from_config, log_sampling,
+                       settings_from_config, space_from_config)
+
+
+class GridPoint(NamedTuple):
+    """One point of a grid log: its index (the ``grid_point`` value), grid position
+    ``(i, j)`` (speed, load), speed [rpm], load (base valve duration [deg CA]), its steady
+    sets and its sensor step (``None`` without)."""
+
+    index: int
+    i: int
+    j: int
+    speed_rpm: float
+    load: float
+    steady: EventLog
+    step: EventLog | None
+
+
+class GridLog(NamedTuple):
+    speed_rpm: np.ndarray
+    load: np.ndarray
+    load_key: str
+    points: list[GridPoint]  # speed-major: points[i * n_load + j]
+
+
+def is_grid_log(log: EventLog) -> bool:
+    """Whether ``log`` spans several operating points (a ``grid_point`` column with more than one)."""
+    return log.grid_point is not None and len(np.unique(log.grid_point)) > 1
+
+
+def _runs(ids: np.ndarray) -> list[tuple[int, int, int]]:
+    """``(value, start, stop)`` of each run of equal ``ids``."""
+    starts = np.concatenate([[0], np.nonzero(np.diff(ids))[0] + 1])
+    stops = np.concatenate([starts[1:], [len(ids)]])
+    return [(int(ids[a]), int(a), int(b)) for a, b in zip(starts, stops)]
+
+
+def _steady_set(log: EventLog, a: int, b: int) -> bool:
+    """Whether rows ``a..b-1`` hold every input constant per exhaust phase."""
+    ph = np.asarray(log.event[a:b]) % log.n_cyl
+    for col in (log.ivo_duration_deg, log.fuel_mg, log.speed_rpm):
+        v = np.asarray(col[a:b], dtype=float)
+        m = np.bincount(ph, weights=v, minlength=log.n_cyl) / np.maximum(np.bincount(ph, minlength=log.n_cyl), 1)
+        if np.max(np.abs(v - m[ph]) / np.abs(m[ph])) > 1e-6:
+            return False
+    return True
+
+
+def _meta_axis(log: EventLog, key: str):
+    v = log.meta.get(key)
+    if not v:
+        return None
+    try:
+        return np.asarray([float(x) for x in v.split()])
+    except ValueError:
+        raise AfrjaxError(f"{log.source}: metadata {key!r} must be numbers, got {v!r}") from None
+
+
+def split_grid_log(log: EventLog) -> GridLog:
+    """The points of a grid log. A point's rows are contiguous (its ``grid_point``); its
+    steady sets are the sets whose inputs are constant per phase, its sensor step the rest
+    (before or after them). The axes: the metadata ``grid_speeds_rpm`` and
+    ``grid_ivo_base_deg`` where given, else each point's speed and, ranked within its
+    speed, its mean valve duration (averaged over speeds); every (speed, load) must hold
+    exactly one point. **Raises:** a one-line :class:`AfrjaxError`."""
+    if log.grid_point is None:
+        raise AfrjaxError(f"{log.source}: not a grid log (no 'grid_point' column)")
+    if log.set is None:
+        raise AfrjaxError(f"{log.source}: a grid log needs a 'set' column (each point's steady sets)")
+    raw = []
+    for p, a, b in _runs(np.asarray(log.grid_point)):
+        if a % log.n_cyl or b % log.n_cyl:
+            raise AfrjaxError(f"{log.source}: grid point {p} must start and end on a cycle boundary")
+        sub = log.slice(a, b)
+        sets = _runs(np.asarray(sub.set))
+        steady = [_steady_set(sub, s0, s1) for _, s0, s1 in sets]
+        if not any(steady):
+            raise AfrjaxError(f"{log.source}: grid point {p} has no steady set")
+        first = steady.index(True)
+        last = len(steady) - 1 - steady[::-1].index(True)
+        if not all(steady[first:last + 1]):
+            raise AfrjaxError(f"{log.source}: grid point {p}: its sensor step must come before or after "
+                              f"its steady sets, not between them")
+        s_a, s_b = sets[first][1], sets[last][2]
+        step_rows = (0, s_a) if s_a > 0 else (s_b, sub.n_events) if s_b < sub.n_events else None
+        if s_a > 0 and s_b < sub.n_events:
+            raise AfrjaxError(f"{log.source}: grid point {p} has unsteady rows both before and after its steady sets")
+        src = f"{log.source} (grid point {p})"
+        steady_log = replace(sub.slice(s_a, s_b), source=src)
+        step_log = None if step_rows is None else replace(sub.slice(*step_rows), source=src, set=None)
+        speed = float(np.mean(steady_log.speed_rpm))
+        raw.append((p, speed, float(np.mean(steady_log.ivo_duration_deg)), steady_log, step_log))
+    speeds = _meta_axis(log, "grid_speeds_rpm")
+    loads = _meta_axis(log, "grid_ivo_base_deg")
+    by_speed: dict[float, list] = {}
+    for r in raw:
+        by_speed.setdefault(round(r[1], 3), []).append(r)
+    n_load = len(raw) // max(len(by_speed), 1)
+    if any(len(v) != n_load for v in by_speed.values()) or n_load * len(by_speed) != len(raw):
+        raise AfrjaxError(f"{log.source}: the grid points do not form a speed x load grid "
+                          f"({len(raw)} points at {len(by_speed)} speeds)")
+    ranked = {s: sorted(v, key=lambda r: r[2]) for s, v in by_speed.items()}
+    sp_sorted = sorted(ranked)
+    if speeds is None:
+        speeds = np.asarray(sp_sorted, dtype=float)
+    if loads is None:
+        loads = np.asarray([np.mean([ranked[s][j][2] for s in sp_sorted]) for j in range(n_load)])
+    if len(speeds) != len(sp_sorted) or len(loads) != n_load:
+        raise AfrjaxError(f"{log.source}: metadata grid axes ({len(speeds)} speeds x {len(loads)} loads) do not "
+                          f"match the log's points ({len(sp_sorted)} x {n_load})")
+    points = []
+    for i, s in enumerate(sp_sorted):
+        for j, (p, speed, _, st, step) in enumerate(ranked[s]):
+            points.append(GridPoint(p, i, j, float(speeds[i]), float(loads[j]), st, step))
+    return GridLog(np.asarray(speeds, float), np.asarray(loads, float), "ivo_duration_deg", points)
+
+
+def bic(fitness, n_samples, n_params: int) -> float:
+    """The Bayesian information criterion of a set of point fits with Gaussian errors,
+    each point its own variance: ``sum_p n_p ln(SSE_p / n_p) + k ln(sum_p n_p)``, with
+    ``SSE_p = n_p (fitness_p / 100)^2`` (eq. 17's fitness is 100 x RMSE)."""
+    f, n = np.asarray(fitness, float), np.asarray(n_samples, float)
+    return float(np.sum(n * np.log((f / 100.0) ** 2)) + n_params * math.log(float(np.sum(n))))
+
+
+def choose_n_taps(fits: dict[int, tuple[np.ndarray, np.ndarray]], n_cyl: int) -> tuple[int, dict[int, float]]:
+    """The number of taps with the lowest :func:`bic`; ``fits``: per number of taps, the
+    points' fitness and sample counts. Per point a fit has ``n_cyl + n_taps - 1`` free
+    parameters (the taps sum to one). **Returns:** ``(n_taps, {n_taps: BIC})``."""
+    scores = {m: bic(f, n, len(np.ravel(f)) * (n_cyl + m - 1)) for m, (f, n) in fits.items()}
+    return min(scores, key=lambda m: scores[m]), scores
+
+
+def smooth_grid(values: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Inverse-variance averaging of one parameter with its grid neighbours (the four
+    adjacent points).
+
+    ``values``, ``std``: shape (n_speed, n_load), the point estimates and their standard
+    errors. The point-to-point variation ``tau^2`` is estimated from the map itself
+    (method of moments over neighbour pairs, robust to a weak point: the median over the
+    pairs of ``(v_p - v_q)^2 / 2 - (s_p^2 + s_q^2) / 2``, each at least 0), and a neighbour counts with variance
+    ``s_q^2 + tau^2``: ``v'_p = (v_p / s_p^2 + sum_q v_q / (s_q^2 + tau^2)) /
+    (1 / s_p^2 + sum_q 1 / (s_q^2 + tau^2))``. A point with a small error keeps its value; a
+    weak one moves to its neighbours. **Returns:** ``(smoothed, std, tau)``."""
+    v, s = np.asarray(values, float), np.asarray(std, float)
+    n_s, n_l = v.shape
+    pairs = [((a, b), (a + da, b + db)) for a in range(n_s) for b in range(n_l)
+             for da, db in ((1, 0), (0, 1)) if a + da < n_s and b + db < n_l]
+    if not pairs:
+        return v.copy(), s.copy(), 0.0
+    tau2 = float(np.median([max((v[p] - v[q]) ** 2 / 2.0 - (s[p] ** 2 + s[q] ** 2) / 2.0, 0.0) for p, q in pairs]))
+    out, out_s = np.empty_like(v), np.empty_like(v)
+    for a in range(n_s):
+        for b in range(n_l):
+            w = [1.0 / s[a, b] ** 2]
+            x = [v[a, b]]
+            for da, db in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                q = (a + da, b + db)
+                if 0 <= q[0] < n_s and 0 <= q[1] < n_l:
+                    w.append(1.0 / (s[q] ** 2 + tau2))
+                    x.append(v[q])
+            w = np.asarray(w)
+            out[a, b] = float(np.sum(w * np.asarray(x)) / np.sum(w))
+            out_s[a, b] = float(1.0 / math.sqrt(np.sum(w)))
+    return out, out_s, math.sqrt(tau2)
+
+
+def _std(p: IdentifiedParams, key: str, n: int | None = None):
+    se = (p.extra.get("std_errors") or {}).get(key)
+    if n is None:
+        return math.nan if se is None else float(se)
+    return np.full(n, math.nan) if se is None else np.asarray([math.nan if x is None else x for x in se], float)
+
+
+def smooth_map(m: ParamsMap) -> ParamsMap:
+    """:func:`smooth_grid` on every parameter of ``m`` that has standard errors at every
+    point (``K_i``, ``c_j``, ``time_constant_s``, ``delay_s``); the taps renormalised to
+    sum 1. Each point keeps its raw values under ``extra["unsmoothed"]``; the map's
+    ``extra["smoothing"]`` gives each parameter's ``tau``."""
+    n_s, n_l = m.shape
+    pts = [[m.points[i][j] for j in range(n_l)] for i in range(n_s)]
+    new = {(i, j): {"c": np.array(pts[i][j].c, float), "K": np.array(pts[i][j].K, float),
+                    "time_constant_s": float(pts[i][j].time_constant_s), "delay_s": float(pts[i][j].delay_s)}
+           for i in range(n_s) for j in range(n_l)}
+    taus: dict = {}
+    for key in ("c", "K", "time_constant_s", "delay_s"):
+        vec = key in ("c", "K")
+        n = len(new[0, 0][key]) if vec else None
+        for k in range(n if vec else 1):
+            val = np.array([[new[i, j][key][k] if vec else new[i, j][key] for j in range(n_l)] for i in range(n_s)])
+            se = np.array([[_std(pts[i][j], key, n)[k] if vec else _std(pts[i][j], key) for j in range(n_l)]
+                           for i in range(n_s)])
+            if not np.all(np.isfinite(se) & (se > 0)):
+                continue
+            sm, _, tau = smooth_grid(val, se)
+            taus[f"{key}_{k + 1}" if vec else key] = tau
+            for i in range(n_s):
+                for j in range(n_l):
+                    if vec:
+                        new[i, j][key][k] = sm[i, j]
+                    else:
+                        new[i, j][key] = sm[i, j]
+    rows = []
+    for i in range(n_s):
+        row = []
+        for j in range(n_l):
+            p, q = pts[i][j], new[i, j]
+            c = np.clip(q["c"], 0.0, None)
+            c = c / c.sum()
+            extra = {**p.extra, "unsmoothed": {"c": [float(x) for x in p.c], "K": [float(x) for x in p.K],
+                                               "time_constant_s": float(p.time_constant_s),
+                                               "delay_s": float(p.delay_s)}}
+            period = 120.0 / (float(m.speed_rpm[i]) * len(p.K))
+            row.append(replace(p, c=c, K=q["K"], time_constant_s=q["time_constant_s"], delay_s=q["delay_s"],
+                               delay_events=q["delay_s"] / period, extra=extra))
+        rows.append(tuple(row))
+    extra = {**m.extra, "smoothing": {"method": "inverse-variance average with the 4 grid neighbours "
+                                                "(neighbour variance: its standard error^2 + tau^2)",
+                                      "tau": taus}}
+    return ParamsMap(m.speed_rpm, m.load, m.load_key, tuple(rows), extra)
+
+
+class GridResult(NamedTuple):
+    """:func:`identify_grid`'s answer: the map, the grid log's points, per number of taps
+    the points' parameters (speed-major lists) and the BIC per number of taps."""
+
+    map: ParamsMap
+    grid: GridLog
+    by_n_taps: dict[int, list[IdentifiedParams]]
+    bic: dict[int, float]
+
+
+def identify_grid_sensors(grid: GridLog, cfg, *, key=None, progress=None) -> list[IdentifiedParams]:
+    """Every point's sensor (lag, delay) from its step, in one compiled call; the delay's
+    bounds per point as that point's samples see ``identify.delay_bounds_s``."""
+    from ..identify.objective import ObjectiveSpec
+    from ..identify.pipeline import IdentifySettings
+    from .identify import de_settings_from_config
+
+    idc = cfg.identify
+    steps = [p.step for p in grid.points]
+    settings = IdentifySettings(
+        spec=ObjectiveSpec("sensor-step", str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events)),
+        de=de_settings_from_config(idc), n_seeds=int(idc.n_seeds), polish=bool(idc.polish),
+        polish_steps=int(idc.polish_steps), rank_rtol=float(idc.rank_rtol), condition_warn=float(idc.condition_warn))
+    res = identify_sensor_steps(
+        steps, np.asarray(cfg.mixing.c, float), settings, _key(cfg, key),
+        time_constant_bounds_s=list(idc.time_constant_bounds_s),
+        delay_bounds_events=[delay_bounds_from_config(cfg, s) for s in steps],
+        airflow_coeffs=list(cfg.engine.airflow_coeffs), airflow_speed_rpm=cfg.engine.airflow_speed_rpm,
+        progress=_progress(cfg, progress), no_mixing=False)
+    return [sensor_step_params(r, source=s.source, extra={"operating_point": s.operating_point()},
+                               seen_at=log_sampling(s)) for r, s in zip(res, steps)]
+
+
+def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, source: str = "",
+                  extra: dict | None = None) -> GridResult:
+    """A grid log (:func:`split_grid_log`) -> a :class:`~afrjax.paramsmap.ParamsMap` (see
+    the module docstring). ``sensor``: a known sensor for every point (used where the points
+    have no sensor step; default the config's)."""
+    check_cylinders(log, cfg.engine.n_cyl)
+    grid = split_grid_log(log)
+    pts = grid.points
+    has_step = [p.step is not None for p in pts]
+    if any(has_step) and not all(has_step):
+        raise AfrjaxError(f"{log.source}: some grid points have a sensor step and some not")
+    if cfg.identify.fit_sensor:
+        raise AfrjaxError("a grid log identifies the sensor from each point's step: set identify.fit_sensor=false")
+    if all(has_step) and sensor is not None:
+        import warnings
+
+        from ..errors import AfrjaxWarning
+
+        warnings.warn(f"{log.source}: every grid point has its own sensor step; the given sensor is not used",
+                      AfrjaxWarning)
+    sensors = identify_grid_sensors(grid, cfg, key=key, progress=progress) if all(has_step) else [sensor] * len(pts)
+    extra = _with_config(cfg, extra)
+    candidates = [int(n) for n in cfg.identify.grid_n_taps] or [len(cfg.mixing.c)]
+    logs = [p.steady for p in pts]
+    by_n, fits = {}, {}
+    for n_taps in candidates:
+        settings = settings_from_config(cfg, logs[0], n_taps=n_taps)
+        spaces = [space_from_config(cfg, settings.layout, lg, sensor=s) for lg, s in zip(logs, sensors)]
+        results = identify_many(logs, settings, spaces, _key(cfg, key), speed_rpm=[p.speed_rpm for p in pts],
+                                progress=_progress(cfg, progress))
+        params = []
+        for p, res, s in zip(pts, results, sensors):
+            out = _model_params(res, p.steady, cfg, p.steady.source, dict(extra))
+            se = out.extra["std_errors"]
+            if s is not None:  # the sensor's standard errors and fit from its step
+                sse = s.extra.get("std_errors", {})
+                se.update({k: sse.get(k) for k in ("time_constant_s", "delay_events", "delay_s")})
+                out.extra["sensor"] = {"source": "the point's sensor step" if all(has_step) else "given",
+                                       "fitness": s.extra.get("fitness"),
+                                       "time_constant_s": float(s.time_constant_s), "delay_s": s.delay_s}
+            out.extra.update({"grid_point": p.index, "speed_rpm": p.speed_rpm, "ivo_base_deg": p.load,
+                              "sample_phase_deg": float(np.mean(p.steady.phase_deg()))})
+            out.extra.pop("timings", None)
+            params.append(out)
+        by_n[n_taps] = params
+        fits[n_taps] = (np.array([q.extra["fitness"] for q in params]),
+                        np.array([q.extra["n_samples"] for q in params]))
+    chosen, scores = choose_n_taps(fits, log.n_cyl)
+    n_l = len(grid.load)
+    rows = tuple(tuple(by_n[chosen][i * n_l + j] for j in range(n_l)) for i in range(len(grid.speed_rpm)))
+    order = {"criterion": "BIC over all points (each point's own noise variance)", "candidates": candidates,
+             "bic": {str(k): v for k, v in scores.items()}, "n_taps": chosen,
+             "fitness": {str(k): [float(x) for x in f] for k, (f, _) in fits.items()}}
+    m = ParamsMap(grid.speed_rpm, grid.load, grid.load_key, rows,
+                  clean_json({"source": source or log.source, "model_order": order, "smoothing": {"method": "none"}}))
+    if cfg.identify.grid_smoothing == "neighbours":
+        m = smooth_map(m)
+    return GridResult(m, grid, by_n, scores)
+
+
+def map_warnings(m: ParamsMap) -> list[str]:
+    """Every point's warnings, each prefixed with the point."""
+    out = []
+    for i, row in enumerate(m.points):
+        for j, p in enumerate(row):
+            for w in p.extra.get("warnings", []):
+                out.append(f"grid point {m.speed_rpm[i]:g} rpm, {m.load[j]:g} deg: {w}")
+    return out
+
+
+def map_summary(m: ParamsMap) -> str:
+    """One line per grid point for the terminal."""
+    order = m.extra.get("model_order", {})
+    lines = [f"map {len(m.speed_rpm)} speeds x {len(m.load)} loads ({m.load_key}); taps {len(m.points[0][0].c)} "
+             f"(BIC over {order.get('candidates')}); smoothing {m.extra.get('smoothing', {}).get('method', 'none')}",
+             "speed_rpm  load  fitness  c  K  time_constant_s  delay_s  sample_phase_deg"]
+    for i, row in enumerate(m.points):
+        for j, p in enumerate(row):
+            lines.append(f"{m.speed_rpm[i]:7g} {m.load[j]:5g}  {p.extra.get('fitness', math.nan):.4g}  "
+                         f"[{', '.join(f'{x:.3f}' for x in p.c)}]  [{', '.join(f'{x:+.4f}' for x in p.K)}]  "
+                         f"{p.time_constant_s:.4g}  {p.delay_s:.4g}  {p.extra.get('sample_phase_deg', 0.0):.3g}")
+    return "\n".join(lines)
+
+
+def map_fitness(m: ParamsMap, log: EventLog, cfg) -> float:
+    """Eq. 17's fitness of ``m``'s parameters interpolated at ``log``'s mean speed and mean
+    valve duration (:func:`~afrjax.paramsmap.interpolate`) on ``log``'s settled steady sets,
+    the delay in events as ``log``'s samples see it: how well the map predicts data it was
+    not identified on (a held-out point)."""
+    from ..identify.datasets import steady_data
+    from ..identify.objective import ObjectiveSpec, fitness
+    from ..paramsmap import interpolate
+    from ..plant.event_model import make_params
+
+    q = interpolate(m, float(np.mean(log.speed_rpm)), float(np.mean(log.ivo_duration_deg))).params
+    period_s, phase = log_sampling(log)
+    delay = float(q.delay_s[0]) / period_s - phase / (720.0 / log.n_cyl)
+    data, _ = steady_data(log, settle_fraction=float(cfg.identify.settle_fraction))
+    p = make_params(q.K[0], q.c[0], float(q.time_constant_s[0]), delay, list(cfg.engine.airflow_coeffs),
+                    cfg.engine.airflow_speed_rpm)
+    spec = ObjectiveSpec("steady", str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events))
+    return float(fitness(p, data, spec))

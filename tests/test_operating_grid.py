@@ -1,0 +1,141 @@
+"""Identification over an operating grid (issue 17 items 2, 4, 6): the operating-grid
+scenario, one vmapped identification of every grid point into a version-3 map, the model
+order chosen by BIC, neighbour smoothing, and the CLI from simulate to the map file."""
+import json
+
+import numpy as np
+import pytest
+
+from afrjax.cli import main
+from afrjax.config import load_config
+from afrjax.data.eventlog import read_event_log
+from afrjax.errors import AfrjaxError
+from afrjax.paramsmap import ParamsMap, read_params_or_map
+from afrjax.workflows.grid import bic, choose_n_taps, is_grid_log, smooth_grid, split_grid_log
+from afrjax.workflows.identify import identify_log
+
+C_TRUE = [0.6, 0.3, 0.1]  # three taps: the BIC over 2 and 3 taps must pick 3 (4: test_bic_*)
+GRID = ["plant=event", "scenario=operating-grid", "scenarios.operating_grid.speeds_rpm=[1200,2800]",
+        "scenarios.operating_grid.ivo_base_deg=[200,230]", "scenarios.operating_grid.n_sets=6",
+        "scenarios.sensor_step.segment_cycles=20", "sensor.noise_std=0.01", f"mixing.c={C_TRUE}"]
+FAST = ["identify.population_size=24", "identify.generations=150", "identify.n_seeds=2",
+        "identify.chunk_generations=50", "identify.polish_steps=15", "identify.rls=false"]
+IDENT = FAST + ["identify.grid_n_taps=[2,3]", f"mixing.c={C_TRUE}", "plant=event"]
+
+
+@pytest.fixture(scope="module")
+def grid_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("grid")
+    log, out = d / "grid.csv", d / "map.json"
+    assert main(["simulate", "--out", str(log)] + GRID) == 0
+    assert main(["identify", str(log), "--out", str(out), "--no-progress"] + IDENT) == 0
+    return log, out
+
+
+def test_grid_log_says_which_point_each_row_belongs_to(grid_files):
+    log = read_event_log(grid_files[0])
+    assert is_grid_log(log)
+    assert sorted(np.unique(log.grid_point)) == [0, 1, 2, 3]
+    g = split_grid_log(log)
+    assert g.speed_rpm.tolist() == [1200.0, 2800.0] and g.load.tolist() == [200.0, 230.0]
+    for p in g.points:
+        assert p.index == p.i * 2 + p.j
+        assert np.all(p.steady.speed_rpm == p.speed_rpm) and np.all(p.step.speed_rpm == p.speed_rpm)
+        assert len(np.unique(p.steady.set)) == 6
+        assert abs(np.mean(p.steady.ivo_duration_deg) - p.load) < 6.0  # sets drawn around the base
+        fuel = p.step.fuel_mg
+        assert fuel.max() / fuel.min() == pytest.approx(1.1)  # the step
+        assert np.all(p.steady.ivo_duration_deg >= p.load - 15) and np.all(p.steady.ivo_duration_deg <= p.load + 15)
+    # the sampling phase: one per point, that of the point's speed (as a single-point log there)
+    for p in g.points:
+        assert np.all(p.steady.phase_deg() == p.step.phase_deg()[0])
+
+
+def test_map_recovers_the_true_parameters_and_the_number_of_taps(grid_files):
+    log = read_event_log(grid_files[0])
+    m = read_params_or_map(grid_files[1])
+    assert isinstance(m, ParamsMap) and m.shape == (2, 2)
+    assert m.extra["model_order"]["n_taps"] == 3
+    K_true = np.asarray([float(v) for v in log.meta["K"].split()])
+    for row in m.points:
+        for p in row:
+            np.testing.assert_allclose(p.c, C_TRUE, atol=0.03)
+            np.testing.assert_allclose(p.K, K_true, atol=0.01)
+            assert p.time_constant_s == pytest.approx(0.05, rel=0.15)
+            assert p.delay_s == pytest.approx(0.0375, abs=0.004)
+            se = p.extra["std_errors"]
+            assert all(x is not None and x > 0 for x in se["c"] + se["K"])
+            assert se["delay_s"] is not None and se["time_constant_s"] is not None
+
+
+def test_map_points_equal_single_point_identification(grid_files):
+    """Each point of the map as ``afrjax identify`` gives it on that point's data alone:
+    the step with variant sensor-step, then the steady sets with that sensor."""
+    cfg = load_config(IDENT + ["identify.progress=false"])
+    m = read_params_or_map(grid_files[1])
+    g = split_grid_log(read_event_log(grid_files[0]))
+    for p in g.points[::3]:  # two of the four points
+        sensor = identify_log(p.step, cfg, variant="sensor-step")
+        single = identify_log(p.steady, cfg, sensor=sensor)
+        got = m.points[p.i][p.j]
+        assert got.time_constant_s == pytest.approx(sensor.time_constant_s, rel=1e-4)
+        assert got.delay_s == pytest.approx(sensor.delay_s, rel=1e-4)
+        np.testing.assert_allclose(got.c, single.c, atol=1e-4)
+        np.testing.assert_allclose(got.K, single.K, atol=1e-4)
+        assert got.extra["fitness"] == pytest.approx(single.extra["fitness"], rel=1e-4)
+
+
+def test_map_file_is_plain_json_and_malformed_maps_are_refused(grid_files, tmp_path):
+    obj = json.loads(grid_files[1].read_text())
+    assert obj["format_version"] == 3 and len(obj["map"]["points"]) == 2
+    assert obj["map"]["axes"]["speed_rpm"] == [1200.0, 2800.0]
+    assert all("sample_phase_deg" in p for row in obj["map"]["points"] for p in row)
+    bad = json.loads(grid_files[1].read_text())
+    bad["map"]["points"][1] = bad["map"]["points"][1][:1]
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(bad))
+    with pytest.raises(AfrjaxError, match=r"^[^\n]*points[^\n]*$"):
+        read_params_or_map(path)
+    # the map file is not overwritten
+    before = grid_files[1].read_text()
+    assert main(["identify", str(grid_files[0]), "--out", str(grid_files[1])] + IDENT) == 2
+    assert grid_files[1].read_text() == before
+
+
+def test_smoothing_moves_only_weak_points():
+    v = np.array([[1.0, 1.1, 1.2], [1.05, 3.0, 1.25]])
+    s = np.full_like(v, 0.01)
+    s[1, 1] = 100.0  # a point with (almost) no information
+    out, out_s, tau = smooth_grid(v, s)
+    # the weak point: the precision-weighted mean of its three neighbours (reference: a loop)
+    nb = [(0, 1), (1, 0), (1, 2)]
+    w = np.array([1.0 / (s[q] ** 2 + tau ** 2) for q in nb])
+    ref = (v[1, 1] / s[1, 1] ** 2 + sum(wi * v[q] for wi, q in zip(w, nb))) / (1 / s[1, 1] ** 2 + w.sum())
+    assert out[1, 1] == pytest.approx(ref)
+    assert abs(out[1, 1] - np.mean([v[q] for q in nb])) < 0.05
+    assert out_s[1, 1] < 1.0
+    # precise points whose neighbours differ by much more than their errors move by less than 2 errors
+    for q in [(0, 0), (0, 2), (1, 0), (1, 2)]:
+        assert abs(out[q] - v[q]) < 2 * s[q]
+    # equal values: nothing moves
+    flat, _, tau0 = smooth_grid(np.ones_like(v), s)
+    np.testing.assert_allclose(flat, 1.0)
+    assert tau0 == 0.0
+
+
+def test_bic_prefers_the_smaller_model_when_the_fit_is_the_same():
+    f, n = np.array([2.0, 2.0]), np.array([1000, 1000])
+    best, scores = choose_n_taps({3: (f, n), 4: (f * 0.9999, n)}, 4)
+    assert best == 3 and scores[4] > scores[3]
+    best, _ = choose_n_taps({3: (f, n), 4: (f * 0.8, n)}, 4)
+    assert best == 4
+    assert bic(f, n, 0) == pytest.approx(2 * 1000 * np.log(0.02 ** 2))
+
+
+def test_a_log_without_a_grid_is_not_a_grid(tmp_path):
+    out = tmp_path / "x.csv"
+    assert main(["simulate", "--out", str(out), "plant=event", "scenarios.identification.n_sets=2"]) == 0
+    log = read_event_log(out)
+    assert log.grid_point is None and not is_grid_log(log)
+    with pytest.raises(AfrjaxError, match="not a grid log"):
+        split_grid_log(log)
