@@ -378,8 +378,12 @@ class IdentifyConfig:
     #: estimated from the map itself; afrjax.workflows.grid.smooth_map)
     grid_smoothing: str = _f("none", choices=("none", "neighbours"))
     #: the numbers of taps a map may have; several: the one with the lowest BIC over all
-    #: points (afrjax.workflows.grid.choose_n_taps); empty: len(mixing.c)
-    grid_n_taps: list[int] = _f([3, 4, 5, 6], ge=1)
+    #: points (afrjax.workflows.grid.choose_n_taps); null: 2 .. engine.n_cyl (steady sets
+    #: cannot tell more: in a periodic steady state tap j + n_cyl acts as tap j)
+    grid_n_taps: Optional[list[int]] = _f(None, ge=1, null=True)
+    #: a map point whose largest tap is third or later gets its taps rotated and its delay
+    #: moved by whole events (the same steady-state fit; afrjax.workflows.grid.rotate_taps)
+    grid_rotate_taps: bool = True
 
 
 @dataclass

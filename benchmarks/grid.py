@@ -9,8 +9,8 @@ identification defaults, ``identify.rls=false``):
   point's K and c in another. The peer: the same 15 points one after the other as
   ``afrjax identify`` does a single point (:func:`afrjax.workflows.identify.identify_log`
   on the point's step, variant sensor-step, then on its steady sets with that sensor).
-- ``grid 15 points, taps by BIC`` -- the default ``identify.grid_n_taps`` (3, 4, 5, 6:
-  four model identifications of the grid); the same peer (one identification per point).
+- ``grid 15 points, taps by BIC`` -- the default ``identify.grid_n_taps`` (2, 3, 4:
+  three model identifications of the grid); the same peer (one identification per point).
 
 Times after compilation (each side run once before it is timed; ``first_call_s``: the
 first run, with compilation), best of ``repeats``. ``ratio`` = peer / afrjax: above 1 the
@@ -31,7 +31,7 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 from afrjax.config import load_config  # noqa: E402
-from afrjax.workflows.grid import identify_grid, split_grid_log  # noqa: E402
+from afrjax.workflows.grid import grid_n_taps_from_config, identify_grid, split_grid_log  # noqa: E402
 from afrjax.workflows.identify import identify_log  # noqa: E402
 from afrjax.workflows.scenarios import simulate_log  # noqa: E402
 
@@ -73,7 +73,7 @@ def run(quick: bool = False) -> list[dict]:
         first, best = _best(lambda: identify_grid(log, c), repeats)
         out.append(record(job, best, peer, first_call_s=first, peer_first_call_s=peer_first,
                           n_points=len(grid.points), n_events=log.n_events, peak_mem_mb=peak_rss_mb(),
-                          grid_n_taps=list(c.identify.grid_n_taps)))
+                          grid_n_taps=grid_n_taps_from_config(c)))
         print(f"{job}: grid {best:.2f} s (first {first:.2f} s), points one by one {peer:.2f} s "
               f"(first {peer_first:.2f} s), ratio {peer / best:.2f}", file=sys.stderr, flush=True)
     return out

@@ -139,3 +139,28 @@ def test_a_log_without_a_grid_is_not_a_grid(tmp_path):
     assert log.grid_point is None and not is_grid_log(log)
     with pytest.raises(AfrjaxError, match="not a grid log"):
         split_grid_log(log)
+
+
+def test_rotated_taps_fit_steady_sets_exactly_as_well(grid_files):
+    """The invariance rotate_taps relies on: in a periodic steady state a delay whole events
+    shorter with the taps rotated gives the same readings (4 taps, 4 cylinders)."""
+    from afrjax.identify.datasets import steady_data
+    from afrjax.identify.objective import ObjectiveSpec, fitness
+    from afrjax.plant.event_model import make_params
+    from afrjax.workflows.grid import rotate_taps
+
+    p = split_grid_log(read_event_log(grid_files[0])).points[3]
+    data, _ = steady_data(p.steady)
+    spec = ObjectiveSpec("steady", "zoh", 12)
+    period = 120.0 / (p.speed_rpm * 4)
+    phase = p.steady.phase_deg()[0] / 180.0  # the delay the samples see: d / period - phase
+    c = np.roll([0.6, 0.3, 0.1, 0.0], -1)  # the true taps, wrapped: a delay one event too long
+    d = 0.0375 + period
+    c2, d2, k = rotate_taps(c, d, period, 4)
+    assert k == -1 and np.argmax(c2) == 0 and d2 == pytest.approx(0.0375)
+    K = [float(v) for v in read_event_log(grid_files[0]).meta["K"].split()]
+    f = [float(fitness(make_params(K, cc, 0.05, dd / period - phase), data, spec)) for cc, dd in ((c, d), (c2, d2))]
+    assert f[0] == pytest.approx(f[1], rel=1e-9) and f[0] < 1.5  # noise 0.01 A/F: fitness about 1
+    # and it is not a property of any change: the taps alone rotated fit worse
+    f_bad = float(fitness(make_params(K, c2, 0.05, d / period - phase), data, spec))
+    assert f_bad > 3 * f[0]

@@ -11,14 +11,17 @@ within them (:func:`split_grid_log`). :func:`identify_grid` then identifies
 2. ``K`` and ``c`` of every point from its steady sets with that point's sensor, all
    points on the batch axis of one call
    (:func:`afrjax.identify.pipeline.identify_many`, one search space per point), once per
-   number of taps in ``identify.grid_n_taps``; the map keeps the number with the lowest
-   BIC over all points (:func:`choose_n_taps`);
-3. with ``identify.grid_smoothing=neighbours``, each parameter averaged with its grid
+   number of taps in ``identify.grid_n_taps`` (default 2 .. ``engine.n_cyl``); the map
+   keeps the number with the lowest BIC over all points (:func:`choose_n_taps`);
+3. where a point's largest tap comes third or later (its sensor step's delay off by whole
+   events, which steady sets cannot see), the taps rotated and the delay moved by those
+   events (:func:`rotate_taps`; the same fit; ``identify.grid_rotate_taps``);
+4. with ``identify.grid_smoothing=neighbours``, each parameter averaged with its grid
    neighbours' by inverse variance (:func:`smooth_map`).
 
 Each point of the map is a complete single-point parameter set (its own standard errors,
 fitness, sampling phase, operating point), so a point equals what ``afrjax identify`` gives
-on that point's data alone.
+on that point's data alone (but for step 3, which the point's ``taps_rotated`` records).
 """
 from __future__ import annotations
 
@@ -290,6 +293,53 @@ def identify_grid_sensors(grid: GridLog, cfg, *, key=None, progress=None) -> lis
                                seen_at=log_sampling(s)) for r, s in zip(res, steps)]
 
 
+def rotate_taps(c, delay_s: float, period_s: float, n_cyl: int) -> tuple[np.ndarray, float, int]:
+    """Taps and delay that fit steady sets exactly as well, with the largest tap among the
+    first two where the given ones have it later.
+
+    In a periodic steady state a delay one event longer with the taps rotated one place
+    (``c' = [c_2, ..., c_n, c_1]``) gives the same readings when ``n_taps == n_cyl``; a peak
+    at ``c_(j+1)``, ``j >= 2``, is a delay off by whole events (``taps_warning``). The
+    rotation with the smallest shift that keeps the delay non-negative: ``n_cyl - j``
+    events shorter, or ``j`` longer. **Returns:** ``(c, delay_s, shift_events)`` (shift 0:
+    unchanged)."""
+    c = np.asarray(c, dtype=float)
+    j = int(np.argmax(c))
+    if len(c) != n_cyl or j < 2:
+        return c, float(delay_s), 0
+    options = [k for k in (j - n_cyl, j) if delay_s + k * period_s >= 0.0]
+    if not options:
+        return c, float(delay_s), 0
+    k = min(options, key=lambda v: (abs(v), v))
+    return np.roll(c, -k), float(delay_s + k * period_s), k
+
+
+def _rotated(p: IdentifiedParams, period_s: float) -> IdentifiedParams:
+    """``p`` with :func:`rotate_taps` applied (and its standard errors, the implausible-taps
+    warning dropped, ``extra["taps_rotated"]`` saying what was done)."""
+    c, delay_s, k = rotate_taps(p.c, float(p.delay_s), period_s, len(p.K))
+    if k == 0:
+        return p
+    extra = dict(p.extra)
+    se = dict(extra.get("std_errors") or {})
+    if se.get("c") is not None:
+        se["c"] = list(np.roll(np.asarray(se["c"], dtype=object), -k))
+    extra["std_errors"] = se
+    extra["warnings"] = [w for w in extra.get("warnings", []) if not w.startswith("implausible taps")]
+    extra["taps_rotated"] = {"events": k, "c_before": [float(x) for x in p.c], "delay_s_before": float(p.delay_s),
+                             "why": "the same steady-state fit with the largest tap first: the sensor step's "
+                                    "delay (with the assumed taps) was off by whole events"}
+    return replace(p, c=c, delay_s=delay_s, delay_events=p.delay_events + k, extra=extra)
+
+
+def grid_n_taps_from_config(cfg) -> list[int]:
+    """``identify.grid_n_taps``, or (null) 2 .. ``engine.n_cyl``: on steady sets a tap
+    ``j + n_cyl`` acts as tap ``j`` (the steady state is periodic in ``n_cyl`` events), so
+    more taps than cylinders fit no better."""
+    n = cfg.identify.grid_n_taps
+    return [int(v) for v in n] if n is not None else list(range(2, int(cfg.engine.n_cyl) + 1))
+
+
 def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, source: str = "",
                   extra: dict | None = None) -> GridResult:
     """A grid log (:func:`split_grid_log`) -> a :class:`~afrjax.paramsmap.ParamsMap` (see
@@ -312,7 +362,7 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
                       AfrjaxWarning)
     sensors = identify_grid_sensors(grid, cfg, key=key, progress=progress) if all(has_step) else [sensor] * len(pts)
     extra = _with_config(cfg, extra)
-    candidates = [int(n) for n in cfg.identify.grid_n_taps] or [len(cfg.mixing.c)]
+    candidates = grid_n_taps_from_config(cfg)
     logs = [p.steady for p in pts]
     by_n, fits = {}, {}
     for n_taps in candidates:
@@ -333,6 +383,8 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
             out.extra.update({"grid_point": p.index, "speed_rpm": p.speed_rpm, "ivo_base_deg": p.load,
                               "sample_phase_deg": float(np.mean(p.steady.phase_deg()))})
             out.extra.pop("timings", None)
+            if cfg.identify.grid_rotate_taps:
+                out = _rotated(out, 120.0 / (p.speed_rpm * log.n_cyl))
             params.append(out)
         by_n[n_taps] = params
         fits[n_taps] = (np.array([q.extra["fitness"] for q in params]),
