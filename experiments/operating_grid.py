@@ -1,18 +1,21 @@
 """Operating-range maps (issue 17 items 2 and 6): identify a grid with the CLI, then check
 the map on held-out points and against single-point identification.
 
-    python experiments/operating_grid.py GRID.csv MAP.json OUT_DIR [key=value ...]
+    python experiments/operating_grid.py GRID.csv MAP.json OUT_DIR [--map-only] [key=value ...]
 
 ``GRID.csv``: ``afrjax simulate --out GRID.csv plant=engine scenario=operating-grid``;
 ``MAP.json``: ``afrjax identify GRID.csv --out MAP.json`` (both with defaults). Prints
 
 - per grid point: the map's parameters and fit beside a single-point identification of
-  the same point's data (``experiment.grid_single_points`` points, by index; the step with
+  the same point's data (the points ``SINGLE``, by index; the step with
   variant sensor-step, the sets with that sensor, as ``afrjax identify`` on one point);
 - the model order: the BIC per number of taps and each point's fit per number of taps;
 - held-out points (between the grid points, simulated separately, 16 sets each): eq. 17's
   fitness of the map interpolated there, without and with neighbour smoothing
   (:func:`afrjax.workflows.grid.smooth_map`), beside the point's own identification.
+
+``--map-only``: no identification here (neither the single points nor the held-out
+points' own), only the map's parameters and its held-out fits.
 """
 import json
 import sys
@@ -34,6 +37,8 @@ SINGLE = [0, 4, 7, 14]
 
 
 def main(argv):
+    map_only = "--map-only" in argv
+    argv = [a for a in argv if a != "--map-only"]
     grid_csv, map_json, out_dir = argv[:3]
     cfg = load_config(["plant=engine", "identify.progress=false"] + argv[3:])
     warnings.simplefilter("ignore", AfrjaxWarning)
@@ -45,7 +50,7 @@ def main(argv):
         row = {"speed_rpm": p.speed_rpm, "load": p.load, "map": {"c": q.c.tolist(), "K": q.K.tolist(),
                "time_constant_s": q.time_constant_s, "delay_s": q.delay_s, "fitness": q.extra["fitness"],
                "sample_phase_deg": q.extra["sample_phase_deg"]}}
-        if p.index in SINGLE:
+        if p.index in SINGLE and not map_only:
             sensor = identify_log(p.step, cfg, variant="sensor-step")
             single = identify_log(p.steady, load_config(["plant=engine", "identify.progress=false",
                                                          f"mixing.c={[1.0 / len(q.c)] * len(q.c)}"] + argv[3:]),
@@ -58,10 +63,11 @@ def main(argv):
     for speed, load in HELD_OUT:
         c_pt = grid_point_config(cfg, speed, load, "identification")
         log = simulate_log(c_pt, key=None)
-        own = identify_log(log, c_pt, sensor=identify_log(simulate_log(grid_point_config(cfg, speed, load, "sensor-step")),
-                                                          c_pt, variant="sensor-step"))
-        row = {"speed_rpm": speed, "load": load, "map": map_fitness(m, log, cfg), "smoothed": map_fitness(sm, log, cfg),
-               "own_identification": own.extra["fitness"]}
+        row = {"speed_rpm": speed, "load": load, "map": map_fitness(m, log, cfg), "smoothed": map_fitness(sm, log, cfg)}
+        if not map_only:
+            step = simulate_log(grid_point_config(cfg, speed, load, "sensor-step"))
+            own = identify_log(log, c_pt, sensor=identify_log(step, c_pt, variant="sensor-step"))
+            row["own_identification"] = own.extra["fitness"]
         out["held_out"].append(row)
         print(json.dumps(row))
     out["model_order"] = m.extra.get("model_order")
