@@ -25,6 +25,9 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 
 SUITES = ("engine", "observer", "identify", "scaling", "cli", "grid")
+#: left out of ``--quick`` unless named with ``--only`` (the grid job identifies 15 points twice
+#: each way: minutes even when quick)
+NOT_QUICK = ("grid",)
 
 
 def _fmt(v) -> str:
@@ -42,7 +45,8 @@ def table(records: list[dict]) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="small sizes (under two minutes)")
+    p.add_argument("--quick", action="store_true", help="small sizes (under two minutes; without the grid suite "
+                                                         "unless --only names it)")
     p.add_argument("--out", default="benchmarks/results.json", help="JSON file to write (refuses to overwrite "
                                                                       "unless --force)")
     p.add_argument("--force", action="store_true")
@@ -59,7 +63,8 @@ def main(argv=None) -> int:
 
     enable_compilation_cache()
     records, t0 = [], time.perf_counter()
-    for name in args.only or SUITES:
+    names = args.only or [n for n in SUITES if not (args.quick and n in NOT_QUICK)]
+    for name in names:
         t = time.perf_counter()
         mod = importlib.import_module(f"benchmarks.{name}")
         recs = mod.run(quick=args.quick, out_dir=str(out.parent)) if name == "scaling" else mod.run(quick=args.quick)
