@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import math
 import os
+import pickle
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from typing import Any, Optional, Union
 
@@ -949,6 +950,40 @@ def parse_overrides(overrides: Sequence[str]) -> tuple[str, list[str]]:
     return preset, rest
 
 
+_PRESET_PICKLES: dict[str, bytes] = {}
+
+
+def _preset_config(preset: str) -> DictConfig:
+    """A new config: schema defaults <- preset. Built once per process and kept pickled
+    (building the structured schema and deep-copying it were most of a ``load_config``;
+    unpickling is several times faster)."""
+    if preset not in _PRESET_PICKLES:
+        cfg = OmegaConf.merge(OmegaConf.structured(Config), PRESETS[preset])
+        OmegaConf.resolve(cfg)
+        _PRESET_PICKLES[preset] = pickle.dumps(cfg)
+    return pickle.loads(_PRESET_PICKLES[preset])
+
+
+_OVERRIDE_ERRORS = (OmegaConfBaseException, yaml.YAMLError, ValueError, OverflowError)
+
+
+def _merge_overrides(fresh: Callable[[], DictConfig], dotlist: list[str]) -> DictConfig:
+    """``fresh()`` <- each ``key=value`` in order, in one merge; where that fails, one at a
+    time into a new ``fresh()``, so that the error names the first item that fails."""
+    cfg = fresh()
+    try:
+        cfg.merge_with(OmegaConf.from_dotlist(list(dotlist)))
+        return cfg
+    except _OVERRIDE_ERRORS:
+        cfg = fresh()
+    for item in dotlist:
+        try:
+            cfg.merge_with(OmegaConf.from_dotlist([item]))
+        except _OVERRIDE_ERRORS as exc:
+            raise AfrjaxError(f"bad override {item!r}: {_one_line(exc)}") from None
+    return cfg  # pragma: no cover (the merge of all failed, so one of them fails)
+
+
 def load_config(overrides: Sequence[str] = (), base: Mapping | DictConfig | None = None
                 ) -> DictConfig:
     """The validated config: schema defaults <- preset <- ``base`` <- ``overrides``.
@@ -961,22 +996,22 @@ def load_config(overrides: Sequence[str] = (), base: Mapping | DictConfig | None
     **Returns:** a read-only ``DictConfig`` of :class:`Config`.
     """
     preset, dotlist = parse_overrides(overrides)
-    cfg = OmegaConf.structured(Config)
-    try:
-        cfg = OmegaConf.merge(cfg, PRESETS[preset])
+
+    def fresh() -> DictConfig:
+        cfg = _preset_config(preset)
         if base is not None:
-            cfg = OmegaConf.merge(cfg, base)
-    except OmegaConfBaseException as exc:
-        raise AfrjaxError(f"bad config: {_one_line(exc)}") from None
-    for item in dotlist:
+            try:
+                cfg.merge_with(base)
+            except OmegaConfBaseException as exc:
+                raise AfrjaxError(f"bad config: {_one_line(exc)}") from None
+        return cfg
+
+    cfg = _merge_overrides(fresh, dotlist)
+    if base is not None:  # the only source of interpolations (overrides refuse them)
         try:
-            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
-        except (OmegaConfBaseException, yaml.YAMLError, ValueError, OverflowError) as exc:
-            raise AfrjaxError(f"bad override {item!r}: {_one_line(exc)}") from None
-    try:
-        OmegaConf.resolve(cfg)
-    except OmegaConfBaseException as exc:  # an interpolation in ``base``
-        raise AfrjaxError(f"bad config: {_one_line(exc)}") from None
+            OmegaConf.resolve(cfg)
+        except OmegaConfBaseException as exc:  # an interpolation in ``base``
+            raise AfrjaxError(f"bad config: {_one_line(exc)}") from None
     validate(cfg)
     OmegaConf.set_readonly(cfg, True)
     return cfg
