@@ -42,6 +42,9 @@ def table(records: list[dict]) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (under two minutes)")
+    p.add_argument("--smoke", action="store_true", help="the smallest sizes, as --quick with fewer repeats: "
+                                                        "every job runs and the JSON is complete, the numbers "
+                                                        "mean little (the test suite's check of the harness)")
     p.add_argument("--out", default="benchmarks/results.json", help="JSON file to write (refuses to overwrite "
                                                                       "unless --force)")
     p.add_argument("--force", action="store_true")
@@ -58,10 +61,11 @@ def main(argv=None) -> int:
 
     enable_compilation_cache()
     records, t0 = [], time.perf_counter()
+    quick = "smoke" if args.smoke else args.quick  # each suite's run(quick=...): False, True or "smoke"
     for name in args.only or SUITES:
         t = time.perf_counter()
         mod = importlib.import_module(f"benchmarks.{name}")
-        recs = mod.run(quick=args.quick, out_dir=str(out.parent)) if name == "scaling" else mod.run(quick=args.quick)
+        recs = mod.run(quick=quick, out_dir=str(out.parent)) if name == "scaling" else mod.run(quick=quick)
         for r in recs:
             r.setdefault("suite", name)
         records += recs
@@ -69,7 +73,7 @@ def main(argv=None) -> int:
     meta = {"job": "machine", "afrjax_s": None, "peer_s": None, "ratio": None,
             "date": datetime.datetime.now().isoformat(timespec="seconds"), "platform": platform.platform(),
             "cpu_count": os.cpu_count(), "devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
-            "quick": args.quick, "wall_s": time.perf_counter() - t0}
+            "quick": bool(quick), "smoke": args.smoke, "wall_s": time.perf_counter() - t0}
     records.append(meta)
     from afrjax.io import write_json
 

@@ -72,7 +72,7 @@ def make_logs(folder: Path, n: int, seed0: int = 101) -> list[Path]:
 
 
 def run(quick: bool = False) -> list[dict]:
-    repeats = 2 if quick else 5
+    repeats = 1 if quick == "smoke" else 2 if quick else 5
     n_logs = 2 if quick else 10
     records = []
     with tempfile.TemporaryDirectory() as tmp:

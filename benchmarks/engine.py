@@ -88,8 +88,9 @@ def _job(cfg, batch: int, n_cycles: int, repeats: int) -> dict:
 def run(quick: bool = False) -> list[dict]:
     """One record per job (see the module docstring)."""
     cfg = load_config(["plant=engine"])
-    n_cycles = 100 if quick else 1000
-    return [_job(cfg, 1, n_cycles, repeats=3), _job(cfg, 64, n_cycles, repeats=2 if quick else 1)]
+    smoke = quick == "smoke"  # the harness's own check: smallest sizes
+    n_cycles = 20 if smoke else 100 if quick else 1000
+    return [_job(cfg, 1, n_cycles, repeats=1 if smoke else 3), _job(cfg, 64, n_cycles, repeats=2 if quick else 1)]
 
 
 def _table(records: list[dict]) -> str:

@@ -202,8 +202,9 @@ def _scipy_first_accurate(obj, c_true, seed, steps=range(5, 2001, 5)):
 
 
 def run(quick: bool = False) -> list[dict]:
-    repeats = 2 if quick else 3
-    n_many = 100 if quick else 1000
+    smoke = quick == "smoke"  # the harness's own check: smallest sizes
+    repeats = 1 if smoke else 2 if quick else 3
+    n_many = 8 if smoke else 100 if quick else 1000
     cfg0 = load_config([])
     log = simulate_log(cfg0)
     c_true = np.asarray(true_params(cfg0).c)
@@ -271,7 +272,7 @@ def run(quick: bool = False) -> list[dict]:
     errs = np.max(np.abs(np_taps(c_m) - c_true), axis=1)
     one_dev = batch_mesh(jax.devices()[:1])
     one_device_s = time_call(lambda: many(g_p, polish_steps, mesh=one_dev), repeat=1)[1]
-    n_seq = 10 if quick else 20
+    n_seq = 2 if smoke else 10 if quick else 20
     singles = [AfrjaxSearch(cfg, [lg], key) for lg in logs[:n_seq]]
     singles[0](g_p, polish_steps)
     t0 = time.perf_counter()

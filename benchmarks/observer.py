@@ -183,8 +183,9 @@ def _record(job, n_events_total, afrjax_s, first, mb, fp_s, np_s, n_peer, flops,
 
 
 def run(quick: bool = False) -> list[dict]:
-    n_single, n_logs, n_batch, n_peer = (2000, 64, 1000, 500) if quick else (10_000, 1024, 10_000, 2000)
-    repeats = 3
+    n_single, n_logs, n_batch, n_peer = ((400, 8, 200, 100) if quick == "smoke" else (2000, 64, 1000, 500) if quick
+                                         else (10_000, 1024, 10_000, 2000))
+    repeats = 1 if quick == "smoke" else 3
     model = _model()
     rates = machine_rates()
     Y = _readings(n_logs, max(n_single, n_batch))

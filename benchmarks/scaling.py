@@ -52,7 +52,8 @@ def run(quick: bool = False, out_dir: str | None = None) -> list[dict]:
     records = []
     # population size
     log = simulate_log(cfg0)
-    pops = [16, 64] if quick else [16, 32, 64, 128, 256]
+    smoke = quick == "smoke"  # the harness's own check: smallest sizes
+    pops = [16, 32] if smoke else [16, 64] if quick else [16, 32, 64, 128, 256]
     times = []
     for P in pops:
         search = AfrjaxSearch(load_config([*DE, f"identify.population_size={P}"]), [log], key)
@@ -63,8 +64,8 @@ def run(quick: bool = False, out_dir: str | None = None) -> list[dict]:
     from afrjax.observer import initial_state, kalman_filter_batch, phase_index
 
     model = _model()
-    n_logs = 64
-    events = [1000, 4000] if quick else [1000, 2000, 5000, 10000, 20000]
+    n_logs = 8 if smoke else 64
+    events = [200, 400] if smoke else [1000, 4000] if quick else [1000, 2000, 5000, 10000, 20000]
     times = []
     for n in events:
         Y = np.asarray(_readings(n_logs, n))  # (logs, events)
@@ -75,7 +76,7 @@ def run(quick: bool = False, out_dir: str | None = None) -> list[dict]:
     records.append(_curve("events per log", events, times, "events", logs=n_logs, observer="augmented, full filter"))
     # data sets in one call, and devices
     cfg = load_config(DE)
-    n_sets = [4, 32] if quick else [4, 16, 64, 256, 1000]
+    n_sets = [2, 4] if smoke else [4, 32] if quick else [4, 16, 64, 256, 1000]
     logs = many_logs(cfg0, max(n_sets))
     times, one_dev = [], []
     mesh1 = batch_mesh(jax.devices()[:1])

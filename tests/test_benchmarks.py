@@ -1,4 +1,5 @@
-"""The benchmark harness runs in --quick mode and writes complete JSON (no timing assertions)."""
+"""The benchmark harness runs at its smallest sizes (--smoke: --quick with fewer repeats and
+smaller batches) and writes complete JSON (no timing assertions)."""
 import json
 import math
 import os
@@ -12,9 +13,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_quick_harness_writes_complete_json(tmp_path):
+    """Every job of every suite runs and records both times (the smallest sizes: the numbers
+    are not the point here, the harness is)."""
     out = tmp_path / "bench.json"
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "MPLBACKEND": "Agg"}
-    proc = subprocess.run([sys.executable, "-m", "benchmarks", "--quick", "--out", str(out)], cwd=ROOT,
+    proc = subprocess.run([sys.executable, "-m", "benchmarks", "--smoke", "--out", str(out)], cwd=ROOT,
                           capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     records = json.loads(out.read_text())
@@ -41,8 +44,8 @@ def test_quick_harness_writes_complete_json(tmp_path):
             "scaling: devices"} <= set(jobs)
     assert (tmp_path / "scaling.png").stat().st_size > 10_000
     machine = next(r for r in records if r["job"] == "machine")
-    assert machine["quick"] is True and len(machine["devices"]) == 2
+    assert machine["quick"] is True and machine["smoke"] is True and len(machine["devices"]) == 2
     # refuses to overwrite
-    again = subprocess.run([sys.executable, "-m", "benchmarks", "--quick", "--out", str(out)], cwd=ROOT,
+    again = subprocess.run([sys.executable, "-m", "benchmarks", "--smoke", "--out", str(out)], cwd=ROOT,
                            capture_output=True, text=True, env=env, timeout=120)
     assert again.returncode == 2 and "exists" in again.stderr
