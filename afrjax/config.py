@@ -21,7 +21,7 @@ from dataclasses import MISSING, dataclass, field, fields, is_dataclass
 from typing import Any, Optional, Union
 
 import yaml
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, flag_override
 from omegaconf.errors import OmegaConfBaseException
 
 from .errors import AfrjaxError
@@ -967,18 +967,25 @@ def _preset_config(preset: str) -> DictConfig:
 _OVERRIDE_ERRORS = (OmegaConfBaseException, yaml.YAMLError, ValueError, OverflowError)
 
 
+def _merge_into(cfg: DictConfig, other) -> None:
+    """``OmegaConf.merge(cfg, other)`` in place (no copy of ``cfg``): a read-only ``base``
+    makes ``cfg`` read-only, as merge does, and later merges write through that as merge does."""
+    with flag_override(cfg, "readonly", False):
+        cfg.merge_with(other)
+
+
 def _merge_overrides(fresh: Callable[[], DictConfig], dotlist: list[str]) -> DictConfig:
     """``fresh()`` <- each ``key=value`` in order, in one merge; where that fails, one at a
     time into a new ``fresh()``, so that the error names the first item that fails."""
     cfg = fresh()
     try:
-        cfg.merge_with(OmegaConf.from_dotlist(list(dotlist)))
+        _merge_into(cfg, OmegaConf.from_dotlist(list(dotlist)))
         return cfg
     except _OVERRIDE_ERRORS:
         cfg = fresh()
     for item in dotlist:
         try:
-            cfg.merge_with(OmegaConf.from_dotlist([item]))
+            _merge_into(cfg, OmegaConf.from_dotlist([item]))
         except _OVERRIDE_ERRORS as exc:
             raise AfrjaxError(f"bad override {item!r}: {_one_line(exc)}") from None
     return cfg  # pragma: no cover (the merge of all failed, so one of them fails)
@@ -1001,7 +1008,7 @@ def load_config(overrides: Sequence[str] = (), base: Mapping | DictConfig | None
         cfg = _preset_config(preset)
         if base is not None:
             try:
-                cfg.merge_with(base)
+                _merge_into(cfg, base)
             except OmegaConfBaseException as exc:
                 raise AfrjaxError(f"bad config: {_one_line(exc)}") from None
         return cfg
