@@ -47,6 +47,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (under two minutes; without the grid suite "
                                                          "unless --only names it)")
+    p.add_argument("--smoke", action="store_true", help="the smallest sizes, as --quick with fewer repeats: "
+                                                        "every job runs and the JSON is complete, the numbers "
+                                                        "mean little (the test suite's check of the harness; "
+                                                        "without the grid suite unless --only names it)")
     p.add_argument("--out", default="benchmarks/results.json", help="JSON file to write (refuses to overwrite "
                                                                       "unless --force)")
     p.add_argument("--force", action="store_true")
@@ -63,11 +67,12 @@ def main(argv=None) -> int:
 
     enable_compilation_cache()
     records, t0 = [], time.perf_counter()
-    names = args.only or [n for n in SUITES if not (args.quick and n in NOT_QUICK)]
+    quick = "smoke" if args.smoke else args.quick  # each suite's run(quick=...): False, True or "smoke"
+    names = args.only or [n for n in SUITES if not (quick and n in NOT_QUICK)]
     for name in names:
         t = time.perf_counter()
         mod = importlib.import_module(f"benchmarks.{name}")
-        recs = mod.run(quick=args.quick, out_dir=str(out.parent)) if name == "scaling" else mod.run(quick=args.quick)
+        recs = mod.run(quick=quick, out_dir=str(out.parent)) if name == "scaling" else mod.run(quick=quick)
         for r in recs:
             r.setdefault("suite", name)
         records += recs
@@ -75,7 +80,7 @@ def main(argv=None) -> int:
     meta = {"job": "machine", "afrjax_s": None, "peer_s": None, "ratio": None,
             "date": datetime.datetime.now().isoformat(timespec="seconds"), "platform": platform.platform(),
             "cpu_count": os.cpu_count(), "devices": [str(d) for d in jax.devices()], "jax": jax.__version__,
-            "quick": args.quick, "wall_s": time.perf_counter() - t0}
+            "quick": bool(quick), "smoke": args.smoke, "wall_s": time.perf_counter() - t0}
     records.append(meta)
     from afrjax.io import write_json
 
