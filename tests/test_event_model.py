@@ -88,6 +88,20 @@ def test_closed_form_steady_state_matches_long_simulation(disc):
     np.testing.assert_allclose(periodic.afr_sensor, trace.afr_sensor[-4:][np.arange(n) % 4], atol=1e-10)
 
 
+def test_event_period_keeps_its_inputs_kind_and_float64_on_the_host():
+    speeds = np.array([1000.0, 1600.0, 4321.0])
+    with jax.enable_x64(False):  # host arithmetic must not drop to float32 with x64 off
+        host = airflow.event_period_s(speeds, 4)
+        scalar = airflow.event_period_s(1600.0, 6)
+        traced = jax.jit(lambda s: airflow.event_period_s(s, 4))(jnp.asarray(speeds))
+    assert isinstance(host, np.ndarray) and host.dtype == np.float64
+    assert isinstance(scalar, np.floating) and scalar == 120.0 / (1600.0 * 6)
+    assert isinstance(traced, jax.Array) and traced.dtype == jnp.float32
+    for s, ts in zip(speeds, host):  # the definition, one event of a four-stroke cycle
+        assert ts == 120.0 / (s * 4)
+    np.testing.assert_allclose(np.asarray(traced), host, rtol=1e-6)
+
+
 def test_tustin_dc_gain_is_one_and_paper_sign_would_be_zero():
     Ts = float(airflow.event_period_s(1600.0))
     for T in (0.005, 0.05, 0.3):

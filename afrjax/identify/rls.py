@@ -177,7 +177,7 @@ def rls_regression(log: EventLog, time_constant_s: float, delay_events: float, *
     if np.isnan(L[:n_cyl]).any():
         raise AfrjaxError(f"{log.source}: RLS needs the cylinder A/F of the first cycle")
     L = np.where(np.isnan(L), np.nanmean(L), L)
-    period_s = np.asarray(_airflow.event_period_s(np.asarray(log.speed_rpm, float), n_cyl))
+    period_s = _airflow.event_period_s(log.speed_rpm, n_cyl)
     n_pre = _settle_events(time_constant_s, period_s, discretisation, max_delay_events, n_cyl)
     X = _regression(f(L), f(log.speed_rpm), f(time_constant_s), f(delay_events),
                     discretisation=discretisation, max_delay_events=max_delay_events,

@@ -170,9 +170,9 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
         q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor, c_phase=c_phase)
     cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)
     y = jnp.asarray(log.afr_sensor, dtype)
-    period_s = 120.0 / (np.asarray(log.speed_rpm, dtype=float) * n_cyl)  # per event
+    period_s = event_period_s(log.speed_rpm, n_cyl)  # per event
     delay = params.delay_events_at(period_s, log.phase_deg())  # per event, as the samples see it
-    mean_period = 120.0 / (float(np.mean(log.speed_rpm)) * n_cyl)
+    mean_period = float(event_period_s(np.mean(log.speed_rpm), n_cyl))
     model = build(mean_period, float(params.delay_events_at(mean_period, float(np.mean(log.phase_deg())))))
     label = f"observer model {kind!r} ({params.discretisation})" if kind != "paper" else "observer model 'paper'"
     report = check_observability(model, fo, n_cyl_of(model, kind),
@@ -226,7 +226,7 @@ def _estimate_multirate(log, params, ocfg: ObserverSettings, ep, kind: str, repo
     dtype = jnp.result_type(float)
     y, phase, q_steps, seen = multirate_inputs(log, params, q=ocfg.q, q_sensor=ocfg.q_sensor, q_step=ocfg.q_step)
     m = len(seen)
-    period = 120.0 / (float(log.speed_rpm[0]) * n_cyl)
+    period = float(event_period_s(log.speed_rpm[0], n_cyl))
     model = make_multirate_model(ep, period, fo, seen, discretisation=params.discretisation, r=ocfg.r)
     yj = jnp.asarray(y, dtype)
     init = initial_state(model, yj, n_cyl, n_samples=ocfg.init_samples, p0=ocfg.p0)

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import AfrjaxError
+from ..plant.airflow import event_period_s
 from ..plant.firing_order import FiringOrder
 from ..plant.sensor import check_discretisation, sensor_kernel
 from .models import ObserverModel, _sensor_row, cyclic_shift, fold_taps
@@ -88,7 +89,7 @@ def multirate_inputs(log, params, *, q: float, q_sensor: float, q_step: float):
                           f"reading column over the log")
     n_ev, m = y.shape
     n_cyl = log.n_cyl
-    period = 120.0 / (float(log.speed_rpm[0]) * n_cyl)
+    period = float(event_period_s(log.speed_rpm[0], n_cyl))
     seen = np.asarray(params.delay_events_at(period, ph[0]), float)
     steps = step_variance(log_input_steps(log), float(np.min(seen)), n_cyl,
                           n_cyl, q_step)

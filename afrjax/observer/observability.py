@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import AfrjaxWarning
+from ..plant.airflow import event_period_s
 from ..plant.firing_order import FiringOrder
 from .models import ObserverModel
 
@@ -193,7 +194,7 @@ def log_pattern_margin(log, params) -> float:
     speed = np.asarray(log.speed_rpm, dtype=float)
     phase = log.phase_deg()
     pairs = np.unique(np.stack([speed, phase]), axis=1)  # a few distinct (speed, phase) in most logs
-    period = 120.0 / (pairs[0] * log.n_cyl)
+    period = event_period_s(pairs[0], log.n_cyl)
     seen = params.delay_events_at(period, pairs[1])
     m = pattern_margin(jnp.asarray(params.c), float(params.time_constant_s), jnp.asarray(seen), jnp.asarray(period),
                        n_cyl=log.n_cyl, discretisation=params.discretisation)

@@ -36,6 +36,7 @@ import numpy as np
 
 from ..errors import AfrjaxError, AfrjaxWarning
 from ..paramsmap import LOAD_KEYS, ParamsMap, interpolate, interpolate_values
+from ..plant.airflow import event_period_s
 from ..plant.event_model import make_params
 from ..plant.sensor import event_delay
 from .models import ObserverModel, make_observer_model
@@ -129,7 +130,7 @@ def tabulated_gains(pmap: ParamsMap, sample_phase_deg: float, firing_order, *, k
     fo = tuple(int(v) for v in firing_order)
     grid = pmap.stacked()
     n_s, n_l = pmap.shape
-    period = np.broadcast_to(120.0 / (np.asarray(pmap.speed_rpm, float)[:, None] * len(fo)), (n_s, n_l))
+    period = np.broadcast_to(event_period_s(np.asarray(pmap.speed_rpm, float)[:, None], len(fo)), (n_s, n_l))
     flat = lambda x: jnp.asarray(np.reshape(x, (n_s * n_l,) + np.shape(x)[2:]), jnp.result_type(float))
     model = _scheduled_jit(flat(grid.c), flat(grid.time_constant_s), flat(grid.delay_s), flat(period),
                            jnp.full(n_s * n_l, float(sample_phase_deg)), fo, kind=kind,
@@ -193,7 +194,7 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     interp, speed, load = event_schedule(log, pmap, warn=warn)
     pe = interp.params
     dtype = jnp.result_type(float)
-    period = 120.0 / (speed * n_cyl)
+    period = event_period_s(speed, n_cyl)
     phase_deg = np.asarray(log.phase_deg(), dtype=float)
     model = _scheduled_jit(jnp.asarray(pe.c, dtype), jnp.asarray(pe.time_constant_s, dtype),
                            jnp.asarray(pe.delay_s, dtype), jnp.asarray(period, dtype), jnp.asarray(phase_deg, dtype),
@@ -232,7 +233,7 @@ def log_pattern_margin_map(log, pmap: ParamsMap) -> float:
     """:func:`~afrjax.observer.observability.log_pattern_margin` with a map: the smallest
     pattern margin over the log's events, each with its interpolated parameters."""
     interp, speed, _ = event_schedule(log, pmap, warn=False)
-    period = 120.0 / (speed * log.n_cyl)
+    period = event_period_s(speed, log.n_cyl)
     delay = event_delay(interp.params.delay_s, period, log.phase_deg(), n_cyl=log.n_cyl)
     return float(np.min(event_margins(interp.params, period, delay, log.n_cyl, pmap.central().discretisation)))
 

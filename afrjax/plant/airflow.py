@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -37,12 +38,20 @@ def airflow_kg_h(ivo_duration_deg, coeffs, speed_rpm=PAPER_AIRFLOW_SPEED_RPM,
 
 def kbar_mg_per_kg_h(speed_rpm, n_cyl: int = 4):
     """Unit factor from engine air flow [kg/h] to air per cylinder and cycle [mg]."""
-    return 1e6 / 3600.0 * 120.0 / (jnp.asarray(speed_rpm) * n_cyl)
+    return 1e6 / 3600.0 * event_period_s(jnp.asarray(speed_rpm), n_cyl)
 
 
 def event_period_s(speed_rpm, n_cyl: int = 4):
-    """Time between two exhaust events, ``Ts = 120 / (n * n_cyl)`` [s]."""
-    return 120.0 / (jnp.asarray(speed_rpm) * n_cyl)
+    """Time between two exhaust events, ``Ts = 120 / (n * n_cyl)`` [s].
+
+    Keeps its input's kind: a JAX array (a tracer included) gives a JAX array; a Python or
+    numpy number or array gives numpy float64, so host-side bookkeeping (delays in events,
+    scheduling, figures) stays float64 whether or not ``jax_enable_x64`` is on.
+    ``speed_rpm`` has any shape; the result has the same.
+    """
+    if isinstance(speed_rpm, jax.Array):
+        return 120.0 / (speed_rpm * n_cyl)
+    return 120.0 / (np.asarray(speed_rpm, dtype=float) * n_cyl)
 
 
 def air_charge_mg(ivo_duration_deg, K_cyl, coeffs, speed_rpm, airflow_speed_rpm=PAPER_AIRFLOW_SPEED_RPM,

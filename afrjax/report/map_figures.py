@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..plant.airflow import event_period_s
+
 from .figures import label_axes, plt
 
 
@@ -22,7 +24,7 @@ def params_map_figure(pmap, *, title=None):
         for t in range(n_taps):
             ax_c.plot(speeds, grid.c[:, j, t], styles[j % len(styles)], color=colours[t % len(colours)],
                       label=f"c{t + 1}" if j == 0 else None, ms=4)
-        period = 120.0 / (speeds * pmap.n_cyl)
+        period = event_period_s(speeds, pmap.n_cyl)
         ax_d.plot(speeds, grid.delay_s[:, j] / period, styles[j % len(styles)], color="k", ms=4,
                   label=f"{pmap.load_key} = {load:g}")
     for j, load in enumerate(loads):  # the line styles' legend

@@ -38,6 +38,7 @@ from ..identify.results import clean_json, sensor_step_params
 from ..identify.sensor_step import identify_sensor_steps
 from ..paramsfile import IdentifiedParams
 from ..paramsmap import ParamsMap
+from ..plant.airflow import event_period_s
 from .identify import (_key, _model_params, _progress, _with_config, delay_bounds_from_config, log_sampling,
                        settings_from_config, space_from_config)
 
@@ -250,7 +251,7 @@ def smooth_map(m: ParamsMap) -> ParamsMap:
             extra = {**p.extra, "unsmoothed": {"c": [float(x) for x in p.c], "K": [float(x) for x in p.K],
                                                "time_constant_s": float(p.time_constant_s),
                                                "delay_s": float(p.delay_s)}}
-            period = 120.0 / (float(m.speed_rpm[i]) * len(p.K))
+            period = float(event_period_s(m.speed_rpm[i], len(p.K)))
             row.append(replace(p, c=c, K=q["K"], time_constant_s=q["time_constant_s"], delay_s=q["delay_s"],
                                delay_events=q["delay_s"] / period, extra=extra))
         rows.append(tuple(row))
@@ -384,7 +385,7 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
                               "sample_phase_deg": float(np.mean(p.steady.phase_deg()))})
             out.extra.pop("timings", None)
             if cfg.identify.grid_rotate_taps:
-                out = _rotated(out, 120.0 / (p.speed_rpm * log.n_cyl))
+                out = _rotated(out, event_period_s(p.speed_rpm, log.n_cyl))
             params.append(out)
         by_n[n_taps] = params
         fits[n_taps] = (np.array([q.extra["fitness"] for q in params]),

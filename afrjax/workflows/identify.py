@@ -30,6 +30,7 @@ from ..identify.sensor_step import SensorStepResult, identify_sensor_step
 from ..identify.space import Space, SpaceLayout, make_space
 from ..config import sensor_delay_s
 from ..paramsfile import IdentifiedParams
+from ..plant.airflow import event_period_s
 from ..plant.sensor import event_delay
 
 
@@ -66,7 +67,7 @@ def settings_from_config(cfg, log: EventLog, n_taps: int | None = None) -> Ident
 def log_sampling(log: EventLog) -> tuple[float, float]:
     """``(period_s, sample_phase_deg)``: the event period of the log's mean speed and its
     mean sampling phase, at which an identification sees the sensor's delay in events."""
-    return 120.0 / (float(np.mean(log.speed_rpm)) * log.n_cyl), float(np.mean(log.phase_deg()))
+    return float(event_period_s(np.mean(log.speed_rpm), log.n_cyl)), float(np.mean(log.phase_deg()))
 
 
 def seen_delay_events(delay_s: float, log: EventLog) -> float:

@@ -89,7 +89,7 @@ def sample_phase_deg_from_config(cfg: DictConfig, speed_rpm, *, delay_s: float |
     values, where = np.unique(speed, return_inverse=True)  # a few distinct speeds in most logs
     phase, _ = best_sample_phase_deg(np.asarray(cfg.mixing.c, float), float(cfg.sensor.time_constant_s),
                                      sensor_delay_s(cfg) if delay_s is None else float(delay_s),
-                                     120.0 / (values * n_cyl), n_cyl=n_cyl,  # event periods, float64
+                                     event_period_s(values, n_cyl), n_cyl=n_cyl,
                                      discretisation=str(cfg.sensor.discretisation))
     return np.asarray(phase, dtype=float)[where].reshape(speed.shape)
 
@@ -114,7 +114,7 @@ def common_sample_phase_deg(cfg: DictConfig, speeds_rpm, delay_s: float) -> floa
     from ..plant.sensor import event_angle_deg, event_delay
 
     n_cyl = int(cfg.engine.n_cyl)
-    ts = 120.0 / (np.unique(np.asarray(speeds_rpm, dtype=float)) * n_cyl)
+    ts = event_period_s(np.unique(np.asarray(speeds_rpm, dtype=float)), n_cyl)
     phases = np.arange(72) * event_angle_deg(n_cyl) / 72  # (72,)
     seen = np.asarray(event_delay(delay_s, ts[None, :], phases[:, None], n_cyl=n_cyl))
     margin = np.asarray(pattern_margin(jnp.asarray(np.asarray(cfg.mixing.c, float)), float(cfg.sensor.time_constant_s),
@@ -245,7 +245,7 @@ def observer_params_from_config(cfg: DictConfig, params=None):
     taps (``plant=engine``; ``control.tap_cycles`` cycles, a few seconds).
     """
     e = cfg.engine
-    period_s = 120.0 / (float(e.speed_rpm) * int(e.n_cyl))
+    period_s = float(event_period_s(float(e.speed_rpm), int(e.n_cyl)))
     phase = float(sample_phase_deg_from_config(cfg, e.speed_rpm, delay_s=(
         sensor_delay_s(cfg) if cfg.plant == "event" else engine_sensor_delay_at_speed_s(cfg))))
     if params is not None:

@@ -264,7 +264,7 @@ def true_params(cfg: DictConfig) -> EventModelParams:
 
 def event_times_s(speed_rpm: np.ndarray, n_cyl: int) -> np.ndarray:
     """Time of each event from the event periods, starting at 0 [s]."""
-    ts = np.asarray(airflow.event_period_s(np.asarray(speed_rpm, dtype=float), n_cyl))
+    ts = airflow.event_period_s(speed_rpm, n_cyl)
     return np.concatenate([[0.0], np.cumsum(ts)[:-1]])
 
 
