@@ -348,6 +348,11 @@ class ObserverConfig:
     #: fuel; not speed, which leaves the charge per cycle) differ from its previous
     #: cycle's [(A/F)^2]; 0 = off
     q_step: float = _f(1.0, ge=0)
+    #: a step that moves every cylinder's inputs alike (a load change of the whole engine:
+    #: a drive cycle's ramps and tips) is "common": one jump q_step of the common level,
+    #: shared by all cylinders, the pattern between them kept; or "cylinders": each
+    #: cylinder gets q_step as for its own step (an engine whose imbalance moves with load)
+    common_steps: str = _f("common", choices=("common", "cylinders"))
     #: sensor-noise variance [(A/F)^2]; 4e-4 = (0.02 A/F)^2
     r: float = _f(4e-4, gt=0)
     #: process-noise variance of the sensor state [(A/F)^2 per event]

@@ -14,7 +14,8 @@ from afrjax.config import load_config, sensor_delay_s
 from afrjax.data.eventlog import read_event_log, write_event_log
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 from afrjax.identify.identifiability import bound_warnings, taps_warning
-from afrjax.observer.estimate import estimate_log, estimation_errors, step_variance, warn_operating_range
+from afrjax.observer.estimate import (common_steps, estimate_log, estimation_errors, input_steps, step_variance,
+                                      warn_operating_range)
 from afrjax.observer.observability import best_sample_phase_deg, pattern_margin
 from afrjax.paramsfile import IdentifiedParams, params_from_dict, read_params, write_params
 from afrjax.plant.sensor import delay_s_of, event_delay
@@ -114,6 +115,43 @@ def test_step_variance_lands_where_and_when_the_readings_see_the_change():
     np.testing.assert_array_equal(q, expected)
     q = step_variance(steps, np.r_[np.zeros(10), np.full(10, 1.9)], 4, 5, 1.0)
     assert q[5, 0] == 1.0 and q[9, 0] == 1.0 and q.sum() == 2.0
+
+
+def test_a_step_common_to_all_cylinders_boosts_the_common_level_only():
+    n_cyl, n = 4, 40
+    load = np.full(n, 200.0)
+    fuel = np.full(n, 20.0)
+    load[10:] *= 1.05  # every cylinder +5 % from event 10 (mid-cycle): a common step
+    fuel[14:] *= 1.05  # and the fuel a cycle later, alike: a second one
+    fuel[29] *= 1.10  # one cylinder's fuel, cycle 7 only: two cylinder steps (29 and 33)
+    steps = input_steps(load, fuel, n_cyl)
+    start, member = common_steps(load, fuel, n_cyl, steps)
+    assert list(np.nonzero(start)[0]) == [10, 14]
+    assert list(np.nonzero(member)[0]) == list(range(10, 18))
+    assert list(np.nonzero(steps & ~member)[0]) == [29, 33]
+    # nearly alike (within the tolerance) is common; a step whose cylinders differ is not
+    ragged = load.copy()
+    ragged[12] *= 1.01
+    assert common_steps(ragged, np.full(n, 20.0), n_cyl, input_steps(ragged, np.full(n, 20.0), n_cyl))[0].any()
+    ragged[12] *= 1.05
+    assert not common_steps(ragged, np.full(n, 20.0), n_cyl, input_steps(ragged, np.full(n, 20.0), n_cyl))[0].any()
+    # the boost: a plain loop over the events, delay 2.6 then 5.2 events
+    delay = np.r_[np.full(20, 2.6), np.full(20, 5.2)]
+    q = step_variance(steps, delay, n_cyl, 6, 0.3, common=(start, member))
+    ref = np.zeros((n, 6, 6))
+    for k in range(n):
+        at, j = k + int(delay[k]), int(delay[k]) % n_cyl
+        if at >= n or not steps[k] or (member[k] and not start[k]):
+            continue
+        if start[k]:
+            ref[at, :n_cyl, :n_cyl] += 0.3  # one jump shared by the cylinder states, none on the sensor's
+        else:
+            ref[at, j, j] += 0.3
+    np.testing.assert_array_equal(q, ref)
+    assert np.linalg.matrix_rank(q[12]) == 1 and q[12][4:, :].sum() == 0.0
+    # without common steps the diagonal form, as before
+    np.testing.assert_array_equal(step_variance(steps, delay, n_cyl, 6, 0.3),
+                                  step_variance(steps, delay, n_cyl, 6, 0.3, common=(np.zeros(n, bool),) * 2))
 
 
 def _true_params_file(cfg):

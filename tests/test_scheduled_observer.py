@@ -19,7 +19,8 @@ from afrjax.config import load_config
 from afrjax.data.eventlog import EventLog
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 from afrjax.observer import estimate_log, estimation_errors
-from afrjax.observer.estimate import (initial_state, input_steps, kalman_filter, make_observer_model,
+from afrjax.config import sensor_delay_s
+from afrjax.observer.estimate import (common_steps, initial_state, input_steps, kalman_filter, make_observer_model,
                                       phase_index, step_variance, steady_segments)
 from afrjax.observer.scheduled import cycle_mean, event_load, scheduled_model
 from afrjax.paramsfile import IdentifiedParams
@@ -97,7 +98,9 @@ def _quiet(f, *a, **kw):
 
 
 def test_scheduled_observer_converges_to_the_truth_and_beats_every_single_point(drive_cfg, drive_log, true_map):
-    ocfg = observer_settings_from_config(drive_cfg)
+    # this map's imbalance (K) moves from point to point, and the log is noise-free: every
+    # load change boosts each cylinder (with noise the common boost is better even here, below)
+    ocfg = observer_settings_from_config(drive_cfg)._replace(common_steps="cylinders")
     est = _quiet(estimate_log, drive_log, true_map, ocfg)
     err = estimation_errors(est.afr_est, est.afr_cylinder_est, drive_log)
     assert len(err.segments) == 4  # the four holds, nothing else
@@ -145,6 +148,29 @@ def test_single_point_path_is_unchanged(drive_cfg, drive_log, true_map):
         model, y, phase_index(model, jnp.asarray(log.cylinder - 1)), init, q_event=jnp.asarray(q),
         gate_chi2=ocfg.gate_chi2, gate_reset_events=ocfg.gate_reset_events, gate_window=4, cov="diag")
     np.testing.assert_array_equal(np.asarray(got.result.mean), np.asarray(ref.mean))
+
+
+def test_the_filter_takes_a_covariance_per_event_as_it_takes_a_diagonal(drive_log, true_map):
+    p = true_map.points[1][1]
+    n, period = 160, 120.0 / (1500.0 * 4)
+    model = make_observer_model(p.event_model_params()._replace(delay_events=2.3), period, FO, q=1e-6, r=4e-4,
+                                discretisation="zoh")
+    y = jnp.asarray(drive_log.afr_sensor[:n]) + 0.05 * jnp.sin(jnp.arange(n))
+    ph = phase_index(model, jnp.asarray(drive_log.cylinder[:n] - 1))
+    init = initial_state(model, y, 4, n_samples=8, p0=1.0)
+    q = np.zeros((n, 5))
+    q[[9, 30, 31, 77], [1, 2, 0, 3]] = [1.0, 0.5, 2.0, 0.1]
+    diag = kalman_filter(model, y, ph, init, q_event=jnp.asarray(q), cov="full")
+    full = kalman_filter(model, y, ph, init, q_event=jnp.asarray(np.stack([np.diag(r) for r in q])), cov="full")
+    np.testing.assert_allclose(full.mean, diag.mean, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(full.cov, diag.cov, rtol=0, atol=1e-12)
+    # off-diagonal entries are used, not only the diagonal: a rank-one block differs from its diagonal
+    block = np.zeros((n, 5, 5))
+    block[30, :4, :4] = 0.5
+    one = kalman_filter(model, y, ph, init, q_event=jnp.asarray(block), cov="full")
+    its_diag = kalman_filter(model, y, ph, init, q_event=jnp.asarray(block[:, range(5), range(5)]), cov="full")
+    np.testing.assert_array_equal(one.mean[:31], its_diag.mean[:31])  # the reading at 30 is the sensor state's
+    assert np.abs(np.asarray(one.mean[31:40] - its_diag.mean[31:40])).max() > 1e-6
 
 
 def _numpy_model(c, T, delay_s, period_s, phase_deg, n_cyl=4):
@@ -245,6 +271,48 @@ def test_outside_the_map_warns_naming_the_range_and_clamps(drive_cfg, drive_log,
         warnings.simplefilter("always", AfrjaxWarning)
         estimate_log(dataclasses.replace(log, speed_rpm=np.full(n, 2000.0)), true_map, ocfg)
     assert not [w for w in caught if "parameter map" in str(w.message)]
+
+
+def test_load_changes_of_the_whole_engine_boost_the_common_level_not_each_cylinder(drive_cfg, true_map):
+    """The drive cycle's ramps and tips change every cylinder's inputs alike: boosting each
+    cylinder there makes the observer learn the pattern anew in every hold, which noise
+    makes costly; the common-mode boost (the default) keeps it, as good as no boost at all
+    (``q_step=0``). On this map's plant the imbalance even moves with the point."""
+    ocfg = observer_settings_from_config(drive_cfg)
+    assert ocfg.common_steps == "common"
+    for seed in (0, 1):
+        log = _map_plant_log(drive_cfg, true_map, noise_std=0.02, seed=seed)
+        steps = input_steps(log.ivo_duration_deg, log.fuel_mg, 4)
+        start, member = common_steps(log.load, log.fuel_mg, 4, steps)
+        assert member.sum() == steps.sum() > 0  # every step of the drive cycle is common
+
+        def hold_error(o):
+            e = _quiet(estimate_log, log, true_map, o)
+            return estimation_errors(e.afr_est, e.afr_cylinder_est, log).steady_max
+
+        now = hold_error(ocfg)
+        each, none = hold_error(ocfg._replace(common_steps="cylinders")), hold_error(ocfg._replace(q_step=0.0))
+        assert now < 0.7 * each and now < 1.2 * none, (seed, now, each, none)
+
+
+def test_a_common_valve_step_is_followed_as_fast_as_cylinder_boosts_follow_it():
+    """All valves +12 / -8 deg at constant fuel: every cylinder's A/F jumps alike. The
+    common-mode boost follows it (as the per-cylinder boost does); without a boost the
+    observer is slow and its steady error twice as large."""
+    from afrjax.workflows.scenarios import simulate_log
+
+    cfg = load_config(["plant=event", "scenario=ivct-steps",
+                       "scenarios.ivct_steps.ivo_step_offsets_deg=[[0,0,0,0],[12,12,12,12],[-8,-8,-8,-8]]"])
+    ocfg = observer_settings_from_config(cfg)
+    p = IdentifiedParams(np.asarray(cfg.mixing.c, float), np.asarray(cfg.engine.K, float),
+                         float(cfg.sensor.time_constant_s), math.nan, "zoh", delay_s=sensor_delay_s(cfg))
+    for seed in (0, 1):
+        log = simulate_log(cfg, jax.random.key(seed))
+        start, _ = common_steps(log.load, log.fuel_mg, 4, input_steps(log.ivo_duration_deg, log.fuel_mg, 4))
+        assert start.sum() == 2  # the two steps
+        err = {q: estimation_errors(*(lambda e: (e.afr_est, e.afr_cylinder_est))(
+            _quiet(estimate_log, log, p, ocfg._replace(q_step=q))), log).steady_max for q in (ocfg.q_step, 0.0)}
+        assert err[ocfg.q_step] < 0.6 * err[0.0] and err[ocfg.q_step] < 1e-2, (seed, err)
 
 
 def test_drive_cycle_has_the_holds_and_speeds_it_says(drive_cfg):

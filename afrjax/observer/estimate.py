@@ -32,7 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import AfrjaxError, AfrjaxWarning
+from ..errors import AfrjaxError, AfrjaxWarning, check_choice
 from ..plant.airflow import event_period_s
 from .kalman import FilterResult, initial_state, kalman_filter
 from ..plant.firing_order import FiringOrder
@@ -98,7 +98,7 @@ class ObserverSettings(NamedTuple):
 
     **Fields:** ``model`` (``"augmented"``, ``"paper"`` or ``"periodic"``), ``q``,
     ``q_step``, ``r``, ``q_sensor``, ``p0``, ``init_samples``, ``gate_chi2``,
-    ``gate_reset_events``, ``steady_state``.
+    ``gate_reset_events``, ``steady_state``, ``common_steps``.
     """
 
     model: str
@@ -111,6 +111,7 @@ class ObserverSettings(NamedTuple):
     gate_chi2: float
     gate_reset_events: int
     steady_state: bool
+    common_steps: str = "common"
 
 
 def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> Estimate:
@@ -200,8 +201,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
         result = _steady_jit(run_model, cycle_phase, y, phase, init.mean,
                              ocfg.gate_chi2, ocfg.gate_reset_events, n_cyl)
     else:
-        q_event = step_variance(log_input_steps(log),
-                                delay, n_cyl, run_model.F.shape[-1], ocfg.q_step)
+        q_event = log_step_variance(log, delay, run_model.F.shape[-1], ocfg.q_step, ocfg.common_steps)
         result = _filter_jit(run_model, y, phase, init, q_event=jnp.asarray(q_event, dtype),
                              gate_chi2=ocfg.gate_chi2,
                              gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl,
@@ -224,7 +224,8 @@ def _estimate_multirate(log, params, ocfg: ObserverSettings, ep, kind: str, repo
     fo = tuple(log.firing_order)
     n_cyl = len(fo)
     dtype = jnp.result_type(float)
-    y, phase, q_steps, seen = multirate_inputs(log, params, q=ocfg.q, q_sensor=ocfg.q_sensor, q_step=ocfg.q_step)
+    y, phase, q_steps, seen = multirate_inputs(log, params, q=ocfg.q, q_sensor=ocfg.q_sensor, q_step=ocfg.q_step,
+                                               common_steps=ocfg.common_steps)
     m = len(seen)
     period = float(event_period_s(log.speed_rpm[0], n_cyl))
     model = make_multirate_model(ep, period, fo, seen, discretisation=params.discretisation, r=ocfg.r)
@@ -368,7 +369,48 @@ def log_constant_segments(log):
     return constant_segments(log.load, log.fuel_mg, log.n_cyl, log.set, load_tol=log.load_step_tolerance)
 
 
-def step_variance(steps, delay_events, n_cyl: int, n_state: int, q_step: float) -> np.ndarray:
+#: a step moves every cylinder alike (:func:`common_steps`) when, for the load and for the
+#: fuel, the cylinders' relative changes differ by at most this fraction of the largest
+COMMON_STEP_TOL = 0.25
+
+
+def common_steps(load, fuel_mg, n_cyl: int, steps, tol: float = COMMON_STEP_TOL):
+    """Steps that move every cylinder alike: ``n_cyl`` consecutive step events (each
+    cylinder once, :func:`input_steps`) whose relative changes from the previous cycle,
+    ``(x_k - x_{k-n_cyl}) / x_{k-n_cyl}``, are the same for every cylinder within ``tol``
+    of the largest, for the load and for the fuel alike (a load change of the whole engine:
+    a drive cycle's ramp, a tip-in). Other steps (one cylinder's valve, a trim) are
+    cylinder steps.
+
+    **Arguments:** ``load``, ``fuel_mg``: the log's load and fuel columns, shape
+    (n_events,); ``steps``: shape (n_events,), bool (:func:`input_steps`).
+    **Returns:** ``(start, member)``: shape (n_events,), bool each: the first event of each
+    common step, and every event that belongs to one.
+    """
+    steps = np.asarray(steps, bool)
+    n = steps.shape[0]
+    rel = []
+    for x in (load, fuel_mg):
+        x = np.asarray(x, dtype=float)
+        d = np.zeros(n)
+        d[n_cyl:] = (x[n_cyl:] - x[:-n_cyl]) / np.maximum(np.abs(x[:-n_cyl]), 1e-12)
+        rel.append(d)
+    start, member = np.zeros(n, bool), np.zeros(n, bool)
+    flagged = np.nonzero(steps)[0]
+    i = 0
+    while i < len(flagged):
+        k = int(flagged[i])
+        w = slice(k, k + n_cyl)
+        if k + n_cyl <= n and steps[w].all() and all(
+                np.ptp(d[w]) <= tol * np.max(np.abs(d[w])) for d in rel):
+            start[k], member[w] = True, True
+            i += n_cyl  # the window's events are the next n_cyl flagged ones
+        else:
+            i += 1
+    return start, member
+
+
+def step_variance(steps, delay_events, n_cyl: int, n_state: int, q_step: float, common=None) -> np.ndarray:
     """Where a cylinder's A/F may jump, as the observer sees it: an input change at event
     ``k`` reaches the readings ``floor(d_k)`` events later (``d_k``: the delay the samples
     see, :meth:`~afrjax.paramsfile.IdentifiedParams.delay_events_at`); then the changed
@@ -376,18 +418,53 @@ def step_variance(steps, delay_events, n_cyl: int, n_state: int, q_step: float) 
     cylinder that exhausted at ``k - j``), and gets the extra variance ``q_step`` there.
     Boosting it at the change itself would let the unchanged readings of the delay undo it.
 
+    A step that moves every cylinder alike (``common``, :func:`common_steps`) is one jump
+    shared by all cylinders: ``q_step`` times the all-ones block on the ``n_cyl`` cylinder
+    states (rank one: the common level may jump, the pattern between the cylinders may
+    not), placed where its first cylinder reaches the readings; its events get no
+    cylinder boost. Where the imbalance stays as the load changes (a drive cycle),
+    boosting each cylinder would make the observer learn the pattern anew after every
+    load change; with noise and a small pattern margin that costs more than it gains.
+
     **Arguments:** ``steps``: shape (n_events,), bool (:func:`input_steps`);
-    ``delay_events``: scalar or shape (n_events,). **Returns:** shape (n_events, n_state).
+    ``delay_events``: scalar or shape (n_events,); ``common``: None or ``(start, member)``
+    of :func:`common_steps`. **Returns:** shape (n_events, n_state), the variances of a
+    diagonal, where no common step occurs; else shape (n_events, n_state, n_state).
     """
     steps = np.asarray(steps, bool)
     n = steps.shape[0]
     shift = np.floor(np.maximum(np.broadcast_to(np.asarray(delay_events, float), (n,)), 0.0)).astype(int)
+    start = np.zeros(n, bool) if common is None else np.asarray(common[0], bool)
+    if common is not None:
+        steps = steps & ~np.asarray(common[1], bool)
     q = np.zeros((n, n_state))
     k = np.nonzero(steps)[0]
     at = k + shift[k]
     keep = at < n
     np.add.at(q, (at[keep], shift[k][keep] % n_cyl), float(q_step))
-    return q
+    if not start.any():
+        return q
+    full = np.zeros((n, n_state, n_state))
+    full[:, np.arange(n_state), np.arange(n_state)] = q
+    k = np.nonzero(start)[0]
+    at = k + shift[k]
+    np.add.at(full, at[at < n], np.pad(np.ones((n_cyl, n_cyl)), (0, n_state - n_cyl)) * float(q_step))
+    return full
+
+
+#: how :func:`log_step_variance` boosts a step that moves every cylinder alike
+COMMON_STEP_BOOSTS = ("common", "cylinders")
+
+
+def log_step_variance(log, delay_events, n_state: int, q_step: float, common: str = "common") -> np.ndarray:
+    """:func:`step_variance` of a log's input steps on its air path. ``common``: how a step
+    that moves every cylinder alike (:func:`common_steps`) is boosted: ``"common"``, one
+    jump of the common level; ``"cylinders"``, each cylinder as for its own step (for an
+    engine whose imbalance moves with the load)."""
+    check_choice(common, COMMON_STEP_BOOSTS, "observer.common_steps", AfrjaxError)
+    steps = log_input_steps(log)
+    alike = common_steps(log.load, log.fuel_mg, log.n_cyl, steps) if common == "common" else None
+    return step_variance(steps, delay_events, log.n_cyl, n_state, q_step, common=alike)
 
 
 # --- Scores ---------------------------------------------------------------------------

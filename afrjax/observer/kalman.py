@@ -194,6 +194,8 @@ def _filter_core(model, y, phase, mean0, P0, q_event, gate_chi2, gate_reset_even
     first = _first_entry(n, y.dtype, P0.ndim - 2)
     if q_event.ndim == 2 and P0.ndim == 2:  # one log, a variance per state: diagonal matrices
         q_event, first = jax.vmap(jnp.diag)(q_event), jnp.ones((), y.dtype)
+    elif q_event.ndim == 3 and P0.ndim == 2:  # one log, a covariance per event
+        first = jnp.ones((), y.dtype)
     gate = None if shared else (gate_chi2, gate_reset_events, gate_window)
 
     def step(carry, xs):
@@ -232,7 +234,8 @@ def kalman_filter(model: ObserverModel, afr_sensor, phase, init: FilterInit, *,
       cylinder's inputs changed (:func:`~afrjax.observer.estimate.input_steps`); or shape
       (n_events, n_state): extra variance of every state (a diagonal), e.g. of a cylinder
       whose change reaches the sensor only after the delay
-      (:func:`~afrjax.observer.estimate.step_variance`).
+      (:func:`~afrjax.observer.estimate.step_variance`); or shape (n_events, n_state,
+      n_state): an extra covariance per event (a step common to all cylinders).
     - ``gate_chi2``: chi-square threshold (1 dof) of the innovation gate; ``<= 0`` is off.
     - ``gate_reset_events``, ``gate_window``: a burst of rejections ends after
       ``gate_window`` accepted samples in a row; once a burst holds ``gate_reset_events``

@@ -69,7 +69,7 @@ def readings(log) -> tuple[np.ndarray, np.ndarray]:
     return y, ph
 
 
-def multirate_inputs(log, params, *, q: float, q_sensor: float, q_step: float):
+def multirate_inputs(log, params, *, q: float, q_sensor: float, q_step: float, common_steps: str = "common"):
     """The flattened readings, phase indices and per-step variances for :func:`kalman_filter`.
 
     The process noise (``q`` on the cylinders, ``q_sensor`` on the lag states) and the
@@ -78,9 +78,10 @@ def multirate_inputs(log, params, *, q: float, q_sensor: float, q_step: float):
     first reading.
 
     **Returns:** ``(y, phase, q_steps, seen_delays)``: shapes (n_events * m,), (n_events *
-    m,), (n_events * m, n_cyl + m), (m,).
+    m,), (n_events * m, n_cyl + m), (m,); ``q_steps`` is (n_events * m, n_cyl + m, n_cyl +
+    m), full covariances, where the log has a step common to all cylinders.
     """
-    from .estimate import log_input_steps, step_variance
+    from .estimate import log_step_variance
 
     y, ph = readings(log)
     if not all(np.allclose(ph[:, j], ph[0, j]) for j in range(ph.shape[1])) or not np.allclose(
@@ -91,13 +92,19 @@ def multirate_inputs(log, params, *, q: float, q_sensor: float, q_step: float):
     n_cyl = log.n_cyl
     period = float(event_period_s(log.speed_rpm[0], n_cyl))
     seen = np.asarray(params.delay_events_at(period, ph[0]), float)
-    steps = step_variance(log_input_steps(log), float(np.min(seen)), n_cyl,
-                          n_cyl, q_step)
-    q_steps = np.zeros((n_ev, m, n_cyl + m))
-    q_steps[:, 0, :n_cyl] = q + steps
-    q_steps[:, 0, n_cyl:] = q_sensor
+    steps = log_step_variance(log, float(np.min(seen)), n_cyl, q_step, common_steps)
+    n = n_cyl + m
+    base = np.r_[np.full(n_cyl, q), np.full(m, q_sensor)]
     phase = np.tile(np.arange(m, dtype=np.int32), n_ev)
-    return y.reshape(-1), phase, q_steps.reshape(n_ev * m, n_cyl + m), seen
+    if steps.ndim == 2:
+        q_steps = np.zeros((n_ev, m, n))
+        q_steps[:, 0] = base
+        q_steps[:, 0, :n_cyl] += steps
+        return y.reshape(-1), phase, q_steps.reshape(n_ev * m, n), seen
+    q_steps = np.zeros((n_ev, m, n, n))
+    q_steps[:, 0, np.arange(n), np.arange(n)] = base
+    q_steps[:, 0, :n_cyl, :n_cyl] += steps
+    return y.reshape(-1), phase, q_steps.reshape(n_ev * m, n, n), seen
 
 
 def last_reading_means(mean, m: int):

@@ -171,8 +171,8 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     **Returns:** :class:`~afrjax.observer.estimate.Estimate` (``model``: the per-event
     models; ``observability``: that of the event whose pattern margin is smallest).
     """
-    from .estimate import (Estimate, _filter_jit, check_sensor_samples, cylinder_estimates, log_input_steps,
-                           step_variance, warn_mean_afr, warn_outliers)
+    from .estimate import (Estimate, _filter_jit, check_sensor_samples, cylinder_estimates,
+                           log_step_variance, warn_mean_afr, warn_outliers)
     from .kalman import initial_state
     from .models import check_model, n_cyl_of
     from .observability import check_observability
@@ -218,8 +218,7 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
         result = _fixed_gain_jit(model, gains, y, phase, init.mean, gate_chi2=ocfg.gate_chi2,
                                  gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl)
     else:
-        q_event = step_variance(log_input_steps(log), delay, n_cyl,
-                                model.F.shape[-1], ocfg.q_step)
+        q_event = log_step_variance(log, delay, model.F.shape[-1], ocfg.q_step, ocfg.common_steps)
         result = _filter_jit(model, y, phase, init, q_event=jnp.asarray(q_event, dtype), gate_chi2=ocfg.gate_chi2,
                              gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl, cov="diag")
     est, exhausting = cylinder_estimates(result.mean, cylinder, fo)

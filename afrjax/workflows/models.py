@@ -210,7 +210,7 @@ def observer_settings_from_config(cfg: DictConfig) -> ObserverSettings:
     o = cfg.observer
     return ObserverSettings(str(o.model), float(o.q), float(o.q_step), float(o.r), float(o.q_sensor),
                             float(o.p0), int(o.init_samples), float(o.gate_chi2),
-                            int(o.gate_reset_events), bool(o.steady_state))
+                            int(o.gate_reset_events), bool(o.steady_state), str(o.common_steps))
 
 
 def diagnosis_settings_from_config(cfg: DictConfig) -> DiagnosisSettings:
