@@ -136,9 +136,10 @@ class SensorConfig:
     #: (afrjax.observer.observability.best_sample_phase_deg); simulated logs carry it as
     #: their sample_phase_deg column
     sample_phase_deg: Optional[float] = _f(None, null=True)
-    #: further readings of every event (event plant), at these phases after the exhaust
-    #: BDC [deg CA]: the log's afr_sensor_2, sample_phase_deg_2, ... (a multi-rate log,
-    #: afrjax.observer.multirate); each with its own noise
+    #: further readings of every event, at these phases after the exhaust BDC [deg CA]:
+    #: the log's afr_sensor_2, sample_phase_deg_2, ... (a multi-rate log,
+    #: afrjax.observer.multirate); each with its own noise (on the reference engine: the
+    #: same run's trace sampled there)
     extra_sample_phases_deg: list[float] = _list()
     #: "zoh" (default) or "tustin" (the paper's eq. 12, sign corrected)
     discretisation: str = _f("zoh", choices=("zoh", "tustin"))
@@ -934,8 +935,6 @@ def _check_links(cfg) -> None:
     for v in s.extra_sample_phases_deg:
         if not -ev < v < ev:
             raise _err("sensor.extra_sample_phases_deg", f"entries must lie in ({-ev:g}, {ev:g}) deg CA, got {v}")
-    if list(s.extra_sample_phases_deg) and cfg.plant != "event":
-        raise _err("sensor.extra_sample_phases_deg", "several readings per event: the event plant only (plant=event)")
     if s.delay_s is not None and s.delay_events is not None:
         raise _err("sensor.delay_s/delay_events", f"set one of them, not both (got {s.delay_s} s "
                                                   f"and {s.delay_events} events)")

@@ -6,6 +6,7 @@ import json
 import math
 import warnings
 
+import jax
 import numpy as np
 import pytest
 
@@ -272,6 +273,27 @@ def test_the_estimate_reports_the_pattern_margin_of_the_log_as_sampled():
                            f"sensor.sample_phase_deg={phase}", "scenarios.ivct_steps.step_cycles=8"])
         got = log_pattern_margin(simulate_log(cfg), _true_params_file(cfg))
         assert got == pytest.approx(_np_margin(C, 0.05, seen, 0.01875), rel=1e-4, abs=1e-7)
+
+
+def test_the_reference_engine_reads_several_phases_of_one_run():
+    """``sensor.extra_sample_phases_deg`` on the reference engine: each further reading is
+    the same run (the same charges) sampled at its phase, exactly what a one-reading log at
+    that phase reads, with noise of its own."""
+    base = ["plant=engine", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=12", "sensor.sample_phase_deg=10"]
+    key = jax.random.key(3)
+    multi = simulate_log(load_config([*base, "sensor.noise_std=0", "sensor.extra_sample_phases_deg=[40,100]"]), key)
+    assert multi.samples_per_event == 3
+    np.testing.assert_array_equal(multi.extra_phase_deg, np.tile([40.0, 100.0], (multi.n_events, 1)))
+    for phase, column in ((10, multi.afr_sensor), (100, multi.extra_afr_sensor[:, 1])):
+        one = simulate_log(load_config([*base[:-1], f"sensor.sample_phase_deg={phase}", "sensor.noise_std=0"]), key)
+        np.testing.assert_array_equal(column, one.afr_sensor)
+        np.testing.assert_array_equal(multi.afr_cylinder, one.afr_cylinder)
+    assert np.abs(multi.extra_afr_sensor[:, 0] - multi.afr_sensor).max() > 0.01  # another instant, another reading
+    noisy = simulate_log(load_config([*base, "sensor.noise_std=0.02", "sensor.extra_sample_phases_deg=[40,100]"]), key)
+    r = np.column_stack([noisy.afr_sensor - multi.afr_sensor, noisy.extra_afr_sensor - multi.extra_afr_sensor])
+    np.testing.assert_allclose(r.std(axis=0), 0.02, rtol=0.15)
+    corr = np.corrcoef(r.T)[np.triu_indices(3, 1)]
+    assert np.abs(corr).max() < 4 / np.sqrt(len(r)), corr  # independent noise per reading
 
 
 def test_several_readings_per_event_filter_equals_filterpy_vector_updates(tmp_path):

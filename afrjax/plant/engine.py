@@ -85,7 +85,7 @@ def simulate_plant(params: EngineParams, ivo, fuel, speed, key, *, grid: EngineG
 
 
 def simulate_engine_plant(params: EngineParams, grid: EngineGrid, scenario,
-                          key: jax.Array) -> tuple[np.ndarray, np.ndarray]:
+                          key: jax.Array, *, extra_phases_deg=()) -> tuple[np.ndarray, np.ndarray]:
     """Run the reference engine on a scenario's events.
 
     **Arguments:** ``params``: :class:`~afrjax.plant.engine_model.EngineParams`; ``grid``:
@@ -96,8 +96,14 @@ def simulate_engine_plant(params: EngineParams, grid: EngineGrid, scenario,
     (charge scatter and noise). :func:`afrjax.workflows.models.simulate_engine_plant_from_config`
     reads ``params`` and ``grid`` from a config.
 
+    ``extra_phases_deg``: further readings of every event at these phases after its exhaust
+    BDC [deg CA] (m - 1 of them): the same engine run (the same charges, the same
+    continuous trace) sampled there, each reading with its own noise.
+
     **Returns:** ``(afr_cylinder, afr_sensor)``, numpy float arrays of shape (n_events,):
-    the true A/F of each event's exhausting cylinder and the sensor reading.
+    the true A/F of each event's exhausting cylinder and the sensor reading; with
+    ``extra_phases_deg``, ``afr_sensor`` has shape (n_events, m): the reading at
+    ``params.sample_phase_deg`` first, then one per extra phase.
     """
     fo, ivo, fuel, speed = scenario_cycles(grid.firing_order, scenario.cylinder,
                                            scenario.ivo_duration_deg, scenario.fuel_mg,
@@ -116,6 +122,15 @@ def simulate_engine_plant(params: EngineParams, grid: EngineGrid, scenario,
         raise AfrjaxError(f"bad config: the sensor delay ({delay:.4g} s) must be shorter than the log ({log_s:.4g} s)")
     grid = dataclasses.replace(grid, firing_order=fo,
                                history_cycles=history_cycles_needed(params, total, speed))
-    trace = simulate_plant(params, jnp.asarray(ivo, dtype), jnp.asarray(fuel, dtype),
-                           jnp.asarray(speed, dtype), key, grid=grid)
-    return (np.asarray(trace.afr_cylinder, dtype=float)[:n], np.asarray(trace.afr_sensor, dtype=float)[:n])
+    run = lambda p: simulate_plant(p, jnp.asarray(ivo, dtype), jnp.asarray(fuel, dtype), jnp.asarray(speed, dtype),
+                                   key, grid=grid)  # one key: the same charge scatter at every phase
+    trace = run(params)
+    readings = [np.asarray(trace.afr_sensor, dtype=float)[:n]]
+    noise_keys = jax.random.split(jax.random.fold_in(key, 0x5A3F), max(len(extra_phases_deg), 1))  # not the run's
+    for j, phase in enumerate(extra_phases_deg):
+        p = params._replace(sample_phase_deg=jnp.asarray(float(phase), dtype))
+        tr = run(p)
+        noise = jax.random.normal(noise_keys[j], tr.afr_sensor_clean.shape, dtype=jnp.float32)
+        readings.append(np.asarray(sensor_reading(p, tr.afr_sensor_clean, tr.time_s, noise), dtype=float)[:n])
+    sensor = np.stack(readings, axis=1) if len(readings) > 1 else readings[0]
+    return np.asarray(trace.afr_cylinder, dtype=float)[:n], sensor

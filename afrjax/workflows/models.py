@@ -184,11 +184,11 @@ def engine_grid_from_config(cfg: DictConfig, max_speed_rpm: float | None = None,
                       unroll=int(cfg.reference.unroll))
 
 
-def simulate_engine_plant_from_config(cfg: DictConfig, scenario, key: jax.Array):
+def simulate_engine_plant_from_config(cfg: DictConfig, scenario, key: jax.Array, *, extra_phases_deg=()):
     """:func:`afrjax.plant.engine.simulate_engine_plant` with the engine of ``cfg``."""
     dtype = jnp.result_type(float)
     return simulate_engine_plant(engine_params_from_config(cfg, dtype), engine_grid_from_config(cfg),
-                                 scenario, key)
+                                 scenario, key, extra_phases_deg=extra_phases_deg)
 
 
 def effective_taps_from_config(cfg: DictConfig, *, n_taps: int = 6, n_cycles: int = 300,

@@ -366,12 +366,11 @@ def simulate_log(cfg: DictConfig, key: jax.Array | None = None) -> EventLog:
     extra_y = extra_ph = None
     if cfg.plant == "event":
         afr_cyl, sensor = simulate_event_plant(cfg, scenario, key_plant, extra_phases_deg=extra)
-        if extra:
-            sensor, extra_y = sensor[:, 0], sensor[:, 1:]
-            extra_ph = np.tile(np.asarray(extra), (len(sensor), 1))
     else:
-
-        afr_cyl, sensor = simulate_engine_plant_from_config(cfg, scenario, key_plant)
+        afr_cyl, sensor = simulate_engine_plant_from_config(cfg, scenario, key_plant, extra_phases_deg=extra)
+    if extra:
+        sensor, extra_y = sensor[:, 0], sensor[:, 1:]
+        extra_ph = np.tile(np.asarray(extra), (len(sensor), 1))
     charge = cfg.engine.air_path == "charge"
     air = None
     if charge:
