@@ -24,6 +24,10 @@ worst case over its holds' speeds, :func:`afrjax.workflows.models.common_sample_
   beside the one point; and both with ``observer.q_step=0`` (no extra variance where the
   inputs change: the drive cycle's imbalance does not change, its load does).
 
+``engine.air_path=charge`` runs it all on the conventional air path: every log carries the
+ECU's air charge (``air_mg``) and no valve durations, and the map's load is the air charge
+(each grid column at the mean ``air_mg`` of its identification logs).
+
 Writes ``metrics.json``, ``map.json``, ``params_map.png`` and ``drive_cycle.png``.
 """
 import math
@@ -61,7 +65,7 @@ def build_map(tmp: Path, base, cfg) -> ParamsMap:
     x = cfg.experiment
     if x.params_map is not None:
         return read_params_or_map(x.params_map)
-    rows = []
+    rows, air = [], []
     for s in x.map_speeds_rpm:
         row = []
         for ld in x.map_loads_deg:
@@ -70,16 +74,30 @@ def build_map(tmp: Path, base, cfg) -> ParamsMap:
             _cli("simulate", "--out", log, "scenario=identification", *over)
             _cli("identify", log, "--out", out, "--no-progress", *over)
             row.append(read_params(out))
+            if _charge(cfg):
+                air.append(float(np.mean(read_event_log(log).air_mg)))
             print(f"identified {s:g} rpm, {ld:g} deg: c = {np.round(row[-1].c, 3).tolist()}", flush=True)
         rows.append(tuple(row))
-    return ParamsMap(np.asarray(x.map_speeds_rpm, float), np.asarray(x.map_loads_deg, float), "ivo_duration_deg",
-                     tuple(rows), {"source": "experiments/drive_cycle.py: afrjax identify per grid point"})
+    loads, key = np.asarray(x.map_loads_deg, float), "ivo_duration_deg"
+    extra = {"source": "experiments/drive_cycle.py: afrjax identify per grid point",
+             "ivo_base_deg": [float(v) for v in x.map_loads_deg]}  # each column's base duration
+    if _charge(cfg):  # each column at its logs' mean charge over the speeds, in increasing charge
+        loads, key = np.asarray(air).reshape(len(x.map_speeds_rpm), -1).mean(axis=0), "air_mg"
+        order = np.argsort(loads)  # above the flow's peak a longer duration traps less air
+        loads, rows = loads[order], [tuple(row[j] for j in order) for row in rows]
+        extra["ivo_base_deg"] = [extra["ivo_base_deg"][j] for j in order]
+    return ParamsMap(np.asarray(x.map_speeds_rpm, float), loads, key, tuple(rows), extra)
+
+
+def _charge(cfg) -> bool:
+    return cfg.engine.air_path == "charge"
 
 
 def _one_point(pmap: ParamsMap, cfg):
     s, ld = cfg.experiment.one_point
     i = int(np.argmin(np.abs(pmap.speed_rpm - s)))
-    j = int(np.argmin(np.abs(pmap.load - ld)))
+    base_deg = pmap.extra.get("ivo_base_deg", pmap.load)  # each column's base duration
+    j = int(np.argmin(np.abs(np.asarray(base_deg, float) - ld)))
     return pmap.points[i][j], (float(pmap.speed_rpm[i]), float(pmap.load[j]))
 
 
@@ -150,7 +168,7 @@ def drive_cycle(tmp: Path, base, cfg, pmap, one, run):
     log, ests = shown
     true = true_cylinder_afr(log.afr_cylinder, log.cylinder, log.n_cyl)
     s1, l1 = cfg.experiment.one_point
-    fig = drive_cycle_figure(log.time_s, log.speed_rpm, event_load(log, "ivo_duration_deg"), true,
+    fig = drive_cycle_figure(log.time_s, log.speed_rpm, event_load(log, pmap.load_key), true,
                              {"scheduled observer (map)": ests["map"],
                               f"one point ({s1:g} rpm, {l1:g} deg)": ests["one_point"],
                               "map, observer.q_step=0": ests["map_q_step_0"]},
@@ -179,6 +197,7 @@ def _seeds(cfg):
 def body(cfg, run):
     phase = cfg.sensor.sample_phase_deg
     base = [f"seed={cfg.seed}"] + ([] if phase is None else [f"sensor.sample_phase_deg={phase:g}"])
+    base += ["engine.air_path=charge"] if _charge(cfg) else []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         pmap = build_map(tmp, base, cfg)
@@ -187,7 +206,7 @@ def body(cfg, run):
                     "params_map.png")
         one, at = _one_point(pmap, cfg)
         out = {"sample_phase_deg": "default per log" if phase is None else phase,
-               "grid": {"speed_rpm": pmap.speed_rpm.tolist(), "ivo_base_deg": pmap.load.tolist()},
+               "grid": {"speed_rpm": pmap.speed_rpm.tolist(), pmap.load_key: pmap.load.tolist()},
                "one_point": list(at),
                "taps": pmap.stacked().c.tolist(), "delay_s": pmap.stacked().delay_s.tolist()}
         out["between"] = between(tmp, base, cfg, pmap, one)
