@@ -84,8 +84,10 @@ def run(quick: bool = False) -> list[dict]:
                                       "--no-progress"]
         peer = lambda i, ls=logs[:1]: [sys.executable, str(SCRIPT), *map(str, ls), "--out",
                                        str(tmp / f"s{i}.json" if len(ls) == 1 else tmp / f"s{i}")]
-        first = _wall(afr("first"), env)
+        smoke = quick == "smoke"  # the harness's check: one run of each, its first call is that run
+        first = None if smoke else _wall(afr("first"), env)
         a = _times(afr, repeats, env)
+        first = a[0] if smoke else first
         s = _times(peer, repeats, env)
         common = {"log": "40 steady sets x 30 cycles, sensor noise 0.02 A/F, sensor known (K, c)",
                   "peer": "python benchmarks/scipy_identify.py: numpy closed form + scipy "
@@ -96,8 +98,9 @@ def run(quick: bool = False) -> list[dict]:
                               peer_median_s=statistics.median(s), **common))
         afr_n = lambda i: afr(f"n{i}", logs)
         peer_n = lambda i: peer(f"n{i}", logs)
-        first = _wall(afr_n("first"), env)
+        first = None if smoke else _wall(afr_n("first"), env)
         a = _times(afr_n, repeats, env)
+        first = a[0] if smoke else first
         s = _times(peer_n, repeats, env)
         records.append(record(f"identify whole process, {n_logs} logs in one call, warm cache", min(a), min(s),
                               first_call_s=first, afrjax_median_s=statistics.median(a),

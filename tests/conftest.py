@@ -1,7 +1,12 @@
-"""Test set-up: two CPU devices, float64 references, a persistent compilation cache."""
+"""Test set-up: two CPU devices, float64 references, a persistent compilation cache, and
+XLA's quickest compiler settings."""
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+#: the suite compiles far more than it runs (small shapes, many programs): XLA's CPU backend
+#: at its lowest LLVM optimisation compiles about a third faster; results agree to rounding
+FAST_COMPILE_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+TEST_XLA_FLAGS = f"--xla_force_host_platform_device_count=2 {FAST_COMPILE_XLA_FLAGS}"
+os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 from pathlib import Path  # noqa: E402

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import TEST_XLA_FLAGS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -16,7 +17,7 @@ def test_quick_harness_writes_complete_json(tmp_path):
     """Every job of every suite runs and records both times (the smallest sizes: the numbers
     are not the point here, the harness is)."""
     out = tmp_path / "bench.json"
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "MPLBACKEND": "Agg"}
+    env = {**os.environ, "XLA_FLAGS": TEST_XLA_FLAGS, "MPLBACKEND": "Agg"}
     proc = subprocess.run([sys.executable, "-m", "benchmarks", "--smoke", "--out", str(out)], cwd=ROOT,
                           capture_output=True, text=True, env=env, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
