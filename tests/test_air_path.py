@@ -9,7 +9,7 @@ from afrjax.config import load_config
 from afrjax.data.eventlog import EventLog, read_event_log
 from afrjax.data.measurement import Channel, Measurement
 from afrjax.identify.datasets import steady_data
-from afrjax.identify.objective import ObjectiveSpec, _steady_residuals
+from afrjax.identify.objective import OBJECTIVES, ObjectiveSpec
 from afrjax.observer.known_input_log import charge_effects
 from afrjax.plant.event_model import EventInputs, make_params, periodic_steady_state, simulate
 from afrjax.workflows.identify import identify_logs
@@ -60,8 +60,8 @@ def test_charge_path_reproduces_the_emvt_path_exactly():
     np.testing.assert_allclose(b.afr_cylinder, a.afr_cylinder, rtol=1e-12)
     # the identification's steady objective and the known-input observer's charge effects
     spec = ObjectiveSpec("steady", "zoh", 12)
-    ra = _steady_residuals(p, steady_data(emvt)[0], spec)
-    rb = _steady_residuals(p, steady_data(charge)[0], spec)
+    ra = OBJECTIVES["steady"].residuals(p, steady_data(emvt)[0], spec)
+    rb = OBJECTIVES["steady"].residuals(p, steady_data(charge)[0], spec)
     np.testing.assert_allclose(rb, ra, rtol=1e-10, atol=1e-10)
     for x, y in zip(charge_effects(charge, COEFFS, FIT_RPM), charge_effects(emvt, COEFFS, FIT_RPM)):
         np.testing.assert_allclose(x, y, rtol=1e-12)

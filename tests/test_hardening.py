@@ -173,18 +173,18 @@ _WRITER_RACING_THE_INTERRUPT = r"""
 import os, signal, sys
 from pathlib import Path
 from afrjax import io
-from afrjax.cli import _signals
+from afrjax.cli import signals
 
 d = Path(sys.argv[1])
 d.mkdir()
-with _signals.interrupts_end_the_process():
+with signals.interrupts_end_the_process():
     io.register_partial(d)
     os.kill(os.getpid(), signal.SIGINT)
     try:
         while True:  # writes into the run folder until the interrupt has removed it
             (d / "config.yaml").write_text("x")
     except OSError as exc:
-        _signals.yield_to_interrupt()  # what afrjax.cli does before it reports a failure
+        signals.yield_to_interrupt()  # what afrjax.cli does before it reports a failure
         print(f"afrjax: error: {exc}", file=sys.stderr)
         sys.exit(2)
 """

@@ -56,7 +56,7 @@ def split_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ._signals import interrupts_end_the_process
+    from .signals import interrupts_end_the_process
 
     with interrupts_end_the_process():  # Ctrl-C: one line, exit 130, no partial output
         return _main(argv)
@@ -79,7 +79,7 @@ def _main(argv: list[str] | None) -> int:
     warnings.showwarning = _showwarning
     warnings.simplefilter("always", AfrjaxWarning)
     from ..io import commit_partial, remove_partial
-    from ._signals import yield_to_interrupt
+    from .signals import yield_to_interrupt
 
     try:
         rc = int(args.run(args) or 0)

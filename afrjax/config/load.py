@@ -1,0 +1,118 @@
+"""Loading: schema defaults <- preset <- base <- ``key=value`` overrides, then validated."""
+from __future__ import annotations
+
+import pickle
+from collections.abc import Callable, Mapping, Sequence
+
+import yaml
+from omegaconf import DictConfig, OmegaConf, flag_override
+from omegaconf.errors import OmegaConfBaseException
+
+from ..errors import AfrjaxError
+from .checks import validate
+from .schema import PRESETS, Config
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def parse_overrides(overrides: Sequence[str]) -> tuple[str, list[str]]:
+    """Split ``preset=NAME`` from the other ``key=value`` overrides and check their form."""
+    preset = "paper"
+    rest: list[str] = []
+    for item in overrides:
+        if "=" not in item or item.startswith("="):
+            raise AfrjaxError(f"override {item!r} is not of the form key=value")
+        key, value = item.split("=", 1)
+        if "${" in value:
+            raise AfrjaxError(f"bad override {item!r}: interpolations (${{...}}) are not allowed in overrides")
+        if key == "preset":
+            if value not in PRESETS:
+                raise AfrjaxError(f"unknown preset {value!r}; known: {', '.join(PRESETS)}")
+            preset = value
+        else:
+            rest.append(item)
+    return preset, rest
+
+
+_PRESET_PICKLES: dict[str, bytes] = {}
+
+
+def _preset_config(preset: str) -> DictConfig:
+    """A new config: schema defaults <- preset. Built once per process and kept pickled
+    (building the structured schema and deep-copying it were most of a ``load_config``;
+    unpickling is several times faster)."""
+    if preset not in _PRESET_PICKLES:
+        cfg = OmegaConf.merge(OmegaConf.structured(Config), PRESETS[preset])
+        OmegaConf.resolve(cfg)
+        _PRESET_PICKLES[preset] = pickle.dumps(cfg)
+    return pickle.loads(_PRESET_PICKLES[preset])
+
+
+_OVERRIDE_ERRORS = (OmegaConfBaseException, yaml.YAMLError, ValueError, OverflowError)
+
+
+def _merge_into(cfg: DictConfig, other) -> None:
+    """``OmegaConf.merge(cfg, other)`` in place (no copy of ``cfg``): a read-only ``base``
+    makes ``cfg`` read-only, as merge does, and later merges write through that as merge does."""
+    with flag_override(cfg, "readonly", False):
+        cfg.merge_with(other)
+
+
+def _merge_overrides(fresh: Callable[[], DictConfig], dotlist: list[str]) -> DictConfig:
+    """``fresh()`` <- each ``key=value`` in order, in one merge; where that fails, one at a
+    time into a new ``fresh()``, so that the error names the first item that fails."""
+    cfg = fresh()
+    try:
+        _merge_into(cfg, OmegaConf.from_dotlist(list(dotlist)))
+        return cfg
+    except _OVERRIDE_ERRORS:
+        cfg = fresh()
+    for item in dotlist:
+        try:
+            _merge_into(cfg, OmegaConf.from_dotlist([item]))
+        except _OVERRIDE_ERRORS as exc:
+            raise AfrjaxError(f"bad override {item!r}: {_one_line(exc)}") from None
+    return cfg  # pragma: no cover (the merge of all failed, so one of them fails)
+
+
+def load_config(overrides: Sequence[str] = (), base: Mapping | DictConfig | None = None
+                ) -> DictConfig:
+    """The validated config: schema defaults <- preset <- ``base`` <- ``overrides``.
+
+    **Arguments:** ``overrides``: ``key=value`` strings (OmegaConf dotlist; lists as
+    ``[1,2,3]``; ``preset=NAME`` picks a preset; no ``${...}`` interpolations);
+    ``base``: an optional mapping merged before the overrides (e.g. a saved run config, or
+    an experiment's own defaults).
+
+    **Returns:** a read-only ``DictConfig`` of :class:`Config`.
+    """
+    preset, dotlist = parse_overrides(overrides)
+
+    def fresh() -> DictConfig:
+        cfg = _preset_config(preset)
+        if base is not None:
+            try:
+                _merge_into(cfg, base)
+            except OmegaConfBaseException as exc:
+                raise AfrjaxError(f"bad config: {_one_line(exc)}") from None
+        return cfg
+
+    cfg = _merge_overrides(fresh, dotlist)
+    if base is not None:  # the only source of interpolations (overrides refuse them)
+        try:
+            OmegaConf.resolve(cfg)
+        except OmegaConfBaseException as exc:  # an interpolation in ``base``
+            raise AfrjaxError(f"bad config: {_one_line(exc)}") from None
+    validate(cfg)
+    OmegaConf.set_readonly(cfg, True)
+    return cfg
+
+
+def to_yaml(cfg: DictConfig) -> str:
+    return OmegaConf.to_yaml(cfg, resolve=True)
+
+
+def to_container(cfg: DictConfig) -> dict:
+    return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
