@@ -42,13 +42,15 @@ def test_simulated_log_reproduces_from_its_own_columns(zoh_log):
             assert np.ptp(log.ivo_duration_deg[sel & (log.cylinder == cyl)]) == 0
 
 
-def test_refuses_to_overwrite_and_force(zoh_log, capsys):
-    before = zoh_log.read_bytes()
-    assert main(["simulate", "--out", str(zoh_log), "sensor.noise_std=0"]) == 2
+def test_refuses_to_overwrite_and_force(zoh_log, tmp_path, capsys):
+    log = tmp_path / "x.csv"  # a copy: the module's log is shared with tests that may run later
+    log.write_bytes(zoh_log.read_bytes())
+    before = log.read_bytes()
+    assert main(["simulate", "--out", str(log), "sensor.noise_std=0"]) == 2
     assert "exists; pass --force" in capsys.readouterr().err
-    assert zoh_log.read_bytes() == before
-    assert main(["simulate", "--out", str(zoh_log), "--force", "scenario=sensor-step"]) == 0
-    assert read_event_log(zoh_log).meta["scenario"] == "sensor-step"
+    assert log.read_bytes() == before
+    assert main(["simulate", "--out", str(log), "--force", "scenario=sensor-step"]) == 0
+    assert read_event_log(log).meta["scenario"] == "sensor-step"
 
 
 @pytest.mark.parametrize("scenario", ["ivct-steps", "sensor-step", "speed-sweep"])

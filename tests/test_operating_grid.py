@@ -164,3 +164,26 @@ def test_rotated_taps_fit_steady_sets_exactly_as_well(grid_files):
     # and it is not a property of any change: the taps alone rotated fit worse
     f_bad = float(fitness(make_params(K, c2, 0.05, d / period - phase), data, spec))
     assert f_bad > 3 * f[0]
+
+
+def test_several_logs_in_one_call_write_a_map_for_a_grid_log_and_a_point_for_the_others(grid_files, tmp_path,
+                                                                                            capsys):
+    """``afrjax identify GRID.csv POINT.csv --out DIR``: the grid log gives the same map as
+    identified alone, the single-point log a single-point file."""
+    point = tmp_path / "point.csv"
+    assert main(["simulate", "--out", str(point), "plant=event", "scenarios.identification.n_sets=6",
+                 f"mixing.c={C_TRUE}", "seed=3"]) == 0
+    out = tmp_path / "params"
+    capsys.readouterr()
+    assert main(["identify", str(grid_files[0]), str(point), "--out", str(out), "--no-progress"] + IDENT) == 0
+    assert "2 of 2 logs identified" in capsys.readouterr().out
+    alone, both = read_params_or_map(grid_files[1]), read_params_or_map(out / "grid.json")
+    assert isinstance(both, ParamsMap) and both.shape == alone.shape
+    for row_a, row_b in zip(alone.points, both.points):
+        for a, b in zip(row_a, row_b):
+            np.testing.assert_allclose(b.c, a.c, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(b.K, a.K, rtol=0, atol=1e-12)
+            assert b.delay_s == pytest.approx(a.delay_s, abs=1e-12)
+    single = read_params_or_map(out / "point.json")
+    assert not isinstance(single, ParamsMap)
+    np.testing.assert_allclose(single.c, C_TRUE, atol=0.05)

@@ -113,7 +113,9 @@ def run(args) -> int:
     from ..workflows.grid import is_grid_log
 
     if is_grid_log(log):
-        return _write_map(args, log, cfg, sensor, extra, t0)
+        _write_map(args, args.out, log, cfg, sensor, extra, str(args.log))
+        _print_timings({"command_s": time.perf_counter() - t0})
+        return 0
     from ..workflows.identify import identify_log
 
     params = identify_log(log, cfg, sensor=sensor, source=str(args.log), extra=extra)
@@ -121,15 +123,15 @@ def run(args) -> int:
     return 0
 
 
-def _write_map(args, log, cfg, sensor, extra, t0) -> int:
-    """A log over several operating points: identify every point, write a map file."""
+def _write_map(args, out, log, cfg, sensor, extra, source: str) -> None:
+    """A log over several operating points: identify every point, write a map file ``out``."""
     import warnings
 
     from ..errors import AfrjaxWarning
     from ..paramsmap import write_map
     from ..workflows.grid import identify_grid, map_summary, map_warnings
 
-    res = identify_grid(log, cfg, sensor=sensor, source=str(args.log), extra=extra)
+    res = identify_grid(log, cfg, sensor=sensor, source=source, extra=extra)
     m = res.map
     airflow = {"airflow_coeffs": [float(x) for x in cfg.engine.airflow_coeffs],
                "airflow_speed_rpm": float(cfg.engine.airflow_speed_rpm),
@@ -137,17 +139,16 @@ def _write_map(args, log, cfg, sensor, extra, t0) -> int:
     for row in m.points:
         for p in row:
             p.extra["airflow"] = airflow
-    write_map(args.out, m, force=args.force)
-    print(f"wrote {args.out}")
+    write_map(out, m, force=args.force)
+    print(f"wrote {out}")
     print(map_summary(m))
-    _print_timings({"command_s": time.perf_counter() - t0})
     for w in map_warnings(m):
         warnings.warn(w, AfrjaxWarning)
-    return 0
 
 
 def _run_many(args, paths, t0) -> int:
     from ..errors import AfrjaxError
+    from ..workflows.grid import is_grid_log
     from ..workflows.identify import identify_logs
     from ._common import skip_failed
 
@@ -157,7 +158,12 @@ def _run_many(args, paths, t0) -> int:
     n_failed = 0
     for path, out in zip(paths, outs):
         try:
-            logs.append(_load(path, cfg))
+            log = _load(path, cfg)
+            if is_grid_log(log):  # a map per grid log, each in its own call (its points are the batch)
+                out.parent.mkdir(exist_ok=True)
+                _write_map(args, out, log, cfg, sensor, extra, str(path))
+                continue
+            logs.append(log)
             todo.append((path, out))
         except (AfrjaxError, OSError) as exc:
             skip_failed(path, exc)
