@@ -187,3 +187,11 @@ def test_several_logs_in_one_call_write_a_map_for_a_grid_log_and_a_point_for_the
     single = read_params_or_map(out / "point.json")
     assert not isinstance(single, ParamsMap)
     np.testing.assert_allclose(single.c, C_TRUE, atol=0.05)
+
+
+def test_simulate_summary_counts_steady_sets_and_sensor_steps_apart(grid_files):
+    from afrjax.cli.simulate import summary
+
+    line = summary(read_event_log(grid_files[0])).splitlines()[0]
+    # GRID: 2 speeds x 2 loads, 6 steady sets and one sensor step per point
+    assert "4 grid points (2 speeds x 2 loads), 24 steady sets and 4 sensor steps" in line, line

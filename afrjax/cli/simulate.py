@@ -16,9 +16,18 @@ def add_parser(sub) -> None:
 def summary(log) -> str:
     import numpy as np
 
+    from ..workflows.grid import is_grid_log, split_grid_log
+
     s = log.afr_sensor[~np.isnan(log.afr_sensor)]
-    lines = [f"{log.n_events} events ({log.n_events // log.n_cyl} cycles), "
-             f"{len(np.unique(log.set[log.set >= 0])) if log.set is not None else 0} steady sets, "
+    if is_grid_log(log):  # the sensor steps are sets of the log, not steady sets
+        g = split_grid_log(log)
+        n_steady = sum(len(np.unique(p.steady.set)) for p in g.points)
+        n_steps = sum(p.step is not None for p in g.points)
+        sets = (f"{len(g.points)} grid points ({len(g.speed_rpm)} speeds x {len(g.load)} loads), "
+                f"{n_steady} steady sets and {n_steps} sensor steps")
+    else:
+        sets = f"{len(np.unique(log.set[log.set >= 0])) if log.set is not None else 0} steady sets"
+    lines = [f"{log.n_events} events ({log.n_events // log.n_cyl} cycles), {sets}, "
              f"firing order {'-'.join(map(str, log.firing_order))}",
              f"sensor A/F {s.min():.3f} .. {s.max():.3f} (mean {s.mean():.3f})"]
     if log.afr_cylinder is not None:
