@@ -37,8 +37,10 @@ SCRIPT = ROOT / "benchmarks" / "scipy_identify.py"
 AFRJAX = Path(sys.executable).with_name("afrjax")
 
 
-def _env(cache_dir=None) -> dict:
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}  # the CLI as a user runs it
+def _env(cache_dir=None, *, smoke: bool = False) -> dict:
+    """The CLI's environment as a user has it (no ``XLA_FLAGS``); ``smoke``: the caller's
+    flags kept (the harness check compiles at the test suite's quickest settings)."""
+    env = {k: v for k, v in os.environ.items() if smoke or k != "XLA_FLAGS"}
     env["JAX_PLATFORMS"] = "cpu"
     if cache_dir is not None:
         env["AFRJAX_CACHE_DIR"] = str(cache_dir)
@@ -61,12 +63,12 @@ def _times(cmd_of, repeats: int, env) -> list[float]:
     return out
 
 
-def make_logs(folder: Path, n: int, seed0: int = 101) -> list[Path]:
+def make_logs(folder: Path, n: int, seed0: int = 101, env: dict | None = None) -> list[Path]:
     """``n`` held-out identification logs (40 sets, default sensor noise), seeds ``seed0 ...``."""
     paths = []
     for i in range(n):
         path = folder / f"log{seed0 + i}.csv"
-        _wall([str(AFRJAX), "simulate", "--out", str(path), f"seed={seed0 + i}"], _env())
+        _wall([str(AFRJAX), "simulate", "--out", str(path), f"seed={seed0 + i}"], env or _env())
         paths.append(path)
     return paths
 
@@ -77,8 +79,8 @@ def run(quick: bool = False) -> list[dict]:
     records = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        logs = make_logs(tmp, n_logs)
-        env = _env()  # the user's cache (AFRJAX_CACHE_DIR or ~/.cache/afrjax/xla)
+        env = _env(smoke=quick == "smoke")  # the user's cache (AFRJAX_CACHE_DIR or ~/.cache/afrjax/xla)
+        logs = make_logs(tmp, n_logs, env=env)
         afr = lambda i, ls=logs[:1]: [str(AFRJAX), "identify", *map(str, ls), "--out",
                                       str(tmp / f"a{i}.json" if len(ls) == 1 else tmp / f"a{i}"),
                                       "--no-progress"]
