@@ -195,3 +195,49 @@ def test_simulate_summary_counts_steady_sets_and_sensor_steps_apart(grid_files):
     line = summary(read_event_log(grid_files[0])).splitlines()[0]
     # GRID: 2 speeds x 2 loads, 6 steady sets and one sensor step per point
     assert "4 grid points (2 speeds x 2 loads), 24 steady sets and 4 sensor steps" in line, line
+
+
+def test_a_point_whose_sensor_step_went_wrong_takes_its_neighbours_sensor(grid_files, tmp_path):
+    """One point's sensor step delayed by 3 events (as if its step came out 75 ms late):
+    its own sensor gives implausible taps; its neighbours' median sensor fits its steady
+    sets better, is used, and recovers the true taps; the other points are untouched."""
+    from dataclasses import replace
+
+    from afrjax.data.eventlog import write_event_log
+    from afrjax.identify.identifiability import implausible_taps
+    from afrjax.workflows.grid import map_warnings
+
+    log = read_event_log(grid_files[0])
+    p0 = split_grid_log(log).points[0]
+    rows = np.nonzero(np.asarray(log.grid_point) == p0.index)[0]
+    start = rows[0] if p0.step.event[0] == log.event[rows[0]] else rows[-1] - p0.step.n_events + 1
+    y = np.asarray(log.afr_sensor).copy()
+    seg = y[start:start + p0.step.n_events].copy()
+    y[start:start + p0.step.n_events] = np.concatenate([np.full(3, seg[0]), seg[:-3]])
+    bad = tmp_path / "bad.csv"
+    write_event_log(replace(log, afr_sensor=y), bad)
+    out = tmp_path / "map.json"
+    assert main(["identify", str(bad), "--out", str(out), "--no-progress"] + IDENT) == 0
+    m, clean = read_params_or_map(out), read_params_or_map(grid_files[1])
+    fixed = m.points[p0.i][p0.j]
+    own = fixed.extra["neighbour_sensor"]
+    assert implausible_taps(own["c_own_sensor"]) and own["delay_s_own"] > 0.0375 + 0.05
+    assert own["fitness_own_sensor"] > 2 * fixed.extra["fitness"]
+    np.testing.assert_allclose(fixed.c, C_TRUE, atol=0.03)
+    assert fixed.delay_s == pytest.approx(0.0375, abs=0.004)
+    assert any("neighbours' sensor" in w and "is used" in w for w in map_warnings(m))
+    for i, row in enumerate(m.points):
+        for j, q in enumerate(row):
+            if (i, j) != (p0.i, p0.j):
+                np.testing.assert_allclose(q.c, clean.points[i][j].c, rtol=0, atol=1e-9)
+                assert "neighbour_sensor" not in q.extra
+
+
+def test_implausible_taps():
+    from afrjax.identify.identifiability import implausible_taps
+
+    assert not implausible_taps([0.6, 0.3, 0.1, 0.0]) and not implausible_taps([0.3, 0.4, 0.2, 0.1])
+    assert implausible_taps([0.75, 0.0, 0.0, 0.25])      # a gap: the mixture vanishes and comes back
+    assert implausible_taps([0.38, 0.28, 0.0, 0.34])
+    assert implausible_taps([0.1, 0.2, 0.7])             # the peak third
+    assert not implausible_taps([0.59, 0.28, 0.115, 0.013])  # a small last tap is no gap

@@ -331,6 +331,22 @@ def bound_warnings(values: dict, bounds: dict) -> list[str]:
     return out
 
 
+#: a tap below this share of the total, with a later tap above TAP_GAP_AFTER, is a gap
+TAP_GAP_BELOW = 0.02
+TAP_GAP_AFTER = 0.05
+
+
+def implausible_taps(c) -> bool:
+    """Whether mixing taps ``c`` (shape (n_taps,)) are implausible for a junction: the
+    largest is third or later (see :func:`taps_warning`), or a tap is about zero
+    (< ``TAP_GAP_BELOW``) with a later one that is not (> ``TAP_GAP_AFTER``): a mixture
+    does not vanish for an event and come back."""
+    c = np.asarray(c, dtype=float)
+    if int(np.argmax(c)) >= 2:
+        return True
+    return any(c[j] < TAP_GAP_BELOW and c[j + 1:].max() > TAP_GAP_AFTER for j in range(len(c) - 1))
+
+
 def taps_warning(c, delay_s: float | None, n_cyl: int = 4) -> str | None:
     """A warning when the mixing taps are implausible for a junction: the largest tap is
     not among the first two, i.e. the mixture would peak two or more events after the

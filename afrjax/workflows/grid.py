@@ -15,13 +15,17 @@ within them (:func:`split_grid_log`). :func:`identify_grid` then identifies
    keeps the number with the lowest BIC over all points (:func:`choose_n_taps`);
 3. where a point's largest tap comes third or later (its sensor step's delay off by whole
    events, which steady sets cannot see), the taps rotated and the delay moved by those
-   events (:func:`rotate_taps`; the same fit; ``identify.grid_rotate_taps``);
+   events (:func:`rotate_taps`; the same fit; ``identify.grid_rotate_taps``); where a point's
+   taps are still implausible (a gap, or the peak late), the point identified again with
+   the median sensor of its plausible neighbours, kept where it fits the point's steady sets
+   better (:func:`check_point_sensors`; ``identify.grid_neighbour_sensors``);
 4. with ``identify.grid_smoothing=neighbours``, each parameter averaged with its grid
    neighbours' by inverse variance (:func:`smooth_map`).
 
 Each point of the map is a complete single-point parameter set (its own standard errors,
 fitness, sampling phase, operating point), so a point equals what ``afrjax identify`` gives
-on that point's data alone (but for step 3, which the point's ``taps_rotated`` records).
+on that point's data alone (but for step 3, which the point's ``taps_rotated`` and
+``neighbour_sensor`` record).
 """
 from __future__ import annotations
 
@@ -341,6 +345,87 @@ def grid_n_taps_from_config(cfg) -> list[int]:
     return [int(v) for v in n] if n is not None else list(range(2, int(cfg.engine.n_cyl) + 1))
 
 
+def _identify_points(pts: list[GridPoint], sensors: list, cfg, n_taps: int, key, progress, extra: dict,
+                     sensor_source: str) -> list[IdentifiedParams]:
+    """The steady sets of every point in ``pts`` with its sensor (``sensors``), ``n_taps``
+    taps, in one compiled call: one params entry per point (its sensor's standard errors,
+    where it sits in the grid, its taps rotated where asked for)."""
+    logs = [p.steady for p in pts]
+    settings = settings_from_config(cfg, logs[0], n_taps=n_taps)
+    spaces = [space_from_config(cfg, settings.layout, lg, sensor=s) for lg, s in zip(logs, sensors)]
+    results = identify_many(logs, settings, spaces, _key(cfg, key), speed_rpm=[p.speed_rpm for p in pts],
+                            progress=_progress(cfg, progress))
+    params = []
+    for p, res, s in zip(pts, results, sensors):
+        out = _model_params(res, p.steady, cfg, p.steady.source, dict(extra))
+        se = out.extra["std_errors"]
+        if s is not None:  # the sensor's standard errors and fit from its step
+            sse = s.extra.get("std_errors", {})
+            se.update({k: sse.get(k) for k in ("time_constant_s", "delay_events", "delay_s")})
+            out.extra["sensor"] = {"source": sensor_source, "fitness": s.extra.get("fitness"),
+                                   "time_constant_s": float(s.time_constant_s), "delay_s": s.delay_s}
+        out.extra.update({"grid_point": p.index, "speed_rpm": p.speed_rpm, "ivo_base_deg": p.load,
+                          "sample_phase_deg": float(np.mean(p.steady.phase_deg()))})
+        out.extra.pop("timings", None)
+        if cfg.identify.grid_rotate_taps:
+            out = _rotated(out, event_period_s(p.speed_rpm, p.steady.n_cyl))
+        params.append(out)
+    return params
+
+
+def check_point_sensors(params: list[IdentifiedParams], pts: list[GridPoint], sensors: list, cfg, n_taps: int,
+                        key, progress, extra: dict) -> list[IdentifiedParams]:
+    """Points whose taps are implausible (:func:`~afrjax.identify.identifiability.implausible_taps`)
+    identified again with the median sensor (time constant, delay in seconds) of their
+    plausible grid neighbours (up to four: one speed or one load away), all in one call; a
+    refit replaces the point where it fits the point's steady sets better (lower fitness),
+    with a warning naming both fits. A sensor step can go wrong at one point (here: a delay
+    or lag far from its neighbours'), and the steady sets then take the error into taps
+    with a gap; the steady sets themselves decide which sensor they follow."""
+    from ..identify.identifiability import implausible_taps
+
+    at = {(p.i, p.j): k for k, p in enumerate(pts)}
+    bad = {k for k, q in enumerate(params) if implausible_taps(q.c)}
+    todo, new_sensors = [], []
+    for k in sorted(bad):
+        p = pts[k]
+        nb = [params[at[q]] for q in ((p.i - 1, p.j), (p.i + 1, p.j), (p.i, p.j - 1), (p.i, p.j + 1))
+              if q in at and at[q] not in bad]
+        if not nb:
+            continue
+        tau = float(np.median([q.time_constant_s for q in nb]))
+        delay_s = float(np.median([q.delay_s for q in nb]))
+        s = sensors[k]
+        se = {name: float(np.median([q.extra["std_errors"].get(name) or math.nan for q in nb]))
+              for name in ("time_constant_s", "delay_s")}
+        new_sensors.append(replace(s, time_constant_s=tau, delay_s=delay_s,
+                                   delay_events=delay_s / float(event_period_s(p.speed_rpm, p.steady.n_cyl)),
+                                   extra={**s.extra, "std_errors": {**s.extra.get("std_errors", {}), **se}}))
+        todo.append(k)
+    if not todo:
+        return params
+    refits = _identify_points([pts[k] for k in todo], new_sensors, cfg, n_taps, key, progress, extra,
+                              "the median of the grid neighbours' sensors (the point's step gave implausible taps)")
+    out = list(params)
+    for k, refit in zip(todo, refits):
+        old, p = params[k], pts[k]
+        f_old, f_new = float(old.extra["fitness"]), float(refit.extra["fitness"])
+        where = f"taps [{', '.join(f'{x:.3f}' for x in old.c)}] with the point's own sensor step"
+        if f_new < f_old and not implausible_taps(refit.c):
+            refit.extra["neighbour_sensor"] = {"fitness_own_sensor": f_old, "c_own_sensor": [float(x) for x in old.c],
+                                               "time_constant_s_own": float(old.time_constant_s),
+                                               "delay_s_own": float(old.delay_s)}
+            refit.extra.setdefault("warnings", []).append(
+                f"{where} (fitness {f_old:.4g}); the neighbours' sensor (time constant {refit.time_constant_s:.4g} s, "
+                f"delay {refit.delay_s:.4g} s) fits its steady sets better (fitness {f_new:.4g}) and is used")
+            out[k] = refit
+        else:
+            old.extra.setdefault("warnings", []).append(
+                f"{where}; the neighbours' sensor does not fit its steady sets better "
+                f"(fitness {f_new:.4g} against {f_old:.4g}): check this point's sensor step")
+    return out
+
+
 def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, source: str = "",
                   extra: dict | None = None) -> GridResult:
     """A grid log (:func:`split_grid_log`) -> a :class:`~afrjax.paramsmap.ParamsMap` (see
@@ -364,29 +449,12 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
     sensors = identify_grid_sensors(grid, cfg, key=key, progress=progress) if all(has_step) else [sensor] * len(pts)
     extra = _with_config(cfg, extra)
     candidates = grid_n_taps_from_config(cfg)
-    logs = [p.steady for p in pts]
     by_n, fits = {}, {}
+    source = "the point's sensor step" if all(has_step) else "given"
     for n_taps in candidates:
-        settings = settings_from_config(cfg, logs[0], n_taps=n_taps)
-        spaces = [space_from_config(cfg, settings.layout, lg, sensor=s) for lg, s in zip(logs, sensors)]
-        results = identify_many(logs, settings, spaces, _key(cfg, key), speed_rpm=[p.speed_rpm for p in pts],
-                                progress=_progress(cfg, progress))
-        params = []
-        for p, res, s in zip(pts, results, sensors):
-            out = _model_params(res, p.steady, cfg, p.steady.source, dict(extra))
-            se = out.extra["std_errors"]
-            if s is not None:  # the sensor's standard errors and fit from its step
-                sse = s.extra.get("std_errors", {})
-                se.update({k: sse.get(k) for k in ("time_constant_s", "delay_events", "delay_s")})
-                out.extra["sensor"] = {"source": "the point's sensor step" if all(has_step) else "given",
-                                       "fitness": s.extra.get("fitness"),
-                                       "time_constant_s": float(s.time_constant_s), "delay_s": s.delay_s}
-            out.extra.update({"grid_point": p.index, "speed_rpm": p.speed_rpm, "ivo_base_deg": p.load,
-                              "sample_phase_deg": float(np.mean(p.steady.phase_deg()))})
-            out.extra.pop("timings", None)
-            if cfg.identify.grid_rotate_taps:
-                out = _rotated(out, event_period_s(p.speed_rpm, log.n_cyl))
-            params.append(out)
+        params = _identify_points(pts, sensors, cfg, n_taps, key, progress, extra, source)
+        if all(has_step) and cfg.identify.grid_neighbour_sensors:
+            params = check_point_sensors(params, pts, sensors, cfg, n_taps, key, progress, extra)
         by_n[n_taps] = params
         fits[n_taps] = (np.array([q.extra["fitness"] for q in params]),
                         np.array([q.extra["n_samples"] for q in params]))
