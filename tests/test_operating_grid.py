@@ -89,6 +89,7 @@ def test_map_file_is_plain_json_and_malformed_maps_are_refused(grid_files, tmp_p
     obj = json.loads(grid_files[1].read_text())
     assert obj["format_version"] == 3 and len(obj["map"]["points"]) == 2
     assert obj["map"]["axes"]["speed_rpm"] == [1200.0, 2800.0]
+    assert obj["map"]["source"] == str(grid_files[0])  # the log the map comes from
     assert all("sample_phase_deg" in p for row in obj["map"]["points"] for p in row)
     bad = json.loads(grid_files[1].read_text())
     bad["map"]["points"][1] = bad["map"]["points"][1][:1]
@@ -226,6 +227,8 @@ def test_a_point_whose_sensor_step_went_wrong_takes_its_neighbours_sensor(grid_f
     np.testing.assert_allclose(fixed.c, C_TRUE, atol=0.03)
     assert fixed.delay_s == pytest.approx(0.0375, abs=0.004)
     assert any("neighbours' sensor" in w and "is used" in w for w in map_warnings(m))
+    assert fixed.extra["sensor"]["source"].startswith("the median of the grid neighbours'")
+    assert fixed.extra["sensor"]["fitness"] is None and m.extra["source"] == str(bad)
     for i, row in enumerate(m.points):
         for j, q in enumerate(row):
             if (i, j) != (p0.i, p0.j):

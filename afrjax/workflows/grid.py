@@ -400,7 +400,8 @@ def check_point_sensors(params: list[IdentifiedParams], pts: list[GridPoint], se
               for name in ("time_constant_s", "delay_s")}
         new_sensors.append(replace(s, time_constant_s=tau, delay_s=delay_s,
                                    delay_events=delay_s / float(event_period_s(p.speed_rpm, p.steady.n_cyl)),
-                                   extra={**s.extra, "std_errors": {**s.extra.get("std_errors", {}), **se}}))
+                                   extra={**s.extra, "fitness": None,  # no step fit of its own
+                                          "std_errors": {**s.extra.get("std_errors", {}), **se}}))
         todo.append(k)
     if not todo:
         return params
@@ -450,9 +451,9 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
     extra = _with_config(cfg, extra)
     candidates = grid_n_taps_from_config(cfg)
     by_n, fits = {}, {}
-    source = "the point's sensor step" if all(has_step) else "given"
+    sensor_source = "the point's sensor step" if all(has_step) else "given"
     for n_taps in candidates:
-        params = _identify_points(pts, sensors, cfg, n_taps, key, progress, extra, source)
+        params = _identify_points(pts, sensors, cfg, n_taps, key, progress, extra, sensor_source)
         if all(has_step) and cfg.identify.grid_neighbour_sensors:
             params = check_point_sensors(params, pts, sensors, cfg, n_taps, key, progress, extra)
         by_n[n_taps] = params
