@@ -20,6 +20,13 @@ from .errors import AfrjaxError
 
 _PARTIAL: dict[Path, bool] = {}  # path -> remove the folder itself (else only its contents)
 _LOCK = threading.Lock()
+_COMMAND = threading.Event()  # a command is running: its new files stay partial until it ends
+
+
+def begin_command() -> None:
+    """A command starts: the new files it writes count as partial until :func:`commit_partial`
+    (an interrupt after a file is in place but before the command ends removes it too)."""
+    _COMMAND.set()
 
 
 def register_partial(path: str | os.PathLike, *, keep_folder: bool = False) -> None:
@@ -37,6 +44,7 @@ def commit_partial() -> None:
     """The command finished: what it wrote stays."""
     with _LOCK:
         _PARTIAL.clear()
+        _COMMAND.clear()
 
 
 def remove_partial() -> None:
@@ -44,6 +52,7 @@ def remove_partial() -> None:
     with _LOCK:
         items = list(_PARTIAL.items())
         _PARTIAL.clear()
+        _COMMAND.clear()
     for p, remove_self in items:
         try:
             if p.is_dir() and not p.is_symlink():
@@ -115,9 +124,12 @@ def atomic_write_text(path: str | os.PathLike, text: str, force: bool = False) -
         os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "w", newline="") as fh:
             fh.write(text)
-        if not force and p.exists():  # appeared meanwhile
+        existed = p.exists()
+        if not force and existed:  # appeared meanwhile
             raise AfrjaxError(f"{p}: exists; pass --force to overwrite it")
         os.replace(tmp, p)
+        if _COMMAND.is_set() and not existed:  # a new file of a command: partial until it ends
+            register_partial(p)
     except OSError as exc:
         raise AfrjaxError(f"{p}: cannot write ({exc.strerror})") from None
     finally:

@@ -217,6 +217,35 @@ def test_an_interrupted_command_in_process_leaves_no_partial_output(tmp_path, mo
     assert not (tmp_path / "demo").exists()
 
 
+def test_an_interrupt_after_the_file_is_in_place_but_before_the_command_ends_removes_it(
+        tmp_path, monkeypatch, capsys):
+    """The window the subprocess test hit in CI (``import`` at 1 s, exit 130 with its CSV in
+    place): the command wrote its file and was still printing its summary. A new file stays
+    partial until the command ends; a file replaced with --force and a file written outside
+    a command (the Python API) are left alone."""
+    from afrjax import io
+    from afrjax.cli import simulate
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(simulate, "summary", boom)  # after write_event_log, before the end
+    out = tmp_path / "x.csv"
+    over = ["plant=event", "scenarios.identification.n_sets=2"]
+    assert main(["simulate", "--out", str(out), *over]) == 130
+    assert not out.exists()
+    monkeypatch.undo()
+    assert main(["simulate", "--out", str(out), *over]) == 0 and out.exists()  # complete, kept
+    before = out.read_bytes()
+    monkeypatch.setattr(simulate, "summary", boom)
+    assert main(["simulate", "--out", str(out), "--force", *over, "seed=3"]) == 130
+    assert out.exists() and out.read_bytes() != before  # replaced on request: not removed
+    api = tmp_path / "api.txt"
+    io.atomic_write_text(api, "x")  # outside a command
+    io.remove_partial()
+    assert api.exists()
+
+
 # --- 5-8: overrides and numbers ---------------------------------------------------------
 
 @pytest.mark.parametrize("args, pattern", [

@@ -78,9 +78,10 @@ def _main(argv: list[str] | None) -> int:
     args.overrides = overrides
     warnings.showwarning = _showwarning
     warnings.simplefilter("always", AfrjaxWarning)
-    from ..io import commit_partial, remove_partial
+    from ..io import begin_command, commit_partial, remove_partial
     from .signals import yield_to_interrupt
 
+    begin_command()
     try:
         rc = int(args.run(args) or 0)
     except BaseException as exc:
