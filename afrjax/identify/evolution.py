@@ -17,8 +17,9 @@ and the best fitness.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
-from functools import lru_cache, partial
+from functools import partial
 from typing import Callable, NamedTuple
 
 import jax
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import config as _config
+from .._export import exported_jit
 from ..errors import AfrjaxError
 from .sampler import SAMPLERS, de_algorithm, words_per_member
 from .sharding import batch_mesh, pad_batch, per_device, shard_batch
@@ -141,32 +143,22 @@ def _initial_state(algo, words, params, dtype):
     return algo.init(jax.random.PRNGKey(0), pop, jnp.full(P, jnp.inf, dtype), params)
 
 
-@lru_cache(maxsize=None)
-def _state_shapes(batch: int, *, dim, population_size, sampler, dtype):
-    """Shapes of the batched DE state (traced once per batch size; nothing is compiled)."""
-    algo = de_algorithm(dim, population_size, sampler, dtype)
-    words = jax.ShapeDtypeStruct((batch, population_size, words_per_member(algo)), jnp.uint32)
-    hyper = jax.tree.map(lambda x: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype),
-                         DEHyper.of(DESettings(), dtype))
-    return jax.eval_shape(jax.vmap(lambda w, h: _initial_state(
-        algo, w, _algo_params(algo, h), dtype), (0, None)), words, hyper)
+def _state_fields(state) -> dict:
+    """evosax's DE state as a plain dict of its arrays: what a chunk takes and returns, so
+    that a program read back from the export cache needs no evosax to be called."""
+    return {f.name: getattr(state, f.name) for f in dataclasses.fields(state)}
 
 
-@lru_cache(maxsize=8)
-def _zero_states(batch: int, mesh, **static):
-    """A placeholder batched state on ``mesh`` (the first chunk replaces it by the initial
-    population); cached, since no call donates or changes it."""
-    shapes = _state_shapes(batch, **static)
-    return shard_batch(jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes), mesh)
-
-
-@partial(jax.jit, static_argnames=("fitness_fn", "prepare", "dim", "population_size", "sampler", "chunk",
+@exported_jit(static_argnames=("fitness_fn", "prepare", "dim", "population_size", "sampler", "chunk",
                                    "dtype", "mesh"))
 def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, prepare, dim, population_size,
               sampler, chunk, dtype, mesh=None):
-    """``chunk`` generations from ``start``. At ``start == 0`` the state is the random initial
-    population, and generation 0 evaluates it (``tell`` of the population itself replaces
-    every +inf member): the initialisation and the fitness appear once in one program."""
+    """``chunk`` generations from ``start``: ``(states, best fitness per generation)``.
+
+    ``states``: None for the first chunk (``start == 0``): the state is then the random
+    initial population, and generation 0 evaluates it (``tell`` of the population itself
+    replaces every +inf member). Later chunks take the states the previous one returned, a
+    dict of arrays with leading axis B (:func:`_state_fields`)."""
     algo = de_algorithm(dim, population_size, sampler, dtype)
     params = _algo_params(algo, hyper)
     gens = start + jnp.arange(chunk)
@@ -184,7 +176,7 @@ def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, prepare,
             jnp.concatenate([gens, jnp.full((1,), _INIT_TAG, gens.dtype)]))
         words = jax.vmap(lambda k: jax.random.bits(k, (population_size, W), jnp.uint32))(keys)
         init = _initial_state(algo, words[-1], params, dtype)
-        state = jax.tree.map(lambda a, b: jnp.where(start == 0, a, b), init, state)
+        state = init if state is None else type(init)(**state)
         gen_keys = keys[:-1]
         draws = words[:-1, :, :algo.ask_words] if fast else gen_keys
 
@@ -206,10 +198,13 @@ def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, prepare,
             state = jax.tree.map(lambda a, b: jnp.where(active, a, b), new, state)
             return state, state.best_fitness
 
-        return jax.lax.scan(generation, state, (gens, gen_keys, draws))
+        state, best = jax.lax.scan(generation, state, (gens, gen_keys, draws))
+        return _state_fields(state), best
 
     # each device runs its own shard of the independent runs (left to the partitioner,
     # two CPU devices were slower than one)
+    if states is None:
+        return per_device(jax.vmap(lambda key, d: one(None, key, d)), mesh)(keys, data)
     return per_device(jax.vmap(one), mesh)(states, keys, data)
 
 
@@ -257,7 +252,7 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     hyper = DEHyper.of(settings, dtype)
     static = dict(dim=dim, population_size=settings.population_size, sampler=settings.sampler,
                   dtype=dtype)
-    states = _zero_states(int(np.shape(keys_p)[0]), mesh, **static)
+    states = None  # the first chunk starts from the random initial population
     keys_p, data_p = shard_batch((keys_p, data_p), mesh)
     static.update(fitness_fn=fitness_fn, prepare=prepare, chunk=chunk)
     n_chunks = -(-settings.generations // chunk)
@@ -270,11 +265,11 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
             history.append(hist)
             if bar is not None:
                 bar.update(min(chunk, settings.generations - i * chunk))
-                bar.set_postfix(best=f"{np.min(np.asarray(states.best_fitness)[:n]):.4g}")
+                bar.set_postfix(best=f"{np.min(np.asarray(states['best_fitness'])[:n]):.4g}")
     finally:
         if bar is not None:
             bar.close()
-    out = (states.best_solution, states.best_fitness, states.population, states.fitness)
+    out = tuple(states[k] for k in ("best_solution", "best_fitness", "population", "fitness"))
     if not to_host:
         hist = history[0] if len(history) == 1 else jnp.concatenate(history, axis=1)
         cut = (lambda x: x) if n == np.shape(keys_p)[0] else (lambda x: x[:n])

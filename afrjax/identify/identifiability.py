@@ -25,12 +25,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._export import exported_jit
 from ..plant.event_model import EventModelParams
 from .objective import ObjectiveSpec, get_objective, residuals
 from .space import SpaceLayout
@@ -87,7 +87,7 @@ def _reduced_to_params(theta, base: EventModelParams, B, layout: SpaceLayout) ->
     return base._replace(K=K, c=c, time_constant_s=T, delay_events=d)
 
 
-@partial(jax.jit, static_argnames=("layout", "spec"))
+@exported_jit(static_argnames=("layout", "spec"))
 def jacobian_batch(base: EventModelParams, data, *, layout: SpaceLayout, spec: ObjectiveSpec):
     """Residuals and their Jacobian in the reduced natural parameters, vmapped over a batch.
 

@@ -1,0 +1,247 @@
+"""Programs that survive the process untraced: ``jax.export`` beside the compilation cache.
+
+JAX's persistent compilation cache keeps the *compiled* programs, but a new process still
+traces and lowers every function to find their keys: seconds per ``afrjax identify`` for
+the DE chunk and the polish. :func:`exported_jit` is ``jax.jit`` plus a second cache: the
+first call with a new key exports the function (:func:`jax.export.export`) and writes the
+serialised program; a later process with the same key reads it and calls it, and its
+compilation then comes from the persistent cache. Nothing is traced again.
+
+**The key** (a SHA-256) is everything the traced program can depend on: the function's
+name, the static arguments (described by :func:`static_key`: numbers, strings, tuples,
+named tuples, dataclasses, dtypes, meshes, and functions by module, name, line and closure
+contents; anything else -- an object with an address for a name -- makes the call an
+ordinary ``jax.jit`` call), the shape, dtype, weak type and sharding of every array
+argument, the tree of the arguments, ``jax_enable_x64``, the backend and its devices, the
+versions of jax, jaxlib and evosax, and a hash of afrjax's own source files (so an edit of
+any module makes new keys).
+
+**Where:** ``<the compilation cache folder>/afrjax-export/`` (JAX's cache reads only its own
+``*-cache`` files there). With the compilation cache off (``AFRJAX_CACHE=0``, or no folder
+set) or ``AFRJAX_EXPORT=0``, :func:`exported_jit` is ``jax.jit``. An unreadable or
+mismatching file is a miss: the function is exported again and the file replaced
+(written to a temporary name and renamed, so a reader never sees half a file). The folder
+is trusted as JAX's own cache is (both hold programs that run; the file's header is a
+pickle).
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import functools
+import hashlib
+import inspect
+import os
+import pickle
+import types
+from pathlib import Path
+
+import jax
+import numpy as np
+
+#: values of ``AFRJAX_EXPORT`` that turn the exported-program cache off
+EXPORT_OFF = ("0", "false", "no", "off")
+SUFFIX = ".afrexp"
+_PACKAGE = Path(__file__).resolve().parent
+
+#: calls answered from memory / from a file / by exporting, and calls left to ``jax.jit``
+STATS = {"memory": 0, "file": 0, "exported": 0, "plain": 0}
+
+
+class Unkeyable(TypeError):
+    """A static argument has no stable description across processes."""
+
+
+def export_dir() -> Path | None:
+    """The folder of exported programs, or None (compilation cache off, ``AFRJAX_EXPORT=0``)."""
+    if os.environ.get("AFRJAX_EXPORT", "1").strip().lower() in EXPORT_OFF or not _can_serialise():
+        return None
+    folder = _compilation_cache_dir()
+    return Path(folder) / "afrjax-export" if folder else None
+
+
+def _compilation_cache_dir():
+    return jax.config.jax_compilation_cache_dir
+
+
+@functools.lru_cache(maxsize=1)
+def _can_serialise() -> bool:
+    """JAX serialises exported programs with ``flatbuffers`` (a dependency of afrjax; without
+    it every call is a plain ``jax.jit`` call)."""
+    from importlib.util import find_spec
+
+    return find_spec("flatbuffers") is not None
+
+
+@functools.lru_cache(maxsize=1)
+def source_hash() -> str:
+    """SHA-256 of afrjax's own ``.py`` files (paths and contents)."""
+    h = hashlib.sha256()
+    for path in sorted(_PACKAGE.rglob("*.py")):
+        h.update(str(path.relative_to(_PACKAGE)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def _versions() -> tuple:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = []
+    for name in ("jax", "jaxlib", "evosax", "optax"):
+        try:
+            out.append((name, version(name)))
+        except PackageNotFoundError:
+            out.append((name, None))
+    return tuple(out)
+
+
+def static_key(x):
+    """A description of a static argument that is the same in every process for equal
+    values (nested tuples of strings); raises :class:`Unkeyable` where there is none."""
+    if x is None or isinstance(x, (bool, int, float, complex, str, bytes)):
+        return (type(x).__name__, repr(x))
+    if isinstance(x, enum.Enum):
+        return ("enum", type(x).__module__, type(x).__qualname__, x.name)
+    if isinstance(x, np.dtype):
+        return ("dtype", str(x))
+    if isinstance(x, type):
+        if issubclass(x, np.generic):
+            return ("dtype", str(np.dtype(x)))
+        return ("type", x.__module__, x.__qualname__)
+    if isinstance(x, tuple) and hasattr(x, "_fields"):  # a named tuple
+        return ("namedtuple", type(x).__module__, type(x).__qualname__,
+                tuple(static_key(v) for v in x))
+    if isinstance(x, (tuple, list)):
+        return (type(x).__name__, tuple(static_key(v) for v in x))
+    if isinstance(x, (dict, types.MappingProxyType)):
+        return ("dict", tuple(sorted((repr(k), static_key(v)) for k, v in x.items())))
+    if isinstance(x, frozenset):
+        return ("frozenset", tuple(sorted(repr(static_key(v)) for v in x)))
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return ("dataclass", type(x).__module__, type(x).__qualname__,
+                tuple((f.name, static_key(getattr(x, f.name))) for f in dataclasses.fields(x)))
+    if isinstance(x, functools.partial):
+        return ("partial", static_key(x.func), static_key(x.args), static_key(x.keywords or {}))
+    if isinstance(x, types.FunctionType):
+        cells = tuple(static_key(c.cell_contents) for c in (x.__closure__ or ()))
+        return ("function", x.__module__, x.__qualname__, x.__code__.co_firstlineno,
+                static_key(x.__defaults__), static_key(x.__kwdefaults__), cells)
+    if isinstance(x, jax.sharding.Mesh):
+        return ("mesh", tuple(x.axis_names), tuple(x.devices.shape),
+                tuple((d.platform, d.id) for d in x.devices.flat))
+    raise Unkeyable(f"no stable key for a static argument of type {type(x).__qualname__}")
+
+
+def _aval_key(x):
+    """Shape, dtype, weak type and sharding of one array argument."""
+    if isinstance(x, jax.Array):
+        aval = x.aval
+        shape, dtype, weak = aval.shape, aval.dtype, bool(getattr(aval, "weak_type", False))
+    else:  # numpy arrays and scalars; a Python scalar is weakly typed
+        shape, dtype = np.shape(x), np.asarray(x).dtype
+        weak = isinstance(x, (bool, int, float, complex))
+    sharding = getattr(x, "sharding", None)
+    if sharding is not None and len(sharding.device_set) == 1:
+        sharding = None  # on one device every sharding is the same placement
+    spec = (type(sharding).__name__, str(getattr(sharding, "spec", None)),
+            static_key(sharding.mesh) if isinstance(getattr(sharding, "mesh", None), jax.sharding.Mesh)
+            else None) if sharding is not None else None
+    return (tuple(shape), str(dtype), weak, spec)
+
+
+def _read(path: Path):
+    """``(exported, out_tree)`` from ``path``, or None where it is missing or unreadable."""
+    try:
+        blob = path.read_bytes()
+        head, body = pickle.loads(blob)
+        exp = jax.export.deserialize(bytearray(body))
+        return exp, head["out_tree"]
+    except Exception:  # any damage: a miss, the program is exported again
+        return None
+
+
+def _write(path: Path, exp, out_tree):
+    """Write ``exp`` to ``path``; returns the program as a later process reads it back
+    (deserialised: its output types are then those of every later process)."""
+    body = bytes(exp.serialize())
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(pickle.dumps(({"out_tree": out_tree}, body)))
+        os.replace(tmp, path)
+    except OSError:  # a read-only cache: the call still works, only the next process traces
+        pass
+    return jax.export.deserialize(bytearray(body))
+
+
+def exported_jit(fun=None, *, static_argnames=()):
+    """``jax.jit(fun, static_argnames=...)`` whose traced program is kept across processes
+    (see the module's docstring); the same results, the same call signature.
+
+    Use it as a decorator (``@exported_jit(static_argnames=(...))``). ``fun.lower`` and the
+    plain jitted function are at ``.jitted``.
+    """
+    if fun is None:
+        return functools.partial(exported_jit, static_argnames=static_argnames)
+    static_argnames = tuple(static_argnames)
+    jitted = jax.jit(fun, static_argnames=static_argnames)
+    signature = inspect.signature(fun)
+    if any(p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) for p in signature.parameters.values()):
+        raise TypeError(f"exported_jit needs named parameters only: {fun.__qualname__}")
+    name = f"{fun.__module__}.{fun.__qualname__}"
+    memo: dict[str, tuple] = {}
+
+    @functools.wraps(fun)
+    def wrapper(*args, **kwargs):
+        folder = export_dir()
+        if folder is None:
+            STATS["plain"] += 1
+            return jitted(*args, **kwargs)
+        bound = signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        static = {k: v for k, v in bound.arguments.items() if k in static_argnames}
+        dynamic = {k: v for k, v in bound.arguments.items() if k not in static_argnames}
+        leaves, in_tree = jax.tree.flatten(dynamic)
+        if any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside another trace
+            return jitted(*args, **kwargs)
+        try:
+            devices = jax.devices()
+            key_parts = (name, source_hash(), _versions(), bool(jax.config.jax_enable_x64),
+                         devices[0].platform, len(devices), static_key(static), str(in_tree),
+                         tuple(_aval_key(x) for x in leaves))
+        except Unkeyable:
+            STATS["plain"] += 1
+            return jitted(*args, **kwargs)
+        key = hashlib.sha256(repr(key_parts).encode()).hexdigest()
+        entry = memo.get(key)
+        if entry is not None:
+            STATS["memory"] += 1
+        else:
+            path = folder / f"{fun.__name__}-{key[:32]}{SUFFIX}"
+            entry = _read(path)
+            if entry is not None:
+                STATS["file"] += 1
+            else:
+                traced = {}
+
+                def flat(*xs):
+                    out, traced["out_tree"] = jax.tree.flatten(
+                        jitted(**jax.tree.unflatten(in_tree, xs), **static))
+                    return out
+
+                flat.__name__ = flat.__qualname__ = fun.__name__  # its name in JAX's logs
+                exp = jax.export.export(jax.jit(flat))(*leaves)
+                out_tree = traced["out_tree"]
+                entry = (_write(path, exp, out_tree), out_tree)
+                STATS["exported"] += 1
+            exp, out_tree = entry
+            entry = (jax.jit(exp.call), out_tree)
+            memo[key] = entry
+        call, out_tree = entry
+        return jax.tree.unflatten(out_tree, call(*leaves))
+
+    wrapper.jitted = jitted
+    wrapper.lower = jitted.lower
+    wrapper.cache_clear = memo.clear  # forget this process's programs (the files stay)
+    return wrapper

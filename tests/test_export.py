@@ -1,0 +1,219 @@
+"""The exported-program cache (:mod:`afrjax._export`): the same results as ``jax.jit``, no
+tracing once a program is on disk, keys that tell different programs apart and stay the
+same across processes, and damage or an unkeyable argument handled by tracing again."""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from afrjax import _export
+from afrjax._export import Unkeyable, exported_jit, static_key
+from afrjax.identify.objective import ObjectiveSpec
+from afrjax.identify.pipeline import problem
+from afrjax.identify.space import SpaceLayout
+
+TRACES = {"n": 0}
+
+
+def _scaled_cumsum(x, scale, *, n_repeat: int, fn):
+    TRACES["n"] += 1  # runs only while JAX traces the function
+
+    def body(c, xi):
+        c = c + fn(xi) * scale
+        return c, c
+    out = x
+    for _ in range(n_repeat):
+        out = jax.lax.scan(body, jnp.zeros((), x.dtype), out)[1]
+    return {"out": out, "last": out[-1]}
+
+
+def _square(x):
+    return x * x
+
+
+def _cube(x):
+    return x * x * x
+
+
+cached = exported_jit(_scaled_cumsum, static_argnames=("n_repeat", "fn"))
+plain = jax.jit(_scaled_cumsum, static_argnames=("n_repeat", "fn"))
+
+
+@pytest.fixture
+def folder(tmp_path, monkeypatch):
+    monkeypatch.setattr(_export, "export_dir", lambda: tmp_path)
+    cached.cache_clear()
+    yield tmp_path
+    cached.cache_clear()
+
+
+def _stats():
+    return dict(_export.STATS)
+
+
+def test_a_program_read_back_equals_jit_and_is_not_traced_again(folder):
+    x = jnp.linspace(-1.0, 2.0, 37)
+    want = plain(x, 0.5, n_repeat=2, fn=_square)
+    before = _stats()
+    got = cached(x, 0.5, n_repeat=2, fn=_square)
+    assert _stats()["exported"] == before["exported"] + 1
+    files = list(folder.glob(f"*{_export.SUFFIX}"))
+    assert len(files) == 1
+    np.testing.assert_array_equal(got["out"], want["out"])
+    np.testing.assert_array_equal(got["last"], want["last"])
+
+    cached.cache_clear()  # as a new process: only the file is left
+    traces = TRACES["n"]
+    again = cached(x, 0.5, n_repeat=2, fn=_square)
+    assert TRACES["n"] == traces  # nothing traced: the program came from the file
+    assert _stats()["file"] == before["file"] + 1
+    np.testing.assert_array_equal(again["out"], want["out"])
+    # other values of the same shapes: the same program, the right answer
+    y = jnp.cos(jnp.arange(37.0))
+    np.testing.assert_allclose(cached(y, -2.0, n_repeat=2, fn=_square)["out"],
+                               plain(y, -2.0, n_repeat=2, fn=_square)["out"], rtol=0, atol=0)
+    assert TRACES["n"] == traces
+
+
+def test_keys_tell_programs_apart(folder):
+    x = jnp.arange(5.0)
+    cached(x, 1.0, n_repeat=1, fn=_square)
+    cached(x, 1.0, n_repeat=2, fn=_square)  # another static value
+    cached(x, 1.0, n_repeat=1, fn=_cube)  # another function
+    cached(jnp.arange(6.0), 1.0, n_repeat=1, fn=_square)  # another shape
+    cached(x.astype(jnp.float32), 1.0, n_repeat=1, fn=_square)  # another dtype
+    assert len(list(folder.glob(f"*{_export.SUFFIX}"))) == 5
+    np.testing.assert_array_equal(cached(x, 1.0, n_repeat=1, fn=_cube)["out"],
+                                  plain(x, 1.0, n_repeat=1, fn=_cube)["out"])
+
+
+def test_a_damaged_file_is_exported_again(folder):
+    x = jnp.arange(7.0)
+    cached(x, 2.0, n_repeat=1, fn=_square)
+    (path,) = folder.glob(f"*{_export.SUFFIX}")
+    path.write_bytes(b"not a program")
+    cached.cache_clear()
+    before = _stats()
+    got = cached(x, 2.0, n_repeat=1, fn=_square)
+    assert _stats()["exported"] == before["exported"] + 1
+    np.testing.assert_array_equal(got["out"], plain(x, 2.0, n_repeat=1, fn=_square)["out"])
+    assert _export._read(path) is not None  # replaced by a good one
+
+
+def test_an_unkeyable_static_argument_is_a_plain_jit_call(folder):
+    class Opaque:  # hashable by identity only: no description that survives the process
+        def __call__(self, x):
+            return x + 1.0
+
+    op = Opaque()
+    before = _stats()
+    got = cached(jnp.arange(3.0), 1.0, n_repeat=1, fn=op)
+    assert _stats()["plain"] == before["plain"] + 1
+    assert not list(folder.glob(f"*{_export.SUFFIX}"))
+    np.testing.assert_array_equal(got["out"], plain(jnp.arange(3.0), 1.0, n_repeat=1, fn=op)["out"])
+
+
+def test_the_cache_is_off_without_a_compilation_cache_or_with_AFRJAX_EXPORT_0(monkeypatch):
+    assert jax.config.jax_compilation_cache_dir  # the suite's cache (conftest)
+    assert _export.export_dir() == Path(jax.config.jax_compilation_cache_dir) / "afrjax-export"
+    monkeypatch.setenv("AFRJAX_EXPORT", "0")
+    assert _export.export_dir() is None
+    monkeypatch.delenv("AFRJAX_EXPORT")
+    monkeypatch.setattr(_export, "_compilation_cache_dir", lambda: None)
+    assert _export.export_dir() is None
+
+
+class _Point(NamedTuple):
+    a: float
+    b: tuple
+
+
+@dataclasses.dataclass(frozen=True)
+class _Settings:
+    n: int
+    name: str
+
+
+def _closure(scale):
+    def f(x):
+        return x * scale
+    return f
+
+
+def test_static_keys_are_values_not_identities():
+    # equal values built apart: equal keys; any difference: another key
+    assert static_key(_closure(2.0)) == static_key(_closure(2.0))
+    assert static_key(_closure(2.0)) != static_key(_closure(3.0))
+    assert static_key(_Point(1.0, (2, "x"))) == static_key(_Point(1.0, (2, "x")))
+    assert static_key(_Point(1.0, (2, "x"))) != static_key(_Point(1.0, (2, "y")))
+    assert static_key(_Settings(3, "a")) != static_key(_Settings(3, "b"))
+    assert static_key(functools.partial(_closure(2.0), 1)) != static_key(functools.partial(_closure(2.0), 2))
+    assert static_key(jnp.dtype("float32")) != static_key(jnp.dtype("float64"))
+    f1, f2 = (lambda x: x), (lambda x: x)  # two lambdas of one line
+    g = (lambda x: x
+         + 0)  # noqa: E731
+    assert static_key(f1) == static_key(f2) and static_key(f1) != static_key(g)
+    assert static_key(1) != static_key(1.0) and static_key(True) != static_key(1)
+    with pytest.raises(Unkeyable):
+        static_key(object())
+    # the identification's own problems: closures over their layout and objective
+    spec = ObjectiveSpec("steady", "zoh")
+    a = problem(SpaceLayout(), spec)
+    problem.cache_clear()
+    b = problem(SpaceLayout(), spec)
+    assert a is not b and static_key(a) == static_key(b)
+    assert static_key(a) != static_key(problem(SpaceLayout(fit_sensor=True), spec))
+    assert static_key(a) != static_key(problem(SpaceLayout(), ObjectiveSpec("steady", "tustin")))
+
+
+@pytest.fixture(scope="module")
+def small_log_path(tmp_path_factory):
+    from afrjax.cli import main
+
+    out = tmp_path_factory.mktemp("log") / "ident.csv"
+    assert main(["simulate", "--out", str(out), "scenarios.identification.n_sets=6", "seed=5"]) == 0
+    return out
+
+
+def _identify(tmp_path, log, name, extra_env=None):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("AFRJAX_") and k != "JAX_LOG_COMPILES"}
+    env.update(JAX_PLATFORMS="cpu", AFRJAX_CACHE_DIR=str(tmp_path / "cache"), JAX_LOG_COMPILES="1",
+               **(extra_env or {}))
+    out = tmp_path / f"{name}.json"
+    p = subprocess.run([str(Path(sys.executable).with_name("afrjax")), "identify", str(log), "--out",
+                        str(out), "--no-progress"], capture_output=True, text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return json.loads(out.read_text()), p.stderr
+
+
+def test_a_second_identify_reads_its_programs_and_writes_the_same_file(tmp_path, small_log_path):
+    """Two processes with one cache: the second traces neither the DE nor the polish, and
+    its parameters file equals the first's and that of a run with the cache off."""
+    first, log1 = _identify(tmp_path, small_log_path, "first")
+    second, log2 = _identify(tmp_path, small_log_path, "second")
+    assert "jit(_de_chunk)" in log1 and "jit(polish_batch)" in log1
+    assert "jit(_de_chunk)" not in log2 and "jit(polish_batch)" not in log2
+    assert len(list((tmp_path / "cache" / "afrjax-export").glob(f"*{_export.SUFFIX}"))) >= 3
+    assert first == second
+    # the plain jit programs (cache off) in this process: the same identification
+    from afrjax.cli import main
+
+    os.environ["AFRJAX_EXPORT"] = "0"
+    try:
+        assert main(["identify", str(small_log_path), "--out", str(tmp_path / "off.json"), "--no-progress"]) == 0
+    finally:
+        del os.environ["AFRJAX_EXPORT"]
+    off = json.loads((tmp_path / "off.json").read_text())
+    for k in ("c", "K", "fitness", "delay_s", "time_constant_s"):
+        np.testing.assert_allclose(first[k], off[k], rtol=1e-9, atol=1e-12)
