@@ -14,6 +14,11 @@ Jobs (each a fresh process, wall time from start to exit, the same logs for both
   the script; ``afrjax_per_log_s`` and ``peer_per_log_s`` per log.
 - ``identify whole process, 1 log, cold cache`` (full runs only) -- afrjax with an empty
   cache folder (every program compiled), against the same script.
+- ``Python API, fresh process, warm cache`` -- in a new process (the cache filled by the
+  jobs above): ``import afrjax``, then the first ``identify_log(log, cfg)`` on the 1-log
+  job's log (``afrjax_s``: that call alone; ``import_s`` beside it), and the median of 5
+  later calls (``afrjax_later_s``); against ``scipy_identify.identify(log)`` in its own fresh
+  process (first call and later calls likewise). float64 on both sides, as the CLI.
 
 The machine is shared: every time is the minimum over ``repeats`` runs (the median is
 recorded beside it as ``afrjax_median_s`` / ``peer_median_s``).
@@ -22,6 +27,7 @@ recorded beside it as ``afrjax_median_s`` / ``peer_median_s``).
 """
 from __future__ import annotations
 
+import json
 import os
 import statistics
 import subprocess
@@ -73,6 +79,44 @@ def make_logs(folder: Path, n: int, seed0: int = 101, env: dict | None = None) -
     return paths
 
 
+#: one fresh process of the Python API: imports, the first call and later calls (JSON out)
+API_SCRIPT = r"""
+import json, statistics, sys, time
+t0 = time.perf_counter()
+if sys.argv[1] == "afrjax":
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    from afrjax import identify_log, load_config
+    from afrjax.workflows.logs import load_log_from_config
+    cfg = load_config([])
+    log = load_log_from_config(sys.argv[2], cfg)
+    call = lambda: identify_log(log, cfg)
+else:
+    sys.path.insert(0, sys.argv[3])
+    from scipy_identify import identify
+    call = lambda: identify(sys.argv[2])
+t1 = time.perf_counter()
+call()
+t2 = time.perf_counter()
+later = []
+for _ in range(5):
+    s = time.perf_counter(); call(); later.append(time.perf_counter() - s)
+print(json.dumps({"import_s": t1 - t0, "first_s": t2 - t1, "later_s": statistics.median(later)}))
+"""
+
+
+def api_times(log: Path, env: dict, repeats: int) -> tuple[list[dict], list[dict]]:
+    """``repeats`` fresh processes each of the afrjax API and of the scipy script's
+    ``identify``: their :data:`API_SCRIPT` records."""
+    def one(side):
+        p = subprocess.run([sys.executable, "-c", API_SCRIPT, side, str(log), str(SCRIPT.parent)],
+                           env=env, capture_output=True, text=True)
+        if p.returncode != 0:
+            raise RuntimeError(f"API job ({side}): exit {p.returncode}: {p.stderr[-1000:]}")
+        return json.loads(p.stdout.strip().splitlines()[-1])
+    return [one("afrjax") for _ in range(repeats)], [one("scipy") for _ in range(repeats)]
+
+
 def run(quick: bool = False) -> list[dict]:
     repeats = 1 if quick == "smoke" else 2 if quick else 5
     n_logs = 2 if quick else 10
@@ -108,6 +152,15 @@ def run(quick: bool = False) -> list[dict]:
                               first_call_s=first, afrjax_median_s=statistics.median(a),
                               peer_median_s=statistics.median(s), afrjax_per_log_s=min(a) / n_logs,
                               peer_per_log_s=min(s) / n_logs, n_logs=n_logs, **common))
+        a, s = api_times(logs[0], env, 1 if smoke else 3)
+        best = lambda rs, k: min(r[k] for r in rs)
+        records.append(record("Python API, fresh process, warm cache: first identify_log call",
+                              best(a, "first_s"), best(s, "first_s"), first_call_s=best(a, "first_s"),
+                              afrjax_later_s=best(a, "later_s"),
+                              peer_later_s=best(s, "later_s"), ratio_later=best(s, "later_s") / best(a, "later_s"),
+                              afrjax_import_s=best(a, "import_s"), peer_import_s=best(s, "import_s"),
+                              repeats=len(a), timing="in-process wall time of the call, min over fresh processes",
+                              log=common["log"], peer="benchmarks/scipy_identify.identify (numpy + scipy DE)"))
         if not quick:
             cold = [_wall(afr(f"c{i}"), _env(tmp / f"cache{i}")) for i in range(3)]
             s = _times(peer, 3, env)
@@ -119,7 +172,6 @@ def run(quick: bool = False) -> list[dict]:
 
 def main(argv=None) -> int:
     import argparse
-    import json
 
     p = argparse.ArgumentParser(prog="python -m benchmarks.cli", description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")

@@ -35,7 +35,10 @@ def test_quick_harness_writes_complete_json(tmp_path):
     assert multi["max_abs_diff_vs_peers"] < 1e-9, multi                # equals filterpy's vector updates
     # whole processes: afrjax identify against the plain scipy script, one log and several
     assert {"identify whole process, 1 log, warm cache",
-            "identify whole process, 2 logs in one call, warm cache"} <= set(jobs)
+            "identify whole process, 2 logs in one call, warm cache",
+            "Python API, fresh process, warm cache: first identify_log call"} <= set(jobs)
+    api = next(r for r in records if r["job"].startswith("Python API"))
+    assert math.isfinite(api["afrjax_later_s"]) and math.isfinite(api["peer_later_s"]), api
     for r in records:
         if r.get("suite") in ("engine", "observer", "identify", "cli"):
             # the ratio is the peer's time over afrjax's, both measured (finite) in this run
