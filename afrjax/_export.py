@@ -195,15 +195,18 @@ def exported_jit(fun=None, *, static_argnames=()):
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
         folder = export_dir()
-        if folder is None:
-            STATS["plain"] += 1
-            return jitted(*args, **kwargs)
         bound = signature.bind(*args, **kwargs)
         bound.apply_defaults()
         static = {k: v for k, v in bound.arguments.items() if k in static_argnames}
+        try:
+            hash(tuple(static.values()))
+        except TypeError:  # e.g. a list for a static tuple: the function as written, op by op
+            STATS["plain"] += 1
+            return fun(*args, **kwargs)
         dynamic = {k: v for k, v in bound.arguments.items() if k not in static_argnames}
         leaves, in_tree = jax.tree.flatten(dynamic)
-        if any(isinstance(x, jax.core.Tracer) for x in leaves):  # inside another trace
+        if folder is None or any(isinstance(x, jax.core.Tracer) for x in leaves):  # off, or inside a trace
+            STATS["plain"] += 1
             return jitted(*args, **kwargs)
         try:
             devices = jax.devices()

@@ -32,8 +32,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._export import exported_jit
 from ..errors import AfrjaxError, AfrjaxWarning, check_choice
 from ..plant.airflow import event_period_s
+from ..plant.event_model import cylinder_afr
 from .kalman import FilterResult, initial_state, kalman_filter
 from ..plant.firing_order import FiringOrder
 from .models import (ObserverModel, check_model, make_observer_model,
@@ -63,6 +65,9 @@ def cylinder_estimates(mean, cylinder, firing_order):
     return est, mean[..., 0]
 
 
+_cylinder_estimates_jit = exported_jit(cylinder_estimates, static_argnames=("firing_order",))
+
+
 class Estimate(NamedTuple):
     """Result of :func:`estimate_log` (numpy).
 
@@ -85,10 +90,20 @@ def _constant(x) -> bool:
     return bool(np.all(np.abs(x - x[0]) <= 1e-9 * np.abs(x[0])))
 
 
-_filter_jit = jax.jit(kalman_filter, static_argnames=("cov", "unroll"))
-_steady_jit = jax.jit(lambda model, cycle_phase, y, phase, m0, gate, reset, window: steady_state_filter(
-    model, steady_state_gains(model, cycle_phase), y, phase, m0, gate_chi2=gate,
-    gate_reset_events=reset, gate_window=window))
+# one program each (a warm process reads them back untraced, :mod:`afrjax._export`): op by
+# op, building the model and its first state cost about a hundred tiny programs
+_filter_jit = exported_jit(kalman_filter, static_argnames=("cov", "unroll"))
+_model_jit = exported_jit(make_observer_model, static_argnames=("firing_order", "kind", "discretisation"))
+_init_jit = exported_jit(initial_state, static_argnames=("n_cyl", "n_samples"))
+_cylinder_afr_jit = exported_jit(cylinder_afr)
+
+
+def _steady_filter(model, cycle_phase, y, phase, m0, gate, reset, window):
+    return steady_state_filter(model, steady_state_gains(model, cycle_phase), y, phase, m0, gate_chi2=gate,
+                               gate_reset_events=reset, gate_window=window)
+
+
+_steady_jit = exported_jit(_steady_filter, static_argnames=("window",))
 
 
 class ObserverSettings(NamedTuple):
@@ -166,7 +181,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     elif kind == "periodic" and warn:
         warnings.warn("observer.model=periodic, but the parameters have no c_phase: every "
                       "exhaust phase uses c (the augmented model)", AfrjaxWarning, stacklevel=2)
-    build = lambda period, delay: make_observer_model(
+    build = lambda period, delay, make=make_observer_model: make(
         ep._replace(delay_events=delay), period, fo, kind=kind, discretisation=params.discretisation,
         q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor, c_phase=c_phase)
     cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)
@@ -174,7 +189,8 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     period_s = event_period_s(log.speed_rpm, n_cyl)  # per event
     delay = params.delay_events_at(period_s, log.phase_deg())  # per event, as the samples see it
     mean_period = float(event_period_s(np.mean(log.speed_rpm), n_cyl))
-    model = build(mean_period, float(params.delay_events_at(mean_period, float(np.mean(log.phase_deg())))))
+    model = build(mean_period, float(params.delay_events_at(mean_period, float(np.mean(log.phase_deg())))),
+                  _model_jit)
     label = f"observer model {kind!r} ({params.discretisation})" if kind != "paper" else "observer model 'paper'"
     report = check_observability(model, fo, n_cyl_of(model, kind),
                                  first_cylinder=int(log.cylinder[0]), warn=warn and log.samples_per_event == 1,
@@ -192,8 +208,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
         ph = phase_index(model, cylinder)
         run_model = ObserverModel(per_event.F[k, ph], per_event.H[k, ph], model.Q, model.R)
         phase = k.astype(jnp.int32)
-    init = initial_state(run_model, y, n_cyl_of(model, kind), n_samples=ocfg.init_samples,
-                         p0=ocfg.p0)
+    init = _init_jit(run_model, y, n_cyl_of(model, kind), n_samples=ocfg.init_samples, p0=ocfg.p0)
     if ocfg.steady_state:
         cycle_phase = phase_index(model, jnp.asarray(
             FiringOrder.of(fo).starting_at(int(log.cylinder[0])).cylinder_of_phase))
@@ -206,7 +221,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
                              gate_chi2=ocfg.gate_chi2,
                              gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl,
                              cov="diag")
-    est, exhausting = cylinder_estimates(result.mean, cylinder, fo)
+    est, exhausting = _cylinder_estimates_jit(result.mean, cylinder, fo)
     if warn:
         warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
         warn_mean_afr(log, ep)
@@ -328,10 +343,8 @@ def warn_mean_afr(log, ep) -> None:
     """Warn when the logged mean A/F and the model's (air path and fuel of the log, K of the
     parameters) disagree by more than :data:`MEAN_AFR_TOLERANCE`: an offset of the sensor
     passes into every estimate and no observer can see it from the sensor alone."""
-    from ..plant.event_model import cylinder_afr
-
     valid = np.isfinite(log.afr_sensor)
-    model = np.asarray(cylinder_afr(ep, log.inputs()))
+    model = np.asarray(_cylinder_afr_jit(ep, log.inputs()))
     rel = float(np.mean(log.afr_sensor[valid]) / np.mean(model[valid]) - 1.0)
     if abs(rel) > MEAN_AFR_TOLERANCE and np.isfinite(rel):
         warnings.warn(f"{log.source}: the logged mean A/F is {100 * rel:+.2f} % off the model's (fuel and air "

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._export import exported_jit
 from ..errors import AfrjaxWarning
 from ..plant.airflow import event_period_s
 from ..plant.firing_order import FiringOrder
@@ -44,6 +45,9 @@ def observability_matrix(model: ObserverModel, cycle_phase, n_cycles: int | None
 
     _, rows = jax.lax.scan(step, eye, phases[1:])
     return jnp.concatenate([model.H[phases[0]][None], rows])
+
+
+_observability_matrix_jit = exported_jit(observability_matrix, static_argnames=("n_cycles",))
 
 
 class ObservabilityReport(NamedTuple):
@@ -95,7 +99,7 @@ def check_observability(model: ObserverModel, firing_order, n_cyl: int, *, first
     cycle_cyl = order.starting_at(first).cylinder_of_phase
     n_phase = model.F.shape[-3]
     cycle_phase = cycle_cyl % n_phase if n_phase > 1 else np.zeros(1, int)
-    O = np.asarray(observability_matrix(model, cycle_phase), dtype=float)
+    O = np.asarray(_observability_matrix_jit(model, cycle_phase), dtype=float)
     n = O.shape[1]
     _, s, vt = np.linalg.svd(O)
     s_full = np.zeros(n)
@@ -155,6 +159,9 @@ def pattern_margin(c, time_constant_s, delay_events, period_s, *, n_cyl: int,
     return jnp.min(gain(z), axis=-1) / gain(jnp.ones((1,), z.dtype))[..., 0]
 
 
+_pattern_margin_jit = exported_jit(pattern_margin, static_argnames=("n_cyl", "discretisation"))
+
+
 def best_sample_phase_deg(c, time_constant_s, delay_s, period_s, *, n_cyl: int,
                           discretisation: str = "zoh", n_grid: int = 72):
     """The sampling instant after each exhaust BDC where the cylinder pattern is best seen.
@@ -178,8 +185,8 @@ def best_sample_phase_deg(c, time_constant_s, delay_s, period_s, *, n_cyl: int,
     phases = np.concatenate([np.broadcast_to(grid[:, None] if ts.ndim else grid, (n_grid,) + ts.shape),
                              whole[None]], axis=0)  # (n_grid + 1, ...)
     seen = np.asarray(event_delay(delay_s, ts, phases, n_cyl=n_cyl))
-    margin = np.asarray(pattern_margin(jnp.asarray(c), time_constant_s, seen, ts, n_cyl=n_cyl,
-                                       discretisation=discretisation))
+    margin = np.asarray(_pattern_margin_jit(jnp.asarray(c), time_constant_s, seen, ts, n_cyl=n_cyl,
+                                            discretisation=discretisation))
     margin = np.where(seen >= -1e-12, margin, -1.0)
     best = np.argmax(margin, axis=0)
     pick = lambda a: np.take_along_axis(a, best[None], axis=0)[0]
@@ -196,6 +203,6 @@ def log_pattern_margin(log, params) -> float:
     pairs = np.unique(np.stack([speed, phase]), axis=1)  # a few distinct (speed, phase) in most logs
     period = event_period_s(pairs[0], log.n_cyl)
     seen = params.delay_events_at(period, pairs[1])
-    m = pattern_margin(jnp.asarray(params.c), float(params.time_constant_s), jnp.asarray(seen), jnp.asarray(period),
-                       n_cyl=log.n_cyl, discretisation=params.discretisation)
+    m = _pattern_margin_jit(jnp.asarray(params.c), float(params.time_constant_s), jnp.asarray(seen),
+                            jnp.asarray(period), n_cyl=log.n_cyl, discretisation=params.discretisation)
     return float(np.min(np.asarray(m)))
