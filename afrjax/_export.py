@@ -48,8 +48,29 @@ _PACKAGE = Path(__file__).resolve().parent
 STATS = {"memory": 0, "file": 0, "exported": 0, "plain": 0}
 
 
+#: modules whose functions are keyed by name: afrjax (its source hash is in every key) and
+#: the libraries whose versions are; a function from anywhere else (a user's script or
+#: notebook) may change between processes without its name changing, so it is not keyable
+LIBRARY_MODULES = ("afrjax", "jax", "jaxlib", "numpy", "optax", "evosax", "flax", "chex", "math",
+                   "_operator", "operator", "builtins", "functools")
+
+#: functions returning global state that traced programs read (e.g. a registry of objectives
+#: looked up by name): their values are part of every key
+KEY_SOURCES: list = []
+
+
 class Unkeyable(TypeError):
     """A static argument has no stable description across processes."""
+
+
+def _library(module) -> bool:
+    return isinstance(module, str) and module.split(".")[0] in LIBRARY_MODULES
+
+
+def _code_key(code):
+    """A function body by value: bytecode, names and constants (nested code included)."""
+    consts = tuple(_code_key(c) if isinstance(c, types.CodeType) else repr(c) for c in code.co_consts)
+    return (code.co_code.hex(), code.co_names, code.co_varnames, consts)
 
 
 def export_dir() -> Path | None:
@@ -88,7 +109,7 @@ def _versions() -> tuple:
     from importlib.metadata import PackageNotFoundError, version
 
     out = []
-    for name in ("jax", "jaxlib", "evosax", "optax"):
+    for name in ("jax", "jaxlib", "evosax", "optax", "flax", "numpy"):
         try:
             out.append((name, version(name)))
         except PackageNotFoundError:
@@ -101,13 +122,17 @@ def static_key(x):
     values (nested tuples of strings); raises :class:`Unkeyable` where there is none."""
     if x is None or isinstance(x, (bool, int, float, complex, str, bytes)):
         return (type(x).__name__, repr(x))
-    if isinstance(x, enum.Enum):
-        return ("enum", type(x).__module__, type(x).__qualname__, x.name)
     if isinstance(x, np.dtype):
         return ("dtype", str(x))
+    if isinstance(x, type) and issubclass(x, np.generic):
+        return ("dtype", str(np.dtype(x)))
+    kind = x if isinstance(x, type) else type(x)
+    if (isinstance(x, (type, enum.Enum)) or dataclasses.is_dataclass(x) or hasattr(x, "_fields")) \
+            and not _library(kind.__module__):
+        raise Unkeyable(f"{kind.__module__}.{kind.__qualname__} is not afrjax's or a library's")
+    if isinstance(x, enum.Enum):
+        return ("enum", type(x).__module__, type(x).__qualname__, x.name)
     if isinstance(x, type):
-        if issubclass(x, np.generic):
-            return ("dtype", str(np.dtype(x)))
         return ("type", x.__module__, x.__qualname__)
     if isinstance(x, tuple) and hasattr(x, "_fields"):  # a named tuple
         return ("namedtuple", type(x).__module__, type(x).__qualname__,
@@ -124,9 +149,17 @@ def static_key(x):
     if isinstance(x, functools.partial):
         return ("partial", static_key(x.func), static_key(x.args), static_key(x.keywords or {}))
     if isinstance(x, types.FunctionType):
+        if not _library(x.__module__):
+            raise Unkeyable(f"{x.__module__}.{x.__qualname__} is not afrjax's or a library's")
         cells = tuple(static_key(c.cell_contents) for c in (x.__closure__ or ()))
         return ("function", x.__module__, x.__qualname__, x.__code__.co_firstlineno,
                 static_key(x.__defaults__), static_key(x.__kwdefaults__), cells)
+    if isinstance(x, types.BuiltinFunctionType) or type(x).__name__ == "PjitFunction":
+        # a builtin or jitted library function (math.sqrt, jnp.sin)
+        module, qualname = getattr(x, "__module__", None), getattr(x, "__qualname__", None)
+        if not _library(module) or not isinstance(qualname, str):
+            raise Unkeyable(f"no stable key for {x!r}")
+        return ("callable", module, qualname)
     if isinstance(x, jax.sharding.Mesh):
         return ("mesh", tuple(x.axis_names), tuple(x.devices.shape),
                 tuple((d.platform, d.id) for d in x.devices.flat))
@@ -190,6 +223,8 @@ def exported_jit(fun=None, *, static_argnames=()):
     if any(p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) for p in signature.parameters.values()):
         raise TypeError(f"exported_jit needs named parameters only: {fun.__qualname__}")
     name = f"{fun.__module__}.{fun.__qualname__}"
+    if not fun.__module__.startswith("afrjax"):  # outside the source hash: its body by value
+        name = (name, _code_key(fun.__code__))
     memo: dict[str, tuple] = {}
 
     @functools.wraps(fun)
@@ -212,7 +247,7 @@ def exported_jit(fun=None, *, static_argnames=()):
             devices = jax.devices()
             key_parts = (name, source_hash(), _versions(), bool(jax.config.jax_enable_x64),
                          devices[0].platform, len(devices), static_key(static), str(in_tree),
-                         tuple(_aval_key(x) for x in leaves))
+                         tuple(_aval_key(x) for x in leaves), tuple(static_key(f()) for f in KEY_SOURCES))
         except Unkeyable:
             STATS["plain"] += 1
             return jitted(*args, **kwargs)
@@ -221,7 +256,7 @@ def exported_jit(fun=None, *, static_argnames=()):
         if entry is not None:
             STATS["memory"] += 1
         else:
-            path = folder / f"{fun.__name__}-{key[:32]}{SUFFIX}"
+            path = folder / f"{fun.__name__.strip('<>')}-{key[:32]}{SUFFIX}"
             entry = _read(path)
             if entry is not None:
                 STATS["file"] += 1

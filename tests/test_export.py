@@ -3,7 +3,6 @@ tracing once a program is on disk, keys that tell different programs apart and s
 same across processes, and damage or an unkeyable argument handled by tracing again."""
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import os
@@ -19,6 +18,7 @@ import pytest
 
 from afrjax import _export
 from afrjax._export import Unkeyable, exported_jit, static_key
+from afrjax.identify.evolution import DESettings, clip_unit
 from afrjax.identify.objective import ObjectiveSpec
 from afrjax.identify.pipeline import problem
 from afrjax.identify.space import SpaceLayout
@@ -36,14 +36,6 @@ def _scaled_cumsum(x, scale, *, n_repeat: int, fn):
     for _ in range(n_repeat):
         out = jax.lax.scan(body, jnp.zeros((), x.dtype), out)[1]
     return {"out": out, "last": out[-1]}
-
-
-def _square(x):
-    return x * x
-
-
-def _cube(x):
-    return x * x * x
 
 
 cached = exported_jit(_scaled_cumsum, static_argnames=("n_repeat", "fn"))
@@ -64,9 +56,9 @@ def _stats():
 
 def test_a_program_read_back_equals_jit_and_is_not_traced_again(folder):
     x = jnp.linspace(-1.0, 2.0, 37)
-    want = plain(x, 0.5, n_repeat=2, fn=_square)
+    want = plain(x, 0.5, n_repeat=2, fn=jnp.sin)
     before = _stats()
-    got = cached(x, 0.5, n_repeat=2, fn=_square)
+    got = cached(x, 0.5, n_repeat=2, fn=jnp.sin)
     assert _stats()["exported"] == before["exported"] + 1
     files = list(folder.glob(f"*{_export.SUFFIX}"))
     assert len(files) == 1
@@ -75,39 +67,39 @@ def test_a_program_read_back_equals_jit_and_is_not_traced_again(folder):
 
     cached.cache_clear()  # as a new process: only the file is left
     traces = TRACES["n"]
-    again = cached(x, 0.5, n_repeat=2, fn=_square)
+    again = cached(x, 0.5, n_repeat=2, fn=jnp.sin)
     assert TRACES["n"] == traces  # nothing traced: the program came from the file
     assert _stats()["file"] == before["file"] + 1
     np.testing.assert_array_equal(again["out"], want["out"])
     # other values of the same shapes: the same program, the right answer
     y = jnp.cos(jnp.arange(37.0))
-    np.testing.assert_allclose(cached(y, -2.0, n_repeat=2, fn=_square)["out"],
-                               plain(y, -2.0, n_repeat=2, fn=_square)["out"], rtol=0, atol=0)
+    np.testing.assert_allclose(cached(y, -2.0, n_repeat=2, fn=jnp.sin)["out"],
+                               plain(y, -2.0, n_repeat=2, fn=jnp.sin)["out"], rtol=0, atol=0)
     assert TRACES["n"] == traces
 
 
 def test_keys_tell_programs_apart(folder):
     x = jnp.arange(5.0)
-    cached(x, 1.0, n_repeat=1, fn=_square)
-    cached(x, 1.0, n_repeat=2, fn=_square)  # another static value
-    cached(x, 1.0, n_repeat=1, fn=_cube)  # another function
-    cached(jnp.arange(6.0), 1.0, n_repeat=1, fn=_square)  # another shape
-    cached(x.astype(jnp.float32), 1.0, n_repeat=1, fn=_square)  # another dtype
+    cached(x, 1.0, n_repeat=1, fn=jnp.sin)
+    cached(x, 1.0, n_repeat=2, fn=jnp.sin)  # another static value
+    cached(x, 1.0, n_repeat=1, fn=clip_unit)  # another function
+    cached(jnp.arange(6.0), 1.0, n_repeat=1, fn=jnp.sin)  # another shape
+    cached(x.astype(jnp.float32), 1.0, n_repeat=1, fn=jnp.sin)  # another dtype
     assert len(list(folder.glob(f"*{_export.SUFFIX}"))) == 5
-    np.testing.assert_array_equal(cached(x, 1.0, n_repeat=1, fn=_cube)["out"],
-                                  plain(x, 1.0, n_repeat=1, fn=_cube)["out"])
+    np.testing.assert_array_equal(cached(x, 1.0, n_repeat=1, fn=clip_unit)["out"],
+                                  plain(x, 1.0, n_repeat=1, fn=clip_unit)["out"])
 
 
 def test_a_damaged_file_is_exported_again(folder):
     x = jnp.arange(7.0)
-    cached(x, 2.0, n_repeat=1, fn=_square)
+    cached(x, 2.0, n_repeat=1, fn=jnp.sin)
     (path,) = folder.glob(f"*{_export.SUFFIX}")
     path.write_bytes(b"not a program")
     cached.cache_clear()
     before = _stats()
-    got = cached(x, 2.0, n_repeat=1, fn=_square)
+    got = cached(x, 2.0, n_repeat=1, fn=jnp.sin)
     assert _stats()["exported"] == before["exported"] + 1
-    np.testing.assert_array_equal(got["out"], plain(x, 2.0, n_repeat=1, fn=_square)["out"])
+    np.testing.assert_array_equal(got["out"], plain(x, 2.0, n_repeat=1, fn=jnp.sin)["out"])
     assert _export._read(path) is not None  # replaced by a good one
 
 
@@ -124,6 +116,23 @@ def test_an_unkeyable_static_argument_is_a_plain_jit_call(folder):
     np.testing.assert_array_equal(got["out"], plain(jnp.arange(3.0), 1.0, n_repeat=1, fn=op)["out"])
 
 
+def test_an_objective_registered_from_outside_afrjax_turns_exporting_off(folder, monkeypatch):
+    """Programs look objectives up by name: the registry is part of every key, and a user's
+    objective (code afrjax cannot key) makes every call a plain jit call."""
+    from afrjax.identify.objective import OBJECTIVES, Objective
+
+    x = jnp.arange(4.0)
+    cached(x, 1.0, n_repeat=1, fn=jnp.sin)
+    assert len(list(folder.glob(f"*{_export.SUFFIX}"))) == 1
+    monkeypatch.setitem(OBJECTIVES, "mine", Objective("mine", lambda p, d, s: d, lambda d: 0.0,
+                                                      lambda d: 1))
+    cached.cache_clear()
+    before = _stats()
+    cached(x, 1.0, n_repeat=1, fn=jnp.sin)
+    assert _stats()["plain"] == before["plain"] + 1
+    assert len(list(folder.glob(f"*{_export.SUFFIX}"))) == 1
+
+
 def test_the_cache_is_off_without_a_compilation_cache_or_with_AFRJAX_EXPORT_0(monkeypatch):
     assert jax.config.jax_compilation_cache_dir  # the suite's cache (conftest)
     assert _export.export_dir() == Path(jax.config.jax_compilation_cache_dir) / "afrjax-export"
@@ -134,15 +143,8 @@ def test_the_cache_is_off_without_a_compilation_cache_or_with_AFRJAX_EXPORT_0(mo
     assert _export.export_dir() is None
 
 
-class _Point(NamedTuple):
+class _Point(NamedTuple):  # a type of this module: not afrjax's, so not keyable
     a: float
-    b: tuple
-
-
-@dataclasses.dataclass(frozen=True)
-class _Settings:
-    n: int
-    name: str
 
 
 def _closure(scale):
@@ -153,20 +155,13 @@ def _closure(scale):
 
 def test_static_keys_are_values_not_identities():
     # equal values built apart: equal keys; any difference: another key
-    assert static_key(_closure(2.0)) == static_key(_closure(2.0))
-    assert static_key(_closure(2.0)) != static_key(_closure(3.0))
-    assert static_key(_Point(1.0, (2, "x"))) == static_key(_Point(1.0, (2, "x")))
-    assert static_key(_Point(1.0, (2, "x"))) != static_key(_Point(1.0, (2, "y")))
-    assert static_key(_Settings(3, "a")) != static_key(_Settings(3, "b"))
-    assert static_key(functools.partial(_closure(2.0), 1)) != static_key(functools.partial(_closure(2.0), 2))
+    assert static_key(DESettings(population_size=32)) == static_key(DESettings(population_size=32))
+    assert static_key(DESettings(population_size=32)) != static_key(DESettings(population_size=64))
+    assert static_key(ObjectiveSpec("steady", "zoh")) != static_key(ObjectiveSpec("steady", "tustin"))
+    assert static_key(functools.partial(clip_unit)) != static_key(functools.partial(jnp.sin))
+    assert static_key((1, "a", None)) == static_key((1, "a", None)) != static_key([1, "a", None])
     assert static_key(jnp.dtype("float32")) != static_key(jnp.dtype("float64"))
-    f1, f2 = (lambda x: x), (lambda x: x)  # two lambdas of one line
-    g = (lambda x: x
-         + 0)  # noqa: E731
-    assert static_key(f1) == static_key(f2) and static_key(f1) != static_key(g)
     assert static_key(1) != static_key(1.0) and static_key(True) != static_key(1)
-    with pytest.raises(Unkeyable):
-        static_key(object())
     # the identification's own problems: closures over their layout and objective
     spec = ObjectiveSpec("steady", "zoh")
     a = problem(SpaceLayout(), spec)
@@ -175,6 +170,12 @@ def test_static_keys_are_values_not_identities():
     assert a is not b and static_key(a) == static_key(b)
     assert static_key(a) != static_key(problem(SpaceLayout(fit_sensor=True), spec))
     assert static_key(a) != static_key(problem(SpaceLayout(), ObjectiveSpec("steady", "tustin")))
+    # code and types from outside afrjax and its libraries (a script, a notebook) can change
+    # between processes without changing their names: not keyable, so never exported
+    for x in (object(), _closure(2.0), lambda u: u, _Point(1.0), _Point, functools.partial(_closure, 1.0),
+              (1, _closure(1.0))):
+        with pytest.raises(Unkeyable):
+            static_key(x)
 
 
 @pytest.fixture(scope="module")

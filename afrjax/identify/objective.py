@@ -31,6 +31,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .. import _export
 from ..errors import AfrjaxError
 from ..plant.airflow import event_period_s
 from ..plant.event_model import (EventModelParams, circular_convolve, cylinder_afr,
@@ -152,6 +153,9 @@ OBJECTIVES: dict[str, Objective] = {
     "simulate": Objective("simulate", _simulate_residuals, lambda d: 0.0 * d.n_samples,
                           lambda d: d.n_samples),
 }
+
+
+_export.KEY_SOURCES.append(lambda: OBJECTIVES)  # programs that look an objective up by name
 
 
 def register_objective(objective: Objective) -> None:
