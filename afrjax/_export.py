@@ -225,7 +225,7 @@ def exported_jit(fun=None, *, static_argnames=()):
     name = f"{fun.__module__}.{fun.__qualname__}"
     if not fun.__module__.startswith("afrjax"):  # outside the source hash: its body by value
         name = (name, _code_key(fun.__code__))
-    memo: dict[str, tuple] = {}
+    memo: dict[str, tuple | None] = {}  # key -> (call, out_tree), or None: not exportable
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
@@ -252,8 +252,11 @@ def exported_jit(fun=None, *, static_argnames=()):
             STATS["plain"] += 1
             return jitted(*args, **kwargs)
         key = hashlib.sha256(repr(key_parts).encode()).hexdigest()
-        entry = memo.get(key)
-        if entry is not None:
+        entry = memo.get(key, False)
+        if entry is None:  # this process found it cannot be exported
+            STATS["plain"] += 1
+            return jitted(*args, **kwargs)
+        if entry is not False:
             STATS["memory"] += 1
         else:
             path = folder / f"{fun.__name__.strip('<>')}-{key[:32]}{SUFFIX}"
@@ -269,9 +272,13 @@ def exported_jit(fun=None, *, static_argnames=()):
                     return out
 
                 flat.__name__ = flat.__qualname__ = fun.__name__  # its name in JAX's logs
-                exp = jax.export.export(jax.jit(flat))(*leaves)
-                out_tree = traced["out_tree"]
-                entry = (_write(path, exp, out_tree), out_tree)
+                try:
+                    exp = jax.export.export(jax.jit(flat))(*leaves)
+                    entry = (_write(path, exp, traced["out_tree"]), traced["out_tree"])
+                except Exception:  # a program jax.export cannot serialise: plain jit, as before
+                    memo[key] = None
+                    STATS["plain"] += 1
+                    return jitted(*args, **kwargs)
                 STATS["exported"] += 1
             exp, out_tree = entry
             entry = (jax.jit(exp.call), out_tree)

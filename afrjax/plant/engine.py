@@ -10,12 +10,12 @@ the effective event-level taps in :mod:`afrjax.plant.effective_taps`.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._export import exported_jit
 from ..errors import AfrjaxError
 from .engine_model import (CycleInputs, EngineCyclePlant, EngineGrid, EngineParams, EngineState,
                            EngineTrace, StepTrace, WindowOutput, cycle_air_fuel, engine_init,
@@ -71,7 +71,7 @@ def scenario_cycles(firing_order, cylinder, ivo_duration_deg, fuel_mg, speed_rpm
     return tuple(fo), cycles(ivo_duration_deg), cycles(fuel_mg), speed
 
 
-@functools.partial(jax.jit, static_argnames=("grid",))
+@exported_jit(static_argnames=("grid",))
 def simulate_plant(params: EngineParams, ivo, fuel, speed, key, *, grid: EngineGrid) -> EngineTrace:
     """The reference engine on per-cycle commands (jit-compiled, ``grid`` static).
 

@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 from omegaconf import DictConfig
 
+from .._export import exported_jit
 from ..plant import airflow
 from ..plant.event_model import EventInputs, EventModelParams, make_params, simulate
 from ..data.eventlog import EventLog, format_firing_order
@@ -268,6 +269,9 @@ def event_times_s(speed_rpm: np.ndarray, n_cyl: int) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(ts)[:-1]])
 
 
+_simulate_jit = exported_jit(simulate, static_argnames=("discretisation", "max_delay_events"))
+
+
 def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array, *,
                          extra_phases_deg=()) -> tuple[np.ndarray, np.ndarray]:
     """Run the event model on a scenario. **Returns:** ``(afr_cylinder, afr_sensor)``; with
@@ -278,7 +282,7 @@ def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array, *,
     phases = [sample_phase_deg_from_config(cfg, scenario.speed_rpm)]
     phases += [np.full(len(scenario.speed_rpm), float(p)) for p in extra_phases_deg]
     params = true_params(cfg)
-    sim = jax.jit(simulate, static_argnames=("discretisation", "max_delay_events"))
+    sim = _simulate_jit
     sensors = []
     for phase in phases:  # per event: the delay in seconds at each event's speed, less the phase
         delay = event_delay(sensor_delay_s(cfg), ts, phase, n_cyl=n_cyl)
