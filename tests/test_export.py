@@ -116,6 +116,23 @@ def test_an_unkeyable_static_argument_is_a_plain_jit_call(folder):
     np.testing.assert_array_equal(got["out"], plain(jnp.arange(3.0), 1.0, n_repeat=1, fn=op)["out"])
 
 
+def _with_host_callback(x):
+    return jax.pure_callback(lambda a: np.asarray(a) * 2.0, jax.ShapeDtypeStruct(x.shape, x.dtype), x) + 1.0
+
+
+with_host_callback = exported_jit(_with_host_callback)
+
+
+def test_a_program_jax_export_refuses_runs_as_plain_jit(folder):
+    """A host callback has no serialised form: the call is a plain jit call, and stays one."""
+    with_host_callback.cache_clear()
+    before = _stats()
+    for _ in range(2):
+        np.testing.assert_array_equal(with_host_callback(jnp.arange(3.0)), [1.0, 3.0, 5.0])
+    assert _stats()["plain"] == before["plain"] + 2 and _stats()["exported"] == before["exported"]
+    assert not list(folder.glob(f"*{_export.SUFFIX}"))
+
+
 def test_an_objective_registered_from_outside_afrjax_turns_exporting_off(folder, monkeypatch):
     """Programs look objectives up by name: the registry is part of every key, and a user's
     objective (code afrjax cannot key) makes every call a plain jit call."""

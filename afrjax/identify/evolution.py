@@ -149,36 +149,51 @@ def _state_fields(state) -> dict:
     return {f.name: getattr(state, f.name) for f in dataclasses.fields(state)}
 
 
+@exported_jit(static_argnames=("dim", "population_size", "sampler", "dtype", "mesh"))
+def _de_init(keys, hyper: DEHyper, *, dim, population_size, sampler, dtype, mesh=None):
+    """The random initial populations (not yet evaluated), as the dict of arrays a chunk
+    takes (:func:`_state_fields`), leading axis B: one small program, so that the chunks
+    are one program whatever their start (and a warm process needs no evosax to make them)."""
+    algo = de_algorithm(dim, population_size, sampler, dtype)
+    params = _algo_params(algo, hyper)
+
+    def one(key):
+        words = jax.random.bits(jax.random.fold_in(key, _INIT_TAG), (population_size, words_per_member(algo)),
+                                jnp.uint32)
+        return _state_fields(_initial_state(algo, words, params, dtype))
+
+    return per_device(jax.vmap(one), mesh)(keys)
+
+
 @exported_jit(static_argnames=("fitness_fn", "prepare", "dim", "population_size", "sampler", "chunk",
                                    "dtype", "mesh"))
 def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, prepare, dim, population_size,
               sampler, chunk, dtype, mesh=None):
     """``chunk`` generations from ``start``: ``(states, best fitness per generation)``.
 
-    ``states``: None for the first chunk (``start == 0``): the state is then the random
-    initial population, and generation 0 evaluates it (``tell`` of the population itself
-    replaces every +inf member). Later chunks take the states the previous one returned, a
-    dict of arrays with leading axis B (:func:`_state_fields`)."""
+    ``states``: a dict of arrays with leading axis B (:func:`_state_fields`): from
+    :func:`_de_init` for the first chunk, where generation 0 evaluates the initial
+    population (``tell`` of the population itself replaces every +inf member), then the
+    states the previous chunk returned."""
     algo = de_algorithm(dim, population_size, sampler, dtype)
     params = _algo_params(algo, hyper)
     gens = start + jnp.arange(chunk)
 
     fast = hasattr(algo, "ask_from_bits")
     W = words_per_member(algo)
+    state_type = type(jax.eval_shape(lambda: _initial_state(
+        algo, jnp.zeros((population_size, W), jnp.uint32), params, dtype)))
 
     def one(state, key, d):
         if prepare is not None:  # per-run precomputation, once per chunk (not per generation)
             d = prepare(d)
         # Random bits are the expensive part on CPU (each threefry call is a rolled loop):
-        # one key per generation and one for the initial population by one fold_in, then
-        # every generation's words (and the population's) by one bits call.
-        keys = jax.vmap(lambda g: jax.random.fold_in(key, g))(
-            jnp.concatenate([gens, jnp.full((1,), _INIT_TAG, gens.dtype)]))
-        words = jax.vmap(lambda k: jax.random.bits(k, (population_size, W), jnp.uint32))(keys)
-        init = _initial_state(algo, words[-1], params, dtype)
-        state = init if state is None else type(init)(**state)
-        gen_keys = keys[:-1]
-        draws = words[:-1, :, :algo.ask_words] if fast else gen_keys
+        # one key per generation by one fold_in, then every generation's words by one bits
+        # call (the initial population's come from the key folded with _INIT_TAG)
+        gen_keys = jax.vmap(lambda g: jax.random.fold_in(key, g))(gens)
+        words = jax.vmap(lambda k: jax.random.bits(k, (population_size, W), jnp.uint32))(gen_keys)
+        state = state_type(**state)
+        draws = words[:, :, :algo.ask_words] if fast else gen_keys
 
         def step(state, g, k_gen, draw):
             if fast:
@@ -203,8 +218,6 @@ def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, prepare,
 
     # each device runs its own shard of the independent runs (left to the partitioner,
     # two CPU devices were slower than one)
-    if states is None:
-        return per_device(jax.vmap(lambda key, d: one(None, key, d)), mesh)(keys, data)
     return per_device(jax.vmap(one), mesh)(states, keys, data)
 
 
@@ -252,8 +265,10 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     hyper = DEHyper.of(settings, dtype)
     static = dict(dim=dim, population_size=settings.population_size, sampler=settings.sampler,
                   dtype=dtype)
-    states = None  # the first chunk starts from the random initial population
     keys_p, data_p = shard_batch((keys_p, data_p), mesh)
+    # through the host (no weak types) and placed as the chunks' own outputs are, so that
+    # every chunk is one program
+    states = shard_batch(jax.device_get(_de_init(keys_p, hyper, mesh=mesh, **static)), mesh)
     static.update(fitness_fn=fitness_fn, prepare=prepare, chunk=chunk)
     n_chunks = -(-settings.generations // chunk)
     bar = _progress(settings.generations, desc, progress)
