@@ -183,6 +183,14 @@ def _aval_key(x):
     return (tuple(shape), str(dtype), weak, spec)
 
 
+def _fast_aval(x):
+    """What jit keys an argument on, hashable: shape, dtype, weak type and placement."""
+    if isinstance(x, jax.Array):
+        aval = x.aval
+        return (aval.shape, aval.dtype, getattr(aval, "weak_type", False), getattr(x, "sharding", None))
+    return (np.shape(x), np.asarray(x).dtype, isinstance(x, (bool, int, float, complex)), None)
+
+
 def _read(path: Path):
     """``(exported, out_tree)`` from ``path``, or None where it is missing or unreadable."""
     try:
@@ -226,6 +234,7 @@ def exported_jit(fun=None, *, static_argnames=()):
     if not fun.__module__.startswith("afrjax"):  # outside the source hash: its body by value
         name = (name, _code_key(fun.__code__))
     memo: dict[str, tuple | None] = {}  # key -> (call, out_tree), or None: not exportable
+    fast_memo: dict[tuple, tuple | None] = {}  # the same by jit's own cache keys
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
@@ -243,17 +252,32 @@ def exported_jit(fun=None, *, static_argnames=()):
         if folder is None or any(isinstance(x, jax.core.Tracer) for x in leaves):  # off, or inside a trace
             STATS["plain"] += 1
             return jitted(*args, **kwargs)
+        # this process's programs by the values jit itself keys on (hashable statics, avals,
+        # placements; like jit, not by later changes of global state): the stable key below
+        # is computed once per program, not per call
+        fast = (tuple(static.items()), in_tree, bool(jax.config.jax_enable_x64),
+                tuple(_fast_aval(x) for x in leaves))
+        hit = fast_memo.get(fast, False)
+        if hit is not False:
+            if hit is None:
+                STATS["plain"] += 1
+                return jitted(*args, **kwargs)
+            STATS["memory"] += 1
+            call, out_tree = hit
+            return jax.tree.unflatten(out_tree, call(*leaves))
         try:
             devices = jax.devices()
             key_parts = (name, source_hash(), _versions(), bool(jax.config.jax_enable_x64),
                          devices[0].platform, len(devices), static_key(static), str(in_tree),
                          tuple(_aval_key(x) for x in leaves), tuple(static_key(f()) for f in KEY_SOURCES))
         except Unkeyable:
+            fast_memo[fast] = None
             STATS["plain"] += 1
             return jitted(*args, **kwargs)
         key = hashlib.sha256(repr(key_parts).encode()).hexdigest()
         entry = memo.get(key, False)
         if entry is None:  # this process found it cannot be exported
+            fast_memo[fast] = None
             STATS["plain"] += 1
             return jitted(*args, **kwargs)
         if entry is not False:
@@ -276,17 +300,18 @@ def exported_jit(fun=None, *, static_argnames=()):
                     exp = jax.export.export(jax.jit(flat))(*leaves)
                     entry = (_write(path, exp, traced["out_tree"]), traced["out_tree"])
                 except Exception:  # a program jax.export cannot serialise: plain jit, as before
-                    memo[key] = None
+                    memo[key] = fast_memo[fast] = None
                     STATS["plain"] += 1
                     return jitted(*args, **kwargs)
                 STATS["exported"] += 1
             exp, out_tree = entry
             entry = (jax.jit(exp.call), out_tree)
             memo[key] = entry
+        fast_memo[fast] = entry
         call, out_tree = entry
         return jax.tree.unflatten(out_tree, call(*leaves))
 
     wrapper.jitted = jitted
     wrapper.lower = jitted.lower
-    wrapper.cache_clear = memo.clear  # forget this process's programs (the files stay)
+    wrapper.cache_clear = lambda: (memo.clear(), fast_memo.clear())  # forget this process's programs
     return wrapper
