@@ -166,29 +166,24 @@ def static_key(x):
     raise Unkeyable(f"no stable key for a static argument of type {type(x).__qualname__}")
 
 
-def _aval_key(x):
-    """Shape, dtype, weak type and sharding of one array argument."""
+def _fast_aval(x):
+    """What jit keys an argument on, hashable: shape, dtype, weak type and placement (a
+    Python scalar is weakly typed; numpy values have no placement)."""
     if isinstance(x, jax.Array):
         aval = x.aval
-        shape, dtype, weak = aval.shape, aval.dtype, bool(getattr(aval, "weak_type", False))
-    else:  # numpy arrays and scalars; a Python scalar is weakly typed
-        shape, dtype = np.shape(x), np.asarray(x).dtype
-        weak = isinstance(x, (bool, int, float, complex))
-    sharding = getattr(x, "sharding", None)
+        return (aval.shape, aval.dtype, getattr(aval, "weak_type", False), getattr(x, "sharding", None))
+    return (np.shape(x), np.asarray(x).dtype, isinstance(x, (bool, int, float, complex)), None)
+
+
+def _aval_key(x):
+    """:func:`_fast_aval` as a description that is the same in every process."""
+    shape, dtype, weak, sharding = _fast_aval(x)
     if sharding is not None and len(sharding.device_set) == 1:
         sharding = None  # on one device every sharding is the same placement
     spec = (type(sharding).__name__, str(getattr(sharding, "spec", None)),
             static_key(sharding.mesh) if isinstance(getattr(sharding, "mesh", None), jax.sharding.Mesh)
             else None) if sharding is not None else None
-    return (tuple(shape), str(dtype), weak, spec)
-
-
-def _fast_aval(x):
-    """What jit keys an argument on, hashable: shape, dtype, weak type and placement."""
-    if isinstance(x, jax.Array):
-        aval = x.aval
-        return (aval.shape, aval.dtype, getattr(aval, "weak_type", False), getattr(x, "sharding", None))
-    return (np.shape(x), np.asarray(x).dtype, isinstance(x, (bool, int, float, complex)), None)
+    return (tuple(shape), str(dtype), bool(weak), spec)
 
 
 def _read(path: Path):
