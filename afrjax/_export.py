@@ -233,6 +233,10 @@ def exported_jit(fun=None, *, static_argnames=()):
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
+        def plain():  # the call as plain jax.jit makes it
+            STATS["plain"] += 1
+            return jitted(*args, **kwargs)
+
         folder = export_dir()
         bound = signature.bind(*args, **kwargs)
         bound.apply_defaults()
@@ -245,8 +249,7 @@ def exported_jit(fun=None, *, static_argnames=()):
         dynamic = {k: v for k, v in bound.arguments.items() if k not in static_argnames}
         leaves, in_tree = jax.tree.flatten(dynamic)
         if folder is None or any(isinstance(x, jax.core.Tracer) for x in leaves):  # off, or inside a trace
-            STATS["plain"] += 1
-            return jitted(*args, **kwargs)
+            return plain()
         # this process's programs by the values jit itself keys on (hashable statics, avals,
         # placements; like jit, not by later changes of global state): the stable key below
         # is computed once per program, not per call
@@ -255,8 +258,7 @@ def exported_jit(fun=None, *, static_argnames=()):
         hit = fast_memo.get(fast, False)
         if hit is not False:
             if hit is None:
-                STATS["plain"] += 1
-                return jitted(*args, **kwargs)
+                return plain()
             STATS["memory"] += 1
             call, out_tree = hit
             return jax.tree.unflatten(out_tree, call(*leaves))
@@ -267,14 +269,12 @@ def exported_jit(fun=None, *, static_argnames=()):
                          tuple(_aval_key(x) for x in leaves), tuple(static_key(f()) for f in KEY_SOURCES))
         except Unkeyable:
             fast_memo[fast] = None
-            STATS["plain"] += 1
-            return jitted(*args, **kwargs)
+            return plain()
         key = hashlib.sha256(repr(key_parts).encode()).hexdigest()
         entry = memo.get(key, False)
         if entry is None:  # this process found it cannot be exported
             fast_memo[fast] = None
-            STATS["plain"] += 1
-            return jitted(*args, **kwargs)
+            return plain()
         if entry is not False:
             STATS["memory"] += 1
         else:
@@ -296,8 +296,7 @@ def exported_jit(fun=None, *, static_argnames=()):
                     entry = (_write(path, exp, traced["out_tree"]), traced["out_tree"])
                 except Exception:  # a program jax.export cannot serialise: plain jit, as before
                     memo[key] = fast_memo[fast] = None
-                    STATS["plain"] += 1
-                    return jitted(*args, **kwargs)
+                    return plain()
                 STATS["exported"] += 1
             exp, out_tree = entry
             entry = (jax.jit(exp.call), out_tree)
