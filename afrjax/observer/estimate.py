@@ -181,7 +181,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     elif kind == "periodic" and warn:
         warnings.warn("observer.model=periodic, but the parameters have no c_phase: every "
                       "exhaust phase uses c (the augmented model)", AfrjaxWarning, stacklevel=2)
-    build = lambda period, delay, make=make_observer_model: make(
+    build = lambda period, delay: _model_jit(
         ep._replace(delay_events=delay), period, fo, kind=kind, discretisation=params.discretisation,
         q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor, c_phase=c_phase)
     cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)
@@ -189,8 +189,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     period_s = event_period_s(log.speed_rpm, n_cyl)  # per event
     delay = params.delay_events_at(period_s, log.phase_deg())  # per event, as the samples see it
     mean_period = float(event_period_s(np.mean(log.speed_rpm), n_cyl))
-    model = build(mean_period, float(params.delay_events_at(mean_period, float(np.mean(log.phase_deg())))),
-                  _model_jit)
+    model = build(mean_period, float(params.delay_events_at(mean_period, float(np.mean(log.phase_deg())))))
     label = f"observer model {kind!r} ({params.discretisation})" if kind != "paper" else "observer model 'paper'"
     report = check_observability(model, fo, n_cyl_of(model, kind),
                                  first_cylinder=int(log.cylinder[0]), warn=warn and log.samples_per_event == 1,

@@ -282,11 +282,10 @@ def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array, *,
     phases = [sample_phase_deg_from_config(cfg, scenario.speed_rpm)]
     phases += [np.full(len(scenario.speed_rpm), float(p)) for p in extra_phases_deg]
     params = true_params(cfg)
-    sim = _simulate_jit
     sensors = []
     for phase in phases:  # per event: the delay in seconds at each event's speed, less the phase
         delay = event_delay(sensor_delay_s(cfg), ts, phase, n_cyl=n_cyl)
-        trace = sim(params._replace(delay_events=jnp.asarray(delay, params.K.dtype)), scenario.inputs(),
+        trace = _simulate_jit(params._replace(delay_events=jnp.asarray(delay, params.K.dtype)), scenario.inputs(),
                     discretisation=cfg.sensor.discretisation, max_delay_events=cfg.sensor.max_delay_events)
         sensors.append(np.asarray(trace.afr_sensor, dtype=float))
     if cfg.sensor.noise_std > 0:  # the first reading's noise as with one reading per event
