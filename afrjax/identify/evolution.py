@@ -179,7 +179,7 @@ def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, prepare,
     params = _algo_params(algo, hyper)
     gens = start + jnp.arange(chunk)
 
-    fast = hasattr(algo, "ask_from_bits")
+    fast = hasattr(algo, "ask_from_draw")
     W = words_per_member(algo)
     state_type = type(jax.eval_shape(lambda: _initial_state(
         algo, jnp.zeros((population_size, W), jnp.uint32), params, dtype)))
@@ -193,11 +193,13 @@ def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, prepare,
         gen_keys = jax.vmap(lambda g: jax.random.fold_in(key, g))(gens)
         words = jax.vmap(lambda k: jax.random.bits(k, (population_size, W), jnp.uint32))(gen_keys)
         state = state_type(**state)
-        draws = words[:, :, :algo.ask_words] if fast else gen_keys
+        # the fast sampler's draws need no state: made for the whole chunk before the loop
+        draws = (jax.vmap(lambda w: algo.draw_from_bits(w, dtype))(words[:, :, :algo.ask_words]) if fast
+                 else gen_keys)
 
         def step(state, g, k_gen, draw):
             if fast:
-                pop = algo.ask_from_bits(draw, state, params)
+                pop = algo.ask_from_draw(draw, state, params)
             else:
                 pop, state = algo.ask(draw, state, params)
             pop = jnp.where(g == 0, state.population, clip_unit(pop))

@@ -26,7 +26,7 @@ def _sort3(a, b, c):
 def indices_from_uniform(v, population_size: int, member, base=None):
     """Three indices ``(r1, r2, r3)`` in ``0 .. P-1``, distinct and all different from
     ``member``, from three uniforms ``v`` (shape (3,), in [0, 1)); ``r1 = base`` when
-    ``base`` is given.
+    ``base`` is given (see :func:`with_base`).
 
     Each index is drawn from the remaining count and shifted past the excluded ones in
     ascending order, so no sorting of the population and no rejection is needed.
@@ -42,18 +42,26 @@ def indices_from_uniform(v, population_size: int, member, base=None):
         return x
 
     member = jnp.asarray(member, jnp.int32)
-    r1 = insert(draw(v[0], P - 1), [member]) if base is None else jnp.asarray(base, jnp.int32)
+    r1 = insert(draw(v[0], P - 1), [member])
     lo, hi = jnp.minimum(member, r1), jnp.maximum(member, r1)
-    same = hi == lo  # base == member: only one exclusion
-    hi = jnp.where(same, P, hi)
-    r2 = insert(draw(v[1], P - 2 + same.astype(jnp.int32)), [lo, hi])
+    r2 = insert(draw(v[1], P - 2), [lo, hi])
     e0, e1, e2 = _sort3(member, r1, r2)
-    # a repeat (member == r1) is pushed past the end, so the exclusions stay ascending
-    e1, e2 = jnp.where(e1 == e0, P, e1), jnp.where(e2 == e1, P, e2)
-    e0, e1, e2 = _sort3(e0, e1, e2)
-    n_excl = (e0 < P).astype(jnp.int32) + (e1 < P).astype(jnp.int32) + (e2 < P).astype(jnp.int32)
-    r3 = insert(draw(v[2], P - n_excl), [e0, e1, e2])
-    return r1, r2, r3
+    r3 = insert(draw(v[2], P - 3), [e0, e1, e2])
+    return (r1, r2, r3) if base is None else with_base((r1, r2, r3), base)
+
+
+def with_base(r, base):
+    """``(base, s2, s3)`` from three distinct indices ``r = (r1, r2, r3)`` (all different from
+    the member): ``s2, s3`` are ``r1, r2`` with the one equal to ``base`` (if any) replaced by
+    ``r3``. If ``r`` is uniform over the ordered distinct triples, ``(s2, s3)`` is uniform over
+    the ordered distinct pairs that avoid both the member and ``base`` (each pair is reached
+    from ``n - 2`` triples directly and from 2 through the replacement), so DE/best/1 takes
+    its indices from the same draw as DE/rand/1 and the draw needs no knowledge of the
+    population's best.
+    """
+    r1, r2, r3 = r
+    base = jnp.asarray(base, jnp.int32)
+    return base, jnp.where(r1 == base, r3, r1), jnp.where(r2 == base, r3, r2)
 
 
 def distinct_indices(key, population_size: int, member, base=None):
@@ -77,36 +85,49 @@ def _make_fast_de():
         words for a whole chunk of generations at once (measured on this project's 2-core
         CPU, P = 64, D = 7: 0.95 ms per generation with evosax's ``ask``, 0.15 ms with a key
         per member; with one block per chunk a whole generation, the fitness included, takes
-        about 0.04 ms)."""
+        about 0.04 ms). The draws that need no state -- each member's three indices, its
+        crossover index and crossover draws -- are made for the whole chunk before the
+        generations' loop (:meth:`draw_from_bits`); inside the loop only the best member,
+        the trial vectors and the mask remain (:meth:`ask_from_draw`)."""
 
         @property
         def ask_words(self) -> int:
             return 4 + -(-self.num_dims // 2)
 
+        def draw_from_bits(self, bits, dtype):
+            """What a generation draws, from random words ``bits`` (uint32, shape
+            (P, ask_words); uniforms made in the population's ``dtype``), without the
+            population: ``(r, j_rand, cross)``, the three
+            distinct indices of each member (int32, shape (P, 3); :func:`indices_from_uniform`),
+            its crossover index (shape (P,)) and its crossover draws (uint32 in 0 .. 65535,
+            shape (P, D)). Knowing no state, it runs for a whole chunk of generations at once,
+            outside the generations' loop: inside it, XLA's CPU backend fused the index
+            arithmetic into the trial vectors' gather and repeated it for every coordinate
+            (measured here, P = 64, D = 7: about 50 us of a generation's 80)."""
+            P, D = self.population_size, self.num_dims
+            u = bits[:, :4].astype(dtype) * (2.0 ** -32)  # uniforms in [0, 1)
+            r = jnp.stack(jax.vmap(lambda ui, i: indices_from_uniform(ui[:3], P, i))(u, jnp.arange(P)), axis=1)
+            j_rand = jnp.minimum(jnp.floor(u[:, 3] * D).astype(jnp.int32), D - 1)
+            cross = jnp.stack([(bits[:, 4 + j // 2] >> (16 * (j % 2))) & 0xFFFF for j in range(D)], axis=1)
+            return r, j_rand, cross
+
+        def ask_from_draw(self, draw, state, params):
+            """The trial population from :meth:`draw_from_bits`'s ``draw`` and the state."""
+            r, j_rand, cross = draw
+            D = self.num_dims
+            F = params.differential_weight
+            pop = state.population
+            best = jnp.argmin(state.fitness).astype(jnp.int32)
+            b = with_base((r[:, 0], r[:, 1], r[:, 2]), best)
+            a, bb, c = (jnp.where(params.elitism, y, x) for x, y in zip((r[:, 0], r[:, 1], r[:, 2]), b))
+            w = pop[a] + F * (pop[bb] - pop[c])
+            mask = (cross.astype(pop.dtype) < params.crossover_rate * 65536.0) | (
+                jnp.arange(D)[None, :] == j_rand[:, None])
+            return jnp.where(mask, w, pop)
+
         def ask_from_bits(self, bits, state, params):
             """The trial population from random words ``bits`` (uint32, shape (P, ask_words))."""
-            P, D = self.population_size, self.num_dims
-            F = params.differential_weight
-            best = jnp.argmin(state.fitness)
-            pop = state.population
-            dtype = pop.dtype
-            u = bits[:, :4].astype(dtype) * (2.0 ** -32)  # uniforms in [0, 1)
-            half = [(bits[:, 4 + j // 2] >> (16 * (j % 2))) & 0xFFFF for j in range(D)]
-            cross = jnp.stack(half, axis=1).astype(dtype) < params.crossover_rate * 65536.0
-
-            def member(ui, i):
-                r = indices_from_uniform(ui[:3], P, i)
-                b = indices_from_uniform(ui[:3], P, i, base=best)
-                a, bb, c = (jnp.where(params.elitism, y, x) for x, y in zip(r, b))
-                j_rand = jnp.minimum(jnp.floor(ui[3] * D).astype(jnp.int32), D - 1)
-                return a, bb, c, j_rand
-
-            # the indices once per member, not once per coordinate (XLA would otherwise
-            # fuse the index arithmetic into the (P, D) update and repeat it D times)
-            a, bb, c, j_rand = jax.lax.optimization_barrier(jax.vmap(member)(u, jnp.arange(P)))
-            w = pop[a] + F * (pop[bb] - pop[c])
-            mask = cross | (jnp.arange(D)[None, :] == j_rand[:, None])
-            return jnp.where(mask, w, pop)
+            return self.ask_from_draw(self.draw_from_bits(bits, state.population.dtype), state, params)
 
         def _ask(self, key, state, params):
             bits = jax.random.bits(key, (self.population_size, self.ask_words), jnp.uint32)
