@@ -75,9 +75,13 @@ def _code_key(code):
 
 def export_dir() -> Path | None:
     """The folder of exported programs, or None (compilation cache off, ``AFRJAX_EXPORT=0``)."""
-    if os.environ.get("AFRJAX_EXPORT", "1").strip().lower() in EXPORT_OFF or not _can_serialise():
+    return _export_dir(os.environ.get("AFRJAX_EXPORT", "1"), _compilation_cache_dir())
+
+
+@functools.lru_cache(maxsize=8)
+def _export_dir(switch: str, folder) -> Path | None:  # per call: a lookup, not a Path built
+    if switch.strip().lower() in EXPORT_OFF or not _can_serialise():
         return None
-    folder = _compilation_cache_dir()
     return Path(folder) / "afrjax-export" if folder else None
 
 
@@ -170,8 +174,9 @@ def _fast_aval(x):
     """What jit keys an argument on, hashable: shape, dtype, weak type and placement (a
     Python scalar is weakly typed; numpy values have no placement)."""
     if isinstance(x, jax.Array):
-        aval = x.aval
-        return (aval.shape, aval.dtype, getattr(aval, "weak_type", False), getattr(x, "sharding", None))
+        return (x.shape, x.dtype, x.weak_type, x.sharding)
+    if isinstance(x, (np.ndarray, np.generic)):
+        return (x.shape, x.dtype, False, None)
     return (np.shape(x), np.asarray(x).dtype, isinstance(x, (bool, int, float, complex)), None)
 
 
@@ -230,6 +235,21 @@ def exported_jit(fun=None, *, static_argnames=()):
         name = (name, _code_key(fun.__code__))
     memo: dict[str, tuple | None] = {}  # key -> (call, out_tree), or None: not exportable
     fast_memo: dict[tuple, tuple | None] = {}  # the same by jit's own cache keys
+    names = tuple(signature.parameters)
+    defaults = {k: p.default for k, p in signature.parameters.items() if p.default is not p.empty}
+    static_names = tuple(k for k in names if k in static_argnames)
+    dynamic_names = tuple(k for k in names if k not in static_argnames)
+
+    def arguments_of(args, kwargs) -> dict:
+        """Every parameter's value by name (``signature.bind`` with its defaults, without its
+        cost on every call; a call it would refuse goes to it for its error)."""
+        if len(args) <= len(names) and not kwargs.keys() & set(names[:len(args)]):
+            arguments = {**defaults, **dict(zip(names, args)), **kwargs}
+            if len(arguments) == len(names):
+                return arguments
+        bound = signature.bind(*args, **kwargs)  # raises the TypeError a wrong call gets
+        bound.apply_defaults()
+        return dict(bound.arguments)
 
     @functools.wraps(fun)
     def wrapper(*args, **kwargs):
@@ -238,23 +258,21 @@ def exported_jit(fun=None, *, static_argnames=()):
             return jitted(*args, **kwargs)
 
         folder = export_dir()
-        bound = signature.bind(*args, **kwargs)
-        bound.apply_defaults()
-        static = {k: v for k, v in bound.arguments.items() if k in static_argnames}
+        arguments = arguments_of(args, kwargs)
+        static = {k: arguments[k] for k in static_names}
         try:
             hash(tuple(static.values()))
         except TypeError:  # e.g. a list for a static tuple: the function as written, op by op
             STATS["plain"] += 1
             return fun(*args, **kwargs)
-        dynamic = {k: v for k, v in bound.arguments.items() if k not in static_argnames}
-        leaves, in_tree = jax.tree.flatten(dynamic)
+        leaves, in_tree = jax.tree.flatten({k: arguments[k] for k in dynamic_names})
         if folder is None or any(isinstance(x, jax.core.Tracer) for x in leaves):  # off, or inside a trace
             return plain()
+        avals = [_fast_aval(x) for x in leaves]
         # this process's programs by the values jit itself keys on (hashable statics, avals,
         # placements; like jit, not by later changes of global state): the stable key below
         # is computed once per program, not per call
-        fast = (tuple(static.items()), in_tree, bool(jax.config.jax_enable_x64),
-                tuple(_fast_aval(x) for x in leaves))
+        fast = (tuple(static.items()), in_tree, bool(jax.config.jax_enable_x64), tuple(avals))
         hit = fast_memo.get(fast, False)
         if hit is not False:
             if hit is None:

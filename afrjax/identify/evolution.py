@@ -43,6 +43,9 @@ _DE_KEYS = {"population_size": "population_size", "generations": "generations",
             "sampler": "de_sampler"}
 
 
+_CHECKED: set = set()  # DESettings values that passed check()
+
+
 @dataclass(frozen=True)
 class DESettings:
     """DE settings (static, hashable); defaults and ranges are those of ``identify.*``
@@ -63,10 +66,13 @@ class DESettings:
     sampler: str = _IDC["de_sampler"]
 
     def check(self) -> "DESettings":
+        if self in _CHECKED:  # checked once per value, not on every run
+            return self
         for name, key in _DE_KEYS.items():
             msg = _config.check_value(f"identify.{key}", getattr(self, name))
             if msg:
                 raise AfrjaxError(f"DE settings: {name} (identify.{key}) {msg}")
+        _CHECKED.add(self)
         return self
 
     @property
@@ -160,14 +166,16 @@ def _de_init(keys, hyper: DEHyper, *, dim, population_size, sampler, dtype, mesh
     def one(key):
         words = jax.random.bits(jax.random.fold_in(key, _INIT_TAG), (population_size, words_per_member(algo)),
                                 jnp.uint32)
-        return _state_fields(_initial_state(algo, words, params, dtype))
+        # strongly typed (evosax's counter starts as a weak 0), as the chunks return them,
+        # so that the chunks are one program from the first on
+        return {k: jnp.asarray(v, v.dtype) for k, v in _state_fields(_initial_state(algo, words, params, dtype)).items()}
 
     return per_device(jax.vmap(one), mesh)(keys)
 
 
-@exported_jit(static_argnames=("fitness_fn", "prepare", "dim", "population_size", "sampler", "chunk",
+@exported_jit(static_argnames=("fitness_fn", "dim", "population_size", "sampler", "chunk",
                                    "dtype", "mesh"))
-def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, prepare, dim, population_size,
+def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, dim, population_size,
               sampler, chunk, dtype, mesh=None):
     """``chunk`` generations from ``start``: ``(states, best fitness per generation)``.
 
@@ -185,8 +193,6 @@ def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, prepare,
         algo, jnp.zeros((population_size, W), jnp.uint32), params, dtype)))
 
     def one(state, key, d):
-        if prepare is not None:  # per-run precomputation, once per chunk (not per generation)
-            d = prepare(d)
         # Random bits are the expensive part on CPU (each threefry call is a rolled loop):
         # one key per generation by one fold_in, then every generation's words by one bits
         # call (the initial population's come from the key folded with _INIT_TAG)
@@ -223,6 +229,13 @@ def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, prepare,
     return per_device(jax.vmap(one), mesh)(states, keys, data)
 
 
+@exported_jit(static_argnames=("prepare", "mesh"))
+def _de_prepare(data, *, prepare, mesh=None):
+    """``prepare`` of every run's data (leading axis B), once per :func:`run_de` call: the
+    chunks then take the prepared data (before, each chunk prepared it again)."""
+    return per_device(jax.vmap(prepare), mesh)(data)
+
+
 def _progress(total: int, desc: str, enabled: bool):
     if not enabled:
         return None
@@ -246,9 +259,9 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     - ``keys``: shape (B, 2), one PRNG key per run.
     - ``data``: a pytree whose leaves have leading axis B (one entry per run).
     - ``dim``: D; ``settings``: :class:`DESettings`.
-    - ``prepare(d) -> d2``: optional (hashable like ``fitness_fn``); runs once per run and
-      chunk, before the generations, and the fitness sees ``d2`` (for work that does not
-      depend on ``u``).
+    - ``prepare(d) -> d2``: optional (hashable like ``fitness_fn``); runs once per run,
+      in a program of its own before the first generation, and the fitness sees ``d2`` (for
+      work that does not depend on ``u``).
     - ``progress``: show a tqdm bar (generation, best fitness over the batch).
     - ``mesh``: a one-dimensional device mesh (default: all devices).
     - ``to_host``: ``False`` leaves the results on the devices (jax arrays, sharded like
@@ -268,10 +281,10 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     static = dict(dim=dim, population_size=settings.population_size, sampler=settings.sampler,
                   dtype=dtype)
     keys_p, data_p = shard_batch((keys_p, data_p), mesh)
-    # through the host (no weak types) and placed as the chunks' own outputs are, so that
-    # every chunk is one program
-    states = shard_batch(jax.device_get(_de_init(keys_p, hyper, mesh=mesh, **static)), mesh)
-    static.update(fitness_fn=fitness_fn, prepare=prepare, chunk=chunk)
+    states = _de_init(keys_p, hyper, mesh=mesh, **static)
+    if prepare is not None:  # once, not per chunk
+        data_p = _de_prepare(data_p, prepare=prepare, mesh=mesh)
+    static.update(fitness_fn=fitness_fn, chunk=chunk)
     n_chunks = -(-settings.generations // chunk)
     bar = _progress(settings.generations, desc, progress)
     history = []
@@ -291,7 +304,8 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
         hist = history[0] if len(history) == 1 else jnp.concatenate(history, axis=1)
         cut = (lambda x: x) if n == np.shape(keys_p)[0] else (lambda x: x[:n])
         out = [cut(x) for x in out]
-        return DEResult(out[0], out[1], cut(hist)[:, :settings.generations], out[2], out[3])
+        hist = cut(hist) if hist.shape[1] == settings.generations else cut(hist)[:, :settings.generations]
+        return DEResult(out[0], out[1], hist, out[2], out[3])
     out, history = jax.device_get((out, history))  # one transfer
     hist = np.concatenate(history, axis=1)[:n, :settings.generations]
     out = [np.asarray(x)[:n] for x in out]
