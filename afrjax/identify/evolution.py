@@ -155,22 +155,25 @@ def _state_fields(state) -> dict:
     return {f.name: getattr(state, f.name) for f in dataclasses.fields(state)}
 
 
-@exported_jit(static_argnames=("dim", "population_size", "sampler", "dtype", "mesh"))
-def _de_init(keys, hyper: DEHyper, *, dim, population_size, sampler, dtype, mesh=None):
-    """The random initial populations (not yet evaluated), as the dict of arrays a chunk
-    takes (:func:`_state_fields`), leading axis B: one small program, so that the chunks
-    are one program whatever their start (and a warm process needs no evosax to make them)."""
+@exported_jit(static_argnames=("prepare", "dim", "population_size", "sampler", "dtype", "mesh"))
+def _de_init(keys, data, hyper: DEHyper, *, prepare, dim, population_size, sampler, dtype, mesh=None):
+    """``(states, data)``: the random initial populations (not yet evaluated), as the dict
+    of arrays a chunk takes (:func:`_state_fields`), and the data ``prepare`` made of each
+    run's entry (the data as given for no ``prepare``), leading axis B. One small program,
+    so that the chunks are one program whatever their start, a warm process needs no
+    evosax to make the states, and the preparation runs once per run, not once per chunk."""
     algo = de_algorithm(dim, population_size, sampler, dtype)
     params = _algo_params(algo, hyper)
 
-    def one(key):
+    def one(key, d):
         words = jax.random.bits(jax.random.fold_in(key, _INIT_TAG), (population_size, words_per_member(algo)),
                                 jnp.uint32)
+        state = _state_fields(_initial_state(algo, words, params, dtype))
         # strongly typed (evosax's counter starts as a weak 0), as the chunks return them,
         # so that the chunks are one program from the first on
-        return {k: jnp.asarray(v, v.dtype) for k, v in _state_fields(_initial_state(algo, words, params, dtype)).items()}
+        return {k: jnp.asarray(v, v.dtype) for k, v in state.items()}, (d if prepare is None else prepare(d))
 
-    return per_device(jax.vmap(one), mesh)(keys)
+    return per_device(jax.vmap(one), mesh)(keys, data)
 
 
 @exported_jit(static_argnames=("fitness_fn", "dim", "population_size", "sampler", "chunk",
@@ -229,13 +232,6 @@ def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, dim, pop
     return per_device(jax.vmap(one), mesh)(states, keys, data)
 
 
-@exported_jit(static_argnames=("prepare", "mesh"))
-def _de_prepare(data, *, prepare, mesh=None):
-    """``prepare`` of every run's data (leading axis B), once per :func:`run_de` call: the
-    chunks then take the prepared data (before, each chunk prepared it again)."""
-    return per_device(jax.vmap(prepare), mesh)(data)
-
-
 def _progress(total: int, desc: str, enabled: bool):
     if not enabled:
         return None
@@ -281,9 +277,7 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     static = dict(dim=dim, population_size=settings.population_size, sampler=settings.sampler,
                   dtype=dtype)
     keys_p, data_p = shard_batch((keys_p, data_p), mesh)
-    states = _de_init(keys_p, hyper, mesh=mesh, **static)
-    if prepare is not None:  # once, not per chunk
-        data_p = _de_prepare(data_p, prepare=prepare, mesh=mesh)
+    states, data_p = _de_init(keys_p, data_p, hyper, prepare=prepare, mesh=mesh, **static)
     static.update(fitness_fn=fitness_fn, chunk=chunk)
     n_chunks = -(-settings.generations // chunk)
     bar = _progress(settings.generations, desc, progress)
