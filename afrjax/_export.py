@@ -240,10 +240,16 @@ def exported_jit(fun=None, *, static_argnames=()):
     static_names = tuple(k for k in names if k in static_argnames)
     dynamic_names = tuple(k for k in names if k not in static_argnames)
 
+    kinds = [p.kind for p in signature.parameters.values()]
+    n_positional = sum(k in (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+                       for k in kinds)
+    by_keyword = frozenset(k for k, p in signature.parameters.items() if p.kind != p.POSITIONAL_ONLY)
+
     def arguments_of(args, kwargs) -> dict:
         """Every parameter's value by name (``signature.bind`` with its defaults, without its
         cost on every call; a call it would refuse goes to it for its error)."""
-        if len(args) <= len(names) and not kwargs.keys() & set(names[:len(args)]):
+        if (len(args) <= n_positional and by_keyword.issuperset(kwargs)
+                and not kwargs.keys() & set(names[:len(args)])):
             arguments = {**defaults, **dict(zip(names, args)), **kwargs}
             if len(arguments) == len(names):
                 return arguments

@@ -235,3 +235,28 @@ def test_a_second_identify_reads_its_programs_and_writes_the_same_file(tmp_path,
     off = json.loads((tmp_path / "off.json").read_text())
     for k in ("c", "K", "fitness", "delay_s", "time_constant_s"):
         np.testing.assert_allclose(first[k], off[k], rtol=1e-9, atol=1e-12)
+
+
+def _with_defaults(a, b=2.0, /, c=3.0, *, k: int, m: int = 1):
+    return a * b + c * (k + m)
+
+
+def test_calls_are_bound_as_python_binds_them(folder):
+    """The wrapper's own argument binding (faster than ``inspect``) accepts the calls Python
+    accepts, with the same values, and refuses the calls Python refuses with a TypeError."""
+    wrapped = exported_jit(_with_defaults, static_argnames=("k", "m"))
+    x = jnp.arange(3.0)
+    good = [((x,), {"k": 2}), ((x, 4.0), {"k": 2}), ((x, 4.0, 5.0), {"k": 2, "m": 3}),
+            ((x,), {"c": 5.0, "k": 1}), ((x, 4.0), {"c": 5.0, "k": 1, "m": 0})]
+    for args, kwargs in good:
+        np.testing.assert_array_equal(wrapped(*args, **kwargs), _with_defaults(*args, **kwargs))
+    bad = [((x,), {}),  # k missing
+           ((x, 4.0, 5.0, 2), {}),  # a fourth positional into keyword-only k
+           ((x,), {"b": 4.0, "k": 2}),  # positional-only b by keyword
+           ((x, 4.0, 5.0), {"c": 5.0, "k": 2}),  # c twice
+           ((x,), {"k": 2, "z": 1})]  # no parameter z
+    for args, kwargs in bad:
+        with pytest.raises(TypeError):
+            _with_defaults(*args, **kwargs)
+        with pytest.raises(TypeError):
+            wrapped(*args, **kwargs)
