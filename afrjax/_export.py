@@ -173,8 +173,9 @@ def static_key(x):
 def _fast_aval(x):
     """What jit keys an argument on, hashable: shape, dtype, weak type and placement (a
     Python scalar is weakly typed; numpy values have no placement)."""
-    if isinstance(x, jax.Array):
-        return (x.shape, x.dtype, x.weak_type, x.sharding)
+    if isinstance(x, jax.Array):  # typed PRNG keys too (they have no weak_type of their own)
+        aval = x.aval
+        return (aval.shape, aval.dtype, getattr(aval, "weak_type", False), getattr(x, "sharding", None))
     if isinstance(x, (np.ndarray, np.generic)):
         return (x.shape, x.dtype, False, None)
     return (np.shape(x), np.asarray(x).dtype, isinstance(x, (bool, int, float, complex)), None)

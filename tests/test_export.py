@@ -260,3 +260,17 @@ def test_calls_are_bound_as_python_binds_them(folder):
             _with_defaults(*args, **kwargs)
         with pytest.raises(TypeError):
             wrapped(*args, **kwargs)
+
+
+def _noise(key, x, *, scale: float):
+    return x + scale * jax.random.normal(key, x.shape, x.dtype)
+
+
+def test_typed_prng_keys_are_arguments_like_any_other(folder):
+    """A new-style key (``jax.random.key``: a typed key array, no weak type of its own) keys
+    the program by its shape and key type, as jit does."""
+    wrapped = exported_jit(_noise, static_argnames=("scale",))
+    x = jnp.zeros(5)
+    for seed in (0, 1):
+        key = jax.random.key(seed)
+        np.testing.assert_array_equal(wrapped(key, x, scale=2.0), _noise(key, x, scale=2.0))
