@@ -22,7 +22,8 @@ from afrjax.errors import AfrjaxError
 from afrjax.identify import (DESettings, ObjectiveSpec, SpaceLayout, analyse, batch_keys,
                              batch_mesh, describe_combination, fitness, from_params,
                              identify_c_phase,
-                             jacobian_batch, make_space, phase_regressors, rls, run_de,
+                             jacobian_batch, make_space, phase_regressors, rls, rls_final_state,
+                             rls_regression, run_de,
                              sensor_filter, stack_data, steady_data, to_params,
                              transient_data, unit_fitness)
 from afrjax.identify.sampler import distinct_indices
@@ -465,6 +466,25 @@ def test_rls_equals_batch_least_squares_on_random_data():
     theta = rls(jnp.asarray(X), jnp.asarray(y), jnp.asarray(w)).theta
     ref, *_ = np.linalg.lstsq(X[w > 0], y[w > 0], rcond=None)
     np.testing.assert_allclose(theta, ref, atol=1e-6)
+
+
+def test_rls_final_state_in_closed_form_equals_the_recursion():
+    """identify_c_phase takes the closed form; it must be the recursion's end state (theta and
+    P), on random data and on the real per-phase regression of a log (16 taps, 4800 samples)."""
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(400, 6)) * [1.0, 3.0, 10.0, 0.5, 2.0, 1.0]
+    y = X @ rng.normal(size=6) + 0.1 * rng.normal(size=400)
+    w = (rng.uniform(size=400) > 0.1).astype(float)
+    for delta in (1e6, 10.0):
+        rec = rls(jnp.asarray(X), jnp.asarray(y), jnp.asarray(w), delta=delta)
+        closed = rls_final_state(X, y, w, delta=delta)
+        np.testing.assert_allclose(closed.theta, rec.theta, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(closed.P, rec.P, rtol=1e-7, atol=1e-12)
+    cfg = cfg_of()
+    log = simulate_log(cfg)
+    Xr, yr, wr = rls_regression(log, 0.05, 2.0)
+    rec = rls(Xr, yr, wr).theta
+    np.testing.assert_allclose(rls_final_state(Xr, yr, wr).theta, rec, rtol=1e-8, atol=1e-10)
 
 
 # --- words, errors, CLI ------------------------------------------------------------

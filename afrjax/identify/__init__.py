@@ -28,7 +28,7 @@ from .objective import (OBJECTIVES, Objective, ObjectiveSpec, fitness, fitness_f
                         get_objective, register_objective, residuals, unit_fitness, unit_residuals)
 from .pipeline import IdentifyResult, IdentifySettings, identify, identify_data, identify_many, prepare
 from .polish import PolishResult, levenberg_marquardt, polish_batch
-from .rls import RLSResult, identify_c_phase, phase_regressors, rls, rls_regression, sensor_filter
+from .rls import RLSResult, identify_c_phase, phase_regressors, rls, rls_final_state, rls_regression, sensor_filter
 from .search import Problem, SearchResult, search, seed_spread
 from .sensor_step import SensorStepResult, StepData, identify_sensor_step, step_data, step_residuals
 from .sharding import batch_mesh, pad_batch, shard_batch, sharded_call
@@ -43,7 +43,7 @@ __all__ = [
     "get_objective", "register_objective", "residuals", "unit_fitness", "unit_residuals",
     "IdentifyResult", "IdentifySettings", "identify", "identify_data", "identify_many", "prepare",
     "PolishResult", "levenberg_marquardt", "polish_batch",
-    "RLSResult", "identify_c_phase", "phase_regressors", "rls", "rls_regression", "sensor_filter",
+    "RLSResult", "identify_c_phase", "phase_regressors", "rls", "rls_final_state", "rls_regression", "sensor_filter",
     "Problem", "SearchResult", "search", "seed_spread",
     "SensorStepResult", "StepData", "identify_sensor_step", "step_data", "step_residuals",
     "batch_mesh", "pad_batch", "shard_batch", "sharded_call",

@@ -93,7 +93,7 @@ def model_params(result, *, rls=None, source: str = "", extra: dict | None = Non
         info["rls"] = {"c_phase_order": "cylinder number (row i: cylinder i+1 exhausting)",
                        "sums": [float(x) for x in rls.sums], "rmse_afr": rls.rmse_afr,
                        "condition_number": rls.condition_number, "n_samples": rls.n_samples,
-                       "method": "recursive least squares through the known sensor"}
+                       "method": "least squares through the known sensor (the final state of RLS with forgetting 1)"}
         warnings.extend(rls.warnings)
     info.update(extra or {})
     d_bdc, delay_s = _physical_delay(float(p.delay_events), seen_at, len(p.K), std)

@@ -9,8 +9,9 @@ mixture at event ``k`` is ``sum_j C_{p(k), j} L_ev(k - j)`` (``p(k) = k mod n_cy
     y(k) = sum_{p, j} C_{p, j} x_{p, j}(k),   x_{p, j} = S D [1{phase = p} L_ev(. - j)],
 
 with ``S D`` the known sensor (lag and delay). The regressors are built with
-:func:`sensor_filter` and the taps estimated by recursive least squares (:func:`rls`,
-forgetting factor 1: the batch least-squares solution). Before event 0 the log is taken to
+:func:`sensor_filter` and the taps estimated by least squares: the final state of recursive
+least squares (:func:`rls`) with forgetting factor 1 and ``P_0 = delta I``, computed in closed
+form (:func:`rls_final_state`; the recursion over 4800 samples cost 10-20 ms a log). Before event 0 the log is taken to
 be in periodic steady state (the first cycle repeated), as in
 :func:`~afrjax.plant.event_model.simulate`. The taps are not constrained to sum to 1; their
 sums are reported.
@@ -140,6 +141,18 @@ def rls(X, y, weight, forgetting=1.0, delta=1e6) -> RLSState:
     return out
 
 
+def rls_final_state(X, y, weight, delta=1e6) -> RLSState:
+    """The state :func:`rls` ends in with forgetting factor 1, in closed form (numpy):
+    ``P = (X_w^T X_w + I / delta)^-1``, ``theta = P X_w^T y_w`` over the samples with
+    weight > 0 (ridge ``1 / delta``). Shapes as :func:`rls`."""
+    X, y = np.asarray(X, dtype=float), np.asarray(y, dtype=float)
+    keep = np.asarray(weight) > 0
+    Xk, yk = X[keep], y[keep]
+    A = Xk.T @ Xk + np.eye(X.shape[1]) / delta
+    P = np.linalg.inv(A)
+    return RLSState(np.linalg.solve(A, Xk.T @ yk), 0.5 * (P + P.T))
+
+
 @dataclass
 class RLSResult:
     """Per-phase taps from RLS.
@@ -194,8 +207,7 @@ def identify_c_phase(log: EventLog, time_constant_s: float, delay_events: float,
     n_cyl = log.n_cyl
     X, y, w = rls_regression(log, time_constant_s, delay_events, discretisation=discretisation,
                              n_taps=n_taps, max_delay_events=max_delay_events, dtype=dtype)
-    state = rls(X, y, w)
-    theta = np.asarray(state.theta)
+    theta = rls_final_state(X, y, w).theta
     Xn, yn, wn = np.asarray(X), np.asarray(y), np.asarray(w) > 0
     resid = (yn - Xn @ theta)[wn]
     Xs = Xn[wn]
