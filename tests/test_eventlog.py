@@ -73,6 +73,8 @@ MALFORMED = {
     "non-positive fuel": ([HEADER, *rows(4), "4,1,1600,220,-1,14.6"], r"line 6, column 'fuel_mg': must be positive"),
     "duration out of range": ([HEADER, *rows(5), "5,3,1600,300,24,14.6"], r"line 7, column 'ivo_duration_deg': 300 deg CA lies outside"),
     "header only": ([HEADER], r"no data rows"),
+    "infinite input": ([HEADER, *rows(2), "2,4,1600,inf,24,14.6"], r"line 4, column 'ivo_duration_deg': infinite value"),
+    "infinite sensor": ([HEADER, *rows(2), "2,4,1600,220,24,-inf"], r"line 4, column 'afr_sensor': infinite value"),
     "wrong cell count": ([HEADER, *rows(2), "2,4,1600,220,24"], r"line 4: expected 6 cells, got 5"),
     "non-integer event": ([HEADER, *rows(1), "1.5,3,1600,220,24,14.6"], r"line 3, column 'event': '1.5' is not an integer"),
     "duplicate column": ([HEADER + ",fuel_mg", *[r + ",1" for r in rows()]], r"column 'fuel_mg' appears twice"),
@@ -124,3 +126,24 @@ def test_csv_text_has_metadata_and_canonical_columns():
     assert lines[0].startswith("# ") and "# seed: 3" in lines and "# firing_order: 1-3-4-2" in lines
     header = next(l for l in lines if not l.startswith("#"))
     assert header.split(",")[:2] == ["event", "cylinder"] and header.endswith("afr_cylinder")
+
+
+def test_cells_read_as_python_reads_them(tmp_path):
+    """The columns are converted in one numpy call: the values must be float(cell) for every
+    spelling a CSV may hold (exponents, signs, spaces, integers written as floats), with an
+    empty or NaN sensor cell as NaN."""
+    import csv
+
+    fuel = ["24", "2.4e1", "+23.96", " 23.960000000000001 ", "23.95999999999999996", "0.024E3", "24.", "2_4"]
+    sensor = ["14.6", "", "nan", "1.46e1", " 14.700000000000001", "-0.0", "15", "14.6"]
+    lines = [HEADER] + [f"{k}.0,{(1, 3, 4, 2)[k % 4]},1600,220,{f},{y}" for k, (f, y) in enumerate(zip(fuel, sensor))]
+    p = write(tmp_path, lines)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # -0.0 lies outside the sensor's range
+        log = read_event_log(p)
+    ref = list(csv.reader(lines[1:]))
+    np.testing.assert_array_equal(log.event, [float(r[0]) for r in ref])
+    np.testing.assert_array_equal(log.fuel_mg, [float(r[4]) for r in ref])
+    want = np.array([float(r[5]) if r[5].strip() else np.nan for r in ref])
+    want[(want < 5) | (want > 30)] = np.nan
+    np.testing.assert_array_equal(log.afr_sensor, want)

@@ -264,8 +264,13 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
     present = [c for c in REQUIRED + OPTIONAL if c in header] + extra
     arrays: dict[str, np.ndarray] = {}
     for col in present:
-        vals = np.empty(len(table.rows))
-        for n, (line_no, cell) in enumerate(table.column(col)):
+        cells = table.column(col)
+        vals = _parse_column_fast(cells, col)
+        if vals is not None:
+            arrays[col] = vals
+            continue
+        vals = np.empty(len(table.rows))  # cell by cell: the first bad cell's one-line error
+        for n, (line_no, cell) in enumerate(cells):
             if cell == "" and (col in _NAN_ALLOWED or col.startswith("afr_sensor_")):
                 vals[n] = math.nan
                 continue
@@ -282,6 +287,24 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
     labels = [f"line {ln}" for ln, _ in table.rows]
     return validate_event_arrays(arrays, name, labels, firing_order=firing_order, meta=table.meta,
                                  ivo_range_deg=ivo_range_deg, afr_range=afr_range)
+
+
+def _parse_column_fast(cells: list[tuple[int, str]], col: str) -> np.ndarray | None:
+    """A column's cells as floats in one numpy conversion, or None where any cell would get
+    an error from the cell-by-cell reading (which then names it): not a number, NaN in an
+    input column, infinite, or not an integer in an integer column. The values are those
+    of ``float(cell)``."""
+    nan_ok = col in _NAN_ALLOWED or col.startswith("afr_sensor_")
+    texts = [("nan" if c == "" else c) for _, c in cells] if nan_ok else [c for _, c in cells]
+    try:
+        vals = np.array(texts, dtype=float)
+    except ValueError:
+        return None
+    if (not nan_ok and np.isnan(vals).any()) or np.isinf(vals).any():
+        return None
+    if col in _INT_COLUMNS and np.any(vals != np.trunc(vals)):
+        return None
+    return vals
 
 
 def validate_event_arrays(arrays: dict[str, np.ndarray], name: str, labels: list[str], *,
