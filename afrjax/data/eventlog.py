@@ -263,14 +263,14 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
         j += 1
     present = [c for c in REQUIRED + OPTIONAL if c in header] + extra
     arrays: dict[str, np.ndarray] = {}
+    by_column = dict(zip(table.header, zip(*(r for _, r in table.rows))))  # the cells, column-wise
     for col in present:
-        cells = table.column(col)
-        vals = _parse_column_fast(cells, col)
+        vals = _parse_column_fast(by_column[col], col)
         if vals is not None:
             arrays[col] = vals
             continue
         vals = np.empty(len(table.rows))  # cell by cell: the first bad cell's one-line error
-        for n, (line_no, cell) in enumerate(cells):
+        for n, (line_no, cell) in enumerate(table.column(col)):
             if cell == "" and (col in _NAN_ALLOWED or col.startswith("afr_sensor_")):
                 vals[n] = math.nan
                 continue
@@ -289,13 +289,13 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
                                  ivo_range_deg=ivo_range_deg, afr_range=afr_range)
 
 
-def _parse_column_fast(cells: list[tuple[int, str]], col: str) -> np.ndarray | None:
-    """A column's cells as floats in one numpy conversion, or None where any cell would get
-    an error from the cell-by-cell reading (which then names it): not a number, NaN in an
-    input column, infinite, or not an integer in an integer column. The values are those
-    of ``float(cell)``."""
+def _parse_column_fast(cells, col: str) -> np.ndarray | None:
+    """A column's cells (strings, as in the file) as floats in one numpy conversion, or None
+    where any cell would get an error from the cell-by-cell reading (which then names it):
+    not a number, NaN in an input column, infinite, or not an integer in an integer column.
+    The values are those of ``float(cell)``."""
     nan_ok = col in _NAN_ALLOWED or col.startswith("afr_sensor_")
-    texts = [("nan" if c == "" else c) for _, c in cells] if nan_ok else [c for _, c in cells]
+    texts = [("nan" if not c.strip() else c) for c in cells] if nan_ok else cells
     try:
         vals = np.array(texts, dtype=float)
     except ValueError:
