@@ -147,3 +147,19 @@ def test_cells_read_as_python_reads_them(tmp_path):
     want = np.array([float(r[5]) if r[5].strip() else np.nan for r in ref])
     want[(want < 5) | (want > 30)] = np.nan
     np.testing.assert_array_equal(log.afr_sensor, want)
+
+
+def test_a_column_is_formatted_as_its_cells_one_by_one():
+    """format_column (one pass per column, for the writers) is format_number per value, and
+    str(int(v)) for integer columns: NaN, infinities, signed zeros, tiny and huge values."""
+    from afrjax.data.csvtable import format_column, format_number
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(size=50) * 10.0 ** rng.integers(-300, 300, 50),
+                        [np.nan, np.inf, -np.inf, 0.0, -0.0, 5e-324, 1.7976931348623157e308, 14.6, 0.1 + 0.2]])
+    assert format_column(x) == [format_number(v) for v in x]
+    x32 = np.float32([14.6, 0.1, np.nan, -0.0, 1e-30])
+    assert format_column(x32) == [format_number(v) for v in x32]
+    k = np.array([0.0, 3.0, 12.0, 4800.0])
+    assert format_column(k, integer=True) == [str(int(v)) for v in k]
+    assert format_column(np.arange(5), integer=True) == ["0", "1", "2", "3", "4"]

@@ -34,9 +34,7 @@ def add_parser(sub) -> None:
 
 def estimates_csv(log, est, meta: dict[str, str]) -> str:
     """The text of EST.csv: ``# key: value`` lines, header, one row per event."""
-    import numpy as np
-
-    from ..data.csvtable import csv_text, format_number
+    from ..data.csvtable import csv_text, format_column
 
     n_cyl = log.n_cyl
     header = ["event", "cylinder", *(f"afr_est_{i}" for i in range(1, n_cyl + 1)), "afr_cylinder_est"]
@@ -44,10 +42,9 @@ def estimates_csv(log, est, meta: dict[str, str]) -> str:
     if log.afr_cylinder is not None:
         header.append("afr_cylinder")
         cols.append(log.afr_cylinder)
-    values = np.stack(cols, axis=1)
-    rows = ([str(int(log.event[k])), str(int(log.cylinder[k])), *(format_number(x) for x in values[k])]
-            for k in range(log.n_events))
-    return csv_text(header, rows, meta)
+    columns = [format_column(log.event, integer=True), format_column(log.cylinder, integer=True),
+               *(format_column(c) for c in cols)]
+    return csv_text(header, zip(*columns), meta)
 
 
 def settling_text(cycles, most: int = 8) -> str:

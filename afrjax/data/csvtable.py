@@ -23,6 +23,17 @@ def format_number(x) -> str:
     return "nan" if math.isnan(x) else repr(x)
 
 
+def format_column(values, *, integer: bool = False) -> list[str]:
+    """Cells of a column: :func:`format_number` of every value (``str(int(v))`` for an
+    integer column), in one pass over a Python list instead of a call per value (an
+    estimate of 10,000 events has 80,000 cells)."""
+    import numpy as np
+
+    if integer:
+        return list(map(str, np.asarray(values).astype(np.int64).tolist()))
+    return list(map(repr, np.asarray(values, dtype=float).tolist()))  # repr(nan) is "nan"
+
+
 def csv_text(header: Sequence[str], rows: Iterable[Sequence[str]], meta: dict | None = None) -> str:
     """The CSV text: one ``# key: value`` line per ``meta`` entry, the header, the rows
     (cells already formatted)."""

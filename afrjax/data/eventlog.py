@@ -32,7 +32,7 @@ import numpy as np
 
 from ..errors import AfrjaxError, AfrjaxWarning
 from ..io import atomic_write_text
-from .csvtable import csv_text, format_number, parse_number, read_csv_table
+from .csvtable import csv_text, format_column, parse_number, read_csv_table
 
 REQUIRED = ("event", "cylinder", "speed_rpm", "fuel_mg", "afr_sensor")
 #: the load of each air path; a log has at least one (:func:`select_air_path`)
@@ -222,8 +222,7 @@ def event_log_to_csv(log: EventLog, meta: dict[str, str] | None = None) -> str:
     for j in range(log.samples_per_event - 1):
         cols += [(f"afr_sensor_{j + 2}", log.extra_afr_sensor[:, j], False),
                  (f"sample_phase_deg_{j + 2}", log.extra_phase_deg[:, j], False)]
-    columns = [[str(int(v)) for v in arr] if is_int else [format_number(v) for v in arr]
-               for _, arr, is_int in cols]
+    columns = [format_column(arr, integer=is_int) for _, arr, is_int in cols]
     return csv_text([c[0] for c in cols], zip(*columns), meta)
 
 
