@@ -605,3 +605,41 @@ def test_malformed_params_give_one_line_errors(cli_files, capsys, change, messag
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1 and "Traceback" not in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("cov", ["full", "diag", "none"])
+def test_the_two_pass_filter_of_one_log_equals_the_one_pass_filter(cov):
+    """Without the gate, one log's covariances run in a loop of their own and the means in a
+    second one (kalman._two_pass). Reference: the one-pass filter, reached through a gate that
+    accepts every sample (chi2 threshold 1e300). Missing samples, per-phase models (the
+    periodic kind), and process-noise steps of every form (per event, per state, per
+    covariance); the gate given as a number (a static choice) and traced (lax.cond)."""
+    n_events = 240
+    rng = np.random.default_rng(7)
+    y = 14.6 + 0.3 * rng.standard_normal(n_events)
+    y[[5, 6, 100]] = np.nan
+    for kind, c_phase in (("augmented", None), ("periodic", np.tile(C_PAPER, (4, 1)) + 0.01 * np.eye(4))):
+        model = model_for(kind=kind, c_phase=c_phase)
+        n = model.F.shape[-1]
+        phase = jnp.asarray(np.arange(n_events) % model.F.shape[0], jnp.int32)
+        init = initial_state(model, jnp.asarray(y[4:]), 4)
+        steps = np.zeros(n_events)
+        steps[[40, 41, 120]] = 0.5
+        per_state = np.outer(steps, np.linspace(1.0, 0.2, n))
+        per_cov = per_state[:, :, None] * np.eye(n)[None] + 0.01 * steps[:, None, None]
+        for q in (None, steps, per_state, per_cov):
+            q = None if q is None else jnp.asarray(q)
+            ref = kalman_filter(model, y, phase, init, q_event=q, cov=cov, gate_chi2=1e300)
+            fixed = kalman_filter(model, y, phase, init, q_event=q, cov=cov)
+            traced = jax.jit(lambda g: kalman_filter(model, y, phase, init, q_event=q, cov=cov, gate_chi2=g))(0.0)
+            for got in (fixed, traced):
+                for name in ("mean", "cov", "innovation", "innovation_var"):
+                    a, b = getattr(got, name), getattr(ref, name)
+                    if a is None:
+                        assert b is None
+                        continue
+                    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+                np.testing.assert_array_equal(got.accepted, ref.accepted)
+                assert int(got.n_rejected) == int(ref.n_rejected) == 0
+                np.testing.assert_allclose(got.final.cov, ref.final.cov, rtol=1e-12, atol=1e-14)
+                np.testing.assert_allclose(got.final.mean, ref.final.mean, rtol=1e-12, atol=1e-12)

@@ -209,9 +209,59 @@ def _filter_core(model, y, phase, mean0, P0, q_event, gate_chi2, gate_reset_even
 
     zeros = jnp.zeros(y.shape[1:], jnp.int32)
     carry0 = (mean0, P0, (zeros, zeros), zeros)
-    (mean, P, _, n_rej), outs = jax.lax.scan(
-        step, carry0, (y_safe, valid, phase, q_event), unroll=unroll)
-    return outs, n_rej, mean, P
+
+    def one_pass():
+        (mean, P, _, n_rej), outs = jax.lax.scan(
+            step, carry0, (y_safe, valid, phase, q_event), unroll=unroll)
+        return outs, n_rej, mean, P
+
+    if shared or y.ndim != 1 or P0.ndim != 2:
+        return one_pass()
+    # One log: without the gate the covariances depend on no reading, so they run in a loop
+    # of their own and the means in a second, light one (the same arithmetic as _step).
+    def two_pass():
+        return _two_pass(model, y_safe, valid, phase, mean0, P0, q_event, first, cov, unroll)
+
+    if isinstance(gate_chi2, (int, float)) and not isinstance(gate_chi2, bool):
+        return two_pass() if gate_chi2 <= 0 else one_pass()
+    return jax.lax.cond(jnp.asarray(gate_chi2) <= 0, two_pass, one_pass)
+
+
+def _two_pass(model, y, valid, phase, mean0, P0, q_event, first, cov, unroll):
+    """:func:`_filter_core` of one log with the gate off, in two scans: the covariance
+    recursion (gains, innovation variances, covariance outputs), then the means. Every
+    valid sample is accepted, as in :func:`_step` without a gate."""
+    R = model.R
+    n = model.F.shape[-1]
+
+    def cov_step(P, xs):
+        ok, p, q_k = xs
+        F, H = model.F[p], model.H[p]
+        P_pred = mm(mm(F, P), jnp.swapaxes(F, 0, 1)) + ex(model.Q, 0) + q_k * first
+        PHt = mv(P_pred, H)
+        S = vdot(H, PHt) + R
+        gain = jnp.where(ok, PHt / S, 0.0)
+        P = _joseph(P_pred, PHt, H, R, gain)
+        # one output row per event (gain, S and the covariance output side by side): each
+        # output of a scan is a write of its own per event, and they cost more than the
+        # recursion (measured)
+        parts = [gain, S[None]] + {"full": [P.reshape(-1)], "diag": [jnp.sum(P * jnp.eye(n, dtype=P.dtype), axis=1)], "none": []}[cov]
+        return P, jnp.concatenate(parts)
+
+    P, rows = jax.lax.scan(cov_step, P0, (valid, phase, q_event), unroll=unroll)
+    gains, S = rows[:, :n], rows[:, n]
+    covs = {"full": lambda r: r.reshape(-1, n, n), "diag": lambda r: r, "none": lambda r: None}[cov](rows[:, n + 1:])
+
+    def mean_step(mean, xs):
+        y_k, p, gain = xs
+        m_pred = mv(model.F[p], mean)
+        v = y_k - vdot(model.H[p], m_pred)
+        mean = m_pred + gain * v
+        return mean, (mean, v)
+
+    mean, (means, v) = jax.lax.scan(mean_step, mean0, (y, phase, gains), unroll=unroll)
+    outs = (means, covs, jnp.where(valid, v, jnp.nan), S, valid)
+    return outs, jnp.zeros((), jnp.int32), mean, P
 
 
 def _as_dtype(x, dtype):
