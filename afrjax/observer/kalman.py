@@ -203,7 +203,7 @@ def _filter_core(model, y, phase, mean0, P0, q_event, gate_chi2, gate_reset_even
         y_k, ok, p, q_k = xs
         mean, P, burst, v, S, accepted, rejected = _step(model, mean, P, y_k, ok, p, q_k, first,
                                                          burst, gate)
-        out_cov = {"full": P, "diag": jnp.stack([P[i, i] for i in range(n)]), "none": None}[cov]
+        out_cov = _cov_output(P, cov)
         out = (mean, out_cov, jnp.where(ok, v, jnp.nan), S, accepted)
         return (mean, P, burst, n_rej + rejected.astype(jnp.int32)), out
 
@@ -233,20 +233,21 @@ def _two_pass(model, y, valid, phase, mean0, P0, q_event, first, cov, unroll):
     valid sample is accepted, as in :func:`_step` without a gate."""
     R = model.R
     n = model.F.shape[-1]
+    zero = jnp.zeros(n, P0.dtype)  # the covariance pass has no mean (XLA drops its half)
 
     def cov_step(P, xs):
         ok, p, q_k = xs
         F, H = model.F[p], model.H[p]
-        P_pred = mm(mm(F, P), jnp.swapaxes(F, 0, 1)) + ex(model.Q, 0) + q_k * first
-        PHt = mv(P_pred, H)
-        S = vdot(H, PHt) + R
+        _, P_pred = _predict(F, model.Q, zero, P)
+        P_pred = P_pred + q_k * first
+        _, S, PHt = _innovation(H, R, zero, P_pred, 0.0)
         gain = jnp.where(ok, PHt / S, 0.0)
         P = _joseph(P_pred, PHt, H, R, gain)
         # one output row per event (gain, S and the covariance output side by side): each
         # output of a scan is a write of its own per event, and they cost more than the
         # recursion (measured)
-        parts = [gain, S[None]] + {"full": [P.reshape(-1)], "diag": [jnp.sum(P * jnp.eye(n, dtype=P.dtype), axis=1)], "none": []}[cov]
-        return P, jnp.concatenate(parts)
+        out_cov = _cov_output(P, cov)
+        return P, jnp.concatenate([gain, S[None]] + ([] if out_cov is None else [out_cov.reshape(-1)]))
 
     P, rows = jax.lax.scan(cov_step, P0, (valid, phase, q_event), unroll=unroll)
     gains, S = rows[:, :n], rows[:, n]
@@ -262,6 +263,13 @@ def _two_pass(model, y, valid, phase, mean0, P0, q_event, first, cov, unroll):
     mean, (means, v) = jax.lax.scan(mean_step, mean0, (y, phase, gains), unroll=unroll)
     outs = (means, covs, jnp.where(valid, v, jnp.nan), S, valid)
     return outs, jnp.zeros((), jnp.int32), mean, P
+
+
+def _cov_output(P, cov: str):
+    """What a filter writes of one event's covariance ``P`` (n, n, then any log axes, the
+    layout of :mod:`afrjax.observer._batched`): all of it, its diagonal or nothing (``cov``)."""
+    n = P.shape[0]
+    return {"full": P, "diag": jnp.stack([P[i, i] for i in range(n)]), "none": None}[cov]
 
 
 def _as_dtype(x, dtype):
