@@ -157,9 +157,9 @@ def _state_fields(state) -> dict:
 
 @exported_jit(static_argnames=("prepare", "dim", "population_size", "sampler", "dtype", "mesh"))
 def _de_init(keys, data, hyper: DEHyper, *, prepare, dim, population_size, sampler, dtype, mesh=None):
-    """``(states, data)``: the random initial populations (not yet evaluated), as the dict
-    of arrays a chunk takes (:func:`_state_fields`), and the data ``prepare`` made of each
-    run's entry (the data as given for no ``prepare``), leading axis B. One small program,
+    """``(states, prepared)``: the random initial populations (not yet evaluated), as the
+    dict of arrays a chunk takes (:func:`_state_fields`), and the data ``prepare`` made of
+    each run's entry (None for no ``prepare``: pass ``data=None`` then), leading axis B. One small program,
     so that the chunks are one program whatever their start, a warm process needs no
     evosax to make the states, and the preparation runs once per run, not once per chunk."""
     algo = de_algorithm(dim, population_size, sampler, dtype)
@@ -171,8 +171,10 @@ def _de_init(keys, data, hyper: DEHyper, *, prepare, dim, population_size, sampl
         state = _state_fields(_initial_state(algo, words, params, dtype))
         # strongly typed (evosax's counter starts as a weak 0), as the chunks return them,
         # so that the chunks are one program from the first on
-        return {k: jnp.asarray(v, v.dtype) for k, v in state.items()}, (d if prepare is None else prepare(d))
+        return {k: jnp.asarray(v, v.dtype) for k, v in state.items()}, (None if prepare is None else prepare(d))
 
+    if prepare is None:  # nothing to prepare: the data stay out of the program
+        return per_device(jax.vmap(lambda key: one(key, None)), mesh)(keys)
     return per_device(jax.vmap(one), mesh)(keys, data)
 
 
@@ -277,7 +279,9 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     static = dict(dim=dim, population_size=settings.population_size, sampler=settings.sampler,
                   dtype=dtype)
     keys_p, data_p = shard_batch((keys_p, data_p), mesh)
-    states, data_p = _de_init(keys_p, data_p, hyper, prepare=prepare, mesh=mesh, **static)
+    states, prepared = _de_init(keys_p, None if prepare is None else data_p, hyper, prepare=prepare,
+                                mesh=mesh, **static)
+    data_p = data_p if prepare is None else prepared
     static.update(fitness_fn=fitness_fn, chunk=chunk)
     n_chunks = -(-settings.generations // chunk)
     bar = _progress(settings.generations, desc, progress)
