@@ -270,11 +270,11 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
             continue
         vals = np.empty(len(table.rows))  # cell by cell: the first bad cell's one-line error
         for n, (line_no, cell) in enumerate(table.column(col)):
-            if cell == "" and (col in _NAN_ALLOWED or col.startswith("afr_sensor_")):
+            if cell == "" and _nan_allowed(col):
                 vals[n] = math.nan
                 continue
             v = parse_number(cell, name, line_no, col)
-            if math.isnan(v) and col not in _NAN_ALLOWED and not col.startswith("afr_sensor_"):
+            if math.isnan(v) and not _nan_allowed(col):
                 raise AfrjaxError(f"{name}, line {line_no}, column {col!r}: NaN in an input column")
             if math.isinf(v):
                 raise AfrjaxError(f"{name}, line {line_no}, column {col!r}: infinite value")
@@ -288,12 +288,17 @@ def read_event_log(path: str | os.PathLike, *, firing_order=None,
                                  ivo_range_deg=ivo_range_deg, afr_range=afr_range)
 
 
+def _nan_allowed(col: str) -> bool:
+    """A column whose cells may be empty or NaN (a missing reading)."""
+    return col in _NAN_ALLOWED or col.startswith("afr_sensor_")
+
+
 def _parse_column_fast(cells, col: str) -> np.ndarray | None:
     """A column's cells (strings, as in the file) as floats in one numpy conversion, or None
     where any cell would get an error from the cell-by-cell reading (which then names it):
     not a number, NaN in an input column, infinite, or not an integer in an integer column.
     The values are those of ``float(cell)``."""
-    nan_ok = col in _NAN_ALLOWED or col.startswith("afr_sensor_")
+    nan_ok = _nan_allowed(col)
     texts = [("nan" if not c.strip() else c) for c in cells] if nan_ok else cells
     try:
         vals = np.array(texts, dtype=float)

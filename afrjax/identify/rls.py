@@ -11,8 +11,8 @@ mixture at event ``k`` is ``sum_j C_{p(k), j} L_ev(k - j)`` (``p(k) = k mod n_cy
 with ``S D`` the known sensor (lag and delay). The regressors are built with
 :func:`sensor_filter` and the taps estimated by least squares: the final state of recursive
 least squares (:func:`rls`) with forgetting factor 1 and ``P_0 = delta I``, computed in closed
-form (:func:`rls_final_state`; the recursion over 4800 samples cost 10-20 ms a log). Before event 0 the log is taken to
-be in periodic steady state (the first cycle repeated), as in
+form (:func:`rls_final_state`; the recursion over 4800 samples cost 10-20 ms a log). Before
+event 0 the log is taken to be in periodic steady state (the first cycle repeated), as in
 :func:`~afrjax.plant.event_model.simulate`. The taps are not constrained to sum to 1; their
 sums are reported.
 """
@@ -207,8 +207,8 @@ def identify_c_phase(log: EventLog, time_constant_s: float, delay_events: float,
     n_cyl = log.n_cyl
     X, y, w = rls_regression(log, time_constant_s, delay_events, discretisation=discretisation,
                              n_taps=n_taps, max_delay_events=max_delay_events, dtype=dtype)
-    theta = rls_final_state(X, y, w).theta
     Xn, yn, wn = np.asarray(X), np.asarray(y), np.asarray(w) > 0
+    theta = rls_final_state(Xn, yn, wn).theta
     resid = (yn - Xn @ theta)[wn]
     Xs = Xn[wn]
     col = np.linalg.norm(Xs, axis=0)
