@@ -2,6 +2,7 @@
 params files with their operating point, and the warnings against silent extrapolation."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import warnings
@@ -16,7 +17,7 @@ from afrjax.data.eventlog import read_event_log, write_event_log
 from afrjax.errors import AfrjaxError, AfrjaxWarning
 from afrjax.identify.identifiability import bound_warnings, taps_warning
 from afrjax.observer.estimate import (common_steps, estimate_log, estimation_errors, input_steps, step_variance,
-                                      warn_operating_range)
+                                      true_cylinder_afr, warn_operating_range)
 from afrjax.observer.observability import best_sample_phase_deg, pattern_margin
 from afrjax.paramsfile import IdentifiedParams, params_from_dict, read_params, write_params
 from afrjax.plant.sensor import delay_s_of, event_delay
@@ -342,6 +343,90 @@ def test_more_readings_per_event_lower_the_error_at_speed():
         cfg = load_config(["plant=event", "scenario=ivct-steps", "engine.speed_rpm=4000",
                            f"sensor.extra_sample_phases_deg={extra}"])
         log = simulate_log(cfg)
-        est = estimate_log(log, _true_params_file(cfg), observer_settings_from_config(cfg), warn=False)
+        ocfg = observer_settings_from_config(cfg)._replace(model="augmented")  # the observer of several readings
+        est = estimate_log(log, _true_params_file(cfg), ocfg, warn=False)
         errs.append(estimation_errors(est.afr_est, est.afr_cylinder_est, log).steady_max)
     assert errs[1] < 0.85 * errs[0], errs
+
+
+def test_auto_observer_is_known_input_where_it_applies():
+    """``observer.model=auto`` (the default): known-input on one reading per event with the
+    full filter and no gate; the sensor-only augmented model for several readings, fixed
+    gains or a gate; an explicit choice is kept."""
+    from afrjax.observer import observer_kind
+
+    one = simulate_log(load_config(["plant=event", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=8"]))
+    many = simulate_log(load_config(["plant=event", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=8",
+                                     "sensor.extra_sample_phases_deg=[90]"]))
+    auto = observer_settings_from_config(load_config([]))
+    assert auto.model == "auto"
+    assert observer_kind(auto, one) == "known-input"
+    assert observer_kind(auto, many) == "augmented"
+    assert observer_kind(auto._replace(steady_state=True), one) == "augmented"
+    assert observer_kind(auto._replace(gate_chi2=16.0), one) == "augmented"
+    for kind in ("augmented", "paper", "periodic", "known-input"):
+        assert observer_kind(auto._replace(model=kind), one) == kind
+    p = _true_params_file(load_config(["plant=event"]))
+    assert estimate_log(one, p, auto, warn=False).observer == "known-input"
+    assert estimate_log(many, p, auto, warn=False).observer == "augmented"
+
+
+def test_known_input_follows_the_speed_of_every_event():
+    """A speed ramp (1200 -> 3000 rpm, valve steps on top) on the noise-free event model with
+    its true parameters: the known-input observer, whose lag and delay follow each event's
+    period, tracks every cylinder to 1e-5 after its first cycles; told the log's mean speed
+    instead (one model, as before), it is off by far more."""
+    cfg = load_config(["plant=event", "scenario=speed-ramp", "sensor.noise_std=0", "sensor.delay_s=0.0375"])
+    log = simulate_log(cfg)
+    assert np.ptp(log.speed_rpm) > 1000
+    ocfg = observer_settings_from_config(cfg)._replace(model="known-input")
+    p = _true_params_file(cfg)
+    true = true_cylinder_afr(log.afr_cylinder, log.cylinder, 4)
+    skip = 8 * 4  # the first cycles: the prior's level from the first samples
+    err = np.max(np.abs(estimate_log(log, p, ocfg, warn=False).afr_est - true)[skip:] / true[skip:])
+    assert err < 1e-5, err
+    flat = dataclasses.replace(log, speed_rpm=np.full_like(log.speed_rpm, np.mean(log.speed_rpm)))
+    err_flat = np.max(np.abs(estimate_log(flat, p, ocfg, warn=False).afr_est - true)[skip:] / true[skip:])
+    assert err_flat > 1e-2, err_flat
+
+
+def test_the_reference_engine_at_4000_rpm_with_the_defaults(tmp_path):
+    """The issue's target at its hardest speed: reference engine at 4000 rpm (noise 0.02,
+    0.5 % charge scatter), ``afrjax simulate`` / ``identify`` / the default estimate (sets of
+    2.25 s, 75 cycles here; ``observer.model=auto``, known-input on this log): <= 1 % max
+    steady-state error vs the windows' mean, where the sensor-only augmented observer, which
+    must find each step's pattern from a sensor that sees 1 % of it, is far off."""
+    over = ["plant=engine", "engine.speed_rpm=4000", "seed=3"]  # a seed no README figure uses
+    ident, steps, out = tmp_path / "i.csv", tmp_path / "s.csv", tmp_path / "p.json"
+    assert main(["simulate", "--out", str(ident), "scenario=identification", *over]) == 0
+    assert main(["identify", str(ident), "--out", str(out), "--no-progress", *over]) == 0
+    assert main(["simulate", "--out", str(steps), "scenario=ivct-steps", *over]) == 0
+    log, p = read_event_log(steps), read_params(out)
+    errs = {}
+    for model in ("auto", "augmented"):
+        ocfg = observer_settings_from_config(load_config([*over, f"observer.model={model}"]))
+        est = estimate_log(log, p, ocfg, warn=False)
+        errs[model] = estimation_errors(est.afr_est, est.afr_cylinder_est, log).steady_max_vs_mean
+    assert errs["auto"] <= 0.01, errs
+    assert errs["augmented"] > 1.5 * errs["auto"], errs
+
+
+def test_identification_sets_last_seconds_at_every_speed():
+    """``scenarios.identification.set_s`` (2.25 s) sets the cycles per set at the operating
+    point's speed; ``set_cycles`` fixes them; the grid keeps one length at every point."""
+    from afrjax.config import identification_set_cycles
+
+    for speed in (1000.0, 1600.0, 4000.0):
+        cfg = load_config(["plant=event", "scenario=identification", f"engine.speed_rpm={speed:g}",
+                           "scenarios.identification.n_sets=3"])
+        n = round(2.25 * speed / 120.0)  # seconds over the cycle time
+        assert identification_set_cycles(cfg) == n
+        log = simulate_log(cfg)
+        assert np.all(np.bincount(np.asarray(log.set) - np.min(log.set)) == 4 * n)
+    fixed = load_config(["engine.speed_rpm=4000", "scenarios.identification.set_cycles=16"])
+    assert identification_set_cycles(fixed) == 16
+    from afrjax.workflows.scenarios import grid_point_config
+
+    grid = load_config(["scenario=operating-grid"])
+    assert {identification_set_cycles(grid_point_config(grid, v, 215.0, "identification"))
+            for v in (1000.0, 4000.0)} == {identification_set_cycles(grid)}

@@ -58,7 +58,8 @@ def identified(cfg, discretisation=None, c_phase=None):
 
 
 def observer_cfg(*overrides):
-    return observer_settings_from_config(load_config(list(overrides)))
+    """The sensor-only augmented observer (these tests are about it), then ``overrides``."""
+    return observer_settings_from_config(load_config(["observer.model=augmented", *overrides]))
 
 
 def model_for(delay=2.0, disc="zoh", kind="augmented", c=C_PAPER, T=0.05, q=1e-6, r=4e-4,

@@ -219,7 +219,7 @@ def test_q_step_fires_on_input_steps_not_on_speed(steps):
     s = cfg.sensor
     params = IdentifiedParams(np.asarray(cfg.mixing.c), np.asarray(true_params(cfg).K), s.time_constant_s,
                               math.nan, s.discretisation, None, delay_s=sensor_delay_s(cfg))
-    ocfg = observer_settings_from_config(cfg)
+    ocfg = observer_settings_from_config(cfg)._replace(model="augmented")  # the q_step mechanism
     assert ocfg.q_step == 1.0
     est = estimate_log(log, params, ocfg, warn=False)
     q = _boosts(log)

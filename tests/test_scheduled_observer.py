@@ -111,7 +111,7 @@ def test_scheduled_observer_converges_to_the_truth_and_beats_every_single_point(
 
 
 def test_one_by_one_map_equals_the_single_point_observer(drive_cfg, drive_log, true_map):
-    ocfg = observer_settings_from_config(drive_cfg)
+    ocfg = observer_settings_from_config(drive_cfg)._replace(model="augmented")  # the map's observer
     p = true_map.points[1][0]
     m = single_point_map(p, speed_rpm=1800.0, load=215.0)
     a = _quiet(estimate_log, drive_log, p, ocfg)
@@ -130,7 +130,7 @@ def test_one_by_one_map_equals_the_single_point_observer(drive_cfg, drive_log, t
 def test_single_point_path_is_unchanged(drive_cfg, drive_log, true_map):
     """The single-point observer is the plain composition of the model, the step variance
     and the filter, bit for bit (a constant-speed log: one model)."""
-    ocfg = observer_settings_from_config(drive_cfg)
+    ocfg = observer_settings_from_config(drive_cfg)._replace(model="augmented")  # the map's observer
     p = true_map.points[0][1]
     n = 160
     log = EventLog(event=np.arange(n), cylinder=drive_log.cylinder[:n], speed_rpm=np.full(n, 1500.0),
@@ -303,7 +303,7 @@ def test_a_common_valve_step_is_followed_as_fast_as_cylinder_boosts_follow_it():
 
     cfg = load_config(["plant=event", "scenario=ivct-steps",
                        "scenarios.ivct_steps.ivo_step_offsets_deg=[[0,0,0,0],[12,12,12,12],[-8,-8,-8,-8]]"])
-    ocfg = observer_settings_from_config(cfg)
+    ocfg = observer_settings_from_config(cfg)._replace(model="augmented")  # the boosts are its
     p = IdentifiedParams(np.asarray(cfg.mixing.c, float), np.asarray(cfg.engine.K, float),
                          float(cfg.sensor.time_constant_s), math.nan, "zoh", delay_s=sensor_delay_s(cfg))
     for seed in (0, 1):

@@ -125,7 +125,7 @@ def _estimate(args, log, log_path, params, out, cfg) -> None:
     margin = log_pattern_margin_map(log, params) if is_map else log_pattern_margin(log, params)
     disc = params.central().discretisation if is_map else params.discretisation
     meta = {"afrjax": "cylinder A/F estimates", "log": str(log_path), "params": str(args.params),
-            "model": o.model, "discretisation": disc, "q": repr(float(o.q)),
+            "model": est.observer, "model_setting": str(o.model), "discretisation": disc, "q": repr(float(o.q)),
             "q_step": repr(float(o.q_step)), "r": repr(float(o.r)),
             "gate_chi2": repr(float(o.gate_chi2)), "steady_state": str(bool(o.steady_state)),
             "observability_rank": f"{est.observability.rank} of {est.observability.n_state}",
@@ -140,7 +140,7 @@ def _estimate(args, log, log_path, params, out, cfg) -> None:
     Path(out).parent.mkdir(exist_ok=True)  # a several-log call's folder, made on its first file
     atomic_write_text(out, text, args.force)
     n_missing = int(np.sum(~np.isfinite(log.afr_sensor)))
-    print(f"wrote {out}: {log.n_events} events, observer {o.model} ({disc}){', scheduled by the map' if is_map else ''}, "
+    print(f"wrote {out}: {log.n_events} events, observer {est.observer} ({disc}){', scheduled by the map' if is_map else ''}, "
           f"{n_missing} missing and {int(est.result.n_rejected)} gated samples; pattern margin {margin:.3g} "
           f"(the cylinder pattern's smallest gain to the sensor against DC, as sampled)")
     if log.afr_cylinder is not None:

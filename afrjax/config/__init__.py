@@ -19,7 +19,8 @@ The default (preset ``paper``) is the engine of the paper: Table 1, eq. 8, 1600 
 """
 from .checks import check_memory, memory_needs, physical_memory_bytes, validate
 from .load import load_config, parse_overrides, to_container, to_yaml
-from .operating_point import (control_ivo_deg, grid_point_cycles, identification_range_deg, ivct_steps_deg,
+from .operating_point import (control_ivo_deg, grid_point_cycles, identification_range_deg,
+                              identification_set_cycles, ivct_steps_deg,
                               scenario_duration_s, sensor_delay_s, sensor_step_ivo_deg, speed_ramp_step_cycles,
                               speed_sweep_ivo_deg)
 from .rules import RULES, bound_value, check_value, get_key
@@ -38,7 +39,7 @@ __all__ = [
     "IdentificationScenario", "IvctStepsScenario", "SensorStepScenario", "SpeedSweepScenario",
     "SpeedRampScenario", "DriveCycleScenario", "OperatingGridScenario", "ScenariosConfig",
     "ReferenceEngineConfig", "ObserverConfig", "IdentifyConfig", "ChannelMapConfig", "ExperimentConfig",
-    "DiagnosisConfig", "ControlConfig", "identification_range_deg", "ivct_steps_deg", "sensor_step_ivo_deg",
+    "DiagnosisConfig", "ControlConfig", "identification_range_deg", "identification_set_cycles", "ivct_steps_deg", "sensor_step_ivo_deg",
     "speed_sweep_ivo_deg", "control_ivo_deg", "speed_ramp_step_cycles", "sensor_delay_s", "scenario_duration_s",
     "grid_point_cycles",
 ]

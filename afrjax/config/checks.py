@@ -8,7 +8,8 @@ import os
 from omegaconf import DictConfig
 
 from ..errors import AfrjaxError
-from .operating_point import (control_ivo_deg, grid_point_cycles, identification_range_deg, ivct_steps_deg,
+from .operating_point import (control_ivo_deg, grid_point_cycles, identification_range_deg,
+                              identification_set_cycles, ivct_steps_deg,
                               scenario_duration_s, sensor_delay_s, sensor_step_ivo_deg, speed_sweep_ivo_deg)
 from .rules import _check_table, _err, get_key
 
@@ -164,7 +165,7 @@ def memory_needs(cfg) -> dict[str, float]:
     sc = cfg.scenarios
     ident = sc.identification
     events = {
-        "scenarios.identification.n_sets": ident.n_sets * ident.set_cycles * n,
+        "scenarios.identification.n_sets": ident.n_sets * identification_set_cycles(cfg) * n,
         "scenarios.ivct_steps.step_cycles": len(ivct_steps_deg(cfg)) * sc.ivct_steps.step_cycles * n,
         "scenarios.sensor_step.segment_cycles": 3 * sc.sensor_step.segment_cycles * n,
         "scenarios.speed_sweep.cycles_per_speed": len(sc.speed_sweep.speeds_rpm) * sc.speed_sweep.cycles_per_speed * n,
@@ -174,7 +175,7 @@ def memory_needs(cfg) -> dict[str, float]:
         "scenarios.operating_grid.n_sets": (len(sc.operating_grid.speeds_rpm) * len(sc.operating_grid.ivo_base_deg)
                                             * grid_point_cycles(cfg) * n),
     }
-    if ident.n_sets < ident.set_cycles:  # name the larger factor
+    if ident.n_sets < identification_set_cycles(cfg):  # name the larger factor
         events["scenarios.identification.set_cycles"] = events.pop("scenarios.identification.n_sets")
     out = {k: float(v) * _BYTES_PER_EVENT for k, v in events.items()}
     i = cfg.identify

@@ -17,6 +17,15 @@ def identification_range_deg(cfg) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
+def identification_set_cycles(cfg) -> int:
+    """Cycles per set of ``scenarios.identification``: ``set_cycles`` where set, else
+    ``set_s`` at ``engine.speed_rpm`` (rounded, at least 2)."""
+    s = cfg.scenarios.identification
+    if s.set_cycles is not None:
+        return int(s.set_cycles)
+    return max(2, int(round(float(s.set_s) * float(cfg.engine.speed_rpm) / 120.0)))
+
+
 def ivct_steps_deg(cfg) -> list[list[float]]:
     """``scenarios.ivct_steps``'s rows [deg CA], cylinder order: ``ivo_steps_deg`` where
     set, else ``engine.ivo_base_deg + ivo_step_offsets_deg``."""
@@ -58,7 +67,7 @@ def scenario_duration_s(cfg) -> float:
     """Duration of ``cfg.scenario``'s log [s] (the engine's speed, per set for the sweep)."""
     sc, cycle_s = cfg.scenarios, 120.0 / cfg.engine.speed_rpm
     if cfg.scenario == "identification":
-        return sc.identification.n_sets * sc.identification.set_cycles * cycle_s
+        return sc.identification.n_sets * identification_set_cycles(cfg) * cycle_s
     if cfg.scenario == "ivct-steps":
         return len(ivct_steps_deg(cfg)) * sc.ivct_steps.step_cycles * cycle_s
     if cfg.scenario == "sensor-step":
@@ -81,7 +90,7 @@ def scenario_duration_s(cfg) -> float:
 def grid_point_cycles(cfg) -> int:
     """Cycles per point of ``scenarios.operating_grid``."""
     g, sc = cfg.scenarios.operating_grid, cfg.scenarios
-    return g.n_sets * sc.identification.set_cycles + (3 * sc.sensor_step.segment_cycles if g.sensor_step else 0)
+    return g.n_sets * identification_set_cycles(cfg) + (3 * sc.sensor_step.segment_cycles if g.sensor_step else 0)
 
 
 def sensor_delay_s(cfg) -> float:

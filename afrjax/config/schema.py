@@ -141,7 +141,12 @@ class IdentificationScenario:
     """The paper's identification data: steady sets of random per-cylinder durations."""
 
     n_sets: int = _f(40, ge=1)
-    set_cycles: int = _f(30, ge=2)
+    #: how long each set is held [s] (as a test bench holds a point: the sensor's lag and
+    #: delay are in seconds, so a set in seconds settles alike at every speed); 2.25 s is
+    #: the paper's 30 cycles at 1600 rpm, 75 cycles at 4000 rpm
+    set_s: float = _f(2.25, gt=0)
+    #: cycles per set; null: set_s at engine.speed_rpm (rounded, at least 2)
+    set_cycles: Optional[int] = _f(None, ge=2, null=True)
     #: durations drawn uniformly from engine.ivo_base_deg -/+ this [deg CA] (205..235)
     ivo_span_deg: float = _f(15.0, ge=0)
     #: absolute bounds [deg CA]; null: engine.ivo_base_deg -/+ ivo_span_deg (a value set
@@ -251,7 +256,8 @@ class OperatingGridScenario:
     speeds_rpm: list[float] = _f([1000.0, 1750.0, 2500.0, 3250.0, 4000.0], gt=0, nonempty=True)
     #: the loads: base valve durations [deg CA] (engine.ivo_base_deg per point)
     ivo_base_deg: list[float] = _f([190.0, 215.0, 240.0], nonempty=True)
-    #: steady sets per point (of scenarios.identification.set_cycles cycles each)
+    #: steady sets per point, each of the identification sets' length at engine.speed_rpm
+    #: (operating_point.identification_set_cycles; one length at every point)
     n_sets: int = _f(16, ge=1)
     #: a sensor step per point, for its sensor lag and delay
     sensor_step: bool = True
@@ -322,11 +328,14 @@ class ReferenceEngineConfig:
 class ObserverConfig:
     """The Kalman observer (``afrjax estimate``). Variances are in (A/F)^2."""
 
-    #: "augmented" (default: sensor lag and delay in the model), "paper" (eqs. 13-16,
-    #: sensor ignored), "periodic" (one row of taps per exhausting cylinder, c_phase) or
-    #: "known-input" (the identified model and air-flow cubic predict each charge from the
-    #: logged inputs, the sensor corrects: afrjax.observer.known_input_log)
-    model: str = _f("augmented", choices=("augmented", "paper", "periodic", "known-input"))
+    #: "auto" (default): "known-input" on a log with one reading per event, the full filter
+    #: and the gate off, else "augmented" (afrjax.observer.estimate.observer_kind; with a
+    #: parameter map: augmented); "augmented" (sensor lag and delay in the model, the sensor
+    #: alone finds the pattern), "paper" (eqs. 13-16, sensor ignored), "periodic" (one row
+    #: of taps per exhausting cylinder, c_phase) or "known-input" (the identified model and
+    #: air-flow cubic predict each charge from the logged inputs, the sensor corrects:
+    #: afrjax.observer.known_input_log)
+    model: str = _f("auto", choices=("auto", "augmented", "paper", "periodic", "known-input"))
     #: process-noise variance of each cylinder's A/F [(A/F)^2 per event]
     q: float = _f(1e-6, ge=0)
     #: extra variance of a cylinder's A/F at an event where its inputs (valve duration,

@@ -11,7 +11,7 @@
 - :mod:`.estimate` -- estimates in cylinder numbers, a log's estimate, and the scores.
 """
 from .estimate import (ErrorSummary, Estimate, ObserverSettings, constant_segments, cylinder_estimates,
-                       estimate_log, estimation_errors, settling_cycles, steady_state_mask,
+                       estimate_log, estimation_errors, observer_kind, settling_cycles, steady_state_mask,
                        trivial_estimation_errors, true_cylinder_afr, window_mean_estimate)
 from ._batched import symmetrize
 from .kalman import (FilterInit, FilterResult, PredictionErrors, StepResult, filter_step,
@@ -26,7 +26,7 @@ __all__ = [
     "MODELS", "ErrorSummary", "Estimate", "ObserverSettings", "FilterInit", "FilterResult", "ObservabilityReport",
     "ObserverModel", "PredictionErrors", "StepResult", "SteadyStateGains", "check_observability",
     "constant_segments", "cyclic_shift", "cylinder_estimates", "estimate_log",
-    "estimation_errors", "filter_step", "fold_taps", "initial_state", "kalman_filter", "kalman_filter_batch", "make_observer_model",
+    "estimation_errors", "filter_step", "observer_kind", "fold_taps", "initial_state", "kalman_filter", "kalman_filter_batch", "make_observer_model",
     "model_period_s", "n_cyl_of", "negative_log_likelihood", "observability_matrix",
     "phase_index", "prediction_errors", "settling_cycles", "steady_state_filter",
     "steady_state_gains", "steady_state_mask", "symmetrize", "trivial_estimation_errors",

@@ -75,7 +75,8 @@ class Estimate(NamedTuple):
     ``afr_cylinder_est``: shape (n_events,), the exhausting cylinder's estimate;
     ``result``: the :class:`~afrjax.observer.kalman.FilterResult`; ``model``: the
     :class:`~afrjax.observer.models.ObserverModel`; ``observability``:
-    :class:`~afrjax.observer.observability.ObservabilityReport`.
+    :class:`~afrjax.observer.observability.ObservabilityReport`; ``observer``: the observer
+    that ran (``observer.model=auto`` resolved, :func:`observer_kind`).
     """
 
     afr_est: np.ndarray
@@ -83,6 +84,23 @@ class Estimate(NamedTuple):
     result: FilterResult
     model: ObserverModel
     observability: ObservabilityReport
+    observer: str = "augmented"
+
+
+def observer_kind(ocfg, log) -> str:
+    """The observer ``ocfg.model`` runs on ``log`` with single-point parameters.
+
+    ``"auto"`` (the default) is ``"known-input"`` (the identified model predicts each charge
+    from the logged commands, the sensor corrects: :mod:`afrjax.observer.known_input_log`)
+    where that observer applies: one reading per event, the full filter
+    (``steady_state=false``) and the gate off. Otherwise ``"augmented"`` (several readings
+    per event, fixed gains, a gate). Any other value is returned as it is.
+    """
+    if ocfg.model != "auto":
+        return ocfg.model
+    if log.samples_per_event == 1 and not ocfg.steady_state and ocfg.gate_chi2 <= 0:
+        return "known-input"
+    return "augmented"
 
 
 def _constant(x) -> bool:
@@ -111,7 +129,8 @@ class ObserverSettings(NamedTuple):
     that of :class:`afrjax.config.ObserverConfig`, read by
     :func:`afrjax.workflows.models.observer_settings_from_config`).
 
-    **Fields:** ``model`` (``"augmented"``, ``"paper"`` or ``"periodic"``), ``q``,
+    **Fields:** ``model`` (``"auto"``, ``"augmented"``, ``"paper"``, ``"periodic"`` or
+    ``"known-input"``; :func:`observer_kind`), ``q``,
     ``q_step``, ``r``, ``q_sensor``, ``p0``, ``init_samples``, ``gate_chi2``,
     ``gate_reset_events``, ``steady_state``, ``common_steps``.
     """
@@ -165,11 +184,12 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     check_air_path(log, params)
     if warn:
         warn_operating_range(log, params)
-    if ocfg.model == "known-input":
+    kind = observer_kind(ocfg, log)
+    if kind == "known-input":
         from .known_input_log import estimate_log_known_inputs
 
         return estimate_log_known_inputs(log, params, ocfg, warn=warn)
-    kind = check_model(ocfg.model)
+    kind = check_model(kind)
     fo = tuple(log.firing_order)
     n_cyl = len(fo)
     check_sensor_samples(log, n_cyl, ocfg.init_samples, warn=warn)
@@ -224,7 +244,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     if warn:
         warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
         warn_mean_afr(log, ep)
-    return Estimate(np.asarray(est), np.asarray(exhausting), result, run_model, report)
+    return Estimate(np.asarray(est), np.asarray(exhausting), result, run_model, report, kind)
 
 
 def _estimate_multirate(log, params, ocfg: ObserverSettings, ep, kind: str, report, warn: bool) -> Estimate:
@@ -252,7 +272,7 @@ def _estimate_multirate(log, params, ocfg: ObserverSettings, ep, kind: str, repo
     est, exhausting = cylinder_estimates(last_reading_means(result.mean, m), cylinder, fo)
     if warn:
         warn_mean_afr(log, ep)
-    return Estimate(np.asarray(est), np.asarray(exhausting), result, model, report)
+    return Estimate(np.asarray(est), np.asarray(exhausting), result, model, report, kind)
 
 
 #: the model's stated accuracy of the mean A/F (air-flow fit and K): a logged mean farther

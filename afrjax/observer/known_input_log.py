@@ -15,9 +15,10 @@ uncertain as its identified ``K_i`` (the parameters' ``std_errors``), the common
 ``observer.p0`` as well (the sensor alone must find the pattern, as in ``augmented``).
 
 The estimates track what the sensor sees of each cylinder: its exhaust-gas A/F at the
-sensor, scavenged air included, not its trapped charge (see README, *OpenWAM*). One
-model at the log's mean speed (the lag's coefficients); no gate, no ``q_step`` (the inputs
-say by how much a charge moves).
+sensor, scavenged air included, not its trapped charge (see README, *OpenWAM*). The
+sensor's lag and delay follow each event's speed and sampling phase, as in ``augmented``
+(the delay in events is ``delay_s`` at that event's period less the phase); one reading
+per event; no gate, no ``q_step`` (the inputs say by how much a charge moves).
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ import numpy as np
 from ..plant.airflow import event_period_s
 from ..plant.event_model import common_charge_mg, make_params
 from ..plant.firing_order import FiringOrder
-from .estimate import Estimate, true_cylinder_afr
+from .estimate import Estimate, check_sensor_samples, true_cylinder_afr, warn_mean_afr, warn_outliers
 from .kalman import FilterInit, FilterResult
 from .known_inputs import KnownInputObserver, known_input_init, known_input_step
 from .models import make_observer_model
@@ -56,13 +57,14 @@ def charge_effects(log, airflow_coeffs, airflow_speed_rpm) -> tuple[np.ndarray, 
 @lru_cache(maxsize=None)
 def _runner(firing_order, discretisation: str, max_delay_events: int):
     @jax.jit
-    def run(obs, init, y, s, phase, period_s):
+    def run(obs, init, y, s, phase, period_s, delay_events):
         def step(state, xs):
-            y_k, s_k, ph = xs
-            state, res = known_input_step(obs, state, y_k, s_k, ph, period_s, firing_order=firing_order,
+            y_k, s_k, ph, ts_k, d_k = xs
+            obs_k = obs._replace(params=obs.params._replace(delay_events=d_k))
+            state, res = known_input_step(obs_k, state, y_k, s_k, ph, ts_k, firing_order=firing_order,
                                           discretisation=discretisation, max_delay_events=max_delay_events)
             return state, (state.filter.mean, res.innovation, res.innovation_var, res.accepted)
-        return jax.lax.scan(step, init, (y, s, phase))
+        return jax.lax.scan(step, init, (y, s, phase, period_s, delay_events))
     return run
 
 
@@ -74,8 +76,11 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
     """
     fo = tuple(log.firing_order)
     n_cyl = len(fo)
+    check_sensor_samples(log, n_cyl, ocfg.init_samples, warn=warn)
     dtype = jnp.result_type(float)
-    period = float(event_period_s(float(np.mean(log.speed_rpm)), n_cyl))  # one model, the mean speed's
+    period_s = np.asarray(event_period_s(np.asarray(log.speed_rpm, float), n_cyl))  # per event
+    delay = params.delay_events_at(period_s, log.phase_deg())  # per event, as the samples see it
+    period = float(event_period_s(float(np.mean(log.speed_rpm)), n_cyl))  # the report's model: the mean speed's
     ep = params.event_model_params(period_s=period, sample_phase_deg=float(np.mean(log.phase_deg())))
     s, base = charge_effects(log, np.asarray(ep.airflow_coeffs), float(ep.airflow_speed_rpm))
     y = np.asarray(log.afr_sensor, float)
@@ -99,7 +104,8 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
     phase = jnp.asarray(FiringOrder.of(fo).phase_of_cylinder[np.asarray(log.cylinder) - 1], jnp.int32)
     run = _runner(fo, params.discretisation, max_delay_events)
     final, (mean, innov, innov_var, accepted) = run(obs, state, jnp.asarray(y, dtype), jnp.asarray(s, dtype),
-                                                    phase, period)
+                                                    phase, jnp.asarray(period_s, dtype),
+                                                    jnp.asarray(np.broadcast_to(delay, y.shape), dtype))
     est = np.asarray(mean)[:, :n_cyl] * true_cylinder_afr(s, log.cylinder, n_cyl)
     exhausting = est[np.arange(log.n_events), log.cylinder - 1]
     model = make_observer_model(ep, period, fo, kind="augmented", discretisation=params.discretisation,
@@ -108,4 +114,7 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
                                  label=f"observer model 'known-input' ({params.discretisation})")
     result = FilterResult(np.asarray(mean), None, np.asarray(innov), np.asarray(innov_var), np.asarray(accepted),
                           np.asarray(0, np.int32), final.filter)
-    return Estimate(est, exhausting, result, model, report)
+    if warn:
+        warn_outliers(result, log, n_cyl, 0.0)
+        warn_mean_afr(log, ep)
+    return Estimate(est, exhausting, result, model, report, "known-input")

@@ -177,7 +177,7 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     from .models import check_model, n_cyl_of
     from .observability import check_observability
 
-    kind = check_model(ocfg.model)
+    kind = check_model("augmented" if ocfg.model == "auto" else ocfg.model)  # auto: the sensor-only model
     if kind not in ("augmented", "paper"):
         raise AfrjaxError(f"observer.model={ocfg.model} does not take a parameter map (its points have no "
                           f"per-phase taps to interpolate); use observer.model=augmented")
@@ -225,7 +225,7 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     if warn:
         warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
         warn_mean_afr(log, pmap.central().event_model_params()._replace(K=jnp.asarray(pe.K, dtype)))
-    return Estimate(np.asarray(est), np.asarray(exhausting), result, model, report)
+    return Estimate(np.asarray(est), np.asarray(exhausting), result, model, report, kind)
 
 
 def log_pattern_margin_map(log, pmap: ParamsMap) -> float:

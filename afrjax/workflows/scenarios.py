@@ -1,7 +1,7 @@
 """Scenarios: the per-event inputs of the paper's experiments, and their simulation.
 
 - ``identification`` -- the paper's steady-state sets: per set, random per-cylinder
-  intake-valve durations held for ``set_cycles`` cycles, constant fuel (a ``set`` column).
+  intake-valve durations held for ``set_s`` seconds (``set_cycles`` cycles where set), constant fuel (a ``set`` column).
 - ``ivct-steps`` -- the paper's Fig. 5: constant fuel and speed, per-cylinder steps in the
   valve duration (valve closing), with sensor noise.
 - ``sensor-step`` -- equal cylinders and a fuel step (low, high, low) on all of them, for
@@ -52,7 +52,7 @@ from ..plant import airflow
 from ..plant.event_model import EventInputs, EventModelParams, make_params, simulate
 from ..data.eventlog import EventLog, format_firing_order
 from ..errors import AfrjaxError
-from ..config import (identification_range_deg, ivct_steps_deg, sensor_delay_s, sensor_step_ivo_deg,
+from ..config import (identification_range_deg, identification_set_cycles, ivct_steps_deg, sensor_delay_s, sensor_step_ivo_deg,
                       speed_ramp_step_cycles, speed_sweep_ivo_deg)
 from ..plant.sensor import event_delay
 from .models import (engine_sample_phase_deg_from_config, engine_sensor_delay_at_speed_s, flow_reference_mg_per_s_from_config, fuel_mg_from_config,
@@ -100,10 +100,11 @@ def make_scenario(cfg: DictConfig, key: jax.Array) -> Scenario:
     charge = cfg.engine.air_path == "charge"
     if cfg.scenario == "identification":
         s = sc.identification
+        set_cycles = identification_set_cycles(cfg)
         lo, hi = identification_range_deg(cfg)
         d = np.asarray(jax.random.uniform(key, (s.n_sets, n_cyl), minval=lo,
                                           maxval=hi, dtype=jnp.float32), dtype=float)
-        ivo = np.repeat(d, s.set_cycles, axis=0)
+        ivo = np.repeat(d, set_cycles, axis=0)
         fuel = np.full_like(ivo, fuel_mg)
         if charge:  # one load per set, per-cylinder fuel trims at the set's stoichiometric fuel
             load = np.repeat(d[:, :1], n_cyl, axis=1)
@@ -111,9 +112,9 @@ def make_scenario(cfg: DictConfig, key: jax.Array) -> Scenario:
                                                  maxval=s.fuel_trim, dtype=jnp.float32), dtype=float)
             base = np.asarray(airflow.airflow_kg_h(load, np.asarray(e.airflow_coeffs, float)), float) / float(
                 airflow.airflow_kg_h(float(e.ivo_base_deg), np.asarray(e.airflow_coeffs, float)))
-            ivo = np.repeat(load, s.set_cycles, axis=0)
-            fuel = np.repeat(fuel_mg * base * (1.0 + trim), s.set_cycles, axis=0)
-        set_ids = np.repeat(np.arange(s.n_sets), s.set_cycles * n_cyl)
+            ivo = np.repeat(load, set_cycles, axis=0)
+            fuel = np.repeat(fuel_mg * base * (1.0 + trim), set_cycles, axis=0)
+        set_ids = np.repeat(np.arange(s.n_sets), set_cycles * n_cyl)
     elif cfg.scenario == "ivct-steps":
         s = sc.ivct_steps
         ivo = np.repeat(np.asarray(ivct_steps_deg(cfg), dtype=float), s.step_cycles, axis=0)
@@ -298,13 +299,15 @@ def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array, *,
 
 def grid_point_config(cfg: DictConfig, speed_rpm: float, ivo_base_deg: float, scenario: str) -> DictConfig:
     """``cfg`` at one operating point (``engine.speed_rpm``, ``engine.ivo_base_deg``) with
-    ``scenario``; the identification sets ``scenarios.operating_grid.n_sets``."""
+    ``scenario``; the identification sets ``scenarios.operating_grid.n_sets``, each of the
+    length they have at ``cfg``'s own speed (one length at every point)."""
     from ..config import load_config, to_container
 
     d = to_container(cfg)
     d["scenario"] = scenario
     d["engine"].update(speed_rpm=float(speed_rpm), ivo_base_deg=float(ivo_base_deg))
     d["scenarios"]["identification"]["n_sets"] = int(cfg.scenarios.operating_grid.n_sets)
+    d["scenarios"]["identification"]["set_cycles"] = identification_set_cycles(cfg)
     return load_config([], base=d)
 
 
