@@ -81,11 +81,18 @@ def test_the_base_duration_moves_every_scenario(name):
 
 @pytest.mark.parametrize("name", ["identification", "ivct-steps", "sensor-step"])
 def test_the_speed_moves_every_scenario_at_one_speed(name):
-    """engine.speed_rpm=3000 alone: those scenarios run at 3000 rpm, same durations; the
-    fuel per injection stays (eq. 8 scaled at constant volumetric efficiency)."""
+    """engine.speed_rpm=3000 alone: those scenarios run at 3000 rpm, same durations (the
+    identification sets: the same sets, each held its ``set_s`` seconds, so for more cycles);
+    the fuel per injection stays (eq. 8 scaled at constant volumetric efficiency)."""
     a, b = scenario([], name), scenario(["engine.speed_rpm=3000"], name)
     np.testing.assert_array_equal(b.speed_rpm, 3000.0)
-    np.testing.assert_array_equal(b.ivo_duration_deg, a.ivo_duration_deg)
+    if name == "identification":
+        n_a, n_b = (round(2.25 * v / 120.0) for v in (1600.0, 3000.0))  # cycles of 2.25 s
+        sets = lambda s, n: per_cycle(s.ivo_duration_deg).reshape(-1, n, 4)
+        np.testing.assert_array_equal(sets(b, n_b), np.repeat(sets(a, n_a)[:, :1], n_b, axis=1))
+        a = a._replace(fuel_mg=np.resize(a.fuel_mg, b.fuel_mg.shape))  # constant fuel
+    else:
+        np.testing.assert_array_equal(b.ivo_duration_deg, a.ivo_duration_deg)
     np.testing.assert_allclose(b.fuel_mg, a.fuel_mg * np_stoich_fuel_mg(220.0, 3000.0)
                                / np_stoich_fuel_mg(220.0, 1600.0), rtol=1e-8)
 

@@ -18,7 +18,7 @@ import pytest
 from afrjax.config import load_config
 from afrjax.data.eventlog import EventLog
 from afrjax.errors import AfrjaxError, AfrjaxWarning
-from afrjax.observer import estimate_log, estimation_errors
+from afrjax.observer import estimate_log, estimation_errors, true_cylinder_afr
 from afrjax.config import sensor_delay_s
 from afrjax.observer.estimate import (common_steps, initial_state, input_steps, kalman_filter, make_observer_model,
                                       phase_index, step_variance, steady_segments)
@@ -278,7 +278,7 @@ def test_load_changes_of_the_whole_engine_boost_the_common_level_not_each_cylind
     cylinder there makes the observer learn the pattern anew in every hold, which noise
     makes costly; the common-mode boost (the default) keeps it, as good as no boost at all
     (``q_step=0``). On this map's plant the imbalance even moves with the point."""
-    ocfg = observer_settings_from_config(drive_cfg)
+    ocfg = observer_settings_from_config(drive_cfg)._replace(model="augmented")  # the boosts are its
     assert ocfg.common_steps == "common"
     for seed in (0, 1):
         log = _map_plant_log(drive_cfg, true_map, noise_std=0.02, seed=seed)
@@ -374,3 +374,31 @@ def test_cli_simulates_the_drive_cycle_on_the_engine_and_estimates_with_a_map(tm
     text = out.read_text()
     assert "# params_map: 2 x 2 points, speed_rpm 1200..2400, ivo_duration_deg 200..230" in text
     assert len([ln for ln in text.splitlines() if ln and not ln.startswith("#")]) == log.n_events + 1
+
+
+def test_one_by_one_map_equals_the_single_point_known_input_observer(drive_cfg, drive_log, true_map):
+    """A 1 x 1 map runs the single point's known-input observer, to 1e-12."""
+    ocfg = observer_settings_from_config(drive_cfg)._replace(model="known-input")
+    p = true_map.points[1][0]
+    a = _quiet(estimate_log, drive_log, p, ocfg)
+    b = _quiet(estimate_log, drive_log, single_point_map(p, speed_rpm=1800.0, load=215.0), ocfg)
+    assert a.observer == b.observer == "known-input"
+    np.testing.assert_allclose(b.afr_est, a.afr_est, rtol=0, atol=1e-12)
+
+
+def test_the_scheduled_known_input_observer_follows_the_map_through_the_drive_cycle(drive_cfg, drive_log, true_map):
+    """The noise-free map plant (taps, K, lag and delay moving with speed and load) through
+    holds, ramps and a tip-out: the scheduled known-input observer (``auto``) is told each
+    event's parameters and each charge's K, and tracks every cylinder through the whole log
+    after its first cycles, transitions included (1e-3), where the scheduled augmented
+    observer is off by far more in the transitions."""
+    ocfg = observer_settings_from_config(drive_cfg)
+    est = _quiet(estimate_log, drive_log, true_map, ocfg)
+    assert est.observer == "known-input"
+    true = true_cylinder_afr(drive_log.afr_cylinder, drive_log.cylinder, 4)
+    skip = 8 * 4
+    err = np.max(np.abs(est.afr_est - true)[skip:] / true[skip:])
+    assert err < 1e-3, err
+    aug = _quiet(estimate_log, drive_log, true_map, ocfg._replace(model="augmented", common_steps="cylinders"))
+    err_aug = np.max(np.abs(aug.afr_est - true)[skip:] / true[skip:])
+    assert err_aug > 10 * err, (err, err_aug)

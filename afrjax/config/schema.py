@@ -329,8 +329,8 @@ class ObserverConfig:
     """The Kalman observer (``afrjax estimate``). Variances are in (A/F)^2."""
 
     #: "auto" (default): "known-input" on a log with one reading per event, the full filter
-    #: and the gate off, else "augmented" (afrjax.observer.estimate.observer_kind; with a
-    #: parameter map: augmented); "augmented" (sensor lag and delay in the model, the sensor
+    #: and the gate off (one point or a map), else "augmented"
+    #: (afrjax.observer.estimate.observer_kind); "augmented" (sensor lag and delay in the model, the sensor
     #: alone finds the pattern), "paper" (eqs. 13-16, sensor ignored), "periodic" (one row
     #: of taps per exhausting cylinder, c_phase) or "known-input" (the identified model and
     #: air-flow cubic predict each charge from the logged inputs, the sensor corrects:

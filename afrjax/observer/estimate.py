@@ -93,8 +93,9 @@ def observer_kind(ocfg, log) -> str:
     ``"auto"`` (the default) is ``"known-input"`` (the identified model predicts each charge
     from the logged commands, the sensor corrects: :mod:`afrjax.observer.known_input_log`)
     where that observer applies: one reading per event, the full filter
-    (``steady_state=false``) and the gate off. Otherwise ``"augmented"`` (several readings
-    per event, fixed gains, a gate). Any other value is returned as it is.
+    (``steady_state=false``) and the gate off (with a parameter map too: the scheduled
+    known-input observer). Otherwise ``"augmented"`` (several readings per event, fixed
+    gains, a gate). Any other value is returned as it is.
     """
     if ocfg.model != "auto":
         return ocfg.model

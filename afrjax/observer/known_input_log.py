@@ -38,34 +38,92 @@ from .models import make_observer_model
 from .observability import check_observability
 
 
-def charge_effects(log, airflow_coeffs, airflow_speed_rpm) -> tuple[np.ndarray, np.ndarray]:
+def charge_effects(log, airflow_coeffs, airflow_speed_rpm, K_event=None) -> tuple[np.ndarray, np.ndarray]:
     """``s`` of every event and the base nominal A/F of every cylinder.
 
-    **Returns:** ``(s, base)``: shape (n_events,), the exhausting charge's nominal A/F over
-    its cylinder's at the log's first cycle; shape (n_cyl,), cylinder order, the nominal
-    (``K = 0``) A/F of each cylinder's first charge.
+    **Arguments:** ``K_event``: shape (n_events, n_cyl), the charge deviations in force at
+    each event (a map's, interpolated), or None (one K: it cancels in ``s``).
+
+    **Returns:** ``(s, base)``: shape (n_events,), the exhausting charge's nominal A/F (with
+    its cylinder's ``K_event``) over its cylinder's at the log's first cycle; shape (n_cyl,),
+    cylinder order, the nominal (``K = 0``) A/F of each cylinder's first charge.
     """
     n_cyl = log.n_cyl
     ep = make_params(np.zeros(n_cyl), [1.0], 0.0, 0.0, airflow_coeffs, airflow_speed_rpm)
     nominal = np.asarray(common_charge_mg(ep, log.inputs())) / log.fuel_mg
-    base = np.empty(n_cyl)
-    for c in range(1, n_cyl + 1):
-        base[c - 1] = nominal[np.nonzero(log.cylinder == c)[0][0]]
-    return nominal / base[log.cylinder - 1], base
+    cyl0 = np.asarray(log.cylinder) - 1
+    first = np.array([np.nonzero(cyl0 == c)[0][0] for c in range(n_cyl)])
+    base = nominal[first]
+    s = nominal / base[cyl0]
+    if K_event is not None:
+        k = 1.0 + np.asarray(K_event, float)[np.arange(len(cyl0)), cyl0]  # the exhausting cylinder's
+        s = s * k / k[first][cyl0]
+    return s, base
 
 
 @lru_cache(maxsize=None)
 def _runner(firing_order, discretisation: str, max_delay_events: int):
     @jax.jit
-    def run(obs, init, y, s, phase, period_s, delay_events):
+    def run(obs, init, y, s, phase, period_s, c, time_constant_s, delay_events):
         def step(state, xs):
-            y_k, s_k, ph, ts_k, d_k = xs
-            obs_k = obs._replace(params=obs.params._replace(delay_events=d_k))
+            y_k, s_k, ph, ts_k, c_k, T_k, d_k = xs
+            obs_k = obs._replace(params=obs.params._replace(c=c_k, time_constant_s=T_k, delay_events=d_k))
             state, res = known_input_step(obs_k, state, y_k, s_k, ph, ts_k, firing_order=firing_order,
                                           discretisation=discretisation, max_delay_events=max_delay_events)
             return state, (state.filter.mean, res.innovation, res.innovation_var, res.accepted)
-        return jax.lax.scan(step, init, (y, s, phase, period_s, delay_events))
+        return jax.lax.scan(step, init, (y, s, phase, period_s, c, time_constant_s, delay_events))
     return run
+
+
+def _run(log, ocfg, ep, *, c, time_constant_s, delay_events, K_event, K0, se_K, discretisation,
+         max_delay_events):
+    """The known-input filter over ``log`` with per-event sensor and taps.
+
+    **Arguments:** ``ep``: event-model parameters for the air-flow cubic; ``c``: shape
+    (n_events, n_taps); ``time_constant_s``, ``delay_events``: shape (n_events,) (the delay
+    as the samples see it); ``K_event``: (n_events, n_cyl) or None (see
+    :func:`charge_effects`); ``K0``: (n_cyl,), the deviations at the log's start (the
+    prior); ``se_K``: (n_cyl,) their standard errors, or None (``observer.p0``).
+
+    **Returns:** ``(est, exhausting, FilterResult)``.
+    """
+    fo = tuple(log.firing_order)
+    n_cyl = len(fo)
+    dtype = jnp.result_type(float)
+    period_s = np.asarray(event_period_s(np.asarray(log.speed_rpm, float), n_cyl))  # per event
+    s, base = charge_effects(log, np.asarray(ep.airflow_coeffs), float(ep.airflow_speed_rpm), K_event)
+    y = np.asarray(log.afr_sensor, float)
+    valid = y[np.isfinite(y)]
+    level = float(np.mean(valid[:ocfg.init_samples])) if valid.size else 14.7
+    x0 = base * (1.0 + np.asarray(K0, float))
+    x0 = x0 * level / np.mean(x0)
+    p_dev = (x0 * np.asarray(se_K, float)) ** 2 if se_K is not None else np.full(n_cyl, float(ocfg.p0))
+    cov = np.zeros((n_cyl + 1, n_cyl + 1))
+    cov[:n_cyl, :n_cyl] = np.diag(p_dev) + float(ocfg.p0)
+    cov[n_cyl, n_cyl] = float(ocfg.p0)
+    obs = KnownInputObserver(ep._replace(K=jnp.zeros_like(ep.K)), jnp.asarray(ocfg.q, dtype),
+                             jnp.asarray(ocfg.r, dtype), jnp.asarray(ocfg.q_sensor, dtype), jnp.asarray(ocfg.p0, dtype))
+    state = known_input_init(obs, level, level, n_cyl, max_delay_events=max_delay_events)
+    mean0 = np.concatenate([x0, [valid[0] if valid.size else level]])
+    state = state._replace(filter=FilterInit(jnp.asarray(mean0, dtype), jnp.asarray(cov, dtype)))
+    phase = jnp.asarray(FiringOrder.of(fo).phase_of_cylinder[np.asarray(log.cylinder) - 1], jnp.int32)
+    n = log.n_events
+    run = _runner(fo, discretisation, max_delay_events)
+    final, (mean, innov, innov_var, accepted) = run(
+        obs, state, jnp.asarray(y, dtype), jnp.asarray(s, dtype), phase, jnp.asarray(period_s, dtype),
+        jnp.asarray(np.broadcast_to(c, (n, np.shape(c)[-1])), dtype),
+        jnp.asarray(np.broadcast_to(time_constant_s, (n,)), dtype),
+        jnp.asarray(np.broadcast_to(delay_events, (n,)), dtype))
+    est = np.asarray(mean)[:, :n_cyl] * true_cylinder_afr(s, log.cylinder, n_cyl)
+    exhausting = est[np.arange(n), log.cylinder - 1]
+    result = FilterResult(np.asarray(mean), None, np.asarray(innov), np.asarray(innov_var), np.asarray(accepted),
+                          np.asarray(0, np.int32), final.filter)
+    return est, exhausting, result
+
+
+def _std_errors_K(params):
+    se = (params.extra.get("std_errors") or {}).get("K")
+    return np.asarray(se, float) if se is not None and all(v is not None for v in se) else None
 
 
 def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay_events: int = 12):
@@ -77,44 +135,60 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
     fo = tuple(log.firing_order)
     n_cyl = len(fo)
     check_sensor_samples(log, n_cyl, ocfg.init_samples, warn=warn)
-    dtype = jnp.result_type(float)
     period_s = np.asarray(event_period_s(np.asarray(log.speed_rpm, float), n_cyl))  # per event
     delay = params.delay_events_at(period_s, log.phase_deg())  # per event, as the samples see it
     period = float(event_period_s(float(np.mean(log.speed_rpm)), n_cyl))  # the report's model: the mean speed's
     ep = params.event_model_params(period_s=period, sample_phase_deg=float(np.mean(log.phase_deg())))
-    s, base = charge_effects(log, np.asarray(ep.airflow_coeffs), float(ep.airflow_speed_rpm))
-    y = np.asarray(log.afr_sensor, float)
-    valid = y[np.isfinite(y)]
-    level = float(np.mean(valid[:ocfg.init_samples])) if valid.size else 14.7
-    x0 = base * (1.0 + np.asarray(params.K, float))
-    x0 = x0 * level / np.mean(x0)
-    se = (params.extra.get("std_errors") or {}).get("K")
-    if se is not None and all(v is not None for v in se):
-        p_dev = (x0 * np.asarray(se, float)) ** 2
-    else:
-        p_dev = np.full(n_cyl, float(ocfg.p0))
-    cov = np.zeros((n_cyl + 1, n_cyl + 1))
-    cov[:n_cyl, :n_cyl] = np.diag(p_dev) + float(ocfg.p0)
-    cov[n_cyl, n_cyl] = float(ocfg.p0)
-    obs = KnownInputObserver(ep._replace(K=jnp.zeros_like(ep.K)), jnp.asarray(ocfg.q, dtype),
-                             jnp.asarray(ocfg.r, dtype), jnp.asarray(ocfg.q_sensor, dtype), jnp.asarray(ocfg.p0, dtype))
-    state = known_input_init(obs, level, level, n_cyl, max_delay_events=max_delay_events)
-    mean0 = np.concatenate([x0, [valid[0] if valid.size else level]])
-    state = state._replace(filter=FilterInit(jnp.asarray(mean0, dtype), jnp.asarray(cov, dtype)))
-    phase = jnp.asarray(FiringOrder.of(fo).phase_of_cylinder[np.asarray(log.cylinder) - 1], jnp.int32)
-    run = _runner(fo, params.discretisation, max_delay_events)
-    final, (mean, innov, innov_var, accepted) = run(obs, state, jnp.asarray(y, dtype), jnp.asarray(s, dtype),
-                                                    phase, jnp.asarray(period_s, dtype),
-                                                    jnp.asarray(np.broadcast_to(delay, y.shape), dtype))
-    est = np.asarray(mean)[:, :n_cyl] * true_cylinder_afr(s, log.cylinder, n_cyl)
-    exhausting = est[np.arange(log.n_events), log.cylinder - 1]
+    est, exhausting, result = _run(log, ocfg, ep, c=np.asarray(params.c, float),
+                                   time_constant_s=float(params.time_constant_s), delay_events=delay,
+                                   K_event=None, K0=np.asarray(params.K, float), se_K=_std_errors_K(params),
+                                   discretisation=params.discretisation, max_delay_events=max_delay_events)
     model = make_observer_model(ep, period, fo, kind="augmented", discretisation=params.discretisation,
                                 q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor)
     report = check_observability(model, fo, n_cyl, first_cylinder=int(log.cylinder[0]), warn=warn,
                                  label=f"observer model 'known-input' ({params.discretisation})")
-    result = FilterResult(np.asarray(mean), None, np.asarray(innov), np.asarray(innov_var), np.asarray(accepted),
-                          np.asarray(0, np.int32), final.filter)
     if warn:
         warn_outliers(result, log, n_cyl, 0.0)
         warn_mean_afr(log, ep)
     return Estimate(est, exhausting, result, model, report, "known-input")
+
+
+def estimate_log_map_known_inputs(log, pmap, ocfg, interp, delay, model, report, *, warn: bool = True,
+                                  max_delay_events: int = 12):
+    """The scheduled known-input observer: :func:`estimate_log_known_inputs` with the map's
+    taps, lag, delay and charge deviations interpolated at every event
+    (``interp``: :func:`afrjax.observer.scheduled.event_schedule`'s; ``delay``: per event,
+    as the samples see it; ``model``, ``report``: the scheduled models and their
+    observability, for the :class:`~afrjax.observer.estimate.Estimate`). A charge's effect
+    ``s`` carries its cylinder's interpolated K at that event (:func:`charge_effects`); the
+    prior is the map at the log's first event, its deviations' standard errors blended with
+    the same weights where every point has them (each cylinder's K at its first charge).
+    """
+    from ..paramsmap import interpolate_values
+
+    n_cyl = log.n_cyl
+    pe = interp.params
+    central = pmap.central()
+    ep = central.event_model_params()
+    K_event = np.asarray(pe.K, float)
+    first = np.array([np.nonzero(np.asarray(log.cylinder) == c)[0][0] for c in range(1, n_cyl + 1)])
+    ses = [_std_errors_K(p) for row in pmap.points for p in row]
+    se0 = None
+    if all(v is not None for v in ses):
+        grid = np.asarray(ses, float).reshape(len(pmap.points), len(pmap.points[0]), n_cyl)
+        blended, _ = interpolate_values(pmap, grid, float(log.speed_rpm[0]), _first_load(log, pmap))
+        se0 = np.asarray(blended)[0]
+    est, exhausting, result = _run(log, ocfg, ep, c=np.asarray(pe.c, float),
+                                   time_constant_s=np.asarray(pe.time_constant_s, float), delay_events=delay,
+                                   K_event=K_event, K0=K_event[first, np.arange(n_cyl)], se_K=se0,
+                                   discretisation=central.discretisation, max_delay_events=max_delay_events)
+    if warn:
+        warn_outliers(result, log, n_cyl, 0.0)
+        warn_mean_afr(log, ep._replace(K=jnp.asarray(np.asarray(pe.K, float))))
+    return Estimate(est, exhausting, result, model, report, "known-input")
+
+
+def _first_load(log, pmap) -> float:
+    from .scheduled import event_load
+
+    return float(event_load(log, pmap.load_key)[0])

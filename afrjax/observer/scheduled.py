@@ -23,6 +23,12 @@ interpolated model, and during transients it ignores the covariance's own transi
 full filter (the default) has neither approximation; the fast path needs one sampling
 phase over the log (the gains are tabulated at it).
 
+With ``observer.model=known-input`` (what ``auto``, the default, runs with the full filter
+and no gate) the same interpolated taps, lag and delay drive the known-input observer
+(:func:`afrjax.observer.known_input_log.estimate_log_map_known_inputs`): each charge's
+effect carries its cylinder's K interpolated at that event, so a load or speed change moves
+every cylinder by what the map says, and the sensor corrects what it does not.
+
 Outside the map the parameters are those of its edge (clamped), and :func:`warn_map_range`
 says which range the log left.
 """
@@ -166,24 +172,27 @@ def event_schedule(log, pmap: ParamsMap, *, warn: bool = True):
 def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     """:func:`~afrjax.observer.estimate.estimate_log` with a map: the scheduled observer.
 
-    Observer models ``"augmented"`` and ``"paper"``, one reading per event. Where the inputs
-    step, ``ocfg.q_step`` as in the single-point observer (at each event's own delay).
+    Observer models ``"augmented"`` and ``"paper"`` (where the inputs step, ``ocfg.q_step``
+    as in the single-point observer, at each event's own delay) and ``"known-input"``
+    (:func:`afrjax.observer.known_input_log.estimate_log_map_known_inputs`; what ``"auto"``
+    runs with the full filter and no gate), one reading per event.
     **Returns:** :class:`~afrjax.observer.estimate.Estimate` (``model``: the per-event
     models; ``observability``: that of the event whose pattern margin is smallest).
     """
     from .estimate import (Estimate, _filter_jit, check_sensor_samples, cylinder_estimates,
-                           log_step_variance, warn_mean_afr, warn_outliers)
+                           log_step_variance, observer_kind, warn_mean_afr, warn_outliers)
     from .kalman import initial_state
     from .models import check_model, n_cyl_of
     from .observability import check_observability
 
-    kind = check_model("augmented" if ocfg.model == "auto" else ocfg.model)  # auto: the sensor-only model
-    if kind not in ("augmented", "paper"):
-        raise AfrjaxError(f"observer.model={ocfg.model} does not take a parameter map (its points have no "
-                          f"per-phase taps to interpolate); use observer.model=augmented")
     if log.samples_per_event > 1:
         raise AfrjaxError(f"{log.source}: a parameter map takes one reading per event; this log has "
                           f"{log.samples_per_event}")
+    observer = observer_kind(ocfg, log)
+    kind = check_model("augmented" if observer == "known-input" else observer)  # the report's models
+    if kind not in ("augmented", "paper"):
+        raise AfrjaxError(f"observer.model={ocfg.model} does not take a parameter map (its points have no "
+                          f"per-phase taps to interpolate); use observer.model=augmented or known-input")
     discs = {p.discretisation for row in pmap.points for p in row}
     if len(discs) > 1:
         raise AfrjaxError(f"the map's points mix discretisations ({', '.join(sorted(discs))})")
@@ -204,6 +213,10 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     report = check_observability(ObserverModel(model.F[worst:worst + 1], model.H[worst:worst + 1], model.Q, model.R),
                                  fo, n_cyl_of(model, kind), first_cylinder=int(log.cylinder[0]), warn=warn,
                                  label=f"scheduled observer model {kind!r} ({disc}) at event {worst}")
+    if observer == "known-input":
+        from .known_input_log import estimate_log_map_known_inputs
+
+        return estimate_log_map_known_inputs(log, pmap, ocfg, interp, delay, model, report, warn=warn)
     cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)
     y = jnp.asarray(log.afr_sensor, dtype)
     phase = jnp.arange(log.n_events, dtype=jnp.int32)
