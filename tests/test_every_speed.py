@@ -350,9 +350,9 @@ def test_more_readings_per_event_lower_the_error_at_speed():
 
 
 def test_auto_observer_is_known_input_where_it_applies():
-    """``observer.model=auto`` (the default): known-input on one reading per event with the
-    full filter and no gate; the sensor-only augmented model for several readings, fixed
-    gains or a gate; an explicit choice is kept."""
+    """``observer.model=auto`` (the default): known-input on one reading per event of the
+    EMVT air path with the full filter and no gate; the sensor-only augmented model for
+    several readings, fixed gains, a gate or the charge air path; an explicit choice is kept."""
     from afrjax.observer import observer_kind
 
     one = simulate_log(load_config(["plant=event", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=8"]))
@@ -364,6 +364,9 @@ def test_auto_observer_is_known_input_where_it_applies():
     assert observer_kind(auto, many) == "augmented"
     assert observer_kind(auto._replace(steady_state=True), one) == "augmented"
     assert observer_kind(auto._replace(gate_chi2=16.0), one) == "augmented"
+    charge = simulate_log(load_config(["plant=event", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=8",
+                                       "engine.air_path=charge"]))
+    assert charge.air_path == "charge" and observer_kind(auto, charge) == "augmented"
     for kind in ("augmented", "paper", "periodic", "known-input"):
         assert observer_kind(auto._replace(model=kind), one) == kind
     p = _true_params_file(load_config(["plant=event"]))

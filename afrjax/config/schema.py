@@ -328,8 +328,8 @@ class ReferenceEngineConfig:
 class ObserverConfig:
     """The Kalman observer (``afrjax estimate``). Variances are in (A/F)^2."""
 
-    #: "auto" (default): "known-input" on a log with one reading per event, the full filter
-    #: and the gate off (one point or a map), else "augmented"
+    #: "auto" (default): "known-input" on a log of the EMVT air path with one reading per
+    #: event, the full filter and the gate off (one point or a map), else "augmented"
     #: (afrjax.observer.estimate.observer_kind); "augmented" (sensor lag and delay in the model, the sensor
     #: alone finds the pattern), "paper" (eqs. 13-16, sensor ignored), "periodic" (one row
     #: of taps per exhausting cylinder, c_phase) or "known-input" (the identified model and

@@ -88,18 +88,22 @@ class Estimate(NamedTuple):
 
 
 def observer_kind(ocfg, log) -> str:
-    """The observer ``ocfg.model`` runs on ``log`` with single-point parameters.
+    """The observer ``ocfg.model`` runs on ``log``.
 
     ``"auto"`` (the default) is ``"known-input"`` (the identified model predicts each charge
     from the logged commands, the sensor corrects: :mod:`afrjax.observer.known_input_log`)
-    where that observer applies: one reading per event, the full filter
-    (``steady_state=false``) and the gate off (with a parameter map too: the scheduled
-    known-input observer). Otherwise ``"augmented"`` (several readings per event, fixed
-    gains, a gate). Any other value is returned as it is.
+    where that observer applies and was measured to help: the EMVT air path (valve
+    durations), one reading per event, the full filter (``steady_state=false``) and the gate
+    off, with one point's parameters or a map (the scheduled known-input observer).
+    Otherwise ``"augmented"``: several readings per event, fixed gains, a gate, and the
+    conventional air path (``air_mg``), where on the reference engine the model's
+    arithmetic A/F mixing against the engine's mass mixing made known-input worse on the
+    drive cycle (README, *Observers*). Any other value is returned as it is.
     """
     if ocfg.model != "auto":
         return ocfg.model
-    if log.samples_per_event == 1 and not ocfg.steady_state and ocfg.gate_chi2 <= 0:
+    if (log.samples_per_event == 1 and not ocfg.steady_state and ocfg.gate_chi2 <= 0
+            and log.air_path == "emvt"):
         return "known-input"
     return "augmented"
 

@@ -1,0 +1,85 @@
+"""The operating grid point by point (issue 17's first target), as a new user runs it.
+
+    python experiments/grid_points.py [key=value ...]
+
+- ``afrjax simulate plant=engine scenario=operating-grid`` and ``afrjax identify`` on it
+  (defaults): the map;
+- at every grid point, ``afrjax simulate plant=engine scenario=ivct-steps
+  engine.speed_rpm=S engine.ivo_base_deg=L seed=<seed + 1>`` (a seed the grid never saw),
+  estimated with the point's own parameters out of the map and with the whole map, with
+  ``observer.model`` = ``auto`` (the default) and ``augmented``: the largest steady-state
+  error against the steady windows' mean true A/F (:func:`afrjax.observer.estimation_errors`);
+- the default ``drive-cycle`` (seeds ``seed + 1 .. seed + experiment.n_repeats``) with the
+  map and with its centre point, both observers.
+
+Writes ``metrics.json`` and ``map.json``.
+"""
+import tempfile
+import warnings
+from pathlib import Path
+
+from afrjax.cli import main
+from afrjax.config import load_config
+from afrjax.data.eventlog import read_event_log
+from afrjax.errors import AfrjaxWarning
+from afrjax.observer import estimate_log, estimation_errors
+from afrjax.paramsmap import read_params_or_map
+from afrjax.report.experiment import run_experiment
+from afrjax.workflows.models import observer_settings_from_config
+
+OBSERVERS = ("auto", "augmented")
+
+
+def _cli(*args):
+    if main([str(a) for a in args]) != 0:
+        raise RuntimeError(f"afrjax {' '.join(map(str, args))} failed")
+
+
+def _score_pct(log, params, model: str) -> float:
+    ocfg = observer_settings_from_config(load_config([f"observer.model={model}"]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AfrjaxWarning)
+        est = estimate_log(log, params, ocfg)
+    return 100.0 * estimation_errors(est.afr_est, est.afr_cylinder_est, log).steady_max_vs_mean
+
+
+def body(cfg, run):
+    seed = int(cfg.seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        grid, map_path = tmp / "grid.csv", run.path / "map.json"
+        _cli("simulate", "--out", grid, "plant=engine", "scenario=operating-grid", f"seed={seed}")
+        _cli("identify", grid, "--out", map_path, "--no-progress", "plant=engine", f"seed={seed}")
+        pmap = read_params_or_map(map_path)
+        points = []
+        for i, speed in enumerate(pmap.speed_rpm):
+            for j, load in enumerate(pmap.load):
+                path = tmp / f"steps_{i}_{j}.csv"
+                _cli("simulate", "--out", path, "plant=engine", "scenario=ivct-steps", f"engine.speed_rpm={speed:g}",
+                     f"engine.ivo_base_deg={load:g}", f"seed={seed + 1}")
+                log = read_event_log(path)
+                row = {"speed_rpm": float(speed), "load": float(load)}
+                for model in OBSERVERS:
+                    row[f"own_{model}_pct"] = _score_pct(log, pmap.points[i][j], model)
+                    row[f"map_{model}_pct"] = _score_pct(log, pmap, model)
+                points.append(row)
+                print(f"{speed:g} rpm, {load:g}: own point " + ", ".join(
+                    f"{m} {row[f'own_{m}_pct']:.2f} %" for m in OBSERVERS) + "; map " + ", ".join(
+                    f"{m} {row[f'map_{m}_pct']:.2f} %" for m in OBSERVERS), flush=True)
+        drive = []
+        for k in range(int(cfg.experiment.n_repeats)):
+            path = tmp / f"drive_{k}.csv"
+            _cli("simulate", "--out", path, "plant=engine", "scenario=drive-cycle", f"seed={seed + 1 + k}")
+            log = read_event_log(path)
+            row = {"seed": seed + 1 + k, **{f"map_{m}_pct": _score_pct(log, pmap, m) for m in OBSERVERS},
+                   **{f"centre_{m}_pct": _score_pct(log, pmap.central(), m) for m in OBSERVERS}}
+            drive.append(row)
+            print(f"drive cycle, seed {row['seed']}: " + ", ".join(f"{key} {v:.2f} %" for key, v in row.items()
+                                                                   if key != "seed"), flush=True)
+    met = {m: sum(r[f"own_{m}_pct"] <= 0.5 for r in points) for m in OBSERVERS}
+    print(f"points within 0.5 %, own parameters: {met}", flush=True)
+    return {"points": points, "drive_cycle": drive, "points_within_half_percent": met}
+
+
+if __name__ == "__main__":
+    raise SystemExit(run_experiment("grid_points", body))
