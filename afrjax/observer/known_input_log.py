@@ -22,19 +22,18 @@ per event; no gate, no ``q_step`` (the inputs say by how much a charge moves).
 """
 from __future__ import annotations
 
-from functools import lru_cache
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._export import exported_jit
 from ..plant.airflow import event_period_s
 from ..plant.event_model import common_charge_mg, make_params
+from ..plant.event_step import history_events
 from ..plant.firing_order import FiringOrder
-from .estimate import Estimate, check_sensor_samples, true_cylinder_afr, warn_mean_afr, warn_outliers
+from .estimate import Estimate, _model_jit, check_sensor_samples, true_cylinder_afr, warn_mean_afr, warn_outliers
 from .kalman import FilterInit, FilterResult
-from .known_inputs import KnownInputObserver, known_input_init, known_input_step
-from .models import make_observer_model
+from .known_inputs import KnownInputObserver, KnownInputState, known_input_step
 from .observability import check_observability
 
 
@@ -50,7 +49,7 @@ def charge_effects(log, airflow_coeffs, airflow_speed_rpm, K_event=None) -> tupl
     """
     n_cyl = log.n_cyl
     ep = make_params(np.zeros(n_cyl), [1.0], 0.0, 0.0, airflow_coeffs, airflow_speed_rpm)
-    nominal = np.asarray(common_charge_mg(ep, log.inputs())) / log.fuel_mg
+    nominal = np.asarray(_common_charge_jit(ep, log.inputs())) / log.fuel_mg
     cyl0 = np.asarray(log.cylinder) - 1
     first = np.array([np.nonzero(cyl0 == c)[0][0] for c in range(n_cyl)])
     base = nominal[first]
@@ -61,18 +60,23 @@ def charge_effects(log, airflow_coeffs, airflow_speed_rpm, K_event=None) -> tupl
     return s, base
 
 
-@lru_cache(maxsize=None)
-def _runner(firing_order, discretisation: str, max_delay_events: int):
-    @jax.jit
-    def run(obs, init, y, s, phase, period_s, c, time_constant_s, delay_events):
-        def step(state, xs):
-            y_k, s_k, ph, ts_k, c_k, T_k, d_k = xs
-            obs_k = obs._replace(params=obs.params._replace(c=c_k, time_constant_s=T_k, delay_events=d_k))
-            state, res = known_input_step(obs_k, state, y_k, s_k, ph, ts_k, firing_order=firing_order,
-                                          discretisation=discretisation, max_delay_events=max_delay_events)
-            return state, (state.filter.mean, res.innovation, res.innovation_var, res.accepted)
-        return jax.lax.scan(step, init, (y, s, phase, period_s, c, time_constant_s, delay_events))
-    return run
+def _known_input_scan(obs, init, y, s, phase, period_s, c, time_constant_s, delay_events, *, firing_order,
+                      discretisation: str, max_delay_events: int):
+    """The filter over the events: one :func:`known_input_step` each, with that event's
+    reading, charge effect, phase, period, taps, lag and delay (each leading axis n_events).
+    **Returns:** ``(final state, (means, innovations, innovation variances, accepted))``."""
+    def step(state, xs):
+        y_k, s_k, ph, ts_k, c_k, T_k, d_k = xs
+        obs_k = obs._replace(params=obs.params._replace(c=c_k, time_constant_s=T_k, delay_events=d_k))
+        state, res = known_input_step(obs_k, state, y_k, s_k, ph, ts_k, firing_order=firing_order,
+                                      discretisation=discretisation, max_delay_events=max_delay_events)
+        return state, (state.filter.mean, res.innovation, res.innovation_var, res.accepted)
+    return jax.lax.scan(step, init, (y, s, phase, period_s, c, time_constant_s, delay_events))
+
+
+# one program each (a warm process reads them back untraced, :mod:`afrjax._export`)
+_scan_jit = exported_jit(_known_input_scan, static_argnames=("firing_order", "discretisation", "max_delay_events"))
+_common_charge_jit = exported_jit(common_charge_mg)
 
 
 def _run(log, ocfg, ep, *, c, time_constant_s, delay_events, K_event, K0, se_K, discretisation,
@@ -103,17 +107,17 @@ def _run(log, ocfg, ep, *, c, time_constant_s, delay_events, K_event, K0, se_K, 
     cov[n_cyl, n_cyl] = float(ocfg.p0)
     obs = KnownInputObserver(ep._replace(K=jnp.zeros_like(ep.K)), jnp.asarray(ocfg.q, dtype),
                              jnp.asarray(ocfg.r, dtype), jnp.asarray(ocfg.q_sensor, dtype), jnp.asarray(ocfg.p0, dtype))
-    state = known_input_init(obs, level, level, n_cyl, max_delay_events=max_delay_events)
     mean0 = np.concatenate([x0, [valid[0] if valid.size else level]])
-    state = state._replace(filter=FilterInit(jnp.asarray(mean0, dtype), jnp.asarray(cov, dtype)))
+    n_hist = history_events(np.shape(c)[-1], max_delay_events)  # known_input_init's, s = 1 before the log
+    state = KnownInputState(FilterInit(jnp.asarray(mean0, dtype), jnp.asarray(cov, dtype)), jnp.ones((n_hist,), dtype))
     phase = jnp.asarray(FiringOrder.of(fo).phase_of_cylinder[np.asarray(log.cylinder) - 1], jnp.int32)
     n = log.n_events
-    run = _runner(fo, discretisation, max_delay_events)
-    final, (mean, innov, innov_var, accepted) = run(
+    final, (mean, innov, innov_var, accepted) = _scan_jit(
         obs, state, jnp.asarray(y, dtype), jnp.asarray(s, dtype), phase, jnp.asarray(period_s, dtype),
         jnp.asarray(np.broadcast_to(c, (n, np.shape(c)[-1])), dtype),
         jnp.asarray(np.broadcast_to(time_constant_s, (n,)), dtype),
-        jnp.asarray(np.broadcast_to(delay_events, (n,)), dtype))
+        jnp.asarray(np.broadcast_to(delay_events, (n,)), dtype),
+        firing_order=fo, discretisation=discretisation, max_delay_events=max_delay_events)
     est = np.asarray(mean)[:, :n_cyl] * true_cylinder_afr(s, log.cylinder, n_cyl)
     exhausting = est[np.arange(n), log.cylinder - 1]
     result = FilterResult(np.asarray(mean), None, np.asarray(innov), np.asarray(innov_var), np.asarray(accepted),
@@ -143,8 +147,8 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
                                    time_constant_s=float(params.time_constant_s), delay_events=delay,
                                    K_event=None, K0=np.asarray(params.K, float), se_K=_std_errors_K(params),
                                    discretisation=params.discretisation, max_delay_events=max_delay_events)
-    model = make_observer_model(ep, period, fo, kind="augmented", discretisation=params.discretisation,
-                                q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor)
+    model = _model_jit(ep, period, fo, kind="augmented", discretisation=params.discretisation,
+                       q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor)
     report = check_observability(model, fo, n_cyl, first_cylinder=int(log.cylinder[0]), warn=warn,
                                  label=f"observer model 'known-input' ({params.discretisation})")
     if warn:
