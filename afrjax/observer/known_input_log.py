@@ -29,12 +29,18 @@ import numpy as np
 from .._export import exported_jit
 from ..plant.airflow import event_period_s
 from ..plant.event_model import common_charge_mg, make_params
-from ..plant.event_step import history_events
 from ..plant.firing_order import FiringOrder
 from .estimate import Estimate, _model_jit, check_sensor_samples, true_cylinder_afr, warn_mean_afr, warn_outliers
 from .kalman import FilterInit, FilterResult
-from .known_inputs import KnownInputObserver, KnownInputState, known_input_step
+from .known_inputs import KnownInputObserver, known_input_init, known_input_step
 from .observability import check_observability
+
+
+def _first_events(cylinder, n_cyl: int) -> np.ndarray:
+    """The index of each cylinder's first event (cylinder order). ``cylinder``: shape
+    (n_events,), 1-based. **Returns:** shape (n_cyl,)."""
+    cylinder = np.asarray(cylinder)
+    return np.array([np.nonzero(cylinder == c)[0][0] for c in range(1, n_cyl + 1)])
 
 
 def charge_effects(log, airflow_coeffs, airflow_speed_rpm, K_event=None) -> tuple[np.ndarray, np.ndarray]:
@@ -51,7 +57,7 @@ def charge_effects(log, airflow_coeffs, airflow_speed_rpm, K_event=None) -> tupl
     ep = make_params(np.zeros(n_cyl), [1.0], 0.0, 0.0, airflow_coeffs, airflow_speed_rpm)
     nominal = np.asarray(_common_charge_jit(ep, log.inputs())) / log.fuel_mg
     cyl0 = np.asarray(log.cylinder) - 1
-    first = np.array([np.nonzero(cyl0 == c)[0][0] for c in range(n_cyl)])
+    first = _first_events(log.cylinder, n_cyl)
     base = nominal[first]
     s = nominal / base[cyl0]
     if K_event is not None:
@@ -79,11 +85,12 @@ _scan_jit = exported_jit(_known_input_scan, static_argnames=("firing_order", "di
 _common_charge_jit = exported_jit(common_charge_mg)
 
 
-def _run(log, ocfg, ep, *, c, time_constant_s, delay_events, K_event, K0, se_K, discretisation,
+def _run(log, ocfg, ep, *, period_s, c, time_constant_s, delay_events, K_event, K0, se_K, discretisation,
          max_delay_events):
     """The known-input filter over ``log`` with per-event sensor and taps.
 
-    **Arguments:** ``ep``: event-model parameters for the air-flow cubic; ``c``: shape
+    **Arguments:** ``ep``: event-model parameters for the air-flow cubic; ``period_s``:
+    shape (n_events,), each event's period; ``c``: shape
     (n_events, n_taps); ``time_constant_s``, ``delay_events``: shape (n_events,) (the delay
     as the samples see it); ``K_event``: (n_events, n_cyl) or None (see
     :func:`charge_effects`); ``K0``: (n_cyl,), the deviations at the log's start (the
@@ -94,7 +101,6 @@ def _run(log, ocfg, ep, *, c, time_constant_s, delay_events, K_event, K0, se_K, 
     fo = tuple(log.firing_order)
     n_cyl = len(fo)
     dtype = jnp.result_type(float)
-    period_s = np.asarray(event_period_s(np.asarray(log.speed_rpm, float), n_cyl))  # per event
     s, base = charge_effects(log, np.asarray(ep.airflow_coeffs), float(ep.airflow_speed_rpm), K_event)
     y = np.asarray(log.afr_sensor, float)
     valid = y[np.isfinite(y)]
@@ -107,9 +113,9 @@ def _run(log, ocfg, ep, *, c, time_constant_s, delay_events, K_event, K0, se_K, 
     cov[n_cyl, n_cyl] = float(ocfg.p0)
     obs = KnownInputObserver(ep._replace(K=jnp.zeros_like(ep.K)), jnp.asarray(ocfg.q, dtype),
                              jnp.asarray(ocfg.r, dtype), jnp.asarray(ocfg.q_sensor, dtype), jnp.asarray(ocfg.p0, dtype))
+    state = known_input_init(obs, level, level, n_cyl, max_delay_events=max_delay_events)
     mean0 = np.concatenate([x0, [valid[0] if valid.size else level]])
-    n_hist = history_events(np.shape(c)[-1], max_delay_events)  # known_input_init's, s = 1 before the log
-    state = KnownInputState(FilterInit(jnp.asarray(mean0, dtype), jnp.asarray(cov, dtype)), jnp.ones((n_hist,), dtype))
+    state = state._replace(filter=FilterInit(jnp.asarray(mean0, dtype), jnp.asarray(cov, dtype)))
     phase = jnp.asarray(FiringOrder.of(fo).phase_of_cylinder[np.asarray(log.cylinder) - 1], jnp.int32)
     n = log.n_events
     final, (mean, innov, innov_var, accepted) = _scan_jit(
@@ -143,7 +149,7 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
     delay = params.delay_events_at(period_s, log.phase_deg())  # per event, as the samples see it
     period = float(event_period_s(float(np.mean(log.speed_rpm)), n_cyl))  # the report's model: the mean speed's
     ep = params.event_model_params(period_s=period, sample_phase_deg=float(np.mean(log.phase_deg())))
-    est, exhausting, result = _run(log, ocfg, ep, c=np.asarray(params.c, float),
+    est, exhausting, result = _run(log, ocfg, ep, period_s=period_s, c=np.asarray(params.c, float),
                                    time_constant_s=float(params.time_constant_s), delay_events=delay,
                                    K_event=None, K0=np.asarray(params.K, float), se_K=_std_errors_K(params),
                                    discretisation=params.discretisation, max_delay_events=max_delay_events)
@@ -157,12 +163,12 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
     return Estimate(est, exhausting, result, model, report, "known-input")
 
 
-def estimate_log_map_known_inputs(log, pmap, ocfg, interp, delay, model, report, *, warn: bool = True,
-                                  max_delay_events: int = 12):
+def estimate_log_map_known_inputs(log, pmap, ocfg, interp, period_s, load, delay, model, report, *,
+                                  warn: bool = True, max_delay_events: int = 12):
     """The scheduled known-input observer: :func:`estimate_log_known_inputs` with the map's
     taps, lag, delay and charge deviations interpolated at every event
-    (``interp``: :func:`afrjax.observer.scheduled.event_schedule`'s; ``delay``: per event,
-    as the samples see it; ``model``, ``report``: the scheduled models and their
+    (``interp``, ``load``: :func:`afrjax.observer.scheduled.event_schedule`'s;
+    ``period_s``, ``delay``: per event, the delay as the samples see it; ``model``, ``report``: the scheduled models and their
     observability, for the :class:`~afrjax.observer.estimate.Estimate`). A charge's effect
     ``s`` carries its cylinder's interpolated K at that event (:func:`charge_effects`); the
     prior is the map at the log's first event, its deviations' standard errors blended with
@@ -175,14 +181,14 @@ def estimate_log_map_known_inputs(log, pmap, ocfg, interp, delay, model, report,
     central = pmap.central()
     ep = central.event_model_params()
     K_event = np.asarray(pe.K, float)
-    first = np.array([np.nonzero(np.asarray(log.cylinder) == c)[0][0] for c in range(1, n_cyl + 1)])
+    first = _first_events(log.cylinder, n_cyl)
     ses = [_std_errors_K(p) for row in pmap.points for p in row]
     se0 = None
     if all(v is not None for v in ses):
         grid = np.asarray(ses, float).reshape(len(pmap.points), len(pmap.points[0]), n_cyl)
-        blended, _ = interpolate_values(pmap, grid, float(log.speed_rpm[0]), _first_load(log, pmap))
+        blended, _ = interpolate_values(pmap, grid, float(log.speed_rpm[0]), float(load[0]))
         se0 = np.asarray(blended)[0]
-    est, exhausting, result = _run(log, ocfg, ep, c=np.asarray(pe.c, float),
+    est, exhausting, result = _run(log, ocfg, ep, period_s=period_s, c=np.asarray(pe.c, float),
                                    time_constant_s=np.asarray(pe.time_constant_s, float), delay_events=delay,
                                    K_event=K_event, K0=K_event[first, np.arange(n_cyl)], se_K=se0,
                                    discretisation=central.discretisation, max_delay_events=max_delay_events)
@@ -191,8 +197,3 @@ def estimate_log_map_known_inputs(log, pmap, ocfg, interp, delay, model, report,
         warn_mean_afr(log, ep._replace(K=jnp.asarray(np.asarray(pe.K, float))))
     return Estimate(est, exhausting, result, model, report, "known-input")
 
-
-def _first_load(log, pmap) -> float:
-    from .scheduled import event_load
-
-    return float(event_load(log, pmap.load_key)[0])

@@ -216,7 +216,8 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     if observer == "known-input":
         from .known_input_log import estimate_log_map_known_inputs
 
-        return estimate_log_map_known_inputs(log, pmap, ocfg, interp, delay, model, report, warn=warn)
+        return estimate_log_map_known_inputs(log, pmap, ocfg, interp, period, load, delay, model, report,
+                                             warn=warn)
     cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)
     y = jnp.asarray(log.afr_sensor, dtype)
     phase = jnp.arange(log.n_events, dtype=jnp.int32)
