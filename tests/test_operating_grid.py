@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 
 from afrjax.cli import main
-from afrjax.config import load_config
+from afrjax.config import identification_range_deg, load_config
 from afrjax.data.eventlog import read_event_log
 from afrjax.errors import AfrjaxError
 from afrjax.paramsmap import ParamsMap, read_params_or_map
 from afrjax.workflows.grid import bic, choose_n_taps, is_grid_log, smooth_grid, split_grid_log
 from afrjax.workflows.identify import identify_log
+from afrjax.workflows.scenarios import grid_point_config, simulate_log
 
 C_TRUE = [0.6, 0.3, 0.1]  # three taps: the BIC over 2 and 3 taps must pick 3 (4: test_bic_*)
 GRID = ["plant=event", "scenario=operating-grid", "scenarios.operating_grid.speeds_rpm=[1200,2800]",
@@ -42,10 +43,15 @@ def test_grid_log_says_which_point_each_row_belongs_to(grid_files):
         assert p.index == p.i * 2 + p.j
         assert np.all(p.steady.speed_rpm == p.speed_rpm) and np.all(p.step.speed_rpm == p.speed_rpm)
         assert len(np.unique(p.steady.set)) == 6
-        assert abs(np.mean(p.steady.ivo_duration_deg) - p.load) < 6.0  # sets drawn around the base
         fuel = p.step.fuel_mg
         assert fuel.max() / fuel.min() == pytest.approx(1.1)  # the step
-        assert np.all(p.steady.ivo_duration_deg >= p.load - 15) and np.all(p.steady.ivo_duration_deg <= p.load + 15)
+        # drawn within the point's range (identification_range_deg at that point), which holds
+        # load -/+ 15 deg, widened where the valve moves the air less than at 220 deg
+        lo, hi = identification_range_deg(grid_point_config(load_config(GRID), p.speed_rpm, p.load, "identification"))
+        assert lo <= p.load - 15 and hi >= p.load + 15
+        assert np.all(p.steady.ivo_duration_deg >= lo) and np.all(p.steady.ivo_duration_deg <= hi)
+        draws = np.unique(p.steady.ivo_duration_deg)  # uniform over it: the mean within 4 sigma
+        assert abs(draws.mean() - (lo + hi) / 2) < 4 * (hi - lo) / np.sqrt(12 * draws.size)
     # the sampling phase: one per point, that of the point's speed (as a single-point log there)
     for p in g.points:
         assert np.all(p.steady.phase_deg() == p.step.phase_deg()[0])
@@ -81,7 +87,9 @@ def test_map_points_equal_single_point_identification(grid_files):
         assert got.time_constant_s == pytest.approx(sensor.time_constant_s, rel=1e-4)
         assert got.delay_s == pytest.approx(sensor.delay_s, rel=1e-4)
         np.testing.assert_allclose(got.c, single.c, atol=1e-4)
-        np.testing.assert_allclose(got.K, single.K, atol=1e-4)
+        # K as identified at the point, before the default smoothing across the grid
+        np.testing.assert_allclose(got.extra["unsmoothed"]["K"], single.K, atol=1e-4)
+        np.testing.assert_allclose(got.extra["unsmoothed"]["std_errors_K"], single.extra["std_errors"]["K"], rtol=1e-3)
         assert got.extra["fitness"] == pytest.approx(single.extra["fitness"], rel=1e-4)
 
 
@@ -122,6 +130,65 @@ def test_smoothing_moves_only_weak_points():
     flat, _, tau0 = smooth_grid(np.ones_like(v), s)
     np.testing.assert_allclose(flat, 1.0)
     assert tau0 == 0.0
+
+
+def _synthetic_map(K: np.ndarray, K_se: np.ndarray) -> ParamsMap:
+    """A map whose points carry K (n_speed, n_load, n_cyl) with standard errors K_se."""
+    from afrjax.paramsfile import IdentifiedParams
+
+    n_s, n_l, _ = K.shape
+    rows = tuple(tuple(IdentifiedParams(
+        c=np.array([0.5 + 0.002 * i * i, 0.3, 0.15, 0.05 - 0.002 * i * i]), K=K[i, j], time_constant_s=0.05 + 0.001 * j,
+        delay_events=2.0, discretisation="zoh", delay_s=0.0375,
+        extra={"std_errors": {"K": K_se[i, j].tolist(), "c": [1e-3] * 4, "time_constant_s": 1e-3,
+                              "delay_s": 1e-3}}) for j in range(n_l)) for i in range(n_s))
+    return ParamsMap(np.linspace(1000.0, 4000.0, n_s), np.linspace(190.0, 240.0, n_l), "ivo_duration_deg", rows, {})
+
+
+def test_K_smoothing_touches_only_K_and_lowers_its_error_where_K_is_one_value():
+    from afrjax.workflows.grid import smooth_map, unsmoothed_map
+
+    rng = np.random.default_rng(0)
+    K_true = np.array([0.02, -0.03, 0.04, -0.01])
+    se = np.broadcast_to(np.array([[1.0, 3.0, 1.0]] * 5)[..., None], (5, 3, 4)) * 0.002  # one weak column
+    raw_err, sm_err = [], []
+    for _ in range(200):  # Monte Carlo: the same K everywhere, each point's estimate off by its error
+        K = K_true + se * rng.standard_normal(se.shape)
+        m = _synthetic_map(K, se)
+        sm = smooth_map(m, ("K",))
+        Ks = np.array([[p.K for p in row] for row in sm.points])
+        raw_err.append((K - K_true) ** 2)
+        sm_err.append((Ks - K_true) ** 2)
+    raw_rms, sm_rms = np.sqrt(np.mean(raw_err, 0)), np.sqrt(np.mean(sm_err, 0))
+    assert np.all(sm_rms[:, 1] < 0.6 * raw_rms[:, 1])  # the weak points gain most
+    assert np.all(sm_rms < raw_rms)
+    # one map: c, lag and delay untouched; K's errors those of the inverse-variance average
+    # (reference: smooth_grid per cylinder); the point keeps its raw K and errors
+    K = K_true + se * rng.standard_normal(se.shape)
+    m = _synthetic_map(K, se)
+    sm = smooth_map(m, ("K",))
+    for k in range(4):
+        ref, ref_se, _ = smooth_grid(K[..., k], se[..., k])
+        for i in range(5):
+            for j in range(3):
+                p, q = m.points[i][j], sm.points[i][j]
+                assert q.K[k] == pytest.approx(ref[i, j]) and q.extra["std_errors"]["K"][k] == pytest.approx(ref_se[i, j])
+                assert q.extra["unsmoothed"]["K"][k] == p.K[k]
+                assert q.extra["unsmoothed"]["std_errors_K"][k] == p.extra["std_errors"]["K"][k]
+                np.testing.assert_array_equal(q.c, p.c)
+                assert (q.time_constant_s, q.delay_s) == (p.time_constant_s, p.delay_s)
+    assert sm.extra["smoothing"]["parameters"] == ["K"]
+    back = unsmoothed_map(sm)  # every point's own values again
+    for i in range(5):
+        for j in range(3):
+            p, q = m.points[i][j], back.points[i][j]
+            np.testing.assert_array_equal(q.K, p.K)
+            assert q.extra["std_errors"] == p.extra["std_errors"] and "unsmoothed" not in q.extra
+            assert q.delay_events == pytest.approx(p.delay_events * 0 + q.delay_s / (120.0 / (4 * m.speed_rpm[i])))
+    assert unsmoothed_map(m) is m
+    # every parameter with "neighbours"
+    allp = smooth_map(m)
+    assert not np.array_equal(allp.points[1][1].c, m.points[1][1].c)
 
 
 def test_bic_prefers_the_smaller_model_when_the_fit_is_the_same():
@@ -244,3 +311,63 @@ def test_implausible_taps():
     assert implausible_taps([0.38, 0.28, 0.0, 0.34])
     assert implausible_taps([0.1, 0.2, 0.7])             # the peak third
     assert not implausible_taps([0.59, 0.28, 0.115, 0.013])  # a small last tap is no gap
+
+
+PAPER_CUBIC = load_config([]).engine.airflow_coeffs
+
+
+def _air_range_loop(coeffs, lo, hi, ref):
+    """The cubic's (max - min) over [lo, hi] relative to its value at ref, by a plain loop
+    over 0.01 deg steps (independent of afrjax.plant.airflow)."""
+    a, b, c, d = coeffs
+    vals = [((a * x + b) * x + c) * x + d for x in np.arange(lo, hi + 1e-9, 0.01)]
+    return (max(vals) - min(vals)) / (((a * ref + b) * ref + c) * ref + d)
+
+
+def test_widening_reaches_the_air_range_with_the_least_symmetric_widening():
+    from afrjax.plant.airflow import airflow_peak_deg, widen_to_air_range
+
+    peak = airflow_peak_deg(PAPER_CUBIC)
+    assert 168.0 < peak < 174.0  # the EMVT engine's air-flow peak
+    target = _air_range_loop(PAPER_CUBIC, 205.0, 235.0, 220.0)  # the paper's sets at 220 deg
+    assert target == pytest.approx(0.344, abs=2e-3)
+    # where the sets already span it (240 deg: steep side), nothing changes
+    assert widen_to_air_range(PAPER_CUBIC, 225.0, 255.0, 240.0, target, (120.0, 260.0)) == (225.0, 255.0)
+    for base in (190.0, 200.0, 215.0):
+        lo, hi = widen_to_air_range(PAPER_CUBIC, base - 15, base + 15, base, target, (120.0, 260.0))
+        assert lo <= base - 15 and hi >= base + 15
+        assert lo >= peak - 1e-9  # never past the turning point: it adds no air range
+        assert _air_range_loop(PAPER_CUBIC, lo, hi, base) >= target - 2e-3
+        # the least widening: a quarter degree less on the moving sides falls short
+        lo2 = lo + 0.25 if lo > peak + 1e-9 else lo
+        assert _air_range_loop(PAPER_CUBIC, lo2, hi - 0.25, base) < target
+    lo, hi = widen_to_air_range(PAPER_CUBIC, 175.0, 205.0, 190.0, target, (120.0, 260.0))
+    assert lo == pytest.approx(peak)  # 190 deg: the short side stops at the peak, the long side goes on
+    assert hi - 205.0 > 175.0 - lo + 10.0
+    # unreachable: both sides at their stops (the peak and the fit's range)
+    assert widen_to_air_range(PAPER_CUBIC, 175.0, 205.0, 190.0, 5.0, (120.0, 250.0)) == (pytest.approx(peak), 250.0)
+
+
+def test_grid_points_span_the_air_range_of_the_config_point_unless_told_otherwise():
+    cfg = load_config(["scenario=operating-grid"])
+    target = _air_range_loop(PAPER_CUBIC, *identification_range_deg(cfg), 220.0)
+    for load in (190.0, 215.0, 240.0):
+        pt = grid_point_config(cfg, 4000.0, load, "identification")
+        lo, hi = identification_range_deg(pt)
+        assert _air_range_loop(PAPER_CUBIC, lo, hi, load) >= target - 2e-3
+        assert lo <= load - 15 and hi >= load + 15
+    assert identification_range_deg(grid_point_config(cfg, 4000.0, 240.0, "identification")) == (225.0, 255.0)
+    # off: the same span everywhere; absolute bounds and the charge air path are never widened
+    off = load_config(["scenario=operating-grid", "scenarios.operating_grid.equal_air_range=false"])
+    assert identification_range_deg(grid_point_config(off, 4000.0, 190.0, "identification")) == (175.0, 205.0)
+    fixed = load_config(["scenario=operating-grid", "scenarios.identification.ivo_min_deg=200",
+                         "scenarios.identification.ivo_max_deg=230"])
+    assert identification_range_deg(grid_point_config(fixed, 4000.0, 190.0, "identification")) == (200.0, 230.0)
+    charge = load_config(["scenario=operating-grid", "engine.air_path=charge"])
+    assert identification_range_deg(grid_point_config(charge, 4000.0, 190.0, "identification")) == (175.0, 205.0)
+    # a grid log at 190 deg draws its sets over the widened range
+    log = simulate_log(load_config(["plant=event", "scenario=operating-grid", "scenarios.operating_grid.speeds_rpm=[2000]",
+                                    "scenarios.operating_grid.ivo_base_deg=[190]", "scenarios.operating_grid.n_sets=40",
+                                    "scenarios.operating_grid.sensor_step=false", "scenarios.identification.set_cycles=2"]))
+    d = np.asarray(log.ivo_duration_deg)
+    assert d.min() < 175.0 and d.max() > 215.0

@@ -75,7 +75,8 @@ def _check_links(cfg) -> None:
     for name, ax in (("speeds_rpm", g.speeds_rpm), ("ivo_base_deg", g.ivo_base_deg)):
         if any(b <= a for a, b in zip(ax[:-1], ax[1:])):
             raise _err(f"scenarios.operating_grid.{name}", f"must be strictly increasing, got {list(ax)}")
-    span = (pair[0] - float(e.ivo_base_deg), pair[1] - float(e.ivo_base_deg))
+    # a bound given absolutely holds at every point; a relative one moves with each base
+    span = [v - float(e.ivo_base_deg) for v, a in zip(pair, (ident.ivo_min_deg, ident.ivo_max_deg)) if a is None]
     _within([b + d for b in g.ivo_base_deg for d in span], lo, hi,
             "scenarios.operating_grid.ivo_base_deg (with the identification span around each)")
     ss = sc.sensor_step

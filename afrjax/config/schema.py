@@ -261,6 +261,15 @@ class OperatingGridScenario:
     n_sets: int = _f(16, ge=1)
     #: a sensor step per point, for its sensor lag and delay
     sensor_step: bool = True
+    #: the EMVT air path: each point's set durations (engine.ivo_base_deg of the point -/+
+    #: scenarios.identification.ivo_span_deg) widened equally on both sides until the
+    #: nominal air over them spans as much as the sets span at the config's own
+    #: engine.ivo_base_deg (0.34 of the charge at 220 deg: the valve moves the air least near
+    #: the cubic's peak, about 171 deg, so each set there says least about K and c); each
+    #: side stops at the cubic's turning point and engine.airflow_range_deg. false: the same
+    #: span at every point. Absolute bounds (ivo_min_deg / ivo_max_deg) are never widened
+    #: (afrjax.workflows.scenarios.grid_point_config)
+    equal_air_range: bool = True
 
 
 @dataclass
@@ -417,11 +426,13 @@ class IdentifyConfig:
     condition_warn: float = _f(1e6, gt=1)
     #: show a progress bar
     progress: bool = True
-    #: a log over several operating points (a grid_point column) gives a map: "none" or
-    #: "neighbours" (each point's parameters averaged with its grid neighbours', weighted by
-    #: inverse variance: its standard error squared, theirs plus the point-to-point variation
-    #: estimated from the map itself; afrjax.workflows.grid.smooth_map)
-    grid_smoothing: str = _f("none", choices=("none", "neighbours"))
+    #: a log over several operating points (a grid_point column) gives a map: "K" (each
+    #: point's charge deviations averaged with its grid neighbours', weighted by inverse
+    #: variance: its standard error squared, theirs plus the point-to-point variation
+    #: estimated from the map itself; a point whose sets say little about K moves to its
+    #: neighbours, one with a small error keeps its own), "neighbours" (the same for every
+    #: parameter: taps, lag and delay too) or "none" (afrjax.workflows.grid.smooth_map)
+    grid_smoothing: str = _f("K", choices=("none", "K", "neighbours"))
     #: the numbers of taps a map may have; several: the one with the lowest BIC over all
     #: points (afrjax.workflows.grid.choose_n_taps); null: 2 .. engine.n_cyl (steady sets
     #: cannot tell more: in a periodic steady state tap j + n_cyl acts as tap j)

@@ -80,6 +80,32 @@ def airflow_peak_deg(coeffs) -> float:
     return float(real[0]) if real else float("nan")
 
 
+def air_range(coeffs, lo_deg: float, hi_deg: float, ref_deg: float) -> float:
+    """The cubic's air range over durations ``[lo_deg, hi_deg]`` [deg CA], relative to its
+    air at ``ref_deg``: ``(max - min) / air(ref_deg)`` (numpy; the speed scale cancels)."""
+    d = np.linspace(float(lo_deg), float(hi_deg), 401)
+    f = np.polyval(np.asarray(coeffs, dtype=float), d)
+    return float((f.max() - f.min()) / np.polyval(np.asarray(coeffs, dtype=float), float(ref_deg)))
+
+
+def widen_to_air_range(coeffs, lo_deg: float, hi_deg: float, ref_deg: float, target: float,
+                       limits_deg: tuple[float, float], step_deg: float = 0.25) -> tuple[float, float]:
+    """The duration interval ``[lo_deg, hi_deg]`` [deg CA] widened equally on both sides
+    until the cubic's air over it spans at least ``target`` (:func:`air_range`, relative to
+    ``ref_deg``); never narrowed. Each side stops at ``limits_deg`` and at the cubic's
+    turning point beyond it (past a turning point a duration adds no air range), the other
+    side then goes on alone. Returns ``(lo_deg, hi_deg)``; unchanged where the range already
+    suffices, at the stops where even they do not reach it."""
+    a, b, c, _ = (float(x) for x in coeffs)
+    turns = [float(r.real) for r in np.roots([3 * a, 2 * b, c]) if abs(r.imag) < 1e-12]
+    stop_lo = max([float(limits_deg[0])] + [t for t in turns if t <= lo_deg])
+    stop_hi = min([float(limits_deg[1])] + [t for t in turns if t >= hi_deg])
+    lo, hi = float(lo_deg), float(hi_deg)
+    while air_range(coeffs, lo, hi, ref_deg) < target and (lo > stop_lo or hi < stop_hi):
+        lo, hi = max(lo - step_deg, stop_lo), min(hi + step_deg, stop_hi)
+    return float(lo), float(hi)
+
+
 def fit_airflow_cubic(ivo_duration_deg, airflow_kg_h_measured):
     """Least-squares cubic fit of air flow against duration (the paper's Fig. 4).
 

@@ -19,13 +19,14 @@ within them (:func:`split_grid_log`). :func:`identify_grid` then identifies
    taps are still implausible (a gap, or the peak late), the point identified again with
    the median sensor of its plausible neighbours, kept where it fits the point's steady sets
    better (:func:`check_point_sensors`; ``identify.grid_neighbour_sensors``);
-4. with ``identify.grid_smoothing=neighbours``, each parameter averaged with its grid
-   neighbours' by inverse variance (:func:`smooth_map`).
+4. with ``identify.grid_smoothing=K`` (the default), each point's charge deviations averaged
+   with its grid neighbours' by inverse variance; ``neighbours``: every parameter
+   (:func:`smooth_map`).
 
 Each point of the map is a complete single-point parameter set (its own standard errors,
 fitness, sampling phase, operating point), so a point equals what ``afrjax identify`` gives
-on that point's data alone (but for step 3, which the point's ``taps_rotated`` and
-``neighbour_sensor`` record).
+on that point's data alone but for step 3, which the point's ``taps_rotated`` and
+``neighbour_sensor`` record, and step 4, which its ``unsmoothed`` keeps.
 """
 from __future__ import annotations
 
@@ -217,18 +218,23 @@ def _std(p: IdentifiedParams, key: str, n: int | None = None):
     return np.full(n, math.nan) if se is None else np.asarray([math.nan if x is None else x for x in se], float)
 
 
-def smooth_map(m: ParamsMap) -> ParamsMap:
-    """:func:`smooth_grid` on every parameter of ``m`` that has standard errors at every
-    point (``K_i``, ``c_j``, ``time_constant_s``, ``delay_s``); the taps renormalised to
-    sum 1. Each point keeps its raw values under ``extra["unsmoothed"]``; the map's
-    ``extra["smoothing"]`` gives each parameter's ``tau``."""
+SMOOTHED = {"neighbours": ("c", "K", "time_constant_s", "delay_s"), "K": ("K",)}
+
+
+def smooth_map(m: ParamsMap, keys: tuple[str, ...] = SMOOTHED["neighbours"]) -> ParamsMap:
+    """:func:`smooth_grid` on the parameters ``keys`` of ``m`` (of ``K_i``, ``c_j``,
+    ``time_constant_s``, ``delay_s``) that have standard errors at every point; the taps
+    renormalised to sum 1. A smoothed ``K`` carries the smoothed standard errors. Each point
+    keeps its raw values under ``extra["unsmoothed"]`` (with the raw standard errors of K);
+    the map's ``extra["smoothing"]`` gives each parameter's ``tau``."""
     n_s, n_l = m.shape
     pts = [[m.points[i][j] for j in range(n_l)] for i in range(n_s)]
     new = {(i, j): {"c": np.array(pts[i][j].c, float), "K": np.array(pts[i][j].K, float),
                     "time_constant_s": float(pts[i][j].time_constant_s), "delay_s": float(pts[i][j].delay_s)}
            for i in range(n_s) for j in range(n_l)}
     taus: dict = {}
-    for key in ("c", "K", "time_constant_s", "delay_s"):
+    K_std = {(i, j): _std(pts[i][j], "K", len(pts[i][j].K)) for i in range(n_s) for j in range(n_l)}
+    for key in keys:
         vec = key in ("c", "K")
         n = len(new[0, 0][key]) if vec else None
         for k in range(n if vec else 1):
@@ -237,10 +243,13 @@ def smooth_map(m: ParamsMap) -> ParamsMap:
                            for i in range(n_s)])
             if not np.all(np.isfinite(se) & (se > 0)):
                 continue
-            sm, _, tau = smooth_grid(val, se)
+            sm, sm_se, tau = smooth_grid(val, se)
             taus[f"{key}_{k + 1}" if vec else key] = tau
             for i in range(n_s):
                 for j in range(n_l):
+                    if key == "K":
+                        K_std[i, j] = K_std[i, j].copy()
+                        K_std[i, j][k] = sm_se[i, j]
                     if vec:
                         new[i, j][key][k] = sm[i, j]
                     else:
@@ -250,19 +259,48 @@ def smooth_map(m: ParamsMap) -> ParamsMap:
         row = []
         for j in range(n_l):
             p, q = pts[i][j], new[i, j]
-            c = np.clip(q["c"], 0.0, None)
-            c = c / c.sum()
+            c = q["c"]
+            if "c" in keys:
+                c = np.clip(c, 0.0, None)
+                c = c / c.sum()
+            raw_K_std = (p.extra.get("std_errors") or {}).get("K")
             extra = {**p.extra, "unsmoothed": {"c": [float(x) for x in p.c], "K": [float(x) for x in p.K],
                                                "time_constant_s": float(p.time_constant_s),
-                                               "delay_s": float(p.delay_s)}}
+                                               "delay_s": float(p.delay_s), "std_errors_K": raw_K_std}}
+            if raw_K_std is not None:
+                extra["std_errors"] = {**p.extra["std_errors"], "K": [float(x) for x in K_std[i, j]]}
             period = float(event_period_s(m.speed_rpm[i], len(p.K)))
             row.append(replace(p, c=c, K=q["K"], time_constant_s=q["time_constant_s"], delay_s=q["delay_s"],
                                delay_events=q["delay_s"] / period, extra=extra))
         rows.append(tuple(row))
     extra = {**m.extra, "smoothing": {"method": "inverse-variance average with the 4 grid neighbours "
                                                 "(neighbour variance: its standard error^2 + tau^2)",
-                                      "tau": taus}}
+                                      "parameters": list(keys), "tau": taus}}
     return ParamsMap(m.speed_rpm, m.load, m.load_key, tuple(rows), extra)
+
+
+def unsmoothed_map(m: ParamsMap) -> ParamsMap:
+    """``m`` with every point's own values back (what :func:`smooth_map` keeps under each
+    point's ``extra["unsmoothed"]``); a map that was not smoothed is returned as it is."""
+    if not any("unsmoothed" in p.extra for row in m.points for p in row):
+        return m
+    rows = []
+    for i, row in enumerate(m.points):
+        out = []
+        for p in row:
+            raw = p.extra.get("unsmoothed")
+            if raw is None:
+                out.append(p)
+                continue
+            extra = {k: v for k, v in p.extra.items() if k != "unsmoothed"}
+            if raw.get("std_errors_K") is not None:
+                extra["std_errors"] = {**extra["std_errors"], "K": list(raw["std_errors_K"])}
+            out.append(replace(p, c=np.asarray(raw["c"], float), K=np.asarray(raw["K"], float),
+                               time_constant_s=float(raw["time_constant_s"]), delay_s=float(raw["delay_s"]),
+                               delay_events=float(raw["delay_s"]) / float(event_period_s(m.speed_rpm[i], len(p.K))),
+                               extra=extra))
+        rows.append(tuple(out))
+    return ParamsMap(m.speed_rpm, m.load, m.load_key, tuple(rows), {**m.extra, "smoothing": {"method": "none"}})
 
 
 class GridResult(NamedTuple):
@@ -467,8 +505,8 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
              "fitness": {str(k): [float(x) for x in f] for k, (f, _) in fits.items()}}
     m = ParamsMap(grid.speed_rpm, grid.load, grid.load_key, rows,
                   clean_json({"source": source or log.source, "model_order": order, "smoothing": {"method": "none"}}))
-    if cfg.identify.grid_smoothing == "neighbours":
-        m = smooth_map(m)
+    if cfg.identify.grid_smoothing != "none":
+        m = smooth_map(m, SMOOTHED[str(cfg.identify.grid_smoothing)])
     return GridResult(m, grid, by_n, scores)
 
 

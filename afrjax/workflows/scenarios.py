@@ -300,14 +300,26 @@ def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array, *,
 def grid_point_config(cfg: DictConfig, speed_rpm: float, ivo_base_deg: float, scenario: str) -> DictConfig:
     """``cfg`` at one operating point (``engine.speed_rpm``, ``engine.ivo_base_deg``) with
     ``scenario``; the identification sets ``scenarios.operating_grid.n_sets``, each of the
-    length they have at ``cfg``'s own speed (one length at every point)."""
+    length they have at ``cfg``'s own speed (one length at every point), and with
+    ``scenarios.operating_grid.equal_air_range`` on the EMVT air path their durations
+    widened to span the air range they span at ``cfg``'s own base duration
+    (:func:`afrjax.plant.airflow.widen_to_air_range`, set as absolute bounds)."""
     from ..config import load_config, to_container
 
     d = to_container(cfg)
     d["scenario"] = scenario
     d["engine"].update(speed_rpm=float(speed_rpm), ivo_base_deg=float(ivo_base_deg))
-    d["scenarios"]["identification"]["n_sets"] = int(cfg.scenarios.operating_grid.n_sets)
-    d["scenarios"]["identification"]["set_cycles"] = identification_set_cycles(cfg)
+    ident = d["scenarios"]["identification"]
+    ident["n_sets"] = int(cfg.scenarios.operating_grid.n_sets)
+    ident["set_cycles"] = identification_set_cycles(cfg)
+    s = cfg.scenarios.identification
+    if (cfg.scenarios.operating_grid.equal_air_range and cfg.engine.air_path != "charge"
+            and s.ivo_min_deg is None and s.ivo_max_deg is None):
+        coeffs, span = list(cfg.engine.airflow_coeffs), float(s.ivo_span_deg)
+        target = airflow.air_range(coeffs, *identification_range_deg(cfg), float(cfg.engine.ivo_base_deg))
+        base = float(ivo_base_deg)
+        ident["ivo_min_deg"], ident["ivo_max_deg"] = airflow.widen_to_air_range(
+            coeffs, base - span, base + span, base, target, tuple(float(v) for v in cfg.engine.airflow_range_deg))
     return load_config([], base=d)
 
 
