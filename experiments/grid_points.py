@@ -12,6 +12,8 @@
 - the default ``drive-cycle`` (seeds ``seed + 1 .. seed + experiment.n_repeats``) with the
   map and with its centre point, both observers.
 
+``sensor.sample_phase_deg=P`` samples every log (the grid's and the test logs) at ``P``.
+
 Writes ``metrics.json`` and ``map.json``.
 """
 import tempfile
@@ -45,18 +47,20 @@ def _score_pct(log, params, model: str) -> float:
 
 def body(cfg, run):
     seed = int(cfg.seed)
+    phase = cfg.sensor.sample_phase_deg  # forwarded to every log, as drive_cycle.py does
+    base = [] if phase is None else [f"sensor.sample_phase_deg={phase:g}"]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         grid, map_path = tmp / "grid.csv", run.path / "map.json"
-        _cli("simulate", "--out", grid, "plant=engine", "scenario=operating-grid", f"seed={seed}")
-        _cli("identify", grid, "--out", map_path, "--no-progress", "plant=engine", f"seed={seed}")
+        _cli("simulate", "--out", grid, "plant=engine", "scenario=operating-grid", f"seed={seed}", *base)
+        _cli("identify", grid, "--out", map_path, "--no-progress", "plant=engine", f"seed={seed}", *base)
         pmap = read_params_or_map(map_path)
         points = []
         for i, speed in enumerate(pmap.speed_rpm):
             for j, load in enumerate(pmap.load):
                 path = tmp / f"steps_{i}_{j}.csv"
                 _cli("simulate", "--out", path, "plant=engine", "scenario=ivct-steps", f"engine.speed_rpm={speed:g}",
-                     f"engine.ivo_base_deg={load:g}", f"seed={seed + 1}")
+                     f"engine.ivo_base_deg={load:g}", f"seed={seed + 1}", *base)
                 log = read_event_log(path)
                 row = {"speed_rpm": float(speed), "load": float(load)}
                 for model in OBSERVERS:
@@ -69,7 +73,7 @@ def body(cfg, run):
         drive = []
         for k in range(int(cfg.experiment.n_repeats)):
             path = tmp / f"drive_{k}.csv"
-            _cli("simulate", "--out", path, "plant=engine", "scenario=drive-cycle", f"seed={seed + 1 + k}")
+            _cli("simulate", "--out", path, "plant=engine", "scenario=drive-cycle", f"seed={seed + 1 + k}", *base)
             log = read_event_log(path)
             row = {"seed": seed + 1 + k, **{f"map_{m}_pct": _score_pct(log, pmap, m) for m in OBSERVERS},
                    **{f"centre_{m}_pct": _score_pct(log, pmap.central(), m) for m in OBSERVERS}}
