@@ -371,3 +371,37 @@ def test_grid_points_span_the_air_range_of_the_config_point_unless_told_otherwis
                                     "scenarios.operating_grid.sensor_step=false", "scenarios.identification.set_cycles=2"]))
     d = np.asarray(log.ivo_duration_deg)
     assert d.min() < 175.0 and d.max() > 215.0
+
+
+def test_a_charge_path_grid_log_gives_a_map_over_the_air_charge(tmp_path):
+    """The conventional air path (``air_mg``, no valve durations): the grid log keeps its
+    charge column, its points split by charge, the map's load is ``air_mg`` (each column at
+    its points' mean charge), every point's K is within 3 standard errors of the charge
+    path's truth, and ``estimate`` takes a charge-path log with the map."""
+    from afrjax.workflows.scenarios import charge_path_K
+
+    over = ["engine.air_path=charge"]
+    log_path, map_path = tmp_path / "grid.csv", tmp_path / "map.json"
+    assert main(["simulate", "--out", str(log_path)] + GRID + over) == 0
+    log = read_event_log(log_path)
+    assert log.ivo_duration_deg is None and log.air_mg is not None and log.air_path == "charge"
+    g = split_grid_log(log)
+    assert g.load_key == "air_mg" and np.all(np.diff(g.load) > 0)
+    for j, load in enumerate(g.load):
+        column = [np.mean(p.steady.air_mg) for p in g.points if p.j == j]
+        assert load == pytest.approx(np.mean(column))
+    assert main(["identify", str(log_path), "--out", str(map_path), "--no-progress"] + IDENT + over) == 0
+    m = read_params_or_map(map_path)
+    assert isinstance(m, ParamsMap) and m.load_key == "air_mg"
+    np.testing.assert_allclose(m.load, g.load)
+    truth = charge_path_K(load_config(GRID + over))
+    for row in m.points:
+        for p in row:
+            raw = p.extra["unsmoothed"]
+            np.testing.assert_array_less(np.abs(np.asarray(raw["K"]) - truth), 3 * np.asarray(raw["std_errors_K"]))
+    steps = tmp_path / "steps.csv"
+    assert main(["simulate", "--out", str(steps), "plant=event", "scenario=ivct-steps", "engine.speed_rpm=2000",
+                 "engine.ivo_base_deg=215", "sensor.noise_std=0.01", f"mixing.c={C_TRUE}"] + over) == 0
+    out = tmp_path / "est.csv"
+    assert main(["estimate", str(steps), "--params", str(map_path), "--out", str(out)]) == 0
+    assert out.exists()

@@ -36,7 +36,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..data.eventlog import EventLog, check_cylinders
+from ..data.eventlog import AIR_COLUMNS, EventLog, check_cylinders
 from ..errors import AfrjaxError
 from ..identify.pipeline import identify_many
 from ..identify.results import clean_json, sensor_step_params
@@ -84,7 +84,7 @@ def _runs(ids: np.ndarray) -> list[tuple[int, int, int]]:
 def _steady_set(log: EventLog, a: int, b: int) -> bool:
     """Whether rows ``a..b-1`` hold every input constant per exhaust phase."""
     ph = np.asarray(log.event[a:b]) % log.n_cyl
-    for col in (log.ivo_duration_deg, log.fuel_mg, log.speed_rpm):
+    for col in (log.load, log.fuel_mg, log.speed_rpm):
         v = np.asarray(col[a:b], dtype=float)
         m = np.bincount(ph, weights=v, minlength=log.n_cyl) / np.maximum(np.bincount(ph, minlength=log.n_cyl), 1)
         if np.max(np.abs(v - m[ph]) / np.abs(m[ph])) > 1e-6:
@@ -107,8 +107,10 @@ def split_grid_log(log: EventLog) -> GridLog:
     steady sets are the sets whose inputs are constant per phase, its sensor step the rest
     (before or after them). The axes: the metadata ``grid_speeds_rpm`` and
     ``grid_ivo_base_deg`` where given, else each point's speed and, ranked within its
-    speed, its mean valve duration (averaged over speeds); every (speed, load) must hold
-    exactly one point. **Raises:** a one-line :class:`AfrjaxError`."""
+    speed, its mean load (averaged over speeds); every (speed, load) must hold exactly one
+    point. The load is the air path's (:attr:`EventLog.load`): the valve duration, or on the
+    charge path the air charge ``air_mg`` (its columns always at their points' mean charge).
+    **Raises:** a one-line :class:`AfrjaxError`."""
     if log.grid_point is None:
         raise AfrjaxError(f"{log.source}: not a grid log (no 'grid_point' column)")
     if log.set is None:
@@ -135,9 +137,11 @@ def split_grid_log(log: EventLog) -> GridLog:
         steady_log = replace(sub.slice(s_a, s_b), source=src)
         step_log = None if step_rows is None else replace(sub.slice(*step_rows), source=src, set=None)
         speed = float(np.mean(steady_log.speed_rpm))
-        raw.append((p, speed, float(np.mean(steady_log.ivo_duration_deg)), steady_log, step_log))
+        raw.append((p, speed, float(np.mean(steady_log.load)), steady_log, step_log))
     speeds = _meta_axis(log, "grid_speeds_rpm")
-    loads = _meta_axis(log, "grid_ivo_base_deg")
+    # the charge path's load is the air charge: each column at its points' mean (the metadata
+    # gives the base valve durations the scenario drew its loads around)
+    loads = _meta_axis(log, "grid_ivo_base_deg") if log.air_path == "emvt" else None
     by_speed: dict[float, list] = {}
     for r in raw:
         by_speed.setdefault(round(r[1], 3), []).append(r)
@@ -158,7 +162,7 @@ def split_grid_log(log: EventLog) -> GridLog:
     for i, s in enumerate(sp_sorted):
         for j, (p, speed, _, st, step) in enumerate(ranked[s]):
             points.append(GridPoint(p, i, j, float(speeds[i]), float(loads[j]), st, step))
-    return GridLog(np.asarray(speeds, float), np.asarray(loads, float), "ivo_duration_deg", points)
+    return GridLog(np.asarray(speeds, float), np.asarray(loads, float), AIR_COLUMNS[log.air_path], points)
 
 
 def bic(fitness, n_samples, n_params: int) -> float:
@@ -544,7 +548,7 @@ def map_fitness(m: ParamsMap, log: EventLog, cfg) -> float:
     from ..paramsmap import interpolate
     from ..plant.event_model import make_params
 
-    q = interpolate(m, float(np.mean(log.speed_rpm)), float(np.mean(log.ivo_duration_deg))).params
+    q = interpolate(m, float(np.mean(log.speed_rpm)), float(np.mean(log.load))).params
     period_s, phase = log_sampling(log)
     delay = float(q.delay_s[0]) / period_s - phase / (720.0 / log.n_cyl)
     data, _ = steady_data(log, settle_fraction=float(cfg.identify.settle_fraction))

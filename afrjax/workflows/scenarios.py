@@ -338,7 +338,8 @@ def _join_logs(parts: list[EventLog], grid_point: list[int], meta: dict) -> Even
         t.append(np.asarray(p.time_s) + t0)
         t0 = t[-1][-1] + float(airflow.event_period_s(float(p.speed_rpm[-1]), p.n_cyl))
     return EventLog(event=np.arange(sum(n)), cylinder=cat(lambda p: p.cylinder), speed_rpm=cat(lambda p: p.speed_rpm),
-                    ivo_duration_deg=cat(lambda p: p.ivo_duration_deg), fuel_mg=cat(lambda p: p.fuel_mg),
+                    ivo_duration_deg=cat(lambda p: p.ivo_duration_deg), air_mg=cat(lambda p: p.air_mg),
+                    fuel_mg=cat(lambda p: p.fuel_mg),
                     afr_sensor=cat(lambda p: p.afr_sensor), firing_order=parts[0].firing_order,
                     set=np.concatenate(sets), time_s=np.concatenate(t), afr_cylinder=cat(lambda p: p.afr_cylinder),
                     sample_phase_deg=cat(lambda p: p.sample_phase_deg),
