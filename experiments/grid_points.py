@@ -12,13 +12,17 @@
 - the default ``drive-cycle`` (seeds ``seed + 1 .. seed + experiment.n_repeats``) with the
   map and with its centre point, both observers.
 
-``sensor.sample_phase_deg=P`` samples every log (the grid's and the test logs) at ``P``.
+``sensor.sample_phase_deg=P`` samples every log (the grid's and the test logs) at ``P``;
+``engine.air_path=charge`` runs it all on the conventional air path (logs with ``air_mg``, the
+map's load the air charge).
 
 Writes ``metrics.json`` and ``map.json``.
 """
 import tempfile
 import warnings
 from pathlib import Path
+
+import numpy as np
 
 from afrjax.cli import main
 from afrjax.config import load_config
@@ -48,7 +52,8 @@ def _score_pct(log, params, model: str) -> float:
 def body(cfg, run):
     seed = int(cfg.seed)
     phase = cfg.sensor.sample_phase_deg  # forwarded to every log, as drive_cycle.py does
-    base = [] if phase is None else [f"sensor.sample_phase_deg={phase:g}"]
+    base = ([] if phase is None else [f"sensor.sample_phase_deg={phase:g}"]) + [f"engine.air_path={cfg.engine.air_path}"]
+    g = cfg.scenarios.operating_grid
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         grid, map_path = tmp / "grid.csv", run.path / "map.json"
@@ -56,13 +61,16 @@ def body(cfg, run):
         _cli("identify", grid, "--out", map_path, "--no-progress", "plant=engine", f"seed={seed}", *base)
         pmap = read_params_or_map(map_path)
         points = []
-        for i, speed in enumerate(pmap.speed_rpm):
-            for j, load in enumerate(pmap.load):
-                path = tmp / f"steps_{i}_{j}.csv"
+        for i, speed in enumerate(g.speeds_rpm):  # the grid's points as the scenario names them
+            for load in g.ivo_base_deg:
+                path = tmp / f"steps_{i}_{load:g}.csv"
                 _cli("simulate", "--out", path, "plant=engine", "scenario=ivct-steps", f"engine.speed_rpm={speed:g}",
                      f"engine.ivo_base_deg={load:g}", f"seed={seed + 1}", *base)
                 log = read_event_log(path)
-                row = {"speed_rpm": float(speed), "load": float(load)}
+                # the map's point: the grid point's speed and the column nearest the log's mean load
+                # (the valve duration, or on the charge path the air charge)
+                j = int(np.argmin(np.abs(np.asarray(pmap.load) - float(np.mean(log.load)))))
+                row = {"speed_rpm": float(speed), "load": float(load), "map_load": float(pmap.load[j])}
                 for model in OBSERVERS:
                     row[f"own_{model}_pct"] = _score_pct(log, pmap.points[i][j], model)
                     row[f"map_{model}_pct"] = _score_pct(log, pmap, model)
