@@ -390,6 +390,23 @@ def test_a_charge_path_grid_log_gives_a_map_over_the_air_charge(tmp_path):
     for j, load in enumerate(g.load):
         column = [np.mean(p.steady.air_mg) for p in g.points if p.j == j]
         assert load == pytest.approx(np.mean(column))
+    # an ECU's charge scatters from cycle to cycle (the reference engine's does): within the
+    # load-step tolerance a set is still steady, beyond it is not
+    from dataclasses import replace
+
+    from afrjax.data.eventlog import CHARGE_STEP_TOLERANCE
+
+    cycle = np.arange(log.n_events) // log.n_cyl
+    wobble = 1.0 + 0.25 * CHARGE_STEP_TOLERANCE * np.sin(1.7 * cycle)
+    g2 = split_grid_log(replace(log, air_mg=log.air_mg * wobble))
+    assert [len(np.unique(p.steady.set)) for p in g2.points] == [len(np.unique(p.steady.set)) for p in g.points]
+    from afrjax.workflows.grid import _steady_set
+
+    first = g.points[0].steady
+    n = int(np.sum(first.set == first.set[0]))  # the rows of its first set
+    half = (n // 2) - (n // 2) % log.n_cyl
+    jump = np.where(np.arange(first.n_events) >= half, 1.0 + 3 * CHARGE_STEP_TOLERANCE, 1.0)
+    assert _steady_set(first, 0, n) and not _steady_set(replace(first, air_mg=first.air_mg * jump), 0, n)
     assert main(["identify", str(log_path), "--out", str(map_path), "--no-progress"] + IDENT + over) == 0
     m = read_params_or_map(map_path)
     assert isinstance(m, ParamsMap) and m.load_key == "air_mg"

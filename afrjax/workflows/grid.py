@@ -82,12 +82,14 @@ def _runs(ids: np.ndarray) -> list[tuple[int, int, int]]:
 
 
 def _steady_set(log: EventLog, a: int, b: int) -> bool:
-    """Whether rows ``a..b-1`` hold every input constant per exhaust phase."""
+    """Whether rows ``a..b-1`` hold every input constant per exhaust phase (the load within
+    :attr:`EventLog.load_step_tolerance`: an ECU's charge estimate scatters from cycle to
+    cycle)."""
     ph = np.asarray(log.event[a:b]) % log.n_cyl
-    for col in (log.load, log.fuel_mg, log.speed_rpm):
+    for col, tol in ((log.load, max(1e-6, log.load_step_tolerance)), (log.fuel_mg, 1e-6), (log.speed_rpm, 1e-6)):
         v = np.asarray(col[a:b], dtype=float)
         m = np.bincount(ph, weights=v, minlength=log.n_cyl) / np.maximum(np.bincount(ph, minlength=log.n_cyl), 1)
-        if np.max(np.abs(v - m[ph]) / np.abs(m[ph])) > 1e-6:
+        if np.max(np.abs(v - m[ph]) / np.abs(m[ph])) > tol:
             return False
     return True
 
