@@ -239,7 +239,7 @@ def smooth_map(m: ParamsMap, keys: tuple[str, ...] = SMOOTHED["neighbours"]) -> 
                     "time_constant_s": float(pts[i][j].time_constant_s), "delay_s": float(pts[i][j].delay_s)}
            for i in range(n_s) for j in range(n_l)}
     taus: dict = {}
-    K_std = {(i, j): _std(pts[i][j], "K", len(pts[i][j].K)) for i in range(n_s) for j in range(n_l)}
+    K_std: dict = {}  # the smoothed standard errors of K, per point, where K was smoothed
     for key in keys:
         vec = key in ("c", "K")
         n = len(new[0, 0][key]) if vec else None
@@ -254,7 +254,8 @@ def smooth_map(m: ParamsMap, keys: tuple[str, ...] = SMOOTHED["neighbours"]) -> 
             for i in range(n_s):
                 for j in range(n_l):
                     if key == "K":
-                        K_std[i, j] = K_std[i, j].copy()
+                        if (i, j) not in K_std:
+                            K_std[i, j] = _std(pts[i][j], "K", n)
                         K_std[i, j][k] = sm_se[i, j]
                     if vec:
                         new[i, j][key][k] = sm[i, j]
@@ -273,7 +274,7 @@ def smooth_map(m: ParamsMap, keys: tuple[str, ...] = SMOOTHED["neighbours"]) -> 
             extra = {**p.extra, "unsmoothed": {"c": [float(x) for x in p.c], "K": [float(x) for x in p.K],
                                                "time_constant_s": float(p.time_constant_s),
                                                "delay_s": float(p.delay_s), "std_errors_K": raw_K_std}}
-            if raw_K_std is not None:
+            if (i, j) in K_std:
                 extra["std_errors"] = {**p.extra["std_errors"], "K": [float(x) for x in K_std[i, j]]}
             period = float(event_period_s(m.speed_rpm[i], len(p.K)))
             row.append(replace(p, c=c, K=q["K"], time_constant_s=q["time_constant_s"], delay_s=q["delay_s"],
