@@ -103,6 +103,12 @@ class EngineConfig:
 class MixingConfig:
     #: junction mixing taps c_1..c_n (sum 1); default: the paper's Table 2 (DE)
     c: list[float] = _f([0.516, 0.278, 0.132, 0.074], ge=0, nonempty=True, length=None)
+    #: what the junction mixes: "mass" (the mixture's A/F is sum c_j air_j / sum c_j fuel_j,
+    #: each pulse's A/F weighted by its logged fuel) or "afr" (sum c_j L_j, the paper's
+    #: eqs. 1-2). The same model where the cylinders' fuel is equal (the EMVT logs); they differ
+    #: where it is not (per-cylinder fuel trims, the charge air path). Used by the event plant,
+    #: the identification (written into the params file) and, from the params file, the observer
+    by: str = _f("mass", choices=("mass", "afr"))
 
 
 @dataclass

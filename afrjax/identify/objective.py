@@ -25,11 +25,12 @@ Further objectives (the observer's one-step prediction error) plug in through
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import _export
 from ..errors import AfrjaxError
@@ -48,6 +49,9 @@ class ObjectiveSpec:
     kind: str = "steady"
     discretisation: str = "zoh"
     max_delay_events: int = 12
+    #: "afr" or "mass" (:mod:`afrjax.plant.mixing`); :func:`data_spec` gives "afr" where
+    #: the two are one model on the data, so the normal form serves them
+    mixing: str = "afr"
 
 
 @dataclass(frozen=True)
@@ -76,7 +80,7 @@ def _steady_residuals(params: EventModelParams, data: SteadyData, spec: Objectiv
     # phase-major (n_cyl, n_sets) throughout: the closed form vectorises along the sets, and
     # the residuals come out in that order (phase 0 of every set first)
     ci = jax.tree.map(lambda x: x.T, data.cycle_inputs)
-    y = periodic_steady_state(params, ci, discretisation=spec.discretisation).afr_sensor
+    y = periodic_steady_state(params, ci, discretisation=spec.discretisation, mixing=spec.mixing).afr_sensor
     count, mean = data.count.T, data.afr_mean.T
     used = count > 0
     r = jnp.where(used, jnp.sqrt(count) * (mean - jnp.where(used, y, 0.0)), 0.0)
@@ -129,6 +133,29 @@ def steady_normal_form(params: EventModelParams, data: SteadyData, spec: Objecti
     return SteadyNormalForm(A.T @ A, A.T @ r0, z0, jnp.sum(r0 * r0) + data.scatter)
 
 
+def data_spec(spec: ObjectiveSpec, datas) -> ObjectiveSpec:
+    """``spec`` for these data: mixing by mass becomes ``"afr"`` where every pulse of each
+    steady set (or of each whole log, objective ``simulate``) carries the same fuel -- the
+    two models are one there, and the steady normal form applies.
+
+    **Arguments:** ``datas``: the prepared data pytrees (:class:`SteadyData` or
+    :class:`TransientData`); other objectives keep ``spec``."""
+    from ..plant.mixing import check_mixing, fuel_is_common
+
+    check_mixing(spec.mixing)
+    if spec.mixing == "afr" or spec.kind not in ("steady", "simulate"):
+        return spec
+    for d in datas:
+        if spec.kind == "steady":
+            fuel, used = np.asarray(d.cycle_inputs.fuel_mg, float), np.asarray(d.count) > 0
+            groups = [f[u] for f, u in zip(fuel, used)]  # each set's phases
+        else:
+            groups = [np.asarray(d.inputs.fuel_mg, float)]
+        if not all(fuel_is_common(g) for g in groups):
+            return spec
+    return replace(spec, mixing="afr")
+
+
 def steady_fitness_normal_form(params: EventModelParams, form: SteadyNormalForm, data: SteadyData):
     """Eq. 17 from :class:`SteadyNormalForm` (equal to :func:`fitness` of the steady
     objective for the same sensor, to rounding); non-finite -> ``+inf``. Shape ()."""
@@ -143,7 +170,7 @@ def _simulate_residuals(params: EventModelParams, data: TransientData, spec: Obj
     # the delay each sample sees (a speed or sampling phase that varies over the log)
     params = params._replace(delay_events=params.delay_events * data.delay_scale + data.delay_offset)
     trace = simulate(params, data.inputs, discretisation=spec.discretisation,
-                     max_delay_events=spec.max_delay_events)
+                     max_delay_events=spec.max_delay_events, mixing=spec.mixing)
     used = data.weight > 0
     return jnp.where(used, data.weight * (data.afr_sensor - jnp.where(used, trace.afr_sensor, 0.0)), 0.0)
 

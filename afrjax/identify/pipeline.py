@@ -31,7 +31,7 @@ from .datasets import DataInfo, stack_data, steady_data, transient_data
 from .evolution import DESettings, repeat_data
 from .identifiability import (Identifiability, ambiguity_warning, analyse, jacobian_batch,
                               seed_disagreement)
-from .objective import (ObjectiveSpec, get_objective, steady_fitness_normal_form, steady_normal_form,
+from .objective import (ObjectiveSpec, data_spec, get_objective, steady_fitness_normal_form, steady_normal_form,
                         unit_fitness, unit_residuals)
 from .search import Problem, search, seed_spread
 from .sharding import batch_mesh, sharded_call
@@ -72,13 +72,14 @@ def problem(layout: SpaceLayout, spec: ObjectiveSpec) -> Problem:
 
     Steady sets with the sensor known go through the normal form
     (:func:`~afrjax.identify.objective.steady_normal_form`), built once per run by the
-    problem's ``prepare`` before DE's generations.
+    problem's ``prepare`` before DE's generations; mixing by mass on sets whose cylinders'
+    fuel differs is not bilinear in ``(c, 1 + K)``, and DE evaluates its exact residuals.
     """
     def res(u, d):
         space, data = d
         return unit_residuals(u, space, data, layout=layout, spec=spec)
 
-    if spec.kind == "steady" and not layout.fit_sensor:
+    if spec.kind == "steady" and not layout.fit_sensor and spec.mixing == "afr":
         def fit(u, d):
             space, data, form = d
             return steady_fitness_normal_form(to_params(layout, space, u), form, data)
@@ -155,7 +156,7 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
 
     **Returns:** one :class:`IdentifyResult` per data set.
     """
-    layout, spec = settings.layout, settings.spec
+    layout, spec = settings.layout, data_spec(settings.spec, datas)
     n_data, n_seeds = len(datas), settings.n_seeds
     mesh = batch_mesh(batch_size=n_data * n_seeds) if mesh is None else mesh
     dtype = np.asarray(spaces[0].lower).dtype

@@ -38,8 +38,8 @@ from ..plant.airflow import event_period_s
 from ..plant.event_model import cylinder_afr
 from .kalman import FilterResult, initial_state, kalman_filter
 from ..plant.firing_order import FiringOrder
-from .models import (ObserverModel, check_model, make_observer_model,
-                     n_cyl_of, phase_index)
+from .models import (ObserverModel, check_model, event_mixture_taps, event_observer_models,
+                     make_observer_model, n_cyl_of, phase_index)
 from .observability import ObservabilityReport, check_observability
 from .steady_state import steady_state_filter, steady_state_gains
 
@@ -87,23 +87,27 @@ class Estimate(NamedTuple):
     observer: str = "augmented"
 
 
-def observer_kind(ocfg, log) -> str:
-    """The observer ``ocfg.model`` runs on ``log``.
+def observer_kind(ocfg, log, params=None) -> str:
+    """The observer ``ocfg.model`` runs on ``log`` with ``params`` (an
+    :class:`~afrjax.paramsfile.IdentifiedParams` or a :class:`~afrjax.paramsmap.ParamsMap`).
 
     ``"auto"`` (the default) is ``"known-input"`` (the identified model predicts each charge
     from the logged commands, the sensor corrects: :mod:`afrjax.observer.known_input_log`)
-    where that observer applies and was measured to help: the EMVT air path (valve
-    durations), one reading per event, the full filter (``steady_state=false``) and the gate
-    off, with one point's parameters or a map (the scheduled known-input observer).
-    Otherwise ``"augmented"``: several readings per event, fixed gains, a gate, and the
-    conventional air path (``air_mg``), where on the reference engine the model's
-    arithmetic A/F mixing against the engine's mass mixing made known-input worse on the
-    drive cycle (README, *Observers*). Any other value is returned as it is.
+    where that observer applies and was measured to help: one reading per event, the full
+    filter (``steady_state=false``) and the gate off, with one point's parameters or a map
+    (the scheduled known-input observer), on the EMVT air path (valve durations) and on the
+    conventional air path (``air_mg``) with parameters that mix by mass (there the model's
+    A/F mixing against the engine's mass mixing had made known-input worse on the drive
+    cycle, README, *Observers*). Otherwise ``"augmented"``: several readings per event, fixed
+    gains, a gate, a charge log with parameters that mix by A/F. Any other value is
+    returned as it is.
     """
     if ocfg.model != "auto":
         return ocfg.model
+    point = params.central() if hasattr(params, "central") else params
+    by_mass = point is not None and point.mixing == "mass"
     if (log.samples_per_event == 1 and not ocfg.steady_state and ocfg.gate_chi2 <= 0
-            and log.air_path == "emvt"):
+            and (log.air_path == "emvt" or by_mass)):
         return "known-input"
     return "augmented"
 
@@ -118,6 +122,7 @@ def _constant(x) -> bool:
 _filter_jit = exported_jit(kalman_filter, static_argnames=("cov", "unroll"))
 _model_jit = exported_jit(make_observer_model, static_argnames=("firing_order", "kind", "discretisation"))
 _init_jit = exported_jit(initial_state, static_argnames=("n_cyl", "n_samples"))
+_event_models_jit = exported_jit(event_observer_models, static_argnames=("n_cyl", "kind", "discretisation"))
 _cylinder_afr_jit = exported_jit(cylinder_afr)
 
 
@@ -189,7 +194,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     check_air_path(log, params)
     if warn:
         warn_operating_range(log, params)
-    kind = observer_kind(ocfg, log)
+    kind = observer_kind(ocfg, log, params)
     if kind == "known-input":
         from .known_input_log import estimate_log_known_inputs
 
@@ -221,7 +226,18 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
                                  label=label)
     if log.samples_per_event > 1:
         return _estimate_multirate(log, params, ocfg, ep, kind, report, warn)
-    if _constant(log.speed_rpm) and _constant(log.phase_deg()):
+    mixture = mass_mixture_taps(log, params, delay, kind)
+    if ocfg.steady_state and warn:
+        warn_mixing_approximation(log, mixture, "observer.steady_state=true (one model, fixed gains)")
+    if mixture.taps is not None and not ocfg.steady_state:
+        # mixing by mass, the cylinders' fuel different: each event's mixtures with their own taps
+        run_model = _event_models_jit(jnp.asarray(mixture.taps, dtype),
+                                      jnp.full(log.n_events, params.time_constant_s, dtype),
+                                      jnp.asarray(delay, dtype), jnp.asarray(period_s, dtype), n_cyl=n_cyl,
+                                      kind=kind, discretisation=params.discretisation, q=ocfg.q, r=ocfg.r,
+                                      q_sensor=ocfg.q_sensor)
+        phase = jnp.arange(log.n_events, dtype=jnp.int32)
+    elif _constant(log.speed_rpm) and _constant(log.phase_deg()):
         phase = phase_index(model, cylinder)
         run_model = model
     else:
@@ -250,6 +266,55 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
         warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
         warn_mean_afr(log, ep)
     return Estimate(np.asarray(est), np.asarray(exhausting), result, run_model, report, kind)
+
+
+class MixtureTaps(NamedTuple):
+    """:func:`mass_mixture_taps`: ``taps`` shape (n_events, n_back, n_taps), or ``None``
+    where mixing by mass is mixing by the taps on this log; ``difference``: the largest
+    difference of a pulse's weight between the two (0 where the parameters mix by A/F)."""
+
+    taps: np.ndarray | None
+    difference: float
+
+
+def mass_mixture_taps(log, params, delay_events, kind: str, c_event=None) -> MixtureTaps:
+    """The taps of every event's mixtures where the parameters mix by mass and the log's
+    fuel makes that differ from their taps (the cylinders' fuel differs within a mixing
+    window; :func:`~afrjax.observer.models.event_mixture_taps`).
+
+    **Arguments:** ``delay_events``: the delay each event's reading sees, shape (n_events,)
+    or scalar; ``kind``: the observer model (``"periodic"`` takes ``c_phase`` per exhausting
+    cylinder); ``c_event``: shape (n_events, n_taps), taps per event (a map's), else the
+    parameters'. **Returns:** :class:`MixtureTaps`."""
+    if params.mixing != "mass":
+        return MixtureTaps(None, 0.0)
+    n_back = int(np.ceil(np.max(np.asarray(delay_events, dtype=float)))) + 3
+    if c_event is None:
+        c_event = np.asarray(params.c, dtype=float)
+        if kind == "periodic" and params.c_phase is not None:
+            c_event = np.asarray(params.c_phase, dtype=float)[np.asarray(log.cylinder) - 1]
+    taps = event_mixture_taps(c_event, log.fuel_mg, log.n_cyl, n_back, mixing="mass")
+    difference = float(np.max(np.abs(taps - event_mixture_taps(c_event, log.fuel_mg, log.n_cyl, n_back,
+                                                                mixing="afr"))))
+    return MixtureTaps(taps if difference > 1e-12 else None, difference)
+
+
+#: the largest difference of a pulse's weight in a mixture between mixing by mass and by
+#: A/F that an observer mixing by A/F runs without a warning
+MIXING_WARN_TOL = 0.01
+
+
+def warn_mixing_approximation(log, mixture: MixtureTaps, who: str) -> str | None:
+    """Warn where an observer that mixes by A/F (``who``) runs on a log where mixing by mass
+    weighs the pulses by more than :data:`MIXING_WARN_TOL` otherwise. **Returns:** the
+    text, or ``None``."""
+    if mixture.difference <= MIXING_WARN_TOL:
+        return None
+    msg = (f"{log.source}: the cylinders' fuel differs and the parameters mix by mass, but {who} mixes by "
+           f"A/F: the pulses' weights differ by up to {mixture.difference:.3f} (an error of first order in "
+           f"the fuel spread); observer.model=augmented with the full filter runs the model mixing by mass")
+    warnings.warn(msg, AfrjaxWarning, stacklevel=3)
+    return msg
 
 
 def _estimate_multirate(log, params, ocfg: ObserverSettings, ep, kind: str, report, warn: bool) -> Estimate:

@@ -18,7 +18,9 @@ The estimates track what the sensor sees of each cylinder: its exhaust-gas A/F a
 sensor, scavenged air included, not its trapped charge (see README, *OpenWAM*). The
 sensor's lag and delay follow each event's speed and sampling phase, as in ``augmented``
 (the delay in events is ``delay_s`` at that event's period less the phase); one reading
-per event; no gate, no ``q_step`` (the inputs say by how much a charge moves).
+per event; no gate, no ``q_step`` (the inputs say by how much a charge moves). Parameters
+that mix by mass (:mod:`afrjax.plant.mixing`) on a log whose cylinders' fuel differs give
+every mixture its own taps, weighted by the logged fuel.
 """
 from __future__ import annotations
 
@@ -30,7 +32,8 @@ from .._export import exported_jit
 from ..plant.airflow import event_period_s
 from ..plant.event_model import common_charge_mg, make_params
 from ..plant.firing_order import FiringOrder
-from .estimate import Estimate, _model_jit, check_sensor_samples, true_cylinder_afr, warn_mean_afr, warn_outliers
+from .estimate import (Estimate, _model_jit, check_sensor_samples, mass_mixture_taps, true_cylinder_afr, warn_mean_afr,
+                       warn_outliers)
 from .kalman import FilterInit, FilterResult
 from .known_inputs import KnownInputObserver, known_input_init, known_input_step
 from .observability import check_observability
@@ -91,7 +94,8 @@ def _run(log, ocfg, ep, *, period_s, c, time_constant_s, delay_events, K_event, 
 
     **Arguments:** ``ep``: event-model parameters for the air-flow cubic; ``period_s``:
     shape (n_events,), each event's period; ``c``: shape
-    (n_events, n_taps); ``time_constant_s``, ``delay_events``: shape (n_events,) (the delay
+    (n_taps,), (n_events, n_taps), or (n_events, M, n_taps) (each event's mixtures' own taps:
+    mixing by mass, :func:`~afrjax.observer.estimate.mass_mixture_taps`); ``time_constant_s``, ``delay_events``: shape (n_events,) (the delay
     as the samples see it); ``K_event``: (n_events, n_cyl) or None (see
     :func:`charge_effects`); ``K0``: (n_cyl,), the deviations at the log's start (the
     prior); ``se_K``: (n_cyl,) their standard errors, or None (``observer.p0``).
@@ -120,7 +124,7 @@ def _run(log, ocfg, ep, *, period_s, c, time_constant_s, delay_events, K_event, 
     n = log.n_events
     final, (mean, innov, innov_var, accepted) = _scan_jit(
         obs, state, jnp.asarray(y, dtype), jnp.asarray(s, dtype), phase, jnp.asarray(period_s, dtype),
-        jnp.asarray(np.broadcast_to(c, (n, np.shape(c)[-1])), dtype),
+        jnp.asarray(c if np.ndim(c) == 3 else np.broadcast_to(c, (n, np.shape(c)[-1])), dtype),
         jnp.asarray(np.broadcast_to(time_constant_s, (n,)), dtype),
         jnp.asarray(np.broadcast_to(delay_events, (n,)), dtype),
         firing_order=fo, discretisation=discretisation, max_delay_events=max_delay_events)
@@ -149,7 +153,9 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
     delay = params.delay_events_at(period_s, log.phase_deg())  # per event, as the samples see it
     period = float(event_period_s(float(np.mean(log.speed_rpm)), n_cyl))  # the report's model: the mean speed's
     ep = params.event_model_params(period_s=period, sample_phase_deg=float(np.mean(log.phase_deg())))
-    est, exhausting, result = _run(log, ocfg, ep, period_s=period_s, c=np.asarray(params.c, float),
+    mixture = mass_mixture_taps(log, params, delay, "known-input")
+    c = np.asarray(params.c, float) if mixture.taps is None else mixture.taps
+    est, exhausting, result = _run(log, ocfg, ep, period_s=period_s, c=c,
                                    time_constant_s=float(params.time_constant_s), delay_events=delay,
                                    K_event=None, K0=np.asarray(params.K, float), se_K=_std_errors_K(params),
                                    discretisation=params.discretisation, max_delay_events=max_delay_events)
@@ -188,7 +194,9 @@ def estimate_log_map_known_inputs(log, pmap, ocfg, interp, period_s, load, delay
         grid = np.asarray(ses, float).reshape(len(pmap.points), len(pmap.points[0]), n_cyl)
         blended, _ = interpolate_values(pmap, grid, float(log.speed_rpm[0]), float(load[0]))
         se0 = np.asarray(blended)[0]
-    est, exhausting, result = _run(log, ocfg, ep, period_s=period_s, c=np.asarray(pe.c, float),
+    mixture = mass_mixture_taps(log, central, delay, "known-input", c_event=np.asarray(pe.c, float))
+    c = np.asarray(pe.c, float) if mixture.taps is None else mixture.taps
+    est, exhausting, result = _run(log, ocfg, ep, period_s=period_s, c=c,
                                    time_constant_s=np.asarray(pe.time_constant_s, float), delay_events=delay,
                                    K_event=K_event, K0=K_event[first, np.arange(n_cyl)], se_K=se0,
                                    discretisation=central.discretisation, max_delay_events=max_delay_events)

@@ -83,7 +83,10 @@ def known_input_row(c, effect_history, phase, kernel: SensorKernel, firing_order
 
     :func:`afrjax.plant.sensor.sensor_row` with ``u(k-m) = sum_j c_j x_cyl(k-m-j) s(k-m-j)``.
 
-    **Arguments:** ``c``: shape (n_taps,); ``effect_history``: shape (n_history,), ``s`` of
+    **Arguments:** ``c``: shape (n_taps,), or (M, n_taps): the taps of the mixtures at events
+    ``k, k-1, ..., k-M+1`` (mixing by mass, each mixture its own,
+    :func:`afrjax.observer.models.event_mixture_taps`; a larger index takes the last row);
+    ``effect_history``: shape (n_history,), ``s`` of
     the events up to and including this one (newest last); ``phase``: position in the
     firing order of the cylinder exhausting now (may be traced); ``kernel``: the sensor at
     this event (scalar fields). **Returns:** shape (n_cyl,).
@@ -97,7 +100,8 @@ def known_input_row(c, effect_history, phase, kernel: SensorKernel, firing_order
     def row_back(m):  # u(k - m) as a row on x
         back = m + j  # events back from k
         cyl = cyl_of_phase[jnp.mod(phase - back, n_cyl)]
-        return jnp.zeros((n_cyl,), effect_history.dtype).at[cyl].add(c * effect_history[newest - back])
+        taps = c if c.ndim == 1 else c[jnp.minimum(m, c.shape[0] - 1)]
+        return jnp.zeros((n_cyl,), effect_history.dtype).at[cyl].add(taps * effect_history[newest - back])
 
     return sensor_row(kernel, row_back)
 

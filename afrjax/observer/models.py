@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..plant.airflow import event_period_s
 from ..errors import check_choice
@@ -159,6 +160,94 @@ def make_observer_model(params: EventModelParams, period_s, firing_order, *,
     Q = jnp.zeros((n, n), dtype).at[:n_cyl, :n_cyl].set(q * jnp.eye(n_cyl, dtype=dtype))
     Q = Q.at[n_cyl, n_cyl].set(jnp.asarray(q_sensor, dtype))
     return ObserverModel(jnp.stack(Fs), jnp.stack(Hs), Q, R)
+
+
+def make_event_observer_model(taps_back, time_constant_s, delay_events, period_s, n_cyl: int, *,
+                              kind: str = "augmented", discretisation: str = "zoh", q=1e-6, r=4e-4,
+                              q_sensor=0.0) -> ObserverModel:
+    """One event's observer model from the taps of the mixtures its reading sees.
+
+    Where the mixture's taps differ from event to event (mixing by mass with the
+    cylinders' fuel different, :func:`event_mixture_taps`), the sensor drive at event ``k``
+    is ``u(k-m) = taps(k-m) . [L(k-m), L(k-m-1), ...] = fold(taps(k-m)) A^(1-m) X(k-1)``,
+    each mixture with its own taps: exact, in holds and across steps.
+
+    **Arguments:** ``taps_back``: shape (M, n_taps), the taps of the mixtures at events
+    ``k, k-1, ..., k-M+1`` (``M`` at least the delay's whole events + 3; a larger index
+    takes the last row); ``time_constant_s``, ``delay_events``, ``period_s``: this event's;
+    ``n_cyl``: static; ``kind``: ``"augmented"`` / ``"periodic"`` (the same state; the
+    per-phase taps are in ``taps_back``) or ``"paper"`` (``y(k) = fold(taps(k)) X(k)``); the
+    rest as :func:`make_observer_model`. Traceable (jit, vmap over events).
+
+    **Returns:** :class:`ObserverModel` with one phase.
+    """
+    check_model(kind)
+    taps_back = jnp.asarray(taps_back)
+    dtype = jnp.result_type(taps_back.dtype, jnp.asarray(time_constant_s).dtype)
+    folded = fold_taps(taps_back, n_cyl).astype(dtype)  # (M, n_cyl)
+    A = cyclic_shift(n_cyl, dtype)
+    q = jnp.asarray(q, dtype)
+    R = jnp.asarray(r, dtype)
+    if kind == "paper":
+        return ObserverModel(A[None], folded[:1], q * jnp.eye(n_cyl, dtype=dtype), R)
+    check_discretisation(discretisation)
+    kernel = sensor_kernel(time_constant_s, delay_events, period_s, discretisation=discretisation,
+                           max_delay_events=None)
+    last = folded.shape[0] - 1
+    row = sensor_row(kernel, lambda m: _shift_row(folded[jnp.minimum(m, last)], 1 - m))
+    n = n_cyl + 1
+    F = jnp.zeros((n, n), dtype).at[:n_cyl, :n_cyl].set(A).at[n_cyl, :n_cyl].set(row).at[n_cyl, n_cyl].set(kernel.pole)
+    H = jnp.zeros(n, dtype).at[n_cyl].set(1.0)
+    Q = jnp.zeros((n, n), dtype).at[:n_cyl, :n_cyl].set(q * jnp.eye(n_cyl, dtype=dtype))
+    Q = Q.at[n_cyl, n_cyl].set(jnp.asarray(q_sensor, dtype))
+    return ObserverModel(F[None], H[None], Q, R)
+
+
+def event_observer_models(taps_back, time_constant_s, delay_events, period_s, n_cyl: int, *,
+                          kind: str = "augmented", discretisation: str = "zoh", q=1e-6, r=4e-4,
+                          q_sensor=0.0) -> ObserverModel:
+    """:func:`make_event_observer_model` of every event: ``taps_back`` shape (n_events, M,
+    n_taps), the rest shape (n_events,). **Returns:** :class:`ObserverModel` with ``F``
+    shape (n_events, n_state, n_state) and ``H`` shape (n_events, n_state) (event ``k`` is
+    phase index ``k``)."""
+    m = jax.vmap(lambda tb, T, d, ts: make_event_observer_model(
+        tb, T, d, ts, n_cyl, kind=kind, discretisation=discretisation, q=q, r=r, q_sensor=q_sensor))(
+        taps_back, time_constant_s, delay_events, period_s)
+    return ObserverModel(m.F[:, 0], m.H[:, 0], m.Q[0], m.R[0])
+
+
+def event_mixture_taps(c, fuel_mg, n_cyl: int, n_back: int, *, mixing: str = "mass") -> np.ndarray:
+    """The taps of every event's mixture, and of the ``n_back - 1`` mixtures before it.
+
+    **Arguments:** ``c``: shape (n_taps,) or (n_events, n_taps) (a map's taps per event, or
+    the periodic model's ``c_phase`` of each event's exhausting cylinder); ``fuel_mg``:
+    shape (n_events,), each event's logged fuel; ``mixing``: ``"mass"`` (each pulse weighted
+    by its fuel, :func:`~afrjax.plant.mixing.fuel_weighted_taps`) or ``"afr"`` (the taps as
+    given). Before event 0 the engine ran on the first cycle, as
+    :func:`~afrjax.plant.event_model.simulate` has it (``initial="periodic"``): its fuel, and
+    event 0's taps. numpy.
+
+    **Returns:** shape (n_events, n_back, n_taps): ``[k, m]``, the taps of the mixture at
+    event ``k - m`` as weights on the pulses' A/F (for :func:`make_event_observer_model`).
+    """
+    from ..plant.mixing import check_mixing
+
+    check_mixing(mixing)
+    fuel = np.asarray(fuel_mg, dtype=float)
+    n = fuel.shape[0]
+    c = np.asarray(c, dtype=float)
+    n_taps = c.shape[-1]
+    c = np.broadcast_to(c, (n, n_taps))
+    pad = n_back + n_taps
+    pad += (-pad) % n_cyl
+    fuel_ext = np.concatenate([fuel[np.mod(np.arange(-pad, 0), n_cyl)], fuel])
+    c_ext = np.concatenate([np.broadcast_to(c[0], (pad, n_taps)), c])
+    mixture = np.arange(pad, pad + n)[:, None] - np.arange(n_back)[None, :]  # (n, n_back): event k - m
+    taps = c_ext[mixture]
+    if mixing == "afr":
+        return taps
+    w = taps * fuel_ext[mixture[..., None] - np.arange(n_taps)]  # pulse j events before mixture k - m
+    return w / w.sum(axis=-1, keepdims=True)
 
 
 def model_period_s(speed_rpm, n_cyl: int):

@@ -179,8 +179,9 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     **Returns:** :class:`~afrjax.observer.estimate.Estimate` (``model``: the per-event
     models; ``observability``: that of the event whose pattern margin is smallest).
     """
-    from .estimate import (Estimate, _filter_jit, check_sensor_samples, cylinder_estimates,
-                           log_step_variance, observer_kind, warn_mean_afr, warn_outliers)
+    from .estimate import (Estimate, _event_models_jit, _filter_jit, check_sensor_samples, cylinder_estimates,
+                           log_step_variance, mass_mixture_taps, observer_kind, warn_mean_afr,
+                           warn_mixing_approximation, warn_outliers)
     from .kalman import initial_state
     from .models import check_model, n_cyl_of
     from .observability import check_observability
@@ -188,7 +189,7 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     if log.samples_per_event > 1:
         raise AfrjaxError(f"{log.source}: a parameter map takes one reading per event; this log has "
                           f"{log.samples_per_event}")
-    observer = observer_kind(ocfg, log)
+    observer = observer_kind(ocfg, log, pmap)
     kind = check_model("augmented" if observer == "known-input" else observer)  # the report's models
     if kind not in ("augmented", "paper"):
         raise AfrjaxError(f"observer.model={ocfg.model} does not take a parameter map (its points have no "
@@ -216,11 +217,20 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     if observer == "known-input":
         from .known_input_log import estimate_log_map_known_inputs
 
+
         return estimate_log_map_known_inputs(log, pmap, ocfg, interp, period, load, delay, model, report,
                                              warn=warn)
     cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)
     y = jnp.asarray(log.afr_sensor, dtype)
     phase = jnp.arange(log.n_events, dtype=jnp.int32)
+    mixture = mass_mixture_taps(log, pmap.central(), delay, kind, c_event=np.asarray(pe.c, float))
+    if ocfg.steady_state and warn:
+        warn_mixing_approximation(log, mixture, "observer.steady_state=true (tabulated gains)")
+    if mixture.taps is not None and not ocfg.steady_state:
+        # mixing by mass, the cylinders' fuel different: each event's mixtures with their own taps
+        model = _event_models_jit(jnp.asarray(mixture.taps, dtype), jnp.asarray(pe.time_constant_s, dtype),
+                                  jnp.asarray(delay, dtype), jnp.asarray(period, dtype), n_cyl=n_cyl, kind=kind,
+                                  discretisation=disc, q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor)
     init = initial_state(model, y, n_cyl_of(model, kind), n_samples=ocfg.init_samples, p0=ocfg.p0)
     if ocfg.steady_state:
         if not np.all(phase_deg == phase_deg[0]):

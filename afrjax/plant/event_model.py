@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import airflow as _airflow
-from .mixing import taps_response
+from .mixing import check_mixing, taps_response
 from .sensor import (check_discretisation, delay_response, delayed_lag, lag_coefficients, lag_response,
                      sensor_kernel, split_delay)
 
@@ -197,7 +197,7 @@ def periodic_sensor(params: EventModelParams, period_s, n_cyl: int, discretisati
 
 
 def periodic_steady_state(params: EventModelParams, cycle_inputs: EventInputs, *,
-                          discretisation: str = "zoh") -> EventTrace:
+                          discretisation: str = "zoh", mixing: str = "afr") -> EventTrace:
     """Closed-form periodic steady state for inputs repeated every cycle.
 
     **Arguments:** ``cycle_inputs``: each field shape (n_cyl, *sets): the inputs of the
@@ -209,14 +209,20 @@ def periodic_steady_state(params: EventModelParams, cycle_inputs: EventInputs, *
     of phase ``p`` once the system is in periodic steady state, ``Y_m = H(exp(2 pi i m /
     n_cyl)) V_m`` at the cycle harmonics, computed in real arithmetic as circular
     convolutions with the folded impulse responses (:func:`periodic_taps`,
-    :func:`periodic_sensor`); no simulation, no FFT.
+    :func:`periodic_sensor`); no simulation, no FFT. ``mixing="mass"``: the mixture is
+    ``circ(g, air) / circ(g, fuel)`` (:mod:`afrjax.plant.mixing`), the sensor linear on it.
     """
     check_discretisation(discretisation)
+    check_mixing(mixing)
     n_cyl = cycle_inputs.cylinder.shape[0]
     afr = cylinder_afr(params, cycle_inputs)
     period_s = _airflow.event_period_s(jnp.mean(cycle_inputs.speed_rpm, axis=0), params.K.shape[-1])
     taps = periodic_taps(params.c, n_cyl).reshape((n_cyl,) + (1,) * (afr.ndim - 1))
-    mix = circular_convolve(taps, afr)
+    if mixing == "mass":
+        fuel = jnp.asarray(cycle_inputs.fuel_mg, afr.dtype)
+        mix = circular_convolve(taps, afr * fuel) / circular_convolve(taps, fuel)
+    else:
+        mix = circular_convolve(taps, afr)
     sensor = circular_convolve(periodic_sensor(params, period_s, n_cyl, discretisation), mix)
     return EventTrace(afr, mix.astype(afr.dtype), sensor.astype(afr.dtype))
 
@@ -238,7 +244,7 @@ def _at_first_event(params: EventModelParams) -> EventModelParams:
 
 
 def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: str = "zoh",
-             max_delay_events: int = 12, initial: str | float = "periodic") -> EventTrace:
+             max_delay_events: int = 12, initial: str | float = "periodic", mixing: str = "afr") -> EventTrace:
     """Simulate the event model over a log's inputs.
 
     **Arguments:**
@@ -250,10 +256,14 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
     - ``initial``: ``"periodic"`` -- before event 0 the engine ran on the first cycle's
       inputs (at the speed of event 0) for ever; or a number: every A/F before event 0 (cylinders, mixture and
       sensor) equals it.
+    - ``mixing``: ``"afr"`` (``sum_j c_j L(k-j)``, the paper) or ``"mass"`` (``sum_j c_j
+      m_air(k-j) / sum_j c_j m_fuel(k-j)``, :mod:`afrjax.plant.mixing`; with a constant
+      ``initial`` the fuel before event 0 is event 0's). Static.
 
     **Returns:** :class:`EventTrace`, each shape (n_events,).
     """
     check_discretisation(discretisation)
+    check_mixing(mixing)
     n_cyl = params.K.shape[-1]
     n_taps = params.c.shape[-1]
     n = inputs.cylinder.shape[-1]
@@ -265,10 +275,11 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
     # History before event 0: periodic repetition of the first cycle (or a constant).
     n_pad = n_taps - 1 + max_delay_events + 2
     n_pad += (-n_pad) % n_cyl
+    back = jnp.mod(jnp.arange(-n_pad, 0), n_cyl)
     if isinstance(initial, str):
         if initial != "periodic":
             raise ValueError(f"initial must be 'periodic' or a number, got {initial!r}")
-        history = afr[jnp.mod(jnp.arange(-n_pad, 0), n_cyl)]
+        history = afr[back]
     else:
         history = jnp.full((n_pad,), initial, dtype)
     ext = jnp.concatenate([history, afr])
@@ -277,13 +288,21 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
     c = params.c
     if c.ndim == 2:
         c = jnp.concatenate([jnp.broadcast_to(c[0], (offset, n_taps)), c]).T  # (n_taps, offset + n)
-    mix_ext = sum(c[j] * ext[n_taps - 1 - j: ext.shape[0] - j] for j in range(n_taps))
+    window = lambda x, j: x[n_taps - 1 - j: x.shape[0] - j]  # x at events j back
+    if mixing == "mass":
+        fuel = jnp.asarray(inputs.fuel_mg, dtype)
+        fuel_history = fuel[back] if isinstance(initial, str) else jnp.full((n_pad,), fuel[0], dtype)
+        fuel_ext = jnp.concatenate([fuel_history, fuel])
+        mix_ext = (sum(c[j] * window(ext * fuel_ext, j) for j in range(n_taps))
+                   / sum(c[j] * window(fuel_ext, j) for j in range(n_taps)))
+    else:
+        mix_ext = sum(c[j] * window(ext, j) for j in range(n_taps))
     period_s = _airflow.event_period_s(inputs.speed_rpm, n_cyl)
     kernel = sensor_kernel(params.time_constant_s, params.delay_events, period_s,
                            discretisation=discretisation, max_delay_events=max_delay_events)
     if isinstance(initial, str):
         ss = periodic_steady_state(first_params, _first_cycle(inputs, n_cyl),
-                                   discretisation=discretisation)
+                                   discretisation=discretisation, mixing=mixing)
         y_init = ss.afr_sensor[n_cyl - 1]  # event -1 has phase n_cyl - 1
     else:
         y_init = jnp.asarray(initial, dtype)

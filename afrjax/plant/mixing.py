@@ -5,10 +5,51 @@ cylinder exhausting at event k. Mass conservation requires ``sum c = 1``; withou
 ``(c, 1 + K)`` can be scaled against each other without changing the output.
 :func:`taps_from_stick` maps a box ``[0, 1]^(n_taps-1)`` one to one onto the simplex, so a
 box-bounded optimiser can never leave ``sum c = 1, c >= 0``.
+
+**Mixing by mass** (``mixing="mass"``, :data:`MIXINGS`): a junction mixes gas, not ratios.
+With tap ``c_j`` the share of the pulse ``j - 1`` events back in the mixture's *mass*
+balance, the mixture is ``sum_j c_j m_air,j / sum_j c_j m_fuel,j``: the A/F of each pulse
+weighted by its fuel, ``w_j = c_j m_fuel,j / sum_i c_i m_fuel,i``
+(:func:`fuel_weighted_taps`). Where the pulses in the window carry the same fuel the two
+are equal; where the cylinders' fuel differs (a conventional engine's per-cylinder fuel
+trims, every difference of the charge path), ``mixing="afr"`` -- the paper's arithmetic mean
+of the A/F -- is off to first order in the fuel spread, and the identification magnifies
+it by the inverse of the pattern's visibility at the sensor (README, *Conventional
+engines*). The fuel is the logged one: the weights are known inputs, so the observers stay
+linear in the cylinders' A/F (a time-varying measurement row).
 """
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
+
+from ..errors import check_choice
+
+#: "mass": the mixture's A/F is sum c_j m_air,j / sum c_j m_fuel,j (the default); "afr":
+#: sum c_j L_j (the paper's eqs. 1-2), equal where the pulses' fuel is equal
+MIXINGS = ("mass", "afr")
+
+
+def check_mixing(mixing: str) -> str:
+    return check_choice(mixing, MIXINGS, "mixing")
+
+
+def fuel_weighted_taps(c, fuel_back_mg):
+    """The taps of mixing by mass as weights on the pulses' A/F: ``w_j = c_j f_j / sum_i c_i f_i``.
+
+    **Arguments:** ``c``: shape (..., n_taps); ``fuel_back_mg``: shape (..., n_taps), the
+    fuel of the pulse ``j`` events back (``j = 0 .. n_taps-1``) [mg]; broadcast.
+    **Returns:** shape (..., n_taps), ``sum w = 1``; ``w = c`` where the fuel is equal.
+    """
+    cf = jnp.asarray(c) * jnp.asarray(fuel_back_mg)
+    return cf / jnp.sum(cf, axis=-1, keepdims=True)
+
+
+def fuel_is_common(fuel_mg, *, rtol: float = 1e-12) -> bool:
+    """Whether every value of ``fuel_mg`` (any shape; NaN-free) is the same to ``rtol``: then
+    mixing by mass and by A/F are one model."""
+    f = np.asarray(fuel_mg, dtype=float).reshape(-1)
+    return bool(f.size == 0 or np.all(np.abs(f - f[0]) <= rtol * np.abs(f[0])))
 
 
 def mix(c, afr_events):

@@ -557,5 +557,6 @@ def map_fitness(m: ParamsMap, log: EventLog, cfg) -> float:
     data, _ = steady_data(log, settle_fraction=float(cfg.identify.settle_fraction))
     p = make_params(q.K[0], q.c[0], float(q.time_constant_s[0]), delay, list(cfg.engine.airflow_coeffs),
                     cfg.engine.airflow_speed_rpm)
-    spec = ObjectiveSpec("steady", str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events))
+    spec = ObjectiveSpec("steady", str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events),
+                         str(m.central().mixing))
     return float(fitness(p, data, spec))

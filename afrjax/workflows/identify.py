@@ -56,8 +56,9 @@ def settings_from_config(cfg, log: EventLog, n_taps: int | None = None) -> Ident
     """:class:`IdentifySettings` from ``cfg.identify`` for ``log``."""
     idc = cfg.identify
     layout = SpaceLayout(cfg.engine.n_cyl, n_taps or len(cfg.mixing.c), bool(idc.fit_sensor))
-    spec = ObjectiveSpec(choose_objective(cfg, log), str(cfg.sensor.discretisation),
-                         int(cfg.sensor.max_delay_events))
+    kind = choose_objective(cfg, log)
+    spec = ObjectiveSpec(kind, str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events),
+                         str(cfg.mixing.by))
     get_objective(spec.kind)  # fail early if not available
     return IdentifySettings(layout, spec, de_settings_from_config(idc), int(idc.n_seeds),
                             bool(idc.polish), int(idc.polish_steps), float(idc.settle_fraction),
@@ -192,7 +193,8 @@ def _model_params(res: IdentifyResult, log: EventLog, cfg, source: str, extra: d
                                discretisation=cfg.sensor.discretisation, n_taps=len(p.c),
                                max_delay_events=cfg.sensor.max_delay_events,
                                condition_warn=cfg.identify.condition_warn)
-    extra = {**extra, "operating_point": log.operating_point(), "air_path": log.air_path}
+    extra = {**extra, "operating_point": log.operating_point(), "air_path": log.air_path,
+             "mixing": str(cfg.mixing.by)}
     out = model_params(res, rls=rls, source=source, extra=extra, seen_at=log_sampling(log))
     values = {"K": np.asarray(p.K)}
     if res.fit_sensor:

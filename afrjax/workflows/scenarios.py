@@ -270,7 +270,7 @@ def event_times_s(speed_rpm: np.ndarray, n_cyl: int) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(ts)[:-1]])
 
 
-_simulate_jit = exported_jit(simulate, static_argnames=("discretisation", "max_delay_events"))
+_simulate_jit = exported_jit(simulate, static_argnames=("discretisation", "max_delay_events", "mixing"))
 
 
 def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array, *,
@@ -287,7 +287,8 @@ def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array, *,
     for phase in phases:  # per event: the delay in seconds at each event's speed, less the phase
         delay = event_delay(sensor_delay_s(cfg), ts, phase, n_cyl=n_cyl)
         trace = _simulate_jit(params._replace(delay_events=jnp.asarray(delay, params.K.dtype)), scenario.inputs(),
-                    discretisation=cfg.sensor.discretisation, max_delay_events=cfg.sensor.max_delay_events)
+                    discretisation=cfg.sensor.discretisation, max_delay_events=cfg.sensor.max_delay_events,
+                    mixing=str(cfg.mixing.by))
         sensors.append(np.asarray(trace.afr_sensor, dtype=float))
     if cfg.sensor.noise_std > 0:  # the first reading's noise as with one reading per event
         keys = [key] + [jax.random.fold_in(key, j) for j in range(1, len(sensors))]

@@ -1,0 +1,245 @@
+"""Mixing by mass: the junction's A/F is ``sum c_j air_j / sum c_j fuel_j`` (issue 17's charge
+path, issue 16's item 3), against plain numpy loops, closed forms and the A/F model it reduces to."""
+import json
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from afrjax.config import load_config
+from afrjax.errors import AfrjaxError, AfrjaxWarning
+from afrjax.identify.datasets import steady_data
+from afrjax.identify.objective import ObjectiveSpec, data_spec, fitness
+from afrjax.identify.pipeline import problem
+from afrjax.identify.space import SpaceLayout
+from afrjax.observer import estimate_log, estimation_errors
+from afrjax.observer.estimate import mass_mixture_taps
+from afrjax.observer.models import event_mixture_taps, event_observer_models, make_observer_model
+from afrjax.paramsfile import params_from_dict, params_to_dict
+from afrjax.plant.airflow import event_period_s
+from afrjax.plant.event_model import EventInputs, make_params, periodic_steady_state, simulate
+from afrjax.workflows.identify import identify_logs
+from afrjax.workflows.models import observer_settings_from_config
+from afrjax.workflows.scenarios import charge_path_K, simulate_log
+
+FO = (1, 3, 4, 2)
+C = np.array([0.5, 0.28, 0.15, 0.07])
+K = np.array([0.02, -0.03, 0.04, -0.01])
+
+
+def _inputs(fuel_by_cyl, n_cycles=60, step_at=None, speed=1800.0, seed=0):
+    """Random valve durations per set of 10 cycles, fuel per cylinder (changed for cylinder
+    3 from ``step_at`` on)."""
+    rng = np.random.default_rng(seed)
+    n = 4 * n_cycles
+    cyl = np.array([FO[k % 4] - 1 for k in range(n)])
+    d = np.repeat(rng.uniform(205, 235, (n_cycles // 10, 4)), 10, axis=0).reshape(-1)
+    fuel = np.asarray(fuel_by_cyl, float)[cyl]
+    if step_at is not None:
+        fuel[step_at:] *= np.where(cyl[step_at:] == 2, 1.1, 1.0)
+    return EventInputs(jnp.asarray(cyl, jnp.int32), jnp.asarray(d), jnp.asarray(fuel), jnp.full(n, speed)), cyl, fuel
+
+
+def _numpy_mixture(afr, fuel, c, n_cyl=4):
+    """``sum c_j a_(k-j) / sum c_j f_(k-j)`` by a plain loop, the first cycle repeated before event 0."""
+    n = len(afr)
+    out = np.empty(n)
+    for k in range(n):
+        num = den = 0.0
+        for j, cj in enumerate(c):
+            i = k - j
+            while i < 0:
+                i += n_cyl
+            num += cj * afr[i] * fuel[i]
+            den += cj * fuel[i]
+        out[k] = num / den
+    return out
+
+
+@pytest.mark.parametrize("disc", ["zoh", "tustin"])
+def test_simulate_by_mass_is_the_mass_balance_and_the_af_model_where_the_fuel_is_equal(disc):
+    p = make_params(K, C, 0.05, 2.4)
+    inputs, cyl, fuel = _inputs([24.0, 21.5, 26.0, 23.0], step_at=120)
+    mass = simulate(p, inputs, mixing="mass", discretisation=disc)
+    afr = simulate(p, inputs, mixing="afr", discretisation=disc)
+    np.testing.assert_array_equal(mass.afr_cylinder, afr.afr_cylinder)
+    np.testing.assert_allclose(mass.afr_mix, _numpy_mixture(np.asarray(mass.afr_cylinder), fuel, C), rtol=1e-13)
+    # the sensor is the same linear filter of its mixture: the A/F model with each event's fuel-weighted taps
+    w = np.array([[C[j] * fuel[max(k - j, 0) if k - j >= 0 else (k - j) % 4] for j in range(4)] for k in range(len(fuel))])
+    w /= w.sum(axis=1, keepdims=True)
+    per_event = simulate(p._replace(c=jnp.asarray(w)), inputs, mixing="afr", discretisation=disc)
+    # (once the start has decayed: before event 0 that run mixes the first cycle by event 0's taps)
+    np.testing.assert_allclose(mass.afr_sensor[100:], per_event.afr_sensor[100:], rtol=1e-12)
+    # the two differ to first order in the fuel spread...
+    assert np.max(np.abs(mass.afr_mix - afr.afr_mix)) > 0.05
+    # ... and are one model where every pulse carries the same fuel
+    inputs_eq, _, _ = _inputs([23.0] * 4)
+    np.testing.assert_allclose(simulate(p, inputs_eq, mixing="mass", discretisation=disc).afr_sensor,
+                               simulate(p, inputs_eq, mixing="afr", discretisation=disc).afr_sensor, rtol=1e-13)
+
+
+def test_periodic_steady_state_by_mass_is_the_long_run_of_the_simulation_and_the_harmonic_mean():
+    p = make_params(K, C, 0.05, 1.7)
+    fuel_by_cyl = np.array([24.0, 21.5, 26.0, 23.0])
+    inputs, cyl, fuel = _inputs(fuel_by_cyl, n_cycles=80)
+    d = np.full(len(cyl), 220.0)  # one valve duration: every cylinder's air differs by K only
+    inputs = inputs._replace(ivo_duration_deg=jnp.asarray(d))
+    tr = simulate(p, inputs, mixing="mass", initial=14.0)  # from a constant: the periodic state is reached
+    ci = EventInputs(*(x[-4:] for x in inputs[:4]))
+    ss = periodic_steady_state(p, ci, mixing="mass")
+    np.testing.assert_allclose(ss.afr_sensor, tr.afr_sensor[-4:], rtol=1e-10)
+    np.testing.assert_allclose(ss.afr_mix, tr.afr_mix[-4:], rtol=1e-12)
+    # equal taps and equal air: the mixture is the harmonic mean of the cylinders' A/F (without
+    # K), where mixing by A/F gives the arithmetic mean
+    q = make_params(np.zeros(4), np.full(4, 0.25), 0.05, 0.0)
+    lam = np.asarray(periodic_steady_state(q, ci, mixing="mass").afr_cylinder)
+    np.testing.assert_allclose(periodic_steady_state(q, ci, mixing="mass").afr_mix, 4.0 / np.sum(1.0 / lam), rtol=1e-13)
+    np.testing.assert_allclose(periodic_steady_state(q, ci, mixing="afr").afr_mix, np.mean(lam), rtol=1e-13)
+
+
+def test_event_mixture_taps_and_the_per_event_observer_model_reproduce_the_plant():
+    inputs, cyl, fuel = _inputs([24.0, 21.5, 26.0, 23.0], step_at=120)
+    inputs = inputs._replace(ivo_duration_deg=jnp.full(len(cyl), 220.0))  # the A/F steps only at event 120
+    n_back = 8
+    W = event_mixture_taps(C, fuel, 4, n_back)
+    # against a loop: [k, m] the weights of the mixture at k - m on the pulses before it
+    for k in (0, 3, 50, 121, 130):
+        for m in (0, 2, 5):
+            e = k - m
+            f = [fuel[(e - j) % 4] if e - j < 0 else fuel[e - j] for j in range(4)]
+            w = C * f / np.sum(C * f)
+            np.testing.assert_allclose(W[k, m], w, rtol=1e-14)
+    np.testing.assert_array_equal(event_mixture_taps(C, fuel, 4, n_back, mixing="afr"), np.broadcast_to(C, W.shape))
+    ts = float(event_period_s(1800.0, 4))
+    for disc in ("zoh", "tustin"):
+        for delay in (0.0, 1.4, 3.0):
+            p = make_params(K, C, 0.05, delay)
+            tr = simulate(p, inputs, mixing="mass", discretisation=disc)
+            lam, y = np.asarray(tr.afr_cylinder), np.asarray(tr.afr_sensor)
+            n = len(lam)
+            m = event_observer_models(jnp.asarray(W), jnp.full(n, 0.05), jnp.full(n, delay), jnp.full(n, ts), 4,
+                                      discretisation=disc)
+            F = np.asarray(m.F)
+            # the one-step prediction of the sensor from the true state is exact wherever the
+            # cyclic state holds (not in the cycle where cylinder 3's fuel steps)
+            for k in list(range(12, 110)) + list(range(140, n)):
+                z = np.r_[lam[k - 1::-1][:4], y[k - 1]]
+                assert abs((F[k] @ z)[4] - y[k]) < 1e-12, (disc, delay, k)
+            # with the fuel equal, the event model is the time-invariant one
+            eq = event_observer_models(jnp.asarray(np.broadcast_to(C, W.shape)), jnp.full(n, 0.05), jnp.full(n, delay),
+                                       jnp.full(n, ts), 4, discretisation=disc)
+            ti = make_observer_model(p, ts, FO, discretisation=disc)
+            np.testing.assert_allclose(eq.F[5], ti.F[0], atol=1e-15)
+    paper = event_observer_models(jnp.asarray(W), jnp.full(len(fuel), 0.05), jnp.zeros(len(fuel)),
+                                  jnp.full(len(fuel), ts), 4, kind="paper")
+    np.testing.assert_allclose(paper.H[50], W[50, 0], rtol=1e-14)  # 4 taps on 4 cyclic states
+
+
+SMALL = ["plant=event", "engine.air_path=charge", "scenarios.identification.n_sets=16",
+         "scenarios.identification.set_cycles=20", "identify.generations=60", "identify.population_size=32",
+         "identify.n_seeds=2", "identify.polish_steps=20", "identify.progress=false", "identify.rls=false"]
+
+
+def test_identification_by_mass_fits_a_mass_plant_at_the_noise_floor_and_the_af_model_does_not():
+    over = [*SMALL, "mixing.by=mass"]
+    cfg = load_config(over)
+    logs = [simulate_log(load_config([*over, f"seed={s}"])) for s in (0, 1)]
+    data = steady_data(logs[0])[0]
+    spec = ObjectiveSpec("steady", "zoh", 12, "mass")
+    assert data_spec(spec, [data]).mixing == "mass"  # the charge path's fuel trims differ by cylinder
+    layout = SpaceLayout(4, 4, False)
+    assert problem(layout, spec).prepare is None and problem(layout, ObjectiveSpec()).prepare is not None
+    truth = charge_path_K(cfg)
+    for mixing in ("mass", "afr"):
+        res = identify_logs(logs, load_config([*SMALL, f"mixing.by={mixing}"]), sources=["a", "b"])
+        for r in res:
+            assert r.mixing == mixing
+            se = np.asarray(r.extra["std_errors"]["K"], float)
+            fit = float(r.extra["fitness"])
+            if mixing == "mass":  # the plant's own model: K within 3 se, the fit at the noise floor (2.0)
+                np.testing.assert_array_less(np.abs(np.asarray(r.K) - truth), 3 * se)
+                assert fit < 2.2, fit
+            else:
+                assert fit > 2.3, fit
+    # where the fuel is equal within every set the spec becomes "afr" (the normal form serves it)
+    emvt = simulate_log(load_config(["plant=event", "scenarios.identification.n_sets=6",
+                                     "scenarios.identification.set_cycles=8"]))
+    assert data_spec(spec, [steady_data(emvt)[0]]).mixing == "afr"
+    p = make_params(K, C, 0.05, 2.0)
+    d = steady_data(emvt)[0]
+    assert float(fitness(p, d, spec)) == pytest.approx(float(fitness(p, d, ObjectiveSpec())), rel=1e-12)
+
+
+def _charge_steps(extra=()):
+    over = ["plant=event", "engine.air_path=charge", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=40",
+            "sensor.noise_std=0", *extra]
+    return load_config(over), simulate_log(load_config(over))
+
+
+def _true_params(cfg, mixing):
+    from afrjax.config import sensor_delay_s
+
+    return params_from_dict({"c": list(cfg.mixing.c), "K": [float(v) for v in charge_path_K(cfg)],
+                             "time_constant_s": float(cfg.sensor.time_constant_s), "delay_s": sensor_delay_s(cfg),
+                             "discretisation": "zoh", "air_path": "charge", "mixing": mixing})
+
+
+def test_the_augmented_observer_by_mass_follows_a_mass_plant_and_by_af_it_does_not():
+    cfg, log = _charge_steps()
+    ocfg = observer_settings_from_config(load_config(["observer.model=augmented"]))
+    errs = {}
+    for mixing in ("mass", "afr"):
+        est = estimate_log(log, _true_params(cfg, mixing), ocfg, warn=False)
+        errs[mixing] = estimation_errors(est.afr_est, est.afr_cylinder_est, log).steady_max
+    # noise-free, the true parameters: by mass only the filter's convergence is left (0.13 % on
+    # the EMVT plant's equal-fuel steps of this length), by A/F a bias of about 2 %
+    assert errs["mass"] < 2e-3 and errs["afr"] > 10 * errs["mass"], errs
+    # the periodic model takes the same per-event taps
+    est = estimate_log(log, _true_params(cfg, "mass"), ocfg._replace(model="periodic"), warn=False)
+    assert estimation_errors(est.afr_est, est.afr_cylinder_est, log).steady_max < 2e-3
+    # the known-input observer (the model predicts each charge) is exact by mass, off by A/F
+    known = {}
+    for mixing in ("mass", "afr"):
+        est = estimate_log(log, _true_params(cfg, mixing), ocfg._replace(model="known-input"), warn=False)
+        known[mixing] = estimation_errors(est.afr_est, est.afr_cylinder_est, log).steady_max
+    assert known["mass"] < 1e-5 and known["afr"] > 2e-3, known
+    # where the cylinders' fuel is equal, mixing by mass changes nothing, to the bit
+    cfg_e = load_config(["plant=event", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=12"])
+    emvt = simulate_log(cfg_e)
+    p_mass, p_afr = (params_from_dict({**params_to_dict(_true_params(cfg_e, m)), "air_path": "emvt"})
+                     for m in ("mass", "afr"))
+    assert mass_mixture_taps(emvt, p_mass, 2.0, "augmented").taps is None
+    a = estimate_log(emvt, p_mass, ocfg, warn=False)
+    b = estimate_log(emvt, p_afr, ocfg, warn=False)
+    np.testing.assert_array_equal(a.afr_est, b.afr_est)
+
+
+def test_the_fixed_gain_observer_mixing_by_af_warns_on_a_log_whose_fuel_differs():
+    cfg, log = _charge_steps()
+    p = _true_params(cfg, "mass")
+    base = observer_settings_from_config(load_config([]))
+    for ocfg, who in ((base._replace(model="augmented", steady_state=True), "steady_state=true"),):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                estimate_log(log, p, ocfg)
+            except AfrjaxError:
+                pass
+        msgs = [str(w.message) for w in caught if issubclass(w.category, AfrjaxWarning) and "mixes by" in str(w.message)]
+        assert len(msgs) == 1 and who in msgs[0] and "\n" not in msgs[0], (who, msgs)
+    for model in ("augmented", "known-input"):  # these mix by mass
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            estimate_log(log, p, base._replace(model=model))
+        assert not [w for w in caught if "mixes by" in str(w.message)]
+
+
+def test_params_files_carry_the_mixing_and_old_files_read_as_af():
+    d = {"c": [0.5, 0.3, 0.2], "K": [0, 0, 0, 0], "time_constant_s": 0.05, "delay_s": 0.0375, "discretisation": "zoh"}
+    assert params_from_dict(d).mixing == "afr"
+    p = params_from_dict({**d, "mixing": "mass"})
+    assert p.mixing == "mass" and json.loads(json.dumps(params_to_dict(p)))["mixing"] == "mass"
+    with pytest.raises(AfrjaxError, match="'mixing' must be one of mass, afr"):
+        params_from_dict({**d, "mixing": "volume"})
