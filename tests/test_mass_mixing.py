@@ -243,3 +243,24 @@ def test_params_files_carry_the_mixing_and_old_files_read_as_af():
     assert p.mixing == "mass" and json.loads(json.dumps(params_to_dict(p)))["mixing"] == "mass"
     with pytest.raises(AfrjaxError, match="'mixing' must be one of mass, afr"):
         params_from_dict({**d, "mixing": "volume"})
+
+
+def test_a_one_point_map_mixes_by_mass_as_its_point_does():
+    from afrjax.paramsmap import single_point_map
+
+    cfg, log = _charge_steps(["scenarios.ivct_steps.step_cycles=16"])
+    p = _true_params(cfg, "mass")
+    m = single_point_map(p, speed_rpm=float(cfg.engine.speed_rpm), load=float(np.mean(log.air_mg)), load_key="air_mg")
+    base = observer_settings_from_config(load_config([]))
+    for model in ("augmented", "known-input"):
+        ocfg = base._replace(model=model)
+        a = estimate_log(log, p, ocfg, warn=False)
+        b = estimate_log(log, m, ocfg, warn=False)
+        np.testing.assert_allclose(b.afr_est, a.afr_est, rtol=0, atol=1e-10)
+        # and neither is the A/F-mixing observer
+        c = estimate_log(log, _true_params(cfg, "afr"), ocfg, warn=False)
+        assert np.max(np.abs(c.afr_est - a.afr_est)) > 0.05
+    # auto runs known-input on the charge path with parameters that mix by mass, augmented by A/F
+    assert estimate_log(log, p, base, warn=False).observer == "known-input"
+    assert estimate_log(log, m, base, warn=False).observer == "known-input"
+    assert estimate_log(log, _true_params(cfg, "afr"), base, warn=False).observer == "augmented"
