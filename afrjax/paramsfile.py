@@ -9,7 +9,8 @@ operating point's mean speed, sampled at the exhaust BDC; for other tools), ``fi
 ``std_errors``, ``warnings``, ``air_path`` (``"emvt"``: K relative to the air-flow
 cubic's charge, the default for files that do not say; ``"charge"``: K relative to the log's
 ECU air charge ``air_mg``), ``mixing`` (``"mass"`` or ``"afr"``, :mod:`afrjax.plant.mixing`;
-``"afr"`` for files that do not say) and more; read by ``afrjax estimate``, which ignores keys it
+``"afr"`` for files that do not say), ``deviation`` (``"air"``, the default, or ``"fuel"``: the
+side K is on when mixing by mass) and more; read by ``afrjax estimate``, which ignores keys it
 does not know. ``c_phase`` (optional, one row of taps per exhaust phase) is used by the
 periodic observer.
 
@@ -77,6 +78,12 @@ class IdentifiedParams:
         file, :mod:`afrjax.plant.mixing`): ``"mass"`` or ``"afr"`` (files that do not say:
         they were identified with the A/F mixing of afrjax before 2026-12-17)."""
         return str(self.extra.get("mixing", "afr"))
+
+    @property
+    def deviation(self) -> str:
+        """Mixing by mass: the side ``K`` is on (``deviation`` in the file), ``"air"`` (files
+        that do not say) or ``"fuel"`` (:data:`afrjax.plant.mixing.DEVIATIONS`)."""
+        return str(self.extra.get("deviation", "air"))
 
     @property
     def operating_point(self) -> dict:
@@ -181,10 +188,12 @@ def params_from_dict(obj: dict, *, n_cyl: int | None = None, where: str = "param
             raise AfrjaxError(f"{where}: 'airflow' needs 4 cubic coefficients and a positive speed")
     if obj.get("air_path", "emvt") not in AIR_PATHS:
         raise AfrjaxError(f"{where}: 'air_path' must be one of {', '.join(AIR_PATHS)}, got {obj.get('air_path')!r}")
-    from .plant.mixing import MIXINGS
+    from .plant.mixing import DEVIATIONS, MIXINGS
 
     if obj.get("mixing", "afr") not in MIXINGS:
         raise AfrjaxError(f"{where}: 'mixing' must be one of {', '.join(MIXINGS)}, got {obj.get('mixing')!r}")
+    if obj.get("deviation", "air") not in DEVIATIONS:
+        raise AfrjaxError(f"{where}: 'deviation' must be one of {', '.join(DEVIATIONS)}, got {obj.get('deviation')!r}")
     op = obj.get("operating_point")
     if op is not None and not (isinstance(op, dict) and all(
             isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) and not isinstance(x, bool)

@@ -169,8 +169,14 @@ def test_zero_gains_give_the_open_loop_engine(engine_problem):
     ref = simulate_plant(pb.plant_params, jnp.tile(pb.inputs.base_ivo_deg[phase], (n, 1)),
                           jnp.tile(pb.inputs.base_fuel_mg[phase], (n, 1)), jnp.full((n,), 1600.0), key,
                           grid=pb.settings.plant.grid)
-    np.testing.assert_allclose(np.asarray(trace.afr_sensor).reshape(-1), ref.afr_sensor, rtol=1e-13)
+    # the sensor noise is drawn in float32, as the plant draws it: its last bit may differ between
+    # the two compiled programs (one ulp of 0.1 is 7.5e-9 A/F), the float64 physics may not
+    np.testing.assert_allclose(np.asarray(trace.afr_sensor).reshape(-1), ref.afr_sensor, rtol=0, atol=5e-8)
     np.testing.assert_allclose(np.asarray(trace.afr_cylinder)[:, phase].reshape(-1), ref.afr_cylinder, rtol=1e-14)
+    clean = simulate_plant(pb.plant_params._replace(noise_std=jnp.zeros(())), jnp.tile(pb.inputs.base_ivo_deg[phase], (n, 1)),
+                           jnp.tile(pb.inputs.base_fuel_mg[phase], (n, 1)), jnp.full((n,), 1600.0), key,
+                           grid=pb.settings.plant.grid)
+    assert np.max(np.abs(np.asarray(trace.afr_sensor).reshape(-1) - clean.afr_sensor)) > 0.01  # the noise is in both
 
 
 def test_engine_closed_loop_settles_within_half_a_percent_with_noise(engine_problem):

@@ -195,11 +195,11 @@ AIR_SIDE = ["engine.K=[-0.029126,0.020408,0.0,-0.038462]", "engine.injector_devi
 FUEL_SIDE = ["engine.K=[0.0,0.0,0.0,0.0]", "engine.injector_deviation=[0.03,-0.02,0.0,0.04]"]
 
 
-def _identify_engine(side):
+def _identify_engine(side, extra=()):
     from afrjax.workflows.scenarios import simulate_log, true_params
     from afrjax.workflows.identify import identify_log
 
-    cfg = load_config(ENGINE + side + ["scenario=identification"])
+    cfg = load_config(ENGINE + side + ["scenario=identification", *extra])
     log = simulate_log(cfg)
     return identify_log(replace(log, afr_cylinder=None), cfg, variant="model"), np.asarray(true_params(cfg).K)
 
@@ -210,6 +210,7 @@ def test_K_from_the_air_side_and_known_input_estimates_on_the_reference_engine()
     from afrjax.workflows.scenarios import simulate_log
 
     params, K_true = _identify_engine(AIR_SIDE)
+    assert params.deviation == "air"  # mixing.deviation=auto: the charge deviations fit better on the air
     np.testing.assert_allclose(params.K, K_true, atol=0.004)
     steps = simulate_log(load_config(ENGINE + AIR_SIDE + ["scenario=ivct-steps", "seed=7"]))
     ocfg = observer_settings_from_config(load_config(ENGINE + ["observer.model=known-input"]))
@@ -219,10 +220,16 @@ def test_K_from_the_air_side_and_known_input_estimates_on_the_reference_engine()
     assert e.steady_max_vs_mean < 0.01
 
 
-@pytest.mark.xfail(strict=True, reason="mixing in A/F misses the exhaust-mass weighting when the fuel differs "
-                                        "by cylinder: the alternating part of K comes out at about 45 % (README, OpenWAM)")
 def test_K_from_injector_deviations_on_the_reference_engine():
     """Commanded fuel logged, delivered fuel off by [3, -2, 0, 4] %: the effective
-    deviations (1 + K) / (1 + dev) - 1 should be identified."""
+    deviations (1 + K) / (1 + dev) - 1 are identified with the defaults (``mixing.deviation=auto``
+    finds the deviation on the fuel side: the pulses' fuel weighs them in the mixture). Mixing
+    by A/F, or by mass with K on the air, gets the alternating part of K wrong by about half."""
     params, K_true = _identify_engine(FUEL_SIDE)
+    assert params.deviation == "fuel"
+    fits = params.extra["deviation_fitness"]
+    assert fits["fuel"] < 0.95 * fits["air"], fits
     np.testing.assert_allclose(params.K, K_true, atol=0.004)
+    for side in (["mixing.by=afr"], ["mixing.deviation=air"]):
+        wrong, _ = _identify_engine(FUEL_SIDE, side)
+        assert np.max(np.abs(np.asarray(wrong.K) - K_true)) > 0.008, (side, wrong.K)

@@ -109,6 +109,12 @@ class MixingConfig:
     #: where it is not (per-cylinder fuel trims, the charge air path). Used by the event plant,
     #: the identification (written into the params file) and, from the params file, the observer
     by: str = _f("mass", choices=("mass", "afr"))
+    #: mixing by mass: where the cylinders' deviation K sits, "air" (charge deviations:
+    #: valves, ports; the paper's K), "fuel" (injector deviations: the logged fuel is the
+    #: commanded one, the delivered fuel / (1 + K)) or "auto": both identified, the better fit
+    #: kept (per log; one side per map). The cylinder's A/F is the same either way; the weight
+    #: of its pulse in the mixture follows its fuel
+    deviation: str = _f("auto", choices=("auto", "air", "fuel"))
 
 
 @dataclass

@@ -52,6 +52,9 @@ class ObjectiveSpec:
     #: "afr" or "mass" (:mod:`afrjax.plant.mixing`); :func:`data_spec` gives "afr" where
     #: the two are one model on the data, so the normal form serves them
     mixing: str = "afr"
+    #: mixing by mass: the side the charge deviation K is on, "air" or "fuel"
+    #: (:func:`~afrjax.plant.event_model.mixing_fuel_mg`)
+    deviation: str = "air"
 
 
 @dataclass(frozen=True)
@@ -80,7 +83,8 @@ def _steady_residuals(params: EventModelParams, data: SteadyData, spec: Objectiv
     # phase-major (n_cyl, n_sets) throughout: the closed form vectorises along the sets, and
     # the residuals come out in that order (phase 0 of every set first)
     ci = jax.tree.map(lambda x: x.T, data.cycle_inputs)
-    y = periodic_steady_state(params, ci, discretisation=spec.discretisation, mixing=spec.mixing).afr_sensor
+    y = periodic_steady_state(params, ci, discretisation=spec.discretisation, mixing=spec.mixing,
+                              deviation=spec.deviation).afr_sensor
     count, mean = data.count.T, data.afr_mean.T
     used = count > 0
     r = jnp.where(used, jnp.sqrt(count) * (mean - jnp.where(used, y, 0.0)), 0.0)
@@ -135,16 +139,16 @@ def steady_normal_form(params: EventModelParams, data: SteadyData, spec: Objecti
 
 def data_spec(spec: ObjectiveSpec, datas) -> ObjectiveSpec:
     """``spec`` for these data: mixing by mass becomes ``"afr"`` where every pulse of each
-    steady set (or of each whole log, objective ``simulate``) carries the same fuel -- the
-    two models are one there, and the steady normal form applies.
+    steady set (or of each whole log, objective ``simulate``) carries the same fuel and K is
+    on the air -- the two models are one there, and the steady normal form applies.
 
     **Arguments:** ``datas``: the prepared data pytrees (:class:`SteadyData` or
     :class:`TransientData`); other objectives keep ``spec``."""
     from ..plant.mixing import check_mixing, fuel_is_common
 
     check_mixing(spec.mixing)
-    if spec.mixing == "afr" or spec.kind not in ("steady", "simulate"):
-        return spec
+    if spec.mixing == "afr" or spec.kind not in ("steady", "simulate") or spec.deviation == "fuel":
+        return spec  # (with K on the fuel the pulses' fuel differs wherever K does)
     for d in datas:
         if spec.kind == "steady":
             fuel, used = np.asarray(d.cycle_inputs.fuel_mg, float), np.asarray(d.count) > 0
@@ -170,7 +174,7 @@ def _simulate_residuals(params: EventModelParams, data: TransientData, spec: Obj
     # the delay each sample sees (a speed or sampling phase that varies over the log)
     params = params._replace(delay_events=params.delay_events * data.delay_scale + data.delay_offset)
     trace = simulate(params, data.inputs, discretisation=spec.discretisation,
-                     max_delay_events=spec.max_delay_events, mixing=spec.mixing)
+                     max_delay_events=spec.max_delay_events, mixing=spec.mixing, deviation=spec.deviation)
     used = data.weight > 0
     return jnp.where(used, data.weight * (data.afr_sensor - jnp.where(used, trace.afr_sensor, 0.0)), 0.0)
 

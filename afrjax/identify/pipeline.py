@@ -124,6 +124,10 @@ class IdentifyResult:
     info: DataInfo
     warnings: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    #: mixing by mass: the side K is on (the objective's, :class:`ObjectiveSpec`); and, where
+    #: both were identified (``mixing.deviation=auto``), the fitness of each
+    deviation: str = "air"
+    deviation_fitness: dict[str, float] = field(default_factory=dict)
 
     @property
     def c(self) -> np.ndarray:
@@ -210,7 +214,7 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
             seed_spread=spread, identifiability=ident, history=hist[i, best_seed[i]], info=info,
             warnings=warns,
             timings={**found.timings, "identifiability_s": t3 - t2,
-                     "n_batch": n_data * n_seeds}))
+                     "n_batch": n_data * n_seeds}, deviation=spec.deviation))
     return results
 
 

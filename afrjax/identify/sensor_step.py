@@ -92,7 +92,7 @@ def step_regressors(theta, data: StepData, n_cyl: int, spec: ObjectiveSpec):
         p = EventModelParams(e - 1.0, data.c, theta[0], delay, data.airflow_coeffs,
                              data.airflow_speed_rpm)
         return simulate(p, data.log.inputs, discretisation=spec.discretisation,
-                        max_delay_events=spec.max_delay_events).afr_sensor
+                        max_delay_events=spec.max_delay_events, mixing=spec.mixing).afr_sensor
 
     return jax.vmap(one)(eye).T
 
@@ -193,7 +193,8 @@ def identify_sensor_steps(logs: list[EventLog], c_assumed, settings: IdentifySet
                        airflow_speed_rpm=airflow_speed_rpm, dtype=dtype)
              for log, b in zip(logs, bounds) for cc in variants]
     nv = len(variants)
-    spec = ObjectiveSpec("sensor-step", settings.spec.discretisation, settings.spec.max_delay_events)
+    spec = ObjectiveSpec("sensor-step", settings.spec.discretisation, settings.spec.max_delay_events,
+                         settings.spec.mixing)
     n_cyl = logs[0].n_cyl
     rest = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *[d._replace(log=None) for d in datas])
     stacked = rest._replace(log=jax.tree.map(np.asarray, stack_data([d.log for d in datas])))

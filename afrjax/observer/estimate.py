@@ -277,7 +277,7 @@ class MixtureTaps(NamedTuple):
     difference: float
 
 
-def mass_mixture_taps(log, params, delay_events, kind: str, c_event=None) -> MixtureTaps:
+def mass_mixture_taps(log, params, delay_events, kind: str, c_event=None, K_event=None) -> MixtureTaps:
     """The taps of every event's mixtures where the parameters mix by mass and the log's
     fuel makes that differ from their taps (the cylinders' fuel differs within a mixing
     window; :func:`~afrjax.observer.models.event_mixture_taps`).
@@ -285,7 +285,9 @@ def mass_mixture_taps(log, params, delay_events, kind: str, c_event=None) -> Mix
     **Arguments:** ``delay_events``: the delay each event's reading sees, shape (n_events,)
     or scalar; ``kind``: the observer model (``"periodic"`` takes ``c_phase`` per exhausting
     cylinder); ``c_event``: shape (n_events, n_taps), taps per event (a map's), else the
-    parameters'. **Returns:** :class:`MixtureTaps`."""
+    parameters'; ``K_event``: shape (n_events, n_cyl), K per event (a map's), else the
+    parameters' (used where K is on the fuel, ``params.deviation``). **Returns:**
+    :class:`MixtureTaps`."""
     if params.mixing != "mass":
         return MixtureTaps(None, 0.0)
     n_back = int(np.ceil(np.max(np.asarray(delay_events, dtype=float)))) + 3
@@ -293,9 +295,13 @@ def mass_mixture_taps(log, params, delay_events, kind: str, c_event=None) -> Mix
         c_event = np.asarray(params.c, dtype=float)
         if kind == "periodic" and params.c_phase is not None:
             c_event = np.asarray(params.c_phase, dtype=float)[np.asarray(log.cylinder) - 1]
-    taps = event_mixture_taps(c_event, log.fuel_mg, log.n_cyl, n_back, mixing="mass")
-    difference = float(np.max(np.abs(taps - event_mixture_taps(c_event, log.fuel_mg, log.n_cyl, n_back,
-                                                                mixing="afr"))))
+    fuel = np.asarray(log.fuel_mg, dtype=float)
+    if params.deviation == "fuel":  # the delivered fuel (:func:`~afrjax.plant.event_model.mixing_fuel_mg`)
+        K = np.asarray(params.K, dtype=float) if K_event is None else np.asarray(K_event, dtype=float)
+        cyl = np.asarray(log.cylinder) - 1
+        fuel = fuel / (1.0 + (K[cyl] if K.ndim == 1 else K[np.arange(len(cyl)), cyl]))
+    taps = event_mixture_taps(c_event, fuel, log.n_cyl, n_back, mixing="mass")
+    difference = float(np.max(np.abs(taps - event_mixture_taps(c_event, fuel, log.n_cyl, n_back, mixing="afr"))))
     return MixtureTaps(taps if difference > 1e-12 else None, difference)
 
 

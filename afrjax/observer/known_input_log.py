@@ -194,7 +194,8 @@ def estimate_log_map_known_inputs(log, pmap, ocfg, interp, period_s, load, delay
         grid = np.asarray(ses, float).reshape(len(pmap.points), len(pmap.points[0]), n_cyl)
         blended, _ = interpolate_values(pmap, grid, float(log.speed_rpm[0]), float(load[0]))
         se0 = np.asarray(blended)[0]
-    mixture = mass_mixture_taps(log, central, delay, "known-input", c_event=np.asarray(pe.c, float))
+    mixture = mass_mixture_taps(log, central, delay, "known-input", c_event=np.asarray(pe.c, float),
+                                K_event=K_event)
     c = np.asarray(pe.c, float) if mixture.taps is None else mixture.taps
     est, exhausting, result = _run(log, ocfg, ep, period_s=period_s, c=c,
                                    time_constant_s=np.asarray(pe.time_constant_s, float), delay_events=delay,

@@ -223,7 +223,8 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)
     y = jnp.asarray(log.afr_sensor, dtype)
     phase = jnp.arange(log.n_events, dtype=jnp.int32)
-    mixture = mass_mixture_taps(log, pmap.central(), delay, kind, c_event=np.asarray(pe.c, float))
+    mixture = mass_mixture_taps(log, pmap.central(), delay, kind, c_event=np.asarray(pe.c, float),
+                                K_event=np.asarray(pe.K, float))
     if ocfg.steady_state and warn:
         warn_mixing_approximation(log, mixture, "observer.steady_state=true (tabulated gains)")
     if mixture.taps is not None and not ocfg.steady_state:

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import airflow as _airflow
-from .mixing import check_mixing, taps_response
+from .mixing import check_deviation, check_mixing, taps_response
 from .sensor import (check_discretisation, delay_response, delayed_lag, lag_coefficients, lag_response,
                      sensor_kernel, split_delay)
 
@@ -130,6 +130,18 @@ def cylinder_afr(params: EventModelParams, inputs: EventInputs):
     return base * (1.0 + take_cylinder(params.K, inputs.cylinder))
 
 
+def mixing_fuel_mg(params: EventModelParams, inputs: EventInputs, deviation: str = "air"):
+    """The fuel that weighs each pulse in a mixture by mass [mg]: the logged ``fuel_mg``
+    where the charge deviation is on the air (``deviation="air"``), ``fuel_mg / (1 + K_i)``
+    where it is on the fuel (injector deviations; :data:`afrjax.plant.mixing.DEVIATIONS`).
+    Shape of the inputs' fields."""
+    check_deviation(deviation)
+    fuel = jnp.asarray(inputs.fuel_mg)
+    if deviation == "fuel":
+        fuel = fuel / (1.0 + take_cylinder(params.K, inputs.cylinder))
+    return fuel
+
+
 def transfer_function(params: EventModelParams, z, period_s, discretisation: str):
     """Event-level transfer function from ``L_ev`` to ``L_sen``: ``M(z) D(z) S(z)``."""
     return (taps_response(params.c, z) * delay_response(params.delay_events, z)
@@ -197,7 +209,7 @@ def periodic_sensor(params: EventModelParams, period_s, n_cyl: int, discretisati
 
 
 def periodic_steady_state(params: EventModelParams, cycle_inputs: EventInputs, *,
-                          discretisation: str = "zoh", mixing: str = "afr") -> EventTrace:
+                          discretisation: str = "zoh", mixing: str = "afr", deviation: str = "air") -> EventTrace:
     """Closed-form periodic steady state for inputs repeated every cycle.
 
     **Arguments:** ``cycle_inputs``: each field shape (n_cyl, *sets): the inputs of the
@@ -210,7 +222,8 @@ def periodic_steady_state(params: EventModelParams, cycle_inputs: EventInputs, *
     n_cyl)) V_m`` at the cycle harmonics, computed in real arithmetic as circular
     convolutions with the folded impulse responses (:func:`periodic_taps`,
     :func:`periodic_sensor`); no simulation, no FFT. ``mixing="mass"``: the mixture is
-    ``circ(g, air) / circ(g, fuel)`` (:mod:`afrjax.plant.mixing`), the sensor linear on it.
+    ``circ(g, air) / circ(g, fuel)`` (:mod:`afrjax.plant.mixing`), the sensor linear on it;
+    ``deviation``: which side ``K`` is on (:func:`mixing_fuel_mg`).
     """
     check_discretisation(discretisation)
     check_mixing(mixing)
@@ -219,7 +232,7 @@ def periodic_steady_state(params: EventModelParams, cycle_inputs: EventInputs, *
     period_s = _airflow.event_period_s(jnp.mean(cycle_inputs.speed_rpm, axis=0), params.K.shape[-1])
     taps = periodic_taps(params.c, n_cyl).reshape((n_cyl,) + (1,) * (afr.ndim - 1))
     if mixing == "mass":
-        fuel = jnp.asarray(cycle_inputs.fuel_mg, afr.dtype)
+        fuel = jnp.asarray(mixing_fuel_mg(params, cycle_inputs, deviation), afr.dtype)
         mix = circular_convolve(taps, afr * fuel) / circular_convolve(taps, fuel)
     else:
         mix = circular_convolve(taps, afr)
@@ -244,7 +257,8 @@ def _at_first_event(params: EventModelParams) -> EventModelParams:
 
 
 def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: str = "zoh",
-             max_delay_events: int = 12, initial: str | float = "periodic", mixing: str = "afr") -> EventTrace:
+             max_delay_events: int = 12, initial: str | float = "periodic", mixing: str = "afr",
+             deviation: str = "air") -> EventTrace:
     """Simulate the event model over a log's inputs.
 
     **Arguments:**
@@ -258,7 +272,8 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
       sensor) equals it.
     - ``mixing``: ``"afr"`` (``sum_j c_j L(k-j)``, the paper) or ``"mass"`` (``sum_j c_j
       m_air(k-j) / sum_j c_j m_fuel(k-j)``, :mod:`afrjax.plant.mixing`; with a constant
-      ``initial`` the fuel before event 0 is event 0's). Static.
+      ``initial`` the fuel before event 0 is event 0's); ``deviation``: ``"air"`` or
+      ``"fuel"``, which side ``K`` is on (:func:`mixing_fuel_mg`). Static.
 
     **Returns:** :class:`EventTrace`, each shape (n_events,).
     """
@@ -290,7 +305,7 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
         c = jnp.concatenate([jnp.broadcast_to(c[0], (offset, n_taps)), c]).T  # (n_taps, offset + n)
     window = lambda x, j: x[n_taps - 1 - j: x.shape[0] - j]  # x at events j back
     if mixing == "mass":
-        fuel = jnp.asarray(inputs.fuel_mg, dtype)
+        fuel = jnp.asarray(mixing_fuel_mg(params, inputs, deviation), dtype)
         fuel_history = fuel[back] if isinstance(initial, str) else jnp.full((n_pad,), fuel[0], dtype)
         fuel_ext = jnp.concatenate([fuel_history, fuel])
         mix_ext = (sum(c[j] * window(ext * fuel_ext, j) for j in range(n_taps))
@@ -302,7 +317,7 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
                            discretisation=discretisation, max_delay_events=max_delay_events)
     if isinstance(initial, str):
         ss = periodic_steady_state(first_params, _first_cycle(inputs, n_cyl),
-                                   discretisation=discretisation, mixing=mixing)
+                                   discretisation=discretisation, mixing=mixing, deviation=deviation)
         y_init = ss.afr_sensor[n_cyl - 1]  # event -1 has phase n_cyl - 1
     else:
         y_init = jnp.asarray(initial, dtype)

@@ -30,8 +30,19 @@ from ..errors import check_choice
 MIXINGS = ("mass", "afr")
 
 
+#: where the charge deviation ``K_i`` sits, for mixing by mass: "air" (the cylinder's air is
+#: ``(1 + K_i)`` times the nominal, its fuel the logged one: valves, ports) or "fuel" (the
+#: air is the nominal, the fuel delivered ``fuel / (1 + K_i)``: injectors). The cylinder's A/F
+#: is the same; the pulse's weight in the mixture is its fuel
+DEVIATIONS = ("air", "fuel")
+
+
 def check_mixing(mixing: str) -> str:
     return check_choice(mixing, MIXINGS, "mixing")
+
+
+def check_deviation(deviation: str) -> str:
+    return check_choice(deviation, DEVIATIONS, "deviation side")
 
 
 def fuel_weighted_taps(c, fuel_back_mg):

@@ -38,13 +38,13 @@ import numpy as np
 
 from ..data.eventlog import AIR_COLUMNS, EventLog, check_cylinders
 from ..errors import AfrjaxError
-from ..identify.pipeline import identify_many
 from ..identify.results import clean_json, sensor_step_params
 from ..identify.sensor_step import identify_sensor_steps
 from ..paramsfile import IdentifiedParams
 from ..paramsmap import ParamsMap
 from ..plant.airflow import event_period_s
-from .identify import (_key, _model_params, _progress, _with_config, delay_bounds_from_config, log_sampling,
+from .identify import (_key, _model_params, _progress, _with_config, delay_bounds_from_config,
+                       identify_deviation_sides, log_sampling,
                        settings_from_config, space_from_config)
 
 
@@ -330,7 +330,8 @@ def identify_grid_sensors(grid: GridLog, cfg, *, key=None, progress=None) -> lis
     idc = cfg.identify
     steps = [p.step for p in grid.points]
     settings = IdentifySettings(
-        spec=ObjectiveSpec("sensor-step", str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events)),
+        spec=ObjectiveSpec("sensor-step", str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events),
+                           str(cfg.mixing.by)),
         de=de_settings_from_config(idc), n_seeds=int(idc.n_seeds), polish=bool(idc.polish),
         polish_steps=int(idc.polish_steps), rank_rtol=float(idc.rank_rtol), condition_warn=float(idc.condition_warn))
     res = identify_sensor_steps(
@@ -398,8 +399,9 @@ def _identify_points(pts: list[GridPoint], sensors: list, cfg, n_taps: int, key,
     logs = [p.steady for p in pts]
     settings = settings_from_config(cfg, logs[0], n_taps=n_taps)
     spaces = [space_from_config(cfg, settings.layout, lg, sensor=s) for lg, s in zip(logs, sensors)]
-    results = identify_many(logs, settings, spaces, _key(cfg, key), speed_rpm=[p.speed_rpm for p in pts],
-                            progress=_progress(cfg, progress))
+    results = identify_deviation_sides(logs, settings, spaces, _key(cfg, key), str(cfg.mixing.deviation),
+                                       joint=True, speed_rpm=[p.speed_rpm for p in pts],
+                                       progress=_progress(cfg, progress))
     params = []
     for p, res, s in zip(pts, results, sensors):
         out = _model_params(res, p.steady, cfg, p.steady.source, dict(extra))
@@ -558,5 +560,5 @@ def map_fitness(m: ParamsMap, log: EventLog, cfg) -> float:
     p = make_params(q.K[0], q.c[0], float(q.time_constant_s[0]), delay, list(cfg.engine.airflow_coeffs),
                     cfg.engine.airflow_speed_rpm)
     spec = ObjectiveSpec("steady", str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events),
-                         str(m.central().mixing))
+                         str(m.central().mixing), str(m.central().deviation))
     return float(fitness(p, data, spec))

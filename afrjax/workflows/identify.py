@@ -57,8 +57,9 @@ def settings_from_config(cfg, log: EventLog, n_taps: int | None = None) -> Ident
     idc = cfg.identify
     layout = SpaceLayout(cfg.engine.n_cyl, n_taps or len(cfg.mixing.c), bool(idc.fit_sensor))
     kind = choose_objective(cfg, log)
+    deviation = str(cfg.mixing.deviation)
     spec = ObjectiveSpec(kind, str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events),
-                         str(cfg.mixing.by))
+                         str(cfg.mixing.by), "air" if deviation == "auto" else deviation)
     get_objective(spec.kind)  # fail early if not available
     return IdentifySettings(layout, spec, de_settings_from_config(idc), int(idc.n_seeds),
                             bool(idc.polish), int(idc.polish_steps), float(idc.settle_fraction),
@@ -134,8 +135,46 @@ def identify_many_from_config(logs: list[EventLog], cfg, *, key=None, progress: 
         check_cylinders(log, cfg.engine.n_cyl)
     settings = settings_from_config(cfg, logs[0])
     space = space_from_config(cfg, settings.layout, logs[0], sensor=sensor, dtype=dtype)
-    return identify_many(logs, settings, space, _key(cfg, key), speed_rpm=float(cfg.engine.speed_rpm),
-                         progress=_progress(cfg, progress), dtype=dtype)
+    return identify_deviation_sides(logs, settings, space, _key(cfg, key), str(cfg.mixing.deviation),
+                                    speed_rpm=float(cfg.engine.speed_rpm), progress=_progress(cfg, progress),
+                                    dtype=dtype)
+
+
+#: ``mixing.deviation=auto`` identifies K on both sides and keeps the better fit of each log
+DEVIATION_SIDES = ("air", "fuel")
+
+
+def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, space, key, deviation: str, *,
+                             joint: bool = False, **kw) -> list[IdentifyResult]:
+    """:func:`~afrjax.identify.pipeline.identify_many`, with ``deviation`` (``mixing.deviation``)
+    the side K is on when mixing by mass: ``"air"`` or ``"fuel"`` as told, or ``"auto"``: both
+    identified (the same number of parameters, the same data), and per log the one with the
+    lower fitness kept (``joint``: one side for all the logs, by their summed squared fitness
+    -- the points of one engine's map). The result says which side and both fitnesses
+    (:attr:`~afrjax.identify.pipeline.IdentifyResult.deviation_fitness`). Mixing by A/F has
+    no sides (``"air"``)."""
+    from dataclasses import replace as _replace
+
+    def run(side):
+        return identify_many(logs, _replace(settings, spec=_replace(settings.spec, deviation=side)), space, key, **kw)
+
+    if settings.spec.mixing != "mass" or settings.spec.kind not in ("steady", "simulate"):
+        return run("air")
+    if deviation != "auto":
+        return run(deviation)
+    runs = {side: run(side) for side in DEVIATION_SIDES}
+    fits = {side: np.array([r.fitness for r in res]) for side, res in runs.items()}
+    if joint:
+        best = min(DEVIATION_SIDES, key=lambda side: float(np.sum(fits[side] ** 2)))
+        pick = [best] * len(logs)
+    else:
+        pick = [min(DEVIATION_SIDES, key=lambda side: fits[side][i]) for i in range(len(logs))]
+    out = []
+    for i, side in enumerate(pick):
+        res = runs[side][i]
+        res.deviation_fitness = {s: float(fits[s][i]) for s in DEVIATION_SIDES}
+        out.append(res)
+    return out
 
 
 def identify_from_config(log: EventLog, cfg, **kw) -> IdentifyResult:
@@ -152,7 +191,8 @@ def sensor_step_from_config(log: EventLog, cfg, *, c_assumed=None, key=None,
     check_cylinders(log, cfg.engine.n_cyl)
     idc = cfg.identify
     settings = IdentifySettings(
-        spec=ObjectiveSpec("sensor-step", str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events)),
+        spec=ObjectiveSpec("sensor-step", str(cfg.sensor.discretisation), int(cfg.sensor.max_delay_events),
+                           str(cfg.mixing.by)),
         de=de_settings_from_config(idc), n_seeds=int(idc.n_seeds), polish=bool(idc.polish),
         polish_steps=int(idc.polish_steps), rank_rtol=float(idc.rank_rtol),
         condition_warn=float(idc.condition_warn))
@@ -194,7 +234,8 @@ def _model_params(res: IdentifyResult, log: EventLog, cfg, source: str, extra: d
                                max_delay_events=cfg.sensor.max_delay_events,
                                condition_warn=cfg.identify.condition_warn)
     extra = {**extra, "operating_point": log.operating_point(), "air_path": log.air_path,
-             "mixing": str(cfg.mixing.by)}
+             "mixing": str(cfg.mixing.by), "deviation": res.deviation,
+             **({"deviation_fitness": res.deviation_fitness} if res.deviation_fitness else {})}
     out = model_params(res, rls=rls, source=source, extra=extra, seen_at=log_sampling(log))
     values = {"K": np.asarray(p.K)}
     if res.fit_sensor:

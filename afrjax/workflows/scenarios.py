@@ -50,6 +50,7 @@ from omegaconf import DictConfig
 from .._export import exported_jit
 from ..plant import airflow
 from ..plant.event_model import EventInputs, EventModelParams, make_params, simulate
+from ..plant.mixing import fuel_is_common
 from ..data.eventlog import EventLog, format_firing_order
 from ..errors import AfrjaxError
 from ..config import (identification_range_deg, identification_set_cycles, ivct_steps_deg, sensor_delay_s, sensor_step_ivo_deg,
@@ -283,12 +284,15 @@ def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array, *,
     phases = [sample_phase_deg_from_config(cfg, scenario.speed_rpm)]
     phases += [np.full(len(scenario.speed_rpm), float(p)) for p in extra_phases_deg]
     params = true_params(cfg)
+    # mixing by mass is mixing by A/F where every pulse carries the same fuel: that form then
+    # (the same model; the logs of constant fuel stay what they were to the bit)
+    mixing = "afr" if fuel_is_common(scenario.fuel_mg) else str(cfg.mixing.by)
     sensors = []
     for phase in phases:  # per event: the delay in seconds at each event's speed, less the phase
         delay = event_delay(sensor_delay_s(cfg), ts, phase, n_cyl=n_cyl)
         trace = _simulate_jit(params._replace(delay_events=jnp.asarray(delay, params.K.dtype)), scenario.inputs(),
                     discretisation=cfg.sensor.discretisation, max_delay_events=cfg.sensor.max_delay_events,
-                    mixing=str(cfg.mixing.by))
+                    mixing=mixing)
         sensors.append(np.asarray(trace.afr_sensor, dtype=float))
     if cfg.sensor.noise_std > 0:  # the first reading's noise as with one reading per event
         keys = [key] + [jax.random.fold_in(key, j) for j in range(1, len(sensors))]
