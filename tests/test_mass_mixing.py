@@ -264,3 +264,90 @@ def test_a_one_point_map_mixes_by_mass_as_its_point_does():
     assert estimate_log(log, p, base, warn=False).observer == "known-input"
     assert estimate_log(log, m, base, warn=False).observer == "known-input"
     assert estimate_log(log, _true_params(cfg, "afr"), base, warn=False).observer == "augmented"
+
+
+# --- the side K is on: injectors (fuel) or charge (air) -------------------------------------
+
+K_FUEL = np.array([0.03, -0.02, 0.0, 0.04])
+
+
+def _fuel_side_log(over, noise_std, seed=0):
+    """An EMVT log (common logged fuel) whose sensor is the event model mixing by mass with K
+    on the fuel: the delivered fuel is the logged one over 1 + K, as injectors deviate."""
+    cfg = load_config(over)
+    log = simulate_log(cfg)
+    from afrjax.config import sensor_delay_s
+
+    p = make_params(K_FUEL, list(cfg.mixing.c), float(cfg.sensor.time_constant_s),
+                    sensor_delay_s(cfg) / float(event_period_s(float(cfg.engine.speed_rpm), 4)),
+                    list(cfg.engine.airflow_coeffs), float(cfg.engine.airflow_speed_rpm))
+    y = np.asarray(simulate(p, log.inputs(), mixing="mass", deviation="fuel").afr_sensor)
+    rng = np.random.default_rng(seed)
+    return log.with_sensor(y + noise_std * rng.standard_normal(y.shape)), cfg
+
+
+def test_the_fuel_side_weighs_each_pulse_by_its_delivered_fuel():
+    p = make_params(K_FUEL, C, 0.05, 1.3)
+    inputs, cyl, fuel = _inputs([23.0] * 4)  # the commanded fuel is common
+    tr = simulate(p, inputs, mixing="mass", deviation="fuel")
+    delivered = fuel / (1.0 + K_FUEL[cyl])
+    air = np.asarray(tr.afr_cylinder) * delivered  # the cylinder's A/F is (1 + K) air / fuel either way
+    np.testing.assert_allclose(tr.afr_cylinder, simulate(p, inputs, mixing="mass").afr_cylinder, rtol=1e-15)
+    np.testing.assert_allclose(tr.afr_mix, _numpy_mixture(air / delivered, delivered, C), rtol=1e-13)
+    # with the fuel common, K on the air is the A/F model; on the fuel it is not
+    np.testing.assert_allclose(simulate(p, inputs, mixing="mass").afr_mix, simulate(p, inputs).afr_mix, rtol=1e-13)
+    assert np.max(np.abs(tr.afr_mix - simulate(p, inputs).afr_mix)) > 1e-3
+    inputs = inputs._replace(ivo_duration_deg=jnp.full(len(cyl), 220.0))  # one steady state, reached
+    ci = EventInputs(*(x[-4:] for x in inputs[:4]))
+    long = simulate(p, inputs, mixing="mass", deviation="fuel", initial=14.0)
+    np.testing.assert_allclose(periodic_steady_state(p, ci, mixing="mass", deviation="fuel").afr_sensor,
+                               long.afr_sensor[-4:], rtol=1e-10)
+
+
+def test_deviation_auto_finds_injector_deviations_and_keeps_the_air_side_without_evidence():
+    from afrjax.workflows.identify import DEVIATION_CHI2, deviation_evidence
+
+    over = ["plant=event", "scenarios.identification.n_sets=16", "scenarios.identification.set_cycles=20",
+            "identify.generations=60", "identify.population_size=32", "identify.n_seeds=2", "identify.polish_steps=20",
+            "identify.progress=false", "identify.rls=false"]
+    log, cfg = _fuel_side_log(over, 0.02)
+    auto, = identify_logs([log], cfg, sources=["fuel-side"])
+    assert auto.deviation == "fuel" and auto.extra["deviation_fitness"]["evidence"] > DEVIATION_CHI2
+    se = np.asarray(auto.extra["std_errors"]["K"], float)
+    np.testing.assert_array_less(np.abs(np.asarray(auto.K) - K_FUEL), 4 * se)
+    air, = identify_logs([log], load_config([*over, "mixing.deviation=air"]), sources=["air"])
+    assert air.deviation == "air" and np.max(np.abs(np.asarray(air.K) - K_FUEL)) > 6 * np.max(se)
+    # the charge deviations of the event plant (K on the air): auto keeps the air side
+    plain = simulate_log(cfg)
+    res, = identify_logs([plain], cfg, sources=["air-side"])
+    assert res.deviation == "air" and res.extra["deviation_fitness"]["evidence"] < DEVIATION_CHI2
+    # the evidence: n (f_air^2 - f_fuel^2) / min f^2, in closed form
+    r = lambda f, n: type("R", (), {"fitness": f, "info": type("I", (), {"n_samples": n})})()
+    assert deviation_evidence(r(3.0, 1000), r(2.0, 1000)) == pytest.approx(1000 * 5 / 4)
+    assert deviation_evidence(r(2.0, 1000), r(3.0, 1000)) == pytest.approx(-1000 * 5 / 4)
+    assert deviation_evidence(r(2.0, 1000), r(np.inf, 1000)) == -np.inf
+
+
+def test_observers_with_K_on_the_fuel_follow_injector_deviations():
+    log, cfg = _fuel_side_log(["plant=event", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=40"], 0.0)
+    from afrjax.config import sensor_delay_s
+
+    base = {"c": list(cfg.mixing.c), "K": K_FUEL.tolist(), "time_constant_s": float(cfg.sensor.time_constant_s),
+            "delay_s": sensor_delay_s(cfg), "discretisation": "zoh", "mixing": "mass"}
+    truth = log.with_sensor(log.afr_sensor)
+    # the true cylinder A/F: (1 + K) air / fuel, as the plant has it
+    lam = np.asarray(simulate(make_params(K_FUEL, list(cfg.mixing.c), 0.05, 2.0, list(cfg.engine.airflow_coeffs),
+                                          float(cfg.engine.airflow_speed_rpm)), log.inputs()).afr_cylinder)
+    from dataclasses import replace as dreplace
+
+    truth = dreplace(truth, afr_cylinder=lam)
+    ocfg = observer_settings_from_config(load_config([]))
+    for model in ("known-input", "augmented"):
+        errs = {}
+        for side in ("fuel", "air"):
+            est = estimate_log(truth, params_from_dict({**base, "deviation": side}), ocfg._replace(model=model), warn=False)
+            errs[side] = estimation_errors(est.afr_est, est.afr_cylinder_est, truth).steady_max
+        assert errs["fuel"] < 2e-3 and errs["air"] > 1.5 * errs["fuel"], (model, errs)
+    assert params_from_dict(base).deviation == "air"
+    with pytest.raises(AfrjaxError, match="'deviation' must be one of air, fuel"):
+        params_from_dict({**base, "deviation": "both"})

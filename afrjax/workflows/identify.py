@@ -15,6 +15,8 @@ and :mod:`afrjax.identify.results` turns the result into
 """
 from __future__ import annotations
 
+import math
+
 import jax
 import numpy as np
 
@@ -140,17 +142,37 @@ def identify_many_from_config(logs: list[EventLog], cfg, *, key=None, progress: 
                                     dtype=dtype)
 
 
-#: ``mixing.deviation=auto`` identifies K on both sides and keeps the better fit of each log
+#: ``mixing.deviation=auto`` identifies K on both sides; the fuel side is kept where it fits
+#: better by more than this many (A/F)^2 noise variances (the fit's own): a likelihood-ratio
+#: threshold for models of the same size (10: about 0.2 % by chance, one degree of freedom).
+#: Below it the air side (the paper's K) stays: on data with hardly any deviation the two fit
+#: alike, and the choice would be noise
 DEVIATION_SIDES = ("air", "fuel")
+DEVIATION_CHI2 = 10.0
+
+
+def deviation_evidence(air: IdentifyResult, fuel: IdentifyResult) -> float:
+    """How much better the fuel side fits than the air side, in noise variances:
+    ``n (f_air^2 - f_fuel^2) / min(f)^2`` (``f``: eq. 17's fitness, ``n``: the samples fitted;
+    twice the log-likelihood ratio of two Gaussian fits of the same size)."""
+    n = float(air.info.n_samples) if air.info is not None else 0.0
+    f_air, f_fuel = float(air.fitness), float(fuel.fitness)
+    if not np.isfinite(f_fuel):
+        return -math.inf
+    if not np.isfinite(f_air):
+        return math.inf
+    floor = min(f_air, f_fuel)
+    return n * (f_air ** 2 - f_fuel ** 2) / floor ** 2 if floor > 0 else 0.0
 
 
 def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, space, key, deviation: str, *,
                              joint: bool = False, **kw) -> list[IdentifyResult]:
     """:func:`~afrjax.identify.pipeline.identify_many`, with ``deviation`` (``mixing.deviation``)
     the side K is on when mixing by mass: ``"air"`` or ``"fuel"`` as told, or ``"auto"``: both
-    identified (the same number of parameters, the same data), and per log the one with the
-    lower fitness kept (``joint``: one side for all the logs, by their summed squared fitness
-    -- the points of one engine's map). The result says which side and both fitnesses
+    identified (the same number of parameters, the same data), and per log the fuel side kept
+    where its evidence (:func:`deviation_evidence`) passes :data:`DEVIATION_CHI2`, else the
+    air side (``joint``: one side for all the logs, by their summed evidence -- the points of
+    one engine's map). The result says which side, with both fitnesses and the evidence
     (:attr:`~afrjax.identify.pipeline.IdentifyResult.deviation_fitness`). Mixing by A/F has
     no sides (``"air"``)."""
     from dataclasses import replace as _replace
@@ -163,16 +185,16 @@ def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, s
     if deviation != "auto":
         return run(deviation)
     runs = {side: run(side) for side in DEVIATION_SIDES}
-    fits = {side: np.array([r.fitness for r in res]) for side, res in runs.items()}
+    evidence = [deviation_evidence(a, f) for a, f in zip(runs["air"], runs["fuel"])]
     if joint:
-        best = min(DEVIATION_SIDES, key=lambda side: float(np.sum(fits[side] ** 2)))
-        pick = [best] * len(logs)
+        pick = ["fuel" if sum(evidence) > DEVIATION_CHI2 else "air"] * len(logs)
     else:
-        pick = [min(DEVIATION_SIDES, key=lambda side: fits[side][i]) for i in range(len(logs))]
+        pick = ["fuel" if e > DEVIATION_CHI2 else "air" for e in evidence]
     out = []
     for i, side in enumerate(pick):
         res = runs[side][i]
-        res.deviation_fitness = {s: float(fits[s][i]) for s in DEVIATION_SIDES}
+        res.deviation_fitness = {**{s: float(runs[s][i].fitness) for s in DEVIATION_SIDES},
+                                 "evidence": float(evidence[i])}
         out.append(res)
     return out
 
