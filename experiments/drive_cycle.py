@@ -6,7 +6,8 @@ As a new user runs it, with the command line and the defaults (noise 0.02 A/F, 0
 charge scatter). Each log is sampled at its default phase: the reference engine samples at
 one crank angle per log, the best one at its ``engine.speed_rpm`` (the drive cycle: the best
 worst case over its holds' speeds, :func:`afrjax.workflows.models.common_sample_phase_deg`);
-``sensor.sample_phase_deg=P`` samples every log, the identification logs included, at ``P``.
+``sensor.sample_phase_deg=P`` samples every log, the identification logs included, at ``P``;
+``observer.model=M`` runs every estimate with ``M`` (default ``auto``).
 
 - ``map``: for every grid point (``experiment.map_speeds_rpm`` x ``experiment.map_loads_deg``)
   ``afrjax simulate plant=engine scenario=identification engine.speed_rpm=S
@@ -198,6 +199,7 @@ def body(cfg, run):
     phase = cfg.sensor.sample_phase_deg
     base = [f"seed={cfg.seed}"] + ([] if phase is None else [f"sensor.sample_phase_deg={phase:g}"])
     base += ["engine.air_path=charge"] if _charge(cfg) else []
+    base += [f"observer.model={cfg.observer.model}"] if cfg.observer.model != "auto" else []  # every estimate
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         pmap = build_map(tmp, base, cfg)
