@@ -35,7 +35,7 @@ from .objective import (ObjectiveSpec, data_spec, get_objective, steady_fitness_
                         unit_fitness, unit_residuals)
 from .search import Problem, search, seed_spread
 from .sharding import batch_mesh, sharded_call
-from .space import Space, SpaceLayout, natural_vector, to_params
+from .space import Space, SpaceLayout, from_params, natural_vector, to_params
 
 
 @dataclass(frozen=True)
@@ -150,13 +150,15 @@ def _np_tree(tree):
 
 
 def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, key, *,
-                  infos: list[DataInfo] | None = None, progress: bool = False, mesh=None
+                  infos: list[DataInfo] | None = None, progress: bool = False, mesh=None, start_params=None
                   ) -> list[IdentifyResult]:
     """Identify several prepared data sets of one kind in one compiled call.
 
     **Arguments:** ``spaces``/``datas``: one :class:`Space` and one data pytree per data set
     (from :func:`prepare`); ``settings``; ``key``: PRNG key (seed ``s`` of every data set
-    uses the same key); ``progress``: a tqdm bar.
+    uses the same key); ``progress``: a tqdm bar; ``start_params``: one
+    :class:`EventModelParams` per data set, or ``None``: no DE, the polish from these (e.g.
+    the optimum of a neighbouring model on the same data).
 
     **Returns:** one :class:`IdentifyResult` per data set.
     """
@@ -168,10 +170,13 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
                         stack_data(datas)))
     obj = get_objective(spec.kind)
     n_samples = np.asarray(obj.n_samples(stacked[1]))
+    start_u = None
+    if start_params is not None:
+        start_u = np.stack([np.asarray(from_params(layout, sp, p)) for sp, p in zip(spaces, start_params)])
     found = search(problem(layout, spec), stacked, key, dim=layout.dim, de=settings.de, n_seeds=n_seeds,
                    polish_steps=settings.polish_steps if settings.polish else 0, n_samples=n_samples,
                    offset=np.asarray(obj.offset(stacked[1])), dtype=dtype, mesh=mesh, progress=progress,
-                   desc=f"DE ({spec.kind}, {n_data}x{n_seeds} runs)")
+                   desc=f"DE ({spec.kind}, {n_data}x{n_seeds} runs)", start_u=start_u)
     t2 = time.perf_counter()
     fit_pol, fit_de, best_seed = found.fitness, found.fitness_de, found.best_seed
     params_b, nat = _np_tree(sharded_call(lambda u, sp: _params_batch(u, sp, layout=layout),
@@ -234,7 +239,8 @@ def settle_warning(info: DataInfo, time_constant_s: float, delay_events: float, 
 
 
 def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space | list[Space], key, *,
-                  speed_rpm: float | list[float], progress: bool = False, dtype=None) -> list[IdentifyResult]:
+                  speed_rpm: float | list[float], progress: bool = False, dtype=None,
+                  start_params=None) -> list[IdentifyResult]:
     """Identify the event model from each of ``logs`` (one compiled call for all).
 
     **Arguments:** ``logs``: event logs of one kind (all with steady sets, or all
@@ -242,7 +248,7 @@ def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space
     known sensor (:func:`~afrjax.identify.space.make_space`), or one per log (e.g. the grid
     points of a map, each with its own sensor); ``key``: PRNG key;
     ``speed_rpm``: the engine speed the settling check assumes (or one per log);
-    ``progress``: a tqdm bar.
+    ``progress``: a tqdm bar; ``start_params``: see :func:`identify_data`.
     (``afrjax.workflows.identify`` builds the settings and the space from a config.)
 
     **Returns:** one :class:`IdentifyResult` per log.
@@ -263,7 +269,7 @@ def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space
         if w:
             info.warnings.append(w)
     t1 = time.perf_counter()
-    results = identify_data(spaces, datas, settings, key, infos=infos, progress=progress)
+    results = identify_data(spaces, datas, settings, key, infos=infos, progress=progress, start_params=start_params)
     for res in results:
         res.timings = {"prepare_s": t1 - t0, **res.timings, "total_s": time.perf_counter() - t0}
     return results

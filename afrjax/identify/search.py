@@ -20,6 +20,7 @@ import time
 from typing import Callable, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..errors import AfrjaxError
@@ -68,14 +69,17 @@ def seed_spread(names, values) -> dict[str, float]:
 
 def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: int,
            polish_steps: int, n_samples, offset=0.0, dtype=None, mesh=None,
-           progress: bool = False, desc: str = "DE") -> SearchResult:
+           progress: bool = False, desc: str = "DE", start_u=None) -> SearchResult:
     """Run ``problem`` on a batch of data sets from ``n_seeds`` seeds each.
 
     **Arguments:** ``data``: a pytree whose leaves have leading axis n_data (one entry per
     data set); ``key``: PRNG key (seed ``s`` of every data set uses the same key);
     ``dim``: D; ``de``: :class:`DESettings`; ``polish_steps``: LM steps (0: no polish);
     ``n_samples``, ``offset``: shape (n_data,) or scalars, for the polished fitness;
-    ``mesh``: device mesh (default: all devices for the batch); ``progress``: a tqdm bar.
+    ``mesh``: device mesh (default: all devices for the batch); ``progress``: a tqdm bar;
+    ``start_u``: shape (n_data, D), or ``None``: no DE, the polish from these points (a
+    neighbouring model's optimum; ``fitness_de`` is then the fitness there, ``history``
+    empty).
     """
     if n_seeds < 1:
         raise AfrjaxError(f"n_seeds must be at least 1, got {n_seeds}")
@@ -83,6 +87,19 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     n_data = int(np.shape(jax.tree.leaves(data)[0])[0])
     mesh = batch_mesh(batch_size=n_data * n_seeds) if mesh is None else mesh
     batch = repeat_data(data, n_seeds)
+    if start_u is not None:
+        if polish_steps < 1:
+            raise AfrjaxError("a search from given points needs polish steps")
+        u0 = jnp.asarray(np.repeat(np.asarray(start_u), n_seeds, axis=0), dtype)
+        pol = sharded_call(lambda u, d, mesh: polish_batch(problem.residuals, u, d, steps=polish_steps, mesh=mesh),
+                           (u0, batch), mesh, pass_mesh=True)
+        per_run = lambda x: np.repeat(np.broadcast_to(np.asarray(x, dtype=float), (n_data,)), n_seeds)
+        fit_at = lambda cost: finite_or_inf(100.0 * np.sqrt((np.asarray(cost, dtype=float) + per_run(offset))
+                                                             / per_run(n_samples))).reshape(n_data, n_seeds)
+        fit = fit_at(pol.cost[:, -1])
+        t2 = time.perf_counter()
+        return SearchResult(np.asarray(pol.u).reshape(n_data, n_seeds, dim), fit, fit_at(pol.cost[:, 0]),
+                            np.argmin(fit, axis=1), np.zeros((n_data, n_seeds, 0)), {"de_s": 0.0, "polish_s": t2 - t0})
     res = run_de(problem.fitness, batch_keys(key, n_data, n_seeds), batch, dim, de,
                  prepare=problem.prepare, dtype=dtype, progress=progress, desc=desc, mesh=mesh)
     t1 = time.perf_counter()

@@ -149,6 +149,8 @@ def identify_many_from_config(logs: list[EventLog], cfg, *, key=None, progress: 
 #: alike, and the choice would be noise
 DEVIATION_SIDES = ("air", "fuel")
 DEVIATION_CHI2 = 10.0
+#: Levenberg-Marquardt steps of the fuel side from the air side's optimum (at least)
+DEVIATION_POLISH_STEPS = 60
 
 
 def deviation_evidence(air: IdentifyResult, fuel: IdentifyResult) -> float:
@@ -169,7 +171,8 @@ def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, s
                              joint: bool = False, **kw) -> list[IdentifyResult]:
     """:func:`~afrjax.identify.pipeline.identify_many`, with ``deviation`` (``mixing.deviation``)
     the side K is on when mixing by mass: ``"air"`` or ``"fuel"`` as told, or ``"auto"``: both
-    identified (the same number of parameters, the same data), and per log the fuel side kept
+    identified (the same number of parameters, the same data; the air side by DE and polish,
+    the fuel side polished from the air side's optimum), and per log the fuel side kept
     where its evidence (:func:`deviation_evidence`) passes :data:`DEVIATION_CHI2`, else the
     air side (``joint``: one side for all the logs, by their summed evidence -- the points of
     one engine's map). The result says which side, with both fitnesses and the evidence
@@ -184,7 +187,13 @@ def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, s
         return run("air")
     if deviation != "auto":
         return run(deviation)
-    runs = {side: run(side) for side in DEVIATION_SIDES}
+    air = run("air")
+    # the two sides agree to first order (the same A/F of every cylinder): the fuel side is
+    # polished from the air side's optimum (no second DE) -- DEVIATION_POLISH_STEPS LM steps
+    fuel = identify_many(logs, _replace(settings, spec=_replace(settings.spec, deviation="fuel"), n_seeds=1,
+                                        polish=True, polish_steps=max(settings.polish_steps, DEVIATION_POLISH_STEPS)),
+                         space, key, start_params=[r.params for r in air], **kw)
+    runs = {"air": air, "fuel": fuel}
     evidence = [deviation_evidence(a, f) for a, f in zip(runs["air"], runs["fuel"])]
     if joint:
         pick = ["fuel" if sum(evidence) > DEVIATION_CHI2 else "air"] * len(logs)
