@@ -111,9 +111,10 @@ class MixingConfig:
     by: str = _f("mass", choices=("mass", "afr"))
     #: mixing by mass: where the cylinders' deviation K sits, "air" (charge deviations:
     #: valves, ports; the paper's K), "fuel" (injector deviations: the logged fuel is the
-    #: commanded one, the delivered fuel / (1 + K)) or "auto": both identified, the better fit
-    #: kept (per log; one side per map). The cylinder's A/F is the same either way; the weight
-    #: of its pulse in the mixture follows its fuel
+    #: commanded one, the delivered fuel / (1 + K)) or "auto": both identified (the fuel side
+    #: polished from the air side's optimum), the fuel side kept where it fits better by more
+    #: than 10 noise variances (per log; one side per map). The cylinder's A/F is the same
+    #: either way; the weight of its pulse in the mixture follows its fuel
     deviation: str = _f("auto", choices=("auto", "air", "fuel"))
 
 

@@ -125,7 +125,7 @@ class IdentifyResult:
     warnings: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     #: mixing by mass: the side K is on (the objective's, :class:`ObjectiveSpec`); and, where
-    #: both were identified (``mixing.deviation=auto``), the fitness of each
+    #: both were identified (``mixing.deviation=auto``), the fitness of each and the evidence
     deviation: str = "air"
     deviation_fitness: dict[str, float] = field(default_factory=dict)
 

@@ -87,35 +87,31 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     n_data = int(np.shape(jax.tree.leaves(data)[0])[0])
     mesh = batch_mesh(batch_size=n_data * n_seeds) if mesh is None else mesh
     batch = repeat_data(data, n_seeds)
-    if start_u is not None:
+    per_run = lambda x: np.repeat(np.broadcast_to(np.asarray(x, dtype=float), (n_data,)), n_seeds)
+    fitness_of = lambda cost: 100.0 * np.sqrt((np.asarray(cost, dtype=float) + per_run(offset)) / per_run(n_samples))
+    if start_u is None:
+        res = run_de(problem.fitness, batch_keys(key, n_data, n_seeds), batch, dim, de,
+                     prepare=problem.prepare, dtype=dtype, progress=progress, desc=desc, mesh=mesh)
+        u0, fit_de, history = res.best_u, res.best_fitness, res.history
+    else:
         if polish_steps < 1:
             raise AfrjaxError("a search from given points needs polish steps")
         u0 = jnp.asarray(np.repeat(np.asarray(start_u), n_seeds, axis=0), dtype)
-        pol = sharded_call(lambda u, d, mesh: polish_batch(problem.residuals, u, d, steps=polish_steps, mesh=mesh),
-                           (u0, batch), mesh, pass_mesh=True)
-        per_run = lambda x: np.repeat(np.broadcast_to(np.asarray(x, dtype=float), (n_data,)), n_seeds)
-        fit_at = lambda cost: finite_or_inf(100.0 * np.sqrt((np.asarray(cost, dtype=float) + per_run(offset))
-                                                             / per_run(n_samples))).reshape(n_data, n_seeds)
-        fit = fit_at(pol.cost[:, -1])
-        t2 = time.perf_counter()
-        return SearchResult(np.asarray(pol.u).reshape(n_data, n_seeds, dim), fit, fit_at(pol.cost[:, 0]),
-                            np.argmin(fit, axis=1), np.zeros((n_data, n_seeds, 0)), {"de_s": 0.0, "polish_s": t2 - t0})
-    res = run_de(problem.fitness, batch_keys(key, n_data, n_seeds), batch, dim, de,
-                 prepare=problem.prepare, dtype=dtype, progress=progress, desc=desc, mesh=mesh)
+        fit_de, history = None, np.zeros((n_data * n_seeds, 0))
     t1 = time.perf_counter()
     if polish_steps > 0:
         pol = sharded_call(lambda u, d, mesh: polish_batch(problem.residuals, u, d, steps=polish_steps,
                                                            mesh=mesh),
-                           (res.best_u, batch), mesh, pass_mesh=True)
+                           (u0, batch), mesh, pass_mesh=True)
         u = pol.u
-        per_run = lambda x: np.repeat(np.broadcast_to(np.asarray(x, dtype=float), (n_data,)), n_seeds)
-        fit = 100.0 * np.sqrt((pol.cost[:, -1] + per_run(offset)) / per_run(n_samples))
+        fit = fitness_of(pol.cost[:, -1])
+        if fit_de is None:  # from given points: the fitness there
+            fit_de = finite_or_inf(fitness_of(pol.cost[:, 0]))
     else:
-        u = res.best_u
-        fit = res.best_fitness
+        u, fit = u0, fit_de
     fit = finite_or_inf(np.asarray(fit, dtype=float)).reshape(n_data, n_seeds)
     t2 = time.perf_counter()
     return SearchResult(np.asarray(u).reshape(n_data, n_seeds, dim), fit,
-                        np.asarray(res.best_fitness).reshape(n_data, n_seeds), np.argmin(fit, axis=1),
-                        np.asarray(res.history).reshape(n_data, n_seeds, -1),
+                        np.asarray(fit_de).reshape(n_data, n_seeds), np.argmin(fit, axis=1),
+                        np.asarray(history).reshape(n_data, n_seeds, -1),
                         {"de_s": t1 - t0, "polish_s": t2 - t1})

@@ -35,7 +35,7 @@ import numpy as np
 from .._export import exported_jit
 from ..errors import AfrjaxError, AfrjaxWarning, check_choice
 from ..plant.airflow import event_period_s
-from ..plant.event_model import cylinder_afr
+from ..plant.event_model import cylinder_afr, mixing_fuel_mg
 from .kalman import FilterResult, initial_state, kalman_filter
 from ..plant.firing_order import FiringOrder
 from .models import (ObserverModel, check_model, event_mixture_taps, event_observer_models,
@@ -295,11 +295,8 @@ def mass_mixture_taps(log, params, delay_events, kind: str, c_event=None, K_even
         c_event = np.asarray(params.c, dtype=float)
         if kind == "periodic" and params.c_phase is not None:
             c_event = np.asarray(params.c_phase, dtype=float)[np.asarray(log.cylinder) - 1]
-    fuel = np.asarray(log.fuel_mg, dtype=float)
-    if params.deviation == "fuel":  # the delivered fuel (:func:`~afrjax.plant.event_model.mixing_fuel_mg`)
-        K = np.asarray(params.K, dtype=float) if K_event is None else np.asarray(K_event, dtype=float)
-        cyl = np.asarray(log.cylinder) - 1
-        fuel = fuel / (1.0 + (K[cyl] if K.ndim == 1 else K[np.arange(len(cyl)), cyl]))
+    K = np.asarray(params.K if K_event is None else K_event, dtype=float)
+    fuel = mixing_fuel_mg(K, np.asarray(log.cylinder) - 1, np.asarray(log.fuel_mg, dtype=float), params.deviation)
     taps = event_mixture_taps(c_event, fuel, log.n_cyl, n_back, mixing="mass")
     difference = float(np.max(np.abs(taps - event_mixture_taps(c_event, fuel, log.n_cyl, n_back, mixing="afr"))))
     return MixtureTaps(taps if difference > 1e-12 else None, difference)

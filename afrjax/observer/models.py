@@ -230,7 +230,7 @@ def event_mixture_taps(c, fuel_mg, n_cyl: int, n_back: int, *, mixing: str = "ma
     **Returns:** shape (n_events, n_back, n_taps): ``[k, m]``, the taps of the mixture at
     event ``k - m`` as weights on the pulses' A/F (for :func:`make_event_observer_model`).
     """
-    from ..plant.mixing import check_mixing
+    from ..plant.mixing import check_mixing, fuel_weighted_taps
 
     check_mixing(mixing)
     fuel = np.asarray(fuel_mg, dtype=float)
@@ -246,8 +246,7 @@ def event_mixture_taps(c, fuel_mg, n_cyl: int, n_back: int, *, mixing: str = "ma
     taps = c_ext[mixture]
     if mixing == "afr":
         return taps
-    w = taps * fuel_ext[mixture[..., None] - np.arange(n_taps)]  # pulse j events before mixture k - m
-    return w / w.sum(axis=-1, keepdims=True)
+    return fuel_weighted_taps(taps, fuel_ext[mixture[..., None] - np.arange(n_taps)])  # pulse j before mixture k - m
 
 
 def model_period_s(speed_rpm, n_cyl: int):

@@ -217,7 +217,6 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     if observer == "known-input":
         from .known_input_log import estimate_log_map_known_inputs
 
-
         return estimate_log_map_known_inputs(log, pmap, ocfg, interp, period, load, delay, model, report,
                                              warn=warn)
     cylinder = jnp.asarray(log.cylinder - 1, jnp.int32)

@@ -130,16 +130,19 @@ def cylinder_afr(params: EventModelParams, inputs: EventInputs):
     return base * (1.0 + take_cylinder(params.K, inputs.cylinder))
 
 
-def mixing_fuel_mg(params: EventModelParams, inputs: EventInputs, deviation: str = "air"):
+def mixing_fuel_mg(K, cylinder, fuel_mg, deviation: str = "air"):
     """The fuel that weighs each pulse in a mixture by mass [mg]: the logged ``fuel_mg``
     where the charge deviation is on the air (``deviation="air"``), ``fuel_mg / (1 + K_i)``
     where it is on the fuel (injector deviations; :data:`afrjax.plant.mixing.DEVIATIONS`).
-    Shape of the inputs' fields."""
+
+    **Arguments:** ``K``: shape (n_cyl,), or (n_events, n_cyl) (one row per event, as
+    :func:`take_cylinder`); ``cylinder``: 0-based exhausting cylinder; ``fuel_mg``: the
+    logged fuel, the shape of ``cylinder``. numpy or jax arrays (the result is of their kind).
+    """
     check_deviation(deviation)
-    fuel = jnp.asarray(inputs.fuel_mg)
     if deviation == "fuel":
-        fuel = fuel / (1.0 + take_cylinder(params.K, inputs.cylinder))
-    return fuel
+        return fuel_mg / (1.0 + take_cylinder(K, cylinder))
+    return fuel_mg
 
 
 def transfer_function(params: EventModelParams, z, period_s, discretisation: str):
@@ -232,7 +235,8 @@ def periodic_steady_state(params: EventModelParams, cycle_inputs: EventInputs, *
     period_s = _airflow.event_period_s(jnp.mean(cycle_inputs.speed_rpm, axis=0), params.K.shape[-1])
     taps = periodic_taps(params.c, n_cyl).reshape((n_cyl,) + (1,) * (afr.ndim - 1))
     if mixing == "mass":
-        fuel = jnp.asarray(mixing_fuel_mg(params, cycle_inputs, deviation), afr.dtype)
+        fuel = jnp.asarray(mixing_fuel_mg(params.K, cycle_inputs.cylinder, jnp.asarray(cycle_inputs.fuel_mg), deviation),
+                           afr.dtype)
         mix = circular_convolve(taps, afr * fuel) / circular_convolve(taps, fuel)
     else:
         mix = circular_convolve(taps, afr)
@@ -305,7 +309,7 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
         c = jnp.concatenate([jnp.broadcast_to(c[0], (offset, n_taps)), c]).T  # (n_taps, offset + n)
     window = lambda x, j: x[n_taps - 1 - j: x.shape[0] - j]  # x at events j back
     if mixing == "mass":
-        fuel = jnp.asarray(mixing_fuel_mg(params, inputs, deviation), dtype)
+        fuel = jnp.asarray(mixing_fuel_mg(params.K, inputs.cylinder, jnp.asarray(inputs.fuel_mg), deviation), dtype)
         fuel_history = fuel[back] if isinstance(initial, str) else jnp.full((n_pad,), fuel[0], dtype)
         fuel_ext = jnp.concatenate([fuel_history, fuel])
         mix_ext = (sum(c[j] * window(ext * fuel_ext, j) for j in range(n_taps))

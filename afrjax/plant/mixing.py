@@ -49,11 +49,12 @@ def fuel_weighted_taps(c, fuel_back_mg):
     """The taps of mixing by mass as weights on the pulses' A/F: ``w_j = c_j f_j / sum_i c_i f_i``.
 
     **Arguments:** ``c``: shape (..., n_taps); ``fuel_back_mg``: shape (..., n_taps), the
-    fuel of the pulse ``j`` events back (``j = 0 .. n_taps-1``) [mg]; broadcast.
+    fuel of the pulse ``j`` events back (``j = 0 .. n_taps-1``) [mg]; broadcast; numpy or
+    jax arrays (the result is of their kind).
     **Returns:** shape (..., n_taps), ``sum w = 1``; ``w = c`` where the fuel is equal.
     """
-    cf = jnp.asarray(c) * jnp.asarray(fuel_back_mg)
-    return cf / jnp.sum(cf, axis=-1, keepdims=True)
+    cf = c * fuel_back_mg
+    return cf / cf.sum(axis=-1, keepdims=True)
 
 
 def fuel_is_common(fuel_mg, *, rtol: float = 1e-12) -> bool:

@@ -16,6 +16,7 @@ and :mod:`afrjax.identify.results` turns the result into
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import jax
 import numpy as np
@@ -178,10 +179,8 @@ def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, s
     one engine's map). The result says which side, with both fitnesses and the evidence
     (:attr:`~afrjax.identify.pipeline.IdentifyResult.deviation_fitness`). Mixing by A/F has
     no sides (``"air"``)."""
-    from dataclasses import replace as _replace
-
     def run(side):
-        return identify_many(logs, _replace(settings, spec=_replace(settings.spec, deviation=side)), space, key, **kw)
+        return identify_many(logs, replace(settings, spec=replace(settings.spec, deviation=side)), space, key, **kw)
 
     if settings.spec.mixing != "mass" or settings.spec.kind not in ("steady", "simulate"):
         return run("air")
@@ -190,7 +189,7 @@ def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, s
     air = run("air")
     # the two sides agree to first order (the same A/F of every cylinder): the fuel side is
     # polished from the air side's optimum (no second DE) -- DEVIATION_POLISH_STEPS LM steps
-    fuel = identify_many(logs, _replace(settings, spec=_replace(settings.spec, deviation="fuel"), n_seeds=1,
+    fuel = identify_many(logs, replace(settings, spec=replace(settings.spec, deviation="fuel"), n_seeds=1,
                                         polish=True, polish_steps=max(settings.polish_steps, DEVIATION_POLISH_STEPS)),
                          space, key, start_params=[r.params for r in air], **kw)
     runs = {"air": air, "fuel": fuel}

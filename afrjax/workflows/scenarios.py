@@ -271,7 +271,7 @@ def event_times_s(speed_rpm: np.ndarray, n_cyl: int) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(ts)[:-1]])
 
 
-_simulate_jit = exported_jit(simulate, static_argnames=("discretisation", "max_delay_events", "mixing"))
+_simulate_jit = exported_jit(simulate, static_argnames=("discretisation", "max_delay_events", "mixing", "deviation"))
 
 
 def simulate_event_plant(cfg: DictConfig, scenario: Scenario, key: jax.Array, *,
