@@ -196,3 +196,33 @@ def test_simulated_charge_log_is_the_cycle_mean_true_charge_with_the_ecu_error()
     np.testing.assert_allclose(ratio, ratio[:, :1] * np.ones((1, 4)), rtol=1e-8)  # one error per cycle
     assert 0.007 < np.std(ratio[:, 0] - 1) < 0.013 and abs(np.mean(ratio[:, 0] - 1)) < 0.004
     np.testing.assert_array_equal(noisy.afr_cylinder, clean.afr_cylinder)  # the plant is untouched
+
+
+def test_simulated_charge_log_of_the_reference_engine_knows_the_load_not_the_cycle_scatter():
+    """``engine.ecu_charge=nominal`` (default): the ECU's charge is the cubic's charge of the
+    cycle's load (closed form below), the same at every cycle of a steady segment, while the
+    cylinders' true charges scatter about it; ``cycle_mean`` is each cycle's mean true charge."""
+    over = ["plant=engine", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=12", "engine.air_path=charge"]
+    cfg = load_config(over)
+    nominal = simulate_log(cfg)
+    mean = simulate_log(load_config([*over, "engine.ecu_charge=cycle_mean"]))
+    np.testing.assert_array_equal(mean.afr_cylinder, nominal.afr_cylinder)  # the plant is untouched
+    true_air = nominal.afr_cylinder * nominal.fuel_mg  # no injector deviation here
+    np.testing.assert_allclose(mean.air_mg, np.repeat(true_air.reshape(-1, 4).mean(axis=1), 4), rtol=1e-8)
+    # the closed form: Kbar (1 + K_i) m_dot(d) averaged over the cylinders, d each cycle's load
+    e = cfg.engine
+    speed = nominal.speed_rpm.reshape(-1, 4)[:, 0]
+    # the load of each cycle: the scenario's common duration, read back from the ECU's own
+    # closed form would be circular, so take it from the EMVT log of the same scenario
+    emvt = simulate_log(load_config([*over[:-1], "plant=event"]))
+    d = emvt.ivo_duration_deg.reshape(-1, 4).mean(axis=1)
+    flow_kg_h = np.polyval(np.asarray(e.airflow_coeffs, float), d) * speed / float(e.airflow_speed_rpm)
+    mg = flow_kg_h * 1e6 / 3600.0 * 120.0 / (speed * 4)
+    expect = mg * np.mean(1.0 + np.asarray(e.K, float))
+    np.testing.assert_allclose(nominal.air_mg, np.repeat(expect, 4), rtol=1e-5)
+    # the true charges scatter about it by the engine's 0.5 %, the ECU's does not follow
+    ratio = true_air / nominal.air_mg
+    cyl = nominal.cylinder - 1
+    dev = np.array([np.mean(ratio[cyl == i]) for i in range(4)]) - 1 - np.asarray(e.K, float) + np.mean(e.K)
+    assert np.max(np.abs(dev)) < 0.004
+    assert 0.0015 < np.std(ratio.reshape(-1, 4).mean(axis=1)) < 0.0035

@@ -97,6 +97,12 @@ class EngineConfig:
     air_path: str = _f("auto", choices=("auto", "emvt", "charge"))
     #: the simulated ECU air-charge estimate's relative error per cycle (std; charge path)
     air_error_std: float = _f(0.0, ge=0)
+    #: what the simulated ECU's air charge knows (charge path): "nominal" (the charge of
+    #: the cycle's load and speed, the cylinders' mean without the trapped charges' cycle
+    #: scatter, which no manifold-pressure or air-flow signal sees) or "cycle_mean" (each
+    #: cycle's mean true charge over the cylinders, scatter included: an ECU that knows
+    #: more than a real one)
+    ecu_charge: str = _f("nominal", choices=("nominal", "cycle_mean"))
 
 
 @dataclass

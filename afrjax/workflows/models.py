@@ -32,7 +32,7 @@ from ..observer.known_inputs import KnownInputObserver
 from ..plant.airflow import air_charge_mg, event_period_s
 from ..plant.effective_taps import TapFit, effective_taps
 from ..plant.engine import simulate_engine_plant
-from ..plant.engine_model import EngineCyclePlant, EngineGrid, EngineParams, flow_ratio, history_cycles_for
+from ..plant.engine_model import EngineCyclePlant, EngineGrid, EngineParams, cycle_air_fuel, flow_ratio, history_cycles_for
 from ..plant.event_model import make_params
 from ..plant.event_step import EventCyclePlant, EventPlant
 from ..plant.pulses import PulseShape
@@ -139,6 +139,23 @@ def flow_reference_mg_per_s_from_config(cfg: DictConfig) -> float:
         raise AfrjaxError(f"bad config: reference.flow_reference_ivo_deg={r.flow_reference_ivo_deg:g} gives no "
                           f"air through the air-flow cubic ({nominal:.4g} mg)")
     return float(np.sum(air + fuel) * r.flow_reference_speed_rpm / 120.0)
+
+
+def engine_nominal_air_mg(cfg: DictConfig, ivo_duration_deg, speed_rpm) -> np.ndarray:
+    """The reference engine's trapped air per event without its cycle scatter [mg]:
+    ``Kbar (1 + K_i) m_dot(d)`` (eqs. 8-9) at each event's duration and speed, as
+    :func:`afrjax.plant.engine_model.cycle_air_fuel` gives it with the scatter draws zero.
+
+    **Arguments:** ``ivo_duration_deg``, ``speed_rpm``: shape (n_events,), events in firing
+    order from the first cylinder of ``engine.firing_order`` (whole cycles). **Returns:**
+    shape (n_events,)."""
+    n_cyl = int(cfg.engine.n_cyl)
+    ivo = np.asarray(ivo_duration_deg, float).reshape(-1, n_cyl)
+    speed = np.asarray(speed_rpm, float).reshape(-1, n_cyl)[:, 0]
+    params = engine_params_from_config(cfg, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    cyc = cycle_air_fuel(params, ivo, np.zeros_like(ivo), speed, np.zeros_like(ivo),
+                         firing_order=tuple(int(c) for c in cfg.engine.firing_order))
+    return np.asarray(cyc.air_mg, float).reshape(-1)
 
 
 def engine_params_from_config(cfg: DictConfig, dtype=None) -> EngineParams:

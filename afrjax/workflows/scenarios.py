@@ -31,9 +31,10 @@ set's stoichiometric fuel. In the other scenarios each cycle's valve duration is
 the scenario's per-cylinder durations for every cylinder, and the per-cylinder differences
 move into the fuel (the fuel scaled by ``m_dot(d_mean) / m_dot(d_i)``), so the cylinders' A/F
 pattern is the EMVT scenario's (:func:`charge_path_commands`). Both plants keep their physics (the charge is what
-their air model gives); the log's ``air_mg`` is the ECU's estimate, each cycle's mean true
-charge over the cylinders, times ``1 + engine.air_error_std * N(0, 1)`` per cycle
-(:func:`ecu_air_mg`), and the log has no ``ivo_duration_deg``.
+their air model gives); the log's ``air_mg`` is the ECU's estimate, each cycle's mean charge
+over the cylinders (by ``engine.ecu_charge``: without the reference engine's cycle scatter,
+``nominal``, or with it, ``cycle_mean``), times ``1 + engine.air_error_std * N(0, 1)`` per
+cycle (:func:`simulated_ecu_air_mg`), and the log has no ``ivo_duration_deg``.
 
 Events are numbered from 0; event ``k`` is exhausted by ``firing_order[k % n_cyl]``.
 Durations are rounded to 1e-6 deg CA so a written log reproduces from its own columns.
@@ -56,7 +57,7 @@ from ..errors import AfrjaxError
 from ..config import (identification_range_deg, identification_set_cycles, ivct_steps_deg, sensor_delay_s, sensor_step_ivo_deg,
                       speed_ramp_step_cycles, speed_sweep_ivo_deg)
 from ..plant.sensor import event_delay
-from .models import (engine_sample_phase_deg_from_config, engine_sensor_delay_at_speed_s, flow_reference_mg_per_s_from_config, fuel_mg_from_config,
+from .models import (engine_nominal_air_mg, engine_sample_phase_deg_from_config, engine_sensor_delay_at_speed_s, flow_reference_mg_per_s_from_config, fuel_mg_from_config,
                      sample_phase_deg_from_config, sensor_delay_s_from_config, simulate_engine_plant_from_config)
 
 
@@ -169,18 +170,16 @@ def charge_path_commands(ivo_duration_deg, fuel_mg, airflow_coeffs) -> tuple[np.
     return mean, np.asarray(fuel_mg, float) * flow(mean) / flow(d)
 
 
-def ecu_air_mg(afr_cylinder, fuel_mg, cylinder, injector_deviation, n_cyl: int, error_std: float = 0.0,
-               key: jax.Array | None = None) -> np.ndarray:
-    """The ECU's air-charge estimate per event [mg per cylinder and cycle]: the mean over the
-    cycle's cylinders of the true charge (``afr_cylinder * fuel_mg * (1 + injector
-    deviation)``, events ``n_cyl c .. n_cyl c + n_cyl - 1`` form cycle ``c``), times ``1 +
-    error_std * N(0, 1)`` per cycle (drawn from ``key``).
+def ecu_air_mg(true_air_mg, n_cyl: int, error_std: float = 0.0, key: jax.Array | None = None) -> np.ndarray:
+    """The ECU's air-charge estimate per event [mg per cylinder and cycle]: the mean over
+    each cycle's cylinders of ``true_air_mg`` (events ``n_cyl c .. n_cyl c + n_cyl - 1``
+    form cycle ``c``), times ``1 + error_std * N(0, 1)`` per cycle (drawn from ``key``).
 
-    **Arguments:** ``afr_cylinder``, ``fuel_mg`` (commanded), ``cylinder`` (numbers): shape
-    (n_events,); ``injector_deviation``: shape (n_cyl,). **Returns:** shape (n_events,)."""
-    cyl = np.asarray(cylinder) - 1
-    true_air = np.asarray(afr_cylinder, float) * np.asarray(fuel_mg, float) * (1.0 + np.asarray(injector_deviation, float)[cyl])
-    cycle = np.arange(len(cyl)) // n_cyl
+    **Arguments:** ``true_air_mg``: shape (n_events,), the charges the ECU's estimate
+    averages (see :func:`log_true_air_mg` and ``engine.ecu_charge``). **Returns:** shape
+    (n_events,)."""
+    true_air = np.asarray(true_air_mg, float)
+    cycle = np.arange(len(true_air)) // n_cyl
     mean = (np.bincount(cycle, weights=true_air) / np.bincount(cycle))[cycle]
     if error_std > 0:
         eps = np.asarray(jax.random.normal(key, (int(cycle[-1]) + 1,), dtype=jnp.float32), float)
@@ -188,10 +187,33 @@ def ecu_air_mg(afr_cylinder, fuel_mg, cylinder, injector_deviation, n_cyl: int, 
     return np.round(mean, 9)
 
 
+def log_true_air_mg(afr_cylinder, fuel_mg, cylinder, injector_deviation) -> np.ndarray:
+    """Each event's true trapped air [mg]: ``afr_cylinder * fuel_mg * (1 + injector
+    deviation)`` (the commanded fuel times the injector's deviation is the delivered fuel).
+
+    **Arguments:** ``afr_cylinder``, ``fuel_mg`` (commanded), ``cylinder`` (numbers): shape
+    (n_events,); ``injector_deviation``: shape (n_cyl,). **Returns:** shape (n_events,)."""
+    cyl = np.asarray(cylinder) - 1
+    return np.asarray(afr_cylinder, float) * np.asarray(fuel_mg, float) * (1.0 + np.asarray(injector_deviation, float)[cyl])
+
+
+def simulated_ecu_air_mg(cfg: DictConfig, scenario, afr_cylinder, key: jax.Array) -> np.ndarray:
+    """The ``air_mg`` column of a simulated charge-path log (``engine.ecu_charge``):
+    ``nominal`` averages the charges without the reference engine's cycle scatter (the
+    event plant has none), ``cycle_mean`` the true ones; :func:`ecu_air_mg` then adds
+    ``engine.air_error_std``. **Returns:** shape (n_events,)."""
+    e = cfg.engine
+    if e.ecu_charge == "nominal" and cfg.plant == "engine":
+        air = engine_nominal_air_mg(cfg, scenario.ivo_duration_deg, scenario.speed_rpm)
+    else:
+        air = log_true_air_mg(afr_cylinder, scenario.fuel_mg, scenario.cylinder, e.injector_deviation)
+    return ecu_air_mg(air, int(e.n_cyl), float(e.air_error_std), key)
+
+
 def charge_path_K(cfg: DictConfig) -> np.ndarray:
     """The charge deviations a charge-path log of ``cfg`` holds, cylinder order: the true
     ``(1 + K_i) / (1 + mean K) / (1 + injector_deviation_i) - 1`` (the ECU's charge is the
-    cylinders' mean; exact without charge scatter)."""
+    cylinders' mean; exact where the ECU's charge has no cycle scatter, ``engine.ecu_charge``)."""
     e = cfg.engine
     K = np.asarray(e.K, float)
     return (1.0 + K) / (1.0 + np.mean(K)) / (1.0 + np.asarray(e.injector_deviation, float)) - 1.0
@@ -398,8 +420,7 @@ def simulate_log(cfg: DictConfig, key: jax.Array | None = None) -> EventLog:
     charge = cfg.engine.air_path == "charge"
     air = None
     if charge:
-        air = ecu_air_mg(afr_cyl, scenario.fuel_mg, scenario.cylinder, cfg.engine.injector_deviation,
-                         int(cfg.engine.n_cyl), float(cfg.engine.air_error_std), jax.random.fold_in(key_plant, 17))
+        air = simulated_ecu_air_mg(cfg, scenario, afr_cyl, jax.random.fold_in(key_plant, 17))
     meta = {
         "afrjax": "event log",
         **({"air_path": "charge"} if charge else {}),
