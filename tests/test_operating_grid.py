@@ -422,3 +422,46 @@ def test_a_charge_path_grid_log_gives_a_map_over_the_air_charge(tmp_path):
     out = tmp_path / "est.csv"
     assert main(["estimate", str(steps), "--params", str(map_path), "--out", str(out)]) == 0
     assert out.exists()
+
+
+def test_no_delay_profile_where_the_fuel_is_common(grid_files):
+    """EMVT logs: every set's fuel is the same for all cylinders, so the steady state cannot
+    see the delay's fractional part and the profile is not run."""
+    m = read_params_or_map(grid_files[1])
+    assert all("delay_profile" not in p.extra for row in m.points for p in row)
+
+
+def test_delay_profile_recovers_a_step_delay_off_by_a_fraction_of_an_event(tmp_path):
+    """Charge air path (per-cylinder fuel trims, mixing by mass) on the event plant: each
+    point's sensor delay moved 3/8 event late before its steady sets are identified; the
+    profile over the sets brings it back to the true 37.5 ms within 1/16 event (its grid is
+    1/8), with K within 3 standard errors of the truth; with the step's own (right) delay it
+    moves by at most one step of its grid."""
+    from afrjax.plant.airflow import event_period_s
+    from afrjax.workflows.grid import (_identify_points, _with_delay, identify_grid_sensors,
+                                       profile_point_delays)
+    from afrjax.workflows.scenarios import charge_path_K
+
+    over = ["engine.air_path=charge"]
+    log_path = tmp_path / "grid.csv"
+    assert main(["simulate", "--out", str(log_path)] + GRID + over) == 0
+    cfg = load_config(IDENT + over + ["identify.progress=false"])
+    grid = split_grid_log(read_event_log(log_path))
+    pts = grid.points
+    sensors = identify_grid_sensors(grid, cfg)
+    periods = [float(event_period_s(p.speed_rpm, 4)) for p in pts]
+    late = [_with_delay(s, s, 0.0375 + 0.375 * per, per) for s, per in zip(sensors, periods)]
+    truth = charge_path_K(load_config(GRID + over))
+    for given, far in ((late, True), (sensors, False)):
+        params = _identify_points(pts, given, cfg, 3, None, False, {}, "test")
+        out = profile_point_delays(params, pts, given, cfg, 3, None, False, {})
+        for p, q, per in zip(params, out, periods):
+            prof = q.extra["delay_profile"]
+            assert len(prof["delay_s"]) == 9 and prof["step_delay_s"] == pytest.approx(p.delay_s)
+            if far:
+                assert prof["moved"] and prof["evidence"] > 10
+                assert q.delay_s == pytest.approx(0.0375, abs=per / 16)
+                np.testing.assert_array_less(np.abs(q.K - truth), 3 * np.asarray(q.extra["std_errors"]["K"]))
+                assert q.extra["fitness"] < p.extra["fitness"]
+            else:
+                assert abs(q.delay_s - p.delay_s) <= per / 8 + 1e-9

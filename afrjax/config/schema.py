@@ -464,6 +464,14 @@ class IdentifyConfig:
     #: that fit is kept where it fits the point's own steady sets better (a sensor step can go
     #: wrong at one point; the steady sets decide; afrjax.workflows.grid.check_point_sensors)
     grid_neighbour_sensors: bool = True
+    #: where the cylinders' fuel differs within the sets and the model mixes by mass (the
+    #: charge air path), the steady sets see the fractional part of the sensor's delay (the
+    #: fuel-weighted mixtures do not interpolate as their A/F does): each map point's delay
+    #: is profiled over +-0.5 events around its step's in steps of 1/8 event (K and c
+    #: polished at each), and the best kept where it fits better by more than 10 noise
+    #: variances (afrjax.workflows.grid.profile_point_delays); a step fit holds the taps at
+    #: mixing.c and puts the junction's mixing spread into the delay
+    grid_delay_profile: bool = True
 
 
 @dataclass

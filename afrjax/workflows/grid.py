@@ -43,8 +43,10 @@ from ..identify.sensor_step import identify_sensor_steps
 from ..paramsfile import IdentifiedParams
 from ..paramsmap import ParamsMap
 from ..plant.airflow import event_period_s
-from .identify import (_key, _model_params, _progress, _with_config, delay_bounds_from_config,
-                       identify_deviation_sides, log_sampling,
+from ..identify.pipeline import identify_many
+from ..plant.mixing import fuel_is_common
+from .identify import (DEVIATION_CHI2, DEVIATION_POLISH_STEPS, _key, _model_params, _progress, _with_config,
+                       delay_bounds_from_config, identify_deviation_sides, log_sampling,
                        settings_from_config, space_from_config)
 
 
@@ -392,16 +394,25 @@ def grid_n_taps_from_config(cfg) -> list[int]:
 
 
 def _identify_points(pts: list[GridPoint], sensors: list, cfg, n_taps: int, key, progress, extra: dict,
-                     sensor_source: str) -> list[IdentifiedParams]:
+                     sensor_source: str, *, start: list[IdentifiedParams] | None = None) -> list[IdentifiedParams]:
     """The steady sets of every point in ``pts`` with its sensor (``sensors``), ``n_taps``
     taps, in one compiled call: one params entry per point (its sensor's standard errors,
-    where it sits in the grid, its taps rotated where asked for)."""
+    where it sits in the grid, its taps rotated where asked for). ``start``: no DE, K and c
+    polished from these points' (on the side K is on in ``start[0]``)."""
     logs = [p.steady for p in pts]
     settings = settings_from_config(cfg, logs[0], n_taps=n_taps)
     spaces = [space_from_config(cfg, settings.layout, lg, sensor=s) for lg, s in zip(logs, sensors)]
-    results = identify_deviation_sides(logs, settings, spaces, _key(cfg, key), str(cfg.mixing.deviation),
-                                       joint=True, speed_rpm=[p.speed_rpm for p in pts],
-                                       progress=_progress(cfg, progress))
+    if start is None:
+        results = identify_deviation_sides(logs, settings, spaces, _key(cfg, key), str(cfg.mixing.deviation),
+                                           joint=True, speed_rpm=[p.speed_rpm for p in pts],
+                                           progress=_progress(cfg, progress))
+    else:
+        polish = replace(settings, spec=replace(settings.spec, deviation=str(start[0].deviation)), n_seeds=1,
+                         polish=True, polish_steps=max(settings.polish_steps, DEVIATION_POLISH_STEPS))
+        results = identify_many(logs, polish, spaces, _key(cfg, key), speed_rpm=[p.speed_rpm for p in pts],
+                                start_params=[q.event_model_params() for q in start])
+        for res, q in zip(results, start):
+            res.deviation_fitness = dict(q.extra.get("deviation_fitness") or {})
     params = []
     for p, res, s in zip(pts, results, sensors):
         out = _model_params(res, p.steady, cfg, p.steady.source, dict(extra))
@@ -474,6 +485,86 @@ def check_point_sensors(params: list[IdentifiedParams], pts: list[GridPoint], se
     return out
 
 
+#: the offsets of :func:`profile_point_delays` [events], walked outwards from the step's delay
+DELAY_PROFILE_EVENTS = (0.125, 0.25, 0.375, 0.5)
+
+
+def fuel_differs_within_sets(log: EventLog) -> bool:
+    """Whether the cylinders' fuel differs within any steady set of ``log`` (then mixing by
+    mass differs from mixing by A/F, :func:`afrjax.plant.mixing.fuel_is_common`)."""
+    sets = np.asarray(log.set) if log.set is not None else np.zeros(log.n_events, int)
+    return any(not fuel_is_common(np.asarray(log.fuel_mg)[sets == s]) for s in np.unique(sets))
+
+
+def _with_delay(sensor: IdentifiedParams, q: IdentifiedParams, delay_s: float, period_s: float) -> IdentifiedParams:
+    """``sensor`` (a point's step fit) with the lag of ``q`` and the delay ``delay_s``."""
+    return replace(sensor, time_constant_s=float(q.time_constant_s), delay_s=float(delay_s),
+                   delay_events=float(delay_s) / period_s)
+
+
+def profile_point_delays(params: list[IdentifiedParams], pts: list[GridPoint], sensors: list, cfg, n_taps: int,
+                         key, progress, extra: dict) -> list[IdentifiedParams]:
+    """Each point's delay profiled over its steady sets, where they can tell it.
+
+    A sensor step fits the lag and the delay with the taps held at ``mixing.c``; at other
+    speeds the junction spreads the mixture more, and the step puts that spread into the
+    delay. Where the model mixes by mass and the cylinders' fuel differs within the sets (the
+    charge air path), the steady state depends on the delay's fractional part (a fuel-weighted
+    mixture does not interpolate as its A/F does; whole events still trade with the taps), so
+    the sets can correct it. Per point, the delay is moved by ``+-``
+    :data:`DELAY_PROFILE_EVENTS` (walked outwards, K and c polished from the previous
+    offset's optimum, every point in one call per offset), and the best fit replaces the
+    point where it beats the step's by more than :data:`~afrjax.workflows.identify.DEVIATION_CHI2`
+    noise variances (``n (f_0^2 - f^2) / f^2``, the likelihood-ratio statistic of
+    :func:`~afrjax.workflows.identify.deviation_evidence`). The point's ``delay_profile``
+    records the delays tried, their fits and the evidence. Where the fuel is common in every
+    set (the EMVT logs) the profile is flat and nothing is run."""
+    todo = [k for k, p in enumerate(pts) if str(params[k].mixing) == "mass" and fuel_differs_within_sets(p.steady)]
+    if not todo:
+        return params
+    periods = [float(event_period_s(pts[k].speed_rpm, pts[k].steady.n_cyl)) for k in todo]
+    tried = {k: [(float(params[k].delay_s), params[k])] for k in todo}
+    for sign in (-1.0, 1.0):
+        prev = {k: params[k] for k in todo}
+        for step in DELAY_PROFILE_EVENTS:
+            cand = [_with_delay(sensors[k], prev[k], float(params[k].delay_s) + sign * step * per, per)
+                    for k, per in zip(todo, periods)]
+            fits = _identify_points([pts[k] for k in todo], cand, cfg, n_taps, key, progress, extra,
+                                    "the point's sensor step, the delay profiled over its steady sets",
+                                    start=[prev[k] for k in todo])
+            for k, c, q in zip(todo, cand, fits):
+                tried[k].append((float(c.delay_s), q))
+                prev[k] = q
+    from ..identify.identifiability import implausible_taps
+
+    out = list(params)
+    for k in todo:
+        old = params[k]
+        f0, n = float(old.extra["fitness"]), float(old.extra["n_samples"])
+        plausible = [t for t in tried[k][1:] if not implausible_taps(t[1].c)]
+        moved, evidence, best_delay = False, 0.0, float(old.delay_s)
+        if plausible:
+            best_delay, best = min(plausible, key=lambda t: float(t[1].extra["fitness"]))
+            f = float(best.extra["fitness"])
+            evidence = n * (f0 ** 2 - f ** 2) / f ** 2 if f > 0 else 0.0
+            # a step's fit with implausible taps (a gap, the peak late) gives way to the best
+            # plausible one; a plausible one only to a clearly better fit
+            moved = evidence > DEVIATION_CHI2 or implausible_taps(old.c)
+        keep = replace(best if moved else old, extra=dict((best if moved else old).extra))
+        order = sorted(tried[k], key=lambda t: t[0])
+        keep.extra["delay_profile"] = {
+            "delay_s": [d for d, _ in order], "fitness": [float(q.extra["fitness"]) for _, q in order],
+            "plausible": [not implausible_taps(q.c) for _, q in order], "step_delay_s": float(old.delay_s),
+            "evidence": float(evidence), "moved": bool(moved)}
+        if moved:
+            keep.extra.setdefault("warnings", []).append(
+                f"the steady sets fit the sensor delay {best_delay:.4g} s better than the step's "
+                f"{float(old.delay_s):.4g} s (fitness {float(keep.extra['fitness']):.4g} against {f0:.4g}, "
+                f"evidence {evidence:.3g}{'; the step gave implausible taps' if implausible_taps(old.c) else ''}): used")
+        out[k] = keep
+    return out
+
+
 def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, source: str = "",
                   extra: dict | None = None) -> GridResult:
     """A grid log (:func:`split_grid_log`) -> a :class:`~afrjax.paramsmap.ParamsMap` (see
@@ -507,6 +598,8 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
         fits[n_taps] = (np.array([q.extra["fitness"] for q in params]),
                         np.array([q.extra["n_samples"] for q in params]))
     chosen, scores = choose_n_taps(fits, log.n_cyl)
+    if all(has_step) and cfg.identify.grid_delay_profile:
+        by_n[chosen] = profile_point_delays(by_n[chosen], pts, sensors, cfg, chosen, key, progress, extra)
     n_l = len(grid.load)
     rows = tuple(tuple(by_n[chosen][i * n_l + j] for j in range(n_l)) for i in range(len(grid.speed_rpm)))
     order = {"criterion": "BIC over all points (each point's own noise variance)", "candidates": candidates,
