@@ -313,6 +313,16 @@ def test_implausible_taps():
     assert not implausible_taps([0.59, 0.28, 0.115, 0.013])  # a small last tap is no gap
 
 
+def test_taps_on_bound_flag_an_active_non_negativity_constraint():
+    """A tap at zero means the fit wanted it negative: the grid's neighbour-sensor check
+    tries such points too (a refit is kept only where it fits better)."""
+    from afrjax.identify.identifiability import implausible_taps, taps_on_bound
+
+    assert taps_on_bound([0.607, 0.315, 0.078, 0.0]) and not implausible_taps([0.607, 0.315, 0.078, 0.0])
+    assert taps_on_bound([0.41, 0.246, 0.345, 0.0005])
+    assert not taps_on_bound([0.59, 0.28, 0.115, 0.013]) and not taps_on_bound([0.6, 0.3, 0.1])
+
+
 PAPER_CUBIC = load_config([]).engine.airflow_coeffs
 
 

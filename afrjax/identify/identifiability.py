@@ -347,6 +347,18 @@ def implausible_taps(c) -> bool:
     return any(c[j] < TAP_GAP_BELOW and c[j + 1:].max() > TAP_GAP_AFTER for j in range(len(c) - 1))
 
 
+#: a tap below this is on its lower bound (zero): the fit's non-negativity constraint is active
+TAP_ON_BOUND = 1e-3
+
+
+def taps_on_bound(c) -> bool:
+    """Whether a mixing tap of ``c`` (shape (n_taps,)) sits on its lower bound, zero (below
+    :data:`TAP_ON_BOUND`): the unconstrained fit wanted a negative tap, which no junction
+    has, so the sensor the taps were fitted with is suspect (a junction's response decays,
+    it does not stop dead)."""
+    return bool(np.min(np.asarray(c, dtype=float)) < TAP_ON_BOUND)
+
+
 def taps_warning(c, delay_s: float | None, n_cyl: int = 4) -> str | None:
     """A warning when the mixing taps are implausible for a junction: the largest tap is
     not among the first two, i.e. the mixture would peak two or more events after the

@@ -434,16 +434,17 @@ def _identify_points(pts: list[GridPoint], sensors: list, cfg, n_taps: int, key,
 def check_point_sensors(params: list[IdentifiedParams], pts: list[GridPoint], sensors: list, cfg, n_taps: int,
                         key, progress, extra: dict) -> list[IdentifiedParams]:
     """Points whose taps are implausible (:func:`~afrjax.identify.identifiability.implausible_taps`)
+    or have a tap on its bound, zero (:func:`~afrjax.identify.identifiability.taps_on_bound`),
     identified again with the median sensor (time constant, delay in seconds) of their
-    plausible grid neighbours (up to four: one speed or one load away), all in one call; a
+    other grid neighbours (up to four: one speed or one load away), all in one call; a
     refit replaces the point where it fits the point's steady sets better (lower fitness),
     with a warning naming both fits. A sensor step can go wrong at one point (here: a delay
     or lag far from its neighbours'), and the steady sets then take the error into taps
-    with a gap; the steady sets themselves decide which sensor they follow."""
-    from ..identify.identifiability import implausible_taps
+    with a gap or a zero; the steady sets themselves decide which sensor they follow."""
+    from ..identify.identifiability import implausible_taps, taps_on_bound
 
     at = {(p.i, p.j): k for k, p in enumerate(pts)}
-    bad = {k for k, q in enumerate(params) if implausible_taps(q.c)}
+    bad = {k for k, q in enumerate(params) if implausible_taps(q.c) or taps_on_bound(q.c)}
     todo, new_sensors = [], []
     for k in sorted(bad):
         p = pts[k]
@@ -464,7 +465,8 @@ def check_point_sensors(params: list[IdentifiedParams], pts: list[GridPoint], se
     if not todo:
         return params
     refits = _identify_points([pts[k] for k in todo], new_sensors, cfg, n_taps, key, progress, extra,
-                              "the median of the grid neighbours' sensors (the point's step gave implausible taps)")
+                              "the median of the grid neighbours' sensors (the point's step gave implausible taps "
+                              "or a tap on its bound)")
     out = list(params)
     for k, refit in zip(todo, refits):
         old, p = params[k], pts[k]
