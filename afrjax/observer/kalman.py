@@ -174,6 +174,14 @@ def _step(model: ObserverModel, mean, P, y, valid, p, q_k, first, burst, gate):
     return mean, P, burst, v, S, accepted, rejected
 
 
+def _standard_diag(P_pred, PHt, gain):
+    """The updated covariance's diagonal in the standard form, ``diag(P-) - K * (P- H^T)``
+    (the Joseph form's to rounding). What the one-log two-pass filter writes per event: read
+    off the carried Joseph ``P`` instead, it cost XLA's CPU backend 2.5x the whole recursion
+    there (measured 2026-12-21; the one-pass and batched filters showed no such cost)."""
+    return jnp.stack([P_pred[i, i] for i in range(P_pred.shape[0])]) - gain * PHt
+
+
 def _first_entry(n: int, dtype, k: int = 0):
     """The (n, n) one-hot of entry (0, 0) with ``k`` trailing axes: where ``q_event`` goes."""
     return ex(jnp.zeros((n, n), dtype).at[0, 0].set(1.0), k)
@@ -245,10 +253,8 @@ def _two_pass(model, y, valid, phase, mean0, P0, q_event, first, cov, unroll):
         P = _joseph(P_pred, PHt, H, R, gain)
         # one output row per event (gain, S and the covariance output side by side): each
         # output of a scan is a write of its own per event, and they cost more than the
-        # recursion (measured). The diagonal is the standard form's, diag(P-) - K * (P- H^T)
-        # (= diag(K S K^T) taken off; the Joseph form's to rounding): read off the carried P
-        # it took XLA's CPU backend 2.5x the whole recursion's time (measured 2026-12-21)
-        out_cov = (jnp.stack([P_pred[i, i] for i in range(n)]) - gain * PHt) if cov == "diag" else _cov_output(P, cov)
+        # recursion (measured); the diagonal in the standard form (_standard_diag)
+        out_cov = _standard_diag(P_pred, PHt, gain) if cov == "diag" else _cov_output(P, cov)
         return P, jnp.concatenate([gain, S[None]] + ([] if out_cov is None else [out_cov.reshape(-1)]))
 
     P, rows = jax.lax.scan(cov_step, P0, (valid, phase, q_event), unroll=unroll)
