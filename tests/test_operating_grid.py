@@ -21,7 +21,7 @@ GRID = ["plant=event", "scenario=operating-grid", "scenarios.operating_grid.spee
         "scenarios.sensor_step.segment_cycles=20", "sensor.noise_std=0.01", f"mixing.c={C_TRUE}"]
 FAST = ["identify.population_size=24", "identify.generations=150", "identify.n_seeds=2",
         "identify.chunk_generations=50", "identify.polish_steps=15", "identify.rls=false"]
-IDENT = FAST + ["identify.grid_n_taps=[2,3]", f"mixing.c={C_TRUE}", "plant=event"]
+IDENT = FAST + ["identify.grid_n_taps=[2,3]", f"mixing.c={C_TRUE}", "plant=event", "identify.grid_delay_profile=true"]
 
 
 @pytest.fixture(scope="module")
@@ -435,8 +435,9 @@ def test_a_charge_path_grid_log_gives_a_map_over_the_air_charge(tmp_path):
 
 
 def test_no_delay_profile_where_the_fuel_is_common(grid_files):
-    """EMVT logs: every set's fuel is the same for all cylinders, so the steady state cannot
-    see the delay's fractional part and the profile is not run."""
+    """EMVT logs (identified with the profile on): every set's fuel is the same for all
+    cylinders, so the steady state cannot see the delay's fractional part and the profile is
+    not run."""
     m = read_params_or_map(grid_files[1])
     assert all("delay_profile" not in p.extra for row in m.points for p in row)
 

@@ -466,12 +466,15 @@ class IdentifyConfig:
     grid_neighbour_sensors: bool = True
     #: where the cylinders' fuel differs within the sets and the model mixes by mass (the
     #: charge air path), the steady sets see the fractional part of the sensor's delay (the
-    #: fuel-weighted mixtures do not interpolate as their A/F does): each map point's delay
-    #: is profiled over +-0.5 events around its step's in steps of 1/8 event (K and c
-    #: polished at each), and the best kept where it fits better by more than 10 noise
-    #: variances (afrjax.workflows.grid.profile_point_delays); a step fit holds the taps at
-    #: mixing.c and puts the junction's mixing spread into the delay
-    grid_delay_profile: bool = True
+    #: fuel-weighted mixtures do not interpolate as their A/F does): true profiles each map
+    #: point's delay over +-0.5 events around its step's in steps of 1/8 event (K and c
+    #: polished at each) and keeps the best where it fits better by more than 10 noise
+    #: variances (afrjax.workflows.grid.profile_point_delays). Off by default: exact on the
+    #: event plant, but on the reference engine the event model's linear interpolation of a
+    #: fractional delay damps the steady pattern most at half an event, so the profile partly
+    #: follows that artefact (README, Operating-range maps: better on one grid seed of three,
+    #: worse at one point of another)
+    grid_delay_profile: bool = False
 
 
 @dataclass

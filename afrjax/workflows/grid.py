@@ -514,10 +514,12 @@ def profile_point_delays(params: list[IdentifiedParams], pts: list[GridPoint], s
     charge air path), the steady state depends on the delay's fractional part (a fuel-weighted
     mixture does not interpolate as its A/F does; whole events still trade with the taps), so
     the sets can correct it. Per point, the delay is moved by ``+-``
-    :data:`DELAY_PROFILE_EVENTS` (walked outwards, K and c polished from the previous
-    offset's optimum, every point in one call per offset), and the best fit replaces the
-    point where it beats the step's by more than :data:`~afrjax.workflows.identify.DEVIATION_CHI2`
-    noise variances (``n (f_0^2 - f^2) / f^2``, the likelihood-ratio statistic of
+    :data:`DELAY_PROFILE_EVENTS` (walked outwards and back, K and c polished from the
+    previous offset's optimum, every point in one call per offset; each offset keeps its
+    better polish, the step's own delay included), and the best fit among those
+    with plausible taps (no gap, no late peak, none on its bound) replaces the point where
+    it beats the step's by more than :data:`~afrjax.workflows.identify.DEVIATION_CHI2`
+    noise variances, or beats it at all where the step's own taps are not plausible (``n (f_0^2 - f^2) / f^2``, the likelihood-ratio statistic of
     :func:`~afrjax.workflows.identify.deviation_evidence`). The point's ``delay_profile``
     records the delays tried, their fits and the evidence. Where the fuel is common in every
     set (the EMVT logs) the profile is flat and nothing is run."""
@@ -525,44 +527,59 @@ def profile_point_delays(params: list[IdentifiedParams], pts: list[GridPoint], s
     if not todo:
         return params
     periods = [float(event_period_s(pts[k].speed_rpm, pts[k].steady.n_cyl)) for k in todo]
-    tried = {k: [(float(params[k].delay_s), params[k])] for k in todo}
-    for sign in (-1.0, 1.0):
-        prev = {k: params[k] for k in todo}
-        for step in DELAY_PROFILE_EVENTS:
-            cand = [_with_delay(sensors[k], prev[k], float(params[k].delay_s) + sign * step * per, per)
-                    for k, per in zip(todo, periods)]
-            fits = _identify_points([pts[k] for k in todo], cand, cfg, n_taps, key, progress, extra,
-                                    "the point's sensor step, the delay profiled over its steady sets",
-                                    start=[prev[k] for k in todo])
-            for k, c, q in zip(todo, cand, fits):
-                tried[k].append((float(c.delay_s), q))
-                prev[k] = q
-    from ..identify.identifiability import implausible_taps
+    steps = (0.0,) + tuple(DELAY_PROFILE_EVENTS)
+    fit_at = {k: {0.0: params[k]} for k in todo}  # offset [events] -> the best fit found there
 
+    def polish(offsets, starts):
+        cand = [_with_delay(sensors[k], q, float(params[k].delay_s) + o * per, per)
+                for k, o, q, per in zip(todo, offsets, starts, periods)]
+        fits = _identify_points([pts[k] for k in todo], cand, cfg, n_taps, key, progress, extra,
+                                "the point's sensor step, the delay profiled over its steady sets", start=starts)
+        for k, o, q in zip(todo, offsets, fits):
+            if o not in fit_at[k] or float(q.extra["fitness"]) < float(fit_at[k][o].extra["fitness"]):
+                fit_at[k][o] = q
+        return fits
+
+    # outwards from the step's delay, then back inwards from the ends (each offset keeps the
+    # better of its two polishes): the step's own K and c are polished again from a
+    # neighbouring delay, so a DE that stopped in a local optimum there is no evidence
+    for sign in (-1.0, 1.0):
+        prev = [params[k] for k in todo]
+        for step in steps[1:]:
+            prev = polish([sign * step] * len(todo), prev)
+        for step in reversed(steps[:-1]):
+            prev = polish([sign * step] * len(todo), prev)
+    tried = {k: [(float(params[k].delay_s) + o * per, fit_at[k][o]) for o in sorted(fit_at[k])]
+             for k, per in zip(todo, periods)}
+    for k in todo:  # the step's delay first (its best polish)
+        tried[k].sort(key=lambda t: t[0] != float(params[k].delay_s))
+    from ..identify.identifiability import implausible_taps, taps_on_bound
+
+    suspect = lambda c: implausible_taps(c) or taps_on_bound(c)  # as check_point_sensors
     out = list(params)
     for k in todo:
-        old = params[k]
+        old = tried[k][0][1]  # the step's delay, its best polish
         f0, n = float(old.extra["fitness"]), float(old.extra["n_samples"])
-        plausible = [t for t in tried[k][1:] if not implausible_taps(t[1].c)]
+        plausible = [t for t in tried[k][1:] if not suspect(t[1].c)]
         moved, evidence, best_delay = False, 0.0, float(old.delay_s)
         if plausible:
             best_delay, best = min(plausible, key=lambda t: float(t[1].extra["fitness"]))
             f = float(best.extra["fitness"])
             evidence = n * (f0 ** 2 - f ** 2) / f ** 2 if f > 0 else 0.0
-            # a step's fit with implausible taps (a gap, the peak late) gives way to the best
-            # plausible one; a plausible one only to a clearly better fit
-            moved = evidence > DEVIATION_CHI2 or implausible_taps(old.c)
+            # a step's fit with suspect taps (a gap, the peak late, a tap on its bound) gives
+            # way to a better plausible one; a plausible one only to a clearly better fit
+            moved = evidence > DEVIATION_CHI2 or (suspect(old.c) and evidence > 0)
         keep = replace(best if moved else old, extra=dict((best if moved else old).extra))
         order = sorted(tried[k], key=lambda t: t[0])
         keep.extra["delay_profile"] = {
             "delay_s": [d for d, _ in order], "fitness": [float(q.extra["fitness"]) for _, q in order],
-            "plausible": [not implausible_taps(q.c) for _, q in order], "step_delay_s": float(old.delay_s),
+            "plausible": [not suspect(q.c) for _, q in order], "step_delay_s": float(old.delay_s),
             "evidence": float(evidence), "moved": bool(moved)}
         if moved:
             keep.extra.setdefault("warnings", []).append(
                 f"the steady sets fit the sensor delay {best_delay:.4g} s better than the step's "
                 f"{float(old.delay_s):.4g} s (fitness {float(keep.extra['fitness']):.4g} against {f0:.4g}, "
-                f"evidence {evidence:.3g}{'; the step gave implausible taps' if implausible_taps(old.c) else ''}): used")
+                f"evidence {evidence:.3g}{'; the step gave suspect taps' if suspect(old.c) else ''}): used")
         out[k] = keep
     return out
 
