@@ -400,6 +400,31 @@ def test_sensor_step_recovers_lag_and_delay_and_reports_the_tradeoff():
     assert res.identifiability.rank == 2
 
 
+def test_sensor_steps_take_each_logs_own_taps():
+    """Two step logs of plants with different taps, in one call with one row of assumed taps
+    per log: each, given its own plant's taps, recovers the true lag and delay; given the
+    other's, its delay moves (the trade-off the single-row call cannot avoid)."""
+    from afrjax.identify.pipeline import IdentifySettings
+    from afrjax.identify.objective import ObjectiveSpec
+    from afrjax.identify.sensor_step import identify_sensor_steps
+    from afrjax.workflows.identify import de_settings_from_config
+
+    taps = ([0.516, 0.278, 0.132, 0.074], [0.35, 0.3, 0.2, 0.15])
+    cfgs = [cfg_of("scenario=sensor-step", "sensor.noise_std=0", "identify.generations=30", f"mixing.c={list(c)}")
+            for c in taps]
+    steps = [simulate_log(c) for c in cfgs]
+    cfg = cfgs[0]
+    settings = IdentifySettings(spec=ObjectiveSpec("sensor-step", "zoh", int(cfg.sensor.max_delay_events),
+                                                   str(cfg.mixing.by)),
+                                de=de_settings_from_config(cfg.identify), n_seeds=2, polish=True, polish_steps=20)
+    own = identify_sensor_steps(steps, np.asarray(taps), settings, jax.random.PRNGKey(0), no_mixing=False)
+    swapped = identify_sensor_steps(steps, np.asarray(taps[::-1]), settings, jax.random.PRNGKey(0), no_mixing=False)
+    for r, c in zip(own, taps):
+        np.testing.assert_allclose(r.c_assumed, c)
+        assert r.time_constant_s == pytest.approx(0.05, abs=1e-3) and r.delay_events == pytest.approx(2.0, abs=1e-3)
+    assert all(abs(r.delay_events - 2.0) > 0.1 for r in swapped)
+
+
 # --- RLS -------------------------------------------------------------------------
 
 def np_rls_regressors(log, T, d, disc):

@@ -180,18 +180,22 @@ def identify_sensor_steps(logs: list[EventLog], c_assumed, settings: IdentifySet
                           no_mixing: bool = True, dtype=None) -> list[SensorStepResult]:
     """:func:`identify_sensor_step` for several step logs in one compiled call (the logs,
     each with and, with ``no_mixing``, without mixing, on the batch axis; padded to the
-    longest with weight 0). ``delay_bounds_events``: one ``(low, high)`` per log (default
+    longest with weight 0). ``c_assumed``: shape (n_taps,) for every log, or (n_logs,
+    n_taps), each log's own (e.g. the taps its steady sets gave). ``delay_bounds_events``: one ``(low, high)`` per log (default
     ``(0, 6)`` each). Every log draws the random numbers it draws alone, so each result
     equals :func:`identify_sensor_step`'s up to rounding. **Returns:** one result per log."""
     t0 = time.perf_counter()
-    c = np.asarray(c_assumed, dtype=float)
-    no_mix = np.eye(len(c))[0]
-    variants = (c, no_mix) if no_mixing else (c,)
+    cs = np.asarray(c_assumed, dtype=float)
+    cs = np.broadcast_to(cs, (len(logs), cs.shape[-1])) if cs.ndim == 1 else cs  # one row per log
+    if cs.shape[0] != len(logs):
+        raise AfrjaxError(f"c_assumed: one row of taps per step log, got {cs.shape[0]} for {len(logs)} logs")
+    no_mix = np.eye(cs.shape[-1])[0]
     bounds = [(0.0, 6.0)] * len(logs) if delay_bounds_events is None else list(delay_bounds_events)
     datas = [step_data(log, cc, time_constant_bounds_s=time_constant_bounds_s,
                        delay_bounds_events=b, airflow_coeffs=airflow_coeffs,
                        airflow_speed_rpm=airflow_speed_rpm, dtype=dtype)
-             for log, b in zip(logs, bounds) for cc in variants]
+             for log, b, c in zip(logs, bounds, cs) for cc in ((c, no_mix) if no_mixing else (c,))]
+    variants = (None, None) if no_mixing else (None,)
     nv = len(variants)
     spec = ObjectiveSpec("sensor-step", settings.spec.discretisation, settings.spec.max_delay_events,
                          settings.spec.mixing)
@@ -207,10 +211,10 @@ def identify_sensor_steps(logs: list[EventLog], c_assumed, settings: IdentifySet
     fit_pol, fit_de, best = found.fitness, found.fitness_de, found.best_seed
     theta_all = np.asarray(step_theta(found.u, jax.tree.map(lambda x: x[:, None], stacked)))  # (n_data, n_seeds, 2)
     names = ("time_constant_s", "delay_events")
-    mean_delay = float(np.sum(np.arange(len(c)) * c))
     out = []
     for i, log in enumerate(logs):
-        a, data = i * nv, datas[i * nv]
+        a, data, c = i * nv, datas[i * nv], np.array(cs[i])
+        mean_delay = float(np.sum(np.arange(len(c)) * c))
         theta = theta_all[a, best[a]].astype(np.asarray(data.lower).dtype)
         r, J, gains = (np.asarray(x) for x in _jacobian(theta, data, n_cyl=n_cyl, spec=spec))
         ident = fisher_analysis(r, np.asarray(J), names, np.eye(2), float(np.sum(r * r)),
