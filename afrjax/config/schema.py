@@ -475,10 +475,6 @@ class IdentifyConfig:
     #: follows that artefact (README, Operating-range maps: better on one grid seed of three,
     #: worse at one point of another)
     grid_delay_profile: bool = False
-    #: after the map's number of taps is chosen, each point's sensor step fitted again this
-    #: many times with the taps its steady sets gave instead of mixing.c, and its sets
-    #: identified again with that sensor (afrjax.workflows.grid.identify_grid)
-    grid_step_refits: int = _f(0, ge=0)
 
 
 @dataclass

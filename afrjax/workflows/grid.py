@@ -322,10 +322,9 @@ class GridResult(NamedTuple):
     bic: dict[int, float]
 
 
-def identify_grid_sensors(grid: GridLog, cfg, *, key=None, progress=None, c_assumed=None) -> list[IdentifiedParams]:
+def identify_grid_sensors(grid: GridLog, cfg, *, key=None, progress=None) -> list[IdentifiedParams]:
     """Every point's sensor (lag, delay) from its step, in one compiled call; the delay's
-    bounds per point as that point's samples see ``identify.delay_bounds_s``; the taps held
-    at ``mixing.c``, or ``c_assumed`` (one row per point: e.g. the taps its steady sets gave)."""
+    bounds per point as that point's samples see ``identify.delay_bounds_s``."""
     from ..identify.objective import ObjectiveSpec
     from ..identify.pipeline import IdentifySettings
     from .identify import de_settings_from_config
@@ -337,11 +336,8 @@ def identify_grid_sensors(grid: GridLog, cfg, *, key=None, progress=None, c_assu
                            str(cfg.mixing.by)),
         de=de_settings_from_config(idc), n_seeds=int(idc.n_seeds), polish=bool(idc.polish),
         polish_steps=int(idc.polish_steps), rank_rtol=float(idc.rank_rtol), condition_warn=float(idc.condition_warn))
-    c = np.asarray(cfg.mixing.c if c_assumed is None else c_assumed, float)
-    if c.ndim == 2:  # the identified taps, to the step fit's tolerance of a sum of 1
-        c = np.clip(c, 0.0, None) / np.clip(c, 0.0, None).sum(axis=1, keepdims=True)
     res = identify_sensor_steps(
-        steps, c, settings, _key(cfg, key),
+        steps, np.asarray(cfg.mixing.c, float), settings, _key(cfg, key),
         time_constant_bounds_s=list(idc.time_constant_bounds_s),
         delay_bounds_events=[delay_bounds_from_config(cfg, s) for s in steps],
         airflow_coeffs=list(cfg.engine.airflow_coeffs), airflow_speed_rpm=cfg.engine.airflow_speed_rpm,
@@ -621,16 +617,6 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
         fits[n_taps] = (np.array([q.extra["fitness"] for q in params]),
                         np.array([q.extra["n_samples"] for q in params]))
     chosen, scores = choose_n_taps(fits, log.n_cyl)
-    for _ in range(int(cfg.identify.grid_step_refits) if all(has_step) else 0):
-        # each point's step again with the taps its sets gave (not mixing.c), then its sets
-        # with that sensor: the step's delay and lag absorb less of the junction's spread
-        sensors = identify_grid_sensors(grid, cfg, key=key, progress=progress,
-                                        c_assumed=[q.c for q in by_n[chosen]])
-        sensor_source = "the point's sensor step, refitted with the taps of its steady sets"
-        params = _identify_points(pts, sensors, cfg, chosen, key, progress, extra, sensor_source)
-        if cfg.identify.grid_neighbour_sensors:
-            params = check_point_sensors(params, pts, sensors, cfg, chosen, key, progress, extra)
-        by_n[chosen] = params
     if all(has_step) and cfg.identify.grid_delay_profile:
         by_n[chosen] = profile_point_delays(by_n[chosen], pts, sensors, cfg, chosen, key, progress, extra)
     n_l = len(grid.load)
