@@ -15,7 +15,7 @@
 ``sensor.sample_phase_deg=P`` samples every log (the grid's and the test logs) at ``P``;
 ``engine.air_path=charge`` runs it all on the conventional air path (logs with ``air_mg``, the
 map's load the air charge; ``engine.ecu_charge`` what the simulated ECU's charge knows).
-``identify.grid_delay_profile``, ``identify.grid_step_refits``, ``identify.grid_neighbour_sensors`` and
+``identify.grid_delay_profile``, ``identify.grid_neighbour_sensors`` and
 ``identify.grid_smoothing`` reach the map's identification; other overrides (the grid's size,
 say) do not reach the commands.
 
@@ -58,7 +58,7 @@ def body(cfg, run):
     idc = cfg.identify  # the grid identification's switches and the simulated ECU, forwarded to every command
     base = ([] if phase is None else [f"sensor.sample_phase_deg={phase:g}"]) + [
         f"engine.air_path={cfg.engine.air_path}", f"engine.ecu_charge={cfg.engine.ecu_charge}",
-        f"identify.grid_delay_profile={idc.grid_delay_profile}", f"identify.grid_step_refits={idc.grid_step_refits}",
+        f"identify.grid_delay_profile={idc.grid_delay_profile}",
         f"identify.grid_neighbour_sensors={idc.grid_neighbour_sensors}", f"identify.grid_smoothing={idc.grid_smoothing}"]
     g = cfg.scenarios.operating_grid
     with tempfile.TemporaryDirectory() as tmp:
