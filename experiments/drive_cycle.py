@@ -25,7 +25,8 @@ worst case over its holds' speeds, :func:`afrjax.workflows.models.common_sample_
   beside the one point; and both with ``observer.q_step=0`` (no extra variance where the
   inputs change: the drive cycle's imbalance does not change, its load does).
 
-``engine.air_path=charge`` runs it all on the conventional air path: every log carries the
+``engine.air_path=charge`` runs it all on the conventional air path (``engine.ecu_charge``:
+what the simulated ECU's charge knows, forwarded to every command): every log carries the
 ECU's air charge (``air_mg``) and no valve durations, and the map's load is the air charge
 (each grid column at the mean ``air_mg`` of its identification logs).
 
@@ -198,7 +199,7 @@ def _seeds(cfg):
 def body(cfg, run):
     phase = cfg.sensor.sample_phase_deg
     base = [f"seed={cfg.seed}"] + ([] if phase is None else [f"sensor.sample_phase_deg={phase:g}"])
-    base += ["engine.air_path=charge"] if _charge(cfg) else []
+    base += ["engine.air_path=charge", f"engine.ecu_charge={cfg.engine.ecu_charge}"] if _charge(cfg) else []
     base += [f"observer.model={cfg.observer.model}"] if cfg.observer.model != "auto" else []  # every estimate
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
