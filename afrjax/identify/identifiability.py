@@ -359,6 +359,12 @@ def taps_on_bound(c) -> bool:
     return bool(np.min(np.asarray(c, dtype=float)) < TAP_ON_BOUND)
 
 
+def suspect_taps(c) -> bool:
+    """:func:`implausible_taps` or :func:`taps_on_bound`: taps whose sensor the grid checks
+    against its neighbours' (:func:`afrjax.workflows.grid.check_point_sensors`)."""
+    return implausible_taps(c) or taps_on_bound(c)
+
+
 def taps_warning(c, delay_s: float | None, n_cyl: int = 4) -> str | None:
     """A warning when the mixing taps are implausible for a junction: the largest tap is
     not among the first two, i.e. the mixture would peak two or more events after the

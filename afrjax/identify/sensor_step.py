@@ -195,8 +195,7 @@ def identify_sensor_steps(logs: list[EventLog], c_assumed, settings: IdentifySet
                        delay_bounds_events=b, airflow_coeffs=airflow_coeffs,
                        airflow_speed_rpm=airflow_speed_rpm, dtype=dtype)
              for log, b, c in zip(logs, bounds, cs) for cc in ((c, no_mix) if no_mixing else (c,))]
-    variants = (None, None) if no_mixing else (None,)
-    nv = len(variants)
+    nv = 2 if no_mixing else 1  # data sets per log
     spec = ObjectiveSpec("sensor-step", settings.spec.discretisation, settings.spec.max_delay_events,
                          settings.spec.mixing)
     n_cyl = logs[0].n_cyl

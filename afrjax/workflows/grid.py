@@ -46,7 +46,7 @@ from ..plant.airflow import event_period_s
 from ..identify.pipeline import identify_many
 from ..plant.mixing import fuel_is_common
 from .identify import (DEVIATION_CHI2, DEVIATION_POLISH_STEPS, _key, _model_params, _progress, _with_config,
-                       delay_bounds_from_config, identify_deviation_sides, log_sampling,
+                       delay_bounds_from_config, fit_evidence, identify_deviation_sides, log_sampling,
                        settings_from_config, space_from_config)
 
 
@@ -441,10 +441,10 @@ def check_point_sensors(params: list[IdentifiedParams], pts: list[GridPoint], se
     with a warning naming both fits. A sensor step can go wrong at one point (here: a delay
     or lag far from its neighbours'), and the steady sets then take the error into taps
     with a gap or a zero; the steady sets themselves decide which sensor they follow."""
-    from ..identify.identifiability import implausible_taps, taps_on_bound
+    from ..identify.identifiability import implausible_taps, suspect_taps
 
     at = {(p.i, p.j): k for k, p in enumerate(pts)}
-    bad = {k for k, q in enumerate(params) if implausible_taps(q.c) or taps_on_bound(q.c)}
+    bad = {k for k, q in enumerate(params) if suspect_taps(q.c)}
     todo, new_sensors = [], []
     for k in sorted(bad):
         p = pts[k]
@@ -519,8 +519,8 @@ def profile_point_delays(params: list[IdentifiedParams], pts: list[GridPoint], s
     better polish, the step's own delay included), and the best fit among those
     with plausible taps (no gap, no late peak, none on its bound) replaces the point where
     it beats the step's by more than :data:`~afrjax.workflows.identify.DEVIATION_CHI2`
-    noise variances, or beats it at all where the step's own taps are not plausible (``n (f_0^2 - f^2) / f^2``, the likelihood-ratio statistic of
-    :func:`~afrjax.workflows.identify.deviation_evidence`). The point's ``delay_profile``
+    noise variances, or beats it at all where the step's own taps are not plausible
+    (:func:`~afrjax.workflows.identify.fit_evidence`, the statistic of ``mixing.deviation=auto``). The point's ``delay_profile``
     records the delays tried, their fits and the evidence. Where the fuel is common in every
     set (the EMVT logs) the profile is flat and nothing is run."""
     todo = [k for k, p in enumerate(pts) if str(params[k].mixing) == "mass" and fuel_differs_within_sets(p.steady)]
@@ -549,37 +549,32 @@ def profile_point_delays(params: list[IdentifiedParams], pts: list[GridPoint], s
             prev = polish([sign * step] * len(todo), prev)
         for step in reversed(steps[:-1]):
             prev = polish([sign * step] * len(todo), prev)
-    tried = {k: [(float(params[k].delay_s) + o * per, fit_at[k][o]) for o in sorted(fit_at[k])]
-             for k, per in zip(todo, periods)}
-    for k in todo:  # the step's delay first (its best polish)
-        tried[k].sort(key=lambda t: t[0] != float(params[k].delay_s))
-    from ..identify.identifiability import implausible_taps, taps_on_bound
+    from ..identify.identifiability import suspect_taps
 
-    suspect = lambda c: implausible_taps(c) or taps_on_bound(c)  # as check_point_sensors
     out = list(params)
-    for k in todo:
-        old = tried[k][0][1]  # the step's delay, its best polish
-        f0, n = float(old.extra["fitness"]), float(old.extra["n_samples"])
-        plausible = [t for t in tried[k][1:] if not suspect(t[1].c)]
+    for k, per in zip(todo, periods):
+        offsets = sorted(fit_at[k])
+        order = [(float(params[k].delay_s) + o * per, fit_at[k][o]) for o in offsets]
+        old = fit_at[k][0.0]  # the step's delay, its best polish
+        f0 = float(old.extra["fitness"])
+        plausible = [t for o, t in zip(offsets, order) if o != 0.0 and not suspect_taps(t[1].c)]
         moved, evidence, best_delay = False, 0.0, float(old.delay_s)
         if plausible:
             best_delay, best = min(plausible, key=lambda t: float(t[1].extra["fitness"]))
-            f = float(best.extra["fitness"])
-            evidence = n * (f0 ** 2 - f ** 2) / f ** 2 if f > 0 else 0.0
+            evidence = fit_evidence(float(old.extra["n_samples"]), f0, best.extra["fitness"])
             # a step's fit with suspect taps (a gap, the peak late, a tap on its bound) gives
             # way to a better plausible one; a plausible one only to a clearly better fit
-            moved = evidence > DEVIATION_CHI2 or (suspect(old.c) and evidence > 0)
+            moved = evidence > DEVIATION_CHI2 or (suspect_taps(old.c) and evidence > 0)
         keep = replace(best if moved else old, extra=dict((best if moved else old).extra))
-        order = sorted(tried[k], key=lambda t: t[0])
         keep.extra["delay_profile"] = {
             "delay_s": [d for d, _ in order], "fitness": [float(q.extra["fitness"]) for _, q in order],
-            "plausible": [not suspect(q.c) for _, q in order], "step_delay_s": float(old.delay_s),
+            "plausible": [not suspect_taps(q.c) for _, q in order], "step_delay_s": float(old.delay_s),
             "evidence": float(evidence), "moved": bool(moved)}
         if moved:
             keep.extra.setdefault("warnings", []).append(
                 f"the steady sets fit the sensor delay {best_delay:.4g} s better than the step's "
                 f"{float(old.delay_s):.4g} s (fitness {float(keep.extra['fitness']):.4g} against {f0:.4g}, "
-                f"evidence {evidence:.3g}{'; the step gave suspect taps' if suspect(old.c) else ''}): used")
+                f"evidence {evidence:.3g}{'; the step gave suspect taps' if suspect_taps(old.c) else ''}): used")
         out[k] = keep
     return out
 

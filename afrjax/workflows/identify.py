@@ -154,18 +154,22 @@ DEVIATION_CHI2 = 10.0
 DEVIATION_POLISH_STEPS = 60
 
 
-def deviation_evidence(air: IdentifyResult, fuel: IdentifyResult) -> float:
-    """How much better the fuel side fits than the air side, in noise variances:
-    ``n (f_air^2 - f_fuel^2) / min(f)^2`` (``f``: eq. 17's fitness, ``n``: the samples fitted;
+def fit_evidence(n_samples: float, f_a: float, f_b: float) -> float:
+    """How much better fit ``b`` is than fit ``a`` of the same data, in noise variances:
+    ``n (f_a^2 - f_b^2) / min(f)^2`` (``f``: eq. 17's fitness, ``n``: the samples fitted;
     twice the log-likelihood ratio of two Gaussian fits of the same size)."""
-    n = float(air.info.n_samples) if air.info is not None else 0.0
-    f_air, f_fuel = float(air.fitness), float(fuel.fitness)
-    if not np.isfinite(f_fuel):
+    f_a, f_b = float(f_a), float(f_b)
+    if not np.isfinite(f_b):
         return -math.inf
-    if not np.isfinite(f_air):
+    if not np.isfinite(f_a):
         return math.inf
-    floor = min(f_air, f_fuel)
-    return n * (f_air ** 2 - f_fuel ** 2) / floor ** 2 if floor > 0 else 0.0
+    floor = min(f_a, f_b)
+    return float(n_samples) * (f_a ** 2 - f_b ** 2) / floor ** 2 if floor > 0 else 0.0
+
+
+def deviation_evidence(air: IdentifyResult, fuel: IdentifyResult) -> float:
+    """How much better the fuel side fits than the air side (:func:`fit_evidence`)."""
+    return fit_evidence(float(air.info.n_samples) if air.info is not None else 0.0, air.fitness, fuel.fitness)
 
 
 def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, space, key, deviation: str, *,

@@ -152,7 +152,7 @@ def engine_nominal_air_mg(cfg: DictConfig, ivo_duration_deg, speed_rpm) -> np.nd
     n_cyl = int(cfg.engine.n_cyl)
     ivo = np.asarray(ivo_duration_deg, float).reshape(-1, n_cyl)
     speed = np.asarray(speed_rpm, float).reshape(-1, n_cyl)[:, 0]
-    params = engine_params_from_config(cfg, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    params = engine_params_from_config(cfg)
     cyc = cycle_air_fuel(params, ivo, np.zeros_like(ivo), speed, np.zeros_like(ivo),
                          firing_order=tuple(int(c) for c in cfg.engine.firing_order))
     return np.asarray(cyc.air_mg, float).reshape(-1)
