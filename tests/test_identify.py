@@ -621,10 +621,47 @@ def test_cli_sensor_step_then_model_with_that_sensor(logs, tmp_path, capsys):
 def test_settle_warning_when_sets_are_too_short(logs):
     from afrjax.identify.pipeline import settle_warning
 
-    _, info = steady_data(logs["small"])  # sets of 40 events, the first 20 skipped
+    _, info = steady_data(logs["small"])  # sets of 40 events, the first 20 skipped; noise-free
     assert "identify.settle_fraction" in settle_warning(info, 0.05, 2.0, 4, 1600.0, 4)
     _, info = steady_data(logs["zoh"])  # sets of 120 events, 60 skipped
     assert settle_warning(info, 0.05, 2.0, 4, 1600.0, 4) is None
+
+
+def test_settle_bias_bounds_the_settling_offset_of_a_numpy_sensor_loop():
+    """settle_bias_afr against a plain numpy loop of the zoh sensor behind taps and an
+    integer delay: a step of 0.8 A/F into a set, the mean offset of the settled part from
+    the new level lies between the bound and the bound times rho^n_taps (the taps spread the
+    step over n_taps events, the bound takes it whole at once)."""
+    from afrjax.identify.pipeline import settle_bias_afr
+
+    c = np.array([0.5, 0.3, 0.15, 0.05])
+    for T, ts, d, skip, n in ((0.05, 0.01875, 2, 20, 20), (0.058, 0.0075, 6, 60, 60), (0.3, 0.01875, 3, 30, 90)):
+        rho = np.exp(-ts / T)
+        u_cyl = np.r_[np.zeros(50), np.full(skip + n + 10, 0.8)]  # the step at event 50
+        mix = np.convolve(u_cyl, c)[:len(u_cyl)]
+        y = np.zeros(len(u_cyl))
+        for k in range(1, len(u_cyl)):
+            y[k] = rho * y[k - 1] + (1 - rho) * (mix[k - d - 1] if k - d - 1 >= 0 else 0.0)
+        offset = abs(np.mean(y[50 + skip: 50 + skip + n]) - 0.8)
+        bound = float(settle_bias_afr(0.8, skip, n, T, d, len(c), ts))
+        assert bound * rho ** len(c) <= offset <= bound
+
+
+def test_settle_warning_weighs_the_transient_against_the_noise():
+    """The old criterion (settled to 1e-4 of the step) warned at 4000 rpm on the default sets,
+    where the transient is 2 % of the noise and a longer skip only costs samples; a sensor 5x
+    slower on the same sets leaves an offset several times the noise and is warned about."""
+    from afrjax.identify.datasets import DataInfo
+    from afrjax.identify.pipeline import settle_bias_afr, settle_warning
+
+    n_sets, skip, n = 16, 60, 60
+    info = DataInfo("steady", n_sets * 120, n_sets * n, n_sets, tuple(range(n_sets)), (skip,) * n_sets, 120,
+                    [], (n,) * n_sets, (0.5,) * n_sets, 0.02)
+    assert settle_warning(info, 0.058, 6.5, 4, 4000.0, 4) is None
+    w = settle_warning(info, 0.3, 6.5, 4, 4000.0, 4)
+    bias = float(settle_bias_afr(0.5, skip, n, 0.3, 6.5, 4, 0.0075))
+    assert bias > 0.2 * 0.02 / np.sqrt(n / 4)
+    assert "identify.settle_fraction" in w and f"{bias:.2g} A/F" in w
 
 
 def test_cli_tustin_log_warns_and_marks_c_arbitrary(logs, tmp_path, capsys):

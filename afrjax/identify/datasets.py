@@ -89,6 +89,13 @@ class DataInfo:
     settle_events: tuple[int, ...] = ()
     min_set_events: int = 0
     warnings: list[str] = field(default_factory=list)
+    #: per set (steady data): events in its settled part
+    window_events: tuple[int, ...] = ()
+    #: per set: the largest change of a phase's sensor mean into the set [A/F] (from the
+    #: cycle before the set; 0 where the set starts the log): the step the sensor settles from
+    jump_afr: tuple[float, ...] = ()
+    #: the samples' scatter about their set's phase means (std) [A/F]
+    noise_afr: float = 0.0
 
 
 def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
@@ -116,7 +123,7 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
     cols = (log.load, log.fuel_mg, log.speed_rpm)  # the air path's load: valve duration or air charge
     tols = (log.load_step_tolerance, 0.0, 0.0)  # within-set variation tolerated without a warning
     cyl0 = np.asarray(log.cylinder) - 1
-    inputs, means, counts, ids, skips, lengths = [], [], [], [], [], []
+    inputs, means, counts, ids, skips, lengths, jumps = [], [], [], [], [], [], []
     scatter = 0.0
     warn: list[str] = []
     unsteady = []
@@ -130,6 +137,9 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
             continue
         mean = np.bincount(ph[ok], weights=ys[ok], minlength=n_cyl) / cnt
         scatter += float(np.sum((ys[ok] - mean[ph[ok]]) ** 2))
+        before = slice(max(a - n_cyl, 0), a)  # the cycle before the set: where its sensor settles from
+        ok_b = ~np.isnan(y[before])
+        jumps.append(float(np.max(np.abs(y[before][ok_b] - mean[phase[before][ok_b]]), initial=0.0)))
         ph_all = phase[a:b]
         row, spread = [], 0.0
         for col, tol in zip(cols, tols):
@@ -163,8 +173,10 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
     data = SteadyData(EventInputs(jnp.asarray(cyl, jnp.int32), f(load) if emvt else None, f(fuel), f(speed),
                                   None if emvt else f(load)),
                       f(means), f(counts), f(scatter), f(n_samples))
+    dof = max(n_samples - n_cyl * len(ids), 1)
     info = DataInfo("steady", log.n_events, n_samples, len(ids), tuple(ids), tuple(skips),
-                    min(lengths), warn)
+                    min(lengths), warn, tuple(n - k for n, k in zip(lengths, skips)), tuple(jumps),
+                    float(np.sqrt(scatter / dof)))
     return data, info
 
 

@@ -223,19 +223,48 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
     return results
 
 
+#: the settling transient's bias on a set's phase means, relative to their noise standard
+#: error, above which :func:`settle_warning` warns
+SETTLE_BIAS_RATIO = 0.2
+
+
+def settle_bias_afr(jump_afr, skip_events, window_events, time_constant_s: float, delay_events: float,
+                    n_taps: int, period_s: float):
+    """The mean offset the sensor's settling leaves on a set's settled part [A/F].
+
+    The sensor (first-order lag, pole ``rho = exp(-Ts / T)``) starts settling from a step of
+    ``jump_afr`` once the step has passed the delay and the taps; what is left of it when
+    the settled part starts, ``jump rho^m`` with ``m = skip - delay - n_taps`` (at least
+    0), decays over the ``n`` settled events, whose mean it offsets by
+    ``jump rho^m (1 - rho^n) / ((1 - rho) n)``. Arrays broadcast (numpy).
+    """
+    rho = math.exp(-period_s / time_constant_s)
+    m = np.maximum(np.asarray(skip_events, float) - delay_events - n_taps, 0.0)
+    n = np.maximum(np.asarray(window_events, float), 1.0)
+    return np.abs(np.asarray(jump_afr, float)) * rho ** m * (1.0 - rho ** n) / ((1.0 - rho) * n)
+
+
 def settle_warning(info: DataInfo, time_constant_s: float, delay_events: float, n_taps: int,
                    speed_rpm: float, n_cyl: int) -> str | None:
-    """A warning when the skipped part of the sets is too short for the sensor to settle."""
-    if info.kind != "steady" or not info.settle_events:
+    """A warning when the sensor has not settled enough when the sets' settled parts start:
+    where the transient's offset on a set's phase means (:func:`settle_bias_afr`, from the
+    step into each set as logged) exceeds :data:`SETTLE_BIAS_RATIO` times their noise
+    standard error ``noise / sqrt(window / n_cyl)``. A transient far below the noise is not
+    worth the samples a longer skip costs."""
+    if info.kind != "steady" or not info.settle_events or not info.jump_afr:
         return None
     ts = float(event_period_s(float(speed_rpm), n_cyl))
-    need = delay_events + n_taps + math.log(1e4) * time_constant_s / ts
-    have = min(info.settle_events)
-    if have < need:
-        return (f"the settled part of a set starts {have} events after its start, but the sensor "
-                f"(time constant {time_constant_s:g} s, delay {delay_events:g} events) needs about "
-                f"{math.ceil(need)} events to settle: raise identify.settle_fraction")
-    return None
+    bias = settle_bias_afr(info.jump_afr, info.settle_events, info.window_events, time_constant_s,
+                           delay_events, n_taps, ts)
+    se = max(info.noise_afr, 1e-6) / np.sqrt(np.maximum(np.asarray(info.window_events, float) / n_cyl, 1.0))
+    ratio = bias / se
+    i = int(np.argmax(ratio))
+    if ratio[i] <= SETTLE_BIAS_RATIO:
+        return None
+    return (f"the sensor (time constant {time_constant_s:g} s, delay {delay_events:g} events) has not "
+            f"settled when the settled part of a set starts ({info.settle_events[i]} events after the "
+            f"start of set {info.set_ids[i]}): it offsets that set's phase means by {bias[i]:.2g} A/F, "
+            f"{ratio[i]:.1f} times their noise: raise identify.settle_fraction")
 
 
 def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space | list[Space], key, *,
