@@ -20,13 +20,30 @@ from .errors import AfrjaxError
 
 _PARTIAL: dict[Path, bool] = {}  # path -> remove the folder itself (else only its contents)
 _LOCK = threading.Lock()
-_COMMAND = threading.Event()  # a command is running: its new files stay partial until it ends
+#: the command's state: "idle" (no command: the Python API), "running" (its new files stay
+#: partial until it ends), "committed" (it finished: what it wrote stays), "ended" (an error
+#: or an interrupt removed its outputs: a writer still running must not put a file in place)
+_STATE = {"command": "idle"}
 
 
 def begin_command() -> None:
     """A command starts: the new files it writes count as partial until :func:`commit_partial`
     (an interrupt after a file is in place but before the command ends removes it too)."""
-    _COMMAND.set()
+    with _LOCK:
+        _STATE["command"] = "running"
+
+
+def interrupt_command() -> bool:
+    """An interrupt arrived: end the running command (its writers put nothing in place from
+    now on; :func:`remove_partial` removes what it wrote), unless it has finished already
+    (:func:`commit_partial`: its outputs are complete and it is returning, so the interrupt
+    ends nothing). **Returns:** whether the process is to end as interrupted."""
+    with _LOCK:
+        if _STATE["command"] == "committed":
+            return False
+        if _STATE["command"] == "running":
+            _STATE["command"] = "ended"
+        return True
 
 
 def register_partial(path: str | os.PathLike, *, keep_folder: bool = False) -> None:
@@ -44,15 +61,25 @@ def commit_partial() -> None:
     """The command finished: what it wrote stays."""
     with _LOCK:
         _PARTIAL.clear()
-        _COMMAND.clear()
+        if _STATE["command"] == "running":
+            _STATE["command"] = "committed"
+
+
+def end_command() -> None:
+    """The command's failure has been handled (its outputs removed): files written from now
+    on are the Python API's again."""
+    with _LOCK:
+        _STATE["command"] = "idle"
 
 
 def remove_partial() -> None:
-    """Remove every unfinished output (on an error or an interrupt); never raises."""
+    """Remove every unfinished output (on an error or an interrupt); never raises. A
+    command's writers that are still running put nothing in place afterwards."""
     with _LOCK:
         items = list(_PARTIAL.items())
         _PARTIAL.clear()
-        _COMMAND.clear()
+        if _STATE["command"] == "running":
+            _STATE["command"] = "ended"
     for p, remove_self in items:
         try:
             if p.is_dir() and not p.is_symlink():
@@ -127,9 +154,15 @@ def atomic_write_text(path: str | os.PathLike, text: str, force: bool = False) -
         existed = p.exists()
         if not force and existed:  # appeared meanwhile
             raise AfrjaxError(f"{p}: exists; pass --force to overwrite it")
-        os.replace(tmp, p)
-        if _COMMAND.is_set() and not existed:  # a new file of a command: partial until it ends
-            register_partial(p)
+        # in place and registered in one step against remove_partial (an interrupt's watcher
+        # thread): either the file is in place and partial before it removes the outputs,
+        # or it is not put in place at all
+        with _LOCK:
+            if _STATE["command"] == "ended":
+                raise AfrjaxError(f"{p}: not written: the command ended (interrupted or failed)")
+            os.replace(tmp, p)
+            if _STATE["command"] == "running" and not existed:  # a new file of a command: partial until it ends
+                _PARTIAL[p] = True
     except OSError as exc:
         raise AfrjaxError(f"{p}: cannot write ({exc.strerror})") from None
     finally:

@@ -246,6 +246,53 @@ def test_an_interrupt_after_the_file_is_in_place_but_before_the_command_ends_rem
     assert api.exists()
 
 
+def test_an_interrupt_racing_the_rename_leaves_the_file_complete_and_removed_or_never_placed(tmp_path, monkeypatch):
+    """The window the subprocess test hit on 2026-12-21 (``import`` at 0.7 s: exit 130 with
+    its CSV in place): the watcher thread removed the outputs between the rename and the
+    file's registration as partial. The rename and the registration are now one step under
+    the lock: an interrupt during the rename removes the file once it is in place; one that
+    ended the command before the rename keeps it from being put in place; one after the
+    command finished ends nothing and leaves its output."""
+    import threading
+
+    from afrjax import io
+
+    real_replace = io.os.replace
+    watcher = []
+
+    def replace_while_interrupted(src, dst):  # the watcher takes over during the rename
+        t = threading.Thread(target=lambda: io.interrupt_command() and io.remove_partial())
+        t.start()
+        t.join(0.2)  # it waits for the lock the writer holds
+        assert t.is_alive()
+        watcher.append(t)
+        real_replace(src, dst)
+
+    io.begin_command()
+    monkeypatch.setattr(io.os, "replace", replace_while_interrupted)
+    during = tmp_path / "during.csv"
+    io.atomic_write_text(during, "x")
+    watcher[0].join(5)
+    assert not during.exists() and list(tmp_path.iterdir()) == []
+    monkeypatch.setattr(io.os, "replace", real_replace)
+
+    io.begin_command()
+    assert io.interrupt_command()  # the interrupt came first
+    io.remove_partial()
+    with pytest.raises(AfrjaxError, match="not written"):
+        io.atomic_write_text(tmp_path / "after.csv", "x")
+    assert list(tmp_path.iterdir()) == []
+    io.end_command()  # what afrjax.cli does once it has reported the failure
+
+    io.begin_command()
+    done = io.atomic_write_text(tmp_path / "done.csv", "x")
+    io.commit_partial()
+    assert not io.interrupt_command()  # finished: nothing to end
+    assert done.read_text() == "x"
+    api = io.atomic_write_text(tmp_path / "api.csv", "y")  # outside a command: written
+    assert api.exists()
+
+
 # --- 5-8: overrides and numbers ---------------------------------------------------------
 
 @pytest.mark.parametrize("args, pattern", [

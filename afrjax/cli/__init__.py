@@ -78,7 +78,7 @@ def _main(argv: list[str] | None) -> int:
     args.overrides = overrides
     warnings.showwarning = _showwarning
     warnings.simplefilter("always", AfrjaxWarning)
-    from ..io import begin_command, commit_partial, remove_partial
+    from ..io import begin_command, commit_partial, end_command, remove_partial
     from .signals import yield_to_interrupt
 
     begin_command()
@@ -87,6 +87,7 @@ def _main(argv: list[str] | None) -> int:
     except BaseException as exc:
         yield_to_interrupt()  # the failure may be the interrupt's removal of the outputs
         remove_partial()  # output appears complete or not at all
+        end_command()
         return _failure(exc)
     commit_partial()
     return rc

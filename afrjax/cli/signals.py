@@ -4,9 +4,10 @@ A Python-level ``KeyboardInterrupt`` arrives only between bytecodes of the main 
 it can land inside JAX's compilation, a progress bar's thread, a callback (where it is
 printed and swallowed) or interpreter shutdown. Instead the signal is taken at C level: a
 wake-up file descriptor (:func:`signal.set_wakeup_fd`) is written the moment SIGINT arrives,
-and a watcher thread removes the unfinished outputs (:func:`afrjax.io.remove_partial`),
+and a watcher thread removes the unfinished outputs (:func:`afrjax.io.interrupt_command`, :func:`afrjax.io.remove_partial`),
 prints ``afrjax: interrupted`` and ends the process with status 130 (``os._exit``: no
-teardown of XLA that could crash). The Python-level handler does nothing.
+teardown of XLA that could crash); a signal after the command has finished (its outputs
+complete) ends nothing. The Python-level handler does nothing.
 """
 from __future__ import annotations
 
@@ -18,13 +19,15 @@ import threading
 
 _STOP = b"\x00"
 _INTERRUPTING = threading.Event()  # set the moment the watcher takes over
+_RELEASED = threading.Event()  # set when the watcher lets the command go on (it had finished)
 
 
 def yield_to_interrupt() -> None:
     """In the main thread: if an interrupt is being handled, wait for the watcher to end the
-    process (an error caused by its removal of the outputs must not print a second line)."""
+    process (an error caused by its removal of the outputs must not print a second line),
+    or to let the command go on because it had finished (its outputs complete)."""
     if _INTERRUPTING.is_set() and threading.current_thread() is threading.main_thread():
-        threading.Event().wait()
+        _RELEASED.wait()
 
 
 def _flush_stdout() -> None:
@@ -34,9 +37,14 @@ def _flush_stdout() -> None:
 
 
 def _interrupted() -> None:
-    from ..io import remove_partial
+    from ..io import interrupt_command, remove_partial
 
+    _RELEASED.clear()
     _INTERRUPTING.set()
+    if not interrupt_command():  # the command has finished: its outputs are complete
+        _INTERRUPTING.clear()
+        _RELEASED.set()
+        return
     remove_partial()
     _flush_stdout()
     bar = "tqdm" in sys.modules and bool(getattr(sys.modules["tqdm"].tqdm, "_instances", None))
