@@ -323,6 +323,29 @@ def test_taps_on_bound_flag_an_active_non_negativity_constraint():
     assert not taps_on_bound([0.59, 0.28, 0.115, 0.013]) and not taps_on_bound([0.6, 0.3, 0.1])
 
 
+def test_taps_that_dip_after_their_peak_are_suspect():
+    """A stirred junction's taps decay after their peak; a later tap above an earlier one by
+    more than TAP_DIP_MARGIN is a sensor error traded into the taps (the charge grid's 2500 rpm /
+    240 deg point of 2026-12-21, 4.84 % off with them), so the neighbour-sensor check tries
+    such points too. Reference: a plain loop over the pairs after the peak."""
+    from afrjax.identify.identifiability import TAP_DIP_MARGIN, suspect_taps, taps_dip
+
+    def dips(c):
+        p = int(np.argmax(c))
+        return any(c[k] > c[j] + TAP_DIP_MARGIN for j in range(p + 1, len(c)) for k in range(j + 1, len(c)))
+
+    cases = [[0.617, 0.073, 0.195, 0.114], [0.369, 0.284, 0.039, 0.309], [0.429, 0.249, 0.316, 0.007],
+             [0.6, 0.3, 0.1, 0.0], [0.3, 0.4, 0.2, 0.1], [0.604, 0.113, 0.146, 0.137], [0.59, 0.28, 0.115, 0.013],
+             [0.5, 0.5], [0.4, 0.1, 0.1, 0.4]]
+    rng = np.random.default_rng(0)
+    cases += [list(rng.dirichlet(np.ones(4))) for _ in range(200)]
+    for c in cases:
+        assert taps_dip(c) == dips(np.asarray(c)), c
+    assert taps_dip([0.617, 0.073, 0.195, 0.114]) and suspect_taps([0.617, 0.073, 0.195, 0.114])
+    assert not taps_dip([0.604, 0.113, 0.146, 0.137])  # within the margin: noise, not a dip
+    assert not suspect_taps([0.59, 0.28, 0.115, 0.013]) and not suspect_taps([0.3, 0.4, 0.2, 0.1])
+
+
 PAPER_CUBIC = load_config([]).engine.airflow_coeffs
 
 

@@ -460,8 +460,8 @@ class IdentifyConfig:
     #: moved by whole events (the same steady-state fit; afrjax.workflows.grid.rotate_taps)
     grid_rotate_taps: bool = True
     #: a map point whose taps are implausible (implausible_taps: a gap, or the peak third or
-    #: later) or have one on its bound (taps_on_bound: zero) is identified again with the
-    #: median sensor of its other grid neighbours, and
+    #: later), have one on its bound (taps_on_bound: zero) or dip after their peak (taps_dip)
+    #: is identified again with the median sensor of its other grid neighbours, and
     #: that fit is kept where it fits the point's own steady sets better (a sensor step can go
     #: wrong at one point; the steady sets decide; afrjax.workflows.grid.check_point_sensors)
     grid_neighbour_sensors: bool = True

@@ -359,10 +359,24 @@ def taps_on_bound(c) -> bool:
     return bool(np.min(np.asarray(c, dtype=float)) < TAP_ON_BOUND)
 
 
+#: a tap after the peak that exceeds an earlier one after the peak by more than this is a dip
+TAP_DIP_MARGIN = 0.05
+
+
+def taps_dip(c) -> bool:
+    """Whether the taps ``c`` (shape (n_taps,)) dip after their peak: a later tap above an
+    earlier one (both after the peak) by more than :data:`TAP_DIP_MARGIN`, e.g. ``[0.62, 0.07,
+    0.20, 0.11]``. A stirred junction's response decays once it has peaked; a dip is a sensor
+    error traded into the taps, as a gap is (:func:`implausible_taps`), only not down to zero."""
+    c = np.asarray(c, dtype=float)
+    after = c[int(np.argmax(c)) + 1:]
+    return any(after[j + 1:].max() > after[j] + TAP_DIP_MARGIN for j in range(len(after) - 1))
+
+
 def suspect_taps(c) -> bool:
-    """:func:`implausible_taps` or :func:`taps_on_bound`: taps whose sensor the grid checks
-    against its neighbours' (:func:`afrjax.workflows.grid.check_point_sensors`)."""
-    return implausible_taps(c) or taps_on_bound(c)
+    """:func:`implausible_taps`, :func:`taps_on_bound` or :func:`taps_dip`: taps whose sensor
+    the grid checks against its neighbours' (:func:`afrjax.workflows.grid.check_point_sensors`)."""
+    return implausible_taps(c) or taps_on_bound(c) or taps_dip(c)
 
 
 def taps_warning(c, delay_s: float | None, n_cyl: int = 4) -> str | None:
