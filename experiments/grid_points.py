@@ -16,7 +16,9 @@
 ``engine.air_path=charge`` runs it all on the conventional air path (logs with ``air_mg``, the
 map's load the air charge; ``engine.ecu_charge`` what the simulated ECU's charge knows).
 ``identify.grid_delay_profile``, ``identify.grid_neighbour_sensors``,
-``identify.grid_smoothing`` and ``identify.settle_fraction`` reach the map's identification; other overrides (the grid's size,
+``identify.grid_smoothing`` and ``identify.settle_fraction`` reach the map's identification,
+``scenarios.operating_grid.sensor_step=false`` leaves the grid log without sensor steps (the
+map then takes the config's sensor, the engine's own, at every point); other overrides (the grid's size,
 say) do not reach the commands.
 
 Writes ``metrics.json`` and ``map.json``.
@@ -59,7 +61,8 @@ def body(cfg, run):
     base = ([] if phase is None else [f"sensor.sample_phase_deg={phase:g}"]) + [
         f"engine.air_path={cfg.engine.air_path}", f"engine.ecu_charge={cfg.engine.ecu_charge}",
         f"identify.grid_delay_profile={idc.grid_delay_profile}",
-        f"identify.grid_neighbour_sensors={idc.grid_neighbour_sensors}", f"identify.grid_smoothing={idc.grid_smoothing}", f"identify.settle_fraction={idc.settle_fraction}"]
+        f"identify.grid_neighbour_sensors={idc.grid_neighbour_sensors}", f"identify.grid_smoothing={idc.grid_smoothing}", f"identify.settle_fraction={idc.settle_fraction}",
+        f"scenarios.operating_grid.sensor_step={cfg.scenarios.operating_grid.sensor_step}"]
     g = cfg.scenarios.operating_grid
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
