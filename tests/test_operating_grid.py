@@ -191,6 +191,81 @@ def test_K_smoothing_touches_only_K_and_lowers_its_error_where_K_is_one_value():
     assert not np.array_equal(allp.points[1][1].c, m.points[1][1].c)
 
 
+def test_pooled_K_is_one_value_over_the_map_and_beats_the_neighbour_average_where_K_is_one():
+    """identify.grid_smoothing=pooled: every point gets the precision-weighted mean of the
+    map's K (reference: numpy's weighted average and its standard error), the points keep
+    their own under "unsmoothed", and the map reports their scatter about it (chi2 per degree
+    of freedom, about 1 where they agree within their errors). Monte Carlo over maps with one
+    K: a smaller error than the neighbour average at every point."""
+    from afrjax.workflows.grid import pool_grid, smooth_map
+
+    rng = np.random.default_rng(1)
+    K_true = np.array([0.02, -0.03, 0.04, -0.01])
+    se = np.broadcast_to(np.array([[1.0, 3.0, 1.0]] * 5)[..., None], (5, 3, 4)) * 0.002
+    K = K_true + se * rng.standard_normal(se.shape)
+    m = _synthetic_map(K, se)
+    pm = smooth_map(m, ("K",), pooled=True)
+    for k in range(4):
+        ref = np.average(K[..., k], weights=1.0 / se[..., k] ** 2)
+        ref_se = 1.0 / np.sqrt(np.sum(1.0 / se[..., k] ** 2))
+        for i in range(5):
+            for j in range(3):
+                q = pm.points[i][j]
+                assert q.K[k] == pytest.approx(ref, rel=1e-12)
+                assert q.extra["std_errors"]["K"][k] == pytest.approx(ref_se, rel=1e-12)
+                assert q.extra["unsmoothed"]["K"][k] == m.points[i][j].K[k]
+                np.testing.assert_array_equal(q.c, m.points[i][j].c)
+    assert pm.extra["smoothing"]["method"].startswith("pooled")
+    chi2 = pm.extra["smoothing"]["chi2_per_dof"]
+    assert set(chi2) == {"K_1", "K_2", "K_3", "K_4"} and all(0.2 < x < 3.0 for x in chi2.values())
+    biased = K.copy()
+    biased[4, 0] += 10 * se[4, 0]  # one point off by ten of its errors
+    assert pool_grid(biased[..., 0], se[..., 0])[2] > 5.0
+    raw_err, nb_err, pool_err = [], [], []
+    for _ in range(200):
+        K = K_true + se * rng.standard_normal(se.shape)
+        m = _synthetic_map(K, se)
+        nb = np.array([[p.K for p in row] for row in smooth_map(m, ("K",)).points])
+        po = np.array([[p.K for p in row] for row in smooth_map(m, ("K",), pooled=True).points])
+        nb_err.append((nb - K_true) ** 2)
+        pool_err.append((po - K_true) ** 2)
+    assert np.all(np.sqrt(np.mean(pool_err, 0)) < np.sqrt(np.mean(nb_err, 0)))
+
+
+def test_auto_smoothing_pools_K_where_one_K_fits_the_points_and_averages_neighbours_where_not():
+    """identify.grid_smoothing=auto (the default): the chi-square of the points about the
+    pooled K against its 99 % quantile (Wilson-Hilferty, against scipy's chi2.ppf); maps with
+    one K pool it (in about 99 % of Monte Carlo maps), a map whose K moves with speed by ten
+    errors keeps the neighbour average, and the map records the test."""
+    from scipy.stats import chi2 as chi2_dist
+
+    from afrjax.workflows.grid import chi2_quantile, one_K_fits, smooth_map, smooth_map_as
+
+    for dof in (10, 14, 56, 200):
+        assert chi2_quantile(dof) == pytest.approx(chi2_dist.ppf(0.99, dof), rel=0.01)
+    rng = np.random.default_rng(2)
+    K_true = np.array([0.02, -0.03, 0.04, -0.01])
+    se = np.broadcast_to(np.array([[1.0, 3.0, 1.0]] * 5)[..., None], (5, 3, 4)) * 0.002
+    fits = [one_K_fits(_synthetic_map(K_true + se * rng.standard_normal(se.shape), se))[0] for _ in range(400)]
+    assert 0.97 < np.mean(fits) <= 1.0
+    K = K_true + se * rng.standard_normal(se.shape)
+    while not one_K_fits(_synthetic_map(K, se))[0]:
+        K = K_true + se * rng.standard_normal(se.shape)
+    m = _synthetic_map(K, se)
+    auto = smooth_map_as(m, "auto")
+    assert auto.extra["smoothing"]["auto"]["one_K_fits"] is True
+    np.testing.assert_allclose([[p.K for p in row] for row in auto.points],
+                               [[p.K for p in row] for row in smooth_map(m, ("K",), pooled=True).points], rtol=0, atol=0)
+    trend = K + 10 * se * np.linspace(-1, 1, 5)[:, None, None]  # K that moves with speed
+    mt = _synthetic_map(trend, se)
+    auto = smooth_map_as(mt, "auto")
+    test = auto.extra["smoothing"]["auto"]
+    assert test["one_K_fits"] is False and test["chi2"] > test["chi2_99"] and test["dof"] == 14 * 4
+    np.testing.assert_allclose([[p.K for p in row] for row in auto.points],
+                               [[p.K for p in row] for row in smooth_map(mt, ("K",)).points], rtol=0, atol=0)
+    assert smooth_map_as(mt, "none") is mt
+
+
 def test_bic_prefers_the_smaller_model_when_the_fit_is_the_same():
     f, n = np.array([2.0, 2.0]), np.array([1000, 1000])
     best, scores = choose_n_taps({3: (f, n), 4: (f * 0.9999, n)}, 4)

@@ -445,13 +445,17 @@ class IdentifyConfig:
     condition_warn: float = _f(1e6, gt=1)
     #: show a progress bar
     progress: bool = True
-    #: a log over several operating points (a grid_point column) gives a map: "K" (each
-    #: point's charge deviations averaged with its grid neighbours', weighted by inverse
-    #: variance: its standard error squared, theirs plus the point-to-point variation
-    #: estimated from the map itself; a point whose sets say little about K moves to its
-    #: neighbours, one with a small error keeps its own), "neighbours" (the same for every
-    #: parameter: taps, lag and delay too) or "none" (afrjax.workflows.grid.smooth_map)
-    grid_smoothing: str = _f("K", choices=("none", "K", "neighbours"))
+    #: a log over several operating points (a grid_point column) gives a map: "auto" (K
+    #: "pooled" where one K fits every point within its standard errors, a chi-square test at
+    #: 99 %, else "K"; afrjax.workflows.grid.one_K_fits), "K" (each point's charge deviations
+    #: averaged with its grid neighbours', weighted by inverse variance: its standard error
+    #: squared, theirs plus the point-to-point variation estimated from the map itself; a
+    #: point whose sets say little about K moves to its neighbours, one with a small error
+    #: keeps its own), "pooled" (K one value over the map: every point gets the
+    #: precision-weighted mean of all points' K, a property of the cylinder;
+    #: afrjax.workflows.grid.pool_grid), "neighbours" (the neighbour average for every
+    #: parameter: taps, lag and delay too) or "none" (afrjax.workflows.grid.smooth_map_as)
+    grid_smoothing: str = _f("auto", choices=("none", "auto", "K", "pooled", "neighbours"))
     #: the numbers of taps a map may have; several: the one with the lowest BIC over all
     #: points (afrjax.workflows.grid.choose_n_taps); null: 2 .. engine.n_cyl (steady sets
     #: cannot tell more: in a periodic steady state tap j + n_cyl acts as tap j)

@@ -19,9 +19,10 @@ within them (:func:`split_grid_log`). :func:`identify_grid` then identifies
    taps are still implausible (a gap, or the peak late), the point identified again with
    the median sensor of its plausible neighbours, kept where it fits the point's steady sets
    better (:func:`check_point_sensors`; ``identify.grid_neighbour_sensors``);
-4. with ``identify.grid_smoothing=K`` (the default), each point's charge deviations averaged
-   with its grid neighbours' by inverse variance; ``neighbours``: every parameter
-   (:func:`smooth_map`).
+4. with ``identify.grid_smoothing=auto`` (the default), each point's charge deviations
+   pooled over the map where one K fits every point within its errors (:func:`one_K_fits`,
+   :func:`pool_grid`), else averaged with its grid neighbours' by inverse variance (``K``);
+   ``pooled`` always pools; ``neighbours``: every parameter (:func:`smooth_map_as`).
 
 Each point of the map is a complete single-point parameter set (its own standard errors,
 fitness, sampling phase, operating point), so a point equals what ``afrjax identify`` gives
@@ -226,15 +227,56 @@ def _std(p: IdentifiedParams, key: str, n: int | None = None):
     return np.full(n, math.nan) if se is None else np.asarray([math.nan if x is None else x for x in se], float)
 
 
-SMOOTHED = {"neighbours": ("c", "K", "time_constant_s", "delay_s"), "K": ("K",)}
+SMOOTHED = {"neighbours": ("c", "K", "time_constant_s", "delay_s"), "K": ("K",), "pooled": ("K",), "auto": ("K",)}
+#: ``identify.grid_smoothing=auto`` pools K over the map where the points' scatter about the
+#: pooled K is below this quantile of its chi-square distribution (one K fits them all)
+POOL_QUANTILE_Z = 2.3263  # the standard normal's 99 % quantile
 
 
-def smooth_map(m: ParamsMap, keys: tuple[str, ...] = SMOOTHED["neighbours"]) -> ParamsMap:
-    """:func:`smooth_grid` on the parameters ``keys`` of ``m`` (of ``K_i``, ``c_j``,
-    ``time_constant_s``, ``delay_s``) that have standard errors at every point; the taps
-    renormalised to sum 1. A smoothed ``K`` carries the smoothed standard errors. Each point
-    keeps its raw values under ``extra["unsmoothed"]`` (with the raw standard errors of K);
-    the map's ``extra["smoothing"]`` gives each parameter's ``tau``."""
+def chi2_quantile(dof: int, z: float = POOL_QUANTILE_Z) -> float:
+    """The chi-square quantile with ``dof`` degrees of freedom at the normal quantile ``z``
+    (Wilson-Hilferty: ``dof (1 - 2/(9 dof) + z sqrt(2/(9 dof)))^3``, within 1 % for dof >= 10)."""
+    a = 2.0 / (9.0 * dof)
+    return dof * (1.0 - a + z * math.sqrt(a)) ** 3
+
+
+def one_K_fits(m: ParamsMap) -> tuple[bool | None, float, int]:
+    """Whether one K (per cylinder) fits every point of ``m`` within the points' standard
+    errors: the points' chi-square about the precision-weighted mean, summed over the
+    cylinders, against its 99 % quantile (:func:`chi2_quantile`). **Returns:** ``(fits,
+    chi2, dof)``; ``fits`` None where a point has no standard errors of K."""
+    K = np.array([[p.K for p in row] for row in m.points], float)
+    se = np.array([[_std(p, "K", K.shape[-1]) for p in row] for row in m.points], float)
+    if not np.all(np.isfinite(se) & (se > 0)):
+        return None, math.nan, 0
+    w = 1.0 / se ** 2
+    mean = np.sum(w * K, axis=(0, 1)) / np.sum(w, axis=(0, 1))
+    chi2 = float(np.sum(w * (K - mean) ** 2))
+    dof = (K.shape[0] * K.shape[1] - 1) * K.shape[-1]
+    return chi2 <= chi2_quantile(dof), chi2, dof
+
+
+def pool_grid(values: np.ndarray, std: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """One parameter taken as one value over the whole grid: every point gets the
+    precision-weighted mean ``sum(v / s^2) / sum(1 / s^2)``, standard error
+    ``1 / sqrt(sum(1 / s^2))`` (``identify.grid_smoothing=pooled``: K as a property of the
+    cylinder, not of the operating point). ``values``, ``std``: shape (n_speed, n_load).
+    **Returns:** ``(pooled, std, chi2_per_dof)``: the last, the points' scatter about the
+    pooled value in their own standard errors (about 1 where they agree within them)."""
+    v, s = np.asarray(values, float), np.asarray(std, float)
+    w = 1.0 / s ** 2
+    mean = float(np.sum(w * v) / np.sum(w))
+    chi2 = float(np.sum(w * (v - mean) ** 2)) / max(v.size - 1, 1)
+    return np.full(v.shape, mean), np.full(v.shape, 1.0 / math.sqrt(float(np.sum(w)))), chi2
+
+
+def smooth_map(m: ParamsMap, keys: tuple[str, ...] = SMOOTHED["neighbours"], *, pooled: bool = False) -> ParamsMap:
+    """:func:`smooth_grid` (or with ``pooled``, :func:`pool_grid`) on the parameters ``keys``
+    of ``m`` (of ``K_i``, ``c_j``, ``time_constant_s``, ``delay_s``) that have standard
+    errors at every point; the taps renormalised to sum 1. A smoothed ``K`` carries the
+    smoothed standard errors. Each point keeps its raw values under ``extra["unsmoothed"]``
+    (with the raw standard errors of K); the map's ``extra["smoothing"]`` gives each
+    parameter's ``tau`` (pooled: the points' ``chi2_per_dof`` about the pooled value)."""
     n_s, n_l = m.shape
     pts = [[m.points[i][j] for j in range(n_l)] for i in range(n_s)]
     new = {(i, j): {"c": np.array(pts[i][j].c, float), "K": np.array(pts[i][j].K, float),
@@ -251,7 +293,7 @@ def smooth_map(m: ParamsMap, keys: tuple[str, ...] = SMOOTHED["neighbours"]) -> 
                            for i in range(n_s)])
             if not np.all(np.isfinite(se) & (se > 0)):
                 continue
-            sm, sm_se, tau = smooth_grid(val, se)
+            sm, sm_se, tau = (pool_grid if pooled else smooth_grid)(val, se)
             taus[f"{key}_{k + 1}" if vec else key] = tau
             for i in range(n_s):
                 for j in range(n_l):
@@ -282,10 +324,29 @@ def smooth_map(m: ParamsMap, keys: tuple[str, ...] = SMOOTHED["neighbours"]) -> 
             row.append(replace(p, c=c, K=q["K"], time_constant_s=q["time_constant_s"], delay_s=q["delay_s"],
                                delay_events=q["delay_s"] / period, extra=extra))
         rows.append(tuple(row))
-    extra = {**m.extra, "smoothing": {"method": "inverse-variance average with the 4 grid neighbours "
-                                                "(neighbour variance: its standard error^2 + tau^2)",
-                                      "parameters": list(keys), "tau": taus}}
+    method = ("pooled: one value over the map, the precision-weighted mean of every point's" if pooled else
+              "inverse-variance average with the 4 grid neighbours (neighbour variance: its standard error^2 + tau^2)")
+    extra = {**m.extra, "smoothing": {"method": method, "parameters": list(keys),
+                                      ("chi2_per_dof" if pooled else "tau"): taus}}
     return ParamsMap(m.speed_rpm, m.load, m.load_key, tuple(rows), extra)
+
+
+def smooth_map_as(m: ParamsMap, mode: str) -> ParamsMap:
+    """``identify.grid_smoothing`` on ``m``: ``"K"`` (neighbour average of K), ``"pooled"``
+    (K one value over the map), ``"auto"`` (pooled where one K fits every point within its
+    errors, :func:`one_K_fits`, else the neighbour average; the map's ``smoothing`` records
+    the test), ``"neighbours"`` (every parameter) or ``"none"``."""
+    if mode == "none":
+        return m
+    test = None
+    if mode == "auto":
+        fits, chi2, dof = one_K_fits(m)
+        test = {"one_K_fits": fits, "chi2": chi2, "dof": dof, "chi2_99": chi2_quantile(dof) if dof else math.nan}
+        mode = "pooled" if fits else "K"
+    out = smooth_map(m, SMOOTHED[mode], pooled=mode == "pooled")
+    if test is not None:
+        out = replace(out, extra={**out.extra, "smoothing": {**out.extra["smoothing"], "auto": clean_json(test)}})
+    return out
 
 
 def unsmoothed_map(m: ParamsMap) -> ParamsMap:
@@ -622,7 +683,7 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
     m = ParamsMap(grid.speed_rpm, grid.load, grid.load_key, rows,
                   clean_json({"source": source or log.source, "model_order": order, "smoothing": {"method": "none"}}))
     if cfg.identify.grid_smoothing != "none":
-        m = smooth_map(m, SMOOTHED[str(cfg.identify.grid_smoothing)])
+        m = smooth_map_as(m, str(cfg.identify.grid_smoothing))
     return GridResult(m, grid, by_n, scores)
 
 
