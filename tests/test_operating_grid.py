@@ -264,6 +264,9 @@ def test_auto_smoothing_pools_K_where_one_K_fits_the_points_and_averages_neighbo
     np.testing.assert_allclose([[p.K for p in row] for row in auto.points],
                                [[p.K for p in row] for row in smooth_map(mt, ("K",)).points], rtol=0, atol=0)
     assert smooth_map_as(mt, "none") is mt
+    from afrjax.workflows.grid import map_summary  # the CLI's summary says which and why
+    assert "one K does not fit every point" in map_summary(auto).splitlines()[0]
+    assert "one K fits every point" in map_summary(smooth_map_as(m, "auto")).splitlines()[0]
 
 
 def test_bic_prefers_the_smaller_model_when_the_fit_is_the_same():

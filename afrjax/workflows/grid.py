@@ -227,7 +227,7 @@ def _std(p: IdentifiedParams, key: str, n: int | None = None):
     return np.full(n, math.nan) if se is None else np.asarray([math.nan if x is None else x for x in se], float)
 
 
-SMOOTHED = {"neighbours": ("c", "K", "time_constant_s", "delay_s"), "K": ("K",), "pooled": ("K",), "auto": ("K",)}
+SMOOTHED = {"neighbours": ("c", "K", "time_constant_s", "delay_s"), "K": ("K",), "pooled": ("K",)}
 #: ``identify.grid_smoothing=auto`` pools K over the map where the points' scatter about the
 #: pooled K is below this quantile of its chi-square distribution (one K fits them all)
 POOL_QUANTILE_Z = 2.3263  # the standard normal's 99 % quantile
@@ -682,8 +682,7 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
              "fitness": {str(k): [float(x) for x in f] for k, (f, _) in fits.items()}}
     m = ParamsMap(grid.speed_rpm, grid.load, grid.load_key, rows,
                   clean_json({"source": source or log.source, "model_order": order, "smoothing": {"method": "none"}}))
-    if cfg.identify.grid_smoothing != "none":
-        m = smooth_map_as(m, str(cfg.identify.grid_smoothing))
+    m = smooth_map_as(m, str(cfg.identify.grid_smoothing))
     return GridResult(m, grid, by_n, scores)
 
 
@@ -700,8 +699,13 @@ def map_warnings(m: ParamsMap) -> list[str]:
 def map_summary(m: ParamsMap) -> str:
     """One line per grid point for the terminal."""
     order = m.extra.get("model_order", {})
+    smoothing = m.extra.get("smoothing", {})
+    auto = smoothing.get("auto")
+    why = "" if not auto else (f" (grid_smoothing=auto: one K {'fits' if auto.get('one_K_fits') else 'does not fit'} "
+                               f"every point, chi-square {auto.get('chi2', math.nan):.4g} on {auto.get('dof')} degrees "
+                               f"of freedom, 99 % at {auto.get('chi2_99', math.nan):.4g})")
     lines = [f"map {len(m.speed_rpm)} speeds x {len(m.load)} loads ({m.load_key}); taps {len(m.points[0][0].c)} "
-             f"(BIC over {order.get('candidates')}); smoothing {m.extra.get('smoothing', {}).get('method', 'none')}",
+             f"(BIC over {order.get('candidates')}); smoothing {smoothing.get('method', 'none')}{why}",
              "speed_rpm  load  fitness  c  K  time_constant_s  delay_s  sample_phase_deg"]
     for i, row in enumerate(m.points):
         for j, p in enumerate(row):
