@@ -249,10 +249,9 @@ def one_K_fits(m: ParamsMap) -> tuple[bool | None, float, int]:
     se = np.array([[_std(p, "K", K.shape[-1]) for p in row] for row in m.points], float)
     if not np.all(np.isfinite(se) & (se > 0)):
         return None, math.nan, 0
-    w = 1.0 / se ** 2
-    mean = np.sum(w * K, axis=(0, 1)) / np.sum(w, axis=(0, 1))
-    chi2 = float(np.sum(w * (K - mean) ** 2))
-    dof = (K.shape[0] * K.shape[1] - 1) * K.shape[-1]
+    per_dof = K.shape[0] * K.shape[1] - 1  # per cylinder: pool_grid's degrees of freedom
+    chi2 = float(sum(pool_grid(K[..., k], se[..., k])[2] * per_dof for k in range(K.shape[-1])))
+    dof = per_dof * K.shape[-1]
     return chi2 <= chi2_quantile(dof), chi2, dof
 
 
