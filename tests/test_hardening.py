@@ -489,6 +489,43 @@ def test_a_sensor_offset_is_warned_about(files):
     assert not any("mean A/F" in m for m in w), w
 
 
+def test_the_mean_af_check_mixes_the_cylinders_by_mass_as_the_sensor_does():
+    """On the charge path the cylinders' fuel differs, and the sensor's mean is the air over
+    the fuel of each cycle, not the mean of the cylinders' A/F (it was: a false 'sensor offset' warning on
+    the reference engine's 2800 rpm / 230 deg logs, 1.2 % off). The event plant mixing by
+    mass, noise-free, with its true parameters: the check's model mean is the mean over the cycles
+    of each cycle's summed air (air_mg (1 + K)) over its fuel (a numpy loop, independent) and
+    agrees with the sensor's mean; a 2 % offset is still warned about."""
+    from afrjax.observer.estimate import MEAN_AFR_TOLERANCE, model_mean_afr, warn_mean_afr
+    from afrjax.workflows.scenarios import true_params
+
+    cfg = load_config(["plant=event", "engine.air_path=charge", "scenario=ivct-steps", "sensor.noise_std=0",
+                       "scenarios.ivct_steps.step_cycles=40"])
+    log = simulate_log(cfg)
+    # the charge path's K is relative to the ECU's charge (the log's meta); true_params gives the engine's own
+    K_log = np.array([float(x) for x in log.meta["K"].split()])
+    ep = true_params(cfg)._replace(K=np.asarray(K_log))
+    K = K_log[np.asarray(log.cylinder) - 1]
+    air, fuel = np.asarray(log.air_mg, float) * (1.0 + K), np.asarray(log.fuel_mg, float)
+    assert np.ptp(fuel) / np.mean(fuel) > 0.05  # the cylinders' fuel differs
+    n = len(fuel) // 4 * 4  # whole cycles of the 4 cylinders: the air over the fuel per cycle, then the mean
+    by_mass = np.mean([air[k:k + 4].sum() / fuel[k:k + 4].sum() for k in range(0, n, 4)])
+    plain = np.mean(air / fuel)
+    assert model_mean_afr(log, ep) == pytest.approx(by_mass, rel=1e-9)
+    assert abs(np.mean(log.afr_sensor) / by_mass - 1.0) < 1e-3
+    assert abs(np.mean(log.afr_sensor) / plain - 1.0) > 5e-3  # what the plain mean missed
+
+    def caught(lg):
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            warn_mean_afr(lg, ep)
+        return [str(x.message) for x in w if "mean A/F" in str(x.message)]
+
+    assert caught(log) == []
+    off = caught(log.with_sensor(log.afr_sensor * (1.0 + 2 * MEAN_AFR_TOLERANCE)))
+    assert len(off) == 1 and "mean A/F is +2" in off[0]
+
+
 # --- 15: long lists ------------------------------------------------------------------------
 
 def test_long_settling_lists_are_summarised():

@@ -431,13 +431,32 @@ def check_air_path(log, params) -> None:
                           f"{f' or set engine.air_path={params.air_path}' if getattr(log, need) is not None else ''}")
 
 
+def model_mean_afr(log, ep, valid=None) -> float:
+    """The model's mean A/F at the sensor over the events ``valid`` (default all): the gas
+    reaches the sensor mixed by mass, so per cycle the air over the fuel, ``sum(A/F_k fuel_k)
+    / sum(fuel_k)`` over the cycle's events, with the cylinders' A/F of ``ep``
+    (:class:`EventModelParams`), then the mean over the cycles (the sensor's readings count
+    alike). Where every pulse of a cycle carries the same fuel (the EMVT logs) that is the
+    plain mean; where the cylinders' fuel differs (the charge path) it is below it."""
+    model = np.asarray(_cylinder_afr_jit(ep, log.inputs()))
+    fuel = np.asarray(log.fuel_mg, dtype=float)
+    keep = np.ones(len(fuel), bool) if valid is None else np.asarray(valid, bool)
+    n_cyl = log.n_cyl
+    cycle = np.arange(len(fuel)) // n_cyl
+    w = np.where(keep, fuel, 0.0)
+    air = np.bincount(cycle, weights=np.where(keep, model, 0.0) * w)
+    fuel_c = np.bincount(cycle, weights=w)
+    ok = fuel_c > 0
+    return float(np.mean(air[ok] / fuel_c[ok]))
+
+
 def warn_mean_afr(log, ep) -> None:
     """Warn when the logged mean A/F and the model's (air path and fuel of the log, K of the
-    parameters) disagree by more than :data:`MEAN_AFR_TOLERANCE`: an offset of the sensor
-    passes into every estimate and no observer can see it from the sensor alone."""
+    parameters, the cylinders mixed by mass) disagree by more than :data:`MEAN_AFR_TOLERANCE`:
+    an offset of the sensor passes into every estimate and no observer can see it from the
+    sensor alone."""
     valid = np.isfinite(log.afr_sensor)
-    model = np.asarray(_cylinder_afr_jit(ep, log.inputs()))
-    rel = float(np.mean(log.afr_sensor[valid]) / np.mean(model[valid]) - 1.0)
+    rel = float(np.mean(log.afr_sensor[valid]) / model_mean_afr(log, ep, valid) - 1.0)
     if abs(rel) > MEAN_AFR_TOLERANCE and np.isfinite(rel):
         warnings.warn(f"{log.source}: the logged mean A/F is {100 * rel:+.2f} % off the model's (fuel and air "
                       f"path of the log): a sensor offset or a wrong fuel or air path passes into every "
