@@ -331,6 +331,52 @@ def _jacobian_analysis(log, layout, spec, params):
                    delay_events=float(params.delay_events))
 
 
+def test_group_dispersion_scales_errors_to_the_scatter_of_correlated_group_means():
+    """Standard errors from group means whose samples are correlated within each group (AR(1),
+    as the sensor's lag makes of the charge scatter) against the Monte Carlo scatter of the
+    estimates (plain numpy least squares): without the groups' dispersion they are too small
+    by about sqrt((1 + rho) / (1 - rho)); with it they match. Independent samples keep
+    dispersion near 1, and the errors are never scaled down."""
+    from afrjax.identify.identifiability import fisher_analysis, group_dispersion
+
+    rng = np.random.default_rng(3)
+    n_groups, n_per, rho, sd = 48, 40, 0.7, 0.05
+    X = np.c_[np.ones(n_groups), rng.uniform(-1, 1, n_groups)]  # a level and a slope per group
+    beta = np.array([14.7, 0.3])
+    w = np.sqrt(n_per)
+
+    def one(rho):
+        e = np.empty((n_groups, n_per))
+        e[:, 0] = rng.standard_normal(n_groups)
+        for t in range(1, n_per):  # stationary AR(1), unit variance
+            e[:, t] = rho * e[:, t - 1] + np.sqrt(1 - rho ** 2) * rng.standard_normal(n_groups)
+        y = (X @ beta)[:, None] + sd * e
+        mean = y.mean(axis=1)
+        b = np.linalg.lstsq(X, mean, rcond=None)[0]
+        r = w * (mean - X @ b)
+        sse = float(np.sum(r * r) + np.sum((y - mean[:, None]) ** 2))
+        names = ("level", "slope")
+        plain = fisher_analysis(r, w * X, names, np.eye(2), sse, n_groups * n_per)
+        grouped = fisher_analysis(r, w * X, names, np.eye(2), sse, n_groups * n_per, n_groups=n_groups)
+        return b[1], plain.std_errors["slope"], grouped.std_errors["slope"], grouped.dispersion
+
+    for rho_, expect_low in ((rho, True), (0.0, False)):
+        runs = np.array([one(rho_) for _ in range(400)])
+        scatter = np.std(runs[:, 0])
+        plain_se, grouped_se, disp = np.median(runs[:, 1]), np.median(runs[:, 2]), np.median(runs[:, 3])
+        assert grouped_se == pytest.approx(scatter, rel=0.15)
+        assert np.all(runs[:, 2] >= runs[:, 1] * (1 - 1e-12))  # scaled up only
+        if expect_low:
+            assert plain_se < 0.6 * scatter and disp > 3.0
+        else:
+            assert plain_se == pytest.approx(scatter, rel=0.15) and disp == pytest.approx(1.0, abs=0.1)
+    # the rule itself: sum r^2 / ((groups - rank) sigma^2), 1 where it cannot be formed
+    r = np.array([0.3, -0.1, 0.2, 0.0])
+    assert group_dispersion(r, 0.1, 1, 4) == pytest.approx(np.sum(r ** 2) / (3 * 0.01))
+    assert group_dispersion(r, 0.1, 4, 4) == 1.0 and group_dispersion(r, 0.0, 1, 4) == 1.0
+    assert group_dispersion(r, 0.1, 1, None) == 1.0
+
+
 def test_tustin_warning_names_the_alternating_pattern(logs):
     p = _truth()
     out = _jacobian_analysis(logs["tustin"], SpaceLayout(), ObjectiveSpec("steady", "tustin"), p)

@@ -44,7 +44,10 @@ class Identifiability:
     or ``None`` (not determined); ``rank`` of the ``n_free`` free directions (``c`` has
     ``n_taps - 1``); ``condition_number`` (column-scaled); ``singular_values`` (scaled,
     relative to the largest); ``sigma``: residual standard deviation [A/F];
-    ``undetermined`` / ``poorly_determined``: the combinations in words; ``warnings``.
+    ``undetermined`` / ``poorly_determined``: the combinations in words; ``warnings``;
+    ``dispersion``: the fitted group means' scatter over what ``sigma`` predicts for them
+    (:func:`group_dispersion`; 1 where the residuals are not group means); the standard
+    errors are scaled by ``sqrt(max(dispersion, 1))``.
     """
 
     names: tuple[str, ...]
@@ -57,12 +60,14 @@ class Identifiability:
     undetermined: list[str] = field(default_factory=list)
     poorly_determined: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    dispersion: float = 1.0
 
     def to_dict(self) -> dict:
         return {"rank": self.rank, "n_free": self.n_free,
                 "condition_number": _json_float(self.condition_number),
                 "singular_values": [_json_float(s) for s in self.singular_values],
-                "sigma_afr": _json_float(self.sigma), "undetermined": list(self.undetermined),
+                "sigma_afr": _json_float(self.sigma), "dispersion": _json_float(self.dispersion),
+                "undetermined": list(self.undetermined),
                 "poorly_determined": list(self.poorly_determined)}
 
 
@@ -132,9 +137,27 @@ def _alternating(m: int) -> np.ndarray:
     return np.array([(-1.0) ** j for j in range(m)])
 
 
+def group_dispersion(r, sigma: float, rank: int, n_groups: int | None) -> float:
+    """How much more the fitted group means scatter than independent samples would let them.
+
+    ``r``: the residuals of ``n_groups`` group means, each ``sqrt(n_g) (mean_g - yhat_g)``
+    (zero for an unused group). Were the samples independent with standard deviation
+    ``sigma``, each ``r_g`` would have variance ``sigma^2``; the ratio
+    ``sum r^2 / ((n_groups - rank) sigma^2)`` (Pearson's dispersion of the means, the Birge
+    ratio squared) says by how much the means vary more: samples correlated within a group
+    (the sensor's lag passes the cycle-to-cycle charge scatter on to several samples in a row)
+    and lack of fit both raise it. ``None`` groups, no degrees of freedom left or
+    ``sigma = 0``: 1.
+    """
+    if n_groups is None or n_groups <= rank or not sigma > 0:
+        return 1.0
+    r = np.asarray(r, dtype=float)
+    return float(np.sum(r * r) / ((n_groups - rank) * sigma ** 2))
+
+
 def fisher_analysis(r, J, names, to_natural, sse: float, n_samples: float, *,
                     rank_rtol: float = 1e-7, condition_warn: float = 1e6,
-                    explain=None) -> Identifiability:
+                    explain=None, n_groups: int | None = None) -> Identifiability:
     """Rank, conditioning, standard errors and warnings from a residual Jacobian.
 
     **Arguments:** ``r``: shape (M,); ``J``: shape (M, n_free), in free coordinates;
@@ -155,8 +178,9 @@ def fisher_analysis(r, J, names, to_natural, sse: float, n_samples: float, *,
     rank = int(keep.sum())
     cond = float(S[0] / S[-1]) if S[-1] > 0 else math.inf
     sigma = math.sqrt(max(sse, 0.0) / max(n_samples - rank, 1.0))
+    dispersion = group_dispersion(r, sigma, rank, n_groups)
     V = Vt.T / col_safe[:, None]  # scaled -> free natural coordinates
-    cov = Tm @ ((V[:, keep] / S[keep] ** 2) @ V[:, keep].T * sigma ** 2) @ Tm.T
+    cov = Tm @ ((V[:, keep] / S[keep] ** 2) @ V[:, keep].T * (sigma ** 2 * max(dispersion, 1.0))) @ Tm.T
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     null_dirs = [Tm @ V[:, i] for i in np.nonzero(~keep)[0]]
     involved = np.zeros(len(names), bool)
@@ -178,7 +202,7 @@ def fisher_analysis(r, J, names, to_natural, sse: float, n_samples: float, *,
                      f"determined by the data (one standard error moves the parameters by up "
                      f"to {sigma / S[i] * np.max(np.abs(v)):.3g} along it){cause(v, False)}")
     return Identifiability(tuple(names), std_errors, rank, J.shape[1], cond,
-                           [float(x) for x in rel], sigma, undetermined, poorly, warns)
+                           [float(x) for x in rel], sigma, undetermined, poorly, warns, dispersion)
 
 
 def analyse(r, J, data, *, layout: SpaceLayout, spec: ObjectiveSpec, rank_rtol: float = 1e-7,
@@ -213,8 +237,11 @@ def analyse(r, J, data, *, layout: SpaceLayout, spec: ObjectiveSpec, rank_rtol: 
                     f"the sensor in steady state")
         return f"; cause: {why}, only the transients carry the alternating pattern in firing order"
 
+    # the steady objective fits group means (one per set and phase, :func:`_steady_residuals`):
+    # their own scatter scales the errors where it exceeds the samples' (group_dispersion)
+    n_groups = int(np.sum(np.asarray(data.count) > 0)) if spec.kind == "steady" else None
     out = fisher_analysis(r, J, names, Tm, sse, n_samples, rank_rtol=rank_rtol,
-                          condition_warn=condition_warn, explain=explain)
+                          condition_warn=condition_warn, explain=explain, n_groups=n_groups)
     if spec.kind == "steady" and layout.fit_sensor:
         out.warnings.insert(0, "steady-state sets determine only the mean level and "
                                "H(z) = M(z) D(z) S(z) at z = i and z = -1 (three real numbers), "
