@@ -16,6 +16,19 @@ argument, the tree of the arguments, ``jax_enable_x64``, the backend and its dev
 versions of jax, jaxlib and evosax, and a hash of afrjax's own source files (so an edit of
 any module makes new keys).
 
+**Compiled executables beside the programs.** Reading a program back still leaves JAX to
+lower it and look its compilation up in the persistent cache (tens of ms per program in a
+fresh process). So each program's compiled executable is kept as well
+(:mod:`jax.experimental.serialize_executable`, ``*.afrexe``), keyed by the program's key, the
+devices its arguments are on and the machine (processor and its features, backend version,
+``XLA_FLAGS``): a later process loads it and calls it, with no lowering and no cache lookup.
+Its first call is waited for: an executable that does not load, is refused by its arguments
+or fails to run is a miss, and the program is compiled from its exported form again (and the
+file replaced). Two things this needs: an executable to keep is compiled with JAX's
+persistent cache off for that compile (one JAX read back from its cache serialises without
+its kernels: :func:`_fresh_compile`), and an executable with LAPACK calls loads after JAX's
+LAPACK pointers are set (lowering would set them).
+
 **Where:** ``<the compilation cache folder>/afrjax-export/`` (JAX's cache reads only its own
 ``*-cache`` files there). With the compilation cache off (``AFRJAX_CACHE=0``, or no folder
 set) or ``AFRJAX_EXPORT=0``, :func:`exported_jit` is ``jax.jit``. An unreadable or
@@ -26,6 +39,7 @@ pickle).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 import functools
@@ -42,10 +56,13 @@ import numpy as np
 #: values of ``AFRJAX_EXPORT`` that turn the exported-program cache off
 EXPORT_OFF = ("0", "false", "no", "off")
 SUFFIX = ".afrexp"
+EXE_SUFFIX = ".afrexe"
+#: part of every executable's key: files of an earlier layout are never read
+EXE_FORMAT = 3
 _PACKAGE = Path(__file__).resolve().parent
 
 #: calls answered from memory / from a file / by exporting, and calls left to ``jax.jit``
-STATS = {"memory": 0, "file": 0, "exported": 0, "plain": 0}
+STATS = {"memory": 0, "file": 0, "exported": 0, "plain": 0, "executable": 0, "compiled": 0}
 
 
 #: modules whose functions are keyed by name: afrjax (its source hash is in every key) and
@@ -217,6 +234,108 @@ def _write(path: Path, exp, out_tree):
     return jax.export.deserialize(bytearray(body))
 
 
+@functools.lru_cache(maxsize=1)
+def machine_key() -> tuple:
+    """What a compiled executable depends on beyond its program: the processor (its
+    architecture and, on Linux, the feature flags XLA compiles for), the backend and its
+    version, and ``XLA_FLAGS`` (compiler options)."""
+    import platform
+
+    flags = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line for line in f if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        pass
+    d = jax.devices()[0]
+    return (platform.machine(), platform.processor(), hashlib.sha256(flags.encode()).hexdigest(),
+            d.platform, d.device_kind, str(getattr(d.client, "platform_version", "")),
+            os.environ.get("XLA_FLAGS", ""))
+
+
+def _placement(x):
+    """The devices an argument is committed to (ids), or None (numpy values, and arrays JAX
+    may place where the executable runs)."""
+    if isinstance(x, jax.Array) and getattr(x, "committed", True):
+        return tuple(sorted(d.id for d in x.sharding.device_set))
+    return None
+
+
+def _read_executable(path: Path):
+    """``(compiled, out_tree)`` from ``path``, or None where it is missing or does not load."""
+    try:
+        from jax.experimental.serialize_executable import deserialize_and_load
+
+        head, payload = pickle.loads(path.read_bytes())
+        if head.get("lapack"):  # its LAPACK calls need the library's pointers, which lowering would set
+            from jax._src.lax.linalg import initialize_lapack
+
+            initialize_lapack()
+        by_id = {d.id: d for d in jax.devices()}
+        devices = [by_id[i] for i in head["devices"]]  # where it was compiled to run
+        return (deserialize_and_load(payload, head["in_tree"], head["out_tree"], execution_devices=devices),
+                head["result_tree"])
+    except Exception:  # missing, damaged or from another build: compiled again
+        return None
+
+
+def _write_executable(path: Path, compiled, out_tree) -> None:
+    """Keep ``compiled`` (a :class:`jax.stages.Compiled`) at ``path``; an executable JAX cannot
+    serialise, or a read-only folder, only costs the next process its compilation."""
+    try:
+        from jax.experimental.serialize_executable import serialize
+
+        payload, in_tree, exe_out_tree = serialize(compiled)
+        lapack = "lapack_" in compiled.as_text()
+        devices = [d.id for d in compiled._executable.xla_executable.local_devices()]
+        blob = pickle.dumps(({"in_tree": in_tree, "out_tree": exe_out_tree, "result_tree": out_tree,
+                              "lapack": lapack, "devices": devices}, payload))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(blob)
+        os.replace(tmp, path)
+    except Exception:
+        pass
+
+
+@contextlib.contextmanager
+def _fresh_compile():
+    """JAX's persistent compilation cache off for the compiles inside; yields whether it could
+    be turned off. An executable JAX read back from its cache serialises without its kernels
+    (a later process that loads it fails: 'Function ... not found'), so an executable to keep
+    is compiled afresh. Uses JAX's private switch (``compilation_cache._cache_used``); where it
+    is not there the compile takes the cache and nothing is kept."""
+    try:
+        from jax._src import compilation_cache as cc
+
+        cc.is_cache_used(jax.devices()[0].client)  # settles the process's choice first
+        saved = cc._cache_used
+    except Exception:
+        yield False
+        return
+    cc._cache_used = False
+    try:
+        yield True
+    finally:
+        cc._cache_used = saved
+
+
+def _compile(exp, leaves, path: Path, out_tree):
+    """The executable of ``exp`` for these arguments, compiled afresh and kept at ``path`` for
+    later processes (:func:`_write_executable`); ``jax.jit(exp.call)`` where it does not
+    compile ahead."""
+    call = jax.jit(exp.call)
+    try:
+        with _fresh_compile() as fresh:
+            compiled = call.lower(*leaves).compile()
+    except Exception:
+        return call
+    STATS["compiled"] += 1
+    if fresh:
+        _write_executable(path, compiled, out_tree)
+    return compiled
+
+
 def exported_jit(fun=None, *, static_argnames=()):
     """``jax.jit(fun, static_argnames=...)`` whose traced program is kept across processes
     (see the module's docstring); the same results, the same call signature.
@@ -300,10 +419,23 @@ def exported_jit(fun=None, *, static_argnames=()):
         if entry is None:  # this process found it cannot be exported
             fast_memo[fast] = None
             return plain()
-        if entry is not False:
-            STATS["memory"] += 1
-        else:
-            path = folder / f"{fun.__name__.strip('<>')}-{key[:32]}{SUFFIX}"
+        stem = fun.__name__.strip('<>')
+        exe_key = hashlib.sha256(repr((EXE_FORMAT, key, tuple(_placement(x) for x in leaves),
+                                       machine_key())).encode())
+        exe_path = folder / f"{stem}-{exe_key.hexdigest()[:32]}{EXE_SUFFIX}"
+        if entry is False:  # new to this process: its compiled executable, else its program
+            loaded = _read_executable(exe_path)
+            if loaded is not None:
+                compiled, out_tree = loaded
+                try:  # waited for: an executable that cannot run says so here, not later
+                    result = jax.block_until_ready(compiled(*leaves))
+                except Exception:  # refused by its arguments or its runtime: compiled again
+                    pass
+                else:
+                    STATS["executable"] += 1
+                    fast_memo[fast] = (compiled, out_tree)
+                    return jax.tree.unflatten(out_tree, result)
+            path = folder / f"{stem}-{key[:32]}{SUFFIX}"
             entry = _read(path)
             if entry is not None:
                 STATS["file"] += 1
@@ -323,11 +455,12 @@ def exported_jit(fun=None, *, static_argnames=()):
                     memo[key] = fast_memo[fast] = None
                     return plain()
                 STATS["exported"] += 1
-            exp, out_tree = entry
-            entry = (jax.jit(exp.call), out_tree)
             memo[key] = entry
-        fast_memo[fast] = entry
-        call, out_tree = entry
+        else:
+            STATS["memory"] += 1
+        exp, out_tree = entry
+        call = _compile(exp, leaves, exe_path, out_tree)
+        fast_memo[fast] = (call, out_tree)
         return jax.tree.unflatten(out_tree, call(*leaves))
 
     wrapper.jitted = jitted

@@ -65,7 +65,9 @@ def test_a_program_read_back_equals_jit_and_is_not_traced_again(folder):
     np.testing.assert_array_equal(got["out"], want["out"])
     np.testing.assert_array_equal(got["last"], want["last"])
 
-    cached.cache_clear()  # as a new process: only the file is left
+    cached.cache_clear()  # as a new process: only the program's file is left
+    for exe in folder.glob(f"*{_export.EXE_SUFFIX}"):
+        exe.unlink()
     traces = TRACES["n"]
     again = cached(x, 0.5, n_repeat=2, fn=jnp.sin)
     assert TRACES["n"] == traces  # nothing traced: the program came from the file
@@ -76,6 +78,61 @@ def test_a_program_read_back_equals_jit_and_is_not_traced_again(folder):
     np.testing.assert_allclose(cached(y, -2.0, n_repeat=2, fn=jnp.sin)["out"],
                                plain(y, -2.0, n_repeat=2, fn=jnp.sin)["out"], rtol=0, atol=0)
     assert TRACES["n"] == traces
+
+
+def test_a_compiled_executable_is_kept_and_loaded_without_tracing_or_lowering(folder):
+    """The first call keeps the program's executable beside it; a new process (here: the
+    memory cleared) loads it and neither traces, nor reads the program, nor compiles."""
+    x = jnp.linspace(0.0, 1.0, 11)
+    want = plain(x, 3.0, n_repeat=1, fn=jnp.cos)
+    before = _stats()
+    cached(x, 3.0, n_repeat=1, fn=jnp.cos)
+    assert _stats()["compiled"] == before["compiled"] + 1
+    assert len(list(folder.glob(f"*{_export.EXE_SUFFIX}"))) == 1
+    cached.cache_clear()
+    traces, before = TRACES["n"], _stats()
+    got = cached(x, 3.0, n_repeat=1, fn=jnp.cos)
+    after = _stats()
+    assert after["executable"] == before["executable"] + 1
+    assert (after["file"], after["exported"], after["compiled"]) == (before["file"], before["exported"],
+                                                                     before["compiled"])
+    assert TRACES["n"] == traces
+    np.testing.assert_array_equal(got["out"], want["out"])
+    np.testing.assert_array_equal(cached(x + 1.0, 3.0, n_repeat=1, fn=jnp.cos)["last"],
+                                  plain(x + 1.0, 3.0, n_repeat=1, fn=jnp.cos)["last"])
+
+
+def test_a_damaged_executable_is_compiled_again_from_the_program(folder):
+    x = jnp.arange(9.0)
+    cached(x, 2.0, n_repeat=1, fn=jnp.sin)
+    (exe,) = folder.glob(f"*{_export.EXE_SUFFIX}")
+    exe.write_bytes(b"not an executable")
+    cached.cache_clear()
+    before = _stats()
+    got = cached(x, 2.0, n_repeat=1, fn=jnp.sin)
+    after = _stats()
+    assert after["file"] == before["file"] + 1 and after["compiled"] == before["compiled"] + 1
+    np.testing.assert_array_equal(got["out"], plain(x, 2.0, n_repeat=1, fn=jnp.sin)["out"])
+    assert _export._read_executable(exe) is not None  # replaced by a good one
+
+
+def test_executables_are_kept_per_device(folder):
+    """The same program with its arguments on another device is another executable (an
+    executable runs where it was compiled); each gives jit's answer, also when loaded."""
+    devices = jax.devices()
+    assert len(devices) >= 2  # the suite's two CPU devices
+    xs = [jax.device_put(jnp.linspace(-1.0, 1.0, 5) * (i + 1), d) for i, d in enumerate(devices[:2])]
+    for x in xs:
+        np.testing.assert_array_equal(cached(x, 1.5, n_repeat=1, fn=jnp.sin)["out"],
+                                      plain(x, 1.5, n_repeat=1, fn=jnp.sin)["out"])
+    assert len(list(folder.glob(f"*{_export.EXE_SUFFIX}"))) == 2
+    cached.cache_clear()
+    before = _stats()
+    for x, d in zip(xs, devices[:2]):
+        got = cached(x, 1.5, n_repeat=1, fn=jnp.sin)
+        assert got["out"].devices() == {d}
+        np.testing.assert_array_equal(got["out"], plain(x, 1.5, n_repeat=1, fn=jnp.sin)["out"])
+    assert _stats()["executable"] == before["executable"] + 2
 
 
 def test_keys_tell_programs_apart(folder):
@@ -95,6 +152,8 @@ def test_a_damaged_file_is_exported_again(folder):
     cached(x, 2.0, n_repeat=1, fn=jnp.sin)
     (path,) = folder.glob(f"*{_export.SUFFIX}")
     path.write_bytes(b"not a program")
+    for exe in folder.glob(f"*{_export.EXE_SUFFIX}"):  # no executable to fall back on either
+        exe.unlink()
     cached.cache_clear()
     before = _stats()
     got = cached(x, 2.0, n_repeat=1, fn=jnp.sin)
@@ -222,8 +281,20 @@ def test_a_second_identify_reads_its_programs_and_writes_the_same_file(tmp_path,
     second, log2 = _identify(tmp_path, small_log_path, "second")
     assert "jit(_de_chunk)" in log1 and "jit(polish_batch)" in log1
     assert "jit(_de_chunk)" not in log2 and "jit(polish_batch)" not in log2
-    assert len(list((tmp_path / "cache" / "afrjax-export").glob(f"*{_export.SUFFIX}"))) >= 3
+    folder = tmp_path / "cache" / "afrjax-export"
+    assert len(list(folder.glob(f"*{_export.SUFFIX}"))) >= 3
     assert first == second
+    # executables kept where JAX's cache already held the compiled program (the first process
+    # after an upgrade): one JAX read back serialises without its kernels, and a process that
+    # loads it fails; these are compiled afresh, and a fourth process runs them
+    exes = list(folder.glob(f"*{_export.EXE_SUFFIX}"))
+    assert len(exes) >= 3
+    for exe in exes:
+        exe.unlink()
+    third, _ = _identify(tmp_path, small_log_path, "third")
+    assert len(list(folder.glob(f"*{_export.EXE_SUFFIX}"))) == len(exes)
+    fourth, _ = _identify(tmp_path, small_log_path, "fourth")
+    assert third == first and fourth == first
     # the plain jit programs (cache off) in this process: the same identification
     from afrjax.cli import main
 
