@@ -331,12 +331,12 @@ def _jacobian_analysis(log, layout, spec, params):
                    delay_events=float(params.delay_events))
 
 
-def test_group_dispersion_scales_errors_to_the_scatter_of_correlated_group_means():
+def test_group_dispersion_measures_how_much_correlated_group_means_scatter():
     """Standard errors from group means whose samples are correlated within each group (AR(1),
     as the sensor's lag makes of the charge scatter) against the Monte Carlo scatter of the
-    estimates (plain numpy least squares): without the groups' dispersion they are too small
-    by about sqrt((1 + rho) / (1 - rho)); with it they match. Independent samples keep
-    dispersion near 1, and the errors are never scaled down."""
+    estimates (plain numpy least squares): the errors are too small by about
+    sqrt((1 + rho) / (1 - rho)), and sqrt(dispersion) is that factor. Independent samples keep
+    the dispersion near 1."""
     from afrjax.identify.identifiability import fisher_analysis, group_dispersion
 
     rng = np.random.default_rng(3)
@@ -358,14 +358,15 @@ def test_group_dispersion_scales_errors_to_the_scatter_of_correlated_group_means
         names = ("level", "slope")
         plain = fisher_analysis(r, w * X, names, np.eye(2), sse, n_groups * n_per)
         grouped = fisher_analysis(r, w * X, names, np.eye(2), sse, n_groups * n_per, n_groups=n_groups)
-        return b[1], plain.std_errors["slope"], grouped.std_errors["slope"], grouped.dispersion
+        assert grouped.std_errors == plain.std_errors  # reported as counted, not scaled
+        scaled = grouped.std_errors["slope"] * np.sqrt(max(grouped.dispersion, 1.0))
+        return b[1], plain.std_errors["slope"], scaled, grouped.dispersion
 
     for rho_, expect_low in ((rho, True), (0.0, False)):
         runs = np.array([one(rho_) for _ in range(400)])
         scatter = np.std(runs[:, 0])
         plain_se, grouped_se, disp = np.median(runs[:, 1]), np.median(runs[:, 2]), np.median(runs[:, 3])
         assert grouped_se == pytest.approx(scatter, rel=0.15)
-        assert np.all(runs[:, 2] >= runs[:, 1] * (1 - 1e-12))  # scaled up only
         if expect_low:
             assert plain_se < 0.6 * scatter and disp > 3.0
         else:

@@ -46,8 +46,10 @@ class Identifiability:
     relative to the largest); ``sigma``: residual standard deviation [A/F];
     ``undetermined`` / ``poorly_determined``: the combinations in words; ``warnings``;
     ``dispersion``: the fitted group means' scatter over what ``sigma`` predicts for them
-    (:func:`group_dispersion`; 1 where the residuals are not group means); the standard
-    errors are scaled by ``sqrt(max(dispersion, 1))``.
+    (:func:`group_dispersion`; 1 where the residuals are not group means). The standard
+    errors count the samples as independent; where the dispersion is above 1 they are too
+    small by about ``sqrt(dispersion)`` (they are not scaled: the known-input observer's
+    prior reads them, and on OpenWAM the scaled prior estimated worse, README).
     """
 
     names: tuple[str, ...]
@@ -180,7 +182,7 @@ def fisher_analysis(r, J, names, to_natural, sse: float, n_samples: float, *,
     sigma = math.sqrt(max(sse, 0.0) / max(n_samples - rank, 1.0))
     dispersion = group_dispersion(r, sigma, rank, n_groups)
     V = Vt.T / col_safe[:, None]  # scaled -> free natural coordinates
-    cov = Tm @ ((V[:, keep] / S[keep] ** 2) @ V[:, keep].T * (sigma ** 2 * max(dispersion, 1.0))) @ Tm.T
+    cov = Tm @ ((V[:, keep] / S[keep] ** 2) @ V[:, keep].T * sigma ** 2) @ Tm.T
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     null_dirs = [Tm @ V[:, i] for i in np.nonzero(~keep)[0]]
     involved = np.zeros(len(names), bool)
@@ -238,7 +240,7 @@ def analyse(r, J, data, *, layout: SpaceLayout, spec: ObjectiveSpec, rank_rtol: 
         return f"; cause: {why}, only the transients carry the alternating pattern in firing order"
 
     # the steady objective fits group means (one per set and phase, :func:`_steady_residuals`):
-    # their own scatter scales the errors where it exceeds the samples' (group_dispersion)
+    # how much more they scatter than independent samples would (group_dispersion)
     n_groups = int(np.sum(np.asarray(data.count) > 0)) if spec.kind == "steady" else None
     out = fisher_analysis(r, J, names, Tm, sse, n_samples, rank_rtol=rank_rtol,
                           condition_warn=condition_warn, explain=explain, n_groups=n_groups)
