@@ -53,13 +53,14 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from ._jax import source_hash
+
 #: values of ``AFRJAX_EXPORT`` that turn the exported-program cache off
 EXPORT_OFF = ("0", "false", "no", "off")
 SUFFIX = ".afrexp"
 EXE_SUFFIX = ".afrexe"
 #: part of every executable's key: files of an earlier layout are never read
 EXE_FORMAT = 3
-_PACKAGE = Path(__file__).resolve().parent
 
 #: calls answered from memory / from a file / by exporting, and calls left to ``jax.jit``
 STATS = {"memory": 0, "file": 0, "exported": 0, "plain": 0, "executable": 0, "compiled": 0}
@@ -113,16 +114,6 @@ def _can_serialise() -> bool:
     from importlib.util import find_spec
 
     return find_spec("flatbuffers") is not None
-
-
-@functools.lru_cache(maxsize=1)
-def source_hash() -> str:
-    """SHA-256 of afrjax's own ``.py`` files (paths and contents)."""
-    h = hashlib.sha256()
-    for path in sorted(_PACKAGE.rglob("*.py")):
-        h.update(str(path.relative_to(_PACKAGE)).encode())
-        h.update(path.read_bytes())
-    return h.hexdigest()
 
 
 @functools.lru_cache(maxsize=1)
@@ -467,3 +458,15 @@ def exported_jit(fun=None, *, static_argnames=()):
     wrapper.lower = jitted.lower
     wrapper.cache_clear = lambda: (memo.clear(), fast_memo.clear())  # forget this process's programs
     return wrapper
+
+
+@exported_jit
+def _seed_key(seed):
+    return jax.random.PRNGKey(seed)
+
+
+def seed_key(seed: int):
+    """``jax.random.PRNGKey(seed)``, the key of a config's ``seed``, as one program kept across
+    processes (:func:`exported_jit`): the same key, without the eager ops a new
+    process would lower one by one."""
+    return _seed_key(int(seed))

@@ -7,12 +7,42 @@ it. This module imports JAX only inside its functions: ``import afrjax`` stays l
 """
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 import sys
 from pathlib import Path
 
 #: values of ``AFRJAX_CACHE`` that turn the persistent compilation cache off
 CACHE_OFF = ("0", "false", "no", "off")
+
+
+def array_module(*xs):
+    """``numpy`` where every leaf of ``xs`` is a host value (numpy, Python numbers), else
+    ``jax.numpy`` (a JAX array or a tracer among them).
+
+    The one owner of "host values stay on the host": a small parameter computation on
+    host values then runs in numpy instead of as JAX programs, each of which costs a new
+    process its lowering and a compilation-cache lookup (tens of ms), while the same function
+    still traces inside a JAX program."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    return jnp if any(isinstance(x, jax.Array) for x in jax.tree.leaves(xs)) else np
+
+
+@functools.lru_cache(maxsize=1)
+def source_hash() -> str:
+    """SHA-256 of afrjax's own ``.py`` files (paths and contents): part of the key of
+    everything kept across processes that afrjax's code makes (exported programs, the
+    config's defaults)."""
+    package = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(package.rglob("*.py")):
+        h.update(str(path.relative_to(package)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
 
 
 def default_cache_dir() -> Path:

@@ -61,3 +61,28 @@ def test_config_is_read_only():
     with pytest.raises(ReadonlyConfigError):
         cfg.sensor.time_constant_s = 0.1
     assert cfg.seed == load_config([]).seed
+
+
+def test_the_presets_defaults_are_kept_across_processes(tmp_path, monkeypatch):
+    """The schema's defaults are built once per install and read back: the same config as
+    built from the schema, a damaged file built again, nothing kept with the cache off."""
+    from omegaconf import OmegaConf
+
+    from afrjax.config import load as load_mod
+    from afrjax.config.schema import PRESETS, Config
+
+    monkeypatch.setenv("AFRJAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(load_mod, "_PRESET_PICKLES", {})  # as a new process
+    built = OmegaConf.merge(OmegaConf.structured(Config), PRESETS["paper"])
+    first = load_config(["seed=4"])
+    (path,) = (tmp_path / "afrjax-config").glob("paper-*.pickle")
+    monkeypatch.setattr(load_mod, "_PRESET_PICKLES", {})
+    again = load_config(["seed=4"])
+    assert OmegaConf.to_container(again) == OmegaConf.to_container(first)
+    assert OmegaConf.to_container(load_config([])) == OmegaConf.to_container(built)
+    path.write_bytes(b"not a pickle")
+    monkeypatch.setattr(load_mod, "_PRESET_PICKLES", {})
+    assert OmegaConf.to_container(load_config([])) == OmegaConf.to_container(built)
+    assert load_mod._preset_pickle("paper") == path.read_bytes()  # replaced by a good one
+    monkeypatch.setenv("AFRJAX_CACHE", "0")
+    assert load_mod._stored_preset("paper") is None

@@ -1,9 +1,14 @@
 """Loading: schema defaults <- preset <- base <- ``key=value`` overrides, then validated."""
 from __future__ import annotations
 
+import hashlib
+import os
 import pickle
+import sys
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 
+import omegaconf
 import yaml
 from omegaconf import DictConfig, OmegaConf, flag_override
 from omegaconf.errors import OmegaConfBaseException
@@ -39,14 +44,49 @@ def parse_overrides(overrides: Sequence[str]) -> tuple[str, list[str]]:
 _PRESET_PICKLES: dict[str, bytes] = {}
 
 
+def _stored_preset(preset: str) -> Path | None:
+    """Where a preset's pickled defaults are kept across processes: beside the compilation
+    cache, keyed by afrjax's source, OmegaConf's version and Python's; None with the cache
+    off (``AFRJAX_CACHE=0``). The folder is trusted as the compilation cache is."""
+    from .._jax import cache_wanted, default_cache_dir, source_hash
+
+    if not cache_wanted():
+        return None
+    key = hashlib.sha256(repr((source_hash(), omegaconf.__version__, sys.version)).encode()).hexdigest()
+    return default_cache_dir() / "afrjax-config" / f"{preset}-{key[:32]}.pickle"
+
+
+def _preset_pickle(preset: str) -> bytes:
+    """The pickled defaults of ``preset`` (schema <- preset), built once per install: the
+    structured schema takes about 0.25 s to build, the pickle a few ms to read."""
+    path = _stored_preset(preset)
+    if path is not None:
+        try:
+            blob = path.read_bytes()
+            pickle.loads(blob)  # a damaged file is built again
+            return blob
+        except Exception:
+            pass
+    cfg = OmegaConf.merge(OmegaConf.structured(Config), PRESETS[preset])
+    OmegaConf.resolve(cfg)
+    blob = pickle.dumps(cfg)
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+            tmp.write_bytes(blob)
+            os.replace(tmp, path)
+        except OSError:  # a read-only cache: built again next time
+            pass
+    return blob
+
+
 def _preset_config(preset: str) -> DictConfig:
     """A new config: schema defaults <- preset. Built once per process and kept pickled
     (building the structured schema and deep-copying it were most of a ``load_config``;
-    unpickling is several times faster)."""
+    unpickling is several times faster), and across processes (:func:`_preset_pickle`)."""
     if preset not in _PRESET_PICKLES:
-        cfg = OmegaConf.merge(OmegaConf.structured(Config), PRESETS[preset])
-        OmegaConf.resolve(cfg)
-        _PRESET_PICKLES[preset] = pickle.dumps(cfg)
+        _PRESET_PICKLES[preset] = _preset_pickle(preset)
     return pickle.loads(_PRESET_PICKLES[preset])
 
 
