@@ -27,8 +27,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    import jax
-
+    from .._export import seed_key
     from ..control import format_summary, run_balance, summarise
     from ..workflows.models import balance_problem_from_config, target_afr_from_config
     from ..control.problem import trace_csv
@@ -44,7 +43,7 @@ def run(args) -> int:
     run_dir = new_run_dir("balance", out=args.out)  # fails before the work if --out is taken
     problem = balance_problem_from_config(cfg, params)
     run_dir.write_config(cfg, overrides)
-    trace = run_balance(problem, jax.random.PRNGKey(cfg.seed))
+    trace = run_balance(problem, seed_key(cfg.seed))
     target = target_afr_from_config(cfg)
     summary = summarise(trace, target, settle_tol=cfg.control.settle_tol)
     k = cfg.control

@@ -166,11 +166,11 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
         sid, spread = max(unsteady, key=lambda t: t[1])
         warn.append(f"{len(unsteady)} set(s) are not steady: their inputs vary within a phase "
                     f"(worst: set {sid}, {spread:.2g} relative); their per-phase means are used")
-    f = lambda x: jnp.asarray(np.asarray(x), dtype=dtype if dtype is not None else jnp.result_type(float))
+    f = lambda x: _host(x, dtype)
     cyl, load, fuel, speed = (np.stack([r[i] for r in inputs]) for i in range(4))
     n_samples = int(np.sum(counts))
     emvt = log.air_path == "emvt"
-    data = SteadyData(EventInputs(jnp.asarray(cyl, jnp.int32), f(load) if emvt else None, f(fuel), f(speed),
+    data = SteadyData(EventInputs(np.asarray(cyl, np.int32), f(load) if emvt else None, f(fuel), f(speed),
                                   None if emvt else f(load)),
                       f(means), f(counts), f(scatter), f(n_samples))
     dof = max(n_samples - n_cyl * len(ids), 1)
@@ -178,6 +178,12 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
                     min(lengths), warn, tuple(n - k for n, k in zip(lengths, skips)), tuple(jumps),
                     float(np.sqrt(scatter / dof)))
     return data, info
+
+
+def _host(x, dtype):
+    """A data field as a host array in ``dtype`` (default: JAX's float): no JAX program per
+    field in a new process; the fields enter the programs as arguments."""
+    return np.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
 
 
 def transient_data(log: EventLog, *, dtype=None) -> tuple[TransientData, DataInfo]:
@@ -188,7 +194,7 @@ def transient_data(log: EventLog, *, dtype=None) -> tuple[TransientData, DataInf
     ok = ~np.isnan(y)
     if ok.sum() < n_cyl:
         raise AfrjaxError(f"{log.source}: too few sensor samples ({int(ok.sum())}) for identification")
-    f = lambda x: jnp.asarray(np.asarray(x), dtype=dtype if dtype is not None else jnp.result_type(float))
+    f = lambda x: _host(x, dtype)
     inputs = log.inputs(dtype)
     scale, offset = seen_delay_map(log)
     data = TransientData(inputs, f(np.where(ok, y, 0.0)), f(ok.astype(float)), f(int(ok.sum())), f(scale), f(offset))
@@ -215,7 +221,7 @@ def stack_data(datas: list) -> SteadyData | TransientData:
 
     Steady sets are padded with copies of the first sets with count 0; transient logs at
     the end with their last event repeated, weight 0 (the model is causal, so the padding
-    does not change the predictions at the used samples).
+    does not change the predictions at the used samples). Leaves are numpy arrays.
     """
     if not datas:
         raise AfrjaxError("no data sets to stack")
@@ -238,5 +244,5 @@ def stack_data(datas: list) -> SteadyData | TransientData:
                                  _pad_axis(d.weight, n, 0, "zero"), np.asarray(d.n_samples),
                                  _pad_axis(d.delay_scale, n, 0, "last"), _pad_axis(d.delay_offset, n, 0, "last"))
     padded = [pad(d) for d in datas]
-    return jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *padded)
+    return jax.tree.map(lambda *xs: np.stack(xs), *padded)  # host arrays: the callers place them
 

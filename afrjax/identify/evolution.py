@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from functools import partial
 from typing import Callable, NamedTuple
 
 import jax
@@ -28,6 +27,7 @@ import numpy as np
 
 from .. import config as _config
 from .._export import exported_jit
+from .._jax import array_module
 from ..errors import AfrjaxError
 from .sampler import SAMPLERS, de_algorithm, words_per_member
 from .sharding import batch_mesh, pad_batch, per_device, shard_batch
@@ -127,7 +127,7 @@ def finite_or_inf(f):
 
     The one owner of that rule: jax arrays (traced or not) stay jax, numpy values stay numpy
     in their own precision."""
-    xp = np if isinstance(f, (np.ndarray, np.generic, float, int)) else jnp
+    xp = array_module(f)
     return xp.where(xp.isfinite(f), f, xp.inf)
 
 
@@ -310,7 +310,7 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     return DEResult(out[0], out[1], hist, out[2], out[3])
 
 
-@partial(jax.jit, static_argnames=("n_data", "n_seeds"))
+@exported_jit(static_argnames=("n_data", "n_seeds"))
 def batch_keys(key, n_data: int, n_seeds: int):
     """Keys for ``n_data`` data sets x ``n_seeds`` seeds, shape (n_data * n_seeds, 2).
 

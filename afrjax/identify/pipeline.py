@@ -18,12 +18,13 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from functools import lru_cache, partial
+from functools import lru_cache
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._export import exported_jit
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
 from ..plant.airflow import event_period_s
@@ -138,7 +139,7 @@ class IdentifyResult:
         return np.asarray(self.params.K)
 
 
-@partial(jax.jit, static_argnames=("layout",))
+@exported_jit(static_argnames=("layout",))
 def _params_batch(u, space, *, layout: SpaceLayout):
     """Event-model parameters and the natural vector of each batch entry."""
     params = jax.vmap(lambda uu, ss: to_params(layout, ss, uu))(u, space)

@@ -21,6 +21,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
+from .._jax import array_module
 from ..errors import AfrjaxError
 from ..plant import airflow as _airflow
 from ..plant.event_model import EventModelParams
@@ -114,7 +115,8 @@ def make_space(layout: SpaceLayout, *, K_bounds=(-0.2, 0.2), time_constant_bound
     if not (float(time_constant_s) > 0 and float(delay_events) >= 0):
         raise AfrjaxError(f"the known sensor needs time_constant_s > 0 and delay_events >= 0, "
                           f"got {time_constant_s}, {delay_events}")
-    f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
+    # host arrays (no JAX program per field); they enter the programs as arguments
+    f = lambda x: np.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
     return Space(f(lower), f(upper), f(time_constant_s), f(delay_events), f(airflow_coeffs),
                  f(airflow_speed_rpm))
 
@@ -133,12 +135,14 @@ def to_params(layout: SpaceLayout, space: Space, u) -> EventModelParams:
 
 
 def from_params(layout: SpaceLayout, space: Space, params: EventModelParams):
-    """Inverse of :func:`to_params` (clipped to the cube). **Returns:** ``u``, shape (D,)."""
+    """Inverse of :func:`to_params` (clipped to the cube; numpy for host values, else JAX).
+    **Returns:** ``u``, shape (D,)."""
+    xp = array_module(space, params)
     parts = [params.K, stick_from_taps(params.c)]
     if layout.fit_sensor:
-        parts += [jnp.atleast_1d(params.time_constant_s), jnp.atleast_1d(params.delay_events)]
-    x = jnp.concatenate([jnp.asarray(p, space.lower.dtype) for p in parts])
-    return jnp.clip((x - space.lower) / (space.upper - space.lower), 0.0, 1.0)
+        parts += [xp.atleast_1d(params.time_constant_s), xp.atleast_1d(params.delay_events)]
+    x = xp.concatenate([xp.asarray(p, space.lower.dtype) for p in parts])
+    return xp.clip((x - space.lower) / (space.upper - space.lower), 0.0, 1.0)
 
 
 def natural_vector(layout: SpaceLayout, params: EventModelParams):

@@ -23,6 +23,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from .._jax import array_module
 from ..errors import check_choice
 
 #: "mass": the mixture's A/F is sum c_j m_air,j / sum c_j m_fuel,j (the default); "afr":
@@ -95,10 +96,12 @@ def taps_from_stick(s):
 
 
 def stick_from_taps(c):
-    """Inverse of :func:`taps_from_stick` for taps with ``sum c = 1``, ``c >= 0``."""
-    c = jnp.asarray(c)
-    remaining = 1.0 - jnp.concatenate([jnp.zeros(1, c.dtype), jnp.cumsum(c)[:-2]])
-    return jnp.where(remaining > 0, c[:-1] / jnp.where(remaining > 0, remaining, 1.0), 0.0)
+    """Inverse of :func:`taps_from_stick` for taps with ``sum c = 1``, ``c >= 0`` (numpy for
+    host values, else JAX: :func:`afrjax._jax.array_module`)."""
+    xp = array_module(c)
+    c = xp.asarray(c)
+    remaining = 1.0 - xp.concatenate([xp.zeros(1, c.dtype), xp.cumsum(c)[:-2]])
+    return xp.where(remaining > 0, c[:-1] / xp.where(remaining > 0, remaining, 1.0), 0.0)
 
 
 def taps_response(c, z):

@@ -33,7 +33,9 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from .._jax import array_module
 from ..errors import check_choice
 
 DISCRETISATIONS = ("tustin", "zoh")
@@ -50,23 +52,25 @@ def lag_coefficients(time_constant_s, period_s, discretisation: str):
     ``y(k) = pole y(k-1) + b0 u(k-d) + b1 u(k-d-1)``.
     """
     check_discretisation(discretisation)
-    T = jnp.asarray(time_constant_s)
-    Ts = jnp.asarray(period_s)
+    xp = array_module(time_constant_s, period_s)
+    T = xp.asarray(time_constant_s)
+    Ts = xp.asarray(period_s)
     if discretisation == "tustin":
         den = 2.0 * T + Ts
         b = Ts / den
         return (2.0 * T - Ts) / den, b, b
-    alpha = jnp.exp(-Ts / T)
-    return alpha, jnp.zeros_like(alpha), 1.0 - alpha
+    alpha = xp.exp(-Ts / T)
+    return alpha, xp.zeros_like(alpha), 1.0 - alpha
 
 
 def split_delay(delay_events, max_delay_events: int | None):
     """Integer part (int32) and fraction of a delay clipped to ``[0, max_delay_events]``
     (``None``: no upper bound)."""
-    d = jnp.asarray(delay_events)
-    d = jnp.maximum(d, 0.0) if max_delay_events is None else jnp.clip(d, 0.0, float(max_delay_events))
-    i = jnp.floor(d)
-    return i.astype(jnp.int32), d - i
+    xp = array_module(delay_events)
+    d = xp.asarray(delay_events)
+    d = xp.maximum(d, 0.0) if max_delay_events is None else xp.clip(d, 0.0, float(max_delay_events))
+    i = xp.floor(d)
+    return i.astype(np.int32), d - i
 
 
 class SensorKernel(NamedTuple):
@@ -175,8 +179,9 @@ def event_delay(delay_s, period_s, sample_phase_deg=0.0, *, n_cyl: int):
     ``period_s``: event period(s) ``Ts`` [s]; ``sample_phase_deg`` [deg CA after BDC].
     **Returns:** the delay in events, not clipped (:func:`split_delay` clips).
     """
-    return (jnp.asarray(delay_s) / jnp.asarray(period_s)
-            - jnp.asarray(sample_phase_deg) / event_angle_deg(n_cyl))
+    xp = array_module(delay_s, period_s, sample_phase_deg)
+    return (xp.asarray(delay_s) / xp.asarray(period_s)
+            - xp.asarray(sample_phase_deg) / event_angle_deg(n_cyl))
 
 
 def delay_s_of(delay_events, period_s, sample_phase_deg=0.0, *, n_cyl: int):

@@ -18,9 +18,9 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 
-import jax
 import numpy as np
 
+from .._export import seed_key
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
 from ..identify.evolution import DESettings
@@ -116,7 +116,7 @@ def space_from_config(cfg, layout: SpaceLayout, log: EventLog, *, sensor=None, d
 
 
 def _key(cfg, key):
-    return jax.random.PRNGKey(cfg.seed) if key is None else key
+    return seed_key(cfg.seed) if key is None else key
 
 
 def _progress(cfg, progress):

@@ -16,6 +16,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from .._export import seed_key
 from ..config import identification_range_deg, load_config, to_container
 from ..data.bench import airflow_overrides, read_bench
 from ..observer import estimate_log, estimation_errors, trivial_estimation_errors
@@ -68,7 +69,7 @@ def openwam_validation(cfg, data_dir, *, clean: bool = False, added_noise_std: f
     sensor's time constant and delay, observer settings, DE sizes). **Returns:** metrics
     (JSON-able) and, under ``"_arrays"``, what the figures need."""
     data_dir = Path(data_dir)
-    key = jax.random.PRNGKey(cfg.seed) if key is None else key
+    key = seed_key(cfg.seed) if key is None else key
     k_ident, k_steps = jax.random.split(key)
     suffix = "_clean" if clean else ""
     bench = read_bench(data_dir / "airflow_bench.csv", speed_rpm=float(cfg.engine.speed_rpm), n_cyl=cfg.engine.n_cyl)

@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 from omegaconf import DictConfig
 
-from .._export import exported_jit
+from .._export import exported_jit, seed_key
 from ..plant import airflow
 from ..plant.event_model import EventInputs, EventModelParams, make_params, simulate
 from ..plant.mixing import fuel_is_common
@@ -382,7 +382,7 @@ def simulate_grid_log(cfg: DictConfig, key: jax.Array | None = None) -> EventLog
     sensor) and joined; each point starts from the periodic steady state of its first
     cycle. The metadata ``grid_speeds_rpm`` and ``grid_ivo_base_deg`` give the axes."""
     g = cfg.scenarios.operating_grid
-    key = jax.random.PRNGKey(cfg.seed) if key is None else key
+    key = seed_key(cfg.seed) if key is None else key
     parts, points, meta = [], [], None
     for i, speed in enumerate(g.speeds_rpm):
         for j, ivo in enumerate(g.ivo_base_deg):
@@ -403,7 +403,7 @@ def simulate_grid_log(cfg: DictConfig, key: jax.Array | None = None) -> EventLog
 def simulate_log(cfg: DictConfig, key: jax.Array | None = None) -> EventLog:
     """Simulate ``cfg.scenario`` on ``cfg.plant`` into an :class:`EventLog` (seeded by
     ``cfg.seed``, or by ``key``)."""
-    key = jax.random.PRNGKey(cfg.seed) if key is None else key
+    key = seed_key(cfg.seed) if key is None else key
     if cfg.scenario == "operating-grid":
         return simulate_grid_log(cfg, key)
     key_scenario, key_plant = jax.random.split(key)
