@@ -35,7 +35,8 @@ set) or ``AFRJAX_EXPORT=0``, :func:`exported_jit` is ``jax.jit``. An unreadable 
 mismatching file is a miss: the function is exported again and the file replaced
 (written to a temporary name and renamed, so a reader never sees half a file). The folder
 is trusted as JAX's own cache is (both hold programs that run; the file's header is a
-pickle).
+pickle). It is kept under ``AFRJAX_EXPORT_MAX_MB`` (default 2048 MB): past it, the files
+used longest ago go.
 """
 from __future__ import annotations
 
@@ -200,28 +201,81 @@ def _aval_key(x):
     return (tuple(shape), str(dtype), bool(weak), spec)
 
 
+def max_folder_bytes() -> int:
+    """The folder's size limit [bytes]: ``AFRJAX_EXPORT_MAX_MB`` (default 2048; 0: none).
+    Past it, the files used longest ago are removed (:func:`_evict`)."""
+    try:
+        return int(float(os.environ.get("AFRJAX_EXPORT_MAX_MB", "2048")) * 2 ** 20)
+    except ValueError:
+        return 2048 * 2 ** 20
+
+
+def _evict(folder: Path, keep: Path) -> None:
+    """Remove the least recently used programs and executables (by modification time, which
+    every read renews: :func:`_touch`) until the folder is under 80 % of its limit; ``keep``
+    (the file just written) stays. A file another process is about to read is then a miss."""
+    limit = max_folder_bytes()
+    if limit <= 0:
+        return
+    entries = []
+    for e in os.scandir(folder):
+        if e.name.endswith((SUFFIX, EXE_SUFFIX)) and e.path != str(keep):
+            try:
+                st = e.stat()
+            except OSError:
+                continue
+            entries.append((st.st_mtime, st.st_size, e.path))
+    total = sum(size for _, size, _ in entries) + keep.stat().st_size
+    if total <= limit:
+        return
+    for _, size, p in sorted(entries):
+        try:
+            os.remove(p)
+            total -= size
+        except OSError:
+            pass
+        if total <= 0.8 * limit:
+            break
+
+
+def _touch(path: Path) -> None:
+    try:
+        os.utime(path)
+    except OSError:
+        pass
+
+
+def _put(path: Path, blob: bytes) -> None:
+    """Write ``blob`` to ``path`` through a temporary name (a reader never sees half a file),
+    then keep the folder within its limit; a read-only folder only costs later processes
+    their tracing or compiling."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(blob)
+        os.replace(tmp, path)
+        _evict(path.parent, path)
+    except OSError:
+        pass
+
+
 def _read(path: Path):
     """``(exported, out_tree)`` from ``path``, or None where it is missing or unreadable."""
     try:
         blob = path.read_bytes()
         head, body = pickle.loads(blob)
         exp = jax.export.deserialize(bytearray(body))
-        return exp, head["out_tree"]
     except Exception:  # any damage: a miss, the program is exported again
         return None
+    _touch(path)
+    return exp, head["out_tree"]
 
 
 def _write(path: Path, exp, out_tree):
     """Write ``exp`` to ``path``; returns the program as a later process reads it back
     (deserialised: its output types are then those of every later process)."""
     body = bytes(exp.serialize())
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_bytes(pickle.dumps(({"out_tree": out_tree}, body)))
-        os.replace(tmp, path)
-    except OSError:  # a read-only cache: the call still works, only the next process traces
-        pass
+    _put(path, pickle.dumps(({"out_tree": out_tree}, body)))
     return jax.export.deserialize(bytearray(body))
 
 
@@ -264,10 +318,11 @@ def _read_executable(path: Path):
             initialize_lapack()
         by_id = {d.id: d for d in jax.devices()}
         devices = [by_id[i] for i in head["devices"]]  # where it was compiled to run
-        return (deserialize_and_load(payload, head["in_tree"], head["out_tree"], execution_devices=devices),
-                head["result_tree"])
+        compiled = deserialize_and_load(payload, head["in_tree"], head["out_tree"], execution_devices=devices)
     except Exception:  # missing, damaged or from another build: compiled again
         return None
+    _touch(path)
+    return compiled, head["result_tree"]
 
 
 def _write_executable(path: Path, compiled, out_tree) -> None:
@@ -281,12 +336,9 @@ def _write_executable(path: Path, compiled, out_tree) -> None:
         devices = [d.id for d in compiled._executable.xla_executable.local_devices()]
         blob = pickle.dumps(({"in_tree": in_tree, "out_tree": exe_out_tree, "result_tree": out_tree,
                               "lapack": lapack, "devices": devices}, payload))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_bytes(blob)
-        os.replace(tmp, path)
-    except Exception:
-        pass
+    except Exception:  # not serialisable: the next process compiles it
+        return
+    _put(path, blob)
 
 
 @contextlib.contextmanager
@@ -414,6 +466,7 @@ def exported_jit(fun=None, *, static_argnames=()):
         exe_key = hashlib.sha256(repr((EXE_FORMAT, key, tuple(_placement(x) for x in leaves),
                                        machine_key())).encode())
         exe_path = folder / f"{stem}-{exe_key.hexdigest()[:32]}{EXE_SUFFIX}"
+        path = folder / f"{stem}-{key[:32]}{SUFFIX}"
         if entry is False:  # new to this process: its compiled executable, else its program
             loaded = _read_executable(exe_path)
             if loaded is not None:
@@ -424,9 +477,9 @@ def exported_jit(fun=None, *, static_argnames=()):
                     pass
                 else:
                     STATS["executable"] += 1
+                    _touch(path)  # its program is in use too (the fallback): kept as long
                     fast_memo[fast] = (compiled, out_tree)
                     return jax.tree.unflatten(out_tree, result)
-            path = folder / f"{stem}-{key[:32]}{SUFFIX}"
             entry = _read(path)
             if entry is not None:
                 STATS["file"] += 1

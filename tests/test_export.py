@@ -135,6 +135,35 @@ def test_executables_are_kept_per_device(folder):
     assert _stats()["executable"] == before["executable"] + 2
 
 
+def test_the_folder_keeps_within_its_limit_by_dropping_the_least_recently_used(folder, monkeypatch):
+    """Past ``AFRJAX_EXPORT_MAX_MB`` the files used longest ago go (a read renews a file);
+    the program just written stays, and a dropped one is traced again when called."""
+    import time
+
+    x = jnp.arange(4.0)
+    cached(x, 1.0, n_repeat=1, fn=jnp.sin)
+    one = sum(p.stat().st_size for p in folder.iterdir())  # one program and its executable
+    # room for two and a bit (it trims to 80 % of the limit: two fit there)
+    monkeypatch.setenv("AFRJAX_EXPORT_MAX_MB", str(2.9 * one / 2 ** 20))
+    old = {p.name for p in folder.iterdir()}
+    time.sleep(0.02)
+    cached(jnp.arange(5.0), 1.0, n_repeat=1, fn=jnp.sin)
+    cached.cache_clear()
+    time.sleep(0.02)
+    cached(x, 1.0, n_repeat=1, fn=jnp.sin)  # read back: renewed, now the most recent
+    time.sleep(0.02)
+    cached(jnp.arange(6.0), 1.0, n_repeat=1, fn=jnp.sin)  # a third: the folder is over its limit
+    names = {p.name for p in folder.iterdir()}
+    assert old <= names  # the renewed first program stays
+    assert sum(p.stat().st_size for p in folder.iterdir()) <= 2.9 * one
+    assert len(names) == 4  # the second program and its executable went
+    cached.cache_clear()
+    before = _stats()
+    np.testing.assert_array_equal(cached(jnp.arange(5.0), 1.0, n_repeat=1, fn=jnp.sin)["out"],
+                                  plain(jnp.arange(5.0), 1.0, n_repeat=1, fn=jnp.sin)["out"])
+    assert _stats()["exported"] == before["exported"] + 1
+
+
 def test_keys_tell_programs_apart(folder):
     x = jnp.arange(5.0)
     cached(x, 1.0, n_repeat=1, fn=jnp.sin)
