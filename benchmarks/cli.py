@@ -14,6 +14,9 @@ Jobs (each a fresh process, wall time from start to exit, the same logs for both
   the script; ``afrjax_per_log_s`` and ``peer_per_log_s`` per log.
 - ``identify whole process, 1 log, cold cache`` (full runs only) -- afrjax with an empty
   cache folder (every program compiled), against the same script.
+- ``estimate whole process, 1 log x 10000 events, warm cache`` -- ``afrjax estimate`` of an
+  ``ivct-steps`` log of 10,000 events (quick: 1,000) with the parameters the first identify
+  wrote; no peer (the issue's target is 2 s).
 - ``Python API, fresh process, warm cache`` -- in a new process (the cache filled by the
   jobs above): ``import afrjax``, then the first ``identify_log(log, cfg)`` on the 1-log
   job's log (``afrjax_s``: that call alone; ``import_s`` beside it), and the median of 5
@@ -161,6 +164,23 @@ def run(quick: bool = False) -> list[dict]:
                               afrjax_import_s=best(a, "import_s"), peer_import_s=best(s, "import_s"),
                               repeats=len(a), timing="in-process wall time of the call, min over fresh processes",
                               log=common["log"], peer="benchmarks/scipy_identify.identify (numpy + scipy DE)"))
+        # estimate: a 10,000-event ivct-steps log (2,500 cycles; quick: 1,000 events) with the
+        # parameters of the first identify, warm cache; the target, no peer script
+        n_events = 16 * ((1000 if quick else 10_000) // 16)  # 4 steps of 4 events per cycle
+        steps = tmp / "steps.csv"
+        _wall([str(AFRJAX), "simulate", "--out", str(steps), "scenario=ivct-steps", "seed=3",
+               f"scenarios.ivct_steps.step_cycles={n_events // 16}"], env)
+        est = lambda i: [str(AFRJAX), "estimate", str(steps), "--params", str(tmp / "afirst.json"
+                                                                                if not smoke else tmp / "a0.json"),
+                         "--out", str(tmp / f"e{i}.csv")]
+        first = None if smoke else _wall(est("first"), env)
+        a = _times(est, repeats, env)
+        first = a[0] if smoke else first
+        records.append(record(f"estimate whole process, 1 log x {n_events} events, warm cache", min(a), None,
+                              first_call_s=first, afrjax_median_s=statistics.median(a), repeats=repeats,
+                              log=f"ivct-steps, {n_events} events (4 steps), the identified parameters",
+                              timing="wall time of the whole process, min over repeats",
+                              target_s=2.0 if not quick else None))
         if not quick:
             cold = [_wall(afr(f"c{i}"), _env(tmp / f"cache{i}")) for i in range(3)]
             s = _times(peer, 3, env)

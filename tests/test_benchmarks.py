@@ -41,9 +41,13 @@ def test_quick_harness_writes_complete_json(tmp_path):
     assert math.isfinite(api["afrjax_later_s"]) and math.isfinite(api["peer_later_s"]), api
     for r in records:
         if r.get("suite") in ("engine", "observer", "identify", "cli"):
+            if "target_s" in r and r["peer_s"] is None:  # a job against the target, no peer
+                assert all(math.isfinite(r[k]) for k in ("afrjax_s", "first_call_s")) and r["ratio"] is None, r
+                continue
             # the ratio is the peer's time over afrjax's, both measured (finite) in this run
             assert all(math.isfinite(r[k]) for k in ("afrjax_s", "peer_s", "first_call_s")), r
             assert r["ratio"] == pytest.approx(r["peer_s"] / r["afrjax_s"], rel=1e-12), r
+    assert any(j.startswith("estimate whole process, 1 log x") for j in jobs)
     assert {"scaling: population size", "scaling: events per log", "scaling: data sets per call",
             "scaling: devices"} <= set(jobs)
     assert (tmp_path / "scaling.png").stat().st_size > 10_000
