@@ -164,6 +164,32 @@ def test_the_folder_keeps_within_its_limit_by_dropping_the_least_recently_used(f
     assert _stats()["exported"] == before["exported"] + 1
 
 
+def _sharded_cumsum(x, *, mesh):
+    from afrjax.identify.sharding import per_device
+
+    return per_device(jax.vmap(lambda a: jnp.cumsum(jnp.sin(a))), mesh)(x)
+
+
+sharded_cumsum = exported_jit(_sharded_cumsum, static_argnames=("mesh",))
+
+
+def test_an_executable_sharded_over_both_devices_is_loaded_with_its_sharding(folder):
+    from afrjax.identify.sharding import batch_mesh, shard_batch
+
+    mesh = batch_mesh(batch_size=4)
+    assert mesh.devices.size == 2
+    x = shard_batch(np.arange(12.0).reshape(4, 3), mesh)
+    want = np.cumsum(np.sin(np.arange(12.0).reshape(4, 3)), axis=1)
+    sharded_cumsum.cache_clear()
+    np.testing.assert_array_equal(np.asarray(sharded_cumsum(x, mesh=mesh)), want)
+    sharded_cumsum.cache_clear()
+    before = _stats()
+    out = sharded_cumsum(x, mesh=mesh)
+    assert _stats()["executable"] == before["executable"] + 1
+    assert out.sharding.is_equivalent_to(x.sharding, 2)
+    np.testing.assert_array_equal(np.asarray(out), want)
+
+
 def test_keys_tell_programs_apart(folder):
     x = jnp.arange(5.0)
     cached(x, 1.0, n_repeat=1, fn=jnp.sin)
