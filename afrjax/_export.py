@@ -396,7 +396,7 @@ def exported_jit(fun=None, *, static_argnames=()):
     name = f"{fun.__module__}.{fun.__qualname__}"
     if not fun.__module__.startswith("afrjax"):  # outside the source hash: its body by value
         name = (name, _code_key(fun.__code__))
-    memo: dict[str, tuple | None] = {}  # key -> (call, out_tree), or None: not exportable
+    memo: dict[str, tuple | None] = {}  # key -> (exported, out_tree), or None: not exportable
     fast_memo: dict[tuple, tuple | None] = {}  # the same by jit's own cache keys
     names = tuple(signature.parameters)
     defaults = {k: p.default for k, p in signature.parameters.items() if p.default is not p.empty}
