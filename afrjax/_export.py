@@ -54,7 +54,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from ._jax import source_hash
+from ._jax import put_cache_file, source_hash
 
 #: values of ``AFRJAX_EXPORT`` that turn the exported-program cache off
 EXPORT_OFF = ("0", "false", "no", "off")
@@ -249,14 +249,11 @@ def _put(path: Path, blob: bytes) -> None:
     """Write ``blob`` to ``path`` through a temporary name (a reader never sees half a file),
     then keep the folder within its limit; a read-only folder only costs later processes
     their tracing or compiling."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_bytes(blob)
-        os.replace(tmp, path)
-        _evict(path.parent, path)
-    except OSError:
-        pass
+    if put_cache_file(path, blob):
+        try:
+            _evict(path.parent, path)
+        except OSError:
+            pass
 
 
 def _read(path: Path):

@@ -45,6 +45,21 @@ def source_hash() -> str:
     return h.hexdigest()
 
 
+def put_cache_file(path: Path, blob: bytes) -> bool:
+    """Write ``blob`` to ``path`` in a cache folder through a temporary name and a rename, so a
+    reader never sees half a file. **Returns:** whether it was written (a read-only cache
+    only costs later processes the work again). The one owner of writing cache files (the
+    exported programs and executables, the config's defaults)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(blob)
+        os.replace(tmp, path)
+        return True
+    except OSError:
+        return False
+
+
 def default_cache_dir() -> Path:
     env = os.environ.get("AFRJAX_CACHE_DIR")
     if env:

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import hashlib
-import os
 import pickle
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -59,6 +58,8 @@ def _stored_preset(preset: str) -> Path | None:
 def _preset_pickle(preset: str) -> bytes:
     """The pickled defaults of ``preset`` (schema <- preset), built once per install: the
     structured schema takes about 0.25 s to build, the pickle a few ms to read."""
+    from .._jax import put_cache_file
+
     path = _stored_preset(preset)
     if path is not None:
         try:
@@ -71,13 +72,7 @@ def _preset_pickle(preset: str) -> bytes:
     OmegaConf.resolve(cfg)
     blob = pickle.dumps(cfg)
     if path is not None:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-            tmp.write_bytes(blob)
-            os.replace(tmp, path)
-        except OSError:  # a read-only cache: built again next time
-            pass
+        put_cache_file(path, blob)  # a read-only cache: built again next time
     return blob
 
 
