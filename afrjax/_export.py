@@ -464,19 +464,20 @@ def exported_jit(fun=None, *, static_argnames=()):
                                        machine_key())).encode())
         exe_path = folder / f"{stem}-{exe_key.hexdigest()[:32]}{EXE_SUFFIX}"
         path = folder / f"{stem}-{key[:32]}{SUFFIX}"
-        if entry is False:  # new to this process: its compiled executable, else its program
-            loaded = _read_executable(exe_path)
-            if loaded is not None:
-                compiled, out_tree = loaded
-                try:  # waited for: an executable that cannot run says so here, not later
-                    result = jax.block_until_ready(compiled(*leaves))
-                except Exception:  # refused by its arguments or its runtime: compiled again
-                    pass
-                else:
-                    STATS["executable"] += 1
-                    _touch(path)  # its program is in use too (the fallback): kept as long
-                    fast_memo[fast] = (compiled, out_tree)
-                    return jax.tree.unflatten(out_tree, result)
+        # new to this process for these arguments: its kept executable, else its program
+        loaded = _read_executable(exe_path)
+        if loaded is not None:
+            compiled, out_tree = loaded
+            try:  # waited for: an executable that cannot run says so here, not later
+                result = jax.block_until_ready(compiled(*leaves))
+            except Exception:  # refused by its arguments or its runtime: compiled again
+                pass
+            else:
+                STATS["executable"] += 1
+                _touch(path)  # its program is in use too (the fallback): kept as long
+                fast_memo[fast] = (compiled, out_tree)
+                return jax.tree.unflatten(out_tree, result)
+        if entry is False:
             entry = _read(path)
             if entry is not None:
                 STATS["file"] += 1

@@ -133,6 +133,21 @@ def test_executables_are_kept_per_device(folder):
         assert got["out"].devices() == {d}
         np.testing.assert_array_equal(got["out"], plain(x, 1.5, n_repeat=1, fn=jnp.sin)["out"])
     assert _stats()["executable"] == before["executable"] + 2
+    # the program already in memory for one device: the other device's kept executable is
+    # still loaded, not compiled again
+    import pickle
+
+    exes = list(folder.glob(f"*{_export.EXE_SUFFIX}"))
+    assert len(exes) == 2
+    for exe in exes:  # the first device's: its call reads the program, the second's then finds it in memory
+        if pickle.loads(exe.read_bytes())[0]["devices"] == [devices[0].id]:
+            exe.unlink()
+    cached.cache_clear()
+    before = _stats()
+    for x in xs:
+        cached(x, 1.5, n_repeat=1, fn=jnp.sin)
+    after = _stats()
+    assert after["compiled"] == before["compiled"] + 1 and after["executable"] == before["executable"] + 1
 
 
 def test_the_folder_keeps_within_its_limit_by_dropping_the_least_recently_used(folder, monkeypatch):
