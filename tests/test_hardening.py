@@ -140,10 +140,10 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_nothing(files, tmp_path, command
     d, _, _ = files
     args = {
         "identify-many": ["identify", str(d / "log.csv"), str(d / "bench.csv"), "--out", "out",
-                          "identify.generations=100000", "identify.chunk_generations=20",
+                          "identify.generations=100000", "identify.chunk_generations=20", "identify.early_stop_rtol=0",
                           "channels.crank_angle=crank"],
         "simulate": ["simulate", "--out", "out.csv", "plant=engine", "scenarios.identification.n_sets=400"],
-        "identify": ["identify", str(d / "log.csv"), "--out", "out.json", "identify.generations=100000",
+        "identify": ["identify", str(d / "log.csv"), "--out", "out.json", "identify.generations=100000", "identify.early_stop_rtol=0",
                      "identify.chunk_generations=20"],
         "import": ["import", str(d / "bench.csv"), "--out", "out.csv", "channels.crank_angle=crank"],
         "demo": ["demo", "--out", "out"],

@@ -27,6 +27,7 @@ from afrjax.identify import (DESettings, ObjectiveSpec, SpaceLayout, analyse, ba
                              sensor_filter, stack_data, steady_data, to_params,
                              transient_data, unit_fitness)
 from afrjax.identify.sampler import distinct_indices
+from afrjax.identify.search import Problem
 from afrjax.plant.event_model import make_params, simulate
 from afrjax.workflows.identify import identify_from_config as identify
 from afrjax.workflows.identify import identify_many_from_config as identify_many
@@ -258,6 +259,113 @@ def test_batched_runs_equal_separate_runs(toy_batch):
         for j in range(4):
             np.testing.assert_array_equal(alone.best_u[8 * j: 8 * (j + 1)], res.best_u[sl])
             np.testing.assert_array_equal(alone.history[8 * j: 8 * (j + 1)], res.history[sl])
+
+
+def test_a_stop_after_a_chunk_is_a_run_of_that_many_generations(toy_batch):
+    """run_de's ``stop``: asked after every chunk but the last with the runs' best points;
+    stopping after the first chunk gives exactly the run of that many generations, and a
+    stop that never says so gives the full run."""
+    from dataclasses import replace
+
+    keys, data, res = toy_batch
+    asked = []
+
+    def stop_after_first(best_u):
+        asked.append(np.asarray(best_u).shape)
+        return True
+
+    stopped = run_de(toy_fitness, keys, data, TOY_DIM, TOY, stop=stop_after_first)
+    short = run_de(toy_fitness, keys, data, TOY_DIM, replace(TOY, generations=TOY.chunk_generations))
+    assert asked == [(32, TOY_DIM)] and stopped.generations == short.generations == TOY.chunk_generations
+    for name in ("best_u", "best_fitness", "history", "population", "fitness"):
+        np.testing.assert_array_equal(getattr(stopped, name), getattr(short, name))
+    assert stopped.history.shape == (32, TOY.chunk_generations)
+    asked.clear()
+    never = run_de(toy_fitness, keys, data, TOY_DIM, TOY, stop=lambda u: asked.append(1) or False)
+    assert len(asked) == -(-TOY.generations // TOY.chunk_generations) - 1 and never.generations == TOY.generations
+    np.testing.assert_array_equal(never.best_u, res.best_u)
+    np.testing.assert_array_equal(never.history, res.history)
+
+
+def test_seeds_agree_against_a_plain_loop():
+    from afrjax.identify.search import seeds_agree
+
+    rng = np.random.default_rng(3)
+    rtol = 1e-9
+    for _ in range(400):
+        n_data, n_seeds, dim = int(rng.integers(1, 4)), int(rng.integers(1, 5)), 3
+        f = 2.0 + rng.choice([0.0, 1e-12, 1e-8, 1e-3], size=(n_data, n_seeds))
+        if rng.random() < 0.1:
+            f[rng.integers(n_data), rng.integers(n_seeds)] = rng.choice([np.nan, np.inf])
+        u = 0.5 + rng.choice([0.0, 1e-7, 1e-3], p=[0.6, 0.3, 0.1], size=(n_data, n_seeds, dim))
+        expect = n_seeds >= 2
+        for i in range(n_data):
+            for s in range(n_seeds):
+                expect &= bool(np.isfinite(f[i, s])) and f[i, s] - np.nanmin(f[i]) <= rtol * np.nanmin(f[i])
+                for t in range(n_seeds):
+                    expect &= all(abs(u[i, s, k] - u[i, t, k]) <= math.sqrt(rtol) for k in range(dim))
+        assert seeds_agree(f, u, rtol) == expect
+
+
+def toy_residuals_one(u, d):
+    """One minimum, at ``d`` (inside the box)."""
+    return u - d
+
+
+def toy_residuals_two(u, d):
+    """Two minima of equal depth, u0 = d0 and u0 = 1 - d0 (u1 = d1)."""
+    return jnp.stack([4.0 * (u[0] - d[0]) * (u[0] - 1.0 + d[0]), u[1] - d[1]])
+
+
+def _sum_sq(res):
+    return lambda u, d: jnp.sum(res(u, d) ** 2)
+
+
+_TOY_ONE = Problem(_sum_sq(toy_residuals_one), toy_residuals_one)
+_TOY_TWO = Problem(_sum_sq(toy_residuals_two), toy_residuals_two)
+
+
+def test_the_search_stops_early_where_its_seeds_agree_and_not_where_they_cannot():
+    """Early stop: on one minimum every seed polishes to it after the first chunk, and the
+    result equals the search of every generation; on two minima of equal fitness the seeds
+    polish to both (the same fitness, points apart): every generation runs, as it does with
+    fewer than EARLY_STOP_MIN_SEEDS seeds."""
+    from afrjax.identify.search import search
+
+    de = DESettings(population_size=16, generations=60, chunk_generations=20)
+    data = np.array([[0.2, 0.6], [0.7, 0.35]])
+    kw = dict(dim=2, n_seeds=8, polish_steps=20, n_samples=4.0, offset=1.0)
+    key = jax.random.PRNGKey(5)
+    on = search(_TOY_ONE, data, key, de=de, **kw)
+    off = search(_TOY_ONE, data, key, de=DESettings(**{**de.__dict__, "early_stop_rtol": 0.0}), **kw)
+    assert on.timings["de_generations"] == 20 and off.timings["de_generations"] == 60
+    assert on.history.shape == (2, 8, 20) and off.history.shape == (2, 8, 60)
+    np.testing.assert_allclose(on.best_u(), data, atol=1e-9)
+    np.testing.assert_allclose(on.best_u(), off.best_u(), atol=1e-9)
+    from afrjax.identify.search import EARLY_STOP_MIN_SEEDS
+
+    few = search(_TOY_ONE, data, key, de=de, **{**kw, "n_seeds": EARLY_STOP_MIN_SEEDS - 1})
+    assert few.timings["de_generations"] == 60  # too few seeds to stop on
+    two = search(_TOY_TWO, data, key, de=de, **kw)
+    assert two.timings["de_generations"] == 60
+    u0 = two.u[..., 0]
+    for i, d0 in enumerate(data[:, 0]):  # the premise: both minima among the seeds
+        assert np.any(np.abs(u0[i] - d0) < 1e-6) and np.any(np.abs(u0[i] - (1 - d0)) < 1e-6)
+
+
+def test_identify_with_the_defaults_stops_early_with_the_result_of_every_generation(paper_cfg):
+    """The default scenario at two operating points: the early stop ends DE before
+    ``identify.generations`` and the parameters equal those of every generation
+    (``identify.early_stop_rtol=0``) to 1e-8."""
+    for point in ([], ["engine.speed_rpm=4000", "engine.ivo_base_deg=190", "seed=3"]):
+        runs = {}
+        for name, rtol in (("on", []), ("off", ["identify.early_stop_rtol=0"])):
+            cfg = load_config(["identify.progress=false", *point, *rtol])
+            runs[name] = identify(simulate_log(cfg), cfg)
+        assert runs["on"].timings["de_generations"] < paper_cfg.identify.generations
+        assert runs["off"].timings["de_generations"] == paper_cfg.identify.generations
+        for name in ("c", "K"):
+            np.testing.assert_allclose(getattr(runs["on"], name), getattr(runs["off"], name), atol=1e-8)
 
 
 def test_two_device_sharding_equals_one_device(toy_batch):

@@ -429,6 +429,12 @@ class IdentifyConfig:
     #: Levenberg-Marquardt polish from the DE best
     polish: bool = True
     polish_steps: int = _f(30, ge=0)
+    #: DE stops at the end of a chunk once every data set's seeds, each polished from its
+    #: best so far, reach one optimum: their fitness within this relative tolerance, their
+    #: points within its square root of the search box (the independent runs agree: more
+    #: generations would polish to the same optimum); 0: every generation runs. Needs
+    #: n_seeds >= 3 and the polish
+    early_stop_rtol: float = _f(1e-9, ge=0, lt=1)
     #: search bounds
     K_bounds: list[float] = _list(-0.2, 0.2)
     time_constant_bounds_s: list[float] = _list(0.005, 0.3)

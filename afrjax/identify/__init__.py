@@ -26,7 +26,7 @@ from .identifiability import (Identifiability, analyse, describe_combination, fi
                               jacobian_batch, seed_disagreement, sum_zero_basis)
 from .objective import (OBJECTIVES, Objective, ObjectiveSpec, fitness, fitness_from_residuals,
                         get_objective, register_objective, residuals, unit_fitness, unit_residuals)
-from .pipeline import IdentifyResult, IdentifySettings, identify, identify_data, identify_many, prepare
+from .pipeline import IdentifyResult, IdentifySettings, identify, identify_data, identify_many, prepare, prepare_many
 from .polish import PolishResult, levenberg_marquardt, polish_batch
 from .rls import RLSResult, identify_c_phase, phase_regressors, rls, rls_final_state, rls_regression, sensor_filter
 from .search import Problem, SearchResult, search, seed_spread
@@ -41,7 +41,7 @@ __all__ = [
     "seed_disagreement", "sum_zero_basis",
     "OBJECTIVES", "Objective", "ObjectiveSpec", "fitness", "fitness_from_residuals",
     "get_objective", "register_objective", "residuals", "unit_fitness", "unit_residuals",
-    "IdentifyResult", "IdentifySettings", "identify", "identify_data", "identify_many", "prepare",
+    "IdentifyResult", "IdentifySettings", "identify", "identify_data", "identify_many", "prepare", "prepare_many",
     "PolishResult", "levenberg_marquardt", "polish_batch",
     "RLSResult", "identify_c_phase", "phase_regressors", "rls", "rls_final_state", "rls_regression", "sensor_filter",
     "Problem", "SearchResult", "search", "seed_spread",

@@ -40,7 +40,7 @@ _IDC = _config.defaults(_config.IdentifyConfig)  # one source: the config's iden
 _DE_KEYS = {"population_size": "population_size", "generations": "generations",
             "chunk_generations": "chunk_generations", "strategy": "strategy",
             "differential_weight": "differential_weight", "crossover_rate": "crossover_rate",
-            "sampler": "de_sampler"}
+            "sampler": "de_sampler", "early_stop_rtol": "early_stop_rtol"}
 
 
 _CHECKED: set = set()  # DESettings values that passed check()
@@ -54,7 +54,9 @@ class DESettings:
     **Fields:** ``population_size`` (>= 4), ``generations``, ``chunk_generations``
     (generations per compiled scan), ``strategy`` (``"rand1"`` or ``"best1"``),
     ``differential_weight`` (F), ``crossover_rate`` (CR), ``sampler`` (``"fast"``: evosax's
-    DE with an O(P) ``ask``; ``"evosax"``: evosax's own ``ask``).
+    DE with an O(P) ``ask``; ``"evosax"``: evosax's own ``ask``), ``early_stop_rtol``
+    (the search's stop once its seeds agree, :func:`afrjax.identify.search.search`; 0: off;
+    :func:`run_de` itself stops only where its ``stop`` says so).
     """
 
     population_size: int = _IDC["population_size"]
@@ -64,6 +66,7 @@ class DESettings:
     differential_weight: float = _IDC["differential_weight"]
     crossover_rate: float = _IDC["crossover_rate"]
     sampler: str = _IDC["de_sampler"]
+    early_stop_rtol: float = _IDC["early_stop_rtol"]
 
     def check(self) -> "DESettings":
         if self in _CHECKED:  # checked once per value, not on every run
@@ -86,7 +89,8 @@ class DEResult(NamedTuple):
     **Fields:** ``best_u``: shape (B, D), best point of each run (unit cube);
     ``best_fitness``: shape (B,); ``history``: shape (B, generations), the best fitness
     after each generation; ``population``: shape (B, P, D) and ``fitness``: shape (B, P),
-    the final population.
+    the final population; ``generations``: how many ran (fewer than the settings' where
+    ``stop`` ended the runs).
     """
 
     best_u: np.ndarray
@@ -94,6 +98,7 @@ class DEResult(NamedTuple):
     history: np.ndarray
     population: np.ndarray
     fitness: np.ndarray
+    generations: int = 0
 
 
 class DEHyper(NamedTuple):
@@ -244,7 +249,7 @@ def _progress(total: int, desc: str, enabled: bool):
 
 def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
            prepare: Callable | None = None, dtype=None, progress: bool = False, desc: str = "DE", mesh=None,
-           to_host: bool = True) -> DEResult:
+           to_host: bool = True, stop: Callable | None = None) -> DEResult:
     """A batch of independent DE runs in one compiled call, sharded over devices.
 
     Generation 1 is the evaluation of the random initial population; each later one is a
@@ -264,6 +269,8 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     - ``mesh``: a one-dimensional device mesh (default: all devices).
     - ``to_host``: ``False`` leaves the results on the devices (jax arrays, sharded like
       the batch), so a polish can start from them without a round trip through the host.
+    - ``stop(best_u) -> bool``: optional, called after every chunk but the last with the
+      runs' best points so far (a jax array, shape (B, D)); ``True`` ends every run there.
 
     **Returns:** :class:`DEResult` with leading axis B (numpy arrays unless ``to_host`` is
     ``False``).
@@ -286,6 +293,8 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     n_chunks = -(-settings.generations // chunk)
     bar = _progress(settings.generations, desc, progress)
     history = []
+    done = settings.generations
+    cut = (lambda x: x) if n == np.shape(keys_p)[0] else (lambda x: x[:n])
     try:
         for i in range(n_chunks):
             states, hist = _de_chunk(states, keys_p, data_p, np.int32(i * chunk), hyper, mesh=mesh,
@@ -294,20 +303,22 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
             if bar is not None:
                 bar.update(min(chunk, settings.generations - i * chunk))
                 bar.set_postfix(best=f"{np.min(np.asarray(states['best_fitness'])[:n]):.4g}")
+            if stop is not None and i < n_chunks - 1 and stop(cut(states["best_solution"])):
+                done = (i + 1) * chunk
+                break
     finally:
         if bar is not None:
             bar.close()
     out = tuple(states[k] for k in ("best_solution", "best_fitness", "population", "fitness"))
     if not to_host:
         hist = history[0] if len(history) == 1 else jnp.concatenate(history, axis=1)
-        cut = (lambda x: x) if n == np.shape(keys_p)[0] else (lambda x: x[:n])
         out = [cut(x) for x in out]
-        hist = cut(hist) if hist.shape[1] == settings.generations else cut(hist)[:, :settings.generations]
-        return DEResult(out[0], out[1], hist, out[2], out[3])
+        hist = cut(hist) if hist.shape[1] == done else cut(hist)[:, :done]
+        return DEResult(out[0], out[1], hist, out[2], out[3], done)
     out, history = jax.device_get((out, history))  # one transfer
-    hist = np.concatenate(history, axis=1)[:n, :settings.generations]
+    hist = np.concatenate(history, axis=1)[:n, :done]
     out = [np.asarray(x)[:n] for x in out]
-    return DEResult(out[0], out[1], hist, out[2], out[3])
+    return DEResult(out[0], out[1], hist, out[2], out[3], done)
 
 
 @exported_jit(static_argnames=("n_data", "n_seeds"))

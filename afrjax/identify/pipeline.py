@@ -268,9 +268,28 @@ def settle_warning(info: DataInfo, time_constant_s: float, delay_events: float, 
             f"{ratio[i]:.1f} times their noise: raise identify.settle_fraction")
 
 
+def prepare_many(logs: list[EventLog], settings: IdentifySettings, space: Space | list[Space], *,
+                 speed_rpm: float | list[float], dtype=None) -> list[tuple]:
+    """:func:`prepare` of each log, with the settling check's warning (:func:`settle_warning`)
+    in its :class:`DataInfo`: what :func:`identify_many` identifies from, for several
+    identifications of the same logs (the objective's kind and ``settle_fraction`` decide
+    it, not the rest of the settings). **Returns:** one ``(data, DataInfo)`` per log."""
+    for log in logs:
+        check_cylinders(log, settings.layout.n_cyl)
+    spaces = list(space) if isinstance(space, list) else [space] * len(logs)  # (a Space is a tuple)
+    speeds = list(speed_rpm) if isinstance(speed_rpm, list) else [speed_rpm] * len(logs)
+    prepared = [prepare(log, settings, dtype=dtype) for log in logs]
+    for (_, info), sp, speed in zip(prepared, spaces, speeds):
+        w = settle_warning(info, float(sp.time_constant_s), float(sp.delay_events), settings.layout.n_taps,
+                           speed, settings.layout.n_cyl)
+        if w:
+            info.warnings.append(w)
+    return prepared
+
+
 def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space | list[Space], key, *,
                   speed_rpm: float | list[float], progress: bool = False, dtype=None,
-                  start_params=None) -> list[IdentifyResult]:
+                  start_params=None, prepared: list[tuple] | None = None) -> list[IdentifyResult]:
     """Identify the event model from each of ``logs`` (one compiled call for all).
 
     **Arguments:** ``logs``: event logs of one kind (all with steady sets, or all
@@ -278,7 +297,8 @@ def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space
     known sensor (:func:`~afrjax.identify.space.make_space`), or one per log (e.g. the grid
     points of a map, each with its own sensor); ``key``: PRNG key;
     ``speed_rpm``: the engine speed the settling check assumes (or one per log);
-    ``progress``: a tqdm bar; ``start_params``: see :func:`identify_data`.
+    ``progress``: a tqdm bar; ``start_params``: see :func:`identify_data`; ``prepared``: the
+    logs' data from :func:`prepare_many` with the same settings (default: prepared here).
     (``afrjax.workflows.identify`` builds the settings and the space from a config.)
 
     **Returns:** one :class:`IdentifyResult` per log.
@@ -286,18 +306,13 @@ def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space
     t0 = time.perf_counter()
     if not logs:
         raise AfrjaxError("no logs to identify")
-    for log in logs:
-        check_cylinders(log, settings.layout.n_cyl)
     spaces = list(space) if isinstance(space, list) else [space] * len(logs)  # (a Space is a tuple)
-    speeds = list(speed_rpm) if isinstance(speed_rpm, list) else [speed_rpm] * len(logs)
-    prepared = [prepare(log, settings, dtype=dtype) for log in logs]
+    if prepared is None:
+        prepared = prepare_many(logs, settings, spaces, speed_rpm=speed_rpm, dtype=dtype)
+    elif len(prepared) != len(logs):
+        raise AfrjaxError(f"prepared data for {len(prepared)} logs, {len(logs)} logs given")
     datas = [p[0] for p in prepared]
     infos = [p[1] for p in prepared]
-    for info, sp, speed in zip(infos, spaces, speeds):
-        w = settle_warning(info, float(sp.time_constant_s), float(sp.delay_events), settings.layout.n_taps,
-                           speed, settings.layout.n_cyl)
-        if w:
-            info.warnings.append(w)
     t1 = time.perf_counter()
     results = identify_data(spaces, datas, settings, key, infos=infos, progress=progress, start_params=start_params)
     for res in results:

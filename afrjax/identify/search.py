@@ -67,6 +67,25 @@ def seed_spread(names, values) -> dict[str, float]:
     return {nm: float(np.std(values[:, j])) for j, nm in enumerate(names)}
 
 
+#: the fewest seeds whose agreement stops DE early: two runs of a small population can meet
+#: in one local optimum early on (measured: OpenWAM's identification data, population 32,
+#: two seeds agreed at generation 50 on a fit 0.5 % worse than the one generation 80 found)
+EARLY_STOP_MIN_SEEDS = 3
+
+
+def seeds_agree(fitness, u, rtol: float) -> bool:
+    """Whether every data set's seeds reached one optimum: ``fitness`` shape (n_data,
+    n_seeds), each row within ``rtol`` (relative) of its lowest (non-finite: no), and the
+    points ``u`` shape (n_data, n_seeds, D) (unit cube) within ``sqrt(rtol)`` of each other
+    in every coordinate (a flat valley polishes to one fitness from points that differ)."""
+    f = np.asarray(fitness, dtype=float)
+    if f.shape[-1] < 2 or not np.all(np.isfinite(f)):
+        return False
+    lo = f.min(axis=-1, keepdims=True)
+    spread = np.ptp(np.asarray(u, dtype=float), axis=1)
+    return bool(np.all(f - lo <= rtol * np.abs(lo)) and np.all(spread <= np.sqrt(rtol)))
+
+
 def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: int,
            polish_steps: int, n_samples, offset=0.0, dtype=None, mesh=None,
            progress: bool = False, desc: str = "DE", start_u=None) -> SearchResult:
@@ -80,6 +99,15 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     ``start_u``: shape (n_data, D), or ``None``: no DE, the polish from these points (a
     neighbouring model's optimum; ``fitness_de`` is then the fitness there, ``history``
     empty).
+
+    **Early stop** (``de.early_stop_rtol > 0``, at least :data:`EARLY_STOP_MIN_SEEDS`
+    seeds, a polish): after every
+    DE chunk but the last, every seed's best so far is polished; where every data set's
+    seeds then reach one optimum (:func:`seeds_agree`), DE stops and that polish is the
+    result. Independent runs that polish to one optimum would polish to it from later
+    generations too; where they do not agree (another basin, a run not yet there), DE goes
+    on, at the cost of that polish. ``history`` then has the generations that ran
+    (``timings["de_generations"]``).
     """
     if n_seeds < 1:
         raise AfrjaxError(f"n_seeds must be at least 1, got {n_seeds}")
@@ -89,10 +117,28 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     batch = repeat_data(data, n_seeds)
     per_run = lambda x: np.repeat(np.broadcast_to(np.asarray(x, dtype=float), (n_data,)), n_seeds)
     fitness_of = lambda cost: 100.0 * np.sqrt((np.asarray(cost, dtype=float) + per_run(offset)) / per_run(n_samples))
+    def polish(u0):
+        return sharded_call(lambda u, d, mesh: polish_batch(problem.residuals, u, d, steps=polish_steps,
+                                                            mesh=mesh),
+                            (u0, batch), mesh, pass_mesh=True)
+
+    early = {}  # the polish that showed the seeds agree: the result, not done twice
+
+    def agree(best_u):
+        pol = polish(best_u)
+        if seeds_agree(fitness_of(pol.cost[:, -1]).reshape(n_data, n_seeds),
+                       np.asarray(pol.u).reshape(n_data, n_seeds, dim), de.early_stop_rtol):
+            early["polish"], early["u0"] = pol, best_u
+            return True
+        return False
+
+    generations = 0
     if start_u is None:
+        stops = de.early_stop_rtol > 0 and n_seeds >= EARLY_STOP_MIN_SEEDS and polish_steps > 0
         res = run_de(problem.fitness, batch_keys(key, n_data, n_seeds), batch, dim, de,
-                     prepare=problem.prepare, dtype=dtype, progress=progress, desc=desc, mesh=mesh)
-        u0, fit_de, history = res.best_u, res.best_fitness, res.history
+                     prepare=problem.prepare, dtype=dtype, progress=progress, desc=desc, mesh=mesh,
+                     stop=agree if stops else None)
+        u0, fit_de, history, generations = res.best_u, res.best_fitness, res.history, res.generations
     else:
         if polish_steps < 1:
             raise AfrjaxError("a search from given points needs polish steps")
@@ -100,9 +146,7 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
         fit_de, history = None, np.zeros((n_data * n_seeds, 0))
     t1 = time.perf_counter()
     if polish_steps > 0:
-        pol = sharded_call(lambda u, d, mesh: polish_batch(problem.residuals, u, d, steps=polish_steps,
-                                                           mesh=mesh),
-                           (u0, batch), mesh, pass_mesh=True)
+        pol = early["polish"] if "polish" in early else polish(u0)
         u = pol.u
         fit = fitness_of(pol.cost[:, -1])
         if fit_de is None:  # from given points: the fitness there
@@ -114,4 +158,4 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     return SearchResult(np.asarray(u).reshape(n_data, n_seeds, dim), fit,
                         np.asarray(fit_de).reshape(n_data, n_seeds), np.argmin(fit, axis=1),
                         np.asarray(history).reshape(n_data, n_seeds, -1),
-                        {"de_s": t1 - t0, "polish_s": t2 - t1})
+                        {"de_s": t1 - t0, "polish_s": t2 - t1, "de_generations": generations})

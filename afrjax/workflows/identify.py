@@ -26,7 +26,7 @@ from ..errors import AfrjaxError
 from ..identify.evolution import DESettings
 from ..identify.identifiability import bound_warnings, taps_warning
 from ..identify.objective import ObjectiveSpec, get_objective
-from ..identify.pipeline import IdentifyResult, IdentifySettings, identify_many
+from ..identify.pipeline import IdentifyResult, IdentifySettings, identify_many, prepare_many
 from ..identify.results import model_params, sensor_step_params
 from ..identify.rls import identify_c_phase
 from ..identify.sensor_step import SensorStepResult, identify_sensor_step
@@ -52,7 +52,7 @@ def de_settings_from_config(idc) -> DESettings:
     """:class:`~afrjax.identify.evolution.DESettings` of the ``identify`` section, checked."""
     return DESettings(int(idc.population_size), int(idc.generations), int(idc.chunk_generations),
                       str(idc.strategy), float(idc.differential_weight), float(idc.crossover_rate),
-                      str(idc.de_sampler)).check()
+                      str(idc.de_sampler), float(idc.early_stop_rtol)).check()
 
 
 def settings_from_config(cfg, log: EventLog, n_taps: int | None = None) -> IdentifySettings:
@@ -183,19 +183,22 @@ def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, s
     one engine's map). The result says which side, with both fitnesses and the evidence
     (:attr:`~afrjax.identify.pipeline.IdentifyResult.deviation_fitness`). Mixing by A/F has
     no sides (``"air"``)."""
-    def run(side):
-        return identify_many(logs, replace(settings, spec=replace(settings.spec, deviation=side)), space, key, **kw)
+    def run(side, **more):
+        return identify_many(logs, replace(settings, spec=replace(settings.spec, deviation=side)), space, key,
+                             **kw, **more)
 
     if settings.spec.mixing != "mass" or settings.spec.kind not in ("steady", "simulate"):
         return run("air")
     if deviation != "auto":
         return run(deviation)
-    air = run("air")
+    # the sides share the data (the objective's kind decides it, not the side)
+    prepared = prepare_many(logs, settings, space, speed_rpm=kw["speed_rpm"], dtype=kw.get("dtype"))
+    air = run("air", prepared=prepared)
     # the two sides agree to first order (the same A/F of every cylinder): the fuel side is
     # polished from the air side's optimum (no second DE) -- DEVIATION_POLISH_STEPS LM steps
     fuel = identify_many(logs, replace(settings, spec=replace(settings.spec, deviation="fuel"), n_seeds=1,
                                         polish=True, polish_steps=max(settings.polish_steps, DEVIATION_POLISH_STEPS)),
-                         space, key, start_params=[r.params for r in air], **kw)
+                         space, key, start_params=[r.params for r in air], prepared=prepared, **kw)
     runs = {"air": air, "fuel": fuel}
     evidence = [deviation_evidence(a, f) for a, f in zip(runs["air"], runs["fuel"])]
     if joint:
