@@ -376,6 +376,29 @@ def test_two_device_sharding_equals_one_device(toy_batch):
     np.testing.assert_array_equal(one.best_fitness, res.best_fitness)
 
 
+def test_shard_batch_places_leaves_on_devices_and_leaves_host_leaves_to_a_one_device_call():
+    from afrjax.identify.sharding import shard_batch
+
+    x, y = np.arange(8.0).reshape(4, 2), np.arange(4)
+    two = batch_mesh()
+    assert two.devices.size == 2
+    px, py = shard_batch((x, y), two)  # two devices: every leaf split over them
+    for p, ref in ((px, x), (py, y)):
+        assert len(p.sharding.device_set) == 2
+        np.testing.assert_array_equal(np.asarray(p), ref)
+    again = shard_batch((px, py), two)
+    assert again[0] is px and again[1] is py  # already placed: passed through
+    one = batch_mesh(jax.devices()[:1])
+    hx, hy = shard_batch((x, y), one)  # the default device alone: host leaves stay host
+    assert hx is x and hy is y
+    other = batch_mesh(jax.devices()[1:])  # another device alone: placed there
+    ox = shard_batch(x, other)
+    assert ox.sharding.device_set == {jax.devices()[1]}
+    moved = shard_batch(px, one)  # a jax array placed elsewhere is moved
+    assert moved.sharding.device_set == {jax.devices()[0]}
+    np.testing.assert_array_equal(np.asarray(moved), x)
+
+
 def test_distinct_indices_are_distinct_and_uniform():
     P, n = 6, 60000
     members = jnp.asarray(np.tile(np.arange(P), n // P))

@@ -69,11 +69,15 @@ def shard_batch(tree, mesh: jax.sharding.Mesh):
     """Place every leaf with its leading axis split over ``mesh`` (size must divide it).
 
     Leaves already placed that way are passed through (no copy, no transfer), so a batch
-    placed once can be handed to several calls.
+    placed once can be handed to several calls. On a mesh of the default device alone, host
+    (numpy) leaves stay on the host: a compiled call takes them there itself, for a fraction
+    of what a ``device_put`` of each costs (about 6 us against 40 us a leaf on a CPU).
     """
     sharding = batch_sharding(mesh)
     leaves, treedef = jax.tree.flatten(tree)
-    todo = [i for i, x in enumerate(leaves) if not _placed(x, sharding)]
+    host = mesh.devices.size == 1 and mesh.devices.flat[0] == jax.devices()[0]
+    todo = [i for i, x in enumerate(leaves)
+            if not (_placed(x, sharding) or (host and not isinstance(x, jax.Array)))]
     if todo:
         for i, x in zip(todo, jax.device_put([leaves[i] for i in todo], sharding)):  # one batched put
             leaves[i] = x
