@@ -57,3 +57,63 @@ def np_simulate(K, c, T, delay, coeffs, ref_speed, cyl, ivo, fuel, speed, disc, 
         out[k] = y
     mixes = np.array([mix(k) for k in range(n)])
     return L, mixes, out
+
+
+def np_steady_sets(log, settle_fraction):
+    """The per-set statistics of steady identification as a loop over the log's sets (runs
+    of one ``set`` id) and over each set's events: the settled part (the first
+    ``ceil(settle_fraction * length)`` events skipped), kept where it holds at least one
+    cycle with a sample in every phase (``event mod n_cyl``).
+
+    **Returns:** dict of per kept set lists: ``ids``, ``skips``, ``lengths``, ``mean``,
+    ``count`` (per phase), ``inputs`` (per phase: cylinder of its last event, 0-based, and
+    the means of load, fuel and speed over the whole set), ``jump`` (largest |sample - the
+    set's phase mean| over the cycle before the set), ``spread`` (largest relative deviation
+    of an input from its phase mean, counted where above the load's tolerance); and
+    ``scatter`` (squared deviations of the used samples from their phase means)."""
+    n_cyl, n = log.n_cyl, log.n_events
+    sets = []
+    a = 0
+    for i in range(1, n + 1):
+        if i == n or log.set[i] != log.set[a]:
+            sets.append((a, i))
+            a = i
+    out = {k: [] for k in ("ids", "skips", "lengths", "mean", "count", "inputs", "jump", "spread")}
+    out["scatter"] = 0.0
+    cols = (log.load, log.fuel_mg, log.speed_rpm)
+    tols = (log.load_step_tolerance, 0.0, 0.0)
+    for a, b in sets:
+        skip = math.ceil(settle_fraction * (b - a))
+        total, count = [0.0] * n_cyl, [0] * n_cyl
+        for j in range(a + skip, b):
+            if not np.isnan(log.afr_sensor[j]):
+                total[log.event[j] % n_cyl] += log.afr_sensor[j]
+                count[log.event[j] % n_cyl] += 1
+        if b - a - skip < n_cyl or min(count) == 0:
+            continue
+        mean = [t / c for t, c in zip(total, count)]
+        for j in range(a + skip, b):
+            if not np.isnan(log.afr_sensor[j]):
+                out["scatter"] += (log.afr_sensor[j] - mean[log.event[j] % n_cyl]) ** 2
+        jump = 0.0
+        for j in range(max(a - n_cyl, 0), a):
+            if not np.isnan(log.afr_sensor[j]):
+                jump = max(jump, abs(log.afr_sensor[j] - mean[log.event[j] % n_cyl]))
+        cyl = [0] * n_cyl
+        for j in range(a, b):
+            cyl[log.event[j] % n_cyl] = int(log.cylinder[j]) - 1
+        inputs, spread = [cyl], 0.0
+        for col, tol in zip(cols, tols):
+            s, c = [0.0] * n_cyl, [0] * n_cyl
+            for j in range(a, b):
+                s[log.event[j] % n_cyl] += float(col[j])
+                c[log.event[j] % n_cyl] += 1
+            m = [si / ci for si, ci in zip(s, c)]
+            rel = max(abs(float(col[j]) - m[log.event[j] % n_cyl]) / abs(m[log.event[j] % n_cyl])
+                      for j in range(a, b))
+            spread = max(spread, rel if rel > tol else 0.0)
+            inputs.append(m)
+        for k, v in (("ids", int(log.set[a])), ("skips", skip), ("lengths", b - a), ("mean", mean),
+                     ("count", count), ("inputs", inputs), ("jump", jump), ("spread", spread)):
+            out[k].append(v)
+    return out

@@ -129,6 +129,57 @@ def test_steady_objective_matches_numpy_reference(logs, discretisation):
     assert f == pytest.approx(f_ref, rel=1e-8)
 
 
+def _awkward_sets(log):
+    """``log`` with sets a loop has to get right: a NaN sample, a set too short to settle,
+    set ids that come back (each run its own set), a set starting mid-cycle, a fuel step
+    inside a set and an air charge instead of valve durations (varying within a set by
+    less and by more than its tolerance)."""
+    from dataclasses import replace
+
+    y = log.afr_sensor.copy()
+    y[[3, 7, 100, 101, 250]] = np.nan
+    s = np.asarray(log.set).copy()
+    s[120:126] = 99  # six events: nothing settled -> left out
+    s[126:243] = 7  # a set starting mid-cycle
+    s[243:360] = 0  # the id of the first set again
+    fuel = log.fuel_mg.copy()
+    fuel[300:330] *= 1.02  # a step inside the set: not steady
+    emvt = replace(log, afr_sensor=y, set=s, fuel_mg=fuel)
+    air = log.fuel_mg * 14.6
+    air[400:420] *= 1.01  # within the charge's step tolerance (2 %): steady
+    air[500:520] *= 1.03  # beyond it: not steady
+    return {"emvt": emvt, "charge": replace(emvt, ivo_duration_deg=None, air_mg=air)}
+
+
+@pytest.mark.parametrize("settle_fraction", [0.0, 0.3, 0.5, 0.9])
+def test_steady_sets_match_a_loop_over_sets_and_events(logs, settle_fraction):
+    from _reference import np_steady_sets
+
+    for name, log in _awkward_sets(logs["ref"]).items():
+        data, info = steady_data(log, settle_fraction=settle_fraction)
+        ref = np_steady_sets(log, settle_fraction)
+        assert info.set_ids == tuple(ref["ids"]) and len(ref["ids"]) >= 5, name
+        assert info.settle_events == tuple(ref["skips"])
+        assert info.window_events == tuple(n - k for n, k in zip(ref["lengths"], ref["skips"]))
+        assert info.min_set_events == min(ref["lengths"])
+        np.testing.assert_allclose(info.jump_afr, ref["jump"], rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(data.afr_mean), ref["mean"], rtol=1e-12)
+        np.testing.assert_array_equal(np.asarray(data.count), ref["count"])
+        assert float(data.scatter) == pytest.approx(ref["scatter"], rel=1e-10)
+        assert int(data.n_samples) == info.n_samples == int(np.sum(ref["count"]))
+        ci = data.cycle_inputs
+        load = ci.ivo_duration_deg if name == "emvt" else ci.air_mg
+        assert (ci.air_mg if name == "emvt" else ci.ivo_duration_deg) is None
+        np.testing.assert_array_equal(np.asarray(ci.cylinder), [r[0] for r in ref["inputs"]])
+        for got, i in ((load, 1), (ci.fuel_mg, 2), (ci.speed_rpm, 3)):
+            np.testing.assert_allclose(np.asarray(got), [r[i] for r in ref["inputs"]], rtol=1e-12)
+        spread = [v for v in ref["spread"] if v > 1e-6]
+        assert (len(info.warnings) == 1) == bool(spread)
+        if spread:
+            assert f"{len(spread)} set(s) are not steady" in info.warnings[0]
+            assert f"{max(spread):.2g} relative" in info.warnings[0]
+
+
 def test_simulate_objective_matches_numpy_reference(logs):
     log = _with_nan(logs["ref"])
     p = PERTURBED
@@ -641,6 +692,35 @@ def test_rls_matches_numpy_least_squares(disc, d):
     for p in range(4):
         np.testing.assert_array_equal(res.c_phase[log.cylinder[p] - 1], res.c_by_phase[p])
     assert res.rmse_afr == pytest.approx(0.01, rel=0.15)
+
+
+def test_rls_condition_number_matches_the_singular_values_of_the_scaled_regression(logs):
+    from afrjax.identify.rls import rls_regression, scaled_condition_number
+
+    def by_svd(X):
+        s = np.linalg.svd(X / np.linalg.norm(X, axis=0), compute_uv=False)
+        return s[0] / s[-1]
+
+    rng = np.random.default_rng(5)
+    X, _, w = rls_regression(logs["small_zoh"], 0.05, 2.0)
+    X = np.asarray(X)[np.asarray(w) > 0]
+    base = rng.normal(size=(500, 6)) * [1.0, 1e3, 1e-2, 1.0, 5.0, 1.0]  # scaling is divided out
+    cases = [X, base]
+    for eps in (1e-3, 1e-5):  # nearly collinear columns: condition ~1e3, ~1e5
+        near = base.copy()
+        near[:, 5] = near[:, 0] + eps * rng.normal(size=500)
+        cases.append(near)
+    for A in cases:
+        assert scaled_condition_number(A) == pytest.approx(by_svd(A), rel=1e-4)
+    assert by_svd(cases[-1]) > 1e4
+    singular = base.copy()
+    singular[:, 5] = 2 * singular[:, 0]
+    assert scaled_condition_number(singular) > 1e6  # singular: inf, or above any threshold
+    # a log whose cylinders all run at one A/F: the phases' regressors are collinear -> warning
+    flat = logs["small_zoh"]
+    from dataclasses import replace
+    res = identify_c_phase(replace(flat, afr_cylinder=np.full(flat.n_events, 14.6)), 0.05, 2.0)
+    assert res.condition_number > 1e6 and any("badly conditioned" in m for m in res.warnings)
 
 
 def test_rls_noise_free_recovers_taps_per_phase(logs):

@@ -116,48 +116,62 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
         raise AfrjaxError(f"{log.source}: no steady sets (no 'set' column); use "
                           f"identify.objective=simulate for a transient log")
     set_col = np.asarray(log.set)
+    n = log.n_events
     starts = np.concatenate([[0], np.nonzero(np.diff(set_col))[0] + 1])
-    stops = np.concatenate([starts[1:], [log.n_events]])
+    lengths = np.diff(np.append(starts, n))
+    n_skip = np.ceil(settle_fraction * lengths).astype(int)
+    # every event's segment (a run of one set id) and its (segment, phase) cell; the
+    # statistics of all cells in one pass (bincount sums each cell in event order)
+    seg = np.repeat(np.arange(len(starts)), lengths)
     phase = np.asarray(log.event) % n_cyl
+    cell = seg * n_cyl + phase
+    n_cells = len(starts) * n_cyl
     y = np.asarray(log.afr_sensor, dtype=float)
-    cols = (log.load, log.fuel_mg, log.speed_rpm)  # the air path's load: valve duration or air charge
-    tols = (log.load_step_tolerance, 0.0, 0.0)  # within-set variation tolerated without a warning
-    cyl0 = np.asarray(log.cylinder) - 1
-    inputs, means, counts, ids, skips, lengths, jumps = [], [], [], [], [], [], []
-    scatter = 0.0
-    warn: list[str] = []
-    unsteady = []
-    for a, b in zip(starts, stops):
-        n_skip = int(np.ceil(settle_fraction * (b - a)))
-        sl = slice(a + n_skip, b)
-        ph, ys = phase[sl], y[sl]
-        ok = ~np.isnan(ys)
-        cnt = np.bincount(ph[ok], minlength=n_cyl).astype(float)
-        if (b - a - n_skip) < n_cyl or np.any(cnt == 0):
-            continue
-        mean = np.bincount(ph[ok], weights=ys[ok], minlength=n_cyl) / cnt
-        scatter += float(np.sum((ys[ok] - mean[ph[ok]]) ** 2))
-        before = slice(max(a - n_cyl, 0), a)  # the cycle before the set: where its sensor settles from
-        ok_b = ~np.isnan(y[before])
-        jumps.append(float(np.max(np.abs(y[before][ok_b] - mean[phase[before][ok_b]]), initial=0.0)))
-        ph_all = phase[a:b]
-        row, spread = [], 0.0
+    used = (np.arange(n) - starts[seg] >= n_skip[seg]) & ~np.isnan(y)  # settled, with a sample
+    cnt_all = np.bincount(cell[used], minlength=n_cells).astype(float).reshape(-1, n_cyl)
+    keep = ((lengths - n_skip) >= n_cyl) & np.all(cnt_all > 0, axis=1)
+    ids, jumps, unsteady, warn = [], [], [], []
+    if keep.any():
+        with np.errstate(invalid="ignore", divide="ignore"):  # cells of segments left out
+            mean_all = (np.bincount(cell[used], weights=y[used], minlength=n_cells).reshape(-1, n_cyl)
+                        / cnt_all)
+        kept_event = keep[seg] & used
+        dev2 = (y[kept_event] - mean_all.reshape(-1)[cell[kept_event]]) ** 2
+        scatter = float(np.sum(dev2))
+        # the cycle before a set: where its sensor settles from (none before the log's start)
+        k = np.nonzero(keep)[0]
+        before = starts[k][:, None] - n_cyl + np.arange(n_cyl)
+        inside = before >= 0
+        b = np.where(inside, before, 0)
+        yb = y[b]
+        gap = np.abs(yb - mean_all[k[:, None], phase[b]])
+        gap = np.where(inside & ~np.isnan(yb), gap, 0.0)
+        jumps = [float(v) for v in gap.max(axis=1)]
+        # the phases' inputs over the whole set (settling included)
+        n_ev = np.bincount(cell, minlength=n_cells).reshape(-1, n_cyl)[k]
+        cols = (log.load, log.fuel_mg, log.speed_rpm)  # the air path's load: valve duration or air charge
+        tols = (log.load_step_tolerance, 0.0, 0.0)  # within-set variation tolerated without a warning
+        row, spread = [], np.zeros(len(starts))
         for col, tol in zip(cols, tols):
-            v = np.asarray(col[a:b], dtype=float)
-            m = np.bincount(ph_all, weights=v, minlength=n_cyl) / np.bincount(ph_all, minlength=n_cyl)
-            rel = float(np.max(np.abs(v - m[ph_all]) / np.abs(m[ph_all])))
-            spread = max(spread, rel if rel > tol else 0.0)
+            v = np.asarray(col, dtype=float)
+            m = np.bincount(cell, weights=v, minlength=n_cells).reshape(-1, n_cyl)[k] / n_ev
+            m_event = np.zeros((len(starts), n_cyl))
+            m_event[k] = m
+            m_event = m_event.reshape(-1)[cell]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rel = np.maximum.reduceat(np.abs(v - m_event) / np.abs(m_event), starts)
+            spread = np.maximum(spread, np.where(rel > tol, rel, 0.0))
             row.append(m)
-        if spread > 1e-6:
-            unsteady.append((int(set_col[a]), spread))
-        cyl = np.zeros(n_cyl, dtype=np.int32)
-        cyl[ph_all] = cyl0[a:b]
-        inputs.append((cyl, *row))
-        means.append(mean)
-        counts.append(cnt)
-        ids.append(int(set_col[a]))
-        skips.append(n_skip)
-        lengths.append(int(b - a))
+        ids = [int(set_col[starts[i]]) for i in k]
+        unsteady = [(ids[j], float(spread[i])) for j, i in enumerate(k) if spread[i] > 1e-6]
+        # each phase's cylinder: that of the set's last event of the phase
+        rev = cell[::-1]
+        cells, first = np.unique(rev, return_index=True)
+        cyl_of = np.zeros(n_cells, dtype=np.int32)
+        cyl_of[cells] = (np.asarray(log.cylinder) - 1)[n - 1 - first]
+        cyl = cyl_of.reshape(-1, n_cyl)[k]
+        means, counts = mean_all[k], cnt_all[k]
+        skips, lengths = [int(v) for v in n_skip[k]], [int(v) for v in lengths[k]]
     if not ids:
         raise AfrjaxError(f"{log.source}: no steady sets with a settled cycle (settle_fraction="
                           f"{settle_fraction:g} of each set is skipped; sets need at least "
@@ -167,7 +181,7 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
         warn.append(f"{len(unsteady)} set(s) are not steady: their inputs vary within a phase "
                     f"(worst: set {sid}, {spread:.2g} relative); their per-phase means are used")
     f = lambda x: _host(x, dtype)
-    cyl, load, fuel, speed = (np.stack([r[i] for r in inputs]) for i in range(4))
+    load, fuel, speed = row
     n_samples = int(np.sum(counts))
     emvt = log.air_path == "emvt"
     data = SteadyData(EventInputs(np.asarray(cyl, np.int32), f(load) if emvt else None, f(fuel), f(speed),

@@ -199,6 +199,19 @@ def rls_regression(log: EventLog, time_constant_s: float, delay_events: float, *
     return X, f(np.where(ok, y, 0.0)), f(ok.astype(float))
 
 
+def scaled_condition_number(X) -> float:
+    """The condition number of ``X`` (shape (n, p)) with its columns scaled to unit norm,
+    from the eigenvalues of the scaled Gram matrix (``sqrt(max / min)``; ``inf`` where it
+    is singular): a tenth of a singular value decomposition's time on 4800 x 16. Accurate
+    to a few digits up to about 1e7 in float64 (the Gram matrix squares the condition);
+    above, a figure still far over any warning threshold."""
+    A = X.T @ X
+    col = np.sqrt(np.diag(A))
+    col = np.where(col > 0, col, 1.0)
+    ev = np.linalg.eigvalsh(A / np.outer(col, col))
+    return float(math.sqrt(ev[-1] / ev[0])) if ev[0] > 0 else math.inf
+
+
 def identify_c_phase(log: EventLog, time_constant_s: float, delay_events: float, *,
                      discretisation: str = "zoh", n_taps: int = 4, max_delay_events: int = 12,
                      condition_warn: float = 1e6, dtype=None) -> RLSResult:
@@ -210,10 +223,7 @@ def identify_c_phase(log: EventLog, time_constant_s: float, delay_events: float,
     Xn, yn, wn = np.asarray(X), np.asarray(y), np.asarray(w) > 0
     theta = rls_final_state(Xn, yn, wn).theta
     resid = (yn - Xn @ theta)[wn]
-    Xs = Xn[wn]
-    col = np.linalg.norm(Xs, axis=0)
-    s = np.linalg.svd(Xs / np.where(col > 0, col, 1.0), compute_uv=False)
-    cond = float(s[0] / s[-1]) if s[-1] > 0 else math.inf
+    cond = scaled_condition_number(Xn[wn])
     by_phase = theta.reshape(n_cyl, n_taps)
     cyl_of_phase = np.asarray(log.cylinder[:n_cyl]) - 1
     c_phase = np.zeros_like(by_phase)
