@@ -398,10 +398,70 @@ def test_the_search_stops_early_where_its_seeds_agree_and_not_where_they_cannot(
     few = search(_TOY_ONE, data, key, de=de, **{**kw, "n_seeds": EARLY_STOP_MIN_SEEDS - 1})
     assert few.timings["de_generations"] == 60  # too few seeds to stop on
     two = search(_TOY_TWO, data, key, de=de, **kw)
-    assert two.timings["de_generations"] == 60
+    two_off = search(_TOY_TWO, data, key, de=DESettings(**{**de.__dict__, "early_stop_rtol": 0.0}), **kw)
     u0 = two.u[..., 0]
     for i, d0 in enumerate(data[:, 0]):  # the premise: both minima among the seeds
         assert np.any(np.abs(u0[i] - d0) < 1e-6) and np.any(np.abs(u0[i] - (1 - d0)) < 1e-6)
+    # they do not agree, but every seed stays in its minimum: stalled after the second chunk
+    assert two.timings["de_generations"] == 40 and two_off.timings["de_generations"] == 60
+    np.testing.assert_allclose(two.fitness.min(axis=1), two_off.fitness.min(axis=1), rtol=1e-12)
+
+
+def test_stalled_sets_against_a_plain_loop():
+    from afrjax.identify.search import stalled_sets
+
+    rng = np.random.default_rng(4)
+    rtol = 1e-9
+    for _ in range(400):
+        n_data, n_seeds = int(rng.integers(1, 4)), int(rng.integers(1, 5))
+        g = 2.0 + rng.random((n_data, n_seeds))
+        f = g * (1 + rng.choice([0.0, 1e-12, -1e-12, 1e-8, -1e-3], size=(n_data, n_seeds)))
+        if rng.random() < 0.1:
+            (f if rng.random() < 0.5 else g)[rng.integers(n_data), rng.integers(n_seeds)] = rng.choice([np.nan, np.inf])
+        got = stalled_sets(f, g, rtol)
+        for i in range(n_data):
+            expect = all(math.isfinite(f[i, s]) and math.isfinite(g[i, s]) and abs(f[i, s] - g[i, s]) <= rtol * abs(g[i, s])
+                         for s in range(n_seeds))
+            assert bool(got[i]) == expect
+
+
+def toy_residuals_rugged(u, d):
+    """Many smooth minima (a Rastrigin-like surface around ``d``): the seeds move between
+    basins from chunk to chunk, and agree late or never."""
+    z = 6.0 * (u - d)
+    return jnp.concatenate([z, jnp.sqrt(10.0) * jnp.sin(jnp.pi * z)])
+
+
+def test_the_early_stop_is_the_first_chunk_whose_polish_agrees_or_repeats_the_one_before():
+    """The rule against a plain loop over chunks: the same search run for 1, 2, ... chunks
+    with the stop off (a run of k chunks is the first k chunks of a longer one), its polish
+    per seed read off; DE must stop after the first chunk where every data set's seeds
+    agree or all polish to their values of the chunk before, with that polish's result."""
+    from afrjax.identify.search import agreeing_sets, search, stalled_sets
+
+    chunk, n_chunks = 5, 10
+    data = np.array([[0.45, 0.52], [0.6, 0.4], [0.5, 0.5]])
+    kw = dict(dim=2, n_seeds=4, polish_steps=20, n_samples=4.0, offset=1.0)
+    key = jax.random.PRNGKey(11)
+    problem = Problem(_sum_sq(toy_residuals_rugged), toy_residuals_rugged)
+    de_on = DESettings(population_size=8, generations=chunk * n_chunks, chunk_generations=chunk)
+    expect, prev = n_chunks * chunk, None
+    for k in range(1, n_chunks):
+        r = search(problem, data, key, de=DESettings(**{**de_on.__dict__, "generations": k * chunk,
+                                                         "early_stop_rtol": 0.0}), **kw)
+        done = agreeing_sets(r.fitness, r.u, de_on.early_stop_rtol)
+        if prev is not None:
+            done |= stalled_sets(r.fitness, prev, de_on.early_stop_rtol)
+        prev = r.fitness
+        if done.all():
+            expect, want = k * chunk, r
+            break
+    # the premise: seeds that still move between basins after the second chunk, and settle
+    assert 2 * chunk < expect < n_chunks * chunk
+    on = search(problem, data, key, de=de_on, **kw)
+    assert on.timings["de_generations"] == expect
+    np.testing.assert_allclose(on.fitness, want.fitness, rtol=1e-12)
+    np.testing.assert_allclose(on.u, want.u, atol=1e-12)
 
 
 def test_identify_with_the_defaults_stops_early_with_the_result_of_every_generation(paper_cfg):

@@ -432,8 +432,9 @@ class IdentifyConfig:
     #: DE stops at the end of a chunk once every data set's seeds, each polished from its
     #: best so far, reach one optimum: their fitness within this relative tolerance, their
     #: points within its square root of the search box (the independent runs agree: more
-    #: generations would polish to the same optimum); 0: every generation runs. Needs
-    #: n_seeds >= 3 and the polish
+    #: generations would polish to the same optimum), or all polish to within it of what
+    #: they polished to one chunk before (each run stayed in its basin: a point with
+    #: several optima); 0: every generation runs. Needs n_seeds >= 3 and the polish
     early_stop_rtol: float = _f(1e-9, ge=0, lt=1)
     #: search bounds
     K_bounds: list[float] = _list(-0.2, 0.2)

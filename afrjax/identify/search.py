@@ -73,17 +73,36 @@ def seed_spread(names, values) -> dict[str, float]:
 EARLY_STOP_MIN_SEEDS = 3
 
 
-def seeds_agree(fitness, u, rtol: float) -> bool:
-    """Whether every data set's seeds reached one optimum: ``fitness`` shape (n_data,
-    n_seeds), each row within ``rtol`` (relative) of its lowest (non-finite: no), and the
-    points ``u`` shape (n_data, n_seeds, D) (unit cube) within ``sqrt(rtol)`` of each other
-    in every coordinate (a flat valley polishes to one fitness from points that differ)."""
+def agreeing_sets(fitness, u, rtol: float) -> np.ndarray:
+    """Which data sets' seeds reached one optimum: ``fitness`` shape (n_data, n_seeds), a
+    row within ``rtol`` (relative) of its lowest (non-finite: no), and the points ``u``
+    shape (n_data, n_seeds, D) (unit cube) within ``sqrt(rtol)`` of each other in every
+    coordinate (a flat valley polishes to one fitness from points that differ); fewer than
+    two seeds agree on nothing. **Returns:** shape (n_data,), bool."""
     f = np.asarray(fitness, dtype=float)
-    if f.shape[-1] < 2 or not np.all(np.isfinite(f)):
-        return False
+    if f.shape[-1] < 2:
+        return np.zeros(f.shape[0], bool)
     lo = f.min(axis=-1, keepdims=True)
     spread = np.ptp(np.asarray(u, dtype=float), axis=1)
-    return bool(np.all(f - lo <= rtol * np.abs(lo)) and np.all(spread <= np.sqrt(rtol)))
+    return (np.all(np.isfinite(f), axis=-1) & np.all(f - lo <= rtol * np.abs(lo), axis=-1)
+            & np.all(spread <= np.sqrt(rtol), axis=-1))
+
+
+def seeds_agree(fitness, u, rtol: float) -> bool:
+    """Whether every data set's seeds reached one optimum (:func:`agreeing_sets`)."""
+    return bool(np.all(agreeing_sets(fitness, u, rtol)))
+
+
+def stalled_sets(fitness, previous, rtol: float) -> np.ndarray:
+    """Which data sets' seeds all polish to where they polished one chunk before:
+    ``fitness``, ``previous`` shape (n_data, n_seeds), every seed's within ``rtol``
+    (relative) of its previous value, all finite. Each run stayed in its basin for a whole
+    chunk of generations; the seeds may sit in different ones (a point with several
+    optima), and more generations of the same runs rarely move them. **Returns:** shape
+    (n_data,), bool."""
+    f, g = np.asarray(fitness, dtype=float), np.asarray(previous, dtype=float)
+    ok = np.isfinite(f) & np.isfinite(g) & (np.abs(f - g) <= rtol * np.abs(g))
+    return np.all(ok, axis=-1)
 
 
 def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: int,
@@ -102,12 +121,14 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
 
     **Early stop** (``de.early_stop_rtol > 0``, at least :data:`EARLY_STOP_MIN_SEEDS`
     seeds, a polish): after every
-    DE chunk but the last, every seed's best so far is polished; where every data set's
-    seeds then reach one optimum (:func:`seeds_agree`), DE stops and that polish is the
-    result. Independent runs that polish to one optimum would polish to it from later
-    generations too; where they do not agree (another basin, a run not yet there), DE goes
-    on, at the cost of that polish. ``history`` then has the generations that ran
-    (``timings["de_generations"]``).
+    DE chunk but the last, every seed's best so far is polished. DE stops where every data
+    set's seeds then reach one optimum (:func:`agreeing_sets`) or all polish to where they
+    polished after the chunk before (:func:`stalled_sets`: seeds held in different basins,
+    a point with several optima), and that polish is the result. Independent runs that
+    polish to one optimum would polish to it from later generations too; runs that kept
+    their basins for a whole chunk rarely leave them. Elsewhere (a run not yet there,
+    still moving) DE goes on, at the cost of that polish. ``history`` then has the
+    generations that ran (``timings["de_generations"]``).
     """
     if n_seeds < 1:
         raise AfrjaxError(f"n_seeds must be at least 1, got {n_seeds}")
@@ -126,8 +147,12 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
 
     def agree(best_u):
         pol = polish(best_u)
-        if seeds_agree(fitness_of(pol.cost[:, -1]).reshape(n_data, n_seeds),
-                       np.asarray(pol.u).reshape(n_data, n_seeds, dim), de.early_stop_rtol):
+        fit = fitness_of(pol.cost[:, -1]).reshape(n_data, n_seeds)
+        done = agreeing_sets(fit, np.asarray(pol.u).reshape(n_data, n_seeds, dim), de.early_stop_rtol)
+        if "fitness" in early:
+            done |= stalled_sets(fit, early["fitness"], de.early_stop_rtol)
+        early["fitness"] = fit
+        if np.all(done):
             early["polish"], early["u0"] = pol, best_u
             return True
         return False
