@@ -72,6 +72,15 @@ def _times(cmd_of, repeats: int, env) -> list[float]:
     return out
 
 
+def _first_and_times(cmd_of, repeats: int, env, smoke: bool) -> tuple[float, list[float]]:
+    """``(first_s, times)``: a first run (``cmd_of("first")``, compiling what the cache
+    lacks), then ``repeats`` timed runs; in a smoke run no extra first run, the first timed
+    run stands for it."""
+    first = None if smoke else _wall(cmd_of("first"), env)
+    times = _times(cmd_of, repeats, env)
+    return (times[0] if smoke else first), times
+
+
 def make_logs(folder: Path, n: int, seed0: int = 101, env: dict | None = None) -> list[Path]:
     """``n`` held-out identification logs (40 sets, default sensor noise), seeds ``seed0 ...``."""
     paths = []
@@ -134,9 +143,7 @@ def run(quick: bool = False) -> list[dict]:
         peer = lambda i, ls=logs[:1]: [sys.executable, str(SCRIPT), *map(str, ls), "--out",
                                        str(tmp / f"s{i}.json" if len(ls) == 1 else tmp / f"s{i}")]
         smoke = quick == "smoke"  # the harness's check: one run of each, its first call is that run
-        first = None if smoke else _wall(afr("first"), env)
-        a = _times(afr, repeats, env)
-        first = a[0] if smoke else first
+        first, a = _first_and_times(afr, repeats, env, smoke)
         s = _times(peer, repeats, env)
         common = {"log": "40 steady sets x 30 cycles, sensor noise 0.02 A/F, sensor known (K, c)",
                   "peer": "python benchmarks/scipy_identify.py: numpy closed form + scipy "
@@ -147,9 +154,7 @@ def run(quick: bool = False) -> list[dict]:
                               peer_median_s=statistics.median(s), **common))
         afr_n = lambda i: afr(f"n{i}", logs)
         peer_n = lambda i: peer(f"n{i}", logs)
-        first = None if smoke else _wall(afr_n("first"), env)
-        a = _times(afr_n, repeats, env)
-        first = a[0] if smoke else first
+        first, a = _first_and_times(afr_n, repeats, env, smoke)
         s = _times(peer_n, repeats, env)
         records.append(record(f"identify whole process, {n_logs} logs in one call, warm cache", min(a), min(s),
                               first_call_s=first, afrjax_median_s=statistics.median(a),
@@ -173,9 +178,7 @@ def run(quick: bool = False) -> list[dict]:
         est = lambda i: [str(AFRJAX), "estimate", str(steps), "--params", str(tmp / "afirst.json"
                                                                                 if not smoke else tmp / "a0.json"),
                          "--out", str(tmp / f"e{i}.csv")]
-        first = None if smoke else _wall(est("first"), env)
-        a = _times(est, repeats, env)
-        first = a[0] if smoke else first
+        first, a = _first_and_times(est, repeats, env, smoke)
         records.append(record(f"estimate whole process, 1 log x {n_events} events, warm cache", min(a), None,
                               first_call_s=first, afrjax_median_s=statistics.median(a), repeats=repeats,
                               log=f"ivct-steps, {n_events} events (4 steps), the identified parameters",

@@ -338,8 +338,8 @@ def test_a_stop_after_a_chunk_is_a_run_of_that_many_generations(toy_batch):
     np.testing.assert_array_equal(never.history, res.history)
 
 
-def test_seeds_agree_against_a_plain_loop():
-    from afrjax.identify.search import seeds_agree
+def test_agreeing_sets_against_a_plain_loop():
+    from afrjax.identify.search import agreeing_sets
 
     rng = np.random.default_rng(3)
     rtol = 1e-9
@@ -349,13 +349,15 @@ def test_seeds_agree_against_a_plain_loop():
         if rng.random() < 0.1:
             f[rng.integers(n_data), rng.integers(n_seeds)] = rng.choice([np.nan, np.inf])
         u = 0.5 + rng.choice([0.0, 1e-7, 1e-3], p=[0.6, 0.3, 0.1], size=(n_data, n_seeds, dim))
-        expect = n_seeds >= 2
+        got = agreeing_sets(f, u, rtol)
+        assert got.shape == (n_data,)
         for i in range(n_data):
+            expect = n_seeds >= 2
             for s in range(n_seeds):
                 expect &= bool(np.isfinite(f[i, s])) and f[i, s] - np.nanmin(f[i]) <= rtol * np.nanmin(f[i])
                 for t in range(n_seeds):
                     expect &= all(abs(u[i, s, k] - u[i, t, k]) <= math.sqrt(rtol) for k in range(dim))
-        assert seeds_agree(f, u, rtol) == expect
+            assert bool(got[i]) == expect
 
 
 def toy_residuals_one(u, d):

@@ -148,20 +148,17 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
         gap = np.where(inside & ~np.isnan(yb), gap, 0.0)
         jumps = [float(v) for v in gap.max(axis=1)]
         # the phases' inputs over the whole set (settling included)
-        n_ev = np.bincount(cell, minlength=n_cells).reshape(-1, n_cyl)[k]
+        n_ev = np.bincount(cell, minlength=n_cells)
         cols = (log.load, log.fuel_mg, log.speed_rpm)  # the air path's load: valve duration or air charge
         tols = (log.load_step_tolerance, 0.0, 0.0)  # within-set variation tolerated without a warning
         row, spread = [], np.zeros(len(starts))
         for col, tol in zip(cols, tols):
             v = np.asarray(col, dtype=float)
-            m = np.bincount(cell, weights=v, minlength=n_cells).reshape(-1, n_cyl)[k] / n_ev
-            m_event = np.zeros((len(starts), n_cyl))
-            m_event[k] = m
-            m_event = m_event.reshape(-1)[cell]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                rel = np.maximum.reduceat(np.abs(v - m_event) / np.abs(m_event), starts)
+            with np.errstate(invalid="ignore", divide="ignore"):  # cells of segments left out
+                m = np.bincount(cell, weights=v, minlength=n_cells) / n_ev
+                rel = np.maximum.reduceat(np.abs(v - m[cell]) / np.abs(m[cell]), starts)
             spread = np.maximum(spread, np.where(rel > tol, rel, 0.0))
-            row.append(m)
+            row.append(m.reshape(-1, n_cyl)[k])
         ids = [int(set_col[starts[i]]) for i in k]
         unsteady = [(ids[j], float(spread[i])) for j, i in enumerate(k) if spread[i] > 1e-6]
         # each phase's cylinder: that of the set's last event of the phase

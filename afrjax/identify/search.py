@@ -88,11 +88,6 @@ def agreeing_sets(fitness, u, rtol: float) -> np.ndarray:
             & np.all(spread <= np.sqrt(rtol), axis=-1))
 
 
-def seeds_agree(fitness, u, rtol: float) -> bool:
-    """Whether every data set's seeds reached one optimum (:func:`agreeing_sets`)."""
-    return bool(np.all(agreeing_sets(fitness, u, rtol)))
-
-
 def stalled_sets(fitness, previous, rtol: float) -> np.ndarray:
     """Which data sets' seeds all polish to where they polished one chunk before:
     ``fitness``, ``previous`` shape (n_data, n_seeds), every seed's within ``rtol``
@@ -143,9 +138,11 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
                                                             mesh=mesh),
                             (u0, batch), mesh, pass_mesh=True)
 
-    early = {}  # the polish that showed the seeds agree: the result, not done twice
+    # the last check's polished fitness, and the polish that stopped DE (the result, not
+    # done twice)
+    early = {}
 
-    def agree(best_u):
+    def settled(best_u):
         pol = polish(best_u)
         fit = fitness_of(pol.cost[:, -1]).reshape(n_data, n_seeds)
         done = agreeing_sets(fit, np.asarray(pol.u).reshape(n_data, n_seeds, dim), de.early_stop_rtol)
@@ -153,7 +150,7 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
             done |= stalled_sets(fit, early["fitness"], de.early_stop_rtol)
         early["fitness"] = fit
         if np.all(done):
-            early["polish"], early["u0"] = pol, best_u
+            early["polish"] = pol
             return True
         return False
 
@@ -162,7 +159,7 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
         stops = de.early_stop_rtol > 0 and n_seeds >= EARLY_STOP_MIN_SEEDS and polish_steps > 0
         res = run_de(problem.fitness, batch_keys(key, n_data, n_seeds), batch, dim, de,
                      prepare=problem.prepare, dtype=dtype, progress=progress, desc=desc, mesh=mesh,
-                     stop=agree if stops else None)
+                     stop=settled if stops else None)
         u0, fit_de, history, generations = res.best_u, res.best_fitness, res.history, res.generations
     else:
         if polish_steps < 1:
