@@ -12,7 +12,11 @@ Jobs (one run, same process, same data):
   numpy objective (``vectorized=True``, closed-form steady state through numpy FFTs), the
   same population (64 uniform random members), ``rand1bin``, F 0.7, CR 0.9.
   *DE only*: scipy stopped by a callback the moment the accuracy is reached; afrjax run for
-  the fewest generations (steps of 5) that reach it.
+  the fewest generations (steps of 5) that reach it, timed as one compiled scan of them.
+  The search is the one :func:`~afrjax.identify.pipeline.identify_data` runs on these data:
+  its problem for the data's spec (:func:`~afrjax.identify.objective.data_spec`; before
+  2026-12-22 the benchmark took the config's ``mixing.by=mass`` as it stood and timed DE on
+  the exact per-set residuals, where the library evaluates the normal form).
   *DE + polish*: both run the fewest DE generations (steps of 5, found on seed 0) after
   which their polish (afrjax: LM, at most 20 steps with its stopping rule; scipy: its own
   ``polish=True``, L-BFGS-B) reaches the accuracy.
@@ -55,6 +59,7 @@ from afrjax.data.eventlog import EventLog  # noqa: E402
 from afrjax.workflows.scenarios import event_times_s, make_scenario, simulate_log, true_params  # noqa: E402
 from afrjax.identify import (DESettings, batch_keys, batch_mesh, identify_data, pad_batch, polish_batch,  # noqa: E402
                              run_de, shard_batch, sharded_call, stack_data, steady_data, to_params)
+from afrjax.identify.objective import data_spec  # noqa: E402
 from afrjax.identify.pipeline import problem  # noqa: E402
 from afrjax.workflows.identify import settings_from_config, space_from_config  # noqa: E402
 
@@ -140,7 +145,7 @@ class AfrjaxSearch:
         self.keys = shard_batch(keys, self.mesh)
         self._placed = {}
         self.batch = self.placed(self.mesh)
-        self.problem = problem(lay, spec)
+        self.problem = problem(lay, data_spec(spec, datas))
         self.space = space
 
     def placed(self, mesh):
@@ -149,9 +154,11 @@ class AfrjaxSearch:
             self._placed[mesh] = shard_batch(jax.tree.map(np.asarray, self.batch), mesh)
         return self._placed[mesh]
 
-    def __call__(self, generations: int, polish_steps: int, keys=None, mesh=None):
+    def __call__(self, generations: int, polish_steps: int, keys=None, mesh=None, chunk: int | None = None):
+        """The best points after ``generations`` (``chunk``: generations per compiled scan,
+        default ``identify.chunk_generations``; each value is a program of its own)."""
         s = self.settings.de
-        de_settings = DESettings(s.population_size, generations, s.chunk_generations, s.strategy,
+        de_settings = DESettings(s.population_size, generations, chunk or s.chunk_generations, s.strategy,
                                  s.differential_weight, s.crossover_rate, s.sampler)
         mesh = self.mesh if mesh is None else mesh
         if keys is None and mesh is self.mesh:
@@ -226,7 +233,9 @@ def run(quick: bool = False) -> list[dict]:
     assert np.allclose(np_taps(u0)[0], ref, atol=1e-12), "np_taps disagrees with to_params"
     seed_keys = [np.asarray(batch_keys(jax.random.PRNGKey(seed), 1, 1)) for seed in range(repeats)]
     g_seeds = [_first_accurate(search, c_true, 0, k) for k in seed_keys]
-    runs = [time_call(lambda g=g, k=k: search(g, 0, k), repeat=repeats, min_total_s=MIN_TOTAL_S)[1:]
+    # timed as one compiled scan of all its generations (no progress bar, no early stop:
+    # nothing to report between chunks; the search for g above used chunks of 10)
+    runs = [time_call(lambda g=g, k=k: search(g, 0, k, chunk=g), repeat=repeats, min_total_s=MIN_TOTAL_S)[1:]
             for g, k in zip(g_seeds, seed_keys)]
     best_de = float(np.median([r[0] for r in runs]))  # median over seeds of the best time
     dc_de = max(float(np.max(np.abs(np_taps(r[1])[0] - c_true))) for r in runs)

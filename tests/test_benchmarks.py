@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import pytest
 from conftest import TEST_XLA_FLAGS
 
@@ -57,3 +58,29 @@ def test_quick_harness_writes_complete_json(tmp_path):
     again = subprocess.run([sys.executable, "-m", "benchmarks", "--smoke", "--out", str(out)], cwd=ROOT,
                            capture_output=True, text=True, env=env, timeout=120)
     assert again.returncode == 2 and "exists" in again.stderr
+
+
+def test_the_identify_benchmark_searches_with_the_problem_identify_data_uses(monkeypatch):
+    """The DE the identify benchmark times is the library's own on the same data: the
+    problem :func:`identify_data` picks (through the data's spec: the normal form where
+    every set's pulses carry one fuel, as on the default log mixed by mass). Until
+    2026-12-22 the benchmark took the config's spec as it stood and timed the exact per-set
+    residuals instead."""
+    import importlib
+    from dataclasses import replace
+
+    from afrjax.config import load_config
+    from afrjax.identify import identify_data
+    from afrjax.workflows.scenarios import simulate_log
+    from benchmarks.identify import DE, AfrjaxSearch
+
+    pipeline = importlib.import_module("afrjax.identify.pipeline")
+    log = simulate_log(load_config(["scenarios.identification.n_sets=6"]))
+    key = jax.random.PRNGKey(0)
+    search = AfrjaxSearch(load_config(DE), [log], key)
+    used, problem = [], pipeline.problem
+    monkeypatch.setattr(pipeline, "problem", lambda *a: used.append(problem(*a)) or used[-1])
+    st = search.settings
+    identify_data(search.spaces, search.datas, replace(st, de=replace(st.de, generations=2), polish=False), key)
+    assert len(used) == 1 and search.problem is used[0]
+    assert search.problem.prepare is not None  # the normal form

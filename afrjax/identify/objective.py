@@ -125,12 +125,14 @@ def steady_normal_form(params: EventModelParams, data: SteadyData, spec: Objecti
     period_s = event_period_s(jnp.mean(ci.speed_rpm, axis=0), params.K.shape[-1])
     sensor = periodic_sensor(params, period_s, n, spec.discretisation)  # (n, n_sets)
     weight = jnp.sqrt(jnp.where(data.count.T > 0, data.count.T, 0.0))
-    columns = []
-    for j in range(n):  # folded tap j
-        for i in range(n):  # cylinder i
-            shifted = jnp.roll(base * (ci.cylinder == i), j, axis=0)  # [q] = u[(q - j) mod n]
-            columns.append((weight * circular_convolve(sensor, shifted)).reshape(-1))
-    A = jnp.stack(columns, axis=1)  # (M, n^2), z index j * n + i
+    # column (j, i): the sensor's response to cylinder i's A/F through folded tap j, i.e.
+    # circ(sensor, roll(base * [cylinder == i], j)) = roll(circ(sensor, base * [cylinder == i]), j):
+    # one convolution for all cylinders, then the n shifts (a few programs' ops instead of
+    # n^2 convolutions: the normal form is built once per DE run, in its first program)
+    own = base[:, :, None] * (ci.cylinder[:, :, None] == jnp.arange(n))  # (n, n_sets, n_cyl)
+    resp = circular_convolve(sensor[:, :, None], own)  # (n phases, n_sets, n_cyl)
+    shift = (np.arange(n)[:, None] - np.arange(n)[None, :]) % n  # [p, j] = (p - j) mod n
+    A = (weight[:, None, :, None] * resp[shift]).transpose(0, 2, 1, 3).reshape(-1, n * n)  # (M, n^2), z index j * n + i
     y = (weight * jnp.where(data.count.T > 0, data.afr_mean.T, 0.0)).reshape(-1)
     z0 = jnp.full((n * n,), 1.0 / n, A.dtype)  # equal taps, K = 0
     r0 = y - A @ z0
