@@ -108,13 +108,17 @@ def phase_regressors(afr_cylinder, n_cyl: int, n_taps: int):
     return (onehot[:, :, None] * lagged[:, None, :]).reshape(n, n_cyl * n_taps)
 
 
+#: the prior covariance ``P_0 = DELTA I`` of the recursion (ridge ``1 / DELTA``)
+DELTA = 1e6
+
+
 class RLSState(NamedTuple):
     theta: jax.Array
     P: jax.Array
 
 
 @exported_jit
-def rls(X, y, weight, forgetting=1.0, delta=1e6) -> RLSState:
+def rls(X, y, weight, forgetting=1.0, delta=DELTA) -> RLSState:
     """Recursive least squares over samples (``lax.scan``); a sample with weight 0 is skipped.
 
     **Arguments:** ``X``: shape (n, p); ``y``, ``weight``: shape (n,); ``forgetting``:
@@ -141,16 +145,27 @@ def rls(X, y, weight, forgetting=1.0, delta=1e6) -> RLSState:
     return out
 
 
-def rls_final_state(X, y, weight, delta=1e6) -> RLSState:
+def rls_final_state(X, y, weight, delta=DELTA) -> RLSState:
     """The state :func:`rls` ends in with forgetting factor 1, in closed form (numpy):
     ``P = (X_w^T X_w + I / delta)^-1``, ``theta = P X_w^T y_w`` over the samples with
     weight > 0 (ridge ``1 / delta``). Shapes as :func:`rls`."""
+    gram, Xty, _, _ = _normal_equations(X, y, weight)
+    return _final_state(gram, Xty, delta)
+
+
+def _normal_equations(X, y, weight):
+    """``(X_w^T X_w, X_w^T y_w, X_w, y_w)`` over the samples with weight > 0 (numpy)."""
     X, y = np.asarray(X, dtype=float), np.asarray(y, dtype=float)
     keep = np.asarray(weight) > 0
     Xk, yk = X[keep], y[keep]
-    A = Xk.T @ Xk + np.eye(X.shape[1]) / delta
+    return Xk.T @ Xk, Xk.T @ yk, Xk, yk
+
+
+def _final_state(gram, Xty, delta) -> RLSState:
+    """:func:`rls_final_state` from the normal equations."""
+    A = gram + np.eye(gram.shape[0]) / delta
     P = np.linalg.inv(A)
-    return RLSState(np.linalg.solve(A, Xk.T @ yk), 0.5 * (P + P.T))
+    return RLSState(np.linalg.solve(A, Xty), 0.5 * (P + P.T))
 
 
 @dataclass
@@ -178,13 +193,16 @@ def rls_regression(log: EventLog, time_constant_s: float, delay_events: float, *
     """The regressors and target of the per-phase regression of ``log``.
 
     **Returns:** ``(X, y, weight)``: shapes (n, n_cyl * n_taps), (n,), (n,); weight 0 where
-    the sensor or the cylinder A/F is missing.
+    the sensor or the cylinder A/F is missing. ``X`` is a jax array, ``y`` and ``weight``
+    numpy (the inputs go to the compiled regressors as numpy: a jax conversion each cost
+    more than the regressors' program).
     """
     if log.afr_cylinder is None:
         raise AfrjaxError(f"{log.source}: RLS needs the known cylinder A/F (column 'afr_cylinder')")
     n_cyl = log.n_cyl
     check_events(log, 2 * n_cyl * n_taps, "RLS")
-    f = lambda x: jnp.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
+    dt = np.dtype(dtype if dtype is not None else jnp.result_type(float))
+    f = lambda x: np.asarray(x, dtype=dt)
     L = np.asarray(log.afr_cylinder, dtype=float)
     y = np.asarray(log.afr_sensor, dtype=float)
     ok = ~np.isnan(y) & ~np.isnan(L)
@@ -205,7 +223,11 @@ def scaled_condition_number(X) -> float:
     is singular): a tenth of a singular value decomposition's time on 4800 x 16. Accurate
     to a few digits up to about 1e7 in float64 (the Gram matrix squares the condition);
     above, a figure still far over any warning threshold."""
-    A = X.T @ X
+    return _gram_condition_number(np.asarray(X).T @ np.asarray(X))
+
+
+def _gram_condition_number(A) -> float:
+    """:func:`scaled_condition_number` of the matrix whose Gram matrix is ``A``."""
     col = np.sqrt(np.diag(A))
     col = np.where(col > 0, col, 1.0)
     ev = np.linalg.eigvalsh(A / np.outer(col, col))
@@ -220,10 +242,10 @@ def identify_c_phase(log: EventLog, time_constant_s: float, delay_events: float,
     n_cyl = log.n_cyl
     X, y, w = rls_regression(log, time_constant_s, delay_events, discretisation=discretisation,
                              n_taps=n_taps, max_delay_events=max_delay_events, dtype=dtype)
-    Xn, yn, wn = np.asarray(X), np.asarray(y), np.asarray(w) > 0
-    theta = rls_final_state(Xn, yn, wn).theta
-    resid = (yn - Xn @ theta)[wn]
-    cond = scaled_condition_number(Xn[wn])
+    gram, Xty, Xk, yk = _normal_equations(X, y, w)  # the one Gram matrix of the fit and its condition
+    theta = _final_state(gram, Xty, DELTA).theta  # rls_final_state's
+    resid = yk - Xk @ theta
+    cond = _gram_condition_number(gram)
     by_phase = theta.reshape(n_cyl, n_taps)
     cyl_of_phase = np.asarray(log.cylinder[:n_cyl]) - 1
     c_phase = np.zeros_like(by_phase)
@@ -233,4 +255,4 @@ def identify_c_phase(log: EventLog, time_constant_s: float, delay_events: float,
         warns.append(f"RLS: the per-phase regression is badly conditioned (condition number "
                      f"{cond:.3g}); c_phase is poorly determined by this log")
     return RLSResult(c_phase, by_phase, c_phase.sum(axis=1), float(np.sqrt(np.mean(resid ** 2))),
-                     cond, int(wn.sum()), warns)
+                     cond, len(yk), warns)
