@@ -86,3 +86,38 @@ def test_the_presets_defaults_are_kept_across_processes(tmp_path, monkeypatch):
     assert load_mod._preset_pickle("paper") == path.read_bytes()  # replaced by a good one
     monkeypatch.setenv("AFRJAX_CACHE", "0")
     assert load_mod._stored_preset("paper") is None
+
+
+def test_config_view_reads_every_value_as_the_config_has_it_once_per_config():
+    """:func:`config_view`: every leaf of the config as its plain value (lists as tuples,
+    sections as views, ``items`` in order), one view per read-only config object, and a
+    config that may change read as it is."""
+    from omegaconf import DictConfig, ListConfig, OmegaConf
+
+    from afrjax.config import ConfigView, config_view
+
+    cfg = load_config(["identify.n_seeds=3", "engine.speed_rpm=2400"])
+    view = config_view(cfg)
+    assert isinstance(view, ConfigView) and config_view(cfg) is view and config_view(view) is view
+    assert config_view(load_config([])) is not view  # another config object, its own view
+
+    def as_tuples(x):  # nested lists as nested tuples
+        return tuple(as_tuples(y) for y in x) if isinstance(x, list) else x
+
+    def walk(node, v, path):
+        assert v.keys() == list(node.keys()), path
+        for (k, value), (k2, got) in zip(node.items(), v.items()):
+            assert k == k2 and (got is getattr(v, k)), (path, k)
+            if isinstance(value, DictConfig):
+                walk(value, got, f"{path}.{k}")
+            elif isinstance(value, ListConfig):
+                assert got == as_tuples(OmegaConf.to_container(value)), (path, k)
+            else:
+                assert got == value and type(got) is type(value), (path, k)
+
+    walk(cfg, view, "cfg")
+    assert view.identify.n_seeds == 3 and view.engine.speed_rpm == 2400.0 and "identify" in view
+    mutable = OmegaConf.create(OmegaConf.to_container(cfg))  # not read-only: it may change
+    assert config_view(mutable) is mutable and config_view(mutable).seed == cfg.seed
+    mutable.seed = 7
+    assert config_view(mutable).seed == 7

@@ -18,7 +18,7 @@ One module per idea:
 The default (preset ``paper``) is the engine of the paper: Table 1, eq. 8, 1600 rpm.
 """
 from .checks import check_memory, memory_needs, physical_memory_bytes, validate
-from .load import load_config, parse_overrides, to_container, to_yaml
+from .load import ConfigView, config_view, load_config, parse_overrides, to_container, to_yaml
 from .operating_point import (control_ivo_deg, grid_point_cycles, identification_range_deg,
                               identification_set_cycles, ivct_steps_deg,
                               scenario_duration_s, sensor_delay_s, sensor_step_ivo_deg, speed_ramp_step_cycles,
@@ -32,7 +32,7 @@ from .schema import (IDENTIFY_OBJECTIVES, IDENTIFY_SAMPLERS, IDENTIFY_STRATEGIES
                      SpeedRampScenario, SpeedSweepScenario, defaults)
 
 __all__ = [
-    "load_config", "parse_overrides", "to_container", "to_yaml", "validate", "check_memory", "memory_needs",
+    "load_config", "config_view", "ConfigView", "parse_overrides", "to_container", "to_yaml", "validate", "check_memory", "memory_needs",
     "physical_memory_bytes", "check_value", "bound_value", "get_key", "RULES", "defaults", "Rule", "Config",
     "PRESETS", "PLANTS", "SCENARIOS", "PRECISIONS", "IDENTIFY_OBJECTIVES", "IDENTIFY_STRATEGIES",
     "IDENTIFY_VARIANTS", "IDENTIFY_SAMPLERS", "INT_RANGE", "EngineConfig", "MixingConfig", "SensorConfig",

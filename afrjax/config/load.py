@@ -151,3 +151,72 @@ def to_yaml(cfg: DictConfig) -> str:
 
 def to_container(cfg: DictConfig) -> dict:
     return OmegaConf.to_container(cfg, resolve=True)  # type: ignore[return-value]
+
+
+class ConfigView:
+    """A read-only config's values as plain Python, read from it once (:func:`config_view`).
+
+    Attribute reads as on the config (``view.identify.n_seeds``); a section is a view of its
+    own, a list a tuple, a scalar itself; ``items()`` and ``keys()`` as on a section. Each
+    value is read from the config the first time it is asked for and kept: OmegaConf
+    resolves a node on every read (about 10-20 us each; a later ``identify_log`` call read
+    about a hundred).
+    """
+
+    __slots__ = ("_node", "_values")
+
+    def __init__(self, node: DictConfig):
+        self._node, self._values = node, {}
+
+    def __getattr__(self, name: str):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        values = self._values
+        try:
+            return values[name]
+        except KeyError:
+            value = values[name] = _plain(getattr(self._node, name))
+            return value
+
+    __getitem__ = __getattr__
+
+    def keys(self):
+        return list(self._node.keys())
+
+    def items(self):
+        return [(k, getattr(self, k)) for k in self._node.keys()]
+
+    def __contains__(self, name) -> bool:
+        return name in self._node
+
+    def __repr__(self) -> str:
+        return f"ConfigView({self._node!r})"
+
+
+def _plain(value):
+    if isinstance(value, DictConfig):
+        return ConfigView(value)
+    if isinstance(value, omegaconf.ListConfig):
+        return tuple(_plain(v) for v in value)
+    return value
+
+
+_VIEWS: dict[int, tuple[DictConfig, ConfigView]] = {}
+_MAX_VIEWS = 16  # the configs of a notebook or an experiment's variants
+
+
+def config_view(cfg):
+    """:class:`ConfigView` of ``cfg``, one per config object: for code that reads the config
+    on every call (the identification of one log after another with one config). A config
+    that is not read-only (not from :func:`load_config`, or made writable) is read as it
+    is, every time: it may change. A view passes through."""
+    if not isinstance(cfg, DictConfig) or not OmegaConf.is_readonly(cfg):
+        return cfg
+    hit = _VIEWS.get(id(cfg))
+    if hit is not None and hit[0] is cfg:
+        return hit[1]
+    if len(_VIEWS) >= _MAX_VIEWS:
+        _VIEWS.pop(next(iter(_VIEWS)))
+    view = ConfigView(cfg)
+    _VIEWS[id(cfg)] = (cfg, view)  # the config is held: its id is not reused while kept
+    return view

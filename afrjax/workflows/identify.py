@@ -31,7 +31,7 @@ from ..identify.results import model_params, sensor_step_params
 from ..identify.rls import identify_c_phase
 from ..identify.sensor_step import SensorStepResult, identify_sensor_step
 from ..identify.space import Space, SpaceLayout, make_space
-from ..config import sensor_delay_s
+from ..config import config_view, sensor_delay_s
 from ..paramsfile import IdentifiedParams
 from ..plant.airflow import event_period_s
 from ..plant.sensor import event_delay
@@ -57,6 +57,7 @@ def de_settings_from_config(idc) -> DESettings:
 
 def settings_from_config(cfg, log: EventLog, n_taps: int | None = None) -> IdentifySettings:
     """:class:`IdentifySettings` from ``cfg.identify`` for ``log``."""
+    cfg = config_view(cfg)
     idc = cfg.identify
     layout = SpaceLayout(cfg.engine.n_cyl, n_taps or len(cfg.mixing.c), bool(idc.fit_sensor))
     kind = choose_objective(cfg, log)
@@ -106,6 +107,7 @@ def known_sensor(cfg, log: EventLog, sensor=None) -> tuple[float, float]:
 def space_from_config(cfg, layout: SpaceLayout, log: EventLog, *, sensor=None, dtype=None) -> Space:
     """:func:`~afrjax.identify.space.make_space` from ``cfg.identify`` bounds and the known
     sensor (:func:`known_sensor`), for ``log``."""
+    cfg = config_view(cfg)
     idc = cfg.identify
     T, d = known_sensor(cfg, log, sensor)
     return make_space(
@@ -132,6 +134,7 @@ def identify_many_from_config(logs: list[EventLog], cfg, *, key=None, progress: 
     the known sensor (:func:`known_sensor`). The search box and the known sensor's delay in
     events are those of the first log (the logs of one call share their sampling).
     """
+    cfg = config_view(cfg)  # read once per config object (one log after another)
     if not logs:
         raise AfrjaxError("no logs to identify")
     for log in logs:
@@ -225,6 +228,7 @@ def sensor_step_from_config(log: EventLog, cfg, *, c_assumed=None, key=None,
     DE, seeds and polish from ``identify``, the search box ``identify.time_constant_bounds_s``
     and the delay's (:func:`delay_bounds_from_config`), ``sensor.discretisation``, the engine's air-flow
     cubic; ``c_assumed``: default ``mixing.c``; ``key``: default from ``cfg.seed``."""
+    cfg = config_view(cfg)  # read once per config object (one log after another)
     check_cylinders(log, cfg.engine.n_cyl)
     idc = cfg.identify
     settings = IdentifySettings(
@@ -297,6 +301,7 @@ def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: s
     ``mixing.c``). With ``identify.rls`` and a log with ``afr_cylinder``, the per-phase RLS
     taps come as ``c_phase``.
     """
+    cfg = config_view(cfg)  # read once per config object (one log after another)
     variant = _variant(log, cfg, variant)
     extra = _with_config(cfg, extra)
     bounds = _sensor_bounds(cfg, log)
@@ -328,6 +333,7 @@ def identify_logs(logs: list[EventLog], cfg, *, sensor=None, sources: list[str] 
 
     **Returns:** per log, its PARAMS.json content or the error.
     """
+    cfg = config_view(cfg)  # read once per config object (one log after another)
     from ..identify.pipeline import prepare
 
     sources = [log.source for log in logs] if sources is None else list(sources)
