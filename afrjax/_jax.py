@@ -33,6 +33,27 @@ def array_module(*xs):
 
 
 @functools.lru_cache(maxsize=1)
+def _host_is_the_device() -> bool:
+    import jax
+
+    return all(d.platform == "cpu" for d in jax.devices())
+
+
+def host_arrays(tree):
+    """Every leaf of ``tree`` as a numpy array (the host values of a compiled call's
+    outputs). Where every device is the CPU, each leaf is read where it is (``np.asarray``);
+    elsewhere one ``jax.device_get`` starts every transfer before waiting for the first.
+    On this project's CPU ``jax.device_get`` of seven small arrays took 55 us, their
+    ``np.asarray`` 7 us (measured 2026-12-22)."""
+    import jax
+    import numpy as np
+
+    if not _host_is_the_device():
+        tree = jax.device_get(tree)
+    return jax.tree.map(np.asarray, tree)
+
+
+@functools.lru_cache(maxsize=1)
 def source_hash() -> str:
     """SHA-256 of afrjax's own ``.py`` files (paths and contents): part of the key of
     everything kept across processes that afrjax's code makes (exported programs, the

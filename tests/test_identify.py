@@ -553,6 +553,24 @@ def test_identify_noise_free_recovers_k_and_c(steady_results):
         assert abs(np.sum(res.c) - 1) < 1e-12
 
 
+def test_identify_without_the_analysis_is_the_same_fit(logs):
+    """``analysis=False`` (the losing side of ``mixing.deviation=auto`` needs only its fit):
+    the same search to the bit, no Fisher analysis, no warning that is not also the full one's."""
+    from afrjax.identify.pipeline import identify_many as identify_prepared
+    from afrjax.workflows.identify import settings_from_config, space_from_config
+
+    cfg, log = cfg_of(), logs["small_zoh"]
+    st = settings_from_config(cfg, log)
+    sp = space_from_config(cfg, st.layout, log)
+    full, = identify_prepared([log], st, sp, jax.random.PRNGKey(3), speed_rpm=1600.0)
+    bare, = identify_prepared([log], st, sp, jax.random.PRNGKey(3), speed_rpm=1600.0, analysis=False)
+    assert bare.identifiability is None and full.identifiability.rank == 7
+    assert bare.fitness == full.fitness and bare.seed_fitness == full.seed_fitness
+    np.testing.assert_array_equal(bare.K, full.K)
+    np.testing.assert_array_equal(bare.c, full.c)
+    assert set(bare.warnings) <= set(full.warnings)
+
+
 def test_identify_with_sensor_noise_within_tolerance(steady_results):
     p = _truth()
     res = steady_results[1]

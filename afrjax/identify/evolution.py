@@ -27,7 +27,7 @@ import numpy as np
 
 from .. import config as _config
 from .._export import exported_jit
-from .._jax import array_module
+from .._jax import array_module, host_arrays
 from ..errors import AfrjaxError
 from .sampler import SAMPLERS, de_algorithm, words_per_member
 from .sharding import batch_mesh, pad_batch, per_device, shard_batch
@@ -315,9 +315,9 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
         out = [cut(x) for x in out]
         hist = cut(hist) if hist.shape[1] == done else cut(hist)[:, :done]
         return DEResult(out[0], out[1], hist, out[2], out[3], done)
-    out, history = jax.device_get((out, history))  # one transfer
+    out, history = host_arrays((out, history))
     hist = np.concatenate(history, axis=1)[:n, :done]
-    out = [np.asarray(x)[:n] for x in out]
+    out = [x[:n] for x in out]
     return DEResult(out[0], out[1], hist, out[2], out[3], done)
 
 

@@ -120,7 +120,7 @@ class IdentifyResult:
     names: tuple[str, ...]
     seed_params: np.ndarray
     seed_spread: dict[str, float]
-    identifiability: Identifiability
+    identifiability: Identifiability | None  # None: identified with analysis=False
     history: np.ndarray
     info: DataInfo
     warnings: list[str] = field(default_factory=list)
@@ -151,15 +151,17 @@ def _np_tree(tree):
 
 
 def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, key, *,
-                  infos: list[DataInfo] | None = None, progress: bool = False, mesh=None, start_params=None
-                  ) -> list[IdentifyResult]:
+                  infos: list[DataInfo] | None = None, progress: bool = False, mesh=None, start_params=None,
+                  analysis: bool = True) -> list[IdentifyResult]:
     """Identify several prepared data sets of one kind in one compiled call.
 
     **Arguments:** ``spaces``/``datas``: one :class:`Space` and one data pytree per data set
     (from :func:`prepare`); ``settings``; ``key``: PRNG key (seed ``s`` of every data set
     uses the same key); ``progress``: a tqdm bar; ``start_params``: one
     :class:`EventModelParams` per data set, or ``None``: no DE, the polish from these (e.g.
-    the optimum of a neighbouring model on the same data).
+    the optimum of a neighbouring model on the same data); ``analysis``: ``False`` leaves
+    out the Fisher analysis and the warnings drawn from it (``identifiability`` is None):
+    the fit alone, for a comparison of models whose loser is dropped.
 
     **Returns:** one :class:`IdentifyResult` per data set.
     """
@@ -186,8 +188,9 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
     nat = nat.reshape(n_data, n_seeds, -1)
     flat_best = np.arange(n_data) * n_seeds + best_seed
     best_params = jax.tree.map(lambda x: x[flat_best], params_b)
-    r, J = sharded_call(lambda p, d: jacobian_batch(p, d, layout=layout, spec=spec),
-                        (best_params, stacked[1]), mesh)
+    if analysis:
+        r, J = sharded_call(lambda p, d: jacobian_batch(p, d, layout=layout, spec=spec),
+                            (best_params, stacked[1]), mesh)
     t3 = time.perf_counter()
     hist = found.history
     names = layout.natural_names
@@ -195,17 +198,19 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
     for i in range(n_data):
         d_i = jax.tree.map(lambda x: x[i], stacked[1])
         p_i = jax.tree.map(lambda x: x[i], best_params)
-        ident = analyse(r[i], J[i], d_i, layout=layout, spec=spec, rank_rtol=settings.rank_rtol,
-                        condition_warn=settings.condition_warn,
-                        delay_events=float(p_i.delay_events))
         spread = seed_spread(names, nat[i])
         info = infos[i] if infos is not None else None
         warns = list(info.warnings) if info is not None else []
-        warns += ident.warnings
-        w = seed_disagreement(names, fit_pol[i], nat[i], ident.std_errors, ident.sigma,
-                              float(n_samples[i]), layout.dim)
-        if w:
-            warns.append(w)
+        ident = None
+        if analysis:
+            ident = analyse(r[i], J[i], d_i, layout=layout, spec=spec, rank_rtol=settings.rank_rtol,
+                            condition_warn=settings.condition_warn,
+                            delay_events=float(p_i.delay_events))
+            warns += ident.warnings
+            w = seed_disagreement(names, fit_pol[i], nat[i], ident.std_errors, ident.sigma,
+                                  float(n_samples[i]), layout.dim)
+            if w:
+                warns.append(w)
         if layout.fit_sensor:
             w = ambiguity_warning(np.asarray(p_i.c), float(p_i.delay_events))
             if w:
@@ -289,7 +294,8 @@ def prepare_many(logs: list[EventLog], settings: IdentifySettings, space: Space 
 
 def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space | list[Space], key, *,
                   speed_rpm: float | list[float], progress: bool = False, dtype=None,
-                  start_params=None, prepared: list[tuple] | None = None) -> list[IdentifyResult]:
+                  start_params=None, prepared: list[tuple] | None = None, analysis: bool = True
+                  ) -> list[IdentifyResult]:
     """Identify the event model from each of ``logs`` (one compiled call for all).
 
     **Arguments:** ``logs``: event logs of one kind (all with steady sets, or all
@@ -297,7 +303,7 @@ def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space
     known sensor (:func:`~afrjax.identify.space.make_space`), or one per log (e.g. the grid
     points of a map, each with its own sensor); ``key``: PRNG key;
     ``speed_rpm``: the engine speed the settling check assumes (or one per log);
-    ``progress``: a tqdm bar; ``start_params``: see :func:`identify_data`; ``prepared``: the
+    ``progress``: a tqdm bar; ``start_params``, ``analysis``: see :func:`identify_data`; ``prepared``: the
     logs' data from :func:`prepare_many` with the same settings (default: prepared here).
     (``afrjax.workflows.identify`` builds the settings and the space from a config.)
 
@@ -314,7 +320,8 @@ def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space
     datas = [p[0] for p in prepared]
     infos = [p[1] for p in prepared]
     t1 = time.perf_counter()
-    results = identify_data(spaces, datas, settings, key, infos=infos, progress=progress, start_params=start_params)
+    results = identify_data(spaces, datas, settings, key, infos=infos, progress=progress, start_params=start_params,
+                            analysis=analysis)
     for res in results:
         res.timings = {"prepare_s": t1 - t0, **res.timings, "total_s": time.perf_counter() - t0}
     return results

@@ -13,6 +13,8 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
+from .._jax import host_arrays
+
 BATCH_AXIS = "batch"
 
 
@@ -104,5 +106,5 @@ def sharded_call(fn, args, mesh=None, *, pass_mesh: bool = False):
     mesh = batch_mesh(batch_size=int(np.shape(jax.tree.leaves(args)[0])[0])) if mesh is None else mesh
     padded, n = pad_batch(args, mesh.devices.size)
     placed = shard_batch(padded, mesh)
-    out = jax.device_get(fn(*placed, mesh=mesh) if pass_mesh else fn(*placed))  # one transfer
-    return jax.tree.map(lambda x: np.asarray(x)[:n], out)
+    out = host_arrays(fn(*placed, mesh=mesh) if pass_mesh else fn(*placed))
+    return jax.tree.map(lambda x: x[:n], out)

@@ -199,15 +199,19 @@ def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, s
     air = run("air", prepared=prepared)
     # the two sides agree to first order (the same A/F of every cylinder): the fuel side is
     # polished from the air side's optimum (no second DE) -- DEVIATION_POLISH_STEPS LM steps
-    fuel = identify_many(logs, replace(settings, spec=replace(settings.spec, deviation="fuel"), n_seeds=1,
-                                        polish=True, polish_steps=max(settings.polish_steps, DEVIATION_POLISH_STEPS)),
-                         space, key, start_params=[r.params for r in air], prepared=prepared, **kw)
-    runs = {"air": air, "fuel": fuel}
-    evidence = [deviation_evidence(a, f) for a, f in zip(runs["air"], runs["fuel"])]
+    # its fit first, without the Fisher analysis; that follows only where the fuel side is kept
+    fuel_settings = replace(settings, spec=replace(settings.spec, deviation="fuel"), n_seeds=1, polish=True,
+                            polish_steps=max(settings.polish_steps, DEVIATION_POLISH_STEPS))
+    fuel_kw = dict(start_params=[r.params for r in air], prepared=prepared, **kw)
+    fuel = identify_many(logs, fuel_settings, space, key, analysis=False, **fuel_kw)
+    evidence = [deviation_evidence(a, f) for a, f in zip(air, fuel)]
     if joint:
         pick = ["fuel" if sum(evidence) > DEVIATION_CHI2 else "air"] * len(logs)
     else:
         pick = ["fuel" if e > DEVIATION_CHI2 else "air" for e in evidence]
+    if "fuel" in pick:  # the same polish from the same points, now with its analysis
+        fuel = identify_many(logs, fuel_settings, space, key, **fuel_kw)
+    runs = {"air": air, "fuel": fuel}
     out = []
     for i, side in enumerate(pick):
         res = runs[side][i]
