@@ -512,6 +512,22 @@ def test_shard_batch_places_leaves_on_devices_and_leaves_host_leaves_to_a_one_de
     np.testing.assert_array_equal(np.asarray(moved), x)
 
 
+def test_host_arrays_reads_every_leaf_as_numpy_as_device_get_does():
+    """``host_arrays``: the same values and dtypes as ``jax.device_get``, as numpy arrays,
+    for leaves split over two devices, on one device, and already on the host."""
+    from afrjax._jax import host_arrays
+    from afrjax.identify.sharding import shard_batch
+
+    x = np.arange(8.0).reshape(4, 2)
+    tree = {"split": shard_batch(x, batch_mesh()), "one": jax.numpy.arange(3, dtype=jax.numpy.int32),
+            "host": np.ones(2, np.float32), "scalar": jax.numpy.float64(2.5)}
+    got, ref = host_arrays(tree), jax.device_get(tree)
+    assert jax.tree.structure(got) == jax.tree.structure(ref)
+    for g, r in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
+        assert isinstance(g, np.ndarray) and g.dtype == r.dtype
+        np.testing.assert_array_equal(g, r)
+
+
 def test_distinct_indices_are_distinct_and_uniform():
     P, n = 6, 60000
     members = jnp.asarray(np.tile(np.arange(P), n // P))
