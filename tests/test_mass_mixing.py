@@ -351,3 +351,26 @@ def test_observers_with_K_on_the_fuel_follow_injector_deviations():
     assert params_from_dict(base).deviation == "air"
     with pytest.raises(AfrjaxError, match="'deviation' must be one of air, fuel"):
         params_from_dict({**base, "deviation": "both"})
+
+
+def test_fuel_is_common_by_row_against_a_loop_of_fuel_is_common():
+    """Each row's used entries equal to rtol, as fuel_is_common of that row's used entries
+    (rows with one value off by more or less than rtol, rows with nothing used, a zero row)."""
+    from afrjax.plant.mixing import fuel_is_common, fuel_is_common_by_row
+
+    rng = np.random.default_rng(5)
+    fuel = np.full((12, 4), 23.96)
+    fuel[1, 2] *= 1 + 1e-9             # off beyond rtol
+    fuel[2, 3] *= 1 + 1e-14            # within rtol
+    fuel[3] = rng.uniform(20, 30, 4)   # all different
+    fuel[4] = 0.0                      # zero fuel, common
+    fuel[5, 0] = 99.0                  # off, but not used below
+    used = np.ones(fuel.shape, bool)
+    used[5, 0] = False
+    used[6] = False                    # nothing used
+    used[7, :2] = False
+    fuel[7, 0] = 1.0                   # an unused first entry
+    got = fuel_is_common_by_row(fuel, used)
+    ref = np.array([fuel_is_common(f[u]) for f, u in zip(fuel, used)])
+    np.testing.assert_array_equal(got, ref)
+    assert list(got[:8]) == [True, False, True, False, True, True, True, True]

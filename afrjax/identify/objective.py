@@ -146,18 +146,17 @@ def data_spec(spec: ObjectiveSpec, datas) -> ObjectiveSpec:
 
     **Arguments:** ``datas``: the prepared data pytrees (:class:`SteadyData` or
     :class:`TransientData`); other objectives keep ``spec``."""
-    from ..plant.mixing import check_mixing, fuel_is_common
+    from ..plant.mixing import check_mixing, fuel_is_common, fuel_is_common_by_row
 
     check_mixing(spec.mixing)
     if spec.mixing == "afr" or spec.kind not in ("steady", "simulate") or spec.deviation == "fuel":
         return spec  # (with K on the fuel the pulses' fuel differs wherever K does)
     for d in datas:
-        if spec.kind == "steady":
-            fuel, used = np.asarray(d.cycle_inputs.fuel_mg, float), np.asarray(d.count) > 0
-            groups = [f[u] for f, u in zip(fuel, used)]  # each set's phases
+        if spec.kind == "steady":  # each set's phases
+            common = bool(np.all(fuel_is_common_by_row(d.cycle_inputs.fuel_mg, np.asarray(d.count) > 0)))
         else:
-            groups = [np.asarray(d.inputs.fuel_mg, float)]
-        if not all(fuel_is_common(g) for g in groups):
+            common = fuel_is_common(d.inputs.fuel_mg)
+        if not common:
             return spec
     return replace(spec, mixing="afr")
 

@@ -157,7 +157,7 @@ def _normal_equations(X, y, weight):
     """``(X_w^T X_w, X_w^T y_w, X_w, y_w)`` over the samples with weight > 0 (numpy)."""
     X, y = np.asarray(X, dtype=float), np.asarray(y, dtype=float)
     keep = np.asarray(weight) > 0
-    Xk, yk = X[keep], y[keep]
+    Xk, yk = (X, y) if keep.all() else (X[keep], y[keep])  # (no copy where every sample counts)
     return Xk.T @ Xk, Xk.T @ yk, Xk, yk
 
 

@@ -63,8 +63,8 @@ class SearchResult(NamedTuple):
 
 def seed_spread(names, values) -> dict[str, float]:
     """name -> standard deviation over seeds of ``values`` (shape (n_seeds, len(names)))."""
-    values = np.asarray(values)
-    return {nm: float(np.std(values[:, j])) for j, nm in enumerate(names)}
+    spread = np.std(np.asarray(values), axis=0)
+    return {nm: float(spread[j]) for j, nm in enumerate(names)}
 
 
 #: the fewest seeds whose agreement stops DE early: two runs of a small population can meet

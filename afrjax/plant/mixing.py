@@ -61,8 +61,19 @@ def fuel_weighted_taps(c, fuel_back_mg):
 def fuel_is_common(fuel_mg, *, rtol: float = 1e-12) -> bool:
     """Whether every value of ``fuel_mg`` (any shape; NaN-free) is the same to ``rtol``: then
     mixing by mass and by A/F are one model."""
-    f = np.asarray(fuel_mg, dtype=float).reshape(-1)
-    return bool(f.size == 0 or np.all(np.abs(f - f[0]) <= rtol * np.abs(f[0])))
+    f = np.asarray(fuel_mg, dtype=float).reshape(1, -1)
+    return bool(fuel_is_common_by_row(f, np.ones(f.shape, bool), rtol=rtol)[0])
+
+
+def fuel_is_common_by_row(fuel_mg, used, *, rtol: float = 1e-12) -> np.ndarray:
+    """:func:`fuel_is_common` of each row of ``fuel_mg`` (shape (n, m)) over its entries
+    where ``used`` (same shape) holds, in one pass (e.g. each steady set's phases); a row
+    with none used is common. **Returns:** shape (n,), bool."""
+    f, used = np.asarray(fuel_mg, dtype=float), np.asarray(used, bool)
+    if f.shape[1] == 0:
+        return np.ones(f.shape[0], bool)
+    first = f[np.arange(f.shape[0]), np.argmax(used, axis=1)][:, None]  # each row's first used value
+    return np.all(~used | (np.abs(f - first) <= rtol * np.abs(first)), axis=1)
 
 
 def mix(c, afr_events):
