@@ -360,14 +360,24 @@ def _fresh_compile():
         cc._cache_used = saved
 
 
-def _compile(exp, leaves, path: Path, out_tree):
-    """The executable of ``exp`` for these arguments, compiled afresh and kept at ``path`` for
-    later processes (:func:`_write_executable`); ``jax.jit(exp.call)`` where it does not
-    compile ahead."""
-    call = jax.jit(exp.call)
+def compile_options(options: dict | None) -> dict | None:
+    """``options`` for XLA's compiler, less those the environment's ``XLA_FLAGS`` already set
+    (the environment decides: e.g. the test suite's quickest compiler settings)."""
+    if not options:
+        return None
+    flags = os.environ.get("XLA_FLAGS", "")
+    kept = {k: v for k, v in options.items() if f"--{k}=" not in flags}
+    return kept or None
+
+
+def _compile(exp, leaves, path: Path, out_tree, options: dict | None = None):
+    """The executable of ``exp`` for these arguments (XLA compiler ``options``), compiled
+    afresh and kept at ``path`` for later processes (:func:`_write_executable`);
+    ``jax.jit(exp.call)`` where it does not compile ahead."""
+    call = jax.jit(exp.call, compiler_options=options)
     try:
         with _fresh_compile() as fresh:
-            compiled = call.lower(*leaves).compile()
+            compiled = call.lower(*leaves).compile(compiler_options=options)
     except Exception:
         return call
     STATS["compiled"] += 1
@@ -376,17 +386,23 @@ def _compile(exp, leaves, path: Path, out_tree):
     return compiled
 
 
-def exported_jit(fun=None, *, static_argnames=()):
-    """``jax.jit(fun, static_argnames=...)`` whose traced program is kept across processes
-    (see the module's docstring); the same results, the same call signature.
+def exported_jit(fun=None, *, static_argnames=(), compiler_options: dict | None = None):
+    """``jax.jit(fun, static_argnames=..., compiler_options=...)`` whose traced program is
+    kept across processes (see the module's docstring); the same results, the same call
+    signature. ``compiler_options``: XLA's, for this function's executables (those the
+    environment's ``XLA_FLAGS`` set are left to it: :func:`compile_options`).
 
     Use it as a decorator (``@exported_jit(static_argnames=(...))``). ``fun.lower`` and the
     plain jitted function are at ``.jitted``.
     """
     if fun is None:
-        return functools.partial(exported_jit, static_argnames=static_argnames)
+        return functools.partial(exported_jit, static_argnames=static_argnames, compiler_options=compiler_options)
     static_argnames = tuple(static_argnames)
-    jitted = jax.jit(fun, static_argnames=static_argnames)
+    options = compile_options(compiler_options)
+    jitted = jax.jit(fun, static_argnames=static_argnames, compiler_options=options)
+    # what is exported: the options go to the compile, not into the program (a nested jit
+    # may not carry them)
+    inner = jitted if options is None else jax.jit(fun, static_argnames=static_argnames)
     signature = inspect.signature(fun)
     if any(p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD) for p in signature.parameters.values()):
         raise TypeError(f"exported_jit needs named parameters only: {fun.__qualname__}")
@@ -460,7 +476,7 @@ def exported_jit(fun=None, *, static_argnames=()):
             fast_memo[fast] = None
             return plain()
         stem = fun.__name__.strip('<>')
-        exe_key = hashlib.sha256(repr((EXE_FORMAT, key, tuple(_placement(x) for x in leaves),
+        exe_key = hashlib.sha256(repr((EXE_FORMAT, key, sorted((options or {}).items()), tuple(_placement(x) for x in leaves),
                                        machine_key())).encode())
         exe_path = folder / f"{stem}-{exe_key.hexdigest()[:32]}{EXE_SUFFIX}"
         path = folder / f"{stem}-{key[:32]}{SUFFIX}"
@@ -486,7 +502,7 @@ def exported_jit(fun=None, *, static_argnames=()):
 
                 def flat(*xs):
                     out, traced["out_tree"] = jax.tree.flatten(
-                        jitted(**jax.tree.unflatten(in_tree, xs), **static))
+                        inner(**jax.tree.unflatten(in_tree, xs), **static))
                     return out
 
                 flat.__name__ = flat.__qualname__ = fun.__name__  # its name in JAX's logs
@@ -501,7 +517,7 @@ def exported_jit(fun=None, *, static_argnames=()):
         else:
             STATS["memory"] += 1
         exp, out_tree = entry
-        call = _compile(exp, leaves, exe_path, out_tree)
+        call = _compile(exp, leaves, exe_path, out_tree, options)
         fast_memo[fast] = (call, out_tree)
         return jax.tree.unflatten(out_tree, call(*leaves))
 

@@ -116,6 +116,30 @@ def test_a_damaged_executable_is_compiled_again_from_the_program(folder):
     assert _export._read_executable(exe) is not None  # replaced by a good one
 
 
+def test_compiler_options_reach_the_compile_and_key_the_executable(folder, monkeypatch):
+    """``exported_jit(compiler_options=...)``: the options go to the executable's compile
+    (not into the exported program), the executable is kept under a key of its own beside
+    the same program without them, the results are jit's; an option the environment's
+    ``XLA_FLAGS`` sets is left to it."""
+    opts = {"xla_backend_optimization_level": 1}
+    assert _export.compile_options(None) is None
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0")
+    assert _export.compile_options(opts) is None  # the environment decides
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert _export.compile_options(opts) == opts
+    seen = []
+    compile_ = _export._compile
+    monkeypatch.setattr(_export, "_compile", lambda *a: seen.append(a[-1]) or compile_(*a))
+    with_opts = exported_jit(_scaled_cumsum, static_argnames=("n_repeat", "fn"), compiler_options=opts)
+    x = jnp.linspace(-1.0, 1.0, 13)
+    got = with_opts(x, 0.5, n_repeat=1, fn=jnp.sin)
+    np.testing.assert_array_equal(got["out"], plain(x, 0.5, n_repeat=1, fn=jnp.sin)["out"])
+    cached(x, 0.5, n_repeat=1, fn=jnp.sin)
+    assert seen == [opts, None]
+    assert len(list(folder.glob(f"*{_export.SUFFIX}"))) == 1  # one program (options are not in it)
+    assert len(list(folder.glob(f"*{_export.EXE_SUFFIX}"))) == 2  # two executables
+
+
 def test_executables_are_kept_per_device(folder):
     """The same program with its arguments on another device is another executable (an
     executable runs where it was compiled); each gives jit's answer, also when loaded."""

@@ -160,7 +160,17 @@ def _state_fields(state) -> dict:
     return {f.name: getattr(state, f.name) for f in dataclasses.fields(state)}
 
 
-@exported_jit(static_argnames=("prepare", "dim", "population_size", "sampler", "dtype", "mesh"))
+#: XLA's CPU backend at optimisation level 1 (of 3) compiles DE's two programs in about half
+#: the time and runs them as fast (measured 2026-12-22 on this project's CPU: a chunk of 50
+#: generations x 4 runs 1.56 -> 0.63 s to compile, 1.78-2.08 ms against 1.84-1.90 ms a run;
+#: one run of 125 generations 1.76-1.80 against 1.73-1.77 ms; the initial states 0.91 -> 0.51 s).
+#: A cold ``afrjax identify`` compiles them first. (The Kalman filter, by contrast, ran 2x
+#: slower at level 1: it keeps XLA's default.)
+DE_COMPILE_OPTIONS = {"xla_backend_optimization_level": 1}
+
+
+@exported_jit(static_argnames=("prepare", "dim", "population_size", "sampler", "dtype", "mesh"),
+              compiler_options=DE_COMPILE_OPTIONS)
 def _de_init(keys, data, hyper: DEHyper, *, prepare, dim, population_size, sampler, dtype, mesh=None):
     """``(states, prepared)``: the random initial populations (not yet evaluated), as the
     dict of arrays a chunk takes (:func:`_state_fields`), and the data ``prepare`` made of
@@ -184,7 +194,7 @@ def _de_init(keys, data, hyper: DEHyper, *, prepare, dim, population_size, sampl
 
 
 @exported_jit(static_argnames=("fitness_fn", "dim", "population_size", "sampler", "chunk",
-                                   "dtype", "mesh"))
+                                   "dtype", "mesh"), compiler_options=DE_COMPILE_OPTIONS)
 def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, dim, population_size,
               sampler, chunk, dtype, mesh=None):
     """``chunk`` generations from ``start``: ``(states, best fitness per generation)``.
