@@ -166,6 +166,7 @@ def run(quick: bool = False) -> list[dict]:
                               best(a, "first_s"), best(s, "first_s"), first_call_s=best(a, "first_s"),
                               afrjax_later_s=best(a, "later_s"),
                               peer_later_s=best(s, "later_s"), ratio_later=best(s, "later_s") / best(a, "later_s"),
+                              afrjax_later_each_s=[r["later_s"] for r in a], peer_later_each_s=[r["later_s"] for r in s],
                               afrjax_import_s=best(a, "import_s"), peer_import_s=best(s, "import_s"),
                               repeats=len(a), timing="in-process wall time of the call, min over fresh processes",
                               log=common["log"], peer="benchmarks/scipy_identify.identify (numpy + scipy DE)"))

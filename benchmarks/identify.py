@@ -158,8 +158,7 @@ class AfrjaxSearch:
         """The best points after ``generations`` (``chunk``: generations per compiled scan,
         default ``identify.chunk_generations``; each value is a program of its own)."""
         s = self.settings.de
-        de_settings = DESettings(s.population_size, generations, chunk or s.chunk_generations, s.strategy,
-                                 s.differential_weight, s.crossover_rate, s.sampler)
+        de_settings = replace(s, generations=generations, chunk_generations=chunk or s.chunk_generations)
         mesh = self.mesh if mesh is None else mesh
         if keys is None and mesh is self.mesh:
             keys = self.keys

@@ -385,7 +385,7 @@ def test_the_search_stops_early_where_its_seeds_agree_and_not_where_they_cannot(
     fewer than EARLY_STOP_MIN_SEEDS seeds."""
     from afrjax.identify.search import search
 
-    de = DESettings(population_size=16, generations=60, chunk_generations=20)
+    de = DESettings(population_size=16, generations=60, chunk_generations=20, check_generations=20)
     data = np.array([[0.2, 0.6], [0.7, 0.35]])
     kw = dict(dim=2, n_seeds=8, polish_steps=20, n_samples=4.0, offset=1.0)
     key = jax.random.PRNGKey(5)
@@ -407,6 +407,10 @@ def test_the_search_stops_early_where_its_seeds_agree_and_not_where_they_cannot(
     # they do not agree, but every seed stays in its minimum: stalled after the second chunk
     assert two.timings["de_generations"] == 40 and two_off.timings["de_generations"] == 60
     np.testing.assert_allclose(two.fitness.min(axis=1), two_off.fitness.min(axis=1), rtol=1e-12)
+    # checks after the first chunk and at multiples of check_generations (20, 40, 80), and
+    # staying put must last that long: the check at 80 finds the seeds where they were at 40
+    longer = DESettings(**{**de.__dict__, "generations": 100, "check_generations": 40})
+    assert search(_TOY_TWO, data, key, de=longer, **kw).timings["de_generations"] == 80
 
 
 def test_stalled_sets_against_a_plain_loop():
@@ -434,27 +438,34 @@ def toy_residuals_rugged(u, d):
     return jnp.concatenate([z, jnp.sqrt(10.0) * jnp.sin(jnp.pi * z)])
 
 
-def test_the_early_stop_is_the_first_chunk_whose_polish_agrees_or_repeats_the_one_before():
+@pytest.mark.parametrize("stall_chunks", [1, 2])
+def test_the_early_stop_is_the_first_chunk_whose_polish_agrees_or_repeats_the_one_before(stall_chunks):
     """The rule against a plain loop over chunks: the same search run for 1, 2, ... chunks
     with the stop off (a run of k chunks is the first k chunks of a longer one), its polish
-    per seed read off; DE must stop after the first chunk where every data set's seeds
-    agree or all polish to their values of the chunk before, with that polish's result."""
+    per seed read off at each check (the first chunk, then every ``check_generations``: each
+    chunk, or every second); DE must stop after the first check where every data set's
+    seeds agree or all polish to their values of the check ``check_generations`` before,
+    with that polish's result."""
     from afrjax.identify.search import agreeing_sets, search, stalled_sets
 
-    chunk, n_chunks = 5, 10
+    chunk, n_chunks = 5, 12
     data = np.array([[0.45, 0.52], [0.6, 0.4], [0.5, 0.5]])
     kw = dict(dim=2, n_seeds=4, polish_steps=20, n_samples=4.0, offset=1.0)
     key = jax.random.PRNGKey(11)
     problem = Problem(_sum_sq(toy_residuals_rugged), toy_residuals_rugged)
-    de_on = DESettings(population_size=8, generations=chunk * n_chunks, chunk_generations=chunk)
-    expect, prev = n_chunks * chunk, None
+    de_on = DESettings(population_size=8, generations=chunk * n_chunks, chunk_generations=chunk,
+                       check_generations=stall_chunks * chunk)
+    expect, checks = n_chunks * chunk, []
     for k in range(1, n_chunks):
+        if k > 1 and k % stall_chunks:
+            continue  # not a check
         r = search(problem, data, key, de=DESettings(**{**de_on.__dict__, "generations": k * chunk,
                                                          "early_stop_rtol": 0.0}), **kw)
         done = agreeing_sets(r.fitness, r.u, de_on.early_stop_rtol)
-        if prev is not None:
-            done |= stalled_sets(r.fitness, prev, de_on.early_stop_rtol)
-        prev = r.fitness
+        before = [f for kk, f in checks if kk <= k - stall_chunks]
+        if before:
+            done |= stalled_sets(r.fitness, before[-1], de_on.early_stop_rtol)
+        checks.append((k, r.fitness))
         if done.all():
             expect, want = k * chunk, r
             break

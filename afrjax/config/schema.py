@@ -414,8 +414,9 @@ class IdentifyConfig:
     population_size: int = _f(64, ge=4, note="DE")
     #: DE generations
     generations: int = _f(300, ge=1)
-    #: generations per compiled chunk (the progress bar moves once per chunk)
-    chunk_generations: int = _f(50, ge=1)
+    #: generations per compiled chunk (the progress bar moves, and the early stop checks,
+    #: once per chunk)
+    chunk_generations: int = _f(25, ge=1)
     #: "rand1" (DE/rand/1, the paper's eq. 18) or "best1" (DE/best/1)
     strategy: str = _f("rand1", choices=IDENTIFY_STRATEGIES)
     #: DE differential weight F
@@ -433,9 +434,13 @@ class IdentifyConfig:
     #: best so far, reach one optimum: their fitness within this relative tolerance, their
     #: points within its square root of the search box (the independent runs agree: more
     #: generations would polish to the same optimum), or all polish to within it of what
-    #: they polished to one chunk before (each run stayed in its basin: a point with
+    #: they polished check_generations before (each run stayed in its basin: a point with
     #: several optima); 0: every generation runs. Needs n_seeds >= 3 and the polish
     early_stop_rtol: float = _f(1e-9, ge=0, lt=1)
+    #: the early stop checks after the first chunk, then after each chunk that reaches a
+    #: multiple of this many generations; its second rule compares each seed's polish with
+    #: the check at least this many generations before
+    check_generations: int = _f(50, ge=1)
     #: search bounds
     K_bounds: list[float] = _list(-0.2, 0.2)
     time_constant_bounds_s: list[float] = _list(0.005, 0.3)

@@ -40,7 +40,8 @@ _IDC = _config.defaults(_config.IdentifyConfig)  # one source: the config's iden
 _DE_KEYS = {"population_size": "population_size", "generations": "generations",
             "chunk_generations": "chunk_generations", "strategy": "strategy",
             "differential_weight": "differential_weight", "crossover_rate": "crossover_rate",
-            "sampler": "de_sampler", "early_stop_rtol": "early_stop_rtol"}
+            "sampler": "de_sampler", "early_stop_rtol": "early_stop_rtol",
+            "check_generations": "check_generations"}
 
 
 _CHECKED: set = set()  # DESettings values that passed check()
@@ -56,7 +57,8 @@ class DESettings:
     ``differential_weight`` (F), ``crossover_rate`` (CR), ``sampler`` (``"fast"``: evosax's
     DE with an O(P) ``ask``; ``"evosax"``: evosax's own ``ask``), ``early_stop_rtol``
     (the search's stop once its seeds agree, :func:`afrjax.identify.search.search`; 0: off;
-    :func:`run_de` itself stops only where its ``stop`` says so).
+    :func:`run_de` itself stops only where its ``stop`` says so), ``check_generations``
+    (after its first chunk, the search checks once every this many generations).
     """
 
     population_size: int = _IDC["population_size"]
@@ -67,6 +69,7 @@ class DESettings:
     crossover_rate: float = _IDC["crossover_rate"]
     sampler: str = _IDC["de_sampler"]
     early_stop_rtol: float = _IDC["early_stop_rtol"]
+    check_generations: int = _IDC["check_generations"]
 
     def check(self) -> "DESettings":
         if self in _CHECKED:  # checked once per value, not on every run

@@ -115,11 +115,12 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     empty).
 
     **Early stop** (``de.early_stop_rtol > 0``, at least :data:`EARLY_STOP_MIN_SEEDS`
-    seeds, a polish): after every
-    DE chunk but the last, every seed's best so far is polished. DE stops where every data
-    set's seeds then reach one optimum (:func:`agreeing_sets`) or all polish to where they
-    polished after the chunk before (:func:`stalled_sets`: seeds held in different basins,
-    a point with several optima), and that polish is the result. Independent runs that
+    seeds, a polish): after the first DE chunk, and then after each chunk that reaches a
+    multiple of ``de.check_generations`` (never after the last chunk), every seed's best so
+    far is polished. DE stops where every data set's seeds then reach
+    one optimum (:func:`agreeing_sets`) or all polish to where they polished at the check
+    ``de.check_generations`` or more generations before (:func:`stalled_sets`: seeds held
+    in different basins, a point with several optima), and that polish is the result. Independent runs that
     polish to one optimum would polish to it from later generations too; runs that kept
     their basins for a whole chunk rarely leave them. Elsewhere (a run not yet there,
     still moving) DE goes on, at the cost of that polish. ``history`` then has the
@@ -138,17 +139,22 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
                                                             mesh=mesh),
                             (u0, batch), mesh, pass_mesh=True)
 
-    # the last check's polished fitness, and the polish that stopped DE (the result, not
-    # done twice)
-    early = {}
+    # every check's generation and polished fitness, the chunks seen, and the polish that
+    # stopped DE (the result, not done twice)
+    early = {"checks": [], "chunks": 0}
 
     def settled(best_u):
+        early["chunks"] += 1
+        gen, checks = early["chunks"] * de.chunk, early["checks"]
+        if checks and gen // de.check_generations == (gen - de.chunk) // de.check_generations:
+            return False  # no multiple of check_generations reached: DE goes on without a polish
         pol = polish(best_u)
         fit = fitness_of(pol.cost[:, -1]).reshape(n_data, n_seeds)
         done = agreeing_sets(fit, np.asarray(pol.u).reshape(n_data, n_seeds, dim), de.early_stop_rtol)
-        if "fitness" in early:
-            done |= stalled_sets(fit, early["fitness"], de.early_stop_rtol)
-        early["fitness"] = fit
+        before = [f for g, f in checks if g <= gen - de.check_generations]
+        if before:
+            done |= stalled_sets(fit, before[-1], de.early_stop_rtol)
+        checks.append((gen, fit))
         if np.all(done):
             early["polish"] = pol
             return True

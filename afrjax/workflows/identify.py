@@ -52,7 +52,7 @@ def de_settings_from_config(idc) -> DESettings:
     """:class:`~afrjax.identify.evolution.DESettings` of the ``identify`` section, checked."""
     return DESettings(int(idc.population_size), int(idc.generations), int(idc.chunk_generations),
                       str(idc.strategy), float(idc.differential_weight), float(idc.crossover_rate),
-                      str(idc.de_sampler), float(idc.early_stop_rtol)).check()
+                      str(idc.de_sampler), float(idc.early_stop_rtol), int(idc.check_generations)).check()
 
 
 def settings_from_config(cfg, log: EventLog, n_taps: int | None = None) -> IdentifySettings:
