@@ -290,6 +290,25 @@ def test_clipping_keeps_every_candidate_in_the_box(toy_batch):
     assert np.max(best[:, 0]) == 1.0 and np.min(best[:, 1]) == 0.0
 
 
+def test_the_progress_bar_shows_only_once_a_run_has_taken_its_delay(toy_batch, monkeypatch, capsys):
+    """``progress``: the bar appears (on stderr) once the run has taken ``PROGRESS_DELAY_S``,
+    counting the generations done before it, and not at all for a run that ends first; the
+    result is the same either way."""
+    import importlib
+
+    evolution = importlib.import_module("afrjax.identify.evolution")
+    keys, data, ref = toy_batch
+    for delay, shown in ((0.0, True), (1e9, False)):
+        monkeypatch.setattr(evolution, "PROGRESS_DELAY_S", delay)
+        capsys.readouterr()
+        res = run_de(toy_fitness, keys, data, TOY_DIM, TOY, progress=True, desc="toy DE")
+        err = capsys.readouterr().err
+        assert ("toy DE" in err) == shown, err
+        if shown:
+            assert f"{TOY.generations}/{TOY.generations}" in err.replace("\r", "\n")
+        np.testing.assert_array_equal(res.best_u, ref.best_u)
+
+
 def test_nan_region_never_becomes_the_elite(toy_batch):
     _, _, res = toy_batch
     # data set 3: the unconstrained optimum u0 = 0.3 lies in the NaN region u0 < 0.6

@@ -18,6 +18,7 @@ and the best fitness.
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
@@ -252,6 +253,12 @@ def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, dim, pop
     return per_device(jax.vmap(one), mesh)(states, keys, data)
 
 
+#: a DE run shows its progress bar once it has taken this long [s] (tqdm's ``delay``,
+#: without the bar's cost on the runs that end before: a later one-log identification took
+#: 0.4-0.8 ms longer with the bar made, updated and closed)
+PROGRESS_DELAY_S = 0.5
+
+
 def _progress(total: int, desc: str, enabled: bool):
     if not enabled:
         return None
@@ -304,7 +311,7 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     data_p = data_p if prepare is None else prepared
     static.update(fitness_fn=fitness_fn, chunk=chunk)
     n_chunks = -(-settings.generations // chunk)
-    bar = _progress(settings.generations, desc, progress)
+    bar, started = None, time.perf_counter()  # the bar: made once the run has taken PROGRESS_DELAY_S
     history = []
     done = settings.generations
     cut = (lambda x: x) if n == np.shape(keys_p)[0] else (lambda x: x[:n])
@@ -313,9 +320,14 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
             states, hist = _de_chunk(states, keys_p, data_p, np.int32(i * chunk), hyper, mesh=mesh,
                                      **static)
             history.append(hist)
-            if bar is not None:
-                bar.update(min(chunk, settings.generations - i * chunk))
-                bar.set_postfix(best=f"{np.min(np.asarray(states['best_fitness'])[:n]):.4g}")
+            if progress:
+                best = np.min(np.asarray(states["best_fitness"])[:n])  # (waits for the chunk)
+                if bar is None and time.perf_counter() - started >= PROGRESS_DELAY_S:
+                    bar = _progress(settings.generations, desc, progress)
+                    bar.update(i * chunk)  # the chunks before it
+                if bar is not None:
+                    bar.update(min(chunk, settings.generations - i * chunk))
+                    bar.set_postfix(best=f"{best:.4g}")
             if stop is not None and i < n_chunks - 1 and stop(cut(states["best_solution"])):
                 done = (i + 1) * chunk
                 break
