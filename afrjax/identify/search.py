@@ -117,12 +117,13 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     **Early stop** (``de.early_stop_rtol > 0``, at least :data:`EARLY_STOP_MIN_SEEDS`
     seeds, a polish): after the first DE chunk, and then after each chunk that reaches a
     multiple of ``de.check_generations`` (never after the last chunk), every seed's best so
-    far is polished. DE stops where every data set's seeds then reach
-    one optimum (:func:`agreeing_sets`) or all polish to where they polished at the check
+    far is polished. DE stops where every data set's seeds then reach one optimum
+    (:func:`agreeing_sets`) or all polish to where they polished at the check
     ``de.check_generations`` or more generations before (:func:`stalled_sets`: seeds held
-    in different basins, a point with several optima), and that polish is the result. Independent runs that
+    in different basins, a point with several optima), and that polish is the result.
+    Independent runs that
     polish to one optimum would polish to it from later generations too; runs that kept
-    their basins for a whole chunk rarely leave them. Elsewhere (a run not yet there,
+    their basins for ``de.check_generations`` generations rarely leave them. Elsewhere (a run not yet there,
     still moving) DE goes on, at the cost of that polish. ``history`` then has the
     generations that ran (``timings["de_generations"]``).
     """
