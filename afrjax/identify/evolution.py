@@ -259,9 +259,7 @@ def _de_chunk(states, keys, data, start, hyper: DEHyper, *, fitness_fn, dim, pop
 PROGRESS_DELAY_S = 0.5
 
 
-def _progress(total: int, desc: str, enabled: bool):
-    if not enabled:
-        return None
+def _progress(total: int, desc: str):
     from tqdm.auto import tqdm
 
     return tqdm(total=total, desc=desc, unit="gen", leave=False, dynamic_ncols=True)
@@ -323,7 +321,7 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
             if progress:
                 best = np.min(np.asarray(states["best_fitness"])[:n])  # (waits for the chunk)
                 if bar is None and time.perf_counter() - started >= PROGRESS_DELAY_S:
-                    bar = _progress(settings.generations, desc, progress)
+                    bar = _progress(settings.generations, desc)
                     bar.update(i * chunk)  # the chunks before it
                 if bar is not None:
                     bar.update(min(chunk, settings.generations - i * chunk))

@@ -89,12 +89,12 @@ def agreeing_sets(fitness, u, rtol: float) -> np.ndarray:
 
 
 def stalled_sets(fitness, previous, rtol: float) -> np.ndarray:
-    """Which data sets' seeds all polish to where they polished one chunk before:
+    """Which data sets' seeds all polish to where they polished at an earlier check:
     ``fitness``, ``previous`` shape (n_data, n_seeds), every seed's within ``rtol``
-    (relative) of its previous value, all finite. Each run stayed in its basin for a whole
-    chunk of generations; the seeds may sit in different ones (a point with several
-    optima), and more generations of the same runs rarely move them. **Returns:** shape
-    (n_data,), bool."""
+    (relative) of its previous value, all finite. Each run stayed in its basin between the
+    two checks (:func:`search`: ``check_generations`` apart); the seeds may sit in
+    different ones (a point with several optima), and more generations of the same runs
+    rarely move them. **Returns:** shape (n_data,), bool."""
     f, g = np.asarray(fitness, dtype=float), np.asarray(previous, dtype=float)
     ok = np.isfinite(f) & np.isfinite(g) & (np.abs(f - g) <= rtol * np.abs(g))
     return np.all(ok, axis=-1)
@@ -121,10 +121,10 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     (:func:`agreeing_sets`) or all polish to where they polished at the check
     ``de.check_generations`` or more generations before (:func:`stalled_sets`: seeds held
     in different basins, a point with several optima), and that polish is the result.
-    Independent runs that
-    polish to one optimum would polish to it from later generations too; runs that kept
-    their basins for ``de.check_generations`` generations rarely leave them. Elsewhere (a run not yet there,
-    still moving) DE goes on, at the cost of that polish. ``history`` then has the
+    Independent runs that polish to one optimum would polish to it from later generations
+    too; runs that kept their basins for ``de.check_generations`` generations rarely leave
+    them. Elsewhere (a run not yet there, still moving) DE goes on, at the cost of that
+    polish. ``history`` then has the
     generations that ran (``timings["de_generations"]``).
     """
     if n_seeds < 1:
