@@ -432,6 +432,50 @@ def test_the_search_stops_early_where_its_seeds_agree_and_not_where_they_cannot(
     assert search(_TOY_TWO, data, key, de=longer, **kw).timings["de_generations"] == 80
 
 
+def toy_residuals_many(u, d):
+    """A linear least-squares problem of 600 residuals, ``A (u - t) + e``: one minimum."""
+    A, t, e = d
+    return A @ (u - t) + e
+
+
+def test_a_float32_search_stops_early_with_its_seeds_agreeing_to_its_rounding():
+    """float32 (the Python API's default precision): seeds polished to one optimum differ by
+    some ulp of the fitness, far more than the default 1e-9, so the tolerance is floored at
+    EARLY_STOP_MIN_ULPS ulp of the dtype (early_stop_tolerance): the search stops after the
+    first chunk, and its result is the full search's to float32's rounding. In float64 the
+    floor leaves 1e-9 as it is. Reference: numpy's least squares in float64."""
+    from afrjax.identify.search import (EARLY_STOP_MIN_ULPS, Problem, agreeing_sets,
+                                        early_stop_tolerance, search)
+
+    assert early_stop_tolerance(1e-9, np.float64) == 1e-9
+    assert early_stop_tolerance(1e-9, np.float32) == EARLY_STOP_MIN_ULPS * float(np.finfo(np.float32).eps)
+    assert early_stop_tolerance(1e-3, np.float32) == 1e-3 and early_stop_tolerance(0.0, np.float32) == 0.0
+    rng = np.random.default_rng(12)
+    n_data = 2
+    A = rng.standard_normal((n_data, 600, 2))
+    t = rng.uniform(0.3, 0.7, (n_data, 2))
+    e = 0.05 * rng.standard_normal((n_data, 600))
+    problem = Problem(_sum_sq(toy_residuals_many), toy_residuals_many)
+    de = DESettings(population_size=16, generations=60, chunk_generations=20, check_generations=20)
+    kw = dict(dim=2, n_seeds=4, polish_steps=20, n_samples=600.0, offset=0.0, dtype=jnp.float32)
+    data = tuple(np.asarray(x, np.float32) for x in (A, t, e))
+    key = jax.random.PRNGKey(3)
+    on = search(problem, data, key, de=de, **kw)
+    off = search(problem, data, key, de=DESettings(**{**de.__dict__, "early_stop_rtol": 0.0}), **kw)
+    assert on.timings["de_generations"] == 20 and off.timings["de_generations"] == 60
+    # the premise: after the first chunk the polished seeds do not agree to 1e-9
+    assert not np.any(agreeing_sets(on.fitness, on.u, 1e-9))
+    u_ls = np.stack([t[i] - np.linalg.lstsq(A[i], e[i], rcond=None)[0] for i in range(n_data)])
+    for res in (on, off):
+        np.testing.assert_allclose(res.best_u(), u_ls, atol=2e-5)
+    np.testing.assert_allclose(on.fitness.min(axis=1), off.fitness.min(axis=1), rtol=1e-5)
+    # float64: the floor is below 1e-9, the seeds agree to it
+    kw64 = {**kw, "dtype": jnp.float64}
+    on64 = search(problem, tuple(np.asarray(x) for x in (A, t, e)), key, de=de, **kw64)
+    assert on64.timings["de_generations"] == 20 and np.all(agreeing_sets(on64.fitness, on64.u, 1e-9))
+    np.testing.assert_allclose(on64.best_u(), u_ls, atol=1e-9)
+
+
 def test_stalled_sets_against_a_plain_loop():
     from afrjax.identify.search import stalled_sets
 

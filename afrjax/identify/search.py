@@ -73,6 +73,23 @@ def seed_spread(names, values) -> dict[str, float]:
 EARLY_STOP_MIN_SEEDS = 3
 
 
+#: the early stop's tolerance is at least this many ulp of the search's dtype: float32 fits
+#: polish to one optimum with fitnesses 1e-6 apart (measured: the default 40-set log, four
+#: seeds, 1.4e-6 relative at every check), so 1e-9 never stopped a float32 search -- the
+#: Python API's default precision -- and it ran all its generations (300: 50-70 ms a later
+#: call, against 9 ms in float64)
+EARLY_STOP_MIN_ULPS = 64
+
+
+def early_stop_tolerance(rtol: float, dtype) -> float:
+    """The early stop's relative tolerance in ``dtype``: ``rtol``, but not under
+    :data:`EARLY_STOP_MIN_ULPS` ulp (7.6e-6 in float32; float64's 1.4e-14 leaves the default
+    1e-9 as it is); 0 stays 0 (no early stop)."""
+    if rtol <= 0:
+        return 0.0
+    return max(float(rtol), EARLY_STOP_MIN_ULPS * float(jnp.finfo(dtype).eps))
+
+
 def agreeing_sets(fitness, u, rtol: float) -> np.ndarray:
     """Which data sets' seeds reached one optimum: ``fitness`` shape (n_data, n_seeds), a
     row within ``rtol`` (relative) of its lowest (non-finite: no), and the points ``u``
@@ -115,7 +132,8 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     empty).
 
     **Early stop** (``de.early_stop_rtol > 0``, at least :data:`EARLY_STOP_MIN_SEEDS`
-    seeds, a polish): after the first DE chunk, and then after each chunk that reaches a
+    seeds, a polish; the tolerance not under the dtype's rounding,
+    :func:`early_stop_tolerance`): after the first DE chunk, and then after each chunk that reaches a
     multiple of ``de.check_generations`` (never after the last chunk), every seed's best so
     far is polished. DE stops where every data set's seeds then reach one optimum
     (:func:`agreeing_sets`) or all polish to where they polished at the check
@@ -143,6 +161,7 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     # every check's generation and polished fitness, the chunks seen, and the polish that
     # stopped DE (the result, not done twice)
     early = {"checks": [], "chunks": 0}
+    stop_rtol = early_stop_tolerance(de.early_stop_rtol, jnp.result_type(float) if dtype is None else dtype)
 
     def settled(best_u):
         early["chunks"] += 1
@@ -151,10 +170,10 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
             return False  # no multiple of check_generations reached: DE goes on without a polish
         pol = polish(best_u)
         fit = fitness_of(pol.cost[:, -1]).reshape(n_data, n_seeds)
-        done = agreeing_sets(fit, np.asarray(pol.u).reshape(n_data, n_seeds, dim), de.early_stop_rtol)
+        done = agreeing_sets(fit, np.asarray(pol.u).reshape(n_data, n_seeds, dim), stop_rtol)
         before = [f for g, f in checks if g <= gen - de.check_generations]
         if before:
-            done |= stalled_sets(fit, before[-1], de.early_stop_rtol)
+            done |= stalled_sets(fit, before[-1], stop_rtol)
         checks.append((gen, fit))
         if np.all(done):
             early["polish"] = pol
