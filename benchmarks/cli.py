@@ -22,6 +22,9 @@ Jobs (each a fresh process, wall time from start to exit, the same logs for both
   job's log (``afrjax_s``: that call alone; ``import_s`` beside it), and the median of 5
   later calls (``afrjax_later_s``); against ``scipy_identify.identify(log)`` in its own fresh
   process (first call and later calls likewise). float64 on both sides, as the CLI.
+- ``Python API, float32 (JAX's default), fresh process`` -- the same with x64 left off: the
+  API's own precision unless a user enables x64 (the first process compiles the float32
+  programs, so the first call is the best over the processes); the peer as above.
 
 The machine is shared: every time is the minimum over ``repeats`` runs (the median is
 recorded beside it as ``afrjax_median_s`` / ``peer_median_s``).
@@ -95,9 +98,10 @@ def make_logs(folder: Path, n: int, seed0: int = 101, env: dict | None = None) -
 API_SCRIPT = r"""
 import json, statistics, sys, time
 t0 = time.perf_counter()
-if sys.argv[1] == "afrjax":
+if sys.argv[1].startswith("afrjax"):
     import jax
-    jax.config.update("jax_enable_x64", True)
+    if sys.argv[1] == "afrjax":  # float64, as the CLI runs; "afrjax-float32": the API's own default
+        jax.config.update("jax_enable_x64", True)
     from afrjax import identify_log, load_config
     from afrjax.workflows.logs import load_log_from_config
     cfg = load_config([])
@@ -117,16 +121,19 @@ print(json.dumps({"import_s": t1 - t0, "first_s": t2 - t1, "later_s": statistics
 """
 
 
-def api_times(log: Path, env: dict, repeats: int) -> tuple[list[dict], list[dict]]:
-    """``repeats`` fresh processes each of the afrjax API and of the scipy script's
-    ``identify``: their :data:`API_SCRIPT` records."""
+def api_times(log: Path, env: dict, repeats: int, *, float32: bool = False) -> tuple[list[dict], list[dict]]:
+    """``repeats`` fresh processes each of the afrjax API (in float64, as the CLI runs, or
+    with ``float32`` JAX's default precision, the API's own unless a user enables x64) and
+    of the scipy script's ``identify``: their :data:`API_SCRIPT` records."""
+    side = "afrjax-float32" if float32 else "afrjax"
+
     def one(side):
         p = subprocess.run([sys.executable, "-c", API_SCRIPT, side, str(log), str(SCRIPT.parent)],
                            env=env, capture_output=True, text=True)
         if p.returncode != 0:
             raise RuntimeError(f"API job ({side}): exit {p.returncode}: {p.stderr[-1000:]}")
         return json.loads(p.stdout.strip().splitlines()[-1])
-    return [one("afrjax") for _ in range(repeats)], [one("scipy") for _ in range(repeats)]
+    return [one(side) for _ in range(repeats)], [one("scipy") for _ in range(repeats)]
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -160,16 +167,21 @@ def run(quick: bool = False) -> list[dict]:
                               first_call_s=first, afrjax_median_s=statistics.median(a),
                               peer_median_s=statistics.median(s), afrjax_per_log_s=min(a) / n_logs,
                               peer_per_log_s=min(s) / n_logs, n_logs=n_logs, **common))
-        a, s = api_times(logs[0], env, 1 if smoke else 3)
         best = lambda rs, k: min(r[k] for r in rs)
-        records.append(record("Python API, fresh process, warm cache: first identify_log call",
-                              best(a, "first_s"), best(s, "first_s"), first_call_s=best(a, "first_s"),
-                              afrjax_later_s=best(a, "later_s"),
-                              peer_later_s=best(s, "later_s"), ratio_later=best(s, "later_s") / best(a, "later_s"),
-                              afrjax_later_each_s=[r["later_s"] for r in a], peer_later_each_s=[r["later_s"] for r in s],
-                              afrjax_import_s=best(a, "import_s"), peer_import_s=best(s, "import_s"),
-                              repeats=len(a), timing="in-process wall time of the call, min over fresh processes",
-                              log=common["log"], peer="benchmarks/scipy_identify.identify (numpy + scipy DE)"))
+        # the API as the CLI runs it (float64), then at JAX's default precision (float32:
+        # the API's own default, a new user's; its first process compiles the float32 programs)
+        for float32, job in ((False, "Python API, fresh process, warm cache: first identify_log call"),
+                             (True, "Python API, float32 (JAX's default), fresh process: first identify_log call")):
+            a, s = api_times(logs[0], env, 1 if smoke else 3, float32=float32)
+            records.append(record(job,
+                                  best(a, "first_s"), best(s, "first_s"), first_call_s=best(a, "first_s"),
+                                  afrjax_later_s=best(a, "later_s"),
+                                  peer_later_s=best(s, "later_s"), ratio_later=best(s, "later_s") / best(a, "later_s"),
+                                  afrjax_later_each_s=[r["later_s"] for r in a], peer_later_each_s=[r["later_s"] for r in s],
+                                  afrjax_import_s=best(a, "import_s"), peer_import_s=best(s, "import_s"),
+                                  repeats=len(a), precision="float32" if float32 else "float64",
+                                  timing="in-process wall time of the call, min over fresh processes",
+                                  log=common["log"], peer="benchmarks/scipy_identify.identify (numpy + scipy DE)"))
         # estimate: a 10,000-event ivct-steps log (2,500 cycles; quick: 1,000 events) with the
         # parameters of the first identify, warm cache; the issue's target, no peer script
         n_events = 16 * ((1000 if quick else 10_000) // 16)  # 4 steps of 4 events per cycle

@@ -38,8 +38,10 @@ def test_quick_harness_writes_complete_json(tmp_path):
     assert {"identify whole process, 1 log, warm cache",
             "identify whole process, 2 logs in one call, warm cache",
             "Python API, fresh process, warm cache: first identify_log call"} <= set(jobs)
-    api = next(r for r in records if r["job"].startswith("Python API"))
-    assert math.isfinite(api["afrjax_later_s"]) and math.isfinite(api["peer_later_s"]), api
+    apis = [r for r in records if r["job"].startswith("Python API")]
+    assert sorted(r["precision"] for r in apis) == ["float32", "float64"], apis  # as the CLI runs, and the API's default
+    for api in apis:
+        assert math.isfinite(api["afrjax_later_s"]) and math.isfinite(api["peer_later_s"]), api
     for r in records:
         if r.get("suite") in ("engine", "observer", "identify", "cli"):
             if "target_s" in r and r["peer_s"] is None:  # a job against the target, no peer

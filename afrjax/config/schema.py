@@ -435,7 +435,9 @@ class IdentifyConfig:
     #: points within its square root of the search box (the independent runs agree: more
     #: generations would polish to the same optimum), or all polish to within it of what
     #: they polished check_generations before (each run stayed in its basin: a point with
-    #: several optima); 0: every generation runs. Needs n_seeds >= 3 and the polish
+    #: several optima); 0: every generation runs. Needs n_seeds >= 3 and the polish; at
+    #: least 64 ulp of the search's dtype (7.6e-6 in float32, where polished seeds differ by
+    #: about 1e-6)
     early_stop_rtol: float = _f(1e-9, ge=0, lt=1)
     #: the early stop checks after the first chunk, then after each chunk that reaches a
     #: multiple of this many generations; its second rule compares each seed's polish with
