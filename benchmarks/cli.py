@@ -121,10 +121,12 @@ print(json.dumps({"import_s": t1 - t0, "first_s": t2 - t1, "later_s": statistics
 """
 
 
-def api_times(log: Path, env: dict, repeats: int, *, float32: bool = False) -> tuple[list[dict], list[dict]]:
+def api_times(log: Path, env: dict, repeats: int, *, float32: bool = False,
+              peer: bool = True) -> tuple[list[dict], list[dict]]:
     """``repeats`` fresh processes each of the afrjax API (in float64, as the CLI runs, or
     with ``float32`` JAX's default precision, the API's own unless a user enables x64) and
-    of the scipy script's ``identify``: their :data:`API_SCRIPT` records."""
+    (``peer``) of the scipy script's ``identify``: their :data:`API_SCRIPT` records (the
+    peer's list empty without ``peer``)."""
     side = "afrjax-float32" if float32 else "afrjax"
 
     def one(side):
@@ -133,7 +135,7 @@ def api_times(log: Path, env: dict, repeats: int, *, float32: bool = False) -> t
         if p.returncode != 0:
             raise RuntimeError(f"API job ({side}): exit {p.returncode}: {p.stderr[-1000:]}")
         return json.loads(p.stdout.strip().splitlines()[-1])
-    return [one(side) for _ in range(repeats)], [one("scipy") for _ in range(repeats)]
+    return [one(side) for _ in range(repeats)], [one("scipy") for _ in range(repeats if peer else 0)]
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -169,10 +171,14 @@ def run(quick: bool = False) -> list[dict]:
                               peer_per_log_s=min(s) / n_logs, n_logs=n_logs, **common))
         best = lambda rs, k: min(r[k] for r in rs)
         # the API as the CLI runs it (float64), then at JAX's default precision (float32:
-        # the API's own default, a new user's; its first process compiles the float32 programs)
+        # the API's own default, a new user's; its first process compiles the float32
+        # programs), against the same peer processes (numpy, one precision)
+        peer_runs: list[dict] = []
         for float32, job in ((False, "Python API, fresh process, warm cache: first identify_log call"),
                              (True, "Python API, float32 (JAX's default), fresh process: first identify_log call")):
-            a, s = api_times(logs[0], env, 1 if smoke else 3, float32=float32)
+            a, s = api_times(logs[0], env, 1 if smoke else 3, float32=float32, peer=not peer_runs)
+            peer_runs = peer_runs or s
+            s = peer_runs
             records.append(record(job,
                                   best(a, "first_s"), best(s, "first_s"), first_call_s=best(a, "first_s"),
                                   afrjax_later_s=best(a, "later_s"),
