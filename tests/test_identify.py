@@ -235,6 +235,29 @@ def test_space_maps_onto_the_simplex_and_back():
     np.testing.assert_allclose(back(p), u, atol=1e-10)
 
 
+@pytest.mark.parametrize("fit_sensor", [False, True])
+def test_a_batch_of_points_maps_to_parameters_on_the_host_as_the_vmapped_jax_map_does(fit_sensor):
+    """``to_params`` and ``natural_vector`` on a batch of host values (numpy, leading axis B,
+    every field of the space batched: what identify_data maps its seeds' points with) equal
+    the JAX functions vmapped over the batch, to rounding; numpy in, numpy out."""
+    from afrjax.identify.space import natural_vector
+
+    layout = SpaceLayout(fit_sensor=fit_sensor)
+    space = make_space(layout, K_bounds=(-0.1, 0.15), time_constant_bounds_s=(0.01, 0.2),
+                       delay_bounds_events=(0.5, 4.0))
+    B = 12
+    u = np.random.default_rng(3).uniform(0, 1, (B, layout.dim))
+    spaces = jax.tree.map(lambda x: np.repeat(np.asarray(x)[None], B, axis=0), space)
+    host = to_params(layout, spaces, u)
+    nat = natural_vector(layout, host)
+    ref = jax.vmap(lambda uu, sp: to_params(layout, sp, uu))(jnp.asarray(u), jax.tree.map(jnp.asarray, spaces))
+    ref_nat = jax.vmap(lambda p: natural_vector(layout, p))(ref)
+    for got, want in zip(jax.tree.leaves((host, nat)), jax.tree.leaves((ref, ref_nat))):
+        assert isinstance(got, np.ndarray) and got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=1e-14, atol=1e-16)
+    np.testing.assert_allclose(nat[:, :4], u[:, :4] * 0.25 - 0.1, rtol=1e-14)  # K, from its bounds
+
+
 def test_padding_does_not_change_the_fitness(logs):
     big, small = logs["zoh"], logs["small"]
     p = make_params(*PERTURBED.values())

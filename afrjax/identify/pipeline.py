@@ -24,7 +24,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._export import exported_jit
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
 from ..plant.airflow import event_period_s
@@ -139,11 +138,12 @@ class IdentifyResult:
         return np.asarray(self.params.K)
 
 
-@exported_jit(static_argnames=("layout",))
 def _params_batch(u, space, *, layout: SpaceLayout):
-    """Event-model parameters and the natural vector of each batch entry."""
-    params = jax.vmap(lambda uu, ss: to_params(layout, ss, uu))(u, space)
-    return params, jax.vmap(lambda p: natural_vector(layout, p))(params)
+    """Event-model parameters and the natural vector of each batch entry (``u`` shape (B, D),
+    ``space`` batched), in numpy on the host: a compiled program was 0.19 ms a call (two per
+    identification) and 0.3 s to compile on a cold cache."""
+    params = to_params(layout, space, np.asarray(u))
+    return params, natural_vector(layout, params)
 
 
 def _np_tree(tree):
@@ -182,9 +182,8 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
                    desc=f"DE ({spec.kind}, {n_data}x{n_seeds} runs)", start_u=start_u)
     t2 = time.perf_counter()
     fit_pol, fit_de, best_seed = found.fitness, found.fitness_de, found.best_seed
-    params_b, nat = _np_tree(sharded_call(lambda u, sp: _params_batch(u, sp, layout=layout),
-                                          (found.u.reshape(n_data * n_seeds, -1), repeat_data(stacked[0], n_seeds)),
-                                          mesh))
+    params_b, nat = _np_tree(_params_batch(found.u.reshape(n_data * n_seeds, -1), repeat_data(stacked[0], n_seeds),
+                                           layout=layout))
     nat = nat.reshape(n_data, n_seeds, -1)
     flat_best = np.arange(n_data) * n_seeds + best_seed
     best_params = jax.tree.map(lambda x: x[flat_best], params_b)

@@ -122,13 +122,15 @@ def make_space(layout: SpaceLayout, *, K_bounds=(-0.2, 0.2), time_constant_bound
 
 
 def to_params(layout: SpaceLayout, space: Space, u) -> EventModelParams:
-    """Map ``u`` (shape (D,), in the unit cube) to :class:`EventModelParams`."""
+    """Map ``u`` (shape (D,), in the unit cube) to :class:`EventModelParams`; or a batch,
+    ``u`` shape (B, D) with every field of ``space`` batched (leading axis B) to parameters
+    with a leading axis B. numpy for host values, else JAX (:func:`afrjax._jax.array_module`)."""
     x = space.lower + u * (space.upper - space.lower)
     n, m = layout.n_cyl, layout.n_taps
-    K = x[:n]
-    c = taps_from_stick(x[n:n + m - 1])
+    K = x[..., :n]
+    c = taps_from_stick(x[..., n:n + m - 1])
     if layout.fit_sensor:
-        T, d = x[n + m - 1], x[n + m]
+        T, d = x[..., n + m - 1], x[..., n + m]
     else:
         T, d = space.time_constant_s, space.delay_events
     return EventModelParams(K, c, T, d, space.airflow_coeffs, space.airflow_speed_rpm)
@@ -146,8 +148,12 @@ def from_params(layout: SpaceLayout, space: Space, params: EventModelParams):
 
 
 def natural_vector(layout: SpaceLayout, params: EventModelParams):
-    """``(K, c[, time_constant_s, delay_events])`` as one vector, shape (n_cyl + n_taps [+ 2],)."""
-    parts = [params.K, params.c]
+    """``(K, c[, time_constant_s, delay_events])`` as one vector, shape (n_cyl + n_taps [+ 2],);
+    or (B, ...) for batched parameters (leading axis B, as :func:`to_params` makes them).
+    numpy for host values, else JAX."""
+    xp = array_module(params)
+    K = xp.asarray(params.K)
+    parts = [K, xp.asarray(params.c)]
     if layout.fit_sensor:
-        parts += [jnp.atleast_1d(params.time_constant_s), jnp.atleast_1d(params.delay_events)]
-    return jnp.concatenate(parts)
+        parts += [xp.asarray(params.time_constant_s)[..., None], xp.asarray(params.delay_events)[..., None]]
+    return xp.concatenate(parts, axis=-1)

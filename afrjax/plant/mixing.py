@@ -94,16 +94,18 @@ def mix(c, afr_events):
 
 
 def taps_from_stick(s):
-    """Stick-breaking: fractions ``s`` in [0, 1], shape (n_taps-1,) -> taps c, sum 1.
+    """Stick-breaking: fractions ``s`` in [0, 1], shape (..., n_taps-1) -> taps c, shape
+    (..., n_taps), sum 1 (numpy for host values, else JAX: :func:`afrjax._jax.array_module`).
 
     ``c_1 = s_1``, ``c_j = s_j prod_{i<j} (1 - s_i)``, ``c_n = prod (1 - s_i)``.
     """
-    s = jnp.asarray(s)
-    taps, remaining = [], jnp.ones((), s.dtype)
+    xp = array_module(s)
+    s = xp.asarray(s)
+    taps, remaining = [], xp.ones(s.shape[:-1], s.dtype)
     for j in range(s.shape[-1]):  # a few taps: unrolled products, no scan or window kernel
-        taps.append(s[j] * remaining)
-        remaining = remaining * (1.0 - s[j])
-    return jnp.stack(taps + [remaining])
+        taps.append(s[..., j] * remaining)
+        remaining = remaining * (1.0 - s[..., j])
+    return xp.stack(taps + [remaining], axis=-1)
 
 
 def stick_from_taps(c):
