@@ -74,10 +74,10 @@ EARLY_STOP_MIN_SEEDS = 3
 
 
 #: the early stop's tolerance is at least this many ulp of the search's dtype: float32 fits
-#: polish to one optimum with fitnesses 1e-6 apart (measured: the default 40-set log, four
-#: seeds, 1.4e-6 relative at every check), so 1e-9 never stopped a float32 search -- the
-#: Python API's default precision -- and it ran all its generations (300: 50-70 ms a later
-#: call, against 9 ms in float64)
+#: polished to one optimum have fitnesses about 1e-6 apart (measured: the default 40-set
+#: log, four seeds, 1.4e-6 relative at every check), so 1e-9 never stopped a float32
+#: search -- the Python API's default precision -- and it ran all its generations (300: a
+#: later call 30-48 ms, against 10-12 ms with this floor; measured 2026-12-24)
 EARLY_STOP_MIN_ULPS = 64
 
 
@@ -133,8 +133,8 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
 
     **Early stop** (``de.early_stop_rtol > 0``, at least :data:`EARLY_STOP_MIN_SEEDS`
     seeds, a polish; the tolerance not under the dtype's rounding,
-    :func:`early_stop_tolerance`): after the first DE chunk, and then after each chunk that reaches a
-    multiple of ``de.check_generations`` (never after the last chunk), every seed's best so
+    :func:`early_stop_tolerance`): after the first DE chunk, and then after each chunk that
+    reaches a multiple of ``de.check_generations`` (never after the last chunk), every seed's best so
     far is polished. DE stops where every data set's seeds then reach one optimum
     (:func:`agreeing_sets`) or all polish to where they polished at the check
     ``de.check_generations`` or more generations before (:func:`stalled_sets`: seeds held
