@@ -121,21 +121,17 @@ print(json.dumps({"import_s": t1 - t0, "first_s": t2 - t1, "later_s": statistics
 """
 
 
-def api_times(log: Path, env: dict, repeats: int, *, float32: bool = False,
-              peer: bool = True) -> tuple[list[dict], list[dict]]:
-    """``repeats`` fresh processes each of the afrjax API (in float64, as the CLI runs, or
-    with ``float32`` JAX's default precision, the API's own unless a user enables x64) and
-    (``peer``) of the scipy script's ``identify``: their :data:`API_SCRIPT` records (the
-    peer's list empty without ``peer``)."""
-    side = "afrjax-float32" if float32 else "afrjax"
-
-    def one(side):
+def api_times(log: Path, env: dict, repeats: int, side: str) -> list[dict]:
+    """``repeats`` fresh processes of :data:`API_SCRIPT`'s ``side``: ``"afrjax"`` (the API in
+    float64, as the CLI runs), ``"afrjax-float32"`` (at JAX's default precision, the API's
+    own unless a user enables x64) or ``"scipy"`` (the script's ``identify``): their records."""
+    def one():
         p = subprocess.run([sys.executable, "-c", API_SCRIPT, side, str(log), str(SCRIPT.parent)],
                            env=env, capture_output=True, text=True)
         if p.returncode != 0:
             raise RuntimeError(f"API job ({side}): exit {p.returncode}: {p.stderr[-1000:]}")
         return json.loads(p.stdout.strip().splitlines()[-1])
-    return [one(side) for _ in range(repeats)], [one("scipy") for _ in range(repeats if peer else 0)]
+    return [one() for _ in range(repeats)]
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -173,19 +169,19 @@ def run(quick: bool = False) -> list[dict]:
         # the API as the CLI runs it (float64), then at JAX's default precision (float32:
         # the API's own default, a new user's; its first process compiles the float32
         # programs), against the same peer processes (numpy, one precision)
-        peer_runs: list[dict] = []
-        for float32, job in ((False, "Python API, fresh process, warm cache: first identify_log call"),
-                             (True, "Python API, float32 (JAX's default), fresh process: first identify_log call")):
-            a, s = api_times(logs[0], env, 1 if smoke else 3, float32=float32, peer=not peer_runs)
-            peer_runs = peer_runs or s
-            s = peer_runs
+        n_api = 1 if smoke else 3
+        s = api_times(logs[0], env, n_api, "scipy")
+        for side, precision, job in (
+                ("afrjax", "float64", "Python API, fresh process, warm cache: first identify_log call"),
+                ("afrjax-float32", "float32", "Python API, float32 (JAX's default), fresh process: first identify_log call")):
+            a = api_times(logs[0], env, n_api, side)
             records.append(record(job,
                                   best(a, "first_s"), best(s, "first_s"), first_call_s=best(a, "first_s"),
                                   afrjax_later_s=best(a, "later_s"),
                                   peer_later_s=best(s, "later_s"), ratio_later=best(s, "later_s") / best(a, "later_s"),
                                   afrjax_later_each_s=[r["later_s"] for r in a], peer_later_each_s=[r["later_s"] for r in s],
                                   afrjax_import_s=best(a, "import_s"), peer_import_s=best(s, "import_s"),
-                                  repeats=len(a), precision="float32" if float32 else "float64",
+                                  repeats=len(a), precision=precision,
                                   timing="in-process wall time of the call, min over fresh processes",
                                   log=common["log"], peer="benchmarks/scipy_identify.identify (numpy + scipy DE)"))
         # estimate: a 10,000-event ivct-steps log (2,500 cycles; quick: 1,000 events) with the

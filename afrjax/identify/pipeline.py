@@ -182,8 +182,8 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
                    desc=f"DE ({spec.kind}, {n_data}x{n_seeds} runs)", start_u=start_u)
     t2 = time.perf_counter()
     fit_pol, fit_de, best_seed = found.fitness, found.fitness_de, found.best_seed
-    params_b, nat = _np_tree(_params_batch(found.u.reshape(n_data * n_seeds, -1), repeat_data(stacked[0], n_seeds),
-                                           layout=layout))
+    params_b, nat = _params_batch(found.u.reshape(n_data * n_seeds, -1), repeat_data(stacked[0], n_seeds),
+                                  layout=layout)
     nat = nat.reshape(n_data, n_seeds, -1)
     flat_best = np.arange(n_data) * n_seeds + best_seed
     best_params = jax.tree.map(lambda x: x[flat_best], params_b)
