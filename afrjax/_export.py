@@ -360,13 +360,32 @@ def _fresh_compile():
         cc._cache_used = saved
 
 
+#: XLA options for the identification's programs: many small ops on small arrays (DE, the
+#: polish, the Jacobian, the regressions). Without its MLIR fusion emitters XLA's CPU backend
+#: compiles them 35-40 % faster and runs them as fast or faster (measured 2026-12-24 on this
+#: project's 2-core CPU, ``python -m benchmarks --only identify observer`` and a cold
+#: ``afrjax identify``, alternating: the eight programs of a cold identify 4.55 -> 2.87 s to
+#: compile; DE alone 1.95-2.24 -> 1.66-1.68 ms). The filters keep the emitters: without
+#: them the batched filter of 1024 logs ran 40-60 % slower. (XLA's debug option of jax
+#: 0.10; other backends ignore it.)
+SMALL_PROGRAM_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+#: options left out where the environment puts XLA at optimisation level 0 (as the test
+#: suite does): there the CPU backend without its fusion emitters miscompiled the polish's
+#: while loop (jax 0.10.2: its first cost came out wrong and the polish went uphill; at
+#: levels 1-3 it is right)
+NOT_AT_LEVEL_0 = ("xla_cpu_use_fusion_emitters",)
+
+
 def compile_options(options: dict | None) -> dict | None:
     """``options`` for XLA's compiler, less those the environment's ``XLA_FLAGS`` already set
-    (the environment decides: e.g. the test suite's quickest compiler settings)."""
+    (the environment decides: e.g. the test suite's quickest compiler settings), and less
+    :data:`NOT_AT_LEVEL_0` where the environment sets optimisation level 0."""
     if not options:
         return None
     flags = os.environ.get("XLA_FLAGS", "")
     kept = {k: v for k, v in options.items() if f"--{k}=" not in flags}
+    if "--xla_backend_optimization_level=0" in flags.split():
+        kept = {k: v for k, v in kept.items() if k not in NOT_AT_LEVEL_0}
     return kept or None
 
 
@@ -527,7 +546,7 @@ def exported_jit(fun=None, *, static_argnames=(), compiler_options: dict | None 
     return wrapper
 
 
-@exported_jit
+@exported_jit(compiler_options=SMALL_PROGRAM_OPTIONS)
 def _seed_key(seed):
     return jax.random.PRNGKey(seed)
 

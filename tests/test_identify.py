@@ -1012,6 +1012,7 @@ def test_cli_identify_writes_params_and_refuses_to_overwrite(logs, tmp_path, cap
     (the settings of test_all_ten_jointly, so the compiled code is shared), RLS c_phase."""
     from afrjax.cli import main
     from afrjax.data.eventlog import write_event_log
+    from afrjax.identify.identifiability import equivalent_taps_and_delay
     from afrjax.paramsfile import read_params
 
     path = tmp_path / "log.csv"
@@ -1026,13 +1027,18 @@ def test_cli_identify_writes_params_and_refuses_to_overwrite(logs, tmp_path, cap
         assert key in obj
     assert "timings" not in obj and "timings:" in printed  # printed, not written
     assert isinstance(obj["warnings"], list) and len(obj["identified"]) == 10
-    assert obj["delay_events"] == pytest.approx(2.3, abs=1e-4)
-    assert obj["delay_s"] == pytest.approx(2.3 * 120 / (1600 * 4), rel=1e-4)  # physical, version 2
+    # the truth or its one exact alternative (as test_all_ten_jointly_from_the_transitions):
+    # which of the two a short search lands on moves with the rounding
+    candidates = [(np.asarray(_truth().c), 2.3)] + equivalent_taps_and_delay(_truth().c, 2.3)
+    c_true, delay = min(candidates, key=lambda cd: abs(obj["delay_events"] - cd[1]))
+    assert obj["delay_events"] == pytest.approx(delay, abs=1e-4)
+    assert obj["delay_s"] == pytest.approx(delay * 120 / (1600 * 4), rel=1e-4)  # physical, version 2
     assert obj["format_version"] == 2 and obj["operating_point"]["speed_rpm"] == [1600.0, 1600.0]
     assert obj["time_constant_s"] == pytest.approx(0.05, abs=1e-5)
     assert len(obj["std_errors"]["c"]) == 4 and obj["std_errors"]["delay_events"] is not None
     assert len(obj["seed_spread"]["K"]) == 4 and "fitness" in printed
-    np.testing.assert_allclose(obj["c_phase"], np.tile(_truth().c, (4, 1)), atol=1e-4)
+    # RLS's taps of each phase, with the identified sensor: those of the same alternative
+    np.testing.assert_allclose(obj["c_phase"], np.tile(c_true, (4, 1)), atol=1e-4)
     read_params(out, n_cyl=4)
     before = out.read_text()
     assert main(args) == 2  # exists: refused before any work
@@ -1282,3 +1288,39 @@ def test_cli_identify_several_logs_in_one_call_equal_one_by_one(logs, tmp_path, 
             np.testing.assert_allclose(many["std_errors"]["c"], one["std_errors"]["c"], rtol=1e-5)
             np.testing.assert_allclose(many["c_phase"], one["c_phase"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(single["a"]["c"], _truth().c, atol=1e-4)  # and they are right
+
+
+def test_the_identification_programs_without_fusion_emitters_polish_as_the_default_compile(monkeypatch):
+    """The identification's programs compile without XLA's fusion emitters
+    (:data:`afrjax._export.SMALL_PROGRAM_OPTIONS`) at levels 1 (DE) and 2 (the rest), which
+    the suite's level 0 leaves out: the Levenberg-Marquardt polish of a transient log (a
+    speed ramp with valve steps, noise-free) compiled so goes downhill to the optimum the
+    default compile reaches. Under level 0 in the environment the option is dropped: there
+    it miscompiled this polish (its first cost came out wrong, and it went uphill)."""
+    from afrjax import _export
+    from afrjax.identify.objective import data_spec
+    from afrjax.identify.pipeline import prepare, problem
+    from afrjax.identify.polish import levenberg_marquardt
+    from afrjax.workflows.identify import settings_from_config, space_from_config
+
+    cfg = load_config(["scenario=speed-ramp", "scenarios.speed_ramp.ramp_cycles=8",
+                       "scenarios.speed_ramp.step_cycles=4", "sensor.noise_std=0", "mixing.deviation=air"])
+    log = simulate_log(cfg)
+    settings = settings_from_config(cfg, log)
+    space = space_from_config(cfg, settings.layout, log)
+    data, _ = prepare(log, settings)
+    prob = problem(settings.layout, data_spec(settings.spec, [data]))
+    u0 = jnp.full((settings.layout.dim,), 0.37)
+    lm = lambda u, d: levenberg_marquardt(prob.residuals, u, d, steps=15)
+    ref = jax.jit(lm)(u0, (space, data))  # the suite's compile (level 0, the emitters)
+    assert float(ref.cost[-1]) < 1e-12 * float(ref.cost[0])
+    for level in (1, 2):
+        opts = {**_export.SMALL_PROGRAM_OPTIONS, "xla_backend_optimization_level": level}
+        got = jax.jit(lm, compiler_options=opts)(u0, (space, data))
+        assert float(got.cost[0]) == pytest.approx(float(ref.cost[0]), rel=1e-12)
+        assert np.all(np.diff(np.asarray(got.cost)) <= 0)  # downhill only
+        np.testing.assert_allclose(got.u, ref.u, atol=1e-8)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0")
+    assert _export.compile_options(_export.SMALL_PROGRAM_OPTIONS) is None
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert _export.compile_options(_export.SMALL_PROGRAM_OPTIONS) == _export.SMALL_PROGRAM_OPTIONS

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import config as _config
-from .._export import exported_jit
+from .._export import SMALL_PROGRAM_OPTIONS, exported_jit
 from .._jax import array_module, host_arrays
 from ..errors import AfrjaxError
 from .sampler import SAMPLERS, de_algorithm, words_per_member
@@ -169,8 +169,9 @@ def _state_fields(state) -> dict:
 #: generations x 4 runs 1.56 -> 0.63 s to compile, 1.78-2.08 ms against 1.84-1.90 ms a run;
 #: one run of 125 generations 1.76-1.80 against 1.73-1.77 ms; the initial states 0.91 -> 0.51 s).
 #: A cold ``afrjax identify`` compiles them first. (The Kalman filter, by contrast, ran 2x
-#: slower at level 1: it keeps XLA's default.)
-DE_COMPILE_OPTIONS = {"xla_backend_optimization_level": 1}
+#: slower at level 1: it keeps XLA's default.) Both also without the fusion emitters, as the
+#: identification's other programs (:data:`~afrjax._export.SMALL_PROGRAM_OPTIONS`).
+DE_COMPILE_OPTIONS = {**SMALL_PROGRAM_OPTIONS, "xla_backend_optimization_level": 1}
 
 
 @exported_jit(static_argnames=("prepare", "dim", "population_size", "sampler", "dtype", "mesh"),
@@ -344,7 +345,7 @@ def run_de(fitness_fn: Callable, keys, data, dim: int, settings: DESettings, *,
     return DEResult(out[0], out[1], hist, out[2], out[3], done)
 
 
-@exported_jit(static_argnames=("n_data", "n_seeds"))
+@exported_jit(static_argnames=("n_data", "n_seeds"), compiler_options=SMALL_PROGRAM_OPTIONS)
 def batch_keys(key, n_data: int, n_seeds: int):
     """Keys for ``n_data`` data sets x ``n_seeds`` seeds, shape (n_data * n_seeds, 2).
 

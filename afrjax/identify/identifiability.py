@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._export import exported_jit
+from .._export import SMALL_PROGRAM_OPTIONS, exported_jit
 from ..plant.event_model import EventModelParams
 from .objective import ObjectiveSpec, get_objective, residuals
 from .space import SpaceLayout
@@ -94,7 +94,7 @@ def _reduced_to_params(theta, base: EventModelParams, B, layout: SpaceLayout) ->
     return base._replace(K=K, c=c, time_constant_s=T, delay_events=d)
 
 
-@exported_jit(static_argnames=("layout", "spec"))
+@exported_jit(static_argnames=("layout", "spec"), compiler_options=SMALL_PROGRAM_OPTIONS)
 def jacobian_batch(base: EventModelParams, data, *, layout: SpaceLayout, spec: ObjectiveSpec):
     """Residuals and their Jacobian in the reduced natural parameters, vmapped over a batch.
 

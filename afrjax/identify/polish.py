@@ -17,7 +17,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .._export import exported_jit
+from .._export import SMALL_PROGRAM_OPTIONS, exported_jit
 from .evolution import finite_or_inf
 from .sharding import per_device
 
@@ -89,7 +89,7 @@ def levenberg_marquardt(residual_fn: Callable, u0, data, *, steps: int = 30,
     return PolishResult(u, costs, n)
 
 
-@exported_jit(static_argnames=("residual_fn", "steps", "tol", "mesh"))
+@exported_jit(static_argnames=("residual_fn", "steps", "tol", "mesh"), compiler_options=SMALL_PROGRAM_OPTIONS)
 def polish_batch(residual_fn: Callable, u0, data, *, steps: int = 30, tol: float | None = None,
                  mesh=None) -> PolishResult:
     """:func:`levenberg_marquardt` vmapped over a batch (leading axis of ``u0`` and ``data``).

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._export import exported_jit
+from .._export import SMALL_PROGRAM_OPTIONS, exported_jit
 from ..data.eventlog import EventLog, check_events
 from ..errors import AfrjaxError
 from ..plant import airflow as _airflow
@@ -83,7 +83,8 @@ def _sensor_filter(u, period_s, time_constant_s, delay_events, *, discretisation
     return y[n_pre:]
 
 
-@exported_jit(static_argnames=("discretisation", "max_delay_events", "n_cyl", "n_taps", "n_pre"))
+@exported_jit(static_argnames=("discretisation", "max_delay_events", "n_cyl", "n_taps", "n_pre"),
+              compiler_options=SMALL_PROGRAM_OPTIONS)
 def _regression(L, speed_rpm, time_constant_s, delay_events, *, discretisation, max_delay_events,
                 n_cyl, n_taps, n_pre):
     Z = phase_regressors(L, n_cyl, n_taps)
@@ -117,7 +118,7 @@ class RLSState(NamedTuple):
     P: jax.Array
 
 
-@exported_jit
+@exported_jit(compiler_options=SMALL_PROGRAM_OPTIONS)
 def rls(X, y, weight, forgetting=1.0, delta=DELTA) -> RLSState:
     """Recursive least squares over samples (``lax.scan``); a sample with weight 0 is skipped.
 
