@@ -374,3 +374,52 @@ def test_fuel_is_common_by_row_against_a_loop_of_fuel_is_common():
     ref = np.array([fuel_is_common(f[u]) for f, u in zip(fuel, used)])
     np.testing.assert_array_equal(got, ref)
     assert list(got[:8]) == [True, False, True, False, True, True, True, True]
+
+
+def test_one_compiled_polish_fits_either_side_with_each_sides_own_residuals(monkeypatch):
+    """The objective that reads K's side from the space (``SIDE_FROM_SPACE``) is the air
+    side's at ``fuel_share`` 0 (mixing by A/F where the fuel is common, as ``data_spec``
+    picks) and the fuel side's at 1, steady and transient; ``mixing_fuel_mg`` with the side
+    as a number is the named sides' (numpy). And ``mixing.deviation=auto`` polishes both
+    sides with one residual function, step count and batch shape: one compiled program."""
+    import importlib
+    from dataclasses import replace
+
+    from afrjax.identify.objective import SIDE_FROM_SPACE, unit_residuals
+    from afrjax.identify.pipeline import prepare
+    from afrjax.plant.event_model import mixing_fuel_mg
+    from afrjax.workflows.identify import settings_from_config, space_from_config
+
+    rng = np.random.default_rng(3)
+    Kn, cyl, fuel = rng.normal(0, 0.03, 4), rng.integers(0, 4, 50), rng.uniform(20, 25, 50)
+    np.testing.assert_array_equal(mixing_fuel_mg(Kn, cyl, fuel, np.float64(0.0)), mixing_fuel_mg(Kn, cyl, fuel, "air"))
+    np.testing.assert_allclose(mixing_fuel_mg(Kn, cyl, fuel, np.float64(1.0)), fuel / (1 + Kn[cyl]), rtol=1e-15)
+
+    over = ["plant=event", "scenarios.identification.n_sets=16", "scenarios.identification.set_cycles=20",
+            "identify.generations=60", "identify.population_size=32", "identify.n_seeds=2", "identify.polish_steps=20",
+            "identify.progress=false", "identify.rls=false"]
+    log, cfg = _fuel_side_log(over, 0.02)
+    for kind in ("steady", "simulate"):
+        settings = settings_from_config(load_config([*over, f"identify.objective={kind}"]), log)
+        layout, spec = settings.layout, replace(settings.spec, mixing="mass")
+        space = space_from_config(cfg, layout, log)
+        data, _ = prepare(log, replace(settings, spec=spec))
+        either = replace(spec, deviation=SIDE_FROM_SPACE)
+        for u in rng.uniform(0.1, 0.9, (3, layout.dim)):
+            for share, side in ((0.0, "air"), (1.0, "fuel")):
+                own = data_spec(replace(spec, deviation=side), [data])
+                assert own.mixing == ("afr" if side == "air" else "mass")  # the logged fuel is common
+                got = unit_residuals(u, space._replace(fuel_share=np.float64(share)), data, layout=layout, spec=either)
+                want = unit_residuals(u, space, data, layout=layout, spec=own)
+                np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * np.max(np.abs(want)))
+    calls = []
+    search_module = importlib.import_module("afrjax.identify.search")
+    polish_batch = search_module.polish_batch
+    monkeypatch.setattr(search_module, "polish_batch", lambda fn, u, d, **kw: (
+        calls.append((fn, kw["steps"], np.shape(u), float(np.max(d[0].fuel_share)), int(kw["max_steps"])))
+        or polish_batch(fn, u, d, **kw)))
+    auto, = identify_logs([log], cfg, sources=["fuel-side"])
+    assert auto.deviation == "fuel"
+    assert len({c[:3] for c in calls}) == 1, calls  # one program
+    # both sides polished with it, each with its own steps (the air side's identify.polish_steps)
+    assert {c[3:] for c in calls} == {(0.0, 20), (1.0, 60)}, calls

@@ -53,8 +53,14 @@ class ObjectiveSpec:
     #: the two are one model on the data, so the normal form serves them
     mixing: str = "afr"
     #: mixing by mass: the side the charge deviation K is on, "air" or "fuel"
-    #: (:func:`~afrjax.plant.event_model.mixing_fuel_mg`)
+    #: (:func:`~afrjax.plant.event_model.mixing_fuel_mg`), or :data:`SIDE_FROM_SPACE`
     deviation: str = "air"
+
+
+#: ``ObjectiveSpec.deviation`` that reads the side from the search space
+#: (:attr:`~afrjax.identify.space.Space.fuel_share`: 0 air, 1 fuel), a traced number: one
+#: compiled program then fits either side (the polish of ``mixing.deviation=auto``)
+SIDE_FROM_SPACE = "space"
 
 
 @dataclass(frozen=True)
@@ -149,7 +155,7 @@ def data_spec(spec: ObjectiveSpec, datas) -> ObjectiveSpec:
     from ..plant.mixing import check_mixing, fuel_is_common, fuel_is_common_by_row
 
     check_mixing(spec.mixing)
-    if spec.mixing == "afr" or spec.kind not in ("steady", "simulate") or spec.deviation == "fuel":
+    if spec.mixing == "afr" or spec.kind not in ("steady", "simulate") or spec.deviation != "air":
         return spec  # (with K on the fuel the pulses' fuel differs wherever K does)
     for d in datas:
         if spec.kind == "steady":  # each set's phases
@@ -218,11 +224,16 @@ def fitness(params: EventModelParams, data, spec: ObjectiveSpec):
     return fitness_from_residuals(residuals(params, data, spec), data, spec)
 
 
+def _side_of(space: Space, spec: ObjectiveSpec) -> ObjectiveSpec:
+    """``spec`` with the side :data:`SIDE_FROM_SPACE` read from ``space`` (a number)."""
+    return replace(spec, deviation=space.fuel_share) if spec.deviation == SIDE_FROM_SPACE else spec
+
+
 def unit_residuals(u, space: Space, data, *, layout: SpaceLayout, spec: ObjectiveSpec):
     """Residuals of the search vector ``u`` (shape (D,), unit cube)."""
-    return residuals(to_params(layout, space, u), data, spec)
+    return residuals(to_params(layout, space, u), data, _side_of(space, spec))
 
 
 def unit_fitness(u, space: Space, data, *, layout: SpaceLayout, spec: ObjectiveSpec):
     """Fitness of the search vector ``u`` (shape (D,), unit cube); non-finite -> ``+inf``."""
-    return fitness(to_params(layout, space, u), data, spec)
+    return fitness(to_params(layout, space, u), data, _side_of(space, spec))

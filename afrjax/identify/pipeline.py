@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import jax
@@ -27,11 +27,12 @@ import numpy as np
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
 from ..plant.airflow import event_period_s
+from ..plant.mixing import check_deviation
 from .datasets import DataInfo, stack_data, steady_data, transient_data
 from .evolution import DESettings, repeat_data
 from .identifiability import (Identifiability, ambiguity_warning, analyse, jacobian_batch,
                               seed_disagreement)
-from .objective import (ObjectiveSpec, data_spec, get_objective, steady_fitness_normal_form, steady_normal_form,
+from .objective import (SIDE_FROM_SPACE, ObjectiveSpec, data_spec, get_objective, steady_fitness_normal_form, steady_normal_form,
                         unit_fitness, unit_residuals)
 from .search import Problem, search, seed_spread
 from .sharding import batch_mesh, sharded_call
@@ -51,6 +52,23 @@ class IdentifySettings:
     settle_fraction: float = 0.5
     rank_rtol: float = 1e-7
     condition_warn: float = 1e6
+    #: > 0, mixing by mass: the polish fits the side of ``spec.deviation`` through the
+    #: objective that reads the side from the space
+    #: (:data:`~afrjax.identify.objective.SIDE_FROM_SPACE`), in the program of this many steps
+    #: (at least ``polish_steps``, of which it takes ``polish_steps``), so that the polishes of
+    #: both sides are one compiled program (``mixing.deviation=auto``: about 1.3 s of a cold
+    #: cache); DE and the analysis keep ``spec``'s own objective. 0: ``spec``'s polish
+    either_side_steps: int = 0
+
+
+def polish_problem(layout: SpaceLayout, spec: ObjectiveSpec, de_problem: Problem) -> Problem:
+    """``de_problem`` with the residuals of mixing by mass with the side from the space
+    (:data:`~afrjax.identify.objective.SIDE_FROM_SPACE`): the polish of either side of
+    ``spec`` in one compiled program. Equal to the residuals of ``spec`` (to rounding where
+    ``spec`` mixes by A/F: :func:`~afrjax.identify.objective.data_spec` chose that where the
+    two are one model)."""
+    either = problem(layout, replace(spec, mixing="mass", deviation=SIDE_FROM_SPACE))
+    return de_problem._replace(residuals=either.residuals)
 
 
 def prepare(log: EventLog, settings: IdentifySettings, *, dtype=None):
@@ -169,6 +187,12 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
     n_data, n_seeds = len(datas), settings.n_seeds
     mesh = batch_mesh(batch_size=n_data * n_seeds) if mesh is None else mesh
     dtype = np.asarray(spaces[0].lower).dtype
+    prob = problem(layout, spec)
+    if settings.either_side_steps > 0:
+        check_deviation(settings.spec.deviation)
+        prob = polish_problem(layout, spec, prob)
+        share = np.asarray(1.0 if settings.spec.deviation == "fuel" else 0.0, dtype)
+        spaces = [sp._replace(fuel_share=share) for sp in spaces]
     stacked = _np_tree((jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *spaces),
                         stack_data(datas)))
     obj = get_objective(spec.kind)
@@ -176,10 +200,11 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
     start_u = None
     if start_params is not None:
         start_u = np.stack([np.asarray(from_params(layout, sp, p)) for sp, p in zip(spaces, start_params)])
-    found = search(problem(layout, spec), stacked, key, dim=layout.dim, de=settings.de, n_seeds=n_seeds,
+    found = search(prob, stacked, key, dim=layout.dim, de=settings.de, n_seeds=n_seeds,
                    polish_steps=settings.polish_steps if settings.polish else 0, n_samples=n_samples,
                    offset=np.asarray(obj.offset(stacked[1])), dtype=dtype, mesh=mesh, progress=progress,
-                   desc=f"DE ({spec.kind}, {n_data}x{n_seeds} runs)", start_u=start_u)
+                   desc=f"DE ({spec.kind}, {n_data}x{n_seeds} runs)", start_u=start_u,
+                   polish_size=settings.either_side_steps or None)
     t2 = time.perf_counter()
     fit_pol, fit_de, best_seed = found.fitness, found.fitness_de, found.best_seed
     params_b, nat = _params_batch(found.u.reshape(n_data * n_seeds, -1), repeat_data(stacked[0], n_seeds),

@@ -46,11 +46,13 @@ def default_tol(dtype) -> float:
 
 
 def levenberg_marquardt(residual_fn: Callable, u0, data, *, steps: int = 30,
-                        damping: float = 1e-3, tol: float | None = None) -> PolishResult:
+                        damping: float = 1e-3, tol: float | None = None, max_steps=None) -> PolishResult:
     """Minimise ``sum residual_fn(u, data)**2`` over the unit cube from ``u0``.
 
     **Arguments:** ``residual_fn(u, data) -> r`` (shape (M,)); ``u0``: shape (D,);
-    ``steps``: static maximum number of steps; ``damping``: initial damping factor;
+    ``steps``: static maximum number of steps; ``max_steps``: a lower maximum as a (traced)
+    number, or None: ``steps`` (one program for polishes of different lengths);
+    ``damping``: initial damping factor;
     ``tol``: the stopping rule (MINPACK's ``ftol``/``xtol`` in one number, default
     :func:`default_tol`): stop once an accepted step lowers the cost by at most
     ``tol * cost``, or a step is shorter than ``tol * (|u| + tol)``, or the cost is 0.
@@ -83,16 +85,20 @@ def levenberg_marquardt(residual_fn: Callable, u0, data, *, steps: int = 30,
     cost0 = _sumsq(res(u0))
     costs = jnp.full((steps + 1,), cost0)
     init = (jnp.int32(0), u0, cost0, jnp.asarray(damping, u0.dtype), jnp.asarray(False), costs)
+    limit = steps if max_steps is None else jnp.minimum(max_steps, steps)
     # a while loop: under vmap it runs until every batch entry has stopped
-    n, u, cost, _, _, costs = jax.lax.while_loop(lambda c: (c[0] < steps) & ~c[4], step, init)
+    n, u, cost, _, _, costs = jax.lax.while_loop(lambda c: (c[0] < limit) & ~c[4], step, init)
     costs = jnp.where(jnp.arange(steps + 1) > n, cost, costs)  # constant after the stop
     return PolishResult(u, costs, n)
 
 
 @exported_jit(static_argnames=("residual_fn", "steps", "tol", "mesh"), compiler_options=SMALL_PROGRAM_OPTIONS)
 def polish_batch(residual_fn: Callable, u0, data, *, steps: int = 30, tol: float | None = None,
-                 mesh=None) -> PolishResult:
+                 mesh=None, max_steps=None) -> PolishResult:
     """:func:`levenberg_marquardt` vmapped over a batch (leading axis of ``u0`` and ``data``).
+
+    ``max_steps``: an int32 scalar at most ``steps`` (an argument, not static: polishes of
+    different lengths in the program of ``steps``), or None.
 
     ``mesh``: the device mesh the batch is split over (``"batch"`` axis, as placed by
     :func:`~afrjax.identify.sharding.shard_batch`). With more than one device each runs its
@@ -100,5 +106,8 @@ def polish_batch(residual_fn: Callable, u0, data, *, steps: int = 30, tol: float
     (a while loop over the whole sharded batch would need a cross-device reduction of the
     stopping test at every step).
     """
-    batched = jax.vmap(lambda u, d: levenberg_marquardt(residual_fn, u, d, steps=steps, tol=tol))
-    return per_device(batched, mesh)(u0, data)
+    if max_steps is None:
+        batched = jax.vmap(lambda u, d: levenberg_marquardt(residual_fn, u, d, steps=steps, tol=tol))
+        return per_device(batched, mesh)(u0, data)
+    batched = jax.vmap(lambda u, d, n: levenberg_marquardt(residual_fn, u, d, steps=steps, tol=tol, max_steps=n))
+    return per_device(batched, mesh)(u0, data, jnp.full(jnp.shape(u0)[:1], max_steps, jnp.int32))

@@ -119,7 +119,8 @@ def stalled_sets(fitness, previous, rtol: float) -> np.ndarray:
 
 def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: int,
            polish_steps: int, n_samples, offset=0.0, dtype=None, mesh=None,
-           progress: bool = False, desc: str = "DE", start_u=None) -> SearchResult:
+           progress: bool = False, desc: str = "DE", start_u=None, polish_size: int | None = None
+           ) -> SearchResult:
     """Run ``problem`` on a batch of data sets from ``n_seeds`` seeds each.
 
     **Arguments:** ``data``: a pytree whose leaves have leading axis n_data (one entry per
@@ -129,7 +130,9 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     ``mesh``: device mesh (default: all devices for the batch); ``progress``: a tqdm bar;
     ``start_u``: shape (n_data, D), or ``None``: no DE, the polish from these points (a
     neighbouring model's optimum; ``fitness_de`` is then the fitness there, ``history``
-    empty).
+    empty); ``polish_size``: the polish runs in the program of this many steps (at least
+    ``polish_steps``, which it takes: polishes of different lengths share it), or None:
+    the program of ``polish_steps``.
 
     **Early stop** (``de.early_stop_rtol > 0``, at least :data:`EARLY_STOP_MIN_SEEDS`
     seeds, a polish; the tolerance not under the dtype's rounding,
@@ -153,9 +156,12 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     batch = repeat_data(data, n_seeds)
     per_run = lambda x: np.repeat(np.broadcast_to(np.asarray(x, dtype=float), (n_data,)), n_seeds)
     fitness_of = lambda cost: 100.0 * np.sqrt((np.asarray(cost, dtype=float) + per_run(offset)) / per_run(n_samples))
+    # the program of polish_size steps takes polish_steps of them (a number it is given)
+    size = {"steps": polish_steps} if polish_size is None else {"steps": max(polish_size, polish_steps),
+                                                                   "max_steps": np.int32(polish_steps)}
+
     def polish(u0):
-        return sharded_call(lambda u, d, mesh: polish_batch(problem.residuals, u, d, steps=polish_steps,
-                                                            mesh=mesh),
+        return sharded_call(lambda u, d, mesh: polish_batch(problem.residuals, u, d, mesh=mesh, **size),
                             (u0, batch), mesh, pass_mesh=True)
 
     # every check's generation and polished fitness, the chunks seen, and the polish that

@@ -63,6 +63,9 @@ class Space(NamedTuple):
       ``u`` (the stick fractions have ``[0, 1]``).
     - ``time_constant_s``, ``delay_events``: the known sensor, used when it is not fitted.
     - ``airflow_coeffs``: shape (4,); ``airflow_speed_rpm``: the air-flow cubic.
+    - ``fuel_share``: shape (), the side of K where the objective reads it from the space
+      (:data:`~afrjax.identify.objective.SIDE_FROM_SPACE`): 0 on the air, 1 on the fuel
+      (:func:`~afrjax.plant.event_model.mixing_fuel_mg`); other objectives ignore it.
     """
 
     lower: jnp.ndarray
@@ -71,6 +74,7 @@ class Space(NamedTuple):
     delay_events: jnp.ndarray
     airflow_coeffs: jnp.ndarray
     airflow_speed_rpm: jnp.ndarray
+    fuel_share: jnp.ndarray
 
 
 def check_bounds(name: str, bounds) -> tuple[float, float]:
@@ -118,7 +122,7 @@ def make_space(layout: SpaceLayout, *, K_bounds=(-0.2, 0.2), time_constant_bound
     # host arrays (no JAX program per field); they enter the programs as arguments
     f = lambda x: np.asarray(x, dtype=dtype if dtype is not None else jnp.result_type(float))
     return Space(f(lower), f(upper), f(time_constant_s), f(delay_events), f(airflow_coeffs),
-                 f(airflow_speed_rpm))
+                 f(airflow_speed_rpm), f(0.0))
 
 
 def to_params(layout: SpaceLayout, space: Space, u) -> EventModelParams:

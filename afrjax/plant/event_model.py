@@ -130,15 +130,21 @@ def cylinder_afr(params: EventModelParams, inputs: EventInputs):
     return base * (1.0 + take_cylinder(params.K, inputs.cylinder))
 
 
-def mixing_fuel_mg(K, cylinder, fuel_mg, deviation: str = "air"):
+def mixing_fuel_mg(K, cylinder, fuel_mg, deviation="air"):
     """The fuel that weighs each pulse in a mixture by mass [mg]: the logged ``fuel_mg``
     where the charge deviation is on the air (``deviation="air"``), ``fuel_mg / (1 + K_i)``
     where it is on the fuel (injector deviations; :data:`afrjax.plant.mixing.DEVIATIONS`).
 
     **Arguments:** ``K``: shape (n_cyl,), or (n_events, n_cyl) (one row per event, as
     :func:`take_cylinder`); ``cylinder``: 0-based exhausting cylinder; ``fuel_mg``: the
-    logged fuel, the shape of ``cylinder``. numpy or jax arrays (the result is of their kind).
+    logged fuel, the shape of ``cylinder``; ``deviation``: ``"air"``, ``"fuel"``, or the side
+    as a number (an array, traced or not: shape ()): ``fuel_mg / (1 + s K_i)``, 0 the air
+    side and 1 the fuel side, so that one compiled program serves both
+    (:data:`afrjax.identify.objective.SIDE_FROM_SPACE`). numpy or jax arrays (the result is of
+    their kind).
     """
+    if not isinstance(deviation, str):
+        return fuel_mg / (1.0 + deviation * take_cylinder(K, cylinder))
     check_deviation(deviation)
     if deviation == "fuel":
         return fuel_mg / (1.0 + take_cylinder(K, cylinder))
@@ -226,7 +232,7 @@ def periodic_steady_state(params: EventModelParams, cycle_inputs: EventInputs, *
     convolutions with the folded impulse responses (:func:`periodic_taps`,
     :func:`periodic_sensor`); no simulation, no FFT. ``mixing="mass"``: the mixture is
     ``circ(g, air) / circ(g, fuel)`` (:mod:`afrjax.plant.mixing`), the sensor linear on it;
-    ``deviation``: which side ``K`` is on (:func:`mixing_fuel_mg`).
+    ``deviation``: which side ``K`` is on, a name or a number (:func:`mixing_fuel_mg`).
     """
     check_discretisation(discretisation)
     check_mixing(mixing)
@@ -277,7 +283,8 @@ def simulate(params: EventModelParams, inputs: EventInputs, *, discretisation: s
     - ``mixing``: ``"afr"`` (``sum_j c_j L(k-j)``, the paper) or ``"mass"`` (``sum_j c_j
       m_air(k-j) / sum_j c_j m_fuel(k-j)``, :mod:`afrjax.plant.mixing`; with a constant
       ``initial`` the fuel before event 0 is event 0's); ``deviation``: ``"air"`` or
-      ``"fuel"``, which side ``K`` is on (:func:`mixing_fuel_mg`). Static.
+      ``"fuel"``, which side ``K`` is on (static), or that side as a number
+      (:func:`mixing_fuel_mg`).
 
     **Returns:** :class:`EventTrace`, each shape (n_events,).
     """

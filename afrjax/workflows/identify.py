@@ -196,12 +196,17 @@ def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, s
         return run(deviation)
     # the sides share the data (the objective's kind decides it, not the side)
     prepared = prepare_many(logs, settings, space, speed_rpm=kw["speed_rpm"], dtype=kw.get("dtype"))
+    # both sides' polishes are one compiled program: the side a number in the space, the
+    # same seeds, each side its own number of steps in the program of the larger
+    steps = max(settings.polish_steps, DEVIATION_POLISH_STEPS)
+    settings = replace(settings, either_side_steps=steps if settings.polish else 0)
     air = run("air", prepared=prepared)
     # the two sides agree to first order (the same A/F of every cylinder): the fuel side is
-    # polished from the air side's optimum (no second DE) -- DEVIATION_POLISH_STEPS LM steps
-    # its fit first, without the Fisher analysis; that follows only where the fuel side is kept
-    fuel_settings = replace(settings, spec=replace(settings.spec, deviation="fuel"), n_seeds=1, polish=True,
-                            polish_steps=max(settings.polish_steps, DEVIATION_POLISH_STEPS))
+    # polished from the air side's optimum (no second DE; each seed from it) --
+    # DEVIATION_POLISH_STEPS LM steps its fit first, without the Fisher analysis; that follows
+    # only where the fuel side is kept
+    fuel_settings = replace(settings, spec=replace(settings.spec, deviation="fuel"), polish=True,
+                            polish_steps=steps, either_side_steps=steps)
     fuel_kw = dict(start_params=[r.params for r in air], prepared=prepared, **kw)
     fuel = identify_many(logs, fuel_settings, space, key, analysis=False, **fuel_kw)
     evidence = [deviation_evidence(a, f) for a, f in zip(air, fuel)]
