@@ -98,7 +98,7 @@ def polish_batch(residual_fn: Callable, u0, data, *, steps: int = 30, tol: float
     """:func:`levenberg_marquardt` vmapped over a batch (leading axis of ``u0`` and ``data``).
 
     ``max_steps``: an int32 scalar at most ``steps`` (an argument, not static: polishes of
-    different lengths in the program of ``steps``), or None.
+    different lengths in the program of ``steps``), or None: ``steps``.
 
     ``mesh``: the device mesh the batch is split over (``"batch"`` axis, as placed by
     :func:`~afrjax.identify.sharding.shard_batch`). With more than one device each runs its
@@ -106,8 +106,6 @@ def polish_batch(residual_fn: Callable, u0, data, *, steps: int = 30, tol: float
     (a while loop over the whole sharded batch would need a cross-device reduction of the
     stopping test at every step).
     """
-    if max_steps is None:
-        batched = jax.vmap(lambda u, d: levenberg_marquardt(residual_fn, u, d, steps=steps, tol=tol))
-        return per_device(batched, mesh)(u0, data)
+    limits = jnp.full(jnp.shape(u0)[:1], steps if max_steps is None else max_steps, jnp.int32)
     batched = jax.vmap(lambda u, d, n: levenberg_marquardt(residual_fn, u, d, steps=steps, tol=tol, max_steps=n))
-    return per_device(batched, mesh)(u0, data, jnp.full(jnp.shape(u0)[:1], max_steps, jnp.int32))
+    return per_device(batched, mesh)(u0, data, limits)

@@ -157,11 +157,11 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     per_run = lambda x: np.repeat(np.broadcast_to(np.asarray(x, dtype=float), (n_data,)), n_seeds)
     fitness_of = lambda cost: 100.0 * np.sqrt((np.asarray(cost, dtype=float) + per_run(offset)) / per_run(n_samples))
     # the program of polish_size steps takes polish_steps of them (a number it is given)
-    size = {"steps": polish_steps} if polish_size is None else {"steps": max(polish_size, polish_steps),
-                                                                   "max_steps": np.int32(polish_steps)}
+    size = max(polish_size or 0, polish_steps)
 
     def polish(u0):
-        return sharded_call(lambda u, d, mesh: polish_batch(problem.residuals, u, d, mesh=mesh, **size),
+        return sharded_call(lambda u, d, mesh: polish_batch(problem.residuals, u, d, steps=size,
+                                                            max_steps=np.int32(polish_steps), mesh=mesh),
                             (u0, batch), mesh, pass_mesh=True)
 
     # every check's generation and polished fitness, the chunks seen, and the polish that
