@@ -381,7 +381,9 @@ def test_one_compiled_polish_fits_either_side_with_each_sides_own_residuals(monk
     side's at ``fuel_share`` 0 (mixing by A/F where the fuel is common, as ``data_spec``
     picks) and the fuel side's at 1, steady and transient; ``mixing_fuel_mg`` with the side
     as a number is the named sides' (numpy). And ``mixing.deviation=auto`` polishes both
-    sides with one residual function, step count and batch shape: one compiled program."""
+    sides with one residual function, step count and batch shape: one compiled program,
+    the fuel side's seed ``s`` from where the air side's seed ``s`` ended (not every seed
+    from the best: the fuel side's seeds then spread as the air side's do)."""
     import importlib
     from dataclasses import replace
 
@@ -415,11 +417,23 @@ def test_one_compiled_polish_fits_either_side_with_each_sides_own_residuals(monk
     calls = []
     search_module = importlib.import_module("afrjax.identify.search")
     polish_batch = search_module.polish_batch
-    monkeypatch.setattr(search_module, "polish_batch", lambda fn, u, d, **kw: (
-        calls.append((fn, kw["steps"], np.shape(u), float(np.max(d[0].fuel_share)), int(kw["max_steps"])))
-        or polish_batch(fn, u, d, **kw)))
+    starts, ends = {0.0: [], 1.0: []}, {0.0: [], 1.0: []}
+
+    def spy(fn, u, d, **kw):
+        share = float(np.max(d[0].fuel_share))
+        calls.append((fn, kw["steps"], np.shape(u), share, int(kw["max_steps"])))
+        out = polish_batch(fn, u, d, **kw)
+        starts[share].append(np.asarray(u))
+        ends[share].append(np.asarray(out.u))
+        return out
+
+    monkeypatch.setattr(search_module, "polish_batch", spy)
     auto, = identify_logs([log], cfg, sources=["fuel-side"])
     assert auto.deviation == "fuel"
     assert len({c[:3] for c in calls}) == 1, calls  # one program
     # both sides polished with it, each with its own steps (the air side's identify.polish_steps)
     assert {c[3:] for c in calls} == {(0.0, 20), (1.0, 60)}, calls
+    air_end = ends[0.0][-1]  # the air side's result: its last polish, one row per seed
+    assert air_end.shape[0] == 2 and not np.array_equal(air_end[0], air_end[1])  # the seeds differ
+    for u in starts[1.0]:  # the fit, then the same polish with its analysis
+        np.testing.assert_array_equal(u, air_end)

@@ -122,7 +122,10 @@ class IdentifyResult:
     **Fields:** ``params``: the best :class:`EventModelParams` (numpy leaves); ``fitness``:
     eq. 17 after the polish; ``fitness_de``: the DE best before it; ``seed_fitness``: per
     seed after the polish; ``seed_params``: per seed, the natural parameters (names in
-    ``names``); ``seed_spread``: name -> standard deviation over seeds; ``identifiability``;
+    ``names``); ``seed_u``: per seed, the same point in the search's unit cube, shape
+    (n_seeds, D) (where another search of the same layout and box can start each seed:
+    ``start_u`` of :func:`identify_data`); ``seed_spread``: name -> standard deviation over
+    seeds; ``identifiability``;
     ``warnings``; ``history``: best fitness per generation of the best seed; ``timings``.
     """
 
@@ -142,6 +145,7 @@ class IdentifyResult:
     info: DataInfo
     warnings: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    seed_u: np.ndarray | None = None
     #: mixing by mass: the side K is on (the objective's, :class:`ObjectiveSpec`); and, where
     #: both were identified (``mixing.deviation=auto``), the fitness of each and the evidence
     deviation: str = "air"
@@ -170,14 +174,16 @@ def _np_tree(tree):
 
 def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, key, *,
                   infos: list[DataInfo] | None = None, progress: bool = False, mesh=None, start_params=None,
-                  analysis: bool = True) -> list[IdentifyResult]:
+                  start_u=None, analysis: bool = True) -> list[IdentifyResult]:
     """Identify several prepared data sets of one kind in one compiled call.
 
     **Arguments:** ``spaces``/``datas``: one :class:`Space` and one data pytree per data set
     (from :func:`prepare`); ``settings``; ``key``: PRNG key (seed ``s`` of every data set
     uses the same key); ``progress``: a tqdm bar; ``start_params``: one
     :class:`EventModelParams` per data set, or ``None``: no DE, the polish from these (e.g.
-    the optimum of a neighbouring model on the same data); ``analysis``: ``False`` leaves
+    the optimum of a neighbouring model on the same data); ``start_u``: or the starts in the
+    unit cube, shape (n_data, n_seeds, D), each seed from its own (e.g. the other deviation
+    side's seeds, :attr:`IdentifyResult.seed_u`); ``analysis``: ``False`` leaves
     out the Fisher analysis and the warnings drawn from it (``identifiability`` is None):
     the fit alone, for a comparison of models whose loser is dropped.
 
@@ -197,8 +203,9 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
                         stack_data(datas)))
     obj = get_objective(spec.kind)
     n_samples = np.asarray(obj.n_samples(stacked[1]))
-    start_u = None
     if start_params is not None:
+        if start_u is not None:
+            raise AfrjaxError("identify_data takes start_params or start_u, not both")
         start_u = np.stack([np.asarray(from_params(layout, sp, p)) for sp, p in zip(spaces, start_params)])
     found = search(prob, stacked, key, dim=layout.dim, de=settings.de, n_seeds=n_seeds,
                    polish_steps=settings.polish_steps if settings.polish else 0, n_samples=n_samples,
@@ -246,7 +253,8 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
             fit_sensor=layout.fit_sensor, fitness=float(fit_pol[i, best_seed[i]]),
             fitness_de=float(np.min(fit_de[i])), seed_fitness=[float(x) for x in fit_pol[i]],
             seed_fitness_de=[float(x) for x in fit_de[i]], names=names, seed_params=nat[i],
-            seed_spread=spread, identifiability=ident, history=hist[i, best_seed[i]], info=info,
+            seed_spread=spread, seed_u=np.asarray(found.u[i]), identifiability=ident,
+            history=hist[i, best_seed[i]], info=info,
             warnings=warns,
             timings={**found.timings, "identifiability_s": t3 - t2,
                      "n_batch": n_data * n_seeds}, deviation=spec.deviation))
@@ -318,8 +326,8 @@ def prepare_many(logs: list[EventLog], settings: IdentifySettings, space: Space 
 
 def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space | list[Space], key, *,
                   speed_rpm: float | list[float], progress: bool = False, dtype=None,
-                  start_params=None, prepared: list[tuple] | None = None, analysis: bool = True
-                  ) -> list[IdentifyResult]:
+                  start_params=None, start_u=None, prepared: list[tuple] | None = None,
+                  analysis: bool = True) -> list[IdentifyResult]:
     """Identify the event model from each of ``logs`` (one compiled call for all).
 
     **Arguments:** ``logs``: event logs of one kind (all with steady sets, or all
@@ -327,7 +335,7 @@ def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space
     known sensor (:func:`~afrjax.identify.space.make_space`), or one per log (e.g. the grid
     points of a map, each with its own sensor); ``key``: PRNG key;
     ``speed_rpm``: the engine speed the settling check assumes (or one per log);
-    ``progress``: a tqdm bar; ``start_params``, ``analysis``: see :func:`identify_data`; ``prepared``: the
+    ``progress``: a tqdm bar; ``start_params``, ``start_u``, ``analysis``: see :func:`identify_data`; ``prepared``: the
     logs' data from :func:`prepare_many` with the same settings (default: prepared here).
     (``afrjax.workflows.identify`` builds the settings and the space from a config.)
 
@@ -345,7 +353,7 @@ def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space
     infos = [p[1] for p in prepared]
     t1 = time.perf_counter()
     results = identify_data(spaces, datas, settings, key, infos=infos, progress=progress, start_params=start_params,
-                            analysis=analysis)
+                            start_u=start_u, analysis=analysis)
     for res in results:
         res.timings = {"prepare_s": t1 - t0, **res.timings, "total_s": time.perf_counter() - t0}
     return results

@@ -128,9 +128,9 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     ``dim``: D; ``de``: :class:`DESettings`; ``polish_steps``: LM steps (0: no polish);
     ``n_samples``, ``offset``: shape (n_data,) or scalars, for the polished fitness;
     ``mesh``: device mesh (default: all devices for the batch); ``progress``: a tqdm bar;
-    ``start_u``: shape (n_data, D), or ``None``: no DE, the polish from these points (a
-    neighbouring model's optimum; ``fitness_de`` is then the fitness there, ``history``
-    empty); ``polish_size``: the polish runs in the program of this many steps (at least
+    ``start_u``: shape (n_data, D) (every seed from it) or (n_data, n_seeds, D) (each seed
+    from its own), or ``None``: no DE, the polish from these points (a neighbouring model's
+    optimum; ``fitness_de`` is then the fitness there, ``history`` empty); ``polish_size``: the polish runs in the program of this many steps (at least
     ``polish_steps``, which it takes: polishes of different lengths share it), or None:
     the program of ``polish_steps``.
 
@@ -196,7 +196,14 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     else:
         if polish_steps < 1:
             raise AfrjaxError("a search from given points needs polish steps")
-        u0 = jnp.asarray(np.repeat(np.asarray(start_u), n_seeds, axis=0), dtype)
+        start_u = np.asarray(start_u)
+        if start_u.ndim == 3:  # each seed its own start
+            if start_u.shape[:2] != (n_data, n_seeds):
+                raise AfrjaxError(f"start_u has {start_u.shape[:2]} (data sets, seeds), the search "
+                                  f"({n_data}, {n_seeds})")
+            u0 = jnp.asarray(start_u.reshape(n_data * n_seeds, -1), dtype)
+        else:
+            u0 = jnp.asarray(np.repeat(start_u, n_seeds, axis=0), dtype)
         fit_de, history = None, np.zeros((n_data * n_seeds, 0))
     t1 = time.perf_counter()
     if polish_steps > 0:

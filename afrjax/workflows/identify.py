@@ -180,8 +180,9 @@ def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, s
     """:func:`~afrjax.identify.pipeline.identify_many`, with ``deviation`` (``mixing.deviation``)
     the side K is on when mixing by mass: ``"air"`` or ``"fuel"`` as told, or ``"auto"``: both
     identified (the same number of parameters, the same data; the air side by DE and polish,
-    the fuel side polished from the air side's optimum), and per log the fuel side kept
-    where its evidence (:func:`deviation_evidence`) passes :data:`DEVIATION_CHI2`, else the
+    the fuel side polished from the air side's optima, each seed from its own), and per log
+    the fuel side kept where its evidence (:func:`deviation_evidence`) passes
+    :data:`DEVIATION_CHI2`, else the
     air side (``joint``: one side for all the logs, by their summed evidence -- the points of
     one engine's map). The result says which side, with both fitnesses and the evidence
     (:attr:`~afrjax.identify.pipeline.IdentifyResult.deviation_fitness`). Mixing by A/F has
@@ -202,12 +203,13 @@ def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, s
     settings = replace(settings, either_side_steps=steps if settings.polish else 0)
     air = run("air", prepared=prepared)
     # the two sides agree to first order (the same A/F of every cylinder): the fuel side is
-    # polished from the air side's optimum (no second DE; each seed from it) --
+    # polished from the air side's optima (no second DE; each seed from the air side's same
+    # seed, so that its seeds' spread and agreement mean what they do on the air side) --
     # DEVIATION_POLISH_STEPS LM steps its fit first, without the Fisher analysis; that follows
     # only where the fuel side is kept
     fuel_settings = replace(settings, spec=replace(settings.spec, deviation="fuel"), polish=True,
                             polish_steps=steps, either_side_steps=steps)
-    fuel_kw = dict(start_params=[r.params for r in air], prepared=prepared, **kw)
+    fuel_kw = dict(start_u=np.stack([r.seed_u for r in air]), prepared=prepared, **kw)
     fuel = identify_many(logs, fuel_settings, space, key, analysis=False, **fuel_kw)
     evidence = [deviation_evidence(a, f) for a, f in zip(air, fuel)]
     if joint:
