@@ -19,7 +19,10 @@ per event, one log), and a plain numpy loop over events (one log; for the batch 
 loop is vectorised over the logs). ``peer_s`` is the filterpy time per event times the
 job's events (extrapolated, ``peer_events`` says how many were timed), ``ratio`` =
 ``peer_s / afrjax_s``; ``numpy_s`` and ``ratio_numpy`` likewise. ``afrjax_s`` is the best of
-``repeats`` after compilation; ``first_call_s`` includes compilation. The floor:
+``repeats`` after compilation, repeated until the calls took :data:`MIN_TOTAL_S` in all (as
+``timeit``'s autorange and the identify benchmark: a one-log filter of 2-3 ms timed three
+times read 2.3 or 3.2 ms on the same code); the peers' times are the best of
+:data:`PEER_REPEAT` runs; ``first_call_s`` includes compilation. The floor:
 ``flops_per_event`` (counted for the algorithm as written) over this machine's measured
 matrix-multiply rate, and output bytes per event over its measured copy bandwidth;
 ``floor_events_per_s`` is the lower of the two bounds.
@@ -49,7 +52,7 @@ from afrjax.observer import (FilterInit, initial_state, kalman_filter, kalman_fi
 from afrjax.plant.airflow import event_period_s  # noqa: E402
 from afrjax.plant.event_model import EventInputs, make_params, periodic_steady_state  # noqa: E402
 
-from ._util import peak_rss_mb, record  # noqa: E402
+from ._util import peak_rss_mb, record, time_call  # noqa: E402
 
 FO = (1, 3, 4, 2)
 N_STATE = 5
@@ -137,34 +140,41 @@ def machine_rates():
 
 # --- Jobs ---------------------------------------------------------------------------------
 
+MIN_TOTAL_S = 0.2  # afrjax's timed calls repeat until they took this long (and at least `repeats` times)
+PEER_REPEAT = 3  # the peers' loops: the best of this many runs (one in the smoke run)
+
+
 def _time(fn, args, repeats):
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     out = jax.block_until_ready(compiled(*args))
     first = time.perf_counter() - t0
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(*args))
-        best = min(best, time.perf_counter() - t0)
+    _, best, out = time_call(compiled, *args, repeat=repeats, min_total_s=MIN_TOTAL_S if repeats > 1 else 0.0)
     mem = compiled.memory_analysis()
     mb = ((mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / 2 ** 20
           if mem is not None else math.nan)
     return out, best, first, mb
 
 
-def _peer_rates(model, Y, m0, P0, n_peer: int, batched: bool):
+def _best_of(fn, repeat: int):
+    """``(seconds, result)``: the fastest of ``repeat`` runs of ``fn()``."""
+    best, out = math.inf, None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def _peer_rates(model, Y, m0, P0, n_peer: int, batched: bool, repeat: int = PEER_REPEAT):
     """Seconds per event of filterpy (one log) and numpy (one log, or vectorised over Y's
-    logs), on the first ``n_peer`` events; plus their agreement with the reference."""
+    logs), on the first ``n_peer`` events, the best of ``repeat`` runs each; plus their
+    outputs (for the agreement with afrjax)."""
     y1 = Y[0, :n_peer]
-    t0 = time.perf_counter()
-    fp = filterpy_loop(model, y1, m0[0], P0[0])
-    fp_s = (time.perf_counter() - t0) / n_peer
+    fp_t, fp = _best_of(lambda: filterpy_loop(model, y1, m0[0], P0[0]), repeat)
     Yn = Y[:, :n_peer] if batched else Y[:1, :n_peer]
-    t0 = time.perf_counter()
-    npo = numpy_loop(model, Yn, m0[: Yn.shape[0]], P0[0])
-    np_s = (time.perf_counter() - t0) / Yn.size
-    return fp_s, np_s, fp, npo
+    np_t, npo = _best_of(lambda: numpy_loop(model, Yn, m0[: Yn.shape[0]], P0[0]), repeat)
+    return fp_t / n_peer, np_t / Yn.size, fp, npo
 
 
 def _record(job, n_events_total, afrjax_s, first, mb, fp_s, np_s, n_peer, flops, out_bytes,
@@ -198,7 +208,8 @@ def run(quick: bool = False) -> list[dict]:
     y1 = Yj[0, :n_single]
     ph1 = jnp.zeros(n_single, jnp.int32)
     init1 = FilterInit(inits.mean[0], inits.cov[0])
-    fp_s, np_s, fp, npo = _peer_rates(model, Y, m0, P0, n_peer, batched=False)
+    peer_repeat = 1 if quick == "smoke" else PEER_REPEAT
+    fp_s, np_s, fp, npo = _peer_rates(model, Y, m0, P0, n_peer, batched=False, repeat=peer_repeat)
     (res, t, first, mb) = _time(lambda y, i: kalman_filter(model, y, ph1, i, cov="diag"), (y1, init1), repeats)
     agree = float(max(np.abs(np.asarray(res.mean[:n_peer]) - fp).max(),
                       np.abs(np.asarray(res.mean[:n_peer]) - npo[0]).max()))
@@ -215,7 +226,7 @@ def run(quick: bool = False) -> list[dict]:
     Yb = Yj[:, :n_batch]
     phb = jnp.zeros(n_batch, jnp.int32)
     total = n_logs * n_batch
-    fp_s, np_s, _, npo = _peer_rates(model, Y, m0, P0, n_peer, batched=True)
+    fp_s, np_s, _, npo = _peer_rates(model, Y, m0, P0, n_peer, batched=True, repeat=peer_repeat)
     (mean_b, t, first, mb) = _time(lambda y, i: kalman_filter_batch(model, y, phb, i).mean, (Yb, inits), repeats)
     agree = float(np.abs(np.asarray(mean_b[:, :n_peer]) - npo).max())
     records.append(_record(f"{n_logs} logs x {n_batch} events, full filter (covariance per log)",
@@ -271,16 +282,20 @@ def multirate_record(model, Y, m0, n_events: int, n_peer: int, repeats: int, m: 
     yf, ph, qf = jnp.asarray(y.reshape(-1)), jnp.tile(jnp.arange(m, dtype=jnp.int32), n_events), jnp.asarray(
         q_steps.reshape(-1, n))
     (res, t, first, mb) = _time(lambda y, i: kalman_filter(mr, y, ph, i, q_event=qf, cov="diag"), (yf, init), repeats)
-    kf = KalmanFilter(dim_x=n, dim_z=m)
-    kf.F, kf.H, kf.Q, kf.R = np.asarray(mr.F[0]), np.asarray(mr.H), np.diag(q_diag), 4e-4 * np.eye(m)
-    kf.x, kf.P = mean0[:, None].copy(), np.eye(n)
-    out = np.empty((n_peer, n))
-    t0 = time.perf_counter()
-    for k in range(n_peer):
-        kf.predict()
-        kf.update(y[k][:, None])
-        out[k] = kf.x[:, 0]
-    fp_s = (time.perf_counter() - t0) / n_peer
+
+    def filterpy_vector_loop():
+        kf = KalmanFilter(dim_x=n, dim_z=m)
+        kf.F, kf.H, kf.Q, kf.R = np.asarray(mr.F[0]), np.asarray(mr.H), np.diag(q_diag), 4e-4 * np.eye(m)
+        kf.x, kf.P = mean0[:, None].copy(), np.eye(n)
+        out = np.empty((n_peer, n))
+        for k in range(n_peer):
+            kf.predict()
+            kf.update(y[k][:, None])
+            out[k] = kf.x[:, 0]
+        return out
+
+    fp_t, out = _best_of(filterpy_vector_loop, PEER_REPEAT if repeats > 1 else 1)
+    fp_s = fp_t / n_peer
     agree = float(np.abs(np.asarray(last_reading_means(res.mean, m))[:n_peer] - out).max())
     return record(f"1 log x {n_events} events x {m} readings, multi-rate filter", t, fp_s * n_events,
                   first_call_s=first, peak_mem_mb=mb, events=n_events, readings_per_event=m,
