@@ -374,6 +374,41 @@ def test_auto_observer_is_known_input_where_it_applies():
     assert estimate_log(many, p, auto, warn=False).observer == "augmented"
 
 
+def test_known_input_by_name_refuses_what_it_would_ignore(tmp_path, capsys):
+    """``observer.model=known-input`` runs the full filter on one reading per event without a
+    gate: asked for by name with fixed gains, a gate or several readings per event (which it
+    would silently ignore) it is a one-line error naming the setting, for one point's
+    parameters, for a map and through the CLI (nothing written); ``auto`` runs ``augmented``
+    for them, and known-input itself still runs where it applies."""
+    from afrjax.paramsmap import ParamsMap
+
+    one = simulate_log(load_config(["plant=event", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=8"]))
+    many = simulate_log(load_config(["plant=event", "scenario=ivct-steps", "scenarios.ivct_steps.step_cycles=8",
+                                     "sensor.extra_sample_phases_deg=[90]"]))
+    p = _true_params_file(load_config(["plant=event"]))
+    pmap = ParamsMap([1000.0, 2000.0], [190.0, 240.0], "ivo_duration_deg", [[p, p], [p, p]])
+    ki = observer_settings_from_config(load_config(["observer.model=known-input"]))
+    cases = [(one, ki._replace(steady_state=True), r"observer\.steady_state=true would be ignored"),
+             (one, ki._replace(gate_chi2=16.0), r"observer\.gate_chi2=16 \(a gate\) would be ignored"),
+             (many, ki, r"2 readings per event would be ignored")]
+    for log, o, msg in cases:
+        with pytest.raises(AfrjaxError, match=msg + r"; use observer\.model=augmented"):
+            estimate_log(log, p, o, warn=False)
+        with pytest.raises(AfrjaxError, match=msg if log is one else "one reading per event"):
+            estimate_log(log, pmap, o, warn=False)  # (a map takes one reading per event in any case)
+        assert estimate_log(log, p, o._replace(model="auto"), warn=False).observer == "augmented"
+    assert estimate_log(one, p, ki, warn=False).observer == "known-input"
+    log_csv, params_json, out = tmp_path / "log.csv", tmp_path / "p.json", tmp_path / "est.csv"
+    write_event_log(one, log_csv)
+    write_params(params_json, p)
+    capsys.readouterr()
+    assert main(["estimate", str(log_csv), "--params", str(params_json), "--out", str(out),
+                 "observer.model=known-input", "observer.steady_state=true"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "observer.steady_state=true would be ignored" in err[0], err
+    assert not out.exists()
+
+
 def test_known_input_follows_the_speed_of_every_event():
     """A speed ramp (1200 -> 3000 rpm, valve steps on top) on the noise-free event model with
     its true parameters: the known-input observer, whose lag and delay follow each event's

@@ -112,6 +112,21 @@ def observer_kind(ocfg, log, params=None) -> str:
     return "augmented"
 
 
+def check_known_input(ocfg, log) -> None:
+    """Refuse what the known-input observer does not do, where it was asked for by name:
+    it runs the full filter on one reading per event without a gate, so
+    ``observer.steady_state=true``, a gate (``observer.gate_chi2 > 0``) or several readings
+    per event would be ignored (``auto`` runs ``augmented`` for them, :func:`observer_kind`).
+    Raises :class:`~afrjax.errors.AfrjaxError` naming the setting."""
+    asked = [what for what, on in (("observer.steady_state=true", ocfg.steady_state),
+                                   (f"observer.gate_chi2={ocfg.gate_chi2:g} (a gate)", ocfg.gate_chi2 > 0),
+                                   (f"{log.samples_per_event} readings per event", log.samples_per_event > 1)) if on]
+    if asked:
+        raise AfrjaxError(f"{log.source}: observer.model=known-input runs the full filter on one reading per "
+                          f"event without a gate, so {' and '.join(asked)} would be ignored; use "
+                          f"observer.model=augmented (or auto, which picks it)")
+
+
 def _constant(x) -> bool:
     x = np.asarray(x, dtype=float)
     return bool(np.all(np.abs(x - x[0]) <= 1e-9 * np.abs(x[0])))
@@ -198,6 +213,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     if kind == "known-input":
         from .known_input_log import estimate_log_known_inputs
 
+        check_known_input(ocfg, log)
         return estimate_log_known_inputs(log, params, ocfg, warn=warn)
     kind = check_model(kind)
     fo = tuple(log.firing_order)

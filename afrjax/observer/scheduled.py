@@ -179,8 +179,8 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     **Returns:** :class:`~afrjax.observer.estimate.Estimate` (``model``: the per-event
     models; ``observability``: that of the event whose pattern margin is smallest).
     """
-    from .estimate import (Estimate, _event_models_jit, _filter_jit, check_sensor_samples, cylinder_estimates,
-                           log_step_variance, mass_mixture_taps, observer_kind, warn_mean_afr,
+    from .estimate import (Estimate, _event_models_jit, _filter_jit, check_known_input, check_sensor_samples,
+                           cylinder_estimates, log_step_variance, mass_mixture_taps, observer_kind, warn_mean_afr,
                            warn_mixing_approximation, warn_outliers)
     from .kalman import initial_state
     from .models import check_model, n_cyl_of
@@ -190,6 +190,8 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
         raise AfrjaxError(f"{log.source}: a parameter map takes one reading per event; this log has "
                           f"{log.samples_per_event}")
     observer = observer_kind(ocfg, log, pmap)
+    if observer == "known-input":
+        check_known_input(ocfg, log)
     kind = check_model("augmented" if observer == "known-input" else observer)  # the report's models
     if kind not in ("augmented", "paper"):
         raise AfrjaxError(f"observer.model={ocfg.model} does not take a parameter map (its points have no "
