@@ -36,8 +36,9 @@ from .paramsfile import IdentifiedParams, params_from_dict, params_to_dict
 
 #: the version of a file that carries a map
 MAP_FORMAT_VERSION = 3
-#: the loads a map may be over
-LOAD_KEYS = ("ivo_duration_deg", "air_mg")
+#: the loads a map may be over, with their units (what messages print after a load)
+LOAD_UNITS = {"ivo_duration_deg": "deg", "air_mg": "mg"}
+LOAD_KEYS = tuple(LOAD_UNITS)
 
 
 @dataclass(frozen=True)

@@ -343,6 +343,23 @@ def test_simulate_summary_counts_steady_sets_and_sensor_steps_apart(grid_files):
     assert "4 grid points (2 speeds x 2 loads), 24 steady sets and 4 sensor steps" in line, line
 
 
+def test_map_warnings_name_each_point_in_its_load_unit():
+    """A point's warning says where it is in the map's own load: degrees of valve duration on
+    the EMVT path, milligrams of air charge on the conventional one (it said "deg" for both)."""
+    from afrjax.paramsfile import IdentifiedParams
+    from afrjax.workflows.grid import map_warnings
+
+    def point(w):
+        return IdentifiedParams(np.full(4, 0.25), np.zeros(4), 0.05, 2.0, "zoh", delay_s=0.0375,
+                                extra={"warnings": w})
+
+    rows = ((point([]), point(["taps look odd"])), (point(["sensor slow"]), point([])))
+    for key, loads, unit in (("ivo_duration_deg", [190.0, 240.0], "deg"), ("air_mg", [246.612, 431.059], "mg")):
+        m = ParamsMap(np.array([1000.0, 4000.0]), np.array(loads), key, rows)
+        assert map_warnings(m) == [f"grid point 1000 rpm, {loads[1]:g} {unit}: taps look odd",
+                                   f"grid point 4000 rpm, {loads[0]:g} {unit}: sensor slow"]
+
+
 def test_a_point_whose_sensor_step_went_wrong_takes_its_neighbours_sensor(grid_files, tmp_path):
     """One point's sensor step delayed by 3 events (as if its step came out 75 ms late):
     its own sensor gives implausible taps; its neighbours' median sensor fits its steady

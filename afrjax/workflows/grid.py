@@ -42,7 +42,7 @@ from ..errors import AfrjaxError
 from ..identify.results import clean_json, sensor_step_params
 from ..identify.sensor_step import identify_sensor_steps
 from ..paramsfile import IdentifiedParams
-from ..paramsmap import ParamsMap
+from ..paramsmap import LOAD_UNITS, ParamsMap
 from ..plant.airflow import event_period_s
 from ..identify.pipeline import identify_many
 from ..plant.mixing import fuel_is_common
@@ -691,7 +691,7 @@ def map_warnings(m: ParamsMap) -> list[str]:
     for i, row in enumerate(m.points):
         for j, p in enumerate(row):
             for w in p.extra.get("warnings", []):
-                out.append(f"grid point {m.speed_rpm[i]:g} rpm, {m.load[j]:g} deg: {w}")
+                out.append(f"grid point {m.speed_rpm[i]:g} rpm, {m.load[j]:g} {LOAD_UNITS[m.load_key]}: {w}")
     return out
 
 
