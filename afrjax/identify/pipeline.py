@@ -335,8 +335,9 @@ def identify_many(logs: list[EventLog], settings: IdentifySettings, space: Space
     known sensor (:func:`~afrjax.identify.space.make_space`), or one per log (e.g. the grid
     points of a map, each with its own sensor); ``key``: PRNG key;
     ``speed_rpm``: the engine speed the settling check assumes (or one per log);
-    ``progress``: a tqdm bar; ``start_params``, ``start_u``, ``analysis``: see :func:`identify_data`; ``prepared``: the
-    logs' data from :func:`prepare_many` with the same settings (default: prepared here).
+    ``progress``: a tqdm bar; ``start_params``, ``start_u``, ``analysis``: see
+    :func:`identify_data`; ``prepared``: the logs' data from :func:`prepare_many` with the
+    same settings (default: prepared here).
     (``afrjax.workflows.identify`` builds the settings and the space from a config.)
 
     **Returns:** one :class:`IdentifyResult` per log.

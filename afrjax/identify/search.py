@@ -130,9 +130,10 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     ``mesh``: device mesh (default: all devices for the batch); ``progress``: a tqdm bar;
     ``start_u``: shape (n_data, D) (every seed from it) or (n_data, n_seeds, D) (each seed
     from its own), or ``None``: no DE, the polish from these points (a neighbouring model's
-    optimum; ``fitness_de`` is then the fitness there, ``history`` empty); ``polish_size``: the polish runs in the program of this many steps (at least
-    ``polish_steps``, which it takes: polishes of different lengths share it), or None:
-    the program of ``polish_steps``.
+    optimum; ``fitness_de`` is then the fitness there, ``history`` empty); ``polish_size``:
+    the polish runs in the program of this many steps (at least ``polish_steps``, which it
+    takes: polishes of different lengths share it), or None: the program of
+    ``polish_steps``.
 
     **Early stop** (``de.early_stop_rtol > 0``, at least :data:`EARLY_STOP_MIN_SEEDS`
     seeds, a polish; the tolerance not under the dtype's rounding,

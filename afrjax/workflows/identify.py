@@ -182,9 +182,9 @@ def identify_deviation_sides(logs: list[EventLog], settings: IdentifySettings, s
     identified (the same number of parameters, the same data; the air side by DE and polish,
     the fuel side polished from the air side's optima, each seed from its own), and per log
     the fuel side kept where its evidence (:func:`deviation_evidence`) passes
-    :data:`DEVIATION_CHI2`, else the
-    air side (``joint``: one side for all the logs, by their summed evidence -- the points of
-    one engine's map). The result says which side, with both fitnesses and the evidence
+    :data:`DEVIATION_CHI2`, else the air side (``joint``: one side for all the logs, by their
+    summed evidence -- the points of one engine's map). The result says which side, with
+    both fitnesses and the evidence
     (:attr:`~afrjax.identify.pipeline.IdentifyResult.deviation_fitness`). Mixing by A/F has
     no sides (``"air"``)."""
     def run(side, **more):
