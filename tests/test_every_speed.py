@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import warnings
 
 import jax
@@ -179,8 +180,13 @@ def test_true_parameters_estimate_at_any_delay(delay_events):
     if delay_events % 1 == 0.5:
         at_bdc = load_config(["plant=event", "scenario=ivct-steps", "sensor.noise_std=0",
                               f"sensor.delay_events={delay_events}", "sensor.sample_phase_deg=0"])
-        with pytest.warns(AfrjaxWarning, match="not observable"):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", AfrjaxWarning)
             estimate_log(simulate_log(at_bdc), _true_params_file(at_bdc), observer_settings_from_config(at_bdc))
+        messages = [str(w.message) for w in caught]
+        assert any("not observable" in m for m in messages), messages
+        # and the sampling instant is named, with one half an event later
+        assert any(re.search(r"at 0 deg CA after the exhaust BDC .* against \S+ at 90 deg", m) for m in messages), messages
 
 
 def test_the_log_says_how_it_was_sampled(tmp_path):
@@ -372,6 +378,54 @@ def test_auto_observer_is_known_input_where_it_applies():
     p = _true_params_file(load_config(["plant=event"]))
     assert estimate_log(one, p, auto, warn=False).observer == "known-input"
     assert estimate_log(many, p, auto, warn=False).observer == "augmented"
+
+
+def test_a_sampling_instant_that_hides_the_pattern_is_named_with_the_best_one():
+    """Sampled 85 deg after the exhaust BDC at 1600 rpm, a 37.5 ms delay (2 events) is seen
+    as 1.53 events: the interpolation keeps |1 - 2 f| = 0.056 of the alternating pattern, so
+    every event's pattern margin falls below a tenth of the margin with the delay whole.
+    The estimate warns, naming the instant, the seen delay and the instant where it would be
+    whole (checked here), for one point's parameters and for a map. A speed ramp that passes
+    the half events only briefly, a log sampled at the default instant and a version-1 file
+    (its delay in events whatever the instant) are not warned about."""
+    from afrjax.observer.observability import sampling_phase_warning
+    from afrjax.paramsmap import ParamsMap
+
+    cfg = load_config(["plant=event", "scenario=ivct-steps", "sensor.sample_phase_deg=85"])
+    log = simulate_log(cfg)
+    p = _true_params_file(cfg)
+    ocfg = observer_settings_from_config(cfg)
+    period = 60.0 / 1600.0 * 2 / 4
+    f = (0.0375 / period - 85 / 180) % 1
+    assert abs(f - 0.5278) < 1e-3 and abs(1 - 2 * f) < 0.1  # the alternating pattern's factor
+    pmap = ParamsMap([1000.0, 2000.0], [190.0, 240.0], "ivo_duration_deg", [[p, p], [p, p]])
+    for params in (p, pmap):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", AfrjaxWarning)
+            estimate_log(log, params, ocfg)
+        msg = [str(w.message) for w in caught if "sampled where" in str(w.message)]
+        assert len(msg) == 1, [str(w.message) for w in caught]
+        got = re.search(r"100 % of the events .* at 85 deg CA after the exhaust BDC the samples see the parameters' "
+                        r"delay \(37\.5 ms\) as 1\.53 events, a pattern margin of (\S+) against (\S+) at (\S+) deg",
+                        msg[0])
+        assert got, msg
+        margin, best, best_phase = (float(v) for v in got.groups())
+        assert margin < 0.1 * best and 0.0 <= best_phase < 180.0, msg
+        seen = 0.0375 / period - best_phase / 180  # whole at that instant: no interpolation
+        assert abs(seen - round(seen)) < 1e-2, msg  # (the message rounds the instant to 3 digits)
+    # the fraction of the events: below POORLY_SAMPLED_FRACTION nothing is said
+    ones = np.ones(100)
+    poor = np.where(np.arange(100) < 20, 0.01, 1.0)  # 20 % of the events at a hundredth of their best
+    assert sampling_phase_warning(poor, ones, np.full(100, 1.5), np.zeros(100), np.full(100, 0.03), n_cyl=4) is None
+    assert sampling_phase_warning(poor, ones, np.full(100, 1.5), np.zeros(100), np.full(100, 0.03), 1 + 3 * (poor < 1),
+                                  n_cyl=4).startswith(": 50 % of the events")  # weighted: 20 * 4 / (20 * 4 + 80)
+    v1 = dataclasses.replace(p, delay_s=None, delay_events=2.0 - 85 / 180)
+    at_best = load_config(["plant=event", "scenario=ivct-steps"])
+    for lg, params in ((log, v1), (simulate_log(at_best), _true_params_file(at_best))):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", AfrjaxWarning)
+            estimate_log(lg, params, observer_settings_from_config(at_best))
+        assert not [w for w in caught if "sampled where" in str(w.message)]
 
 
 def test_known_input_by_name_refuses_what_it_would_ignore(tmp_path, capsys):

@@ -40,7 +40,7 @@ from .kalman import FilterResult, initial_state, kalman_filter
 from ..plant.firing_order import FiringOrder
 from .models import (ObserverModel, check_model, event_mixture_taps, event_observer_models,
                      make_observer_model, n_cyl_of, phase_index)
-from .observability import ObservabilityReport, check_observability
+from .observability import ObservabilityReport, check_observability, warn_sampling_phase
 from .steady_state import steady_state_filter, steady_state_gains
 
 
@@ -209,6 +209,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     check_air_path(log, params)
     if warn:
         warn_operating_range(log, params)
+        warn_sampling_phase(log, params)
     kind = observer_kind(ocfg, log, params)
     if kind == "known-input":
         from .known_input_log import estimate_log_known_inputs

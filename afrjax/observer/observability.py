@@ -193,16 +193,90 @@ def best_sample_phase_deg(c, time_constant_s, delay_s, period_s, *, n_cyl: int,
     return pick(phases), pick(margin)
 
 
+#: an event whose pattern margin is below this fraction of the margin with its seen delay
+#: rounded to whole events (no interpolation: the best instant) is poorly sampled
+SAMPLING_MARGIN_RATIO = 0.1
+#: :func:`sampling_phase_warning` warns where at least this fraction of a log's events is
+#: poorly sampled (a speed ramp passes the half events briefly: 6 % of the events of a
+#: default drive cycle; a log at one speed sampled at a half event: all of them)
+POORLY_SAMPLED_FRACTION = 0.25
+
+
+def sampling_phase_warning(margin, margin_whole, seen_delay, phase_deg, delay_s, weight=None, *, n_cyl: int,
+                           source: str = "") -> str | None:
+    """A warning where at least :data:`POORLY_SAMPLED_FRACTION` of a log's events see the
+    cylinder pattern with less than :data:`SAMPLING_MARGIN_RATIO` of the
+    :func:`pattern_margin` they would have with their seen delay rounded to whole events
+    (the best instant: the fractional delay's interpolation, ``(1 - f) + f z^-1``, attenuates
+    every harmonic, the alternating one to ``|1 - 2 f|``). Either the sampling instant or the
+    parameters' delay is off there.
+
+    **Arguments** (numpy, one shape: the events, or distinct (speed, phase) pairs with
+    ``weight`` their numbers of events): ``margin``, ``margin_whole``: the pattern margins at
+    the seen delay and at it rounded; ``seen_delay`` [events]; ``phase_deg``: the sampling
+    instants [deg CA after the exhaust BDC]; ``delay_s``: the parameters' delay [s].
+    **Returns:** the message (naming the worst event's instant, its seen delay and the
+    instant that makes it whole), or ``None``.
+    """
+    from ..plant.sensor import event_angle_deg
+
+    margin, whole = np.asarray(margin, float), np.asarray(margin_whole, float)
+    w = np.ones_like(margin) if weight is None else np.asarray(weight, float)
+    ratio = margin / np.maximum(whole, np.finfo(float).tiny)
+    poor = ratio < SAMPLING_MARGIN_RATIO
+    fraction = float(np.sum(w[poor]) / np.sum(w))
+    if fraction < POORLY_SAMPLED_FRACTION:
+        return None
+    k = int(np.argmin(ratio))
+    seen, phase, ev = float(np.asarray(seen_delay)[k]), float(np.asarray(phase_deg)[k]), event_angle_deg(n_cyl)
+    best = (phase + (seen - round(seen)) * ev) % ev  # where the samples would see a whole delay
+    best = 0.0 if best > ev - 1e-9 else best  # (a rounding below 0 is 0, not ev)
+    return (f"{source}: {100 * fraction:.0f} % of the events are sampled where the cylinder pattern hardly "
+            f"reaches the sensor: at {phase:.3g} deg CA after the exhaust BDC the samples see the parameters' "
+            f"delay ({1e3 * float(np.asarray(delay_s)[k]):.3g} ms) as {seen:.2f} events, a pattern margin of "
+            f"{margin[k]:.2g} against {whole[k]:.2g} at {best:.3g} deg, where that delay is whole; the "
+            f"individual estimates there are weak (their errors grow as the margin's inverse): either the "
+            f"sampling instant (sensor.sample_phase_deg, the ECU's) or the delay is off")
+
+
+def _pair_margins(log, params, *, whole: bool = False):
+    """``(phase_deg, seen_delay, margin, n_events)`` of the log's distinct (speed, sampling
+    phase) pairs (a few in most logs), each shape (n_pairs,); with ``whole`` also the margin
+    at the seen delay rounded to whole events (after ``margin``)."""
+    speed = np.asarray(log.speed_rpm, dtype=float)
+    pairs, counts = np.unique(np.stack([speed, log.phase_deg()]), axis=1, return_counts=True)
+    period = np.asarray(event_period_s(pairs[0], log.n_cyl))
+    seen = np.asarray(params.delay_events_at(period, pairs[1]), dtype=float)
+
+    def at(d):
+        return np.asarray(_pattern_margin_jit(jnp.asarray(params.c), float(params.time_constant_s), jnp.asarray(d),
+                                              jnp.asarray(period), n_cyl=log.n_cyl,
+                                              discretisation=params.discretisation))
+
+    if whole:
+        m, mw = at(np.stack([seen, np.maximum(np.round(seen), 0.0)]))  # one program for both
+        return pairs[1], seen, m, mw, counts
+    return pairs[1], seen, at(seen), counts
+
+
 def log_pattern_margin(log, params) -> float:
     """The smallest :func:`pattern_margin` over a log's events for identified parameters
     (:class:`~afrjax.paramsfile.IdentifiedParams`): each event at its period and sampling
     phase. Estimation errors grow about as its inverse (the cylinder pattern that reaches
     the sensor, against its noise)."""
-    speed = np.asarray(log.speed_rpm, dtype=float)
-    phase = log.phase_deg()
-    pairs = np.unique(np.stack([speed, phase]), axis=1)  # a few distinct (speed, phase) in most logs
-    period = event_period_s(pairs[0], log.n_cyl)
-    seen = params.delay_events_at(period, pairs[1])
-    m = _pattern_margin_jit(jnp.asarray(params.c), float(params.time_constant_s), jnp.asarray(seen),
-                            jnp.asarray(period), n_cyl=log.n_cyl, discretisation=params.discretisation)
-    return float(np.min(np.asarray(m)))
+    return float(np.min(_pair_margins(log, params)[2]))
+
+
+def warn_sampling_phase(log, params) -> str | None:
+    """:func:`sampling_phase_warning` over the log's events, for identified parameters with a
+    delay in seconds (a version-1 file's delay in events does not move with the sampling
+    instant); warns (:class:`~afrjax.errors.AfrjaxWarning`) and returns the message, or
+    ``None``."""
+    if params.delay_s is None:
+        return None
+    phase, seen, m, mw, counts = _pair_margins(log, params, whole=True)
+    msg = sampling_phase_warning(m, mw, seen, phase, np.full(len(m), params.delay_s), counts, n_cyl=log.n_cyl,
+                                 source=log.source)
+    if msg:
+        warnings.warn(msg, AfrjaxWarning, stacklevel=2)
+    return msg

@@ -184,7 +184,7 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
                            warn_mixing_approximation, warn_outliers)
     from .kalman import initial_state
     from .models import check_model, n_cyl_of
-    from .observability import check_observability
+    from .observability import check_observability, sampling_phase_warning
 
     if log.samples_per_event > 1:
         raise AfrjaxError(f"{log.source}: a parameter map takes one reading per event; this log has "
@@ -212,7 +212,14 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
                            jnp.asarray(pe.delay_s, dtype), jnp.asarray(period, dtype), jnp.asarray(phase_deg, dtype),
                            fo, kind=kind, discretisation=disc, q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor)
     delay = np.asarray(event_delay(pe.delay_s, period, phase_deg, n_cyl=n_cyl))  # per event, as the samples see it
-    worst = int(np.argmin(event_margins(pe, period, delay, n_cyl, disc)))
+    margins = event_margins(pe, period, delay, n_cyl, disc)
+    worst = int(np.argmin(margins))
+    if warn:  # each event's sampling instant against the one that makes its seen delay whole
+        whole = event_margins(pe, period, np.maximum(np.round(delay), 0.0), n_cyl, disc)
+        msg = sampling_phase_warning(margins, whole, delay, phase_deg, np.asarray(pe.delay_s), n_cyl=n_cyl,
+                                     source=log.source)
+        if msg:
+            warnings.warn(msg, AfrjaxWarning, stacklevel=2)
     report = check_observability(ObserverModel(model.F[worst:worst + 1], model.H[worst:worst + 1], model.Q, model.R),
                                  fo, n_cyl_of(model, kind), first_cylinder=int(log.cylinder[0]), warn=warn,
                                  label=f"scheduled observer model {kind!r} ({disc}) at event {worst}")
