@@ -32,8 +32,8 @@ from .datasets import DataInfo, stack_data, steady_data, transient_data
 from .evolution import DESettings, repeat_data
 from .identifiability import (Identifiability, ambiguity_warning, analyse, jacobian_batch,
                               seed_disagreement)
-from .objective import (SIDE_FROM_SPACE, ObjectiveSpec, data_spec, get_objective, steady_fitness_normal_form, steady_normal_form,
-                        unit_fitness, unit_residuals)
+from .objective import (SIDE_FROM_SPACE, ObjectiveSpec, data_spec, get_objective, steady_fitness_normal_form,
+                        steady_normal_form, unit_fitness, unit_residuals)
 from .search import Problem, search, seed_spread
 from .sharding import batch_mesh, sharded_call
 from .space import Space, SpaceLayout, from_params, natural_vector, to_params

@@ -106,21 +106,25 @@ def observer_kind(ocfg, log, params=None) -> str:
         return ocfg.model
     point = params.central() if hasattr(params, "central") else params
     by_mass = point is not None and point.mixing == "mass"
-    if (log.samples_per_event == 1 and not ocfg.steady_state and ocfg.gate_chi2 <= 0
-            and (log.air_path == "emvt" or by_mass)):
+    if not _known_input_ignores(ocfg, log) and (log.air_path == "emvt" or by_mass):
         return "known-input"
     return "augmented"
 
 
+def _known_input_ignores(ocfg, log) -> list[str]:
+    """What of ``ocfg`` and ``log`` the known-input observer would ignore (it runs the full
+    filter on one reading per event without a gate): fixed gains, a gate, several readings
+    per event; each named for a message. Empty where it applies."""
+    return [what for what, on in (("observer.steady_state=true", ocfg.steady_state),
+                                  (f"observer.gate_chi2={ocfg.gate_chi2:g} (a gate)", ocfg.gate_chi2 > 0),
+                                  (f"{log.samples_per_event} readings per event", log.samples_per_event > 1)) if on]
+
+
 def check_known_input(ocfg, log) -> None:
-    """Refuse what the known-input observer does not do, where it was asked for by name:
-    it runs the full filter on one reading per event without a gate, so
-    ``observer.steady_state=true``, a gate (``observer.gate_chi2 > 0``) or several readings
-    per event would be ignored (``auto`` runs ``augmented`` for them, :func:`observer_kind`).
+    """Refuse what the known-input observer does not do, where it was asked for by name
+    (:func:`_known_input_ignores`; ``auto`` runs ``augmented`` there, :func:`observer_kind`).
     Raises :class:`~afrjax.errors.AfrjaxError` naming the setting."""
-    asked = [what for what, on in (("observer.steady_state=true", ocfg.steady_state),
-                                   (f"observer.gate_chi2={ocfg.gate_chi2:g} (a gate)", ocfg.gate_chi2 > 0),
-                                   (f"{log.samples_per_event} readings per event", log.samples_per_event > 1)) if on]
+    asked = _known_input_ignores(ocfg, log)
     if asked:
         raise AfrjaxError(f"{log.source}: observer.model=known-input runs the full filter on one reading per "
                           f"event without a gate, so {' and '.join(asked)} would be ignored; use "

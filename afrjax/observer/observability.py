@@ -202,6 +202,12 @@ SAMPLING_MARGIN_RATIO = 0.1
 POORLY_SAMPLED_FRACTION = 0.25
 
 
+def whole_delay_events(seen_delay):
+    """The seen delay [events] rounded to whole events (not below 0): the best sampling
+    instant's, where the fractional delay's interpolation attenuates nothing (numpy)."""
+    return np.maximum(np.round(np.asarray(seen_delay, dtype=float)), 0.0)
+
+
 def sampling_phase_warning(margin, margin_whole, seen_delay, phase_deg, delay_s, weight=None, *, n_cyl: int,
                            source: str = "") -> str | None:
     """A warning where at least :data:`POORLY_SAMPLED_FRACTION` of a log's events see the
@@ -213,7 +219,7 @@ def sampling_phase_warning(margin, margin_whole, seen_delay, phase_deg, delay_s,
 
     **Arguments** (numpy, one shape: the events, or distinct (speed, phase) pairs with
     ``weight`` their numbers of events): ``margin``, ``margin_whole``: the pattern margins at
-    the seen delay and at it rounded; ``seen_delay`` [events]; ``phase_deg``: the sampling
+    the seen delay and at :func:`whole_delay_events` of it; ``seen_delay`` [events]; ``phase_deg``: the sampling
     instants [deg CA after the exhaust BDC]; ``delay_s``: the parameters' delay [s].
     **Returns:** the message (naming the worst event's instant, its seen delay and the
     instant that makes it whole), or ``None``.
@@ -239,24 +245,19 @@ def sampling_phase_warning(margin, margin_whole, seen_delay, phase_deg, delay_s,
             f"sampling instant (sensor.sample_phase_deg, the ECU's) or the delay is off")
 
 
-def _pair_margins(log, params, *, whole: bool = False):
-    """``(phase_deg, seen_delay, margin, n_events)`` of the log's distinct (speed, sampling
-    phase) pairs (a few in most logs), each shape (n_pairs,); with ``whole`` also the margin
-    at the seen delay rounded to whole events (after ``margin``)."""
+def _pair_margins(log, params):
+    """``(phase_deg, seen_delay, margin, margin_whole, n_events)`` of the log's distinct
+    (speed, sampling phase) pairs (a few in most logs), each shape (n_pairs,): the pattern
+    margins at the seen delay and at :func:`whole_delay_events` of it, in one program."""
     speed = np.asarray(log.speed_rpm, dtype=float)
     pairs, counts = np.unique(np.stack([speed, log.phase_deg()]), axis=1, return_counts=True)
     period = np.asarray(event_period_s(pairs[0], log.n_cyl))
     seen = np.asarray(params.delay_events_at(period, pairs[1]), dtype=float)
-
-    def at(d):
-        return np.asarray(_pattern_margin_jit(jnp.asarray(params.c), float(params.time_constant_s), jnp.asarray(d),
-                                              jnp.asarray(period), n_cyl=log.n_cyl,
-                                              discretisation=params.discretisation))
-
-    if whole:
-        m, mw = at(np.stack([seen, np.maximum(np.round(seen), 0.0)]))  # one program for both
-        return pairs[1], seen, m, mw, counts
-    return pairs[1], seen, at(seen), counts
+    m, mw = np.asarray(_pattern_margin_jit(jnp.asarray(params.c), float(params.time_constant_s),
+                                           jnp.asarray(np.stack([seen, whole_delay_events(seen)])),
+                                           jnp.asarray(period), n_cyl=log.n_cyl,
+                                           discretisation=params.discretisation))
+    return pairs[1], seen, m, mw, counts
 
 
 def log_pattern_margin(log, params) -> float:
@@ -274,7 +275,7 @@ def warn_sampling_phase(log, params) -> str | None:
     ``None``."""
     if params.delay_s is None:
         return None
-    phase, seen, m, mw, counts = _pair_margins(log, params, whole=True)
+    phase, seen, m, mw, counts = _pair_margins(log, params)
     msg = sampling_phase_warning(m, mw, seen, phase, np.full(len(m), params.delay_s), counts, n_cyl=log.n_cyl,
                                  source=log.source)
     if msg:

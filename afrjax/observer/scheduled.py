@@ -184,7 +184,7 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
                            warn_mixing_approximation, warn_outliers)
     from .kalman import initial_state
     from .models import check_model, n_cyl_of
-    from .observability import check_observability, sampling_phase_warning
+    from .observability import check_observability, sampling_phase_warning, whole_delay_events
 
     if log.samples_per_event > 1:
         raise AfrjaxError(f"{log.source}: a parameter map takes one reading per event; this log has "
@@ -215,7 +215,7 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     margins = event_margins(pe, period, delay, n_cyl, disc)
     worst = int(np.argmin(margins))
     if warn:  # each event's sampling instant against the one that makes its seen delay whole
-        whole = event_margins(pe, period, np.maximum(np.round(delay), 0.0), n_cyl, disc)
+        whole = event_margins(pe, period, whole_delay_events(delay), n_cyl, disc)
         msg = sampling_phase_warning(margins, whole, delay, phase_deg, np.asarray(pe.delay_s), n_cyl=n_cyl,
                                      source=log.source)
         if msg:
