@@ -146,6 +146,24 @@ def interpolate(m: ParamsMap, speed_rpm, load) -> Interpolated:
     return Interpolated(MapArrays(*blended), outside)
 
 
+def corner_weights(m: ParamsMap, speed_rpm, load):
+    """:func:`interpolate`'s bilinear corners and weights at each query.
+
+    **Arguments:** ``speed_rpm``, ``load``: the queries (broadcast to (n,)). **Returns:**
+    ``(corners, weights, outside)``: four ``(speed index, load index)`` pairs of int arrays
+    (n,), the four weights (n,) (summing to 1; clamped at the map's edges) and the (n,) mask
+    of queries outside the map."""
+    s, ld = np.broadcast_arrays(np.atleast_1d(np.asarray(speed_rpm, dtype=float)),
+                                np.atleast_1d(np.asarray(load, dtype=float)))
+    i, a, out_s = _axis_weights(np.asarray(m.speed_rpm, dtype=float), s)
+    j, b, out_l = _axis_weights(np.asarray(m.load, dtype=float), ld)
+    i1 = np.minimum(i + 1, len(m.speed_rpm) - 1)
+    j1 = np.minimum(j + 1, len(m.load) - 1)
+    corners = ((i, j), (i, j1), (i1, j), (i1, j1))
+    weights = ((1 - a) * (1 - b), (1 - a) * b, a * (1 - b), a * b)
+    return corners, weights, out_s | out_l
+
+
 def interpolate_values(m: ParamsMap, values, speed_rpm, load):
     """Blend any arrays tabulated on the map's grid with :func:`interpolate`'s weights.
 
@@ -154,22 +172,15 @@ def interpolate_values(m: ParamsMap, values, speed_rpm, load):
     (broadcast to (n,)). **Returns:** ``(blended, outside)``: each array at the queries,
     shape (n, ...) (a tuple where ``values`` is one), and the (n,) mask of queries outside
     the map (clamped to its edge)."""
-    s, ld = np.broadcast_arrays(np.atleast_1d(np.asarray(speed_rpm, dtype=float)),
-                                np.atleast_1d(np.asarray(load, dtype=float)))
-    i, wi, out_s = _axis_weights(np.asarray(m.speed_rpm, dtype=float), s)
-    j, wj, out_l = _axis_weights(np.asarray(m.load, dtype=float), ld)
-    i1 = np.minimum(i + 1, len(m.speed_rpm) - 1)
-    j1 = np.minimum(j + 1, len(m.load) - 1)
+    corners, weights, outside = corner_weights(m, speed_rpm, load)
 
     def blend(g):
         g = np.asarray(g)
         extra = (slice(None),) + (None,) * (g.ndim - 2)
-        a, b = wi[extra], wj[extra]
-        return ((1 - a) * (1 - b) * g[i, j] + (1 - a) * b * g[i, j1]
-                + a * (1 - b) * g[i1, j] + a * b * g[i1, j1])
+        return sum(w[extra] * g[ci, cj] for (ci, cj), w in zip(corners, weights))
 
     blended = tuple(blend(g) for g in values) if isinstance(values, tuple) else blend(values)
-    return blended, out_s | out_l
+    return blended, outside
 
 
 def map_to_dict(m: ParamsMap) -> dict:

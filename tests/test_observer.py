@@ -644,3 +644,67 @@ def test_the_two_pass_filter_of_one_log_equals_the_one_pass_filter(cov):
                 assert int(got.n_rejected) == int(ref.n_rejected) == 0
                 np.testing.assert_allclose(got.final.cov, ref.final.cov, rtol=1e-12, atol=1e-14)
                 np.testing.assert_allclose(got.final.mean, ref.final.mean, rtol=1e-12, atol=1e-12)
+
+
+def _np_spectral_radius(M, n_burn=20000, n_power=20000):
+    """The spectral radius of ``M`` by power iteration on a random start (numpy loop): the
+    mean growth per step once the faster modes have died out."""
+    x = np.random.default_rng(0).standard_normal(M.shape[0])
+    log_growth = 0.0
+    for k in range(n_burn + n_power):
+        x = M @ x
+        s = np.linalg.norm(x)
+        if k >= n_burn:
+            log_growth += math.log(s)
+        x /= s
+    return math.exp(log_growth / n_power)
+
+
+def test_fixed_gain_settling_is_the_slowest_mode_of_the_closed_loop():
+    """The settling time of the fixed-gain filter against an independent numpy power
+    iteration of its error recursion ``e <- (I - K H) F e``, for one phase and for a
+    periodic model's cycle."""
+    from afrjax.observer.steady_state import fixed_gain_settling_events
+
+    for m, phases in ((model_for(delay=2.3), [0]), (model_for(delay=2.3, kind="periodic",
+                                                              c_phase=jnp.tile(jnp.asarray(C_PAPER), (4, 1))),
+                                                    list(np.asarray(FO) - 1))):
+        g = _ssg(m, jnp.asarray(phases, jnp.int32), n_events=40000)
+        F, H, K = (np.asarray(x)[phases] for x in (m.F, m.H, g.gain))
+        M = np.eye(5)
+        for Fp, Hp, Kp in zip(F, H, K):
+            M = (np.eye(5) - np.outer(Kp, Hp)) @ Fp @ M
+        rho = _np_spectral_radius(M)
+        n = fixed_gain_settling_events(F, H, K)
+        assert n == pytest.approx(len(phases) * math.log(0.01) / math.log(rho), rel=2e-3)
+        assert 100 < n < 1e6  # q = 1e-6: slow, but it settles
+
+
+def test_fixed_gains_on_a_log_with_steps_warn_that_they_do_not_settle(tmp_path):
+    """observer.steady_state=true on the ivct-steps log (60-cycle windows): one warning that
+    names the fixed gains' settling and the windows, instead of the outlier hint (the gate
+    would reject the very samples that say the cylinders moved); a hold longer than the
+    settling stays silent, and so does the full filter."""
+    cfg = load_config(["scenario=ivct-steps"])
+    log = simulate_log(cfg)
+    params = identified(cfg)
+
+    def caught(ocfg, lg):
+        with warnings.catch_warnings(record=True) as w:
+            warnings.simplefilter("always")
+            est = estimate_log(lg, params, ocfg)
+        return est, [str(x.message) for x in w if issubclass(x.category, AfrjaxWarning)]
+
+    fixed, msgs = caught(observer_cfg("observer.model=augmented", "observer.steady_state=true"), log)
+    settle = [m for m in msgs if "do not settle" in m]
+    assert len(settle) == 1 and "\n" not in settle[0], msgs
+    assert "all 4 of the log's windows of constant inputs (the longest 60 cycles)" in settle[0], settle
+    assert not [m for m in msgs if "gate_chi2" in m], msgs
+    full, msgs = caught(observer_cfg("observer.model=augmented"), log)
+    assert not [m for m in msgs if "do not settle" in m], msgs
+    err = lambda e: estimation_errors(e.afr_est, e.afr_cylinder_est, log).steady_max
+    assert err(fixed) > 10 * err(full)  # what the warning is about
+    hold = simulate_log(load_config(["scenario=ivct-steps", "scenarios.ivct_steps.ivo_step_offsets_deg=[[0,0,0,0]]",
+                                     "scenarios.ivct_steps.step_cycles=1200"]))
+    _, msgs = caught(observer_cfg("observer.model=augmented", "observer.steady_state=true"), hold)
+    assert not [m for m in msgs if "do not settle" in m], msgs

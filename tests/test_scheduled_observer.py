@@ -402,3 +402,36 @@ def test_the_scheduled_known_input_observer_follows_the_map_through_the_drive_cy
     aug = _quiet(estimate_log, drive_log, true_map, ocfg._replace(model="augmented", common_steps="cylinders"))
     err_aug = np.max(np.abs(aug.afr_est - true)[skip:] / true[skip:])
     assert err_aug > 10 * err, (err, err_aug)
+
+
+def test_fast_path_moves_each_grid_points_gain_to_the_events_delay_before_blending():
+    """Two grid points whose models differ by one event of delay: the steady-state gain of
+    the longer one is the shorter one's moved one cylinder state along (against the Riccati
+    doubling of each model), and the fast path's blend at an event with either point's model
+    is that point's gain exactly, where blending the gains as they are mixes two gains that
+    point at different cylinders."""
+    from afrjax.observer.scheduled import (grid_models, rotate_cylinder_states, scheduled_gains, sensor_rows,
+                                           tabulated_gains)
+
+    speed, phase = 2000.0, 20.0
+    period = 120.0 / (speed * 4)
+    a = _point([0.50, 0.28, 0.14, 0.08], [0.03, -0.02, 0.03, -0.04], 0.05, 0.031)
+    b = dataclasses.replace(a, delay_s=a.delay_s + period)  # one event more
+    pmap = ParamsMap(np.array([speed]), LOADS, "ivo_duration_deg", ((a, b),))
+    grid = grid_models(pmap, phase, FO)
+    table = tabulated_gains(pmap, phase, FO, model=grid)
+    np.testing.assert_allclose(rotate_cylinder_states(table.gain[0, 0], 1, 4), table.gain[0, 1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(rotate_cylinder_states(table.cov[0, 0], 1, 4, axes=(-2, -1)), table.cov[0, 1],
+                               rtol=0, atol=1e-12)
+    rows = sensor_rows(grid, 4).reshape(1, 2, 4)
+    mid = np.mean(LOADS)  # weights 1/2 and 1/2
+    for j in (0, 1):
+        moved = scheduled_gains(pmap, table, [speed], [mid], event_rows=rows[0, j][None], table_rows=rows, n_cyl=4)
+        np.testing.assert_allclose(moved.gain[0], table.gain[0, j], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(moved.cov[0], table.cov[0, j], rtol=0, atol=1e-12)
+    plain = scheduled_gains(pmap, table, [speed], [mid])
+    assert np.max(np.abs(np.asarray(plain.gain[0]) - table.gain[0, 1])) > 0.3 * np.max(np.abs(table.gain[0, 1]))
+    # at a grid point, with its own model, nothing moves
+    at_point = scheduled_gains(pmap, table, [speed], [LOADS[0]], event_rows=rows[0, 0][None], table_rows=rows, n_cyl=4)
+    np.testing.assert_array_equal(np.asarray(at_point.gain), np.asarray(scheduled_gains(pmap, table, [speed],
+                                                                                        [LOADS[0]]).gain))

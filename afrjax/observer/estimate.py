@@ -41,7 +41,7 @@ from ..plant.firing_order import FiringOrder
 from .models import (ObserverModel, check_model, event_mixture_taps, event_observer_models,
                      make_observer_model, n_cyl_of, phase_index)
 from .observability import ObservabilityReport, check_observability, warn_sampling_phase
-from .steady_state import steady_state_filter, steady_state_gains
+from .steady_state import fixed_gain_settling_events, steady_state_filter, steady_state_gains
 
 
 def cylinder_estimates(mean, cylinder, firing_order):
@@ -151,6 +151,7 @@ def _steady_filter(model, cycle_phase, y, phase, m0, gate, reset, window):
 
 
 _steady_jit = exported_jit(_steady_filter, static_argnames=("window",))
+_gains_jit = exported_jit(steady_state_gains, static_argnames=("n_events",))
 
 
 class ObserverSettings(NamedTuple):
@@ -270,12 +271,18 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
         run_model = ObserverModel(per_event.F[k, ph], per_event.H[k, ph], model.Q, model.R)
         phase = k.astype(jnp.int32)
     init = _init_jit(run_model, y, n_cyl_of(model, kind), n_samples=ocfg.init_samples, p0=ocfg.p0)
+    settling = None
     if ocfg.steady_state:
         cycle_phase = phase_index(model, jnp.asarray(
             FiringOrder.of(fo).starting_at(int(log.cylinder[0])).cylinder_of_phase))
         cycle_phase = cycle_phase if model.F.shape[0] > 1 else cycle_phase[:1]
         result = _steady_jit(run_model, cycle_phase, y, phase, init.mean,
                              ocfg.gate_chi2, ocfg.gate_reset_events, n_cyl)
+        if warn:
+            g = _gains_jit(run_model, cycle_phase)
+            ph = np.asarray(cycle_phase)
+            settling = warn_fixed_gain_settling(log, fixed_gain_settling_events(
+                np.asarray(run_model.F)[ph], np.asarray(run_model.H)[ph], np.asarray(g.gain)[ph]), n_cyl)
     else:
         q_event = log_step_variance(log, delay, run_model.F.shape[-1], ocfg.q_step, ocfg.common_steps)
         result = _filter_jit(run_model, y, phase, init, q_event=jnp.asarray(q_event, dtype),
@@ -284,7 +291,8 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
                              cov="diag")
     est, exhausting = _cylinder_estimates_jit(result.mean, cylinder, fo)
     if warn:
-        warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
+        if settling is None:  # (fixed gains that lag the steps: their innovations are no outliers)
+            warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
         warn_mean_afr(log, ep)
     return Estimate(np.asarray(est), np.asarray(exhausting), result, run_model, report, kind)
 
@@ -408,6 +416,44 @@ def warn_outliers(result, log, n_cyl: int, gate_chi2: float) -> None:
         warnings.warn(f"{log.source}: {n_out} sensor samples lie beyond 4 sigma of the observer's prediction "
                       f"(spikes or dropouts?); set observer.gate_chi2=16 to reject them", AfrjaxWarning,
                       stacklevel=3)
+
+
+def warn_fixed_gain_settling(log, settling_events, n_cyl: int) -> str | None:
+    """With fixed gains (``observer.steady_state=true``), warn where they take longer to
+    settle than the log's windows of constant inputs last.
+
+    Fixed gains are the covariance's end state: they neither start from the initial
+    covariance nor take ``observer.q_step`` at an input step, so after the log's start and
+    after every step the estimate moves only at the closed loop's own pace
+    (:func:`~afrjax.observer.steady_state.fixed_gain_settling_events`; about 840 cycles at
+    the paper's operating point). On the default ``ivct-steps`` log (60-cycle windows) that
+    left the estimates 14.9 % off where the full filter was 0.37 % (measured 2026-12-24), and
+    the only warning named outliers.
+
+    **Arguments:** ``settling_events``: a number [events], or ``f(stop)`` giving the
+    settling of the closed loop that runs at event ``stop - 1`` (a scheduled observer's
+    model and gain change with the operating point). **Returns:** the message, or None
+    where every window (the steady ones, :func:`steady_segments`) is long enough."""
+    segments = steady_segments(log) or log_constant_segments(log)
+    settle_of = settling_events if callable(settling_events) else (lambda stop: settling_events)
+    lengths = np.asarray([b - a for a, b in segments], float)
+    settles = np.asarray([settle_of(b) for _, b in segments], float)
+    short = lengths < settles
+    if not np.any(short):
+        return None
+    slowest = float(np.max(settles[short]))
+    pace = (f"about {slowest / n_cyl:.0f} cycles" if math.isfinite(slowest)
+            else "never (a mode of their closed loop does not decay)")
+    longest = f"{lengths.max() / n_cyl:.0f} cycles"
+    which = (f"the log's one window of constant inputs ({longest})" if len(lengths) == 1 else
+             f"all {len(lengths)} of the log's windows of constant inputs (the longest {longest})" if short.all() else
+             f"{int(short.sum())} of the log's {len(lengths)} windows of constant inputs (the longest {longest})")
+    msg = (f"{log.source}: observer.steady_state=true: the fixed gains bring an error down to 1 % in {pace} "
+           f"(the slowest mode of their closed loop), longer than {which}: the estimates do not settle there; "
+           f"the full filter (observer.steady_state=false, the default) starts from its initial covariance and "
+           f"takes observer.q_step at every input step")
+    warnings.warn(msg, AfrjaxWarning, stacklevel=3)
+    return msg
 
 
 #: a log may run this far (relative) outside the range its parameters were identified on

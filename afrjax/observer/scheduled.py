@@ -41,12 +41,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import AfrjaxError, AfrjaxWarning
-from ..paramsmap import LOAD_KEYS, ParamsMap, interpolate, interpolate_values
+from ..paramsmap import LOAD_KEYS, ParamsMap, corner_weights, interpolate, interpolate_values
 from ..plant.airflow import event_period_s
 from ..plant.event_model import make_params
 from ..plant.sensor import event_delay
 from .models import ObserverModel, make_observer_model
-from .steady_state import SteadyStateGains, steady_state_filter, steady_state_gains
+from .steady_state import SteadyStateGains, fixed_gain_settling_events, steady_state_filter, steady_state_gains
 
 
 def cycle_mean(values, cylinder, n_cyl: int) -> np.ndarray:
@@ -127,20 +127,33 @@ _scheduled_jit = jax.jit(scheduled_model, static_argnames=("firing_order", "kind
 _fixed_gain_jit = jax.jit(steady_state_filter)
 
 
-def tabulated_gains(pmap: ParamsMap, sample_phase_deg: float, firing_order, *, kind: str = "augmented",
-                    discretisation: str = "zoh", q=1e-6, r=4e-4, q_sensor=0.0) -> SteadyStateGains:
-    """Steady-state gains of every grid point's model (at that point's speed and the sampling
-    phase ``sample_phase_deg``). **Returns:** :class:`SteadyStateGains` with leading axes
-    (n_speed, n_load) and no phase axis: ``gain`` (n_s, n_l, n_state), ``innovation_var``
-    (n_s, n_l), ``cov`` (n_s, n_l, n_state, n_state), ``change`` (n_s, n_l)."""
+def grid_models(pmap: ParamsMap, sample_phase_deg: float, firing_order, *, kind: str = "augmented",
+                discretisation: str = "zoh", q=1e-6, r=4e-4, q_sensor=0.0) -> ObserverModel:
+    """Every grid point's observer model at that point's speed and the sampling phase
+    ``sample_phase_deg``: ``F`` shape (n_speed * n_load, n_state, n_state), ``H`` shape
+    (n_speed * n_load, n_state), the points speed-major."""
     fo = tuple(int(v) for v in firing_order)
     grid = pmap.stacked()
     n_s, n_l = pmap.shape
     period = np.broadcast_to(event_period_s(np.asarray(pmap.speed_rpm, float)[:, None], len(fo)), (n_s, n_l))
     flat = lambda x: jnp.asarray(np.reshape(x, (n_s * n_l,) + np.shape(x)[2:]), jnp.result_type(float))
-    model = _scheduled_jit(flat(grid.c), flat(grid.time_constant_s), flat(grid.delay_s), flat(period),
-                           jnp.full(n_s * n_l, float(sample_phase_deg)), fo, kind=kind,
-                           discretisation=discretisation, q=q, r=r, q_sensor=q_sensor)
+    return _scheduled_jit(flat(grid.c), flat(grid.time_constant_s), flat(grid.delay_s), flat(period),
+                          jnp.full(n_s * n_l, float(sample_phase_deg)), fo, kind=kind,
+                          discretisation=discretisation, q=q, r=r, q_sensor=q_sensor)
+
+
+def tabulated_gains(pmap: ParamsMap, sample_phase_deg: float, firing_order, *, kind: str = "augmented",
+                    discretisation: str = "zoh", q=1e-6, r=4e-4, q_sensor=0.0,
+                    model: ObserverModel | None = None) -> SteadyStateGains:
+    """Steady-state gains of every grid point's model (at that point's speed and the sampling
+    phase ``sample_phase_deg``; ``model``: :func:`grid_models`' answer, made here if not
+    given). **Returns:** :class:`SteadyStateGains` with leading axes
+    (n_speed, n_load) and no phase axis: ``gain`` (n_s, n_l, n_state), ``innovation_var``
+    (n_s, n_l), ``cov`` (n_s, n_l, n_state, n_state), ``change`` (n_s, n_l)."""
+    n_s, n_l = pmap.shape
+    if model is None:
+        model = grid_models(pmap, sample_phase_deg, firing_order, kind=kind, discretisation=discretisation,
+                            q=q, r=r, q_sensor=q_sensor)
     one = jax.vmap(lambda F, H: steady_state_gains(ObserverModel(F[None], H[None], model.Q, model.R),
                                                    jnp.zeros(1, jnp.int32)))
     g = jax.jit(one)(model.F, model.H)
@@ -148,10 +161,61 @@ def tabulated_gains(pmap: ParamsMap, sample_phase_deg: float, firing_order, *, k
     return SteadyStateGains(shape(g.gain), shape(g.innovation_var), shape(g.cov), np.reshape(np.asarray(g.change), (n_s, n_l)))
 
 
-def scheduled_gains(pmap: ParamsMap, table: SteadyStateGains, speed_rpm, load) -> SteadyStateGains:
+def sensor_rows(model: ObserverModel, n_cyl: int) -> np.ndarray:
+    """The ``"augmented"`` models' sensor rows on the cylinder states, ``F[..., n_cyl, :n_cyl]``
+    (the lag's drive: taps, delay and interpolation together), numpy, shape (..., n_cyl)."""
+    return np.asarray(model.F)[..., n_cyl, :n_cyl]
+
+
+def rotate_cylinder_states(x, shift, n_cyl: int, axes=(-1,)):
+    """The cylinder states of a gain or covariance moved ``shift`` events along the cyclic
+    state (axes ``axes``; the states after the ``n_cyl`` cylinder ones stay):
+    ``K[s] -> K[(s - shift) mod n_cyl]``. For ``"augmented"`` that is the steady-state gain
+    of the model whose sensor row is moved so (``shift`` more events of delay, or its taps
+    rotated): the two models are similar through the cyclic shift of the state. numpy."""
+    x = np.asarray(x)
+    n = x.shape[axes[0]]
+    idx = np.concatenate([(np.arange(n_cyl) - shift) % n_cyl, np.arange(n_cyl, n)])
+    for ax in axes:
+        x = np.take(x, idx, axis=ax)
+    return x
+
+
+def _best_shift(rows, corner_rows, n_cyl: int) -> np.ndarray:
+    """Per event, the shift of the corner's sensor row (n, n_cyl) that lies closest to the
+    event's (n, n_cyl): the largest inner product over the ``n_cyl`` cyclic shifts."""
+    dots = np.stack([np.sum(rows * rotate_cylinder_states(corner_rows, r, n_cyl), axis=-1) for r in range(n_cyl)])
+    return np.argmax(dots, axis=0)
+
+
+def scheduled_gains(pmap: ParamsMap, table: SteadyStateGains, speed_rpm, load, *, event_rows=None,
+                    table_rows=None, n_cyl: int | None = None) -> SteadyStateGains:
     """:func:`tabulated_gains` blended per event with the map's bilinear weights: one row
-    per event (phase index ``k``), for :func:`~afrjax.observer.steady_state.steady_state_filter`."""
-    (gain, S, cov), _ = interpolate_values(pmap, (table.gain, table.innovation_var, table.cov), speed_rpm, load)
+    per event (phase index ``k``), for :func:`~afrjax.observer.steady_state.steady_state_filter`.
+
+    With ``event_rows`` (each event's sensor row, shape (n_events, n_cyl)), ``table_rows``
+    (the grid points', shape (n_speed, n_load, n_cyl); :func:`sensor_rows`) and ``n_cyl`` (the
+    ``"augmented"`` model), each corner's gain and covariance are first moved along the
+    cyclic state by the shift that brings its sensor row closest to the event's
+    (:func:`rotate_cylinder_states`): the gain of a model whose delay is one event longer is
+    the same gain moved one cylinder state on. Blended as they are, two grid points whose
+    delays differ by about an event (or whose taps were rotated) give gains that point at
+    different cylinders. At a grid point (its own row) nothing moves. Without them (the
+    ``"paper"`` model: no delay) the gains are blended as they are."""
+    if event_rows is None:
+        (gain, S, cov), _ = interpolate_values(pmap, (table.gain, table.innovation_var, table.cov), speed_rpm, load)
+    else:
+        corners, weights, _ = corner_weights(pmap, speed_rpm, load)
+        rows, grid_rows = np.asarray(event_rows, float), np.asarray(table_rows, float)
+        moved_gain = np.stack([rotate_cylinder_states(table.gain, r, n_cyl) for r in range(n_cyl)])
+        moved_cov = np.stack([rotate_cylinder_states(table.cov, r, n_cyl, axes=(-2, -1)) for r in range(n_cyl)])
+        S_table = np.asarray(table.innovation_var)
+        gain, S, cov = 0.0, 0.0, 0.0
+        for (ci, cj), w in zip(corners, weights):
+            r = _best_shift(rows, grid_rows[ci, cj], n_cyl)
+            gain = gain + w[:, None] * moved_gain[r, ci, cj]
+            cov = cov + w[:, None, None] * moved_cov[r, ci, cj]
+            S = S + w * S_table[ci, cj]
     dtype = jnp.result_type(float)
     return SteadyStateGains(jnp.asarray(gain, dtype), jnp.asarray(S, dtype), jnp.asarray(cov, dtype),
                             jnp.asarray(np.max(table.change), dtype))
@@ -180,8 +244,8 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     models; ``observability``: that of the event whose pattern margin is smallest).
     """
     from .estimate import (Estimate, _event_models_jit, _filter_jit, check_known_input, check_sensor_samples,
-                           cylinder_estimates, log_step_variance, mass_mixture_taps, observer_kind, warn_mean_afr,
-                           warn_mixing_approximation, warn_outliers)
+                           cylinder_estimates, log_step_variance, mass_mixture_taps, observer_kind,
+                           warn_fixed_gain_settling, warn_mean_afr, warn_mixing_approximation, warn_outliers)
     from .kalman import initial_state
     from .models import check_model, n_cyl_of
     from .observability import check_observability, sampling_phase_warning, whole_delay_events
@@ -241,22 +305,32 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
                                   jnp.asarray(delay, dtype), jnp.asarray(period, dtype), n_cyl=n_cyl, kind=kind,
                                   discretisation=disc, q=ocfg.q, r=ocfg.r, q_sensor=ocfg.q_sensor)
     init = initial_state(model, y, n_cyl_of(model, kind), n_samples=ocfg.init_samples, p0=ocfg.p0)
+    settling = None
     if ocfg.steady_state:
         if not np.all(phase_deg == phase_deg[0]):
             raise AfrjaxError(f"{log.source}: observer.steady_state=true with a map needs one sampling phase over "
                               f"the log (the gains are tabulated at it); use the full filter")
-        table = tabulated_gains(pmap, float(phase_deg[0]), fo, kind=kind, discretisation=disc, q=ocfg.q,
-                                r=ocfg.r, q_sensor=ocfg.q_sensor)
-        gains = scheduled_gains(pmap, table, speed, load)
+        grid = grid_models(pmap, float(phase_deg[0]), fo, kind=kind, discretisation=disc, q=ocfg.q, r=ocfg.r,
+                           q_sensor=ocfg.q_sensor)
+        table = tabulated_gains(pmap, float(phase_deg[0]), fo, model=grid)
+        aligned = dict(event_rows=sensor_rows(model, n_cyl), n_cyl=n_cyl,
+                       table_rows=sensor_rows(grid, n_cyl).reshape(pmap.shape + (n_cyl,))) if kind == "augmented" else {}
+        gains = scheduled_gains(pmap, table, speed, load, **aligned)
         result = _fixed_gain_jit(model, gains, y, phase, init.mean, gate_chi2=ocfg.gate_chi2,
                                  gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl)
+        if warn:  # each window's closed loop: its last event's model and blended gain
+            F, H, K = np.asarray(model.F), np.asarray(model.H), np.asarray(gains.gain)
+            settling = warn_fixed_gain_settling(
+                log, lambda stop: fixed_gain_settling_events(F[stop - 1][None], H[stop - 1][None], K[stop - 1][None]),
+                n_cyl)
     else:
         q_event = log_step_variance(log, delay, model.F.shape[-1], ocfg.q_step, ocfg.common_steps)
         result = _filter_jit(model, y, phase, init, q_event=jnp.asarray(q_event, dtype), gate_chi2=ocfg.gate_chi2,
                              gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl, cov="diag")
     est, exhausting = cylinder_estimates(result.mean, cylinder, fo)
     if warn:
-        warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
+        if settling is None:  # (fixed gains that lag the steps: their innovations are no outliers)
+            warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
         warn_mean_afr(log, pmap.central().event_model_params()._replace(K=jnp.asarray(pe.K, dtype)))
     return Estimate(np.asarray(est), np.asarray(exhausting), result, model, report, kind)
 

@@ -161,3 +161,35 @@ def steady_state_filter(model: ObserverModel, gains: SteadyStateGains, afr_senso
                             first(v), first(S), first(accepted), n_rej,
                             FilterInit(first(mean), jnp.broadcast_to(final_cov, (n_logs, n, n))))
     return FilterResult(means, cov_diag, v, S, accepted, n_rej, FilterInit(mean, final_cov))
+
+
+#: the error fraction the fixed-gain filter's settling time is counted to (1 %)
+SETTLE_FRACTION = 0.01
+
+
+def fixed_gain_settling_events(F, H, gain) -> float:
+    """Events the fixed-gain filter takes to bring an error of its state down to
+    :data:`SETTLE_FRACTION`: the slowest mode of its closed loop over one cycle.
+
+    The filter's error moves as ``e <- (I - K H) F e`` at every event
+    (:func:`steady_state_filter`), so over one cycle of phases by the product of those
+    matrices; its largest eigenvalue modulus ``rho`` sets the settling,
+    ``n_events_in_cycle * ln(0.01) / ln(rho)`` (inf where ``rho >= 1``). numpy.
+
+    **Arguments:** ``F``: shape (n_per, n, n), ``H``: shape (n_per, n), ``gain``: shape
+    (n_per, n): one cycle's models and gains in the order they occur (one row for a
+    time-invariant model).
+    """
+    import numpy as np
+
+    F, H, gain = (np.asarray(x, float) for x in (F, H, gain))
+    n = F.shape[-1]
+    M = np.eye(n)
+    for Fp, Hp, Kp in zip(F, H, gain):
+        M = (np.eye(n) - np.outer(Kp, Hp)) @ Fp @ M
+    rho = float(np.max(np.abs(np.linalg.eigvals(M))))
+    if not np.isfinite(rho) or rho >= 1.0:
+        return math.inf
+    if rho <= 0.0:
+        return float(len(F))
+    return len(F) * math.log(SETTLE_FRACTION) / math.log(rho)
