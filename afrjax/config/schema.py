@@ -389,7 +389,8 @@ class ObserverConfig:
     #: next failing sample counts as a real change: accepted, with an inflated covariance
     gate_reset_events: int = _f(4, ge=1)
     #: fixed steady-state gains (cheap, for long steady logs at one speed) instead of the
-    #: full filter; ignores q_step and the gate's covariance inflation
+    #: full filter; ignores q_step and the gate's covariance inflation (estimate warns where
+    #: they settle slower than the log's windows of constant inputs)
     steady_state: bool = False
     #: relative error under which an estimate counts as settled (scores only)
     settle_tol: float = _f(0.01, gt=0, lt=1)
