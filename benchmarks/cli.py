@@ -16,7 +16,14 @@ Jobs (each a fresh process, wall time from start to exit, the same logs for both
   cache folder (every program compiled), against the same script.
 - ``estimate whole process, 1 log x 10000 events, warm cache`` -- ``afrjax estimate`` of an
   ``ivct-steps`` log of 10,000 events (quick: 1,000) with the parameters the first identify
-  wrote; no peer (the issue's target is 2 s).
+  wrote; no peer (the issue's target is 2 s): its default observer (``auto``: known-input)
+  is not one a filterpy script runs.
+- ``estimate whole process, 1 log x 10000 events, augmented observer`` -- the same log
+  estimated with the observer a plain script can run (``observer.model=augmented
+  observer.q_step=0``), against ``python benchmarks/filterpy_estimate.py LOG P.json E.csv``
+  (numpy reads the log and the parameters, filterpy's ``KalmanFilter`` runs the same
+  augmented observer event by event); ``max_abs_diff``: the largest difference of their
+  cylinder estimates [A/F].
 - ``Python API, fresh process, warm cache`` -- in a new process (the cache filled by the
   jobs above): ``import afrjax``, then the first ``identify_log(log, cfg)`` on the 1-log
   job's log (``afrjax_s``: that call alone; ``import_s`` beside it), and the median of 5
@@ -46,6 +53,9 @@ from ._util import record
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "scipy_identify.py"
+FILTERPY_SCRIPT = ROOT / "benchmarks" / "filterpy_estimate.py"
+#: the afrjax settings of the filter the filterpy script runs (its docstring)
+FILTERPY_SETTINGS = ("observer.model=augmented", "observer.q_step=0")
 AFRJAX = Path(sys.executable).with_name("afrjax")
 
 
@@ -82,6 +92,22 @@ def _first_and_times(cmd_of, repeats: int, env, smoke: bool) -> tuple[float, lis
     first = None if smoke else _wall(cmd_of("first"), env)
     times = _times(cmd_of, repeats, env)
     return (times[0] if smoke else first), times
+
+
+def _estimates(path: Path):
+    """The ``afr_est_*`` columns of an estimates CSV (comment lines skipped), shape (n_events, n_cyl)."""
+    import numpy as np
+
+    rows = [line for line in path.read_text().splitlines() if not line.startswith("#")]
+    table = np.genfromtxt(rows, delimiter=",", names=True)
+    return np.column_stack([table[n] for n in table.dtype.names if n.startswith("afr_est_")])
+
+
+def estimate_difference(afrjax_csv: Path, peer_csv: Path) -> float:
+    """The largest difference between two estimates CSVs' cylinder estimates [A/F]."""
+    import numpy as np
+
+    return float(np.max(np.abs(_estimates(afrjax_csv) - _estimates(peer_csv))))
 
 
 def make_logs(folder: Path, n: int, seed0: int = 101, env: dict | None = None) -> list[Path]:
@@ -199,6 +225,23 @@ def run(quick: bool = False) -> list[dict]:
                               log=f"ivct-steps, {n_events} events (4 steps), the identified parameters",
                               timing="wall time of the whole process, min over repeats",
                               target_s=2.0 if not quick else None))
+        # the same log with the filter a filterpy script can run (augmented, no step variance),
+        # against that script; their estimates checked equal
+        params = tmp / ("afirst.json" if not smoke else "a0.json")
+        est_aug = lambda i: [str(AFRJAX), "estimate", str(steps), "--params", str(params), "--out",
+                             str(tmp / f"ea{i}.csv"), *FILTERPY_SETTINGS]
+        est_peer = lambda i: [sys.executable, str(FILTERPY_SCRIPT), str(steps), str(params), str(tmp / f"ep{i}.csv")]
+        first, a = _first_and_times(est_aug, repeats, env, smoke)
+        s = _times(est_peer, repeats, env)
+        records.append(record(f"estimate whole process, 1 log x {n_events} events, augmented observer", min(a),
+                              min(s), first_call_s=first, afrjax_median_s=statistics.median(a),
+                              peer_median_s=statistics.median(s), repeats=repeats,
+                              max_abs_diff=estimate_difference(tmp / "ea0.csv", tmp / "ep0.csv"),
+                              afrjax_settings=" ".join(FILTERPY_SETTINGS),
+                              log=f"ivct-steps, {n_events} events (4 steps), the identified parameters",
+                              peer="python benchmarks/filterpy_estimate.py: numpy + filterpy KalmanFilter, "
+                                   "the same observer",
+                              timing="wall time of the whole process, min over repeats"))
         if not quick:
             cold = [_wall(afr(f"c{i}"), _env(tmp / f"cache{i}")) for i in range(3)]
             s = _times(peer, 3, env)

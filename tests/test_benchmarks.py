@@ -51,6 +51,8 @@ def test_quick_harness_writes_complete_json(tmp_path):
             assert all(math.isfinite(r[k]) for k in ("afrjax_s", "peer_s", "first_call_s")), r
             assert r["ratio"] == pytest.approx(r["peer_s"] / r["afrjax_s"], rel=1e-12), r
     assert any(j.startswith("estimate whole process, 1 log x") for j in jobs)
+    aug = next(r for r in records if r["job"].startswith("estimate whole process") and "augmented" in r["job"])
+    assert aug["max_abs_diff"] < 1e-7, aug  # the filterpy script runs the same observer (its CSV: 10 digits)
     assert {"scaling: population size", "scaling: events per log", "scaling: data sets per call",
             "scaling: devices"} <= set(jobs)
     assert (tmp_path / "scaling.png").stat().st_size > 10_000
