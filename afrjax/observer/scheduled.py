@@ -15,13 +15,16 @@ events' taps: exact in a hold, a few events' lag of the taps in a ramp.
 The fast path (``observer.steady_state=true``) tabulates the steady-state gains per grid
 point (:func:`tabulated_gains`: each grid point's model at that point's speed and the log's
 sampling phase, :func:`~afrjax.observer.steady_state.steady_state_gains` vmapped over the
-grid) and blends them per event with the same bilinear weights as the parameters, while
+grid) and blends them per event with the same bilinear weights as the parameters, each
+first moved along the cyclic state to the event's delay (:func:`scheduled_gains`), while
 the state prediction uses the event's own interpolated model. This is gain scheduling: the
 gain is the exact steady-state gain at the grid points and in a hold there; between grid
 points it is the blend of its neighbours' gains, not the steady-state gain of the
 interpolated model, and during transients it ignores the covariance's own transient. The
 full filter (the default) has neither approximation; the fast path needs one sampling
-phase over the log (the gains are tabulated at it).
+phase over the log (the gains are tabulated at it), and ``estimate`` warns where its fixed
+gains settle slower than the log's windows of constant inputs
+(:func:`~afrjax.observer.estimate.warn_fixed_gain_settling`).
 
 With ``observer.model=known-input`` (what ``auto``, the default, runs with the full filter
 and no gate) the same interpolated taps, lag and delay drive the known-input observer
