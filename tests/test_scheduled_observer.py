@@ -435,3 +435,25 @@ def test_fast_path_moves_each_grid_points_gain_to_the_events_delay_before_blendi
     at_point = scheduled_gains(pmap, table, [speed], [LOADS[0]], event_rows=rows[0, 0][None], table_rows=rows, n_cyl=4)
     np.testing.assert_array_equal(np.asarray(at_point.gain), np.asarray(scheduled_gains(pmap, table, [speed],
                                                                                         [LOADS[0]]).gain))
+
+
+def test_event_margins_are_each_events_own_margin_whatever_the_log_length(true_map):
+    """The map's per-event pattern margins (one compiled program, the events padded to a
+    power of two) against :func:`pattern_margin` called event by event, for lengths on both
+    sides of the padding's block."""
+    from afrjax.observer.observability import pattern_margin
+    from afrjax.observer.scheduled import MARGIN_BLOCK_EVENTS, event_margins
+
+    rng = np.random.default_rng(3)
+    for n in (7, MARGIN_BLOCK_EVENTS + 5):
+        speed = rng.uniform(1000.0, 2600.0, n)
+        load = rng.uniform(195.0, 235.0, n)
+        per_event = interpolate(true_map, speed, load).params
+        period = 120.0 / (speed * 4)
+        delay = event_delay(per_event.delay_s, period, rng.uniform(0.0, 90.0, n), n_cyl=4)
+        got = event_margins(per_event, period, delay, 4, "zoh")
+        idx = rng.choice(n, size=6, replace=False)
+        want = [float(pattern_margin(jnp.asarray(per_event.c[k]), float(per_event.time_constant_s[k]), float(delay[k]),
+                                     float(period[k]), n_cyl=4, discretisation="zoh")) for k in idx]
+        assert got.shape == (n,)
+        np.testing.assert_allclose(got[idx], want, rtol=1e-12, atol=1e-15)

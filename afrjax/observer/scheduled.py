@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._export import exported_jit
 from ..errors import AfrjaxError, AfrjaxWarning
 from ..paramsmap import LOAD_KEYS, ParamsMap, corner_weights, interpolate, interpolate_values
 from ..plant.airflow import event_period_s
@@ -347,10 +348,30 @@ def log_pattern_margin_map(log, pmap: ParamsMap) -> float:
     return float(np.min(event_margins(interp.params, period, delay, log.n_cyl, pmap.central().discretisation)))
 
 
-def event_margins(per_event, period_s, delay_events, n_cyl: int, discretisation: str) -> np.ndarray:
-    """:func:`~afrjax.observer.observability.pattern_margin` of every event's parameters
-    (``per_event``: :class:`~afrjax.paramsmap.MapArrays` per event). Shape (n_events,)."""
+def _event_margins(c, time_constant_s, delay_events, period_s, *, n_cyl: int, discretisation: str):
     from .observability import pattern_margin
 
-    f = jax.vmap(lambda c, T, d, ts: pattern_margin(c, T, d, ts, n_cyl=n_cyl, discretisation=discretisation))
-    return np.asarray(f(*(jnp.asarray(x) for x in (per_event.c, per_event.time_constant_s, delay_events, period_s))))
+    return jax.vmap(lambda c, T, d, ts: pattern_margin(c, T, d, ts, n_cyl=n_cyl, discretisation=discretisation))(
+        c, time_constant_s, delay_events, period_s)
+
+
+_event_margins_jit = exported_jit(_event_margins, static_argnames=("n_cyl", "discretisation"))
+
+#: :func:`event_margins` pads a log's events to a power of two (at least this many), so
+#: that logs of different lengths share one compiled program
+MARGIN_BLOCK_EVENTS = 1024
+
+
+def event_margins(per_event, period_s, delay_events, n_cyl: int, discretisation: str) -> np.ndarray:
+    """:func:`~afrjax.observer.observability.pattern_margin` of every event's parameters
+    (``per_event``: :class:`~afrjax.paramsmap.MapArrays` per event). Shape (n_events,).
+
+    One compiled program (until 2026-12-24 a ``vmap`` run op by op: 0.7 s a call on a
+    2,800-event drive cycle, and a map's ``estimate`` made three of them)."""
+    args = [np.asarray(x, float) for x in (per_event.c, per_event.time_constant_s, delay_events, period_s)]
+    n = len(args[2])
+    size = max(MARGIN_BLOCK_EVENTS, 1 << max(n - 1, 0).bit_length())
+    padded = [np.pad(a, [(0, size - n)] + [(0, 0)] * (a.ndim - 1), mode="edge") for a in args]
+    dtype = jnp.result_type(float)
+    out = _event_margins_jit(*(jnp.asarray(a, dtype) for a in padded), n_cyl=n_cyl, discretisation=discretisation)
+    return np.asarray(out)[:n]
