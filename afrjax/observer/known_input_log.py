@@ -35,7 +35,7 @@ from ..plant.firing_order import FiringOrder
 from .estimate import (Estimate, _model_jit, check_sensor_samples, mass_mixture_taps, true_cylinder_afr, warn_mean_afr,
                        warn_outliers)
 from .kalman import FilterInit, FilterResult
-from .known_inputs import KnownInputObserver, known_input_init, known_input_step
+from .known_inputs import KnownInputObserver, KnownInputState, initial_effect_history, known_input_step
 from .observability import check_observability
 
 
@@ -117,9 +117,11 @@ def _run(log, ocfg, ep, *, period_s, c, time_constant_s, delay_events, K_event, 
     cov[n_cyl, n_cyl] = float(ocfg.p0)
     obs = KnownInputObserver(ep._replace(K=jnp.zeros_like(ep.K)), jnp.asarray(ocfg.q, dtype),
                              jnp.asarray(ocfg.r, dtype), jnp.asarray(ocfg.q_sensor, dtype), jnp.asarray(ocfg.p0, dtype))
-    state = known_input_init(obs, level, level, n_cyl, max_delay_events=max_delay_events)
     mean0 = np.concatenate([x0, [valid[0] if valid.size else level]])
-    state = state._replace(filter=FilterInit(jnp.asarray(mean0, dtype), jnp.asarray(cov, dtype)))
+    # known_input_init's state with this log's prior, made on the host (known_input_init's
+    # eager ops cost a fresh process about 0.1 s)
+    state = KnownInputState(FilterInit(jnp.asarray(mean0, dtype), jnp.asarray(cov, dtype)),
+                            initial_effect_history(np.shape(ep.c)[-1], max_delay_events, dtype))
     phase = jnp.asarray(FiringOrder.of(fo).phase_of_cylinder[np.asarray(log.cylinder) - 1], jnp.int32)
     n = log.n_events
     final, (mean, innov, innov_var, accepted) = _scan_jit(

@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..plant.event_model import EventModelParams
 from ..plant.event_step import history_events
@@ -73,9 +74,14 @@ def known_input_init(obs: KnownInputObserver, afr_level, afr_sensor, n_cyl: int,
     """
     dtype = jnp.result_type(obs.params.c)
     mean = jnp.concatenate([jnp.full((n_cyl,), afr_level, dtype), jnp.asarray(afr_sensor, dtype)[None]])
-    n_hist = history_events(obs.params.c.shape[-1], max_delay_events)
     return KnownInputState(FilterInit(mean, obs.p0 * jnp.eye(n_cyl + 1, dtype=dtype)),
-                           jnp.ones((n_hist,), dtype))
+                           initial_effect_history(np.shape(obs.params.c)[-1], max_delay_events, dtype))
+
+
+def initial_effect_history(n_taps: int, max_delay_events: int, dtype):
+    """``s = 1`` for the events before the first (no charge effect yet), shape
+    (:func:`~afrjax.plant.event_step.history_events`,); made on the host (no program)."""
+    return jnp.asarray(np.ones(history_events(n_taps, max_delay_events)), dtype)
 
 
 def known_input_row(c, effect_history, phase, kernel: SensorKernel, firing_order):

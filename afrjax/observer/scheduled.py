@@ -127,7 +127,8 @@ def scheduled_model(c, time_constant_s, delay_s, period_s, sample_phase_deg, fir
     return ObserverModel(m.F[:, 0], m.H[:, 0], m.Q[0], m.R[0])
 
 
-_scheduled_jit = jax.jit(scheduled_model, static_argnames=("firing_order", "kind", "discretisation"))
+# one program, kept across processes (a fresh process traced it: about 0.15 s)
+_scheduled_jit = exported_jit(scheduled_model, static_argnames=("firing_order", "kind", "discretisation"))
 _fixed_gain_jit = jax.jit(steady_state_filter)
 
 
