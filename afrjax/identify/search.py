@@ -197,14 +197,16 @@ def search(problem: Problem, data, key, *, dim: int, de: DESettings, n_seeds: in
     else:
         if polish_steps < 1:
             raise AfrjaxError("a search from given points needs polish steps")
-        start_u = np.asarray(start_u)
+        # host arrays in the search's dtype: the polish's call places them with the batch (a
+        # jnp.asarray here put them on one device first, then moved them: 0.5 ms a call)
+        start_u = np.asarray(start_u, dtype=jnp.result_type(float) if dtype is None else dtype)
         if start_u.ndim == 3:  # each seed its own start
             if start_u.shape[:2] != (n_data, n_seeds):
                 raise AfrjaxError(f"start_u has {start_u.shape[:2]} (data sets, seeds), the search "
                                   f"({n_data}, {n_seeds})")
-            u0 = jnp.asarray(start_u.reshape(n_data * n_seeds, -1), dtype)
+            u0 = start_u.reshape(n_data * n_seeds, -1)
         else:
-            u0 = jnp.asarray(np.repeat(start_u, n_seeds, axis=0), dtype)
+            u0 = np.repeat(start_u, n_seeds, axis=0)
         fit_de, history = None, np.zeros((n_data * n_seeds, 0))
     t1 = time.perf_counter()
     if polish_steps > 0:
