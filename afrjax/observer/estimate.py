@@ -145,13 +145,10 @@ _event_models_jit = exported_jit(event_observer_models, static_argnames=("n_cyl"
 _cylinder_afr_jit = exported_jit(cylinder_afr)
 
 
-def _steady_filter(model, cycle_phase, y, phase, m0, gate, reset, window):
-    return steady_state_filter(model, steady_state_gains(model, cycle_phase), y, phase, m0, gate_chi2=gate,
-                               gate_reset_events=reset, gate_window=window)
-
-
-_steady_jit = exported_jit(_steady_filter, static_argnames=("window",))
+# the fixed-gain path in two programs, the gains apart: the settling warning reads them, and a
+# map's fast path runs the same filter with its own (blended) gains
 _gains_jit = exported_jit(steady_state_gains, static_argnames=("n_events",))
+_fixed_gain_jit = exported_jit(steady_state_filter, static_argnames=("gate_window", "unroll"))
 
 
 class ObserverSettings(NamedTuple):
@@ -276,13 +273,13 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
         cycle_phase = phase_index(model, jnp.asarray(
             FiringOrder.of(fo).starting_at(int(log.cylinder[0])).cylinder_of_phase))
         cycle_phase = cycle_phase if model.F.shape[0] > 1 else cycle_phase[:1]
-        result = _steady_jit(run_model, cycle_phase, y, phase, init.mean,
-                             ocfg.gate_chi2, ocfg.gate_reset_events, n_cyl)
+        gains = _gains_jit(run_model, cycle_phase)
+        result = _fixed_gain_jit(run_model, gains, y, phase, init.mean, gate_chi2=ocfg.gate_chi2,
+                                 gate_reset_events=ocfg.gate_reset_events, gate_window=n_cyl)
         if warn:
-            g = _gains_jit(run_model, cycle_phase)
             ph = np.asarray(cycle_phase)
             settling = warn_fixed_gain_settling(log, fixed_gain_settling_events(
-                np.asarray(run_model.F)[ph], np.asarray(run_model.H)[ph], np.asarray(g.gain)[ph]), n_cyl)
+                np.asarray(run_model.F)[ph], np.asarray(run_model.H)[ph], np.asarray(gains.gain)[ph]), n_cyl)
     else:
         q_event = log_step_variance(log, delay, run_model.F.shape[-1], ocfg.q_step, ocfg.common_steps)
         result = _filter_jit(run_model, y, phase, init, q_event=jnp.asarray(q_event, dtype),

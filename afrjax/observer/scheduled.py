@@ -50,7 +50,7 @@ from ..plant.airflow import event_period_s
 from ..plant.event_model import make_params
 from ..plant.sensor import event_delay
 from .models import ObserverModel, make_observer_model
-from .steady_state import SteadyStateGains, fixed_gain_settling_events, steady_state_filter, steady_state_gains
+from .steady_state import SteadyStateGains, fixed_gain_settling_events, steady_state_gains
 
 
 def cycle_mean(values, cylinder, n_cyl: int) -> np.ndarray:
@@ -129,7 +129,6 @@ def scheduled_model(c, time_constant_s, delay_s, period_s, sample_phase_deg, fir
 
 # one program, kept across processes (a fresh process traced it: about 0.15 s)
 _scheduled_jit = exported_jit(scheduled_model, static_argnames=("firing_order", "kind", "discretisation"))
-_fixed_gain_jit = jax.jit(steady_state_filter)
 
 
 def grid_models(pmap: ParamsMap, sample_phase_deg: float, firing_order, *, kind: str = "augmented",
@@ -248,9 +247,10 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     **Returns:** :class:`~afrjax.observer.estimate.Estimate` (``model``: the per-event
     models; ``observability``: that of the event whose pattern margin is smallest).
     """
-    from .estimate import (Estimate, _event_models_jit, _filter_jit, check_known_input, check_sensor_samples,
-                           cylinder_estimates, log_step_variance, mass_mixture_taps, observer_kind,
-                           warn_fixed_gain_settling, warn_mean_afr, warn_mixing_approximation, warn_outliers)
+    from .estimate import (Estimate, _event_models_jit, _filter_jit, _fixed_gain_jit, check_known_input,
+                           check_sensor_samples, cylinder_estimates, log_step_variance, mass_mixture_taps,
+                           observer_kind, warn_fixed_gain_settling, warn_mean_afr, warn_mixing_approximation,
+                           warn_outliers)
     from .kalman import initial_state
     from .models import check_model, n_cyl_of
     from .observability import check_observability, sampling_phase_warning, whole_delay_events

@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._batched import ex, mv, symmetrize, vdot
 from .kalman import FilterInit, FilterResult, _as_dtype, _gate, _innovation, _joseph, _logs_last, _predict
@@ -180,8 +181,6 @@ def fixed_gain_settling_events(F, H, gain) -> float:
     (n_per, n): one cycle's models and gains in the order they occur (one row for a
     time-invariant model).
     """
-    import numpy as np
-
     F, H, gain = (np.asarray(x, float) for x in (F, H, gain))
     n = F.shape[-1]
     M = np.eye(n)
