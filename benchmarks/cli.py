@@ -95,12 +95,14 @@ def _first_and_times(cmd_of, repeats: int, env, smoke: bool) -> tuple[float, lis
 
 
 def _estimates(path: Path):
-    """The ``afr_est_*`` columns of an estimates CSV (comment lines skipped), shape (n_events, n_cyl)."""
+    """The ``afr_est_*`` columns of an estimates CSV, shape (n_events, n_cyl)."""
     import numpy as np
 
-    rows = [line for line in path.read_text().splitlines() if not line.startswith("#")]
-    table = np.genfromtxt(rows, delimiter=",", names=True)
-    return np.column_stack([table[n] for n in table.dtype.names if n.startswith("afr_est_")])
+    from afrjax.data.csvtable import read_csv_table
+
+    table = read_csv_table(path)
+    cols = [i for i, h in enumerate(table.header) if h.startswith("afr_est_")]
+    return np.array([[float(cells[i]) for i in cols] for _, cells in table.rows])
 
 
 def estimate_difference(afrjax_csv: Path, peer_csv: Path) -> float:
