@@ -179,13 +179,51 @@ def test_identify_airflow_file_reaches_params_and_estimate(tmp_path, capsys):
     est = tmp_path / "est.csv"
     assert main(["estimate", str(DATA / "ivct_steps.csv"), "--params", str(params), "--out", str(est),
                  "observer.model=known-input"]) == 0
-    out = capsys.readouterr().out
-    assert "trivial estimator" in out and est.exists()
+    cap = capsys.readouterr()
+    assert "trivial estimator" in cap.out and est.exists()
+    assert "cylinder differences" not in cap.err  # this engine's cubic: the model fits (4.5 against 4.1)
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"airflow_coeffs": [1, 2, 3]}))
     assert main(["identify", str(DATA / "identification.csv"), "--airflow", str(bad), "--out",
                  str(tmp_path / "p2.json"), *FAST]) == 2
     assert "missing key 'airflow_speed_rpm'" in capsys.readouterr().err
+
+
+def test_a_model_that_fits_worse_than_no_cylinder_differences_says_so_in_identify_and_estimate(tmp_path, capsys):
+    """OpenWAM's engine identified with the paper's air-flow cubic (no ``--airflow``): the
+    model fits the steady sets 15 times worse than every phase at its set's mean reading,
+    and the estimate is 30 % off. ``identify`` says so, names the cubic, and ``estimate``
+    repeats it. Reference for the no-pattern fitness: a plain loop over the log's sets and
+    phases (the settled part as the identification takes it)."""
+    from afrjax.identify.pipeline import pattern_fit_fails
+
+    params = tmp_path / "params.json"
+    assert main(["identify", str(DATA / "identification.csv"), "--out", str(params), *FAST]) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "cylinder differences" in ln]
+    assert len(lines) == 1 and "paper's engine's" in lines[0] and "--airflow" in lines[0], lines
+    p = read_params(params)
+    cfg = load_config(FAST)
+    log = load_log(DATA / "identification.csv", cfg)
+    sq, n, n_cyl = 0.0, 0, log.n_cyl
+    for sid in np.unique(log.set):
+        idx = np.nonzero(log.set == sid)[0]
+        idx = idx[int(np.ceil(cfg.identify.settle_fraction * len(idx))):]
+        y = {ph: [log.afr_sensor[k] for k in idx if log.event[k] % n_cyl == ph and np.isfinite(log.afr_sensor[k])]
+             for ph in range(n_cyl)}
+        level = sum(sum(v) for v in y.values()) / sum(len(v) for v in y.values())
+        for v in y.values():
+            sq += sum((x - level) ** 2 for x in v)
+            n += len(v)
+    assert p.extra["fitness_no_pattern"] == pytest.approx(100 * np.sqrt(sq / n), rel=1e-9)
+    assert p.extra["fitness"] > 10 * p.extra["fitness_no_pattern"]
+    est = tmp_path / "est.csv"
+    assert main(["estimate", str(DATA / "ivct_steps.csv"), "--params", str(params), "--out", str(est)]) == 0
+    err = capsys.readouterr().err
+    assert sum("not to be trusted" in ln for ln in err.splitlines()) == 1, err
+    # where no test fires: within 2x, or a tiny pattern missed by a tiny amount (a balanced,
+    # noise-free engine), or no numbers (files from before)
+    assert pattern_fit_fails(60.6, 4.12, 14.6) and not pattern_fit_fails(4.49, 4.12, 14.6)
+    assert not pattern_fit_fails(3e-4, 1e-4, 14.6) and not pattern_fit_fails(None, 4.12, 14.6)
 
 
 ENGINE = ["plant=engine",

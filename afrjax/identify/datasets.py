@@ -96,6 +96,9 @@ class DataInfo:
     jump_afr: tuple[float, ...] = ()
     #: the samples' scatter about their set's phase means (std) [A/F]
     noise_afr: float = 0.0
+    #: the steady objective's fitness (eq. 17, 100 x RMSE) of a model with no cylinder
+    #: differences at all: each set's sensor mean at every phase (:func:`no_pattern_fitness`)
+    fitness_no_pattern: float = float("nan")
 
 
 def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
@@ -187,8 +190,22 @@ def steady_data(log: EventLog, *, settle_fraction: float = 0.5, dtype=None
     dof = max(n_samples - n_cyl * len(ids), 1)
     info = DataInfo("steady", log.n_events, n_samples, len(ids), tuple(ids), tuple(skips),
                     min(lengths), warn, tuple(n - k for n, k in zip(lengths, skips)), tuple(jumps),
-                    float(np.sqrt(scatter / dof)))
+                    float(np.sqrt(scatter / dof)), no_pattern_fitness(means, counts, scatter))
     return data, info
+
+
+def no_pattern_fitness(afr_mean, count, scatter: float) -> float:
+    """The steady objective's fitness (eq. 17, ``100 * RMSE``) of the model without any
+    cylinder differences: every phase of a set at the set's mean sensor reading (a free
+    level per set). A model that fits worse than this explains none of the cylinders.
+
+    **Arguments:** ``afr_mean``, ``count``: shape (n_sets, n_cyl), the settled phase means
+    [A/F] and their numbers of samples; ``scatter``: the samples' squared deviations from
+    their phase means, summed [(A/F)^2]. **Returns:** the fitness (numpy, on the host).
+    """
+    m, c = np.asarray(afr_mean, float), np.asarray(count, float)
+    level = np.sum(m * c, axis=1, keepdims=True) / np.sum(c, axis=1, keepdims=True)
+    return float(100.0 * np.sqrt((np.sum(c * (m - level) ** 2) + float(scatter)) / np.sum(c)))
 
 
 def _host(x, dtype):

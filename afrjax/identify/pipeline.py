@@ -261,6 +261,44 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
     return results
 
 
+#: :func:`pattern_fit_warning` warns where the model's fitness is more than this many times
+#: that of no cylinder differences at all ...
+PATTERN_FIT_RATIO = 2.0
+#: ... and worse than it by more than this fraction of the mean A/F (in RMSE): a model
+#: that misses a tiny pattern (a balanced engine, no noise) by a tiny amount is not wrong
+PATTERN_FIT_MIN_EXCESS = 0.005
+
+
+def pattern_fit_fails(fitness, fitness_no_pattern, mean_afr) -> bool:
+    """Whether a fitness fails :func:`pattern_fit_warning`'s test (``None`` or non-finite
+    values: no)."""
+    try:
+        f, f0, level = float(fitness), float(fitness_no_pattern), float(mean_afr)
+    except (TypeError, ValueError):
+        return False
+    if not (np.isfinite(f) and np.isfinite(f0) and np.isfinite(level)):
+        return False
+    return f > PATTERN_FIT_RATIO * f0 and (f - f0) / 100.0 > PATTERN_FIT_MIN_EXCESS * abs(level)
+
+
+def pattern_fit_warning(fitness: float, fitness_no_pattern: float, mean_afr: float, check: str) -> str | None:
+    """A warning where the identified model fits the steady sets far worse than no cylinder
+    differences at all (each set's mean sensor reading at every phase,
+    :func:`~afrjax.identify.datasets.no_pattern_fitness`): by more than
+    :data:`PATTERN_FIT_RATIO` times and by more than :data:`PATTERN_FIT_MIN_EXCESS` of the
+    mean A/F ``mean_afr``. The model's level and pattern then come from something it does
+    not describe (an air-flow cubic of another engine, a wrong fuel column, a sensor offset),
+    and the estimates with its parameters are far off (OpenWAM's logs with the paper's cubic:
+    fitness 60.6 against 4.1, the estimate 30 % off). ``check``: what to check, for the
+    message. **Returns:** the one-line warning, or ``None``."""
+    if not pattern_fit_fails(fitness, fitness_no_pattern, mean_afr):
+        return None
+    return (f"the identified model fits the steady sets {fitness / fitness_no_pattern:.1f} times worse than no "
+            f"cylinder differences at all (fitness {fitness:.3g} against {fitness_no_pattern:.3g} for each set's "
+            f"mean sensor reading at every phase): it does not describe this engine, and estimates with these "
+            f"parameters are not to be trusted; check {check}")
+
+
 #: the settling transient's bias on a set's phase means, relative to their noise standard
 #: error, above which :func:`settle_warning` warns
 SETTLE_BIAS_RATIO = 0.2

@@ -207,9 +207,12 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
         from .scheduled import estimate_log_map
 
         check_air_path(log, params.central())
+        if warn:
+            warn_params_fit(log, params)
         return estimate_log_map(log, params, ocfg, warn=warn)
     check_air_path(log, params)
     if warn:
+        warn_params_fit(log, params)
         warn_operating_range(log, params)
         warn_sampling_phase(log, params)
     kind = observer_kind(ocfg, log, params)
@@ -478,6 +481,32 @@ def warn_operating_range(log, params) -> str | None:
     msg = (f"{log.source} runs outside the operating point of its parameters: {'; '.join(parts)}; "
            f"taps, charge deviations and the delay in events change with speed and load, so these "
            f"estimates extrapolate (identify on a log at this operating point)")
+    warnings.warn(msg, AfrjaxWarning, stacklevel=3)
+    return msg
+
+
+def warn_params_fit(log, params) -> str | None:
+    """Warn where the parameters (one point, or points of a map) fit their identification's
+    steady sets far worse than no cylinder differences at all (the test of
+    :func:`~afrjax.identify.pipeline.pattern_fit_warning`, from the file's ``fitness`` and
+    ``fitness_no_pattern``; the level is this log's mean reading): ``identify`` warned, and
+    every estimate with them repeats it, since that is where the error shows (OpenWAM's
+    logs with the paper's cubic: 30 % off). Files without the numbers pass.
+    **Returns:** the warning text, or ``None``."""
+    from ..identify.pipeline import pattern_fit_fails
+    from ..paramsmap import ParamsMap
+
+    points = [p for row in params.points for p in row] if isinstance(params, ParamsMap) else [params]
+    level = float(np.nanmean(np.asarray(log.afr_sensor, float))) if np.any(np.isfinite(log.afr_sensor)) else np.nan
+    bad = [p for p in points if pattern_fit_fails(p.extra.get("fitness"), p.extra.get("fitness_no_pattern"), level)]
+    if not bad:
+        return None
+    worst = max(bad, key=lambda p: float(p.extra["fitness"]) / float(p.extra["fitness_no_pattern"]))
+    who = "the parameters" if len(points) == 1 else f"{len(bad)} of the map's {len(points)} points"
+    msg = (f"{log.source}: {who} fit their identification's steady sets worse than no cylinder differences at "
+           f"all (fitness {float(worst.extra['fitness']):.3g} against {float(worst.extra['fitness_no_pattern']):.3g}): "
+           f"the model does not describe that engine and these estimates are not to be trusted (see identify's "
+           f"warning: the air path, the fuel column, the sensor)")
     warnings.warn(msg, AfrjaxWarning, stacklevel=3)
     return msg
 

@@ -26,7 +26,7 @@ from ..errors import AfrjaxError
 from ..identify.evolution import DESettings
 from ..identify.identifiability import bound_warnings, taps_warning
 from ..identify.objective import ObjectiveSpec, get_objective
-from ..identify.pipeline import IdentifyResult, IdentifySettings, identify_many, prepare_many
+from ..identify.pipeline import IdentifyResult, IdentifySettings, identify_many, pattern_fit_warning, prepare_many
 from ..identify.results import model_params, sensor_step_params
 from ..identify.rls import identify_c_phase
 from ..identify.sensor_step import SensorStepResult, identify_sensor_step
@@ -296,7 +296,27 @@ def _model_params(res: IdentifyResult, log: EventLog, cfg, source: str, extra: d
     w = taps_warning(out.c, out.delay_s, log.n_cyl)
     if w:
         out.extra["warnings"].append(w)
+    if res.objective == "steady" and res.info is not None:
+        w = pattern_fit_warning(res.fitness, res.info.fitness_no_pattern, float(np.nanmean(log.afr_sensor)),
+                                _fit_check(cfg, log))
+        if w:
+            out.extra["warnings"].append(w)
     return out
+
+
+def _fit_check(cfg, log: EventLog) -> str:
+    """What to check where the model does not fit (:func:`pattern_fit_warning`): the log's
+    air path first (the valve-duration cubic, and whether it is the paper's engine's)."""
+    from ..paper import PAPER_AIRFLOW_COEFFS
+
+    if log.air_path == "emvt":
+        paper = np.allclose(np.asarray(cfg.engine.airflow_coeffs, float), PAPER_AIRFLOW_COEFFS)
+        air = ("the air path: the valve-duration cubic is the paper's engine's (engine.airflow_coeffs); fit this "
+               "engine's air-flow bench with afrjax fit-airflow and give it with --airflow" if paper else
+               "the air path (the valve-duration cubic engine.airflow_coeffs: this engine's?)")
+    else:
+        air = "the air path (the air_mg column: the ECU's charge estimate)"
+    return f"{air}, the fuel column, and the sensor (an offset, its lag and delay)"
 
 
 def identify_log(log, cfg, *, sensor=None, variant: str | None = None, source: str = "",
