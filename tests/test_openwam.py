@@ -195,7 +195,7 @@ def test_a_model_that_fits_worse_than_no_cylinder_differences_says_so_in_identif
     and the estimate is 30 % off. ``identify`` says so, names the cubic, and ``estimate``
     repeats it. Reference for the no-pattern fitness: a plain loop over the log's sets and
     phases (the settled part as the identification takes it)."""
-    from afrjax.identify.pipeline import pattern_fit_fails
+    from afrjax.fit_check import pattern_fit_fails
 
     params = tmp_path / "params.json"
     assert main(["identify", str(DATA / "identification.csv"), "--out", str(params), *FAST]) == 0

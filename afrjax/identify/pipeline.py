@@ -26,6 +26,7 @@ import numpy as np
 
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
+from ..fit_check import pattern_fit_fails
 from ..plant.airflow import event_period_s
 from ..plant.mixing import check_deviation
 from .datasets import DataInfo, stack_data, steady_data, transient_data
@@ -261,35 +262,16 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
     return results
 
 
-#: :func:`pattern_fit_warning` warns where the model's fitness is more than this many times
-#: that of no cylinder differences at all ...
-PATTERN_FIT_RATIO = 2.0
-#: ... and worse than it by more than this fraction of the mean A/F (in RMSE): a model
-#: that misses a tiny pattern (a balanced engine, no noise) by a tiny amount is not wrong
-PATTERN_FIT_MIN_EXCESS = 0.005
-
-
-def pattern_fit_fails(fitness, fitness_no_pattern, mean_afr) -> bool:
-    """Whether a fitness fails :func:`pattern_fit_warning`'s test (``None`` or non-finite
-    values: no)."""
-    try:
-        f, f0, level = float(fitness), float(fitness_no_pattern), float(mean_afr)
-    except (TypeError, ValueError):
-        return False
-    if not (np.isfinite(f) and np.isfinite(f0) and np.isfinite(level)):
-        return False
-    return f > PATTERN_FIT_RATIO * f0 and (f - f0) / 100.0 > PATTERN_FIT_MIN_EXCESS * abs(level)
-
-
 def pattern_fit_warning(fitness: float, fitness_no_pattern: float, mean_afr: float, check: str) -> str | None:
     """A warning where the identified model fits the steady sets far worse than no cylinder
     differences at all (each set's mean sensor reading at every phase,
     :func:`~afrjax.identify.datasets.no_pattern_fitness`): by more than
-    :data:`PATTERN_FIT_RATIO` times and by more than :data:`PATTERN_FIT_MIN_EXCESS` of the
-    mean A/F ``mean_afr``. The model's level and pattern then come from something it does
-    not describe (an air-flow cubic of another engine, a wrong fuel column, a sensor offset),
-    and the estimates with its parameters are far off (OpenWAM's logs with the paper's cubic:
-    fitness 60.6 against 4.1, the estimate 30 % off). ``check``: what to check, for the
+    :data:`~afrjax.fit_check.PATTERN_FIT_RATIO` times and by more than
+    :data:`~afrjax.fit_check.PATTERN_FIT_MIN_EXCESS` of the mean A/F ``mean_afr``
+    (:func:`~afrjax.fit_check.pattern_fit_fails`). The model's level and pattern then come
+    from something it does not describe (an air-flow cubic of another engine, a wrong fuel
+    column, a sensor offset), and the estimates with its parameters are far off (OpenWAM's
+    logs with the paper's cubic: fitness 60.6 against 4.1, the estimate 30 % off). ``check``: what to check, for the
     message. **Returns:** the one-line warning, or ``None``."""
     if not pattern_fit_fails(fitness, fitness_no_pattern, mean_afr):
         return None

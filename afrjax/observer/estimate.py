@@ -488,12 +488,12 @@ def warn_operating_range(log, params) -> str | None:
 def warn_params_fit(log, params) -> str | None:
     """Warn where the parameters (one point, or points of a map) fit their identification's
     steady sets far worse than no cylinder differences at all (the test of
-    :func:`~afrjax.identify.pipeline.pattern_fit_warning`, from the file's ``fitness`` and
+    :func:`~afrjax.fit_check.pattern_fit_fails`, from the file's ``fitness`` and
     ``fitness_no_pattern``; the level is this log's mean reading): ``identify`` warned, and
     every estimate with them repeats it, since that is where the error shows (OpenWAM's
     logs with the paper's cubic: 30 % off). Files without the numbers pass.
     **Returns:** the warning text, or ``None``."""
-    from ..identify.pipeline import pattern_fit_fails
+    from ..fit_check import pattern_fit_fails
     from ..paramsmap import ParamsMap
 
     points = [p for row in params.points for p in row] if isinstance(params, ParamsMap) else [params]

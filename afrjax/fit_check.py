@@ -1,0 +1,33 @@
+"""Whether a model describes its data at all: the identified fit of the steady sets against
+that of no cylinder differences (every phase of a set at the set's mean reading,
+:func:`afrjax.identify.datasets.no_pattern_fitness`).
+
+``identify`` warns with it (:func:`afrjax.identify.pipeline.pattern_fit_warning`) and every
+``estimate`` repeats it from the params file's ``fitness`` and ``fitness_no_pattern``
+(:func:`afrjax.observer.estimate.warn_params_fit`); a module of its own, so that
+``estimate`` does not import the identification.
+"""
+from __future__ import annotations
+
+import math
+
+#: the test fails where the model's fitness is more than this many times that of no
+#: cylinder differences at all ...
+PATTERN_FIT_RATIO = 2.0
+#: ... and worse than it by more than this fraction of the mean A/F (in RMSE): a model
+#: that misses a tiny pattern (a balanced engine, no noise) by a tiny amount is not wrong
+PATTERN_FIT_MIN_EXCESS = 0.005
+
+
+def pattern_fit_fails(fitness, fitness_no_pattern, mean_afr) -> bool:
+    """Whether ``fitness`` (eq. 17, ``100 * RMSE``) is more than :data:`PATTERN_FIT_RATIO`
+    times ``fitness_no_pattern`` and above it by more than :data:`PATTERN_FIT_MIN_EXCESS` of
+    the mean A/F ``mean_afr`` [A/F]. ``None`` or non-finite values (a file from before):
+    ``False``."""
+    try:
+        f, f0, level = float(fitness), float(fitness_no_pattern), float(mean_afr)
+    except (TypeError, ValueError):
+        return False
+    if not (math.isfinite(f) and math.isfinite(f0) and math.isfinite(level)):
+        return False
+    return f > PATTERN_FIT_RATIO * f0 and (f - f0) / 100.0 > PATTERN_FIT_MIN_EXCESS * abs(level)
