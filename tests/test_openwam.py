@@ -220,6 +220,15 @@ def test_a_model_that_fits_worse_than_no_cylinder_differences_says_so_in_identif
     assert main(["estimate", str(DATA / "ivct_steps.csv"), "--params", str(params), "--out", str(est)]) == 0
     err = capsys.readouterr().err
     assert sum("not to be trusted" in ln for ln in err.splitlines()) == 1, err
+    # a map names how many of its points fail (one here; the others as if they fitted)
+    from afrjax.observer.estimate import warn_params_fit
+    from afrjax.paramsmap import ParamsMap
+
+    fits = replace(p, extra={**p.extra, "fitness": p.extra["fitness_no_pattern"]})
+    pmap = ParamsMap([1000.0, 2000.0], [190.0, 240.0], "ivo_duration_deg", [[fits, p], [fits, fits]])
+    with pytest.warns(UserWarning, match="1 of the map's 4 points fit"):
+        warn_params_fit(load_log(DATA / "ivct_steps.csv", cfg), pmap)
+    assert warn_params_fit(load_log(DATA / "ivct_steps.csv", cfg), fits) is None
     # where no test fires: within 2x, or a tiny pattern missed by a tiny amount (a balanced,
     # noise-free engine), or no numbers (files from before)
     assert pattern_fit_fails(60.6, 4.12, 14.6) and not pattern_fit_fails(4.49, 4.12, 14.6)
