@@ -12,11 +12,14 @@ from __future__ import annotations
 import math
 
 #: the test fails where the model's fitness is more than this many times that of no
-#: cylinder differences at all ...
-PATTERN_FIT_RATIO = 2.0
+#: cylinder differences at all ... (OpenWAM's engine, 2026-12-24: its own bench cubic 1.09,
+#: the estimate 2.5 % off; the cubic 2 % of the way to the paper's 1.19, 2.7 %; 5 % of the
+#: way 1.41, 6.5 %, worse than the trivial estimator's 3.7 %; 10 % 1.85, 20 %; the paper's
+#: 14.7, 30 %. The reference engine's default grid, seed 0: at most 0.83, 1.00 on the charge path)
+PATTERN_FIT_RATIO = 1.3
 #: ... and worse than it by more than this fraction of the mean A/F (in RMSE): a model
 #: that misses a tiny pattern (a balanced engine, no noise) by a tiny amount is not wrong
-PATTERN_FIT_MIN_EXCESS = 0.005
+PATTERN_FIT_MIN_EXCESS = 0.001
 
 
 def pattern_fit_fails(fitness, fitness_no_pattern, mean_afr) -> bool:

@@ -229,7 +229,21 @@ def test_a_model_that_fits_worse_than_no_cylinder_differences_says_so_in_identif
     with pytest.warns(UserWarning, match="1 of the map's 4 points fit"):
         warn_params_fit(load_log(DATA / "ivct_steps.csv", cfg), pmap)
     assert warn_params_fit(load_log(DATA / "ivct_steps.csv", cfg), fits) is None
-    # where no test fires: within 2x, or a tiny pattern missed by a tiny amount (a balanced,
+    # a cubic only 10 % of the way from the engine's bench to the paper's: the estimate is
+    # about 20 % off (the trivial estimator 3.7 %), and the check fires; with the bench's own
+    # cubic it is silent (test_identify_airflow_file_reaches_params_and_estimate)
+    af = tmp_path / "airflow.json"
+    assert main(["fit-airflow", str(DATA / "airflow_bench.csv"), "--out", str(af)]) == 0
+    bench = json.loads(af.read_text())
+    paper = load_config([]).engine.airflow_coeffs
+    near = tmp_path / "near.json"
+    near.write_text(json.dumps({**bench, "airflow_coeffs": [0.9 * a + 0.1 * b
+                                                             for a, b in zip(bench["airflow_coeffs"], paper)]}))
+    assert main(["identify", str(DATA / "identification.csv"), "--airflow", str(near), "--out",
+                 str(tmp_path / "near_params.json"), *FAST]) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "cylinder differences" in ln]
+    assert len(lines) == 1 and "this engine's?" in lines[0], lines  # not the paper's cubic: asked, not told
+    # where no test fires: within 1.3x, or a tiny pattern missed by a tiny amount (a balanced,
     # noise-free engine), or no numbers (files from before)
     assert pattern_fit_fails(60.6, 4.12, 14.6) and not pattern_fit_fails(4.49, 4.12, 14.6)
     assert not pattern_fit_fails(3e-4, 1e-4, 14.6) and not pattern_fit_fails(None, 4.12, 14.6)
