@@ -220,6 +220,7 @@ def test_a_model_that_fits_worse_than_no_cylinder_differences_says_so_in_identif
     assert main(["estimate", str(DATA / "ivct_steps.csv"), "--params", str(params), "--out", str(est)]) == 0
     err = capsys.readouterr().err
     assert sum("not to be trusted" in ln for ln in err.splitlines()) == 1, err
+    assert "gate_chi2" not in err  # no outlier hint: the gate would reject what the wrong model mispredicts
     # a map names how many of its points fail (one here; the others as if they fitted)
     from afrjax.observer.estimate import warn_params_fit
     from afrjax.paramsmap import ParamsMap

@@ -292,7 +292,7 @@ def estimate_log(log, params, ocfg: ObserverSettings, *, warn: bool = True) -> E
     est, exhausting = _cylinder_estimates_jit(result.mean, cylinder, fo)
     if warn:
         if settling is None:  # (fixed gains that lag the steps: their innovations are no outliers)
-            warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
+            warn_outliers(result, log, n_cyl, ocfg.gate_chi2, params)
         warn_mean_afr(log, ep)
     return Estimate(np.asarray(est), np.asarray(exhausting), result, run_model, report, kind)
 
@@ -400,10 +400,13 @@ def check_sensor_samples(log, n_cyl: int, init_samples: int, *, warn: bool = Tru
                       f"not measured", AfrjaxWarning, stacklevel=3)
 
 
-def warn_outliers(result, log, n_cyl: int, gate_chi2: float) -> None:
+def warn_outliers(result, log, n_cyl: int, gate_chi2: float, params=None) -> None:
     """With the gate off, warn when innovations beyond 4 sigma and 1 % of the reading (away
-    from input steps and the first cycles) show outliers such as sensor spikes."""
-    if gate_chi2 > 0:
+    from input steps and the first cycles) show outliers such as sensor spikes; not where
+    ``params`` (the estimate's, one point or a map) fail the fit check
+    (:func:`params_fit_failures`): a model that does not describe the engine mispredicts
+    good samples, and the gate would reject them."""
+    if gate_chi2 > 0 or (params is not None and params_fit_failures(log, params)[0]):
         return
     nu = np.asarray(result.innovation)
     chi2 = np.where(np.abs(nu) > 0.01 * np.abs(np.asarray(log.afr_sensor)), nu ** 2, 0.0) / np.asarray(
@@ -485,24 +488,31 @@ def warn_operating_range(log, params) -> str | None:
     return msg
 
 
-def warn_params_fit(log, params) -> str | None:
-    """Warn where the parameters (one point, or points of a map) fit their identification's
-    steady sets far worse than no cylinder differences at all (the test of
+def params_fit_failures(log, params) -> tuple[list, int]:
+    """The points of ``params`` (one point, or the points of a map) that fit their
+    identification's steady sets far worse than no cylinder differences at all (the test of
     :func:`~afrjax.fit_check.pattern_fit_fails`, from the file's ``fitness`` and
-    ``fitness_no_pattern``; the level is this log's mean reading): ``identify`` warned, and
-    every estimate with them repeats it, since that is where the error shows (OpenWAM's
-    logs with the paper's cubic: 30 % off). Files without the numbers pass.
-    **Returns:** the warning text, or ``None``."""
+    ``fitness_no_pattern``; the level is this log's mean reading). Files without the
+    numbers pass. **Returns:** ``(failing points, number of points)``."""
     from ..fit_check import pattern_fit_fails
     from ..paramsmap import ParamsMap
 
     points = [p for row in params.points for p in row] if isinstance(params, ParamsMap) else [params]
-    level = float(np.nanmean(np.asarray(log.afr_sensor, float))) if np.any(np.isfinite(log.afr_sensor)) else np.nan
+    y = np.asarray(log.afr_sensor, float)
+    level = float(np.nanmean(y)) if np.any(np.isfinite(y)) else np.nan
     bad = [p for p in points if pattern_fit_fails(p.extra.get("fitness"), p.extra.get("fitness_no_pattern"), level)]
+    return bad, len(points)
+
+
+def warn_params_fit(log, params) -> str | None:
+    """Warn where :func:`params_fit_failures` finds points: ``identify`` warned, and every
+    estimate with them repeats it, since that is where the error shows (OpenWAM's logs with
+    the paper's cubic: 30 % off). **Returns:** the warning text, or ``None``."""
+    bad, n_points = params_fit_failures(log, params)
     if not bad:
         return None
     worst = max(bad, key=lambda p: float(p.extra["fitness"]) / float(p.extra["fitness_no_pattern"]))
-    who = "the parameters" if len(points) == 1 else f"{len(bad)} of the map's {len(points)} points"
+    who = "the parameters" if n_points == 1 else f"{len(bad)} of the map's {n_points} points"
     msg = (f"{log.source}: {who} fit their identification's steady sets worse than no cylinder differences at "
            f"all (fitness {float(worst.extra['fitness']):.3g} against {float(worst.extra['fitness_no_pattern']):.3g}): "
            f"the model does not describe that engine and these estimates are not to be trusted (see identify's "

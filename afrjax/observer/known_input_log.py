@@ -166,7 +166,7 @@ def estimate_log_known_inputs(log, params, ocfg, *, warn: bool = True, max_delay
     report = check_observability(model, fo, n_cyl, first_cylinder=int(log.cylinder[0]), warn=warn,
                                  label=f"observer model 'known-input' ({params.discretisation})")
     if warn:
-        warn_outliers(result, log, n_cyl, 0.0)
+        warn_outliers(result, log, n_cyl, 0.0, params)
         warn_mean_afr(log, ep)
     return Estimate(est, exhausting, result, model, report, "known-input")
 
@@ -204,7 +204,7 @@ def estimate_log_map_known_inputs(log, pmap, ocfg, interp, period_s, load, delay
                                    K_event=K_event, K0=K_event[first, np.arange(n_cyl)], se_K=se0,
                                    discretisation=central.discretisation, max_delay_events=max_delay_events)
     if warn:
-        warn_outliers(result, log, n_cyl, 0.0)
+        warn_outliers(result, log, n_cyl, 0.0, pmap)
         warn_mean_afr(log, ep._replace(K=jnp.asarray(np.asarray(pe.K, float))))
     return Estimate(est, exhausting, result, model, report, "known-input")
 

@@ -335,7 +335,7 @@ def estimate_log_map(log, pmap: ParamsMap, ocfg, *, warn: bool = True):
     est, exhausting = cylinder_estimates(result.mean, cylinder, fo)
     if warn:
         if settling is None:  # (fixed gains that lag the steps: their innovations are no outliers)
-            warn_outliers(result, log, n_cyl, ocfg.gate_chi2)
+            warn_outliers(result, log, n_cyl, ocfg.gate_chi2, pmap)
         warn_mean_afr(log, pmap.central().event_model_params()._replace(K=jnp.asarray(pe.K, dtype)))
     return Estimate(np.asarray(est), np.asarray(exhausting), result, model, report, kind)
 
