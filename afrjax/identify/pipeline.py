@@ -271,8 +271,9 @@ def pattern_fit_warning(fitness: float, fitness_no_pattern: float, mean_afr: flo
     (:func:`~afrjax.fit_check.pattern_fit_fails`). The model's level and pattern then come
     from something it does not describe (an air-flow cubic of another engine, a wrong fuel
     column, a sensor offset), and the estimates with its parameters are far off (OpenWAM's
-    logs with the paper's cubic: fitness 60.6 against 4.1, the estimate 30 % off). ``check``: what to check, for the
-    message. **Returns:** the one-line warning, or ``None``."""
+    logs with the paper's cubic: fitness 60.6 against 4.1, the estimate 30 % off).
+    ``check``: what to check, for the message. **Returns:** the one-line warning, or
+    ``None``."""
     if not pattern_fit_fails(fitness, fitness_no_pattern, mean_afr):
         return None
     return (f"the identified model fits the steady sets {fitness / fitness_no_pattern:.1f} times worse than no "
