@@ -359,6 +359,28 @@ def test_map_warnings_name_each_point_in_its_load_unit():
         assert map_warnings(m) == [f"grid point 1000 rpm, {loads[1]:g} {unit}: taps look odd",
                                    f"grid point 4000 rpm, {loads[0]:g} {unit}: sensor slow"]
 
+    def failing(w, fit):
+        p = point([w, fit] if w else [fit])
+        p.extra["fit_check"] = fit
+        return p
+
+    # the fit check (a wrong air-flow cubic fails it everywhere) once for the points it
+    # fails at, the points' other warnings as before; at one point, as that point's
+    one = ParamsMap(np.array([1000.0, 4000.0]), np.array([190.0, 240.0]), "ivo_duration_deg",
+                    ((failing("taps look odd", "fits 3.1 times worse"), point([])), (point([]), point([]))))
+    assert map_warnings(one) == ["grid point 1000 rpm, 190 deg: taps look odd",
+                                 "grid point 1000 rpm, 190 deg: fits 3.1 times worse"]
+    three = ParamsMap(np.array([1000.0, 4000.0]), np.array([190.0, 240.0]), "ivo_duration_deg",
+                      ((failing("taps look odd", "fits 3.1 times worse"), failing(None, "fits 2.0 times worse")),
+                       (point(["sensor slow"]), failing(None, "fits 5.0 times worse"))))
+    assert map_warnings(three) == [
+        "grid point 1000 rpm, 190 deg: taps look odd", "grid point 4000 rpm, 190 deg: sensor slow",
+        "grid points 1000 rpm, 190 deg; 1000 rpm, 240 deg; 4000 rpm, 240 deg (3 of the map's 4), "
+        "e.g. 1000 rpm, 190 deg: fits 3.1 times worse"]
+    every = ParamsMap(np.array([1000.0, 4000.0]), np.array([190.0, 240.0]), "ivo_duration_deg",
+                      tuple(tuple(failing(None, f"fits {k} times worse") for k in (i, j)) for i, j in ((2, 3), (4, 5))))
+    assert map_warnings(every) == ["all 4 grid points, e.g. 1000 rpm, 190 deg: fits 2 times worse"]
+
 
 def test_a_point_whose_sensor_step_went_wrong_takes_its_neighbours_sensor(grid_files, tmp_path):
     """One point's sensor step delayed by 3 events (as if its step came out 75 ms late):

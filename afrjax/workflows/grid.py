@@ -686,12 +686,25 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
 
 
 def map_warnings(m: ParamsMap) -> list[str]:
-    """Every point's warnings, each prefixed with the point."""
-    out = []
+    """Every point's warnings, each prefixed with the point; the fit check
+    (:func:`~afrjax.identify.pipeline.pattern_fit_warning`, a point's ``fit_check``) once
+    for all the points it fails at, with the first such point's text (a wrong air-flow
+    cubic fails it everywhere: one line, not one per point)."""
+    out, failed = [], []
     for i, row in enumerate(m.points):
         for j, p in enumerate(row):
-            for w in p.extra.get("warnings", []):
-                out.append(f"grid point {m.speed_rpm[i]:g} rpm, {m.load[j]:g} {LOAD_UNITS[m.load_key]}: {w}")
+            where = f"{m.speed_rpm[i]:g} rpm, {m.load[j]:g} {LOAD_UNITS[m.load_key]}"
+            fit = p.extra.get("fit_check")
+            if fit:
+                failed.append((where, fit))
+            out += [f"grid point {where}: {w}" for w in p.extra.get("warnings", []) if w != fit]
+    if len(failed) == 1:
+        out.append(f"grid point {failed[0][0]}: {failed[0][1]}")
+    elif failed:
+        n = sum(len(r) for r in m.points)
+        which = (f"all {n} grid points" if len(failed) == n else
+                 f"grid points {'; '.join(w for w, _ in failed)} ({len(failed)} of the map's {n})")
+        out.append(f"{which}, e.g. {failed[0][0]}: {failed[0][1]}")
     return out
 
 

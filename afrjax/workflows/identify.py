@@ -301,6 +301,7 @@ def _model_params(res: IdentifyResult, log: EventLog, cfg, source: str, extra: d
                                 _fit_check(cfg, log))
         if w:
             out.extra["warnings"].append(w)
+            out.extra["fit_check"] = w  # (a map says it once for all its points: map_warnings)
     return out
 
 
