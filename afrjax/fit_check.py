@@ -2,7 +2,7 @@
 that of no cylinder differences (every phase of a set at the set's mean reading,
 :func:`afrjax.identify.datasets.no_pattern_fitness`).
 
-``identify`` warns with it (:func:`afrjax.identify.pipeline.pattern_fit_warning`) and every
+``identify`` warns with it (:func:`pattern_fit_warning`) and every
 ``estimate`` repeats it from the params file's ``fitness`` and ``fitness_no_pattern``
 (:func:`afrjax.observer.estimate.warn_params_fit`); a module of its own, so that
 ``estimate`` does not import the identification.
@@ -34,3 +34,22 @@ def pattern_fit_fails(fitness, fitness_no_pattern, mean_afr) -> bool:
     if not (math.isfinite(f) and math.isfinite(f0) and math.isfinite(level)):
         return False
     return f > PATTERN_FIT_RATIO * f0 and (f - f0) / 100.0 > PATTERN_FIT_MIN_EXCESS * abs(level)
+
+
+def pattern_fit_warning(fitness: float, fitness_no_pattern: float, mean_afr: float, check: str) -> str | None:
+    """A warning where the identified model fits the steady sets far worse than no cylinder
+    differences at all (each set's mean sensor reading at every phase,
+    :func:`~afrjax.identify.datasets.no_pattern_fitness`): by more than
+    :data:`PATTERN_FIT_RATIO` times and by more than :data:`PATTERN_FIT_MIN_EXCESS` of the
+    mean A/F ``mean_afr`` (:func:`pattern_fit_fails`). The model's level and pattern then come
+    from something it does not describe (an air-flow cubic of another engine, a wrong fuel
+    column, a sensor offset), and the estimates with its parameters are far off (OpenWAM's
+    logs with the paper's cubic: fitness 60.6 against 4.1, the estimate 30 % off).
+    ``check``: what to check, for the message. **Returns:** the one-line warning, or
+    ``None``."""
+    if not pattern_fit_fails(fitness, fitness_no_pattern, mean_afr):
+        return None
+    return (f"the identified model fits the steady sets {fitness / fitness_no_pattern:.1f} times worse than no "
+            f"cylinder differences at all (fitness {fitness:.3g} against {fitness_no_pattern:.3g} for each set's "
+            f"mean sensor reading at every phase): it does not describe this engine, and estimates with these "
+            f"parameters are not to be trusted; check {check}")

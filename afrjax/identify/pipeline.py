@@ -26,7 +26,6 @@ import numpy as np
 
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
-from ..fit_check import pattern_fit_fails
 from ..plant.airflow import event_period_s
 from ..plant.mixing import check_deviation
 from .datasets import DataInfo, stack_data, steady_data, transient_data
@@ -260,26 +259,6 @@ def identify_data(spaces: list[Space], datas: list, settings: IdentifySettings, 
             timings={**found.timings, "identifiability_s": t3 - t2,
                      "n_batch": n_data * n_seeds}, deviation=spec.deviation))
     return results
-
-
-def pattern_fit_warning(fitness: float, fitness_no_pattern: float, mean_afr: float, check: str) -> str | None:
-    """A warning where the identified model fits the steady sets far worse than no cylinder
-    differences at all (each set's mean sensor reading at every phase,
-    :func:`~afrjax.identify.datasets.no_pattern_fitness`): by more than
-    :data:`~afrjax.fit_check.PATTERN_FIT_RATIO` times and by more than
-    :data:`~afrjax.fit_check.PATTERN_FIT_MIN_EXCESS` of the mean A/F ``mean_afr``
-    (:func:`~afrjax.fit_check.pattern_fit_fails`). The model's level and pattern then come
-    from something it does not describe (an air-flow cubic of another engine, a wrong fuel
-    column, a sensor offset), and the estimates with its parameters are far off (OpenWAM's
-    logs with the paper's cubic: fitness 60.6 against 4.1, the estimate 30 % off).
-    ``check``: what to check, for the message. **Returns:** the one-line warning, or
-    ``None``."""
-    if not pattern_fit_fails(fitness, fitness_no_pattern, mean_afr):
-        return None
-    return (f"the identified model fits the steady sets {fitness / fitness_no_pattern:.1f} times worse than no "
-            f"cylinder differences at all (fitness {fitness:.3g} against {fitness_no_pattern:.3g} for each set's "
-            f"mean sensor reading at every phase): it does not describe this engine, and estimates with these "
-            f"parameters are not to be trusted; check {check}")
 
 
 #: the settling transient's bias on a set's phase means, relative to their noise standard

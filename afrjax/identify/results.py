@@ -85,7 +85,7 @@ def model_params(result, *, rls=None, source: str = "", extra: dict | None = Non
         "identifiability": ident.to_dict(),
         "n_samples": result.info.n_samples if result.info is not None else None,
         "n_sets": result.info.n_sets if result.info is not None else None,
-        # with no cylinder differences at all (steady sets; :func:`pattern_fit_warning`)
+        # with no cylinder differences at all (steady sets; :func:`~afrjax.fit_check.pattern_fit_warning`)
         "fitness_no_pattern": result.info.fitness_no_pattern if result.info is not None else None,
         "timings": dict(result.timings),
     }

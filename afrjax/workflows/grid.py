@@ -687,7 +687,7 @@ def identify_grid(log: EventLog, cfg, *, sensor=None, key=None, progress=None, s
 
 def map_warnings(m: ParamsMap) -> list[str]:
     """Every point's warnings, each prefixed with the point; the fit check
-    (:func:`~afrjax.identify.pipeline.pattern_fit_warning`, a point's ``fit_check``) once
+    (:func:`~afrjax.fit_check.pattern_fit_warning`, a point's ``fit_check``) once
     for all the points it fails at, with the first such point's text (a wrong air-flow
     cubic fails it everywhere: one line, not one per point)."""
     out, failed = [], []

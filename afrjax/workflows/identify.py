@@ -23,10 +23,11 @@ import numpy as np
 from .._export import seed_key
 from ..data.eventlog import EventLog, check_cylinders
 from ..errors import AfrjaxError
+from ..fit_check import pattern_fit_warning
 from ..identify.evolution import DESettings
 from ..identify.identifiability import bound_warnings, taps_warning
 from ..identify.objective import ObjectiveSpec, get_objective
-from ..identify.pipeline import IdentifyResult, IdentifySettings, identify_many, pattern_fit_warning, prepare_many
+from ..identify.pipeline import IdentifyResult, IdentifySettings, identify_many, prepare_many
 from ..identify.results import model_params, sensor_step_params
 from ..identify.rls import identify_c_phase
 from ..identify.sensor_step import SensorStepResult, identify_sensor_step
