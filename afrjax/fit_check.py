@@ -15,7 +15,8 @@ import math
 #: cylinder differences at all ... (OpenWAM's engine, 2026-12-24: its own bench cubic 1.09,
 #: the estimate 2.5 % off; the cubic 2 % of the way to the paper's 1.19, 2.7 %; 5 % of the
 #: way 1.41, 6.5 %, worse than the trivial estimator's 3.7 %; 10 % 1.85, 20 %; the paper's
-#: 14.7, 30 %. The reference engine's default grid, seed 0: at most 0.83, 1.00 on the charge path)
+#: 14.7, 30 %. The reference engine's default grid: at most 0.83 (seed 0; 1.00 on the charge
+#: path) and 0.88 (seed 2))
 PATTERN_FIT_RATIO = 1.3
 #: ... and worse than it by more than this fraction of the mean A/F (in RMSE): a model
 #: that misses a tiny pattern (a balanced engine, no noise) by a tiny amount is not wrong
